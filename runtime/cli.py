@@ -1,0 +1,64 @@
+"""The ``bpg`` command: one entry point, subcommands imported only when used.
+
+Each subcommand lives in its own module exposing ``add_arguments(parser)`` and
+``run(args) -> int``; importing ``bpg`` for ``bpg run`` therefore never pulls in torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+#: name -> (module, one-line help). Training-side commands need the ``train`` extra.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("bpg.runtime.run_cli", "estimate full-body pose for a recording (the main job)"),
+    "data": ("bpg.models.data_cli", "prepare datasets (Bandai Namco BVH, AMASS) into the cache"),
+    "train": ("bpg.models.train", "train BPG, AvatarPoser or a baseline"),
+    "eval": ("bpg.models.evaluate", "evaluate a checkpoint or ONNX model on the test split"),
+    "export": ("bpg.export.onnx_export", "export a BPG checkpoint to a static-shape ONNX file"),
+    "bench": ("bpg.bench.cli", "latency, memory, soak and fuzz benchmarks"),
+    "serve": ("bpg.runtime.server", "serve the runtime to companion apps over a local socket"),
+    "client": ("bpg.runtime.client", "reference client: stream a recording to `bpg serve`"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="bpg",
+        description="bpg-edge: full-body pose from a headset and two controllers.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (_, help_text) in COMMANDS.items():
+        sub.add_parser(name, help=help_text, add_help=False)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    if not argv or argv[0] in ("-h", "--help"):
+        parser.print_help()
+        return 0
+    name = argv[0]
+    if name not in COMMANDS:
+        parser.error(f"unknown command {name!r}; choose from {', '.join(COMMANDS)}")
+    module_name, help_text = COMMANDS[name]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as e:
+        missing = e.name or "?"
+        print(
+            f"bpg {name}: needs the module {missing!r}, which is not installed. "
+            "Training-side commands need `pip install 'bpg-edge[train]'`.",
+            file=sys.stderr,
+        )
+        return 2
+    sub = argparse.ArgumentParser(prog=f"bpg {name}", description=help_text)
+    module.add_arguments(sub)
+    args = sub.parse_args(argv[1:])
+    return int(module.run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,145 @@
+"""Per-frame input features and the input window: the one implementation.
+
+Training data, evaluation and the streaming runtime all build the network input here.
+
+Per frame t and per sensor s in (head, left hand, right hand), 18 values, in this order
+(REFERENCE section 2; the grouping of the BPG authors' code):
+
+    [ rot6d(R_t) (6), rot6d(R_{t-1}^T R_t) (6), p_t (3), p_t - p_{t-1} (3) ]
+
+so a frame is 54 values: sensor s occupies ``[18 s, 18 s + 18)``. Positions are metres in the
+world frame (Y up); the delta is per frame (not scaled by fps). For the first frame of a
+stream, ``t - 1`` is the frame itself (zero velocity, identity rotation velocity).
+
+A window is the last ``window`` feature frames (40 by default, as in the field); at the start
+of a stream the missing frames repeat the first frame (the authors' padding). Before it goes
+to a network the window is made independent of where the user stands: the horizontal (x, z)
+head position of the window's last frame is subtracted from every position (heights and deltas
+are kept). Root translation is recovered afterwards by pinning the head (see
+:func:`bpg.runtime.kinematics`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .rotations import matrix_to_6d
+
+NUM_SENSORS = 3
+SENSOR_DIM = 18
+FEATURE_DIM = NUM_SENSORS * SENSOR_DIM  # 54
+DEFAULT_WINDOW = 40
+
+#: Names of the 54 columns, for the model metadata and for people reading the code.
+FEATURE_LAYOUT: tuple[str, ...] = tuple(
+    f"{s}.{part}{i}"
+    for s in ("head", "left_hand", "right_hand")
+    for part, n in (("rot6d", 6), ("rotvel6d", 6), ("pos", 3), ("vel", 3))
+    for i in range(n)
+)
+#: Offsets of the position columns inside one sensor's 18 values.
+POS_SLICE = slice(12, 15)
+VEL_SLICE = slice(15, 18)
+
+
+def frame_features(
+    rot: np.ndarray, pos: np.ndarray, prev_rot: np.ndarray, prev_pos: np.ndarray
+) -> np.ndarray:
+    """Features of one or many frames.
+
+    rot (..., 3, 3, 3) sensor global rotations, pos (..., 3, 3) positions, and the same for
+    the previous frame. Returns (..., 54).
+    """
+    rot = np.asarray(rot)
+    dtype = rot.dtype if rot.dtype in (np.float32, np.float64) else np.float64
+    rot = rot.astype(dtype, copy=False)
+    pos = np.asarray(pos, dtype=dtype)
+    prev_rot = np.asarray(prev_rot, dtype=dtype)
+    prev_pos = np.asarray(prev_pos, dtype=dtype)
+    rotvel = np.swapaxes(prev_rot, -1, -2) @ rot
+    per_sensor = np.concatenate(
+        [matrix_to_6d(rot), matrix_to_6d(rotvel), pos, pos - prev_pos], axis=-1
+    )  # (..., 3, 18)
+    return per_sensor.reshape(per_sensor.shape[:-2] + (FEATURE_DIM,))
+
+
+def sequence_features(rot: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """Features of a whole sequence: rot (T, 3, 3, 3), pos (T, 3, 3) -> (T, 54).
+
+    Frame 0 uses itself as the previous frame, exactly as a stream that starts there.
+    """
+    rot = np.asarray(rot)
+    pos = np.asarray(pos)
+    if rot.ndim != 4 or rot.shape[1:] != (3, 3, 3) or pos.shape != rot.shape[:1] + (3, 3):
+        raise ValueError(f"expected rot (T,3,3,3) and pos (T,3,3), got {rot.shape}, {pos.shape}")
+    prev = np.concatenate([np.arange(1), np.arange(len(rot) - 1)])
+    return frame_features(rot, pos, rot[prev], pos[prev])
+
+
+def window_indices(num_frames: int, window: int = DEFAULT_WINDOW) -> np.ndarray:
+    """(T, window) indices of the causal window ending at each frame, padded at stream start."""
+    t = np.arange(num_frames)[:, None] + np.arange(-window + 1, 1)[None, :]
+    return np.maximum(t, 0)
+
+
+def canonicalize_window(win: np.ndarray) -> np.ndarray:
+    """Subtract the last frame's horizontal head position from every position column.
+
+    win (..., window, 54) -> same shape, new array. This is the only normalisation the
+    network input gets.
+    """
+    win = np.array(win, copy=True)
+    head_xz = win[..., -1, 12:15][..., [0, 2]].copy()  # head is sensor 0
+    for s in range(NUM_SENSORS):
+        base = s * SENSOR_DIM
+        win[..., base + 12] -= head_xz[..., None, 0]
+        win[..., base + 14] -= head_xz[..., None, 1]
+    return win
+
+
+def sequence_windows(features: np.ndarray, window: int = DEFAULT_WINDOW) -> np.ndarray:
+    """All causal network inputs of a sequence: (T, 54) -> (T, window, 54), canonicalised."""
+    return canonicalize_window(features[window_indices(len(features), window)])
+
+
+class WindowBuffer:
+    """Ring buffer of feature frames for streaming; each step adds one frame's features.
+
+    ``window()`` returns the canonicalised (window, 54) float32 input, padded at stream start
+    by repeating the first frame, identical to :func:`sequence_windows` on the same frames.
+    """
+
+    def __init__(self, window: int = DEFAULT_WINDOW) -> None:
+        self.size = window
+        self._buf = np.zeros((window, FEATURE_DIM), dtype=np.float32)
+        self._count = 0
+
+    def reset(self) -> None:
+        self._count = 0
+
+    @property
+    def count(self) -> int:
+        return self._count
+
+    def push(self, feat: np.ndarray) -> None:
+        if self._count == 0:
+            self._buf[:] = feat
+        else:
+            self._buf[:-1] = self._buf[1:]
+            self._buf[-1] = feat
+        self._count += 1
+
+    def window(self) -> np.ndarray:
+        if self._count == 0:
+            raise RuntimeError("window() before any frame was pushed")
+        return canonicalize_window(self._buf).astype(np.float32, copy=False)
+
+
+def sensors_from_pose(
+    global_rot: np.ndarray, positions: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sensor rotations (T, 3, 3, 3) and positions (T, 3, 3) taken from a full-body pose."""
+    from .skeleton import SENSOR_JOINTS
+
+    idx = list(SENSOR_JOINTS)
+    return global_rot[:, idx], positions[:, idx]

@@ -1,0 +1,64 @@
+"""Forward kinematics on a rest skeleton (numpy, batched over frames).
+
+The rest skeleton is given by per-joint offsets: ``offsets[j]`` is the position of joint j
+relative to its parent, expressed in the parent's frame in the rest pose (all local rotations
+identity). ``offsets[0]`` is the pelvis position relative to the root translation (0 for data
+prepared by bpg-edge, where ``root_trans`` is the pelvis position itself).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .skeleton import NUM_JOINTS, PARENTS
+
+
+def forward_kinematics(
+    local_rot: np.ndarray,
+    offsets: np.ndarray,
+    root_trans: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Local rotations (..., 22, 3, 3) -> (global rotations (..., 22, 3, 3), positions (..., 22, 3)).
+
+    ``offsets`` is (22, 3) or (..., 22, 3); ``root_trans`` (..., 3) is added to every joint.
+    Joint 0's local rotation is the global root orientation.
+    """
+    local_rot = np.asarray(local_rot)
+    if local_rot.shape[-3:] != (NUM_JOINTS, 3, 3):
+        raise ValueError(f"local_rot must be (..., 22, 3, 3), got {local_rot.shape}")
+    offsets = np.asarray(offsets, dtype=local_rot.dtype)
+    batch = local_rot.shape[:-3]
+    offsets = np.broadcast_to(offsets, batch + (NUM_JOINTS, 3))
+    g_rot = np.empty_like(local_rot)
+    pos = np.empty(batch + (NUM_JOINTS, 3), dtype=local_rot.dtype)
+    g_rot[..., 0, :, :] = local_rot[..., 0, :, :]
+    pos[..., 0, :] = offsets[..., 0, :]
+    for j in range(1, NUM_JOINTS):
+        p = PARENTS[j]
+        g_rot[..., j, :, :] = g_rot[..., p, :, :] @ local_rot[..., j, :, :]
+        pos[..., j, :] = pos[..., p, :] + np.einsum(
+            "...ij,...j->...i", g_rot[..., p, :, :], offsets[..., j, :]
+        )
+    if root_trans is not None:
+        pos = pos + np.asarray(root_trans, dtype=pos.dtype)[..., None, :]
+    return g_rot, pos
+
+
+def rest_positions(offsets: np.ndarray) -> np.ndarray:
+    """Joint positions of the rest pose (identity rotations), (22, 3)."""
+    offsets = np.asarray(offsets, dtype=np.float64)
+    pos = np.zeros((NUM_JOINTS, 3))
+    pos[0] = offsets[0]
+    for j in range(1, NUM_JOINTS):
+        pos[j] = pos[PARENTS[j]] + offsets[j]
+    return pos
+
+
+def offsets_from_rest_positions(rest: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`rest_positions`: (22, 3) rest joint positions -> offsets."""
+    rest = np.asarray(rest, dtype=np.float64)
+    off = np.zeros_like(rest)
+    off[0] = rest[0]
+    for j in range(1, NUM_JOINTS):
+        off[j] = rest[j] - rest[PARENTS[j]]
+    return off

@@ -1,0 +1,70 @@
+"""The SMPL 22-joint body graph: the one skeleton every part of bpg-edge speaks.
+
+Joint order, parents and joint sets follow the SMPL body model (first 22 joints) and the
+BPG paper (AAAI 2024, Methods: trunk and limb nodes; Ablation: lower-body set); the symmetric
+bone pairs are those of the authors' public code (see ``../shared/REFERENCE.md`` section 1).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+NUM_JOINTS = 22
+
+JOINT_NAMES: tuple[str, ...] = (
+    "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2",
+    "left_ankle", "right_ankle", "spine3", "left_foot", "right_foot", "neck",
+    "left_collar", "right_collar", "head", "left_shoulder", "right_shoulder",
+    "left_elbow", "right_elbow", "left_wrist", "right_wrist",
+)
+
+PARENTS: tuple[int, ...] = (
+    -1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19,
+)
+
+#: Tracked joints, in the order the features and the runtime use: head, left, right controller.
+SENSOR_JOINTS: tuple[int, ...] = (15, 20, 21)
+SENSOR_NAMES: tuple[str, ...] = ("head", "left_hand", "right_hand")
+
+#: BPG paper, Node Spatial Property: trunk nodes and limb nodes.
+TRUNK_JOINTS: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 9, 12, 13, 14)
+LIMB_JOINTS: tuple[int, ...] = (7, 8, 10, 11, 15, 16, 17, 18, 19, 20, 21)
+
+#: BPG paper, Ablation Study: "MPJPE on joints 1, 2, 4, 5, 7, 8, 10, 11".
+LOWER_JOINTS: tuple[int, ...] = (1, 2, 4, 5, 7, 8, 10, 11)
+#: Everything not in the paper's lower-body set (pelvis included here, as AvatarJLM does).
+UPPER_JOINTS: tuple[int, ...] = tuple(j for j in range(NUM_JOINTS) if j not in LOWER_JOINTS)
+HAND_JOINTS: tuple[int, ...] = (20, 21)
+
+#: Bone-symmetry pairs ((right bone), (left bone)), each bone as (parent, child).
+SYMMETRIC_BONES: tuple[tuple[tuple[int, int], tuple[int, int]], ...] = (
+    ((9, 14), (9, 13)),
+    ((14, 17), (13, 16)),
+    ((17, 19), (16, 18)),
+    ((19, 21), (18, 20)),
+    ((0, 2), (0, 1)),
+    ((2, 5), (1, 4)),
+    ((5, 8), (4, 7)),
+    ((8, 11), (7, 10)),
+)
+
+#: Bones as (parent, child) for the 21 non-root joints.
+BONES: tuple[tuple[int, int], ...] = tuple((PARENTS[j], j) for j in range(1, NUM_JOINTS))
+
+
+def adjacency(self_loops: bool = True) -> np.ndarray:
+    """Static 22x22 skeleton adjacency (symmetric 0/1), optionally with self loops."""
+    a = np.zeros((NUM_JOINTS, NUM_JOINTS), dtype=np.float32)
+    for p, c in BONES:
+        a[p, c] = a[c, p] = 1.0
+    if self_loops:
+        a += np.eye(NUM_JOINTS, dtype=np.float32)
+    return a
+
+
+def check_skeleton(names: list[str] | tuple[str, ...], parents: list[int] | tuple[int, ...]) -> None:
+    """Raise ValueError if a skeleton description differs from the canonical SMPL-22 one."""
+    if tuple(names) != JOINT_NAMES:
+        raise ValueError(f"skeleton joint names differ from SMPL-22: {list(names)}")
+    if tuple(int(p) for p in parents) != PARENTS:
+        raise ValueError(f"skeleton parents differ from SMPL-22: {list(parents)}")
