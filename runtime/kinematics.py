@@ -18,7 +18,7 @@ def forward_kinematics(
     offsets: np.ndarray,
     root_trans: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Local rotations (..., 22, 3, 3) -> (global rotations (..., 22, 3, 3), positions (..., 22, 3)).
+    """Local rotations (..., 22, 3, 3) -> (global rotations, positions (..., 22, 3)).
 
     ``offsets`` is (22, 3) or (..., 22, 3); ``root_trans`` (..., 3) is added to every joint.
     Joint 0's local rotation is the global root orientation.

@@ -236,7 +236,9 @@ def yaw_matrix(angle: np.ndarray) -> np.ndarray:
     return _axis_matrix(_float(angle), "Y")
 
 
-def heading_angle(m: np.ndarray, forward: tuple[float, float, float] = (0.0, 0.0, 1.0)) -> np.ndarray:
+def heading_angle(
+    m: np.ndarray, forward: tuple[float, float, float] = (0.0, 0.0, 1.0)
+) -> np.ndarray:
     """Yaw (radians about +Y) of the direction ``m @ forward`` projected on the floor."""
     f = _float(m) @ np.asarray(forward, dtype=_float(m).dtype)
     return np.arctan2(f[..., 0], f[..., 2])

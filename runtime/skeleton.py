@@ -62,7 +62,8 @@ def adjacency(self_loops: bool = True) -> np.ndarray:
     return a
 
 
-def check_skeleton(names: list[str] | tuple[str, ...], parents: list[int] | tuple[int, ...]) -> None:
+def check_skeleton(names: list[str] | tuple[str, ...],
+                   parents: list[int] | tuple[int, ...]) -> None:
     """Raise ValueError if a skeleton description differs from the canonical SMPL-22 one."""
     if tuple(names) != JOINT_NAMES:
         raise ValueError(f"skeleton joint names differ from SMPL-22: {list(names)}")

@@ -1,0 +1,133 @@
+"""The model's self-description, stored in the ONNX file's ``metadata_props``.
+
+The exporter writes it, the runtime reads and checks it at load. Every value is a string;
+structured values are JSON. Keys (all prefixed ``bpg.``):
+
+=====================  ==================================================================
+``bpg.schema_version`` integer as text; bumped on any incompatible change
+``bpg.config``         model configuration name ("edge", "paper", ...)
+``bpg.window``         input window length in frames (40)
+``bpg.fps``            frame rate the model was trained at
+``bpg.sensors``        JSON list of sensor names, in input order (head, left_hand, right_hand)
+``bpg.sensor_joints``  JSON list of the SMPL joint index of each sensor
+``bpg.feature_layout`` JSON list of the 54 feature column names (features.FEATURE_LAYOUT)
+``bpg.canonicalization`` how a window is normalised ("head_xz_last_frame")
+``bpg.joint_names``    JSON list of the 22 joint names
+``bpg.parents``        JSON list of the 22 parents
+``bpg.rest_offsets``   JSON 22x3 list, metres: the default rest skeleton for FK
+``bpg.input_name`` / ``bpg.output_name``  graph input (1, window, 54) and output (1, 22, 6)
+``bpg.rotation_repr``  "6d_first_two_columns_gram_schmidt"
+``bpg.normalization``  JSON object of normalisation constants, or "{}" if none
+``bpg.training_data``  free text: dataset(s) and split
+``bpg.licence``        licence of the weights (Bandai attribution, non-commercial)
+``bpg.metrics``        JSON object: test-split metrics of this model
+``bpg.weights_sha256`` hash of the float weights before export
+``bpg.git_commit`` / ``bpg.export_date`` / ``bpg.precision`` ("fp32" or "int8")
+=====================  ==================================================================
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .features import FEATURE_DIM, FEATURE_LAYOUT
+from .skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS, SENSOR_JOINTS, SENSOR_NAMES
+
+SCHEMA_VERSION = 1
+PREFIX = "bpg."
+BANDAI_ATTRIBUTION = (
+    "Bandai-Namco-Research-Motiondataset, \u00a9 Bandai Namco Research Inc., CC BY-NC 4.0"
+)
+BANDAI_LICENCE = (
+    f"Trained on the {BANDAI_ATTRIBUTION}. Non-commercial use only "
+    "(https://creativecommons.org/licenses/by-nc/4.0/)."
+)
+
+
+class MetadataError(ValueError):
+    """The model file's metadata is missing, malformed or incompatible with this runtime."""
+
+
+@dataclass
+class ModelMetadata:
+    config: str
+    window: int
+    fps: float
+    rest_offsets: list[list[float]]
+    training_data: str = ""
+    licence: str = ""
+    metrics: dict = field(default_factory=dict)
+    normalization: dict = field(default_factory=dict)
+    weights_sha256: str = ""
+    git_commit: str = ""
+    export_date: str = ""
+    precision: str = "fp32"
+    input_name: str = "features"
+    output_name: str = "rot6d"
+    schema_version: int = SCHEMA_VERSION
+    sensors: list[str] = field(default_factory=lambda: list(SENSOR_NAMES))
+    sensor_joints: list[int] = field(default_factory=lambda: list(SENSOR_JOINTS))
+    feature_layout: list[str] = field(default_factory=lambda: list(FEATURE_LAYOUT))
+    canonicalization: str = "head_xz_last_frame"
+    joint_names: list[str] = field(default_factory=lambda: list(JOINT_NAMES))
+    parents: list[int] = field(default_factory=lambda: list(PARENTS))
+    rotation_repr: str = "6d_first_two_columns_gram_schmidt"
+
+    def to_props(self) -> dict[str, str]:
+        out = {}
+        for k, v in asdict(self).items():
+            out[PREFIX + k] = v if isinstance(v, str) else json.dumps(v)
+        return out
+
+    @classmethod
+    def from_props(cls, props: dict[str, str]) -> ModelMetadata:
+        if PREFIX + "schema_version" not in props:
+            raise MetadataError(
+                "model file has no bpg metadata (bpg.schema_version missing): "
+                "was it exported with `bpg export`?"
+            )
+        kwargs = {}
+        for name, f in cls.__dataclass_fields__.items():
+            key = PREFIX + name
+            if key not in props:
+                raise MetadataError(f"model metadata lacks {key!r}")
+            raw = props[key]
+            if f.type in ("str",):
+                kwargs[name] = raw
+            else:
+                try:
+                    kwargs[name] = json.loads(raw)
+                except json.JSONDecodeError as e:
+                    raise MetadataError(f"model metadata {key!r} is not valid JSON: {e}") from e
+        meta = cls(**kwargs)
+        meta.validate()
+        return meta
+
+    def validate(self) -> None:
+        """Check this runtime can run the model; raise MetadataError saying what differs."""
+        if int(self.schema_version) != SCHEMA_VERSION:
+            raise MetadataError(
+                f"model metadata schema {self.schema_version}, this runtime reads {SCHEMA_VERSION}"
+            )
+        if list(self.joint_names) != list(JOINT_NAMES) or list(self.parents) != list(PARENTS):
+            raise MetadataError("model skeleton differs from the SMPL-22 skeleton of this runtime")
+        if list(self.sensor_joints) != list(SENSOR_JOINTS):
+            raise MetadataError(f"model sensor joints {self.sensor_joints} != {SENSOR_JOINTS}")
+        if list(self.feature_layout) != list(FEATURE_LAYOUT):
+            raise MetadataError("model feature layout differs from this runtime's features")
+        if self.canonicalization != "head_xz_last_frame":
+            raise MetadataError(f"unknown window canonicalization {self.canonicalization!r}")
+        off = np.asarray(self.rest_offsets, dtype=np.float64)
+        if off.shape != (NUM_JOINTS, 3) or not np.isfinite(off).all():
+            raise MetadataError(f"rest_offsets must be finite 22x3, got shape {off.shape}")
+        if not (isinstance(self.window, int) and 1 <= self.window <= 10000):
+            raise MetadataError(f"bad window length {self.window!r}")
+        if not (float(self.fps) > 0):
+            raise MetadataError(f"bad fps {self.fps!r}")
+
+    @property
+    def input_shape(self) -> tuple[int, int, int]:
+        return (1, int(self.window), FEATURE_DIM)
