@@ -1,0 +1,294 @@
+"""``bpg export``: a trained checkpoint -> one self-contained, static-shape ONNX file.
+
+The graph has one input ``features`` (1, window, 54) float32 and one output ``rot6d``
+(1, 22, 6) float32; the auxiliary position head is dropped (the runtime does not use it).
+The exporter is torch's recommended one, ``torch.onnx.export(..., dynamo=True)`` (the default
+in torch 2.13), at a pinned opset (:data:`DEFAULT_OPSET`); if it fails for a model we log the
+reason and fall back to the TorchScript exporter (``dynamo=False``). Every file passes
+:func:`bpg.export.checks.check_model` before it is written, atomically, under its final name.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime as _dt
+import hashlib
+import io
+import json
+import logging
+import os
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import torch
+from bpg.runtime.io_utils import atomic_write_bytes
+from bpg.runtime.metadata import BANDAI_LICENCE, ModelMetadata
+from torch import nn
+
+from .checks import check_model
+
+log = logging.getLogger("bpg.export")
+
+#: Pinned ONNX opset of shipped files (onnxruntime >= 1.17 runs it; the dynamo exporter's
+#: native opset in torch 2.13 is 18, so no version conversion pass is involved).
+DEFAULT_OPSET = 18
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+class Rot6dOnly(nn.Module):
+    """Wrap a BPG model so the exported graph returns only the ``rot6d`` tensor."""
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        out = self.model(features)
+        return out["rot6d"] if isinstance(out, dict) else out
+
+
+def weights_sha256(state_dict: dict[str, torch.Tensor]) -> str:
+    """sha256 over (name, dtype, shape, float bytes) of every tensor, in sorted name order."""
+    h = hashlib.sha256()
+    for name in sorted(state_dict):
+        t = state_dict[name].detach().cpu().contiguous()
+        h.update(name.encode())
+        h.update(str(t.dtype).encode())
+        h.update(json.dumps(list(t.shape)).encode())
+        h.update(t.numpy().tobytes() if t.dtype != torch.bfloat16 else t.float().numpy().tobytes())
+    return h.hexdigest()
+
+
+def git_commit(cwd: str | os.PathLike = REPO_ROOT) -> str:
+    """``git rev-parse HEAD`` of the source tree, or "unknown" (with a "-dirty" mark if so)."""
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, timeout=10
+        )
+        if head.returncode != 0:
+            return "unknown"
+        return head.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def utc_now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def metadata_from_checkpoint(
+    model: nn.Module,
+    ckpt: dict[str, Any],
+    *,
+    metrics: dict | None = None,
+    precision: str = "fp32",
+) -> ModelMetadata:
+    """Fill every :class:`ModelMetadata` field from a checkpoint dict and its model."""
+    for key in ("model_name", "rest_offsets", "fps", "window"):
+        if key not in ckpt:
+            raise ValueError(f"checkpoint lacks {key!r}; cannot write the model metadata")
+    rest = np.asarray(
+        ckpt["rest_offsets"].cpu().numpy() if torch.is_tensor(ckpt["rest_offsets"])
+        else ckpt["rest_offsets"], dtype=np.float64,
+    )
+    training = ckpt.get("training_data") or ""
+    if not isinstance(training, str):
+        training = json.dumps(training, sort_keys=True)
+    if metrics is None:
+        metrics = dict(ckpt.get("metrics") or {})
+    meta = ModelMetadata(
+        config=str(ckpt["model_name"]),
+        window=int(ckpt["window"]),
+        fps=float(ckpt["fps"]),
+        rest_offsets=rest.tolist(),
+        training_data=training,
+        licence=BANDAI_LICENCE,
+        metrics=_jsonable(metrics),
+        normalization=_jsonable(ckpt.get("normalization") or {}),
+        weights_sha256=weights_sha256(model.state_dict()),
+        git_commit=git_commit(),
+        export_date=utc_now(),
+        precision=precision,
+    )
+    meta.validate()
+    return meta
+
+
+def _jsonable(obj: Any) -> Any:
+    """Round-trip through JSON so numpy scalars/arrays in checkpoints become plain values."""
+
+    def default(o: Any) -> Any:
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        if torch.is_tensor(o):
+            return o.tolist()
+        raise TypeError(f"metadata value {o!r} of type {type(o).__name__} is not JSON")
+
+    return json.loads(json.dumps(obj, default=default))
+
+
+def _torch_export(
+    wrapped: nn.Module, dummy: torch.Tensor, path: Path, opset: int, exporter: str
+) -> str:
+    """Export to ``path``; return the exporter used ("dynamo" or "torchscript")."""
+    common = dict(input_names=["features"], output_names=["rot6d"], opset_version=opset)
+    if exporter in ("auto", "dynamo"):
+        try:
+            with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+                warnings.simplefilter("ignore")
+                torch.onnx.export(
+                    wrapped, (dummy,), str(path), dynamo=True, external_data=False,
+                    optimize=True, **common,
+                )
+            return "dynamo"
+        except Exception as e:  # the exporter raises many types; all mean "not exportable"
+            if exporter == "dynamo":
+                raise
+            log.warning(
+                "dynamo ONNX exporter failed (%s: %s); falling back to torch.onnx.export("
+                "dynamo=False)", type(e).__name__, str(e).splitlines()[0] if str(e) else ""
+            )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            wrapped, (dummy,), str(path), dynamo=False, do_constant_folding=True, **common
+        )
+    return "torchscript"
+
+
+def _finalise(proto: onnx.ModelProto, meta: ModelMetadata) -> onnx.ModelProto:
+    """Rename the single input/output to the metadata's names and attach the metadata."""
+    g = proto.graph
+    init_names = {i.name for i in g.initializer}
+    inputs = [i for i in g.input if i.name not in init_names]
+    if len(inputs) != 1 or len(g.output) != 1:
+        raise RuntimeError(f"exported graph has {len(inputs)} inputs, {len(g.output)} outputs")
+    renames = {inputs[0].name: meta.input_name, g.output[0].name: meta.output_name}
+    for old, new in renames.items():
+        if old == new:
+            continue
+        for vi in list(g.input) + list(g.output) + list(g.value_info):
+            if vi.name == old:
+                vi.name = new
+        for node in g.node:
+            node.input[:] = [new if n == old else n for n in node.input]
+            node.output[:] = [new if n == old else n for n in node.output]
+    del proto.metadata_props[:]
+    onnx.helper.set_model_props(proto, meta.to_props())
+    proto.producer_name = "bpg-edge"
+    return proto
+
+
+def export_model(
+    model: nn.Module,
+    meta: ModelMetadata,
+    out_path: str | os.PathLike,
+    opset: int = DEFAULT_OPSET,
+    exporter: str = "auto",
+) -> Path:
+    """Export ``model`` (forward -> {"rot6d", ...}) with ``meta``; return the written path.
+
+    ``exporter``: "auto" (dynamo, falling back to TorchScript), "dynamo" or "torchscript".
+    The file is checked before it replaces ``out_path``; a failed check raises
+    :class:`bpg.export.checks.ExportCheckError` and leaves any previous file untouched.
+    """
+    if exporter not in ("auto", "dynamo", "torchscript"):
+        raise ValueError(f"unknown exporter {exporter!r}")
+    meta.validate()
+    out_path = Path(out_path)
+    model = model.eval()
+    wrapped = Rot6dOnly(model).eval()
+    dummy = torch.zeros(meta.input_shape, dtype=torch.float32)
+    with torch.no_grad():
+        ref = wrapped(dummy)
+    if tuple(ref.shape) != (1, 22, 6):
+        raise ValueError(f"model rot6d output has shape {tuple(ref.shape)}, expected (1, 22, 6)")
+    with tempfile.TemporaryDirectory(prefix="bpg-export-") as tmp:
+        raw = Path(tmp) / "raw.onnx"
+        with torch.no_grad():
+            used = _torch_export(wrapped, dummy, raw, opset, exporter)
+        proto = onnx.load(str(raw), load_external_data=True)  # inline any sidecar data
+    for init in proto.graph.initializer:
+        if init.data_location == onnx.TensorProto.EXTERNAL:
+            raise RuntimeError(f"initializer {init.name!r} still external after loading")
+    got_opset = {o.domain: o.version for o in proto.opset_import}.get("", None)
+    if got_opset != opset:
+        raise RuntimeError(f"exporter wrote opset {got_opset}, requested {opset}")
+    proto = _finalise(proto, meta)
+    check_model(proto, precision=meta.precision)
+    log.info("exported %s with the %s exporter, opset %d", out_path, used, opset)
+    atomic_write_bytes(out_path, proto.SerializeToString())
+    return out_path
+
+
+def load_metrics_file(path: str | os.PathLike) -> dict:
+    """Test metrics from an eval JSON: its "metrics" object if present, else the whole object."""
+    with open(path, encoding="utf-8") as f:
+        data = json.load(f)
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object of metrics")
+    return data.get("metrics", data) if isinstance(data.get("metrics", data), dict) else data
+
+
+def export_checkpoint(
+    checkpoint: str | os.PathLike,
+    out_path: str | os.PathLike,
+    *,
+    opset: int = DEFAULT_OPSET,
+    metrics_file: str | os.PathLike | None = None,
+    int8: bool = False,
+    exporter: str = "auto",
+    calib_dir: str | os.PathLike | None = None,
+) -> list[Path]:
+    """Checkpoint -> fp32 ONNX at ``out_path`` (+ ``<stem>.int8.onnx`` if ``int8``)."""
+    from bpg.models.registry import load_checkpoint
+
+    model, ckpt = load_checkpoint(checkpoint)
+    metrics = load_metrics_file(metrics_file) if metrics_file else None
+    meta = metadata_from_checkpoint(model, ckpt, metrics=metrics)
+    written = [export_model(model, meta, out_path, opset=opset, exporter=exporter)]
+    if int8:
+        from .quantize import quantize_dynamic_int8
+
+        q_path = Path(out_path).with_suffix(".int8.onnx")
+        written.append(quantize_dynamic_int8(out_path, q_path))
+    return written
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("checkpoint", help="trained checkpoint (.pt) from `bpg train`")
+    parser.add_argument("--out", required=True, help="output .onnx path")
+    parser.add_argument("--int8", action="store_true",
+                        help="also write a dynamic-int8 (MatMul/Gemm) copy as <out>.int8.onnx")
+    parser.add_argument("--opset", type=int, default=DEFAULT_OPSET,
+                        help=f"ONNX opset (default {DEFAULT_OPSET})")
+    parser.add_argument("--metrics", default=None,
+                        help="eval JSON whose metrics go into the metadata "
+                             "(default: the checkpoint's 'metrics')")
+    parser.add_argument("--exporter", choices=("auto", "dynamo", "torchscript"), default="auto",
+                        help="auto = dynamo, falling back to TorchScript with a log line")
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from .checks import ExportCheckError
+
+    try:
+        paths = export_checkpoint(
+            args.checkpoint, args.out, opset=args.opset, metrics_file=args.metrics,
+            int8=args.int8, exporter=args.exporter,
+        )
+    except (ExportCheckError, FileNotFoundError, ValueError) as e:
+        log.error("export failed: %s", e)
+        return 1
+    for p in paths:
+        print(f"wrote {p} ({p.stat().st_size / 1e6:.2f} MB)")
+    return 0

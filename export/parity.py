@@ -1,0 +1,149 @@
+"""Torch vs onnxruntime parity of an exported model, in 6D and in FK joint positions (mm).
+
+The FK comparison decodes both outputs with :func:`bpg.runtime.rotations.sixd_to_matrix` and
+poses the metadata's rest skeleton with :func:`bpg.runtime.kinematics.forward_kinematics`, in
+float64, so it measures what a user would see, not just raw output differences.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from bpg.runtime.features import DEFAULT_WINDOW, sequence_features, sequence_windows
+from bpg.runtime.kinematics import forward_kinematics
+from bpg.runtime.rotations import axis_angle_to_matrix, sixd_to_matrix
+
+#: Acceptance thresholds of an fp32 export.
+TOL_6D = 1e-4
+TOL_FK_MM = 0.1
+DEFAULT_CACHE = Path(__file__).resolve().parent.parent / "cache"
+
+
+@dataclass
+class ParityResult:
+    n: int
+    max_abs_6d: float
+    mean_abs_6d: float
+    max_fk_mm: float
+    mean_fk_mm: float
+
+    def ok(self, tol_6d: float = TOL_6D, tol_fk_mm: float = TOL_FK_MM) -> bool:
+        return self.max_abs_6d <= tol_6d and self.max_fk_mm <= tol_fk_mm
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def ort_session(onnx_path: str | os.PathLike, threads: int = 1):
+    """A CPU onnxruntime session with ``threads`` intra-op threads (full optimisation)."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    return ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
+
+
+def ort_rot6d(session_or_path, windows: np.ndarray) -> np.ndarray:
+    """Run the (batch-1) ONNX model on every window: (N, window, 54) -> (N, 22, 6) float32."""
+    sess = (
+        session_or_path if hasattr(session_or_path, "run") else ort_session(session_or_path)
+    )
+    inp = sess.get_inputs()[0].name
+    out = sess.get_outputs()[0].name
+    w = np.ascontiguousarray(windows, dtype=np.float32)
+    return np.stack([sess.run([out], {inp: w[i : i + 1]})[0][0] for i in range(len(w))])
+
+
+def torch_rot6d(model, windows: np.ndarray, batch: int = 256) -> np.ndarray:
+    """The torch model's rot6d on every window (eval mode, no grad), float32."""
+    import torch
+
+    model = model.eval()
+    outs = []
+    with torch.no_grad():
+        for i in range(0, len(windows), batch):
+            x = torch.as_tensor(np.ascontiguousarray(windows[i : i + batch], dtype=np.float32))
+            out = model(x)
+            outs.append((out["rot6d"] if isinstance(out, dict) else out).numpy())
+    return np.concatenate(outs)
+
+
+def fk_positions(rot6d: np.ndarray, rest_offsets: np.ndarray) -> np.ndarray:
+    """(N, 22, 6) -> root-relative joint positions (N, 22, 3) in metres, float64."""
+    local = sixd_to_matrix(np.asarray(rot6d, dtype=np.float64))
+    return forward_kinematics(local, np.asarray(rest_offsets, dtype=np.float64))[1]
+
+
+def compare_rot6d(a: np.ndarray, b: np.ndarray, rest_offsets: np.ndarray) -> ParityResult:
+    """Differences between two (N, 22, 6) outputs: raw 6D and FK joint positions in mm."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 3 or a.shape[1:] != (22, 6):
+        raise ValueError(f"expected two (N, 22, 6) arrays, got {a.shape} and {b.shape}")
+    d6 = np.abs(a - b)
+    dmm = np.linalg.norm(fk_positions(a, rest_offsets) - fk_positions(b, rest_offsets), axis=-1)
+    dmm *= 1000.0
+    return ParityResult(
+        n=int(a.shape[0]),
+        max_abs_6d=float(d6.max()),
+        mean_abs_6d=float(d6.mean()),
+        max_fk_mm=float(dmm.max()),
+        mean_fk_mm=float(dmm.mean()),
+    )
+
+
+def torch_vs_onnx(model, onnx_path, windows: np.ndarray, rest_offsets) -> ParityResult:
+    """Compare the torch model and its ONNX export on ``windows`` (N, window, 54)."""
+    return compare_rot6d(torch_rot6d(model, windows), ort_rot6d(onnx_path, windows), rest_offsets)
+
+
+def random_windows(n: int, window: int = DEFAULT_WINDOW, seed: int = 0) -> np.ndarray:
+    """``n`` plausible random input windows (N, window, 54) float32.
+
+    Built with the runtime's own feature code from random smooth sensor trajectories (a head
+    around 1.6 m and hands within arm's reach), so rotation columns are orthonormal and
+    velocities small, as in real data.
+    """
+    rng = np.random.default_rng(seed)
+    t = window + 1
+    out = np.empty((n, window, 54), dtype=np.float32)
+    for i in range(n):
+        aa0 = rng.normal(0, 1.0, (1, 3, 3))
+        aa = aa0 + np.cumsum(rng.normal(0, 0.03, (t, 3, 3)), axis=0)
+        rot = axis_angle_to_matrix(aa)
+        base = np.array([[0.0, 1.6, 0.0], [0.25, 1.1, 0.2], [-0.25, 1.1, 0.2]])
+        pos = base + rng.normal(0, 0.15, (1, 3, 3)) + np.cumsum(
+            rng.normal(0, 0.01, (t, 3, 3)), axis=0
+        )
+        pos[..., [0, 2]] += rng.uniform(-2, 2, (1, 1, 2))
+        feats = sequence_features(rot, pos)
+        out[i] = sequence_windows(feats, window)[-1]
+    return out
+
+
+def real_windows(
+    n: int,
+    split: str = "test",
+    cache_dir: str | os.PathLike = DEFAULT_CACHE,
+    window: int = DEFAULT_WINDOW,
+    seed: int = 0,
+) -> dict[str, np.ndarray]:
+    """``n`` fixed windows of a split from the motion cache (``models.dataset``'s batches).
+
+    Returns the dataset batch (``x`` (N, window, 54), ``rot6d``, ``pos`` root-relative,
+    ``offsets``, ``head_pos``). Raises FileNotFoundError if the cache or split is absent.
+    """
+    from bpg.models.dataset import WindowDataset, fixed_subsample, load_sequences
+
+    seqs = load_sequences(cache_dir, split=split)
+    ds = WindowDataset(seqs, window=window)
+    return ds.batch(fixed_subsample(len(ds), n, seed=seed))
+
+
+def cache_available(cache_dir: str | os.PathLike = DEFAULT_CACHE) -> bool:
+    base = Path(cache_dir) / "bandai"
+    return base.is_dir() and any(base.glob("*/*.npz"))
