@@ -422,6 +422,8 @@ def prepare_amass(
     out_root = Path(out) / "amass"
     summary_path = out_root / "summary.json"
     _check_settings(summary_path, settings)
+    # Record the settings first, so an interrupted run also guards its partial cache.
+    atomic_write_text(summary_path, json.dumps({"settings": settings, "complete": False}) + "\n")
 
     files = [(d, p) for d in names for p in sorted((root / d).rglob("*.npz")) if p.is_file()]
     total_frames = 0
@@ -475,6 +477,7 @@ def prepare_amass(
         "settings": settings,
         "body_models": {g: str(p) for g, p in skeletons._paths.items()},
         "licence": LICENCE,
+        "complete": True,
     }
     atomic_write_text(summary_path, json.dumps(summary, indent=2) + "\n")
     return summary
