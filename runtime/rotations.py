@@ -249,3 +249,29 @@ def orthonormality_error(m: np.ndarray) -> np.ndarray:
     m = _float(m)
     e = np.abs(np.swapaxes(m, -1, -2) @ m - np.eye(3, dtype=m.dtype)).max(axis=(-1, -2))
     return np.maximum(e, np.abs(np.linalg.det(m) - 1.0))
+
+
+def matrix_to_euler(m: np.ndarray, order: str) -> np.ndarray:
+    """Inverse of :func:`euler_to_matrix` for Tait-Bryan orders (three distinct axes).
+
+    (..., 3, 3) -> (..., 3) degrees, the middle angle in [-90, 90]. At gimbal lock (middle
+    angle +-90) the last angle is set to 0 and the first absorbs the rest, so
+    ``euler_to_matrix(matrix_to_euler(m, o), o)`` reproduces ``m`` everywhere.
+    """
+    m = _float(m)
+    axes = ["XYZ".index(a) for a in order.upper()]
+    if len(axes) != 3 or len(set(axes)) != 3:
+        raise ValueError(f"matrix_to_euler needs three distinct axes, got {order!r}")
+    i, j, k = axes
+    sign = 1.0 if (j - i) % 3 == 1 else -1.0  # even permutation of XYZ
+    cos_mid = np.hypot(m[..., i, i], m[..., i, j])
+    b = np.arctan2(sign * m[..., i, k], cos_mid)
+    a = np.arctan2(-sign * m[..., j, k], m[..., k, k])
+    c = np.arctan2(-sign * m[..., i, j], m[..., i, i])
+    lock = cos_mid < 16 * _eps(m)
+    if np.any(lock):
+        # R = Ri(a) Rj(+-90) with c = 0: a is read from the j-th column, rows j and k.
+        a_lock = np.arctan2(sign * m[..., k, j], m[..., j, j])
+        a = np.where(lock, a_lock, a)
+        c = np.where(lock, 0.0, c)
+    return np.rad2deg(np.stack([a, b, c], axis=-1)).astype(m.dtype)
