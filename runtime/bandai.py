@@ -1,0 +1,310 @@
+"""Retarget Bandai Namco Research Motion BVH to the bpg SMPL-22 ``Motion``.
+
+The Bandai skeleton has 22 BVH joints: ``joint_Root`` (a floor-projected root, not a body
+joint) and 21 body joints, each mapping one-to-one to an SMPL joint, except that SMPL has
+three spine joints (spine1-3) where Bandai has two (Spine, Chest).
+
+How the retarget works (positions are reproduced exactly, rotations get a new rest frame):
+
+- Bandai world rotations ``G_b`` and positions come from the BVH's own FK (joint_Root's
+  transform is composed into Hips, so pelvis global = Root global o Hips local).
+- SMPL world rotation of joint j: ``G'_j = G_b(j) @ C_j^T`` with a constant per-joint
+  correction ``C_j``; locals ``L'_j = G'_parent^T G'_j``; rest offsets
+  ``o'_j = C_parent @ t_b(j)`` (``t_b`` the Bandai local translation, metres). Any constant
+  C reproduces every joint position exactly; C is chosen so the rest pose (all locals
+  identity) is a T-pose facing +Z, Y up, left on +X, every joint frame world-aligned (the
+  convention of :mod:`bpg.runtime.motion`).
+- spine3 is rigid on Chest (``C_spine3 = C_chest``, identity local rotation) at the midpoint
+  of the Chest->Neck segment; neck and collars hang from it with offsets that reproduce their
+  Bandai positions.
+- centimetres -> metres; ``root_trans`` = pelvis world position, ``offsets[0] = 0``.
+
+``C_j`` are hard-coded below (:data:`CORRECTION_QUAT`), derived once by
+:func:`derive_corrections` from a standing frame (see there); nothing depends on a particular
+file being present. Regenerate with ``python -m bpg.runtime.bandai FILE.bvh[.gz] [FRAME]``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .bvh import BVH, BVHError, read_bvh
+from .metadata import BANDAI_ATTRIBUTION
+from .motion import Motion
+from .rotations import matrix_to_quat, quat_to_matrix, yaw_matrix
+from .skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
+
+CM_TO_M = 0.01
+SPINE3 = JOINT_NAMES.index("spine3")
+_SPINE2 = JOINT_NAMES.index("spine2")
+
+#: SMPL joint -> Bandai joint (None: spine3, synthesised from Chest).
+SMPL_TO_BANDAI: dict[str, str | None] = {
+    "pelvis": "Hips",
+    "left_hip": "UpperLeg_L", "right_hip": "UpperLeg_R",
+    "spine1": "Spine",
+    "left_knee": "LowerLeg_L", "right_knee": "LowerLeg_R",
+    "spine2": "Chest",
+    "left_ankle": "Foot_L", "right_ankle": "Foot_R",
+    "spine3": None,
+    "left_foot": "Toes_L", "right_foot": "Toes_R",
+    "neck": "Neck",
+    "left_collar": "Shoulder_L", "right_collar": "Shoulder_R",
+    "head": "Head",
+    "left_shoulder": "UpperArm_L", "right_shoulder": "UpperArm_R",
+    "left_elbow": "LowerArm_L", "right_elbow": "LowerArm_R",
+    "left_wrist": "Hand_L", "right_wrist": "Hand_R",
+}
+#: The 21 SMPL joints with a Bandai counterpart (all but spine3), SMPL order.
+MAPPED_JOINTS: tuple[int, ...] = tuple(
+    j for j, n in enumerate(JOINT_NAMES) if SMPL_TO_BANDAI[n] is not None
+)
+
+#: Rest-pose direction of each joint's bone, and the Bandai child that defines the bone
+#: (None: a leaf; its bone is its own local +-X axis, the Bandai bone-axis convention).
+_BONE: dict[str, tuple[tuple[float, float, float], str | None]] = {
+    "pelvis": ((0, 1, 0), "Spine"),
+    "spine1": ((0, 1, 0), "Chest"),
+    "spine2": ((0, 1, 0), "Neck"),
+    "neck": ((0, 1, 0), "Head"),
+    "head": ((0, 1, 0), None),
+    "left_collar": ((1, 0, 0), "UpperArm_L"),
+    "left_shoulder": ((1, 0, 0), "LowerArm_L"),
+    "left_elbow": ((1, 0, 0), "Hand_L"),
+    "left_wrist": ((1, 0, 0), None),
+    "right_collar": ((-1, 0, 0), "UpperArm_R"),
+    "right_shoulder": ((-1, 0, 0), "LowerArm_R"),
+    "right_elbow": ((-1, 0, 0), "Hand_R"),
+    "right_wrist": ((-1, 0, 0), None),
+    "left_hip": ((0, -1, 0), "LowerLeg_L"),
+    "left_knee": ((0, -1, 0), "Foot_L"),
+    "left_ankle": ((0, 0, 1), "Toes_L"),
+    "left_foot": ((0, 0, 1), None),
+    "right_hip": ((0, -1, 0), "LowerLeg_R"),
+    "right_knee": ((0, -1, 0), "Foot_R"),
+    "right_ankle": ((0, 0, 1), "Toes_R"),
+    "right_foot": ((0, 0, 1), None),
+}
+
+#: C_j as quaternions (w, x, y, z), SMPL joint order. Derived by
+#: ``derive_corrections(read_bvh("dataset-1/data/dataset-1_bow_normal_001.bvh.gz"), 0)``
+#: (frame 0: standing still, legs straight, arms hanging), printed by ``python -m
+#: bpg.runtime.bandai``. spine3's entry equals spine2's.
+CORRECTION_QUAT = np.array([
+    +0.7071068959, -0.0000019875, -0.0000020123, +0.7071066664,  # pelvis
+    +0.7067057197, -0.0238143327, +0.0238141130, -0.7067055903,  # left_hip
+    +0.0922054221, -0.7010692977, -0.7010692977, +0.0922054221,  # right_hip
+    +0.4799553543, +0.5200316959, +0.4970513701, +0.5021452266,  # spine1
+    +0.7067074081, -0.0237640196, +0.0237638046, -0.7067072889,  # left_knee
+    +0.0933031318, -0.7009241025, -0.7009239840, +0.0933032520,  # right_knee
+    +0.4820313491, +0.5173449553, +0.5173448908, +0.4820313679,  # spine2
+    +0.4744020223, -0.5243498051, -0.4744018889, -0.5243499319,  # left_ankle
+    +0.5332409836, +0.4643853811, +0.5332414608, -0.4643854172,  # right_ankle
+    +0.4820313491, +0.5173449553, +0.5173448908, +0.4820313679,  # spine3
+    +0.4856858435, -0.5139156170, -0.4856858435, -0.5139156170,  # left_foot
+    +0.5190928572, +0.4801485245, +0.5190928572, -0.4801485245,  # right_foot
+    +0.4614397095, +0.5357923262, +0.5357922144, +0.4614397910,  # neck
+    +0.9984325901, -0.0559675179, -0.0000000208, +0.0000006778,  # left_collar
+    +0.0503353015, +0.9987323753, +0.0000001355, +0.0000003488,  # right_collar
+    +0.4385158323, +0.5547106136, +0.5547106136, +0.4385158323,  # head
+    +0.9443066585, -0.3290667633, -0.0000000313, -0.0000003961,  # left_shoulder
+    +0.1170617458, +0.9931246385, -0.0000065554, +0.0000009519,  # right_shoulder
+    +0.9107154438, -0.4130343575, +0.0000001038, -0.0000000227,  # left_elbow
+    +0.2808451764, +0.9597530864, +0.0000023550, -0.0000005844,  # right_elbow
+    +0.9999854925, +0.0053865422, +0.0000000000, +0.0000000000,  # left_wrist
+    +0.0547050897, -0.9985025554, -0.0000000000, +0.0000000000,  # right_wrist
+], dtype=np.float64).reshape(-1, 4)
+
+
+class RetargetError(ValueError):
+    """A BVH does not have the Bandai Namco skeleton (missing joints)."""
+
+
+def _require_skeleton(bvh: BVH) -> list[int]:
+    """Bandai joint index per SMPL joint (spine3 -> Chest); raise if a joint is missing."""
+    idx = []
+    for name in JOINT_NAMES:
+        bname = SMPL_TO_BANDAI[name] or "Chest"
+        if bname not in bvh.names:
+            raise RetargetError(f"{bvh.path}: not a Bandai Namco skeleton (no joint {bname!r})")
+        idx.append(bvh.names.index(bname))
+    for bname in ("Neck", "Shoulder_L", "Shoulder_R"):
+        if bvh.names[int(bvh.parents[bvh.index(bname)])] != "Chest":
+            raise RetargetError(f"{bvh.path}: {bname} is not a child of Chest")
+    return idx
+
+
+def _bone_local_dirs(bvh: BVH, trans: np.ndarray) -> np.ndarray:
+    """Each SMPL joint's bone direction in its Bandai joint's local frame (22, 3), unit."""
+    d = np.zeros((NUM_JOINTS, 3))
+    for j, name in enumerate(JOINT_NAMES):
+        if j == SPINE3:
+            continue
+        child = _BONE[name][1]
+        b = bvh.index(SMPL_TO_BANDAI[name])
+        if child is not None:
+            v = trans[bvh.index(child)]
+        else:  # leaf: along its own offset's sign on local X
+            v = np.array([np.sign(bvh.offsets[b, 0]) or 1.0, 0.0, 0.0])
+        d[j] = v / np.linalg.norm(v)
+    return d
+
+
+def _swing(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The minimal rotation taking unit vector a to unit vector b."""
+    v = np.cross(a, b)
+    c = float(np.dot(a, b))
+    if c < -1.0 + 1e-9:  # opposite: rotate pi about any axis orthogonal to a
+        axis = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
+        axis /= np.linalg.norm(axis)
+        return 2.0 * np.outer(axis, axis) - np.eye(3)
+    k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + k + k @ k / (1.0 + c)
+
+
+def derive_corrections(bvh: BVH, frame: int = 0) -> np.ndarray:
+    """Per-joint corrections C_j (22, 3, 3) from a natural standing frame.
+
+    With the frame's heading removed (hips' left-right axis turned onto +X), ``W_j`` is the
+    Bandai world rotation of joint j and ``v = W_j d_j`` its bone direction;
+    ``C_j = swing(v -> target) @ W_j``. The rest frame is therefore the standing frame's own
+    (heading-free) frame with each bone swung onto its T-pose direction: the twist about the
+    bone comes from a natural pose rather than from Bandai's arbitrary bone axes.
+    """
+    _require_skeleton(bvh)
+    g, p = bvh.world()
+    _, trans = bvh.local_transforms()
+    g, p = g[frame], p[frame]
+    left = p[bvh.index("UpperLeg_L")] - p[bvh.index("UpperLeg_R")]
+    yaw = yaw_matrix(np.arctan2(left[2], left[0]))
+    d = _bone_local_dirs(bvh, trans[frame])
+    c = np.zeros((NUM_JOINTS, 3, 3))
+    for j, name in enumerate(JOINT_NAMES):
+        if j == SPINE3:
+            continue
+        w = yaw @ g[bvh.index(SMPL_TO_BANDAI[name])]
+        target = np.asarray(_BONE[name][0], dtype=np.float64)
+        c[j] = _swing(w @ d[j], target) @ w
+    c[SPINE3] = c[_SPINE2]
+    return c
+
+
+def corrections() -> np.ndarray:
+    """The hard-coded C_j as matrices (22, 3, 3)."""
+    if CORRECTION_QUAT.shape != (NUM_JOINTS, 4):
+        raise RuntimeError("bandai.CORRECTION_QUAT is not set; run python -m bpg.runtime.bandai")
+    return quat_to_matrix(CORRECTION_QUAT)
+
+
+def _snap_fps(fps: float) -> float:
+    """0.0333333 s frame time -> 30.0: BVH writers round the frame time to a few digits."""
+    r = round(fps)
+    return float(r) if r > 0 and abs(fps - r) < 1e-3 * r else float(fps)
+
+
+def retarget(
+    bvh: BVH,
+    corr: np.ndarray | None = None,
+    name: str = "",
+    source: str = "",
+    licence: str = BANDAI_ATTRIBUTION,
+) -> Motion:
+    """A parsed Bandai BVH -> SMPL-22 ``Motion`` (metres, T-pose rest, pelvis root)."""
+    idx = _require_skeleton(bvh)
+    if bvh.num_frames == 0:
+        raise RetargetError(f"{bvh.path}: no frames")
+    c = corrections() if corr is None else np.asarray(corr, dtype=np.float64)
+    g_b, p_b = bvh.world()
+    _, trans = bvh.local_transforms()
+    t_mean = trans.mean(axis=0) * CM_TO_M  # constant except for Root and Hips
+    g_s = g_b[:, idx] @ np.swapaxes(c, -1, -2)[None]  # (T, 22, 3, 3)
+    local = np.empty_like(g_s)
+    local[:, 0] = g_s[:, 0]
+    for j in range(1, NUM_JOINTS):
+        local[:, j] = np.swapaxes(g_s[:, PARENTS[j]], -1, -2) @ g_s[:, j]
+    offsets = np.zeros((NUM_JOINTS, 3))
+    half_neck = 0.5 * t_mean[bvh.index("Neck")]
+    for j in range(1, NUM_JOINTS):
+        p = PARENTS[j]
+        if j == SPINE3:
+            t = half_neck
+        elif JOINT_NAMES[j] == "neck":
+            t = half_neck
+        elif JOINT_NAMES[j] in ("left_collar", "right_collar"):
+            t = t_mean[idx[j]] - half_neck
+        else:
+            t = t_mean[idx[j]]
+        offsets[j] = c[p] @ t
+    return Motion(
+        local_quat=matrix_to_quat(local),
+        root_trans=p_b[:, idx[0]] * CM_TO_M,
+        offsets=offsets,
+        fps=_snap_fps(bvh.fps),
+        source=source,
+        licence=licence,
+        name=name,
+    )
+
+
+def bandai_positions(bvh: BVH) -> np.ndarray:
+    """World positions (T, 22, 3) in metres by the BVH's own FK, SMPL order (spine3: NaN)."""
+    idx = _require_skeleton(bvh)
+    _, p = bvh.world()
+    out = p[:, idx] * CM_TO_M
+    out[:, SPINE3] = np.nan
+    return out
+
+
+def retarget_error(bvh: BVH, motion: Motion) -> tuple[float, str, int]:
+    """Worst distance (m) over mapped joints and frames between Motion FK and BVH FK,
+    with the joint name and frame where it occurs."""
+    ref = bandai_positions(bvh)
+    _, pos = motion.global_pose(np.float64)
+    err = np.linalg.norm(pos - ref, axis=-1)[:, list(MAPPED_JOINTS)]
+    f, k = np.unravel_index(int(np.argmax(err)), err.shape)
+    return float(err[f, k]), JOINT_NAMES[MAPPED_JOINTS[k]], int(f)
+
+
+def source_name(path: str | os.PathLike) -> tuple[str, str]:
+    """(dataset folder, stem) of a Bandai file: ``.../dataset-1/data/x.bvh.gz`` ->
+    ("dataset-1", "x"). The dataset is the nearest ancestor named ``dataset-*``."""
+    path = Path(path)
+    stem = path.name
+    for suf in (".gz", ".bvh"):
+        if stem.lower().endswith(suf):
+            stem = stem[: -len(suf)]
+    dataset = next((p.name for p in path.parents if p.name.startswith("dataset-")), "unknown")
+    return dataset, stem
+
+
+def load_bandai(path: str | os.PathLike) -> Motion:
+    """Read and retarget one Bandai file (``.bvh`` or ``.bvh.gz``)."""
+    bvh = read_bvh(path)
+    dataset, stem = source_name(path)
+    return retarget(
+        bvh, name=stem, source=f"bandai-namco/{dataset}/{Path(path).name}"
+    )
+
+
+def _main(argv: list[str]) -> int:
+    """Print CORRECTION_QUAT derived from FILE at FRAME (default 0)."""
+    if not argv:
+        print("usage: python -m bpg.runtime.bandai FILE.bvh[.gz] [FRAME]", file=sys.stderr)
+        return 2
+    try:
+        bvh = read_bvh(argv[0])
+    except BVHError as e:
+        print(e, file=sys.stderr)
+        return 1
+    q = matrix_to_quat(derive_corrections(bvh, int(argv[1]) if len(argv) > 1 else 0))
+    for j, name in enumerate(JOINT_NAMES):
+        print("    " + ", ".join(f"{v:+.10f}" for v in q[j]) + f",  # {name}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main(sys.argv[1:]))
