@@ -1,0 +1,273 @@
+"""``bpg data``: convert datasets into the motion cache, check the retarget, write the split.
+
+Subcommands::
+
+    bpg data prepare --source bandai --root ../shared/data/bandai-namco-motion --out cache
+    bpg data prepare --source amass --root AMASS --body-models DIR --datasets CMU,BMLrub,HDM05
+    bpg data check-retarget [--root DIR] [--tol-mm 1]
+    bpg data split [--root DIR] [--out models/data_split]
+
+The Bandai cache is ``OUT/bandai/<dataset-N>/<stem>.npz`` (``Motion.save``) plus
+``OUT/bandai/summary.json``. See docs/data.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from bpg.runtime.bandai import RetargetError, retarget, retarget_error, source_name
+from bpg.runtime.bvh import BVHError, read_bvh
+from bpg.runtime.io_utils import atomic_write_text
+from bpg.runtime.motion import MotionFormatError
+
+from . import splits
+
+DEFAULT_BANDAI_ROOT = "../shared/data/bandai-namco-motion"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
+    p = sub.add_parser("prepare", help="convert a dataset into the motion cache")
+    p.add_argument("--source", choices=("bandai", "amass"), required=True)
+    p.add_argument("--root", default=None, help=f"dataset folder (bandai: {DEFAULT_BANDAI_ROOT})")
+    p.add_argument("--out", default="cache", help="cache folder (default: cache)")
+    p.add_argument("--force", action="store_true", help="redo files already converted")
+    p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    p.add_argument("--body-models", default=None, help="amass: SMPL-H body model folder")
+    p.add_argument("--datasets", default="CMU,BMLrub,HDM05", help="amass: comma-separated")
+    p.add_argument("--fps", type=float, default=60.0, help="amass: output frame rate")
+    p.add_argument("--betas", choices=("zero", "subject"), default="zero",
+                   help="amass: skeleton from zero shape or each subject's betas")
+    c = sub.add_parser("check-retarget", help="retarget every Bandai file, report the worst error")
+    c.add_argument("--root", default=DEFAULT_BANDAI_ROOT)
+    c.add_argument("--tol-mm", type=float, default=1.0, help="fail above this (default 1 mm)")
+    c.add_argument("--workers", type=int, default=2)
+    s = sub.add_parser("split", help="write the train/val/test lists of the present sequences")
+    s.add_argument("--root", default=DEFAULT_BANDAI_ROOT, help="Bandai data folder")
+    s.add_argument("--out", default=str(splits.SPLIT_DIR), help="folder for bandai_*.txt")
+    s.add_argument("--seed", type=int, default=splits.SEED)
+
+
+def find_bvh(root: Path) -> list[Path]:
+    """Every ``*.bvh`` / ``*.bvh.gz`` under root, recursively, sorted."""
+    files = {p for pat in ("*.bvh", "*.bvh.gz") for p in root.rglob(pat) if p.is_file()}
+    return sorted(files)
+
+
+def cache_path(out: Path, src: Path) -> Path:
+    dataset, stem = source_name(src)
+    return out / "bandai" / dataset / f"{stem}.npz"
+
+
+def _convert(src: str, dst: str) -> dict:
+    """Worker: one BVH -> one .npz. Never raises; returns a record for the summary."""
+    rec: dict = {"file": src, "out": dst}
+    try:
+        bvh = read_bvh(src)
+        dataset, stem = source_name(src)
+        motion = retarget(bvh, name=stem, source=f"bandai-namco/{dataset}/{Path(src).name}")
+        err, joint, frame = retarget_error(bvh, motion)
+        motion.save(dst)
+        rec.update(status="ok", frames=motion.num_frames, fps=motion.fps,
+                   retarget_err_m=err, retarget_joint=joint)
+    except (BVHError, RetargetError, MotionFormatError) as e:
+        rec.update(status="bad", error=str(e))
+    except Exception as e:  # a batch job reports and goes on; the record names the file
+        rec.update(status="bad", error=f"{src}: unexpected {type(e).__name__}: {e}")
+    return rec
+
+
+def _check(src: str) -> dict:
+    rec: dict = {"file": src}
+    try:
+        bvh = read_bvh(src)
+        err, joint, frame = retarget_error(bvh, retarget(bvh))
+        rec.update(status="ok", frames=bvh.num_frames, err=err, joint=joint, frame=frame)
+    except (BVHError, RetargetError, MotionFormatError) as e:
+        rec.update(status="bad", error=str(e))
+    return rec
+
+
+def _run_pool(fn, jobs: list[tuple], workers: int, desc: str) -> Iterator[dict]:
+    """Apply fn to each job tuple, in worker processes if workers > 1, with a progress bar."""
+    try:
+        from tqdm import tqdm
+    except ModuleNotFoundError:  # progress bar is a nicety, not a requirement
+        def tqdm(it: Iterable, **_: object) -> Iterable:
+            return it
+    if workers <= 1 or len(jobs) < 4:
+        yield from tqdm((fn(*j) for j in jobs), total=len(jobs), desc=desc, unit="file")
+        return
+    with ProcessPoolExecutor(max_workers=workers) as ex:
+        chunks = max(1, min(16, len(jobs) // (workers * 8)))
+        it = ex.map(fn, *zip(*jobs, strict=True), chunksize=chunks)
+        yield from tqdm(it, total=len(jobs), desc=desc, unit="file")
+
+
+def _cached_frames(path: Path) -> tuple[int, float]:
+    with np.load(path, allow_pickle=False) as z:
+        return int(z["root_trans"].shape[0]), float(z["fps"])
+
+
+def prepare_bandai(root: Path, out: Path, force: bool = False, workers: int = 2) -> dict:
+    """Convert every Bandai BVH under root into the cache; return (and write) the summary."""
+    t0 = time.time()
+    files = find_bvh(root)
+    if not files:
+        raise FileNotFoundError(f"{root}: no *.bvh or *.bvh.gz files found")
+    summary_path = out / "bandai" / "summary.json"
+    previous: dict[str, dict] = {}
+    if summary_path.is_file():
+        try:
+            previous = json.loads(summary_path.read_text())["files"]
+        except (ValueError, KeyError, TypeError):
+            previous = {}
+    jobs, records = [], []
+    for src in files:
+        dst = cache_path(out, src)
+        key = str(dst.relative_to(out))
+        if not force and dst.is_file() and dst.stat().st_mtime >= src.stat().st_mtime:
+            rec = dict(previous.get(key, {}))
+            if rec.get("status") != "ok":
+                try:
+                    frames, fps = _cached_frames(dst)
+                except (OSError, ValueError, KeyError):
+                    jobs.append((str(src), str(dst)))
+                    continue
+                rec = {"file": str(src), "status": "ok", "frames": frames, "fps": fps}
+            rec["reused"] = True
+            records.append(rec)
+        else:
+            jobs.append((str(src), str(dst)))
+    records += list(_run_pool(_convert, jobs, workers, "bandai"))
+    ok = [r for r in records if r["status"] == "ok"]
+    bad = [r for r in records if r["status"] == "bad"]
+    for r in bad:
+        print(f"skipped: {r['error']}", file=sys.stderr)
+    errs = [r for r in ok if r.get("retarget_err_m") is not None]
+    worst = max(errs, key=lambda r: r["retarget_err_m"]) if errs else None
+    frames = sum(int(r["frames"]) for r in ok)
+    seconds = sum(int(r["frames"]) / float(r["fps"]) for r in ok)
+    per_dataset: dict[str, int] = {}
+    for r in ok:
+        d = source_name(r["file"])[0]
+        per_dataset[d] = per_dataset.get(d, 0) + 1
+    summary = {
+        "source": "bandai",
+        "root": str(root),
+        "sequences": len(ok),
+        "per_dataset": dict(sorted(per_dataset.items())),
+        "frames": frames,
+        "hours": round(seconds / 3600.0, 4),
+        "converted_this_run": len(jobs) - len(bad),
+        "reused": sum(1 for r in ok if r.get("reused")),
+        "skipped": len(bad),
+        "skipped_files": [r["error"] for r in bad],
+        "worst_retarget_err_mm": None if worst is None else worst["retarget_err_m"] * 1e3,
+        "worst_retarget_file": None if worst is None else worst["file"],
+        "worst_retarget_joint": None if worst is None else worst.get("retarget_joint"),
+        "wall_s": round(time.time() - t0, 2),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %z"),
+        "files": {
+            str(Path(r["out"]).relative_to(out)) if "out" in r else
+            str(cache_path(out, Path(r["file"])).relative_to(out)): {
+                k: v for k, v in r.items() if k not in ("out", "reused")
+            }
+            for r in ok
+        },
+    }
+    atomic_write_text(summary_path, json.dumps(summary, indent=1) + "\n")
+    return summary
+
+
+def _print_summary(s: dict) -> None:
+    worst = s["worst_retarget_err_mm"]
+    print(
+        f"bandai: {s['sequences']} sequences {s['per_dataset']}, {s['frames']} frames, "
+        f"{s['hours']:.2f} h; converted {s['converted_this_run']}, reused {s['reused']}, "
+        f"skipped {s['skipped']}; worst retarget error "
+        + ("n/a" if worst is None else
+           f"{worst:.2e} mm ({s['worst_retarget_joint']}, {s['worst_retarget_file']})")
+        + f"; {s['wall_s']:.1f} s"
+    )
+
+
+def run_check_retarget(root: Path, tol_mm: float, workers: int) -> int:
+    t0 = time.time()
+    files = find_bvh(root)
+    if not files:
+        print(f"{root}: no *.bvh or *.bvh.gz files found", file=sys.stderr)
+        return 2
+    recs = list(_run_pool(_check, [(str(f),) for f in files], workers, "check"))
+    ok = [r for r in recs if r["status"] == "ok"]
+    bad = [r for r in recs if r["status"] == "bad"]
+    for r in bad:
+        print(f"unreadable: {r['error']}", file=sys.stderr)
+    if not ok:
+        print("no file could be retargeted", file=sys.stderr)
+        return 1
+    w = max(ok, key=lambda r: r["err"])
+    frames = sum(r["frames"] for r in ok)
+    print(
+        f"checked {len(ok)} files ({frames} frames, {len(bad)} unreadable) in "
+        f"{time.time() - t0:.1f} s; worst joint position error {w['err'] * 1e3:.3e} mm "
+        f"at {w['joint']} frame {w['frame']} of {w['file']}"
+    )
+    return 0 if w["err"] * 1e3 <= tol_mm and not bad else 1
+
+
+def run_split(root: Path, out: Path, seed: int) -> int:
+    files = find_bvh(root)
+    if not files:
+        print(f"{root}: no *.bvh or *.bvh.gz files found", file=sys.stderr)
+        return 2
+    parts = splits.assign([source_name(f)[1] for f in files], seed)
+    for name, stems in parts.items():
+        atomic_write_text(out / f"bandai_{name}.txt", "".join(s + "\n" for s in stems))
+    total = sum(len(v) for v in parts.values())
+    print(f"split (seed {seed}): " + ", ".join(
+        f"{k} {len(v)} ({100.0 * len(v) / total:.1f} %)" for k, v in parts.items()
+    ) + f" -> {out}")
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.action == "check-retarget":
+        return run_check_retarget(Path(args.root), args.tol_mm, args.workers)
+    if args.action == "split":
+        return run_split(Path(args.root), Path(args.out), args.seed)
+    out = Path(args.out)
+    if args.source == "bandai":
+        root = Path(args.root or DEFAULT_BANDAI_ROOT)
+        if not root.is_dir():
+            print(f"bpg data prepare: {root}: no such folder", file=sys.stderr)
+            return 2
+        try:
+            summary = prepare_bandai(root, out, force=args.force, workers=args.workers)
+        except FileNotFoundError as e:
+            print(f"bpg data prepare: {e}", file=sys.stderr)
+            return 2
+        _print_summary(summary)
+        print(f"summary: {out / 'bandai' / 'summary.json'}")
+        return 0
+    # amass
+    if not args.root or not args.body_models:
+        print("bpg data prepare --source amass needs --root and --body-models", file=sys.stderr)
+        return 2
+    from bpg.models.amass import prepare_amass  # another module; imported only when used
+
+    datasets = [d.strip() for d in args.datasets.split(",") if d.strip()]
+    summary = prepare_amass(
+        Path(args.root), Path(args.body_models), datasets, out,
+        fps=args.fps, use_subject_betas=(args.betas == "subject"),
+    )
+    print(json.dumps(summary, indent=1, default=str))
+    return 0
+
