@@ -1,0 +1,242 @@
+"""Dataset windows, the resumable sampler, and `bpg train` (tiny runs on synthetic motions)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from bpg.models import dataset as D
+from bpg.models import train as T
+from bpg.runtime import features as F
+from bpg.runtime.rotations import sixd_to_matrix, yaw_matrix
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _train_synth import synthetic_motion, tiny_factory, tiny_loss, write_cache  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture()
+def cache(tmp_path):
+    lists = write_cache(tmp_path / "cache")
+    return tmp_path / "cache", lists
+
+
+def _opts(cache_dir, lists, out, **kw) -> T.TrainOptions:
+    base = dict(config="tiny", data=str(cache_dir), out=str(out), samples=16 * 12, batch=16,
+                lr=1e-3, threads=1, ckpt_every=4, val_every=5, val_samples=64, log_every=2,
+                train_split=str(lists["train"]), val_split=str(lists["val"]), progress=False)
+    base.update(kw)
+    return T.TrainOptions(**base)
+
+
+# ----------------------------------------------------------------- dataset
+
+
+def test_windows_match_runtime():
+    seqs = [D.SequenceData.from_motion(synthetic_motion(n, i), name=f"s{i}")
+            for i, n in enumerate((50, 23, 61))]
+    ds = D.WindowDataset(seqs)
+    assert len(ds) == 50 + 23 + 61
+    idx = np.arange(len(ds))
+    b = ds.batch(idx)
+    ref = np.concatenate([F.sequence_windows(s.features) for s in seqs])
+    np.testing.assert_array_equal(b["x"], ref.astype(np.float32))
+    # window_indices padding: the first frame of a sequence repeats itself window times
+    start2 = 50
+    np.testing.assert_array_equal(b["x"][start2][0], b["x"][start2][-1])
+    assert b["x"].shape == (len(ds), 40, 54) and b["rot6d"].shape == (len(ds), 22, 6)
+    assert np.allclose(b["rot6d"][:, 0], seqs and np.concatenate(
+        [s.target_rot6d[:, 0] for s in seqs]))
+    np.testing.assert_allclose(ds.rest_offsets, np.average(
+        [s.offsets for s in seqs], axis=0, weights=[50, 23, 61]), atol=1e-6)
+
+
+def test_yaw_augmentation_equals_rotating_the_motion():
+    m = synthetic_motion(45, 3)
+    seq = D.SequenceData.from_motion(m)
+    ds = D.WindowDataset([seq])
+    a = 0.7
+    aug = ds.batch(np.array([44, 10]), yaw=np.array([a, a]))
+    # rotate the raw motion: root orientation and root translation about +Y, then recompute
+    from bpg.runtime.motion import Motion
+    from bpg.runtime.rotations import matrix_to_quat, quat_to_matrix
+
+    y = yaw_matrix(np.array(a))
+    q = m.local_quat.astype(np.float64).copy()
+    q[:, 0] = matrix_to_quat(y @ quat_to_matrix(q[:, 0]))
+    rotated = Motion(q, m.root_trans @ y.T, m.offsets, m.fps)
+    ref = D.WindowDataset([D.SequenceData.from_motion(rotated)]).batch(np.array([44, 10]))
+    for k in ("x", "rot6d", "pos"):
+        np.testing.assert_allclose(aug[k], ref[k], atol=2e-5, err_msg=k)
+    # rotvel features are yaw-invariant, the others are not
+    plain = ds.batch(np.array([44]))
+    np.testing.assert_allclose(aug["x"][0, :, 6:12], plain["x"][0, :, 6:12], atol=1e-5)
+    assert not np.allclose(aug["x"][0, :, :6], plain["x"][0, :, :6], atol=1e-3)
+    # 6D of the augmented root is still a rotation
+    r = sixd_to_matrix(aug["rot6d"][:, 0].astype(np.float64))
+    np.testing.assert_allclose(r @ np.swapaxes(r, -1, -2), np.broadcast_to(np.eye(3), r.shape),
+                               atol=1e-5)
+
+
+def test_sampler_is_deterministic_resumable_and_sharded():
+    s = D.ResumableSampler(10, seed=3)
+    batches = [s.next_batch(4)[0] for _ in range(6)]
+    flat = np.concatenate(batches)
+    assert sorted(flat[:10]) == list(range(10)) and sorted(flat[10:20]) == list(range(10))
+    s2 = D.ResumableSampler(10, seed=3)
+    for _ in range(2):
+        s2.next_batch(4)
+    state = s2.state_dict()
+    s3 = D.ResumableSampler(10, seed=3)
+    s3.load_state_dict(state)
+    np.testing.assert_array_equal(np.concatenate([s3.next_batch(4)[0] for _ in range(4)]),
+                                  np.concatenate(batches[2:]))
+    with pytest.raises(ValueError):
+        D.ResumableSampler(10, seed=4).load_state_dict(state)
+    r0, r1 = D.ResumableSampler(11, 0, 0, 2), D.ResumableSampler(11, 0, 1, 2)
+    a, b = r0.next_batch(5)[0], r1.next_batch(5)[0]
+    assert not set(a) & set(b) and len(set(a) | set(b)) == 10
+
+
+def test_split_lists_and_missing_files(cache):
+    cache_dir, lists = cache
+    seqs = D.load_sequences(cache_dir, str(lists["train"]))
+    assert [s.name for s in seqs] == [f"dataset-1/train_{i:02d}" for i in range(4)]
+    with pytest.raises(FileNotFoundError, match="no motion files"):
+        D.load_sequences(cache_dir, stems=["nope"])
+
+
+# ----------------------------------------------------------------- training
+
+
+def _params(model_state: dict) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in model_state.items()}
+
+
+def test_train_writes_log_checkpoints_and_summary(cache, tmp_path):
+    cache_dir, lists = cache
+    out = tmp_path / "run"
+    summary = T.train(_opts(cache_dir, lists, out), tiny_factory, tiny_loss)
+    assert summary["steps"] == 12 and summary["samples_seen"] == 192
+    for name in ("last.pt", "best.pt", "log.csv", "summary.json"):
+        assert (out / name).is_file(), name
+    ck = T.load_checkpoint_dict(out / "last.pt")
+    for key in ("model_name", "model_config", "model_state", "optimizer", "scheduler", "rng",
+                "sampler", "step", "samples_seen", "best_val_mpjpe", "rest_offsets", "fps",
+                "window", "training_data", "metrics"):
+        assert key in ck, key
+    assert ck["step"] == 12 and ck["fps"] == 30.0 and ck["window"] == 40
+    assert tuple(ck["rest_offsets"].shape) == (22, 3)
+    assert np.isfinite(ck["best_val_mpjpe"])
+    lines = (out / "log.csv").read_text().splitlines()
+    assert lines[0].startswith("step,samples,loss,rot,pos,lr,samples_per_s,val_mpjpe")
+    steps = [int(r.split(",")[0]) for r in lines[1:]]
+    assert steps == [2, 4, 5, 6, 8, 10, 12]  # every 2 steps, plus the validation at 5
+    assert not list(out.glob(".*.tmp"))
+
+
+def test_resume_after_kill_is_exact(cache, tmp_path):
+    cache_dir, lists = cache
+    full = tmp_path / "full"
+    T.train(_opts(cache_dir, lists, full), tiny_factory, tiny_loss)
+    ref = T.load_checkpoint_dict(full / "last.pt")
+
+    cut = tmp_path / "cut"
+    # "killed" at step 6: the last checkpoint is the one of step 4, steps 5-6 are lost
+    assert T.train(_opts(cache_dir, lists, cut, stop_after=6), tiny_factory,
+                   tiny_loss) == {"stopped_at": 6}
+    assert T.load_checkpoint_dict(cut / "last.pt")["step"] == 4
+    T.train(_opts(cache_dir, lists, cut, resume=True), tiny_factory, tiny_loss)
+    got = T.load_checkpoint_dict(cut / "last.pt")
+    assert got["step"] == ref["step"] == 12
+    for k, v in ref["model_state"].items():
+        torch.testing.assert_close(got["model_state"][k], v, rtol=0, atol=1e-6)
+    assert got["sampler"] == ref["sampler"]
+    assert got["best_val_mpjpe"] == pytest.approx(ref["best_val_mpjpe"], abs=1e-6)
+    # the log has no duplicated steps after the resume
+    steps = [int(r.split(",")[0]) for r in (cut / "log.csv").read_text().splitlines()[1:]]
+    ref_steps = [int(r.split(",")[0]) for r in (full / "log.csv").read_text().splitlines()[1:]]
+    assert steps == ref_steps
+
+
+def test_resume_refuses_a_different_recipe(cache, tmp_path):
+    cache_dir, lists = cache
+    out = tmp_path / "r"
+    T.train(_opts(cache_dir, lists, out, stop_after=4), tiny_factory, tiny_loss)
+    with pytest.raises(ValueError, match="lr"):
+        T.train(_opts(cache_dir, lists, out, resume=True, lr=5e-4), tiny_factory, tiny_loss)
+
+
+def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
+    path = tmp_path / "last.pt"
+    T.save_checkpoint(path, {"model_state": {"w": torch.ones(3)}, "step": 1})
+
+    def boom(obj, f, *a, **k):
+        f.write(b"partial")
+        raise KeyboardInterrupt  # a kill in the middle of the write
+
+    monkeypatch.setattr(torch, "save", boom)
+    with pytest.raises(KeyboardInterrupt):
+        T.save_checkpoint(path, {"model_state": {"w": torch.zeros(3)}, "step": 2})
+    monkeypatch.undo()
+    assert T.load_checkpoint_dict(path)["step"] == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["last.pt"]
+
+
+def test_trivial_config_checkpoint(cache, tmp_path):
+    cache_dir, lists = cache
+    out = tmp_path / "triv"
+    T.train(_opts(cache_dir, lists, out, config="trivial"))
+    ck = T.load_checkpoint_dict(out / "last.pt")
+    assert ck["model_name"] == "trivial" and ck["samples_seen"] == 0
+    assert np.isfinite(ck["metrics"]["val_mpjpe"])
+
+
+# ----------------------------------------------------------------- distributed (slow)
+
+_DDP_SCRIPT = r"""
+import sys, torch
+sys.path.insert(0, {tests!r})
+torch.set_num_threads(1)
+from _train_synth import tiny_factory, tiny_loss
+from bpg.models import train as T
+opt = T.TrainOptions(config="tiny", data={data!r}, out={out!r}, samples=16 * 6, batch=16,
+                     lr=1e-3, threads=1, ckpt_every=3, val_every=100, val_samples=32,
+                     train_split={train!r}, val_split={val!r}, progress=False)
+model = T.train(opt, tiny_factory, tiny_loss, return_model=True)["model"]
+import torch.distributed as dist
+rank = dist.get_rank()
+sd = {{k: v.detach().clone() for k, v in model.state_dict().items()}}
+torch.save(sd, {out!r} + f"/rank{{rank}}.pt")
+dist.destroy_process_group()
+"""
+
+
+@pytest.mark.slow
+def test_two_process_gloo_ranks_agree(cache, tmp_path):
+    cache_dir, lists = cache
+    out = tmp_path / "ddp"
+    out.mkdir()
+    script = tmp_path / "ddp_run.py"
+    script.write_text(_DDP_SCRIPT.format(tests=str(Path(__file__).parent), data=str(cache_dir),
+                                         out=str(out), train=str(lists["train"]),
+                                         val=str(lists["val"])))
+    torchrun = Path(sys.executable).parent / "torchrun"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    res = subprocess.run([str(torchrun), "--standalone", "--nproc-per-node=2", str(script)],
+                         capture_output=True, text=True, timeout=300, env=env)
+    assert res.returncode == 0, res.stderr[-3000:]
+    a, b = torch.load(out / "rank0.pt"), torch.load(out / "rank1.pt")
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    ck = T.load_checkpoint_dict(out / "last.pt")
+    assert ck["world_size"] == 2 and ck["samples_seen"] == 96 and len(ck["rng"]["per_rank"]) == 2
+    # and the weights moved away from their initialisation
+    init = tiny_factory("tiny").state_dict()
+    assert any(not torch.equal(init[k], a[k]) for k in ("inp.weight", "out.weight"))
