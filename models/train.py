@@ -557,7 +557,8 @@ def train(
             sps = n_window / max(now - t_window, 1e-9)
             t_window, n_window = now, 0
             row = {"step": step, "samples": samples_seen, "loss": _fmt(float(total.detach()))}
-            row.update({k: _fmt(float(v)) for k, v in parts.items()})
+            row.update({k: _fmt(float(v.detach() if hasattr(v, "detach") else v))
+                        for k, v in parts.items()})
             row.update({"lr": _fmt(scheduler.get_last_lr()[0]), "samples_per_s": f"{sps:.1f}",
                         "val_mpjpe": ""})
             if bar is not None:
@@ -657,6 +658,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="fixed validation subsample (frames)")
     p.add_argument("--log-every", type=int, default=20, help="CSV row every N steps")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--train-split", default="train",
+                   help="split name (bpg.models.splits) or a .txt list of stems (default train)")
+    p.add_argument("--val-split", default="val", help="validation split name or .txt list")
     p.add_argument("--no-augment", action="store_true", help="turn the yaw augmentation off")
     p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
@@ -669,7 +673,7 @@ def options_from_args(args: argparse.Namespace) -> TrainOptions:
         clip=args.clip, threads=args.threads, resume=args.resume, ckpt_every=args.ckpt_every,
         seed=args.seed, augment=not args.no_augment, val_every=args.val_every,
         val_samples=args.val_samples, log_every=args.log_every, device=args.device,
-        progress=not args.no_progress,
+        progress=not args.no_progress, train_split=args.train_split, val_split=args.val_split,
     )
 
 
