@@ -1,0 +1,613 @@
+"""Streaming full-body pose estimation from a headset and two controllers (onnxruntime + numpy).
+
+One small class, :class:`PoseEstimator`: load an exported BPG model, feed it one device frame
+at a time with :meth:`PoseEstimator.step` (any input rate, with jitter and dropped frames), or
+a whole recording with :meth:`PoseEstimator.estimate_sequence` (same causal path, batched).
+Pre- and post-processing are numpy; the network runs in onnxruntime. See ``docs/runtime.md``.
+
+Per input frame:
+
+1. parse and check the three device poses (4x4, (pos, quat) or 7-vector), convert them from
+   the chosen convention to the bpg world frame and apply the device->joint calibration;
+2. tracking loss (``valid=False`` or NaN/inf in a pose): hold the last good pose relative to
+   the head's heading, then decay to a neutral pose (hands hanging at the sides), then blend
+   back when tracking returns;
+3. resample to the model's rate: model ticks ``t0 + k / fps`` strictly before the frame are
+   interpolated (lerp/slerp) and their features appended to a tick stream; the network window
+   is the last ``window - 1`` tick features plus the current frame's features taken against
+   the pose interpolated at ``t - 1 / fps`` (so every velocity is per model frame);
+4. run the network, Gram-Schmidt decode the 6D output, FK on the rest skeleton, pin the root
+   so the predicted head joint lands on the measured one (REFERENCE section 2).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .conventions import Calibration, Convention, get_convention
+from .features import FEATURE_DIM, canonicalize_window, frame_features
+from .kinematics import forward_kinematics, rest_positions
+from .metadata import MetadataError, ModelMetadata
+from .resample import TimestampError, interpolate_poses
+from .rotations import (
+    heading_angle,
+    matrix_to_6d,
+    matrix_to_quat,
+    orthonormality_error,
+    quat_slerp,
+    quat_to_matrix,
+    sixd_to_matrix,
+    yaw_matrix,
+)
+from .skeleton import NUM_JOINTS, SENSOR_JOINTS
+
+__all__ = [
+    "Calibration", "InputError", "ModelLoadError", "PoseEstimator", "PoseFlags", "PoseResult",
+    "SequenceResult", "TimestampError", "TrackingPolicy",
+]
+
+#: |‖q‖ - 1| up to this is renormalised; beyond it the quaternion is rejected.
+QUAT_TOLERANCE = 1e-2
+#: orthonormality_error up to this is re-orthonormalised; beyond it the matrix is rejected.
+MATRIX_TOLERANCE = 1e-2
+#: Largest accepted |position| component, metres.
+MAX_POSITION = 1e3
+#: A gap between input frames longer than this sets :attr:`PoseFlags.INPUT_GAP`.
+GAP_SECONDS = 0.25
+HEAD, LEFT, RIGHT = 0, 1, 2
+_DEVICE_NAMES = ("head", "left", "right")
+
+
+class ModelLoadError(ValueError):
+    """The model file is missing, unreadable, or not a bpg model this runtime can run."""
+
+
+class InputError(ValueError):
+    """A device pose or argument has the wrong shape, type or values."""
+
+
+class PoseFlags(enum.IntFlag):
+    """Per-frame status bits of a :class:`PoseResult`."""
+
+    NONE = 0
+    #: the window still holds stream-start padding (fewer than ``window - 1`` model ticks)
+    WARMING_UP = 1
+    HEAD_LOST = 2
+    LEFT_LOST = 4
+    RIGHT_LOST = 8
+    #: some sensor pose fed to the network was not measured this frame (held or decayed)
+    EXTRAPOLATED = 16
+    #: a controller came back and is being blended from the extrapolated pose to the measured
+    RECOVERING = 32
+    #: the network output was not finite: the last good local pose is returned
+    OUTPUT_HELD = 64
+    #: more than GAP_SECONDS since the previous input frame (bridged by interpolation)
+    INPUT_GAP = 128
+
+
+_LOST = (PoseFlags.HEAD_LOST, PoseFlags.LEFT_LOST, PoseFlags.RIGHT_LOST)
+
+
+@dataclass
+class PoseResult:
+    """One estimated frame, in the estimator's convention."""
+
+    timestamp: float
+    local_quat: np.ndarray  # (22, 4) w, x, y, z; joint 0 is the global root orientation
+    joints: np.ndarray  # (22, 3) world positions, metres
+    root_trans: np.ndarray  # (3,): joints = FK(local, rest_offsets) + root_trans
+    flags: PoseFlags
+
+    def local_matrices(self) -> np.ndarray:
+        """(22, 3, 3) local rotation matrices."""
+        return quat_to_matrix(self.local_quat.astype(np.float64))
+
+
+@dataclass
+class SequenceResult:
+    """A whole recording's estimates: the arrays of T :class:`PoseResult` frames."""
+
+    timestamps: np.ndarray  # (T,)
+    local_quat: np.ndarray  # (T, 22, 4)
+    joints: np.ndarray  # (T, 22, 3)
+    root_trans: np.ndarray  # (T, 3)
+    flags: np.ndarray  # (T,) int32 PoseFlags bits
+
+    def __len__(self) -> int:
+        return len(self.timestamps)
+
+    def __getitem__(self, i: int) -> PoseResult:
+        return PoseResult(float(self.timestamps[i]), self.local_quat[i], self.joints[i],
+                          self.root_trans[i], PoseFlags(int(self.flags[i])))
+
+    def local_matrices(self) -> np.ndarray:
+        """(T, 22, 3, 3) local rotation matrices."""
+        return quat_to_matrix(self.local_quat.astype(np.float64))
+
+
+@dataclass
+class TrackingPolicy:
+    """What a lost controller does: hold ``hold_s``, decay to neutral over ``decay_s``,
+    and blend back over ``recover_s`` once tracking returns. A lost head holds its last pose."""
+
+    hold_s: float = 0.5
+    decay_s: float = 1.0
+    recover_s: float = 0.25
+
+    def __post_init__(self) -> None:
+        for k in ("hold_s", "decay_s", "recover_s"):
+            v = float(getattr(self, k))
+            if not (math.isfinite(v) and 0.0 <= v <= 60.0):
+                raise ValueError(f"TrackingPolicy.{k} must be in [0, 60] s, got {v!r}")
+            setattr(self, k, v)
+
+
+# ---------------------------------------------------------------------------- input parsing
+
+def _numeric(x, what: str) -> np.ndarray:
+    try:
+        a = np.asarray(x)
+    except (ValueError, TypeError) as e:
+        raise InputError(f"{what}: not a numeric array ({e})") from e
+    if a.dtype.kind not in "fiu":
+        raise InputError(f"{what}: expected a float array, got dtype {a.dtype}")
+    return a.astype(np.float64)
+
+
+def _check_quat(q: np.ndarray, what: str, ok: np.ndarray) -> np.ndarray:
+    """(N, 4) -> (N, 3, 3); rows not ``ok`` (non-finite) are skipped and left identity."""
+    n = np.linalg.norm(q, axis=-1)
+    bad = ok & (np.abs(n - 1.0) > QUAT_TOLERANCE)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise InputError(
+            f"{what}: quaternion (w, x, y, z) {q[i].tolist()} has norm {n[i]:.6g}; expected unit "
+            f"(within {QUAT_TOLERANCE}) — are the components in (w, x, y, z) order?"
+        )
+    q = np.where(ok[:, None], q, [1.0, 0.0, 0.0, 0.0])
+    return quat_to_matrix(q)
+
+
+def _check_matrix(m: np.ndarray, what: str, ok: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) -> (N, 3, 3) re-orthonormalised rotations; position checked elsewhere."""
+    last = np.abs(m[:, 3] - [0.0, 0.0, 0.0, 1.0]).max(-1)
+    bad = ok & (last > 1e-4)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise InputError(f"{what}: 4x4 pose's last row is {m[i, 3].tolist()}, not [0, 0, 0, 1]"
+                         " (matrices act on column vectors, translation in the last column)")
+    r = np.where(ok[:, None, None], m[:, :3, :3], np.eye(3))
+    err = orthonormality_error(r)
+    bad = ok & (err > MATRIX_TOLERANCE)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise InputError(f"{what}: rotation block is not a rotation (orthonormality/det error "
+                         f"{err[i]:.3g} > {MATRIX_TOLERANCE}); scaled or mirrored transform?")
+    return sixd_to_matrix(matrix_to_6d(r))
+
+
+def parse_poses(x, what: str, num: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Device poses -> rotations (N, 3, 3), positions (N, 3), finite mask (N,).
+
+    ``num=None`` parses one pose (4x4, (pos, quat) or 7-vector) as N = 1; otherwise arrays of
+    ``num`` poses, (num, 4, 4) or (num, 7). Non-finite poses are reported in the mask (a
+    tracking loss), every other defect raises :class:`InputError`.
+    """
+    if num is None and isinstance(x, (tuple, list)) and len(x) == 2:
+        pos = _numeric(x[0], what + " position")
+        quat = _numeric(x[1], what + " quaternion")
+        if pos.shape != (3,) or quat.shape != (4,):
+            raise InputError(f"{what}: (pos, quat) must be shapes (3,) and (4,), "
+                             f"got {pos.shape} and {quat.shape}")
+        a = np.concatenate([pos, quat])[None]
+    else:
+        a = _numeric(x, what)
+        if num is None:
+            if a.shape not in ((4, 4), (7,)):
+                raise InputError(f"{what}: pose must be a 4x4 matrix, a 7-vector "
+                                 f"[px,py,pz,qw,qx,qy,qz] or (pos, quat); got shape {a.shape}")
+            a = a[None]
+        elif a.shape not in ((num, 4, 4), (num, 7)):
+            raise InputError(f"{what}: expected ({num}, 4, 4) or ({num}, 7), got {a.shape}")
+    ok = np.isfinite(a.reshape(len(a), -1)).all(-1)
+    if a.shape[1:] == (4, 4):
+        pos = a[:, :3, 3]
+        rot = _check_matrix(a, what, ok)
+    else:
+        pos = a[:, :3]
+        rot = _check_quat(a[:, 3:], what, ok)
+    pos = np.where(ok[:, None], pos, 0.0)
+    big = np.abs(pos).max(-1) > MAX_POSITION
+    if big.any():
+        i = int(np.argmax(big))
+        raise InputError(f"{what}: position {pos[i].tolist()} is beyond {MAX_POSITION:g} m "
+                         "(units must be metres)")
+    return rot, pos, ok
+
+
+def _as_valid(valid, n: int | None) -> np.ndarray:
+    v = np.asarray(valid)
+    shape = (3,) if n is None else (n, 3)
+    if v.shape != shape or v.dtype.kind not in "biu":
+        raise InputError(f"valid must be booleans of shape {shape}, got {v.shape} {v.dtype}")
+    return v.astype(bool)
+
+
+# ------------------------------------------------------------------------- tracking filter
+
+def _smoothstep(x: float) -> float:
+    x = min(max(x, 0.0), 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _blend(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray], w: float):
+    qa, qb = matrix_to_quat(a[0]), matrix_to_quat(b[0])
+    return quat_to_matrix(quat_slerp(qa, qb, w)), a[1] * (1.0 - w) + b[1] * w
+
+
+class _TrackingFilter:
+    """Per-frame tracking-loss policy in bpg joint space (see :class:`TrackingPolicy`)."""
+
+    def __init__(self, offsets: np.ndarray, policy: TrackingPolicy) -> None:
+        self.policy = policy
+        rest = rest_positions(offsets)
+        head = rest[SENSOR_JOINTS[HEAD]]
+        self.default_head = (np.eye(3), np.array([0.0, head[1] - rest[:, 1].min(), 0.0]))
+        self.neutral = {}
+        for side, (sh, el, wr), angle in ((LEFT, (16, 18, 20), -0.5 * np.pi),
+                                          (RIGHT, (17, 19, 21), 0.5 * np.pi)):
+            arm = np.linalg.norm(rest[el] - rest[sh]) + np.linalg.norm(rest[wr] - rest[el])
+            pos = rest[sh] - head + np.array([0.0, -arm, 0.0])
+            c, s = np.cos(angle), np.sin(angle)  # hanging arm: the T-pose arm turned about Z
+            self.neutral[side] = (np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), pos)
+        self.reset()
+
+    def reset(self) -> None:
+        self.last_head: tuple[np.ndarray, np.ndarray] | None = None
+        self.lost_since: dict[int, float | None] = {LEFT: None, RIGHT: None}
+        self.held: dict[int, tuple | None] = {LEFT: None, RIGHT: None}
+        self.last_rel: dict[int, tuple | None] = {LEFT: None, RIGHT: None}
+        self.recover: dict[int, tuple | None] = {LEFT: None, RIGHT: None}
+
+    def apply(self, t: float, rot: np.ndarray, pos: np.ndarray, ok: np.ndarray):
+        """Fill lost sensors of one frame in place; returns (rot, pos, flags)."""
+        flags = PoseFlags.NONE
+        if ok[HEAD]:
+            self.last_head = (rot[HEAD].copy(), pos[HEAD].copy())
+        else:
+            flags |= PoseFlags.HEAD_LOST | PoseFlags.EXTRAPOLATED
+            rot[HEAD], pos[HEAD] = self.last_head or self.default_head
+        yaw = yaw_matrix(heading_angle(rot[HEAD]))
+        p_head = pos[HEAD]
+        pol = self.policy
+        for s in (LEFT, RIGHT):
+            if ok[s]:
+                rel = (yaw.T @ rot[s], yaw.T @ (pos[s] - p_head))
+                if self.lost_since[s] is not None:  # tracking just came back
+                    self.lost_since[s] = None
+                    self.recover[s] = (self.last_rel[s], t)
+                rec = self.recover[s]
+                if rec is not None and rec[0] is not None and t - rec[1] < pol.recover_s:
+                    rel = _blend(rec[0], rel, _smoothstep((t - rec[1]) / pol.recover_s))
+                    rot[s], pos[s] = yaw @ rel[0], p_head + yaw @ rel[1]
+                    flags |= PoseFlags.RECOVERING
+                else:
+                    self.recover[s] = None
+                self.last_rel[s] = rel
+                continue
+            flags |= _LOST[s] | PoseFlags.EXTRAPOLATED
+            if self.lost_since[s] is None:
+                self.lost_since[s] = t
+                self.held[s] = self.last_rel[s]
+                self.recover[s] = None
+            held, neutral = self.held[s], self.neutral[s]
+            elapsed = t - self.lost_since[s]
+            if held is None or elapsed >= pol.hold_s + pol.decay_s:
+                rel = neutral
+            elif elapsed <= pol.hold_s:
+                rel = held
+            else:
+                rel = _blend(held, neutral, _smoothstep((elapsed - pol.hold_s) / pol.decay_s))
+            self.last_rel[s] = rel
+            rot[s], pos[s] = yaw @ rel[0], p_head + yaw @ rel[1]
+        return rot, pos, flags
+
+
+# ------------------------------------------------------------------------------ estimator
+
+def _ticks_before(t: np.ndarray, t0: float, fps: float) -> np.ndarray:
+    """Number of model ticks ``t0 + k / fps`` strictly before each time in ``t``."""
+    t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+    k = np.maximum(np.ceil((t - t0) * fps).astype(np.int64), 0)
+    k = np.where((k > 0) & (t0 + (k - 1) / fps >= t), k - 1, k)
+    return np.where(t0 + k / fps < t, k + 1, k)
+
+
+def _load_session(path: Path, threads: int, spinning: bool):
+    import onnxruntime as ort
+
+    if not path.is_file():
+        raise ModelLoadError(f"{path}: no such model file")
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = int(threads)
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
+    opts.log_severity_level = 3
+    try:
+        sess = ort.InferenceSession(str(path), sess_options=opts,
+                                    providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own exception types for bad files
+        raise ModelLoadError(f"{path}: not a loadable ONNX model "
+                             f"({type(e).__name__}: {str(e).strip()[:300]})") from e
+    try:
+        meta = ModelMetadata.from_props(dict(sess.get_modelmeta().custom_metadata_map))
+    except MetadataError as e:
+        raise ModelLoadError(f"{path}: {e}") from e
+    ins = {i.name: i for i in sess.get_inputs()}
+    outs = {o.name: o for o in sess.get_outputs()}
+    if meta.input_name not in ins or len(ins) != 1:
+        raise ModelLoadError(f"{path}: graph inputs {list(ins)} != [{meta.input_name!r}]")
+    if meta.output_name not in outs:
+        raise ModelLoadError(f"{path}: graph has no output {meta.output_name!r} ({list(outs)})")
+    for name, got, want in ((meta.input_name, ins[meta.input_name].shape, meta.input_shape),
+                            (meta.output_name, outs[meta.output_name].shape, (1, NUM_JOINTS, 6))):
+        mismatch = len(got) != len(want) or any(
+            isinstance(g, int) and g != w for g, w in zip(got, want, strict=False))
+        if mismatch:
+            raise ModelLoadError(f"{path}: {name!r} has shape {got}, expected {list(want)}")
+    return sess, meta
+
+
+class PoseEstimator:
+    """Full-body pose from head + two controllers, one frame at a time. Not thread-safe."""
+
+    def __init__(self, model_path: str | Path, *, threads: int = 1, spinning: bool = False,
+                 convention: str | Convention = "bpg", calibration: Calibration | None = None,
+                 rest_offsets: np.ndarray | None = None,
+                 tracking: TrackingPolicy | None = None) -> None:
+        if not (isinstance(threads, int) and 1 <= threads <= 256):
+            raise ValueError(f"threads must be an int in [1, 256], got {threads!r}")
+        self.model_path = Path(model_path)
+        self._session, self.metadata = _load_session(self.model_path, threads, spinning)
+        self.convention = get_convention(convention)
+        self.calibration = calibration or Calibration.for_convention(self.convention)
+        off = self.metadata.rest_offsets if rest_offsets is None else rest_offsets
+        off = np.asarray(off, dtype=np.float64)
+        if off.shape != (NUM_JOINTS, 3) or not np.isfinite(off).all():
+            raise ValueError(f"rest_offsets must be finite (22, 3), got shape {off.shape}")
+        self.rest_offsets = off
+        self.tracking = tracking or TrackingPolicy()
+        self.fps = float(self.metadata.fps)
+        self.window = int(self.metadata.window)
+        self._in_name = self.metadata.input_name
+        self._out_name = self.metadata.output_name
+        self._filter = _TrackingFilter(off, self.tracking)
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Forget the stream: the next step() starts a new one (padding, t0, tracking)."""
+        self._filter.reset()
+        self._t0: float | None = None
+        self._t_last: float | None = None
+        self._hist: list[tuple[float, np.ndarray, np.ndarray]] = []  # (t, quat (3,4), pos)
+        self._next_tick = 0
+        self._last_tick: tuple[np.ndarray, np.ndarray] | None = None
+        self._ticks = np.zeros((max(self.window - 1, 1), FEATURE_DIM))
+        self._tick_count = 0
+        self._last_good: np.ndarray | None = None  # (22, 3, 3) local rotations, bpg
+
+    # ------------------------------------------------------------------ helpers
+    def _joint_poses(self, rot: np.ndarray, pos: np.ndarray):
+        """Device poses in the convention (..., 3, 3, 3)/(..., 3, 3) -> bpg joint poses."""
+        rot, pos = self.convention.to_bpg(rot, pos)
+        return self.calibration.apply(rot, pos)
+
+    def _infer(self, win: np.ndarray) -> np.ndarray:
+        out = self._session.run([self._out_name], {self._in_name: win[None]})[0]
+        return np.asarray(out, dtype=np.float64).reshape(NUM_JOINTS, 6)
+
+    @staticmethod
+    def _decode(d6: np.ndarray):
+        """(..., 22, 6) -> local rotations and a mask of non-finite outputs (left identity)."""
+        bad = ~np.isfinite(d6).all(axis=(-1, -2))
+        rot = sixd_to_matrix(np.where(bad[..., None, None], 0.0, d6))
+        return rot, bad
+
+    def _outputs(self, local: np.ndarray, p_head: np.ndarray):
+        """Local rotations (..., 22, 3, 3) + measured head (..., 3) -> outputs in convention."""
+        _, pos = forward_kinematics(local, self.rest_offsets)
+        root = p_head - pos[..., SENSOR_JOINTS[HEAD], :]
+        joints = pos + root[..., None, :]
+        r_c, j_c = self.convention.from_bpg(local, joints)
+        _, root_c = self.convention.from_bpg(None, root)
+        return (matrix_to_quat(r_c).astype(np.float32), j_c.astype(np.float32),
+                root_c.astype(np.float32))
+
+    def _window(self, current: np.ndarray) -> np.ndarray:
+        w = self.window
+        n = self._tick_count
+        win = np.empty((w, FEATURE_DIM))
+        win[-1] = current
+        if w > 1:
+            if n == 0:
+                win[:-1] = current
+            else:
+                c = min(n, w - 1)
+                win[w - 1 - c:w - 1] = self._ticks[w - 1 - c:]
+                win[:w - 1 - c] = self._ticks[w - 1 - c]
+        return canonicalize_window(win).astype(np.float32)
+
+    def _push_ticks(self, feats: np.ndarray) -> None:
+        m = len(feats)
+        if self.window <= 1 or m == 0:
+            self._tick_count += m
+            return
+        keep = self._ticks.shape[0]
+        feats = feats[-keep:]
+        k = len(feats)
+        self._ticks[:-k] = self._ticks[k:]
+        self._ticks[-k:] = feats
+        self._tick_count += m
+
+    # ------------------------------------------------------------------ streaming
+    def step(self, timestamp: float, head, left, right, *,
+             valid: Sequence[bool] = (True, True, True)) -> PoseResult:
+        """Estimate the pose at ``timestamp`` (seconds, strictly increasing) from one frame."""
+        try:
+            t = float(timestamp)
+        except (TypeError, ValueError) as e:
+            raise TimestampError(f"timestamp must be a number, got {timestamp!r}") from e
+        if not math.isfinite(t):
+            raise TimestampError(f"timestamp must be finite, got {t!r}")
+        if self._t_last is not None and t <= self._t_last:
+            raise TimestampError(f"timestamps must strictly increase: got {t!r} after "
+                                 f"{self._t_last!r} (duplicate or out-of-order frame)")
+        v = _as_valid(valid, None)
+        rot = np.tile(np.eye(3), (3, 1, 1))
+        pos = np.zeros((3, 3))
+        ok = v.copy()
+        for s, x in enumerate((head, left, right)):
+            if v[s]:
+                r, p, fin = parse_poses(x, _DEVICE_NAMES[s])
+                rot[s], pos[s], ok[s] = r[0], p[0], fin[0]
+        # ---- input accepted: from here on the state changes
+        rot, pos = self._joint_poses(rot, pos)
+        rot, pos, flags = self._filter.apply(t, rot, pos, ok)
+        quat = matrix_to_quat(rot)
+        rot = quat_to_matrix(quat)
+        dt = 1.0 / self.fps
+        if self._t0 is None:
+            self._t0 = t
+        elif t - self._t_last > GAP_SECONDS:
+            flags |= PoseFlags.INPUT_GAP
+        self._hist.append((t, quat, pos))
+        ht = np.array([h[0] for h in self._hist])
+        hq = np.stack([h[1] for h in self._hist])
+        hp = np.stack([h[2] for h in self._hist])
+        n = int(_ticks_before(t, self._t0, self.fps)[0])
+        if n > self._next_tick:
+            k0 = max(self._next_tick, n - max(self.window, 1))
+            ks = np.arange(k0, n)
+            tp, tq = interpolate_poses(ht, hp, hq, self._t0 + ks / self.fps)
+            tr = quat_to_matrix(tq)
+            if k0 == 0:
+                pr, pp = np.concatenate([tr[:1], tr[:-1]]), np.concatenate([tp[:1], tp[:-1]])
+            else:
+                if k0 == self._next_tick and self._last_tick is not None:
+                    r_prev, p_prev = self._last_tick
+                else:
+                    p_prev, q_prev = interpolate_poses(ht, hp, hq,
+                                                       self._t0 + (ks[:1] - 1) / self.fps)
+                    r_prev, p_prev = quat_to_matrix(q_prev)[0], p_prev[0]
+                pr = np.concatenate([r_prev[None], tr[:-1]])
+                pp = np.concatenate([p_prev[None], tp[:-1]])
+            self._push_ticks(frame_features(tr, tp, pr, pp))
+            self._last_tick = (tr[-1], tp[-1])
+            self._next_tick = n
+        pp, pq = interpolate_poses(ht, hp, hq, np.array([t - dt]))
+        cur = frame_features(rot, pos, quat_to_matrix(pq[0]), pp[0])
+        if self._tick_count < self.window - 1:
+            flags |= PoseFlags.WARMING_UP
+        win = self._window(cur)
+        # prune history: keep the last frame at or before t - dt and everything after it
+        j = int(np.searchsorted(ht, t - dt, side="right")) - 1
+        if j > 0:
+            del self._hist[:j]
+        self._t_last = t
+        local, bad = self._decode(self._infer(win)[None])
+        local = local[0]
+        if bad[0]:
+            flags |= PoseFlags.OUTPUT_HELD
+            local = self._last_good if self._last_good is not None else np.tile(
+                np.eye(3), (NUM_JOINTS, 1, 1))
+        else:
+            self._last_good = local
+        q, joints, root = self._outputs(local, pos[HEAD])
+        return PoseResult(t, q, joints, root, flags)
+
+    # ------------------------------------------------------------------ offline
+    def estimate_sequence(self, timestamps, head, left, right,
+                          valid=None) -> SequenceResult:
+        """A whole recording through the causal path of :meth:`step`, batched.
+
+        ``head``/``left``/``right`` are (T, 4, 4) or (T, 7) arrays, ``valid`` (T, 3) booleans.
+        Runs as a fresh stream and leaves the streaming state of :meth:`step` untouched; the
+        result equals a loop of :meth:`step` calls after :meth:`reset`.
+        """
+        t = np.asarray(timestamps, dtype=np.float64) if not isinstance(
+            timestamps, np.ndarray) else timestamps.astype(np.float64)
+        from .resample import check_timestamps
+
+        t = check_timestamps(t)
+        num = len(t)
+        v = np.ones((num, 3), bool) if valid is None else _as_valid(valid, num)
+        rot = np.tile(np.eye(3), (num, 3, 1, 1))
+        pos = np.zeros((num, 3, 3))
+        ok = v.copy()
+        for s, x in enumerate((head, left, right)):
+            if x is None:
+                if v[:, s].any():
+                    raise InputError(f"{_DEVICE_NAMES[s]}: poses missing but marked valid")
+                continue
+            a = _numeric(x, _DEVICE_NAMES[s]).copy()
+            if a.ndim >= 1 and a.shape[0] == num:
+                a[~v[:, s]] = np.nan  # unchecked, as step() ignores poses marked invalid
+            r, p, fin = parse_poses(a, _DEVICE_NAMES[s], num)
+            rot[:, s], pos[:, s], ok[:, s] = r, p, fin & v[:, s]
+        rot, pos = self._joint_poses(rot, pos)
+        filt = _TrackingFilter(self.rest_offsets, self.tracking)
+        flags = np.zeros(num, dtype=np.int64)
+        for i in range(num):
+            rot[i], pos[i], f = filt.apply(float(t[i]), rot[i], pos[i], ok[i])
+            flags[i] = int(f)
+        quat = matrix_to_quat(rot)
+        rot = quat_to_matrix(quat)
+        flags[1:][np.diff(t) > GAP_SECONDS] |= int(PoseFlags.INPUT_GAP)
+        fps, w = self.fps, self.window
+        t0 = float(t[0])
+        n_i = _ticks_before(t, t0, fps)
+        flags[n_i < w - 1] |= int(PoseFlags.WARMING_UP)
+        ks = np.arange(int(n_i[-1]))
+        if len(ks):
+            tp, tq = interpolate_poses(t, pos, quat, t0 + ks / fps)
+            tr = quat_to_matrix(tq)
+            prev = np.maximum(ks - 1, 0)
+            tick_feat = frame_features(tr, tp, tr[prev], tp[prev])
+        else:
+            tick_feat = np.zeros((1, FEATURE_DIM))
+        pp, pq = interpolate_poses(t, pos, quat, t - 1.0 / fps)
+        cur = frame_features(rot, pos, quat_to_matrix(pq), pp)
+        d6 = np.empty((num, NUM_JOINTS, 6))
+        chunk = 512
+        offs = np.arange(-(w - 1), 0)
+        for a in range(0, num, chunk):
+            b = min(a + chunk, num)
+            win = np.empty((b - a, w, FEATURE_DIM))
+            win[:, -1] = cur[a:b]
+            if w > 1:
+                idx = np.maximum(n_i[a:b, None] + offs[None], 0)
+                win[:, :-1] = tick_feat[np.minimum(idx, len(tick_feat) - 1)]
+                empty = n_i[a:b] == 0
+                win[empty, :-1] = cur[a:b][empty][:, None]
+            win = canonicalize_window(win).astype(np.float32)
+            for i in range(b - a):
+                d6[a + i] = self._infer(win[i])
+        local, bad = self._decode(d6)
+        last = None
+        for i in range(num):
+            if bad[i]:
+                flags[i] |= int(PoseFlags.OUTPUT_HELD)
+                local[i] = last if last is not None else np.eye(3)
+            else:
+                last = local[i]
+        q, joints, root = self._outputs(local, pos[:, HEAD])
+        return SequenceResult(t.copy(), q, joints, root, flags.astype(np.int32))
