@@ -1,0 +1,407 @@
+"""Export, structural checks, parity, quantisation and golden-file generation (export/)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+from onnx import TensorProto, helper, numpy_helper
+
+torch = pytest.importorskip("torch")
+
+from bpg.export import checks  # noqa: E402
+from bpg.export.checks import ExportCheckError, check_model, check_model_file  # noqa: E402
+from bpg.export.onnx_export import (  # noqa: E402
+    DEFAULT_OPSET,
+    export_model,
+    metadata_from_checkpoint,
+    weights_sha256,
+)
+from bpg.export.parity import (  # noqa: E402
+    TOL_6D,
+    TOL_FK_MM,
+    cache_available,
+    ort_rot6d,
+    random_windows,
+    real_windows,
+    torch_rot6d,
+    torch_vs_onnx,
+)
+from bpg.export.standin import standin_model  # noqa: E402
+from bpg.runtime.metadata import BANDAI_LICENCE, ModelMetadata  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+CACHE = REPO / "cache"
+SHIPPED = REPO / "runtime" / "assets" / "bpg_edge.onnx"
+
+
+def _rest() -> np.ndarray:
+    rest = np.zeros((22, 3))
+    rest[1:, 1] = -0.1
+    rest[1:, 0] = np.linspace(-0.1, 0.1, 21)
+    return rest
+
+
+def _meta(window: int = 40, **kw) -> ModelMetadata:
+    base = dict(config="standin", window=window, fps=30.0, rest_offsets=_rest().tolist(),
+                training_data="test", licence=BANDAI_LICENCE, weights_sha256="0" * 64,
+                git_commit="unknown", export_date="2026-01-01T00:00:00Z")
+    base.update(kw)
+    return ModelMetadata(**base)
+
+
+def _real_test_windows(n: int) -> np.ndarray:
+    if not cache_available(CACHE):
+        pytest.skip(f"no motion cache at {CACHE / 'bandai'} (run `bpg data prepare`)")
+    try:
+        return real_windows(n, "test", CACHE)["x"]
+    except (FileNotFoundError, ImportError) as e:
+        pytest.skip(f"test split unavailable: {e}")
+
+
+# ----------------------------------------------------------------------------- exported edge
+
+def _edge_model():
+    """The registry's 'edge' BPG with random weights, or the stand-in until it exists."""
+    try:
+        from bpg.models.registry import build_model
+    except ImportError:
+        return standin_model(seed=0), False
+    torch.manual_seed(0)
+    return build_model("edge").eval(), True
+
+
+@pytest.fixture(scope="module")
+def edge_export(tmp_path_factory):
+    """Export a random-weight edge model through the `bpg export` CLI (with --int8)."""
+    model, is_registry = _edge_model()
+    out_dir = tmp_path_factory.mktemp("edge")
+    out = out_dir / "edge.onnx"
+    metrics = {"mpjpe_cm": 1.23, "split": "test"}
+    if is_registry:
+        from bpg.models.registry import model_spec
+        from bpg.runtime.cli import main
+
+        ckpt = {**model_spec(model), "model_state": model.state_dict(),
+                "rest_offsets": torch.as_tensor(_rest(), dtype=torch.float32), "fps": 30.0,
+                "window": 40, "training_data": "bandai train split", "metrics": metrics,
+                "samples_seen": 0}
+        torch.save(ckpt, out_dir / "edge.pt")
+        assert main(["export", str(out_dir / "edge.pt"), "--out", str(out), "--int8"]) == 0
+    else:
+        ckpt = {"model_name": "standin", "rest_offsets": _rest(), "fps": 30.0, "window": 40,
+                "training_data": "bandai train split", "metrics": metrics}
+        export_model(model, metadata_from_checkpoint(model, ckpt), out)
+        from bpg.export.quantize import quantize_dynamic_int8
+
+        quantize_dynamic_int8(out, out.with_suffix(".int8.onnx"))
+    return model, out, metrics
+
+
+def test_export_is_one_checked_static_file(edge_export):
+    model, path, metrics = edge_export
+    assert sorted(p.name for p in path.parent.iterdir() if p.suffix != ".pt") == [
+        "edge.int8.onnx", "edge.onnx"], "no external-data sidecar files"
+    meta = check_model_file(path, precision="fp32")
+    proto = onnx.load(str(path))
+    assert [(o.domain, o.version) for o in proto.opset_import] == [("", DEFAULT_OPSET)]
+    (inp,), (out,) = proto.graph.input, proto.graph.output
+    dims = [d.dim_value for d in inp.type.tensor_type.shape.dim]
+    assert (inp.name, dims) == ("features", [1, 40, 54])
+    assert (out.name, [d.dim_value for d in out.type.tensor_type.shape.dim]) == (
+        "rot6d", [1, 22, 6])
+    # every metadata field filled from the checkpoint and the export environment
+    assert meta.window == 40 and meta.fps == 30.0 and meta.precision == "fp32"
+    assert meta.licence == BANDAI_LICENCE and meta.training_data == "bandai train split"
+    assert meta.metrics == metrics
+    assert meta.weights_sha256 == weights_sha256(model.state_dict())
+    assert meta.git_commit and meta.export_date.endswith("Z")
+    np.testing.assert_allclose(meta.rest_offsets, _rest())
+
+
+def test_parity_random_windows(edge_export):
+    model, path, _ = edge_export
+    res = torch_vs_onnx(model, path, random_windows(64, seed=3), check_model_file(path)
+                        .rest_offsets)
+    assert res.max_abs_6d <= TOL_6D and res.max_fk_mm <= TOL_FK_MM, res
+
+
+def test_parity_real_windows(edge_export):
+    model, path, _ = edge_export
+    x = _real_test_windows(64)
+    res = torch_vs_onnx(model, path, x, check_model_file(path).rest_offsets)
+    assert res.max_abs_6d <= TOL_6D and res.max_fk_mm <= TOL_FK_MM, res
+
+
+def test_int8_copy_is_checked_and_carries_metadata(edge_export):
+    _, path, _ = edge_export
+    q = path.with_suffix(".int8.onnx")
+    meta_q = check_model_file(q, precision="int8")
+    meta = check_model_file(path)
+    assert meta_q.weights_sha256 == meta.weights_sha256 and meta_q.metrics == meta.metrics
+    ops = {n.op_type for n in onnx.load(str(q)).graph.node}
+    assert "MatMulInteger" in ops and "ConvInteger" not in ops
+    x = random_windows(4, seed=5)
+    assert np.isfinite(ort_rot6d(q, x)).all()
+
+
+def test_metrics_file_overrides_checkpoint(tmp_path):
+    from bpg.export.onnx_export import load_metrics_file
+
+    p = tmp_path / "eval.json"
+    p.write_text(json.dumps({"metrics": {"mpjpe_cm": 4.5}, "command": "bpg eval"}))
+    model = standin_model()
+    ckpt = {"model_name": "x", "rest_offsets": _rest(), "fps": 60, "window": 40,
+            "metrics": {"mpjpe_cm": 9.0}}
+    meta = metadata_from_checkpoint(model, ckpt, metrics=load_metrics_file(p))
+    assert meta.metrics == {"mpjpe_cm": 4.5}
+    with pytest.raises(ValueError, match="rest_offsets"):
+        metadata_from_checkpoint(model, {"model_name": "x", "fps": 60, "window": 40})
+
+
+# ----------------------------------------------------------------------------- tiny model
+
+@pytest.fixture(scope="module")
+def tiny_export(tmp_path_factory):
+    model = standin_model(seed=1)
+    path = export_model(model, _meta(), tmp_path_factory.mktemp("tiny") / "tiny.onnx")
+    return model, path
+
+
+def test_tiny_model_matches_onnx_reference_evaluator(tiny_export):
+    from onnx.reference import ReferenceEvaluator
+
+    model, path = tiny_export
+    x = random_windows(4, seed=7)
+    ref = ReferenceEvaluator(str(path))
+    got = np.stack([ref.run(None, {"features": x[i : i + 1]})[0][0] for i in range(len(x))])
+    np.testing.assert_allclose(got, torch_rot6d(model, x), atol=1e-5)
+    np.testing.assert_allclose(ort_rot6d(path, x), got, atol=1e-5)
+
+
+def test_torchscript_fallback_exporter_also_passes(tiny_export, tmp_path):
+    model, _ = tiny_export
+    path = export_model(model, _meta(), tmp_path / "ts.onnx", exporter="torchscript")
+    check_model_file(path)
+    x = random_windows(8, seed=2)
+    assert torch_vs_onnx(model, path, x, _rest()).ok()
+
+
+def test_failed_check_leaves_previous_file(tiny_export, tmp_path, monkeypatch):
+    import bpg.export.onnx_export as ox
+
+    model, _ = tiny_export
+    out = tmp_path / "m.onnx"
+    out.write_bytes(b"previous")
+
+    def boom(*a, **k):
+        raise ExportCheckError("synthetic failure")
+
+    monkeypatch.setattr(ox, "check_model", boom)
+    with pytest.raises(ExportCheckError, match="synthetic"):
+        export_model(model, _meta(), out)
+    assert out.read_bytes() == b"previous" and sorted(os.listdir(tmp_path)) == ["m.onnx"]
+
+
+def test_export_rejects_wrong_output_shape(tmp_path):
+    class Bad(torch.nn.Module):
+        def forward(self, x):
+            return {"rot6d": x[:, :22, :6].reshape(1, 6, 22)}
+
+    with pytest.raises(ValueError, match=r"\(1, 22, 6\)"):
+        export_model(Bad(), _meta(), tmp_path / "bad.onnx")
+
+
+def test_static_quantisation_passes_checks(tiny_export, tmp_path):
+    from bpg.export.quantize import quantize_static_qdq
+
+    _, path = tiny_export
+    q = quantize_static_qdq(path, tmp_path / "qdq.onnx", random_windows(16, seed=4))
+    assert check_model_file(q).precision == "int8"
+    ops = {n.op_type for n in onnx.load(str(q)).graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops
+
+
+def test_make_golden_random_mechanism(tmp_path):
+    from bpg.export.make_golden import GOLDEN_TOL, file_sha256, main
+
+    assert main(["--random", "--out", str(tmp_path), "--n", "3"]) == 0
+    man = json.loads((tmp_path / "manifest.json").read_text())
+    model = tmp_path / "random_model.onnx"
+    assert man["onnx_sha256"] == file_sha256(model) and man["num_windows"] == 3
+    x = np.load(tmp_path / "inputs.npy")
+    exp = np.load(tmp_path / "expected_rot6d.npy")
+    assert x.shape == (3, 40, 54) and exp.shape == (3, 22, 6)
+    assert np.abs(ort_rot6d(model, x) - exp).max() <= GOLDEN_TOL
+
+
+# ----------------------------------------------------------------------------- check failures
+
+def _good_model(
+    in_dims=(1, 40, 54), out_dims=(1, 22, 6), meta: ModelMetadata | None = None,
+    extra_nodes=(), extra_inits=(), out_name="rot6d", opsets=None, matmul_rows=54,
+) -> onnx.ModelProto:
+    """features -> ReduceMean(time) -> MatMul(W) -> Reshape -> rot6d, with metadata."""
+    rng = np.random.default_rng(0)
+    w = numpy_helper.from_array(rng.normal(size=(matmul_rows, 132)).astype(np.float32), "W")
+    shape = numpy_helper.from_array(np.array([1, 22, 6], dtype=np.int64), "shape")
+    axes = numpy_helper.from_array(np.array([1], dtype=np.int64), "axes")
+    nodes = [
+        helper.make_node("ReduceMean", ["features", "axes"], ["m"], keepdims=0, name="mean"),
+        helper.make_node("MatMul", ["m", "W"], ["h"], name="mm"),
+        helper.make_node("Reshape", ["h", "shape"], ["r"], name="reshape"),
+        *extra_nodes,
+    ]
+    last = nodes[-1].output[0] if extra_nodes else "r"
+    nodes.append(helper.make_node("Identity", [last], [out_name], name="out"))
+    graph = helper.make_graph(
+        nodes, "g",
+        [helper.make_tensor_value_info("features", TensorProto.FLOAT, list(in_dims))],
+        [helper.make_tensor_value_info(out_name, TensorProto.FLOAT, list(out_dims))],
+        initializer=[w, shape, axes, *extra_inits],
+    )
+    model = helper.make_model(
+        graph, opset_imports=opsets or [helper.make_opsetid("", 18)], ir_version=9
+    )
+    if meta is not False:
+        helper.set_model_props(model, (meta or _meta()).to_props())
+    return model
+
+
+def test_good_hand_made_model_passes():
+    assert check_model(_good_model()).config == "standin"
+
+
+@pytest.mark.parametrize("dims", [("batch", 40, 54), (1, None, 54)])
+def test_dynamic_input_dimension_fails(dims):
+    with pytest.raises(ExportCheckError, match="dimension"):
+        check_model(_good_model(in_dims=dims))
+
+
+def test_unknown_intermediate_shape_fails():
+    # Reshape to a runtime-computed shape: inference knows the rank but not the dims
+    extra = [
+        helper.make_node("Shape", ["r"], ["s"], name="shape_of"),
+        helper.make_node("Reshape", ["r", "s"], ["r2"], name="dyn_reshape"),
+    ]
+    with pytest.raises(ExportCheckError, match="r2"):
+        check_model(_good_model(extra_nodes=extra, out_dims=(1, 22, 6)))
+
+
+def test_non_default_domain_fails():
+    extra = [helper.make_node("Relu", ["r"], ["r2"], domain="com.example", name="custom")]
+    m = _good_model(extra_nodes=extra, opsets=[helper.make_opsetid("", 18),
+                                               helper.make_opsetid("com.example", 1)])
+    with pytest.raises(ExportCheckError, match="com.example"):
+        checks.check_domains(m, checks.DEFAULT_DOMAINS)
+    with pytest.raises(ExportCheckError):
+        check_model(m)
+
+
+def test_com_microsoft_only_allowed_for_int8():
+    extra = [helper.make_node("Gelu", ["r"], ["r2"], domain="com.microsoft", name="gelu")]
+    ops = [helper.make_opsetid("", 18), helper.make_opsetid("com.microsoft", 1)]
+    m = _good_model(extra_nodes=extra, opsets=ops)
+    with pytest.raises(ExportCheckError, match="com.microsoft"):
+        checks.check_domains(m, checks.DEFAULT_DOMAINS)
+    checks.check_domains(m, checks.DEFAULT_DOMAINS | checks.INT8_EXTRA_DOMAINS)
+
+
+@pytest.mark.parametrize("op", ["ScatterND", "NonZero", "Compress"])
+def test_data_dependent_ops_fail(op):
+    if op == "ScatterND":
+        idx = numpy_helper.from_array(np.zeros((1, 1), dtype=np.int64), "idx")
+        upd = numpy_helper.from_array(np.zeros((1, 22, 6), dtype=np.float32), "upd")
+        m = _good_model(extra_nodes=[helper.make_node(op, ["r", "idx", "upd"], ["r2"])],
+                        extra_inits=[idx, upd])
+    elif op == "NonZero":
+        m = _good_model(extra_nodes=[
+            helper.make_node("NonZero", ["r"], ["nz"]),
+            helper.make_node("Cast", ["nz"], ["nzf"], to=TensorProto.FLOAT),
+            helper.make_node("ReduceSum", ["nzf"], ["s"], keepdims=0),
+            helper.make_node("Add", ["r", "s"], ["r2"]),
+        ])
+    else:
+        cond = numpy_helper.from_array(np.ones(22, dtype=bool), "cond")
+        m = _good_model(extra_nodes=[helper.make_node(op, ["r", "cond"], ["r2"], axis=1)],
+                        extra_inits=[cond])
+    with pytest.raises(ExportCheckError, match=op):
+        checks.check_forbidden_ops(m)
+    with pytest.raises(ExportCheckError):
+        check_model(m)
+
+
+def test_missing_metadata_fails():
+    with pytest.raises(ExportCheckError, match="no bpg metadata"):
+        check_model(_good_model(meta=False))
+
+
+def test_invalid_metadata_fails():
+    m = _good_model()
+    for p in m.metadata_props:
+        if p.key == "bpg.rest_offsets":
+            p.value = json.dumps([[0.0, 0.0, 0.0]] * 5)
+    with pytest.raises(ExportCheckError, match="rest_offsets"):
+        check_model(m)
+
+
+def test_metadata_window_must_match_input():
+    with pytest.raises(ExportCheckError, match="input 'features' has shape"):
+        check_model(_good_model(meta=_meta(window=60)))
+
+
+def test_output_name_must_match_metadata():
+    with pytest.raises(ExportCheckError, match="named 'pose'"):
+        check_model(_good_model(out_name="pose"))
+
+
+def test_checker_failure_is_reported():
+    m = _good_model()
+    m.graph.node[1].input[1] = "undefined_weight"
+    with pytest.raises(ExportCheckError, match="onnx.checker"):
+        check_model(m)
+
+
+def test_strict_shape_inference_failure_is_reported():
+    with pytest.raises(ExportCheckError, match="(shape inference|checker)"):
+        check_model(_good_model(matmul_rows=50))  # (1,54) @ (50,132)
+
+
+def test_external_data_file_fails(tmp_path):
+    m = _good_model()
+    path = tmp_path / "ext.onnx"
+    onnx.save_model(m, str(path), save_as_external_data=True, all_tensors_to_one_file=True,
+                    location="ext.data", size_threshold=0)
+    with pytest.raises(ExportCheckError, match="external data"):
+        check_model_file(path)
+
+
+def test_precision_mismatch_fails():
+    with pytest.raises(ExportCheckError, match="precision"):
+        check_model(_good_model(), precision="int8")
+
+
+# ----------------------------------------------------------------------------- shipped model
+
+@pytest.mark.slow
+def test_shipped_model_parity_on_1000_test_windows():
+    if not SHIPPED.is_file():
+        pytest.skip(f"no shipped model at {SHIPPED}")
+    ckpt_path = Path(os.environ.get("BPG_EDGE_CHECKPOINT", SHIPPED.with_suffix(".pt")))
+    if not ckpt_path.is_file():
+        pytest.skip(f"no checkpoint for the shipped model at {ckpt_path} "
+                    "(set BPG_EDGE_CHECKPOINT)")
+    from bpg.models.registry import load_checkpoint
+
+    meta = check_model_file(SHIPPED)
+    model, _ = load_checkpoint(ckpt_path)
+    assert weights_sha256(model.state_dict()) == meta.weights_sha256, (
+        "checkpoint is not the one the shipped ONNX was exported from")
+    x = _real_test_windows(1000)
+    assert len(x) >= 1000
+    res = torch_vs_onnx(model, SHIPPED, x, meta.rest_offsets)
+    assert res.max_abs_6d <= TOL_6D and res.max_fk_mm <= TOL_FK_MM, res
