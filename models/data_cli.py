@@ -130,9 +130,15 @@ def prepare_bandai(root: Path, out: Path, force: bool = False, workers: int = 2)
         except (ValueError, KeyError, TypeError):
             previous = {}
     jobs, records = [], []
+    claimed: dict[Path, Path] = {}
     for src in files:
         dst = cache_path(out, src)
         key = str(dst.relative_to(out))
+        if dst in claimed:  # x.bvh and x.bvh.gz side by side: one sequence, convert once
+            records.append({"file": str(src), "status": "bad",
+                            "error": f"{src}: same sequence as {claimed[dst]}, not converted"})
+            continue
+        claimed[dst] = src
         if not force and dst.is_file() and dst.stat().st_mtime >= src.stat().st_mtime:
             rec = dict(previous.get(key, {}))
             if rec.get("status") != "ok":

@@ -75,6 +75,14 @@ def test_prepare_idempotent_and_skips_bad(mini_root: Path, tmp_path: Path, capsy
     assert not list(out.rglob("*.tmp"))
 
 
+def test_prepare_duplicate_stem_converted_once(mini_root: Path, tmp_path: Path) -> None:
+    src = next(mini_root.rglob("*.bvh.gz"))
+    (src.parent / src.name[:-3]).write_bytes(gzip.decompress(src.read_bytes()))
+    s = data_cli.prepare_bandai(mini_root, tmp_path / "c", workers=1)
+    assert s["sequences"] == 2 and s["skipped"] == 2
+    assert any("same sequence as" in e for e in s["skipped_files"])
+
+
 def test_prepare_missing_root(tmp_path: Path, capsys) -> None:
     rc = bpg_main(["data", "prepare", "--source", "bandai", "--root", str(tmp_path / "no"),
                    "--out", str(tmp_path / "c")])
