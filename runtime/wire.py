@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 MAGIC = b"BPGW"
+DEFAULT_PORT = 8790  # TCP, loopback
 VERSION = 1
 NUM_JOINTS = 22
 NUM_DEVICES = 3
@@ -336,7 +337,7 @@ def decode(frame: bytes | bytearray | memoryview) -> Message:
 
 
 def check_pose_request(req: PoseRequest) -> None:
-    """Checks a server applies before estimation: bits and finiteness. Raises WireError."""
+    """Checks a server applies before estimation: session id, bits, timestamp. Raises WireError."""
     ids = {"seq": req.seq, "session_id": req.session_id, "msg_type": MsgType.POSE_REQUEST}
     if req.session_id == 0:
         raise WireError(ErrorCode.BAD_SESSION, "session id 0 is reserved", **ids)
@@ -348,9 +349,7 @@ def check_pose_request(req: PoseRequest) -> None:
                         f"unknown request_flags bits {req.request_flags:#x}", **ids)
     if not math.isfinite(req.timestamp):
         raise WireError(ErrorCode.BAD_TIMESTAMP, "timestamp is not finite", **ids)
-    for d in range(NUM_DEVICES):
-        if req.valid_mask & (1 << d) and not np.isfinite(req.poses[d]).all():
-            raise WireError(ErrorCode.INVALID_INPUT, f"device {d} pose is not finite", **ids)
+    # Non-finite pose values are not an error: the estimator treats them as tracking loss.
 
 
 class FrameReader:

@@ -1,0 +1,384 @@
+"""`bpg serve` / `bpg client`: sessions, rejects, limits, expiry, shutdown, client == run."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from bpg.runtime import server as srv
+from bpg.runtime import wire
+from bpg.runtime.client import PoseClient, ServerError, replies_to_arrays, stream
+from bpg.runtime.resample import TimestampError
+from bpg.runtime.wire import ErrorCode
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+class FakeEstimator:
+    """Deterministic and stateful: root_trans[1] counts the frames since the last reset."""
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self.count = 0
+        self.last: float | None = None
+
+    def step(self, timestamp, head, left, right, *, valid=(True, True, True)):
+        if self.last is not None and timestamp <= self.last:
+            raise TimestampError(f"{timestamp} after {self.last}")
+        for p in (head, left, right):
+            if abs(np.linalg.norm(p[3:]) - 1.0) > 1e-2:
+                raise ValueError("quaternion is not unit")
+        if head[0] == 666.0:
+            raise RuntimeError("boom")
+        self.last = timestamp
+        self.count += 1
+        return SimpleNamespace(**expected(timestamp, np.stack([head, left, right]), self.count,
+                                          valid))
+
+
+def expected(t: float, poses: np.ndarray, count: int, valid=(True, True, True)) -> dict:
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (22, 1))
+    q[0] = poses[0, 3:]
+    joints = poses[0, :3] + np.arange(22)[:, None] * 0.01
+    root = np.array([poses[1, 0] + poses[2, 0], float(count), t])
+    flags = sum(1 << i for i, v in enumerate(valid) if not v)
+    return dict(timestamp=t, local_quat=q, joints=joints, root_trans=root, flags=flags)
+
+
+def poses_at(i: int) -> np.ndarray:
+    p = np.zeros((3, 7), np.float32)
+    p[:, 3] = 1.0
+    p[0, :3] = (0.01 * i, 1.6, 0.0)
+    p[1, 0], p[2, 0] = 0.3, -0.25
+    return p
+
+
+@contextlib.contextmanager
+def running(**kw):
+    kw.setdefault("idle_timeout", 5.0)
+    s = srv.PoseServer(FakeEstimator, "127.0.0.1", 0, **kw)
+    s.start()
+    th = threading.Thread(target=s.serve_forever, daemon=True)
+    th.start()
+    try:
+        yield s
+    finally:
+        s.stop()
+        th.join(5)
+        assert not th.is_alive()
+
+
+def connect(s: srv.PoseServer, sid: int | None = None) -> PoseClient:
+    return PoseClient(*s.address, session_id=sid, timeout=5.0)
+
+
+def raw(s: srv.PoseServer) -> socket.socket:
+    sock = socket.create_connection(s.address, timeout=5.0)
+    return sock
+
+
+def read_all(sock: socket.socket) -> list:
+    """Every frame the server sends until it closes the connection."""
+    r = wire.FrameReader()
+    out = []
+    while True:
+        data = sock.recv(65536)
+        if not data:
+            return out
+        out.extend(r.feed(data))
+
+
+def read_one(sock: socket.socket):
+    r = wire.FrameReader()
+    while True:
+        data = sock.recv(65536)
+        assert data, "server closed the connection"
+        got = list(r.feed(data))
+        if got:
+            assert len(got) == 1
+            return got[0]
+
+
+def check_reply(rep, t, poses, count):
+    e = expected(t, poses.astype(np.float64), count)
+    assert rep.timestamp == t
+    np.testing.assert_allclose(rep.local_quat, e["local_quat"], atol=1e-6)
+    np.testing.assert_allclose(rep.joints, e["joints"], atol=1e-6)
+    np.testing.assert_allclose(rep.root_trans, e["root_trans"].astype(np.float32), atol=1e-6)
+
+
+def test_round_trip_and_stats():
+    with running() as s, connect(s, 77) as c:
+        for i in range(1, 21):
+            rep = c.estimate(i / 90, poses_at(i))
+            assert rep.seq == c.seq and rep.session_id == 77 and rep.server_us >= 0
+            check_reply(rep, i / 90, poses_at(i), i)
+        st = c.stats()
+        assert (st.total_frames, st.session_frames, st.total_rejects) == (20, 20, 0)
+        assert st.active_sessions == 1 and st.max_sessions == 8 and st.connections == 1
+        assert 0 < st.session_latency.p50 <= st.session_latency.p99 <= st.session_latency.max
+    assert "frames 20, rejects 0" in s.report()
+
+
+def test_pipelined_requests_get_in_order_replies_with_bounded_buffers():
+    n = 3000
+    with running() as s, connect(s, 5) as c:
+        c.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 16384)
+        data = b"".join(wire.pack_pose_request(5, i, i / 90, poses_at(i)) for i in range(1, n + 1))
+        sender = threading.Thread(target=c.send_raw, args=(data,))
+        sender.start()
+        time.sleep(0.5)  # let the server fill its output buffer and stop reading
+        conn = next(iter(s.conns.values()))
+        assert s.total_frames < n  # the server stopped reading: the client reads nothing yet
+        assert len(conn.out) <= srv.OUT_LIMIT + srv.READ_SIZE // 124 * 668
+        assert conn.reader.pending <= wire.MAX_FRAME_SIZE
+        for i in range(1, n + 1):
+            rep = c.receive()
+            assert isinstance(rep, wire.PoseReply) and rep.seq == i
+            check_reply(rep, i / 90, poses_at(i), i)
+        sender.join()
+
+
+BAD_FRAMES = {
+    "wrong_magic": (b"XXXX" + wire.pack_stats_request()[4:], ErrorCode.BAD_MAGIC, True),
+    "wrong_version": (wire.pack_stats_request()[:4] + b"\x02\x00" + wire.pack_stats_request()[6:],
+                      ErrorCode.BAD_VERSION, True),
+    "oversized": (wire.HEADER.pack(wire.MAGIC, 1, 1, 100000, 3, 1, 0) + b"\0" * 1000,
+                  ErrorCode.OVERSIZED, True),
+    "garbage": (bytes(np.random.default_rng(1).integers(0, 256, 500, dtype=np.uint8)),
+                ErrorCode.BAD_MAGIC, True),
+    "bad_length": (wire.HEADER.pack(wire.MAGIC, 1, 1, 60, 3, 1, 0) + b"\0" * 36,
+                   ErrorCode.BAD_LENGTH, False),
+    "unknown_type": (wire.HEADER.pack(wire.MAGIC, 1, 77, 24, 3, 1, 0), ErrorCode.UNKNOWN_TYPE,
+                     False),
+    "reply_sent_to_server": (wire.pack_error(3, 1, 1, "x"), ErrorCode.WRONG_DIRECTION, False),
+}
+
+
+def test_rejects_are_counted_answered_and_leave_other_clients_unaffected():
+    with running() as s, connect(s, 1) as good:
+        n_good = 0
+
+        def good_frame():
+            nonlocal n_good
+            n_good += 1
+            check_reply(good.estimate(n_good / 90, poses_at(n_good)), n_good / 90,
+                        poses_at(n_good), n_good)
+
+        good_frame()
+        for name, (data, code, fatal) in BAD_FRAMES.items():
+            sock = raw(s)
+            sock.sendall(data)
+            if fatal:
+                msgs = read_all(sock)  # the server answers, then closes
+                assert [m.code for m in msgs] == [code], name
+                assert msgs[0].fatal
+            else:
+                msg = read_one(sock)
+                assert msg.code == code and not msg.fatal, name
+                # the connection is still usable
+                sock.sendall(wire.pack_stats_request(0, 42))
+                st = read_one(sock)
+                assert isinstance(st, wire.StatsReply) and st.seq == 42
+            sock.close()
+            good_frame()
+        # truncated: half a frame, then the client half-closes
+        sock = raw(s)
+        sock.sendall(wire.pack_pose_request(9, 1, 0.0, poses_at(0))[:50])
+        sock.shutdown(socket.SHUT_WR)
+        assert [m.code for m in read_all(sock)] == [ErrorCode.TRUNCATED]
+        sock.close()
+        good_frame()
+        st = good.stats()
+        assert st.total_rejects == len(BAD_FRAMES) + 1
+        assert st.session_rejects == 0 and st.session_frames == n_good == st.total_frames
+    assert sum(s.reject_codes.values()) == len(BAD_FRAMES) + 1
+    assert s.reject_codes["BAD_MAGIC"] == 2
+
+
+def test_invalid_input_and_timestamp_errors_keep_the_session():
+    with running() as s, connect(s, 3) as c:
+        c.estimate(1.0, poses_at(1))
+        with pytest.raises(ServerError) as ei:
+            c.estimate(1.0, poses_at(2))  # not after the previous frame
+        assert ei.value.code == ErrorCode.BAD_TIMESTAMP and ei.value.reply.seq == c.seq
+        bad = poses_at(2)
+        bad[1, 3] = 2.0
+        with pytest.raises(ServerError) as ei:
+            c.estimate(2.0, bad)
+        assert ei.value.code == ErrorCode.INVALID_INPUT
+        with pytest.raises(ServerError) as ei:
+            c.estimate(2.0, poses_at(2), valid_mask=0xF0)
+        assert ei.value.code == ErrorCode.INVALID_INPUT
+        boom = poses_at(2)
+        boom[0, 0] = 666.0
+        with pytest.raises(ServerError) as ei:
+            c.estimate(2.0, boom)
+        assert ei.value.code == ErrorCode.INTERNAL and "reset" in ei.value.reply.reason
+        rep = c.estimate(3.0, poses_at(3))  # the estimator was reset after INTERNAL
+        check_reply(rep, 3.0, poses_at(3), 1)
+        st = c.stats()
+        assert (st.session_frames, st.session_rejects, st.total_rejects) == (2, 4, 4)
+        with pytest.raises(ServerError) as ei:  # one connection, one session
+            c.sock.sendall(wire.pack_pose_request(4, 99, 4.0, poses_at(4)))
+            c._expect(99, wire.PoseReply)
+        assert ei.value.code == ErrorCode.SESSION_MISMATCH
+
+
+def test_session_limit_busy_and_resume():
+    with running(max_sessions=2, idle_timeout=0.6) as s:
+        a, b = connect(s, 10), connect(s, 11)
+        for i in (1, 2, 3):
+            a.estimate(float(i), poses_at(i))
+        b.estimate(1.0, poses_at(1))
+        with connect(s, 12) as c, pytest.raises(ServerError) as ei:
+            c.estimate(1.0, poses_at(1))
+        assert ei.value.code == ErrorCode.SESSION_LIMIT
+        with connect(s, 10) as dup, pytest.raises(ServerError) as ei:
+            dup.estimate(9.0, poses_at(9))
+        assert ei.value.code == ErrorCode.SESSION_BUSY
+        a.close()
+        time.sleep(0.1)
+        with connect(s, 10) as a2:  # reconnect within the idle timeout: the stream resumes
+            check_reply(a2.estimate(4.0, poses_at(4)), 4.0, poses_at(4), 4)
+            check_reply(a2.estimate(5.0, poses_at(5), reset=True), 5.0, poses_at(5), 1)
+        b.close()
+        time.sleep(1.2)  # both detached sessions expire
+        with connect(s, 10) as a3, connect(s, 12) as c:
+            check_reply(a3.estimate(1.0, poses_at(1)), 1.0, poses_at(1), 1)  # fresh
+            check_reply(c.estimate(1.0, poses_at(1)), 1.0, poses_at(1), 1)
+            assert c.stats().active_sessions == 2
+    assert len(s._spare) <= 2
+
+
+def test_idle_connections_and_sessions_expire():
+    with running(idle_timeout=0.3) as s:
+        sock = raw(s)
+        sock.sendall(wire.pack_pose_request(21, 1, 0.0, poses_at(0)))
+        assert isinstance(read_one(sock), wire.PoseReply)
+        idle = raw(s)  # never sends anything
+        t0 = time.monotonic()
+        msgs = read_all(sock)
+        assert [m.code for m in msgs] == [ErrorCode.IDLE_TIMEOUT]
+        assert 0.2 < time.monotonic() - t0 < 2.0
+        assert [m.code for m in read_all(idle)] == [ErrorCode.IDLE_TIMEOUT]
+        with connect(s, 22) as c:
+            assert c.stats().active_sessions == 0
+        assert s.finished[-1].session_id == 21 and s.finished[-1].ended == "idle timeout"
+
+
+def test_connection_limit():
+    with running(max_sessions=1, max_connections=2) as s:
+        keep = [raw(s), raw(s)]
+        extra = raw(s)
+        assert [m.code for m in read_all(extra)] == [ErrorCode.SERVER_FULL]
+        for k in keep:
+            k.close()
+
+
+def test_shutdown_tells_clients():
+    with running() as s:
+        c = connect(s, 1)
+        c.estimate(1.0, poses_at(1))
+        s.stop()
+        msg = c.receive()
+        assert isinstance(msg, wire.ErrorReply) and msg.code == ErrorCode.SHUTTING_DOWN
+        c.close()
+
+
+def test_nonloopback_host_detection():
+    assert srv.is_loopback("127.0.0.1") and srv.is_loopback("localhost")
+    assert not srv.is_loopback("0.0.0.0")
+
+
+# --- end to end with the real estimator and a tiny ONNX model ---------------------------------
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory) -> Path:
+    pytest.importorskip("onnx")
+    from bpg.bench.tiny_model import write_tiny_model
+
+    return write_tiny_model(tmp_path_factory.mktemp("model") / "tiny.onnx")
+
+
+def _start_cli_server(model: Path, *extra: str) -> tuple[subprocess.Popen, int]:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bpg.runtime.cli", "serve", "--model", str(model), "--port", "0",
+         *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    line = proc.stdout.readline()
+    if "listening on" not in line:
+        proc.kill()
+        raise AssertionError(f"server did not start: {line!r} {proc.stderr.read()!r}")
+    return proc, int(line.split("listening on ")[1].split()[0].rsplit(":", 1)[1])
+
+
+def _recording(n: int = 90) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A synthetic 90 Hz stream: (t, poses (n, 3, 7) float32, valid (n, 3))."""
+    t = np.arange(n) / 90.0 + 0.5
+    poses = np.stack([poses_at(i) for i in range(n)])
+    ang = 0.5 * np.sin(t * 2.0)
+    poses[:, 1, 3], poses[:, 1, 5] = np.cos(ang / 2), np.sin(ang / 2)  # left yaws
+    poses[:, 1, 1] = 1.1 + 0.1 * np.sin(3 * t)
+    poses[:, 2, 1] = 1.0
+    valid = np.ones((n, 3), bool)
+    valid[40:50, 2] = False
+    return t, poses, valid
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_cli_server_end_to_end_and_signal_shutdown(tiny_model, sig):
+    from bpg.runtime.estimator import PoseEstimator
+
+    proc, port = _start_cli_server(tiny_model, "--idle-timeout", "5")
+    try:
+        t, poses, valid = _recording()
+        with PoseClient("127.0.0.1", port, session_id=5) as c:
+            replies, _ = stream(c, t, poses, valid)
+        got = replies_to_arrays(replies)
+        ref = PoseEstimator(tiny_model).estimate_sequence(t, poses[:, 0], poses[:, 1],
+                                                          poses[:, 2], valid)
+        np.testing.assert_allclose(got["joints"], ref.joints, atol=2e-5)
+        np.testing.assert_allclose(got["local_rot"], ref.local_quat, atol=2e-5)
+        np.testing.assert_allclose(got["root_trans"], ref.root_trans, atol=2e-5)
+        np.testing.assert_array_equal(got["flags"], ref.flags)
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert f"frames {len(t)}, rejects 0" in out and "p99" in out
+
+
+def test_cli_refuses_bad_model_and_warns_on_nonloopback(tmp_path, tiny_model):
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"not onnx")
+    r = subprocess.run([sys.executable, "-m", "bpg.runtime.cli", "serve", "--model", str(bad)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "cannot load model" in r.stderr
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bpg.runtime.cli", "serve", "--model", str(tiny_model),
+         "--host", "0.0.0.0", "--port", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True)
+    try:
+        assert "listening on" in proc.stdout.readline()
+        proc.terminate()
+        _, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert "WARNING" in err and "not loopback" in err
