@@ -1,0 +1,162 @@
+"""``bpg run``: estimate full-body pose for a recording with the ONNX runtime.
+
+Inputs (by content, not only by name):
+
+- ``.bvh`` / ``.bvh.gz``: a Bandai Namco Research file (retargeted by :mod:`.bandai`) or an
+  SMPL-22 BVH written by ``--bvh-out``;
+- a bpg-motion ``.npz`` (:class:`bpg.runtime.motion.Motion`);
+- an ``.npz`` of device poses: ``timestamps`` (T,), ``head``/``left``/``right`` (T, 7)
+  [px, py, pz, qw, qx, qy, qz] or (T, 4, 4), optional ``valid`` (T, 3), optional
+  ``convention`` ("bpg", "openxr", "unity"; default bpg).
+
+For a full-body input the device poses are its head and wrist joints' world transforms
+(sensor = joint, as in the training data) and the errors against it are printed.
+Output ``--out pred.npz`` (atomic): ``joints`` (T, 22, 3), ``local_rot`` (T, 22, 4) w,x,y,z,
+``root_trans`` (T, 3), ``joint_names``, ``fps``, ``timestamps``, ``flags`` (T,).
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .io_utils import atomic_write_bytes
+from .motion import FORMAT, Motion, MotionFormatError
+from .rotations import matrix_to_quat
+from .skeleton import JOINT_NAMES, SENSOR_JOINTS
+
+DEFAULT_MODEL = Path(__file__).resolve().parent / "assets" / "bpg_edge.onnx"
+
+
+class RunInputError(ValueError):
+    """The --input file cannot be read as a recording."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--input", required=True, type=Path,
+                        help=".bvh/.bvh.gz, bpg-motion .npz, or device-pose .npz")
+    parser.add_argument("--model", type=Path, default=DEFAULT_MODEL,
+                        help=f"ONNX model (default: {DEFAULT_MODEL})")
+    parser.add_argument("--out", required=True, type=Path, help="prediction .npz to write")
+    parser.add_argument("--bvh-out", type=Path, help="also write the prediction as SMPL BVH")
+    parser.add_argument("--render", type=Path,
+                        help="animated GIF (or .png strip) of truth vs prediction")
+    parser.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
+
+
+def load_motion_bvh(path: Path) -> Motion:
+    """A BVH file as a Motion: SMPL-named (our writer) or Bandai Namco."""
+    from .bvh import read_bvh, smpl_bvh_to_motion
+
+    bvh = read_bvh(path)
+    if all(n in bvh.names for n in JOINT_NAMES):
+        return smpl_bvh_to_motion(bvh)
+    from .bandai import load_bandai
+
+    return load_bandai(path)
+
+
+def devices_from_motion(motion: Motion) -> dict[str, np.ndarray]:
+    """Head / wrist world transforms of a full-body motion as (T, 7) device poses."""
+    g, p = motion.global_pose()
+    out = {"timestamps": np.arange(motion.num_frames) / float(motion.fps)}
+    for name, j in zip(("head", "left", "right"), SENSOR_JOINTS, strict=True):
+        out[name] = np.concatenate([p[:, j], matrix_to_quat(g[:, j])], -1)
+    return out
+
+
+def load_input(path: Path) -> tuple[dict, Motion | None]:
+    """(device poses dict, ground-truth Motion or None) of an input file."""
+    if not path.is_file():
+        raise RunInputError(f"{path}: no such input file")
+    name = path.name.lower()
+    if name.endswith(".bvh") or name.endswith(".bvh.gz"):
+        motion = load_motion_bvh(path)
+        return devices_from_motion(motion), motion
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            keys = set(z.files)
+            if "format" in keys and str(z["format"]) == FORMAT:
+                is_motion = True
+            else:
+                is_motion = False
+                need = {"timestamps", "head", "left", "right"}
+                if not need <= keys:
+                    raise RunInputError(f"{path}: device-pose npz needs keys {sorted(need)}, "
+                                        f"has {sorted(keys)}")
+                dev = {k: np.asarray(z[k]) for k in need | ({"valid"} & keys)}
+                dev["convention"] = str(z["convention"]) if "convention" in keys else "bpg"
+    except RunInputError:
+        raise
+    except (OSError, ValueError, EOFError) as e:
+        raise RunInputError(f"{path}: not a .npz recording ({e})") from e
+    if is_motion:
+        motion = Motion.load(path)
+        return devices_from_motion(motion), motion
+    return dev, None
+
+
+def _npz_bytes(**arrays) -> bytes:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return buf.getvalue()
+
+
+def run(args: argparse.Namespace) -> int:
+    from .estimator import InputError, ModelLoadError, PoseEstimator
+    from .resample import TimestampError
+
+    try:
+        dev, truth = load_input(args.input)
+        # a full-body input brings its own skeleton: FK on it, as the evaluation does
+        est = PoseEstimator(args.model, threads=args.threads,
+                            convention=dev.get("convention", "bpg"),
+                            rest_offsets=None if truth is None else truth.offsets)
+        res = est.estimate_sequence(dev["timestamps"], dev["head"], dev["left"], dev["right"],
+                                    dev.get("valid"))
+    except (RunInputError, MotionFormatError, ModelLoadError, InputError, TimestampError,
+            ValueError) as e:
+        print(f"bpg run: {e}", file=sys.stderr)
+        return 2
+    dt = np.diff(res.timestamps)
+    fps = float(truth.fps) if truth is not None else (
+        float(1.0 / np.median(dt)) if len(dt) else float(est.fps))
+    atomic_write_bytes(args.out, _npz_bytes(
+        joints=res.joints, local_rot=res.local_quat, root_trans=res.root_trans,
+        joint_names=np.array(JOINT_NAMES), fps=np.array(fps), timestamps=res.timestamps,
+        flags=res.flags))
+    print(f"wrote {args.out}: {len(res)} frames at {fps:.3g} fps "
+          f"(model {est.metadata.config!r}, {est.fps:g} fps, window {est.window})")
+    if args.bvh_out is not None:
+        from .bvh import write_bvh
+
+        pred = Motion(res.local_quat, res.root_trans, est.rest_offsets.astype(np.float32), fps,
+                      source=str(args.input), name=f"pred_{args.input.name}")
+        write_bvh(args.bvh_out, pred)
+        print(f"wrote {args.bvh_out}")
+    gt_joints = None
+    if truth is not None:
+        _, gt_joints = truth.global_pose()
+        _print_metrics(res, truth, gt_joints, fps)
+    if args.render is not None:
+        from .render import render
+
+        render(args.render, res.joints, gt_joints, fps=fps)
+        print(f"wrote {args.render}")
+    return 0
+
+
+def _print_metrics(res, truth: Motion, gt_joints: np.ndarray, fps: float) -> None:
+    try:
+        from .metrics import format_table, sequence_metrics
+    except ImportError:  # metrics module absent: MPJPE only
+        err = np.linalg.norm(res.joints - gt_joints, axis=-1).mean() * 100
+        print(f"MPJPE {err:.2f} cm")
+        return
+    m = sequence_metrics(res.local_matrices(), truth.local_matrices(), res.joints, gt_joints,
+                         fps)
+    print(format_table(m), end="")
