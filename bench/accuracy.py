@@ -1,0 +1,141 @@
+"""Gather ``bpg eval`` reports into ``bench/results/accuracy.md`` and ``accuracy.json``.
+
+Usage::
+
+    python -m bpg.bench.accuracy runs/*/eval-test-best/metrics.json [--out bench/results]
+
+Each input is a ``metrics.json`` written by ``bpg eval``. Rows are named by the evaluated
+model's config (trivial, avatarposer, paper, edge, edge-<ablation>) and listed in that order;
+if several reports share a config, the last one given wins (a warning says so). Every row keeps
+its provenance: command, training budget (samples seen), wall time, machine, date.
+
+The ratios BPG-edge / AvatarPoser of MPJPE and of the lower-body PE are compared with the
+project goals (at most 0.80 and 0.78).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from bpg.runtime.io_utils import atomic_write_text
+
+ORDER = ("trivial", "avatarposer", "paper", "edge", "edge-no_spatial", "edge-no_temporal",
+         "edge-no_feature_integration", "edge-vanilla_gcn", "edge-no_bone_loss")
+LABELS = {"trivial": "trivial (mean pose)", "avatarposer": "AvatarPoser", "paper": "BPG-paper",
+          "edge": "BPG-edge"}
+COLUMNS = (("mpjre_geodesic", "MPJRE geo [deg]"), ("mpjre_axis_angle", "MPJRE aa [deg]"),
+           ("mpjpe", "MPJPE [cm]"), ("mpjve", "MPJVE [cm/s]"), ("jitter", "Jitter [10² m/s³]"),
+           ("hand_pe", "Hand PE"), ("upper_pe", "Upper PE"), ("lower_pe", "Lower PE"),
+           ("root_pe", "Root PE"))
+GOALS = {"mpjpe": 0.80, "lower_pe": 0.78}
+
+
+def load_reports(paths: list[str]) -> dict[str, dict]:
+    rows: dict[str, dict] = {}
+    for p in paths:
+        rep = json.loads(Path(p).read_text(encoding="utf-8"))
+        if "metrics" not in rep:
+            raise ValueError(f"{p}: not a `bpg eval` metrics.json (no 'metrics')")
+        name = str(rep.get("model_name") or Path(p).parent.name)
+        if name in rows:
+            print(f"accuracy: {name} given twice; using {p}", file=sys.stderr)
+        rep["_path"] = str(p)
+        rows[name] = rep
+    return rows
+
+
+def _budget(rep: dict) -> str:
+    b = rep.get("budget_samples")
+    return f"{int(b):,}" if b else ("fit on train" if rep.get("model_name") == "trivial" else "?")
+
+
+def ratios(rows: dict[str, dict]) -> dict[str, dict]:
+    out = {}
+    if "edge" in rows and "avatarposer" in rows:
+        for key, goal in GOALS.items():
+            e = rows["edge"]["metrics"].get(key)
+            a = rows["avatarposer"]["metrics"].get(key)
+            if e is not None and a:
+                r = e / a
+                out[key] = {"edge": e, "avatarposer": a, "ratio": r, "goal": goal,
+                            "met": bool(r <= goal)}
+    return out
+
+
+def build(rows: dict[str, dict]) -> tuple[str, dict]:
+    names = [n for n in ORDER if n in rows] + sorted(n for n in rows if n not in ORDER)
+    splits = {rows[n].get("split") for n in names}
+    lines = ["# Accuracy on the held-out split", "",
+             f"Split: {', '.join(sorted(str(s) for s in splits))}; every frame, causal windows, "
+             "head-pinned root translation; averaged per sequence, then over sequences "
+             "(`bpg eval`, definitions in docs/evaluation.md). MPJRE geo is the geodesic "
+             "angle; MPJRE aa the field's axis-angle component difference.", ""]
+    lines.append("| model | " + " | ".join(c for _, c in COLUMNS) + " | budget (samples) |")
+    lines.append("|---|" + "---:|" * len(COLUMNS) + "---:|")
+    for n in names:
+        m = rows[n]["metrics"]
+        vals = " | ".join(f"{m[k]:.2f}" if k in m else "–" for k, _ in COLUMNS)
+        lines.append(f"| {LABELS.get(n, n)} | {vals} | {_budget(rows[n])} |")
+    r = ratios(rows)
+    lines += ["", "## BPG-edge / AvatarPoser", ""]
+    if r:
+        lines += ["| metric | BPG-edge | AvatarPoser | ratio | goal | met |",
+                  "|---|---:|---:|---:|---:|---|"]
+        for key, v in r.items():
+            lines.append(f"| {key} | {v['edge']:.3f} | {v['avatarposer']:.3f} | "
+                         f"{v['ratio']:.3f} | ≤ {v['goal']:.2f} | {'yes' if v['met'] else 'no'} |")
+    else:
+        lines.append("Not available: needs both an `edge` and an `avatarposer` report.")
+    lower = [k for k in next(iter(rows.values()))["metrics"] if k.startswith("pe_")] if rows else []
+    if lower:
+        lines += ["", "## Lower-body per-joint PE [cm] (paper Table 3)", "",
+                  "| model | " + " | ".join(k[3:] for k in lower) + " |",
+                  "|---|" + "---:|" * len(lower)]
+        for n in names:
+            m = rows[n]["metrics"]
+            lines.append(f"| {LABELS.get(n, n)} | "
+                         + " | ".join(f"{m[k]:.2f}" if k in m else "–" for k in lower) + " |")
+    lines += ["", "## Provenance", "",
+              "| model | command | budget | eval wall [s] | machine | date |",
+              "|---|---|---:|---:|---|---|"]
+    for n in names:
+        rep = rows[n]
+        mach = rep.get("machine", {})
+        lines.append(f"| {LABELS.get(n, n)} | `{rep.get('command', '')}` | {_budget(rep)} | "
+                     f"{rep.get('wall_s', float('nan')):.0f} | {mach.get('cpu', '?')} "
+                     f"({mach.get('cores', '?')} cores) | {rep.get('date', '')} |")
+    data = {
+        "rows": {n: {k: rows[n].get(k) for k in ("model", "model_name", "kind", "split",
+                                                  "metrics", "budget_samples", "steps", "step",
+                                                  "command", "wall_s", "machine", "date",
+                                                  "training_data", "parameters", "_path")}
+                 for n in names},
+        "ratios_edge_over_avatarposer": r,
+        "goals": GOALS,
+    }
+    return "\n".join(lines) + "\n", data
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bpg.bench.accuracy", description=__doc__)
+    p.add_argument("reports", nargs="+", help="metrics.json files written by `bpg eval`")
+    p.add_argument("--out", default="bench/results", help="output directory")
+    args = p.parse_args(argv)
+    try:
+        rows = load_reports(args.reports)
+    except (OSError, ValueError) as e:
+        print(f"accuracy: {e}", file=sys.stderr)
+        return 2
+    md, data = build(rows)
+    out = Path(args.out)
+    atomic_write_text(out / "accuracy.md", md)
+    atomic_write_text(out / "accuracy.json", json.dumps(data, indent=2))
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

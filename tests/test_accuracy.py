@@ -1,0 +1,41 @@
+"""bench/accuracy.py gathers eval reports, orders rows and checks the goal ratios."""
+
+from __future__ import annotations
+
+import json
+
+from bpg.bench import accuracy as A
+
+
+def _report(tmp_path, name, mpjpe, lower, budget):
+    d = tmp_path / name
+    d.mkdir()
+    rep = {"model": f"runs/{name}/best.pt", "model_name": name, "split": "test",
+           "budget_samples": budget, "command": f"bpg eval runs/{name}/best.pt", "wall_s": 12.0,
+           "machine": {"cpu": "X", "cores": 2}, "date": "2025-01-01",
+           "metrics": {"mpjpe": mpjpe, "lower_pe": lower, "mpjre_geodesic": 5.0,
+                       "pe_left_hip": 1.0, "sequences": 3, "frames": 100}}
+    (d / "metrics.json").write_text(json.dumps(rep))
+    return str(d / "metrics.json")
+
+
+def test_accuracy_table_and_ratios(tmp_path):
+    paths = [_report(tmp_path, "edge", 4.0, 6.0, 1000), _report(tmp_path, "trivial", 9.0, 12, 0),
+             _report(tmp_path, "avatarposer", 5.0, 10.0, 1000)]
+    out = tmp_path / "res"
+    assert A.main([*paths, "--out", str(out)]) == 0
+    md = (out / "accuracy.md").read_text()
+    body = [ln for ln in md.splitlines() if ln.startswith("| trivial") or ln.startswith("| Avat")
+            or ln.startswith("| BPG-edge")]
+    assert body[0].startswith("| trivial") and body[1].startswith("| AvatarPoser")
+    data = json.loads((out / "accuracy.json").read_text())
+    r = data["ratios_edge_over_avatarposer"]
+    assert abs(r["mpjpe"]["ratio"] - 0.8) < 1e-12 and r["mpjpe"]["met"]
+    assert abs(r["lower_pe"]["ratio"] - 0.6) < 1e-12 and r["lower_pe"]["met"]
+    assert "| left_hip |" in md and "1,000" in md
+
+
+def test_accuracy_rejects_non_reports(tmp_path):
+    bad = tmp_path / "x.json"
+    bad.write_text("{}")
+    assert A.main([str(bad), "--out", str(tmp_path / "o")]) == 2
