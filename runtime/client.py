@@ -9,16 +9,19 @@ library: one TCP connection, one session, lock-step request/reply.
 from __future__ import annotations
 
 import argparse
-import os
 import random
 import socket
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
 from . import wire
+from .io_utils import atomic_write_bytes
+from .rotations import matrix_to_quat
+from .skeleton import JOINT_NAMES
 from .wire import ErrorCode
 
 DEFAULT_PORT = wire.DEFAULT_PORT
@@ -136,7 +139,7 @@ def replies_to_arrays(replies: Sequence[wire.PoseReply]) -> dict[str, np.ndarray
         "joints": np.stack([r.joints for r in replies]).astype(np.float32),
         "local_rot": np.stack([r.local_quat for r in replies]).astype(np.float32),
         "root_trans": np.stack([r.root_trans for r in replies]).astype(np.float32),
-        "flags": np.array([r.flags for r in replies], dtype=np.uint32),
+        "flags": np.array([r.flags for r in replies], dtype=np.int32),
     }
 
 
@@ -158,10 +161,15 @@ def run(args: argparse.Namespace) -> int:
     from . import run_cli
 
     try:
-        rec = run_cli.load_input(args.input)
+        dev, truth = run_cli.load_input(Path(args.input))
+        t, poses, valid = device_arrays(dev)
     except (OSError, ValueError) as e:
         print(f"bpg client: cannot read {args.input}: {e}", file=sys.stderr)
         return 2
+    if truth is not None:
+        print("bpg client: note: a full-body input; the server does FK on the model's rest "
+              "skeleton, `bpg run` on the recording's, so joints/root_trans may differ from "
+              "`bpg run` (local_rot does not)", file=sys.stderr)
     try:
         client = PoseClient(args.host, args.port, session_id=args.session)
     except OSError as e:
@@ -170,18 +178,53 @@ def run(args: argparse.Namespace) -> int:
         return 2
     with client:
         try:
-            replies, rtt = stream(client, rec.timestamps, rec.poses, rec.valid, args.rate)
+            served = client.stats().convention_name
+            if served != dev.get("convention", "bpg"):
+                print(f"bpg client: the recording's poses are in the {dev['convention']!r} "
+                      f"convention, the server expects {served!r}: run `bpg serve --convention "
+                      f"{dev['convention']}`", file=sys.stderr)
+                return 2
+            replies, rtt = stream(client, t, poses, valid, args.rate)
             stats = client.stats() if args.stats else None
         except (ServerError, ConnectionError, OSError) as e:
             print(f"bpg client: {e}", file=sys.stderr)
             return 1
-    run_cli.write_output(os.fspath(args.out), replies_to_arrays(replies), fps=rec.fps)
+    arrays = replies_to_arrays(replies)
+    fps = output_fps(arrays["timestamps"], truth)
+    # the key set of `bpg run`'s pred.npz (run_cli.run writes it inline)
+    atomic_write_bytes(args.out, run_cli._npz_bytes(
+        joints=arrays["joints"], local_rot=arrays["local_rot"],
+        root_trans=arrays["root_trans"], joint_names=np.array(JOINT_NAMES), fps=np.array(fps),
+        timestamps=arrays["timestamps"], flags=arrays["flags"]))
     ms = rtt * 1000.0
-    print(f"bpg client: {len(replies)} frames -> {args.out}; round trip ms p50 "
-          f"{np.percentile(ms, 50):.3f} p99 {np.percentile(ms, 99):.3f}")
+    print(f"bpg client: wrote {args.out}: {len(replies)} frames; round trip ms p50 "
+          f"{np.percentile(ms, 50):.3f} p99 {np.percentile(ms, 99):.3f} max {ms.max():.3f}")
     if stats is not None:
         print(format_stats(stats))
     return 0
+
+
+def device_arrays(dev: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """`bpg run`'s device dict -> timestamps (T,), poses (T, 3, 7) float32, valid or None."""
+    t = np.asarray(dev["timestamps"], dtype=np.float64)
+    cols = []
+    for name in ("head", "left", "right"):
+        a = np.asarray(dev[name], dtype=np.float64)
+        if a.shape[1:] == (4, 4):  # matrices: position and (w, x, y, z) quaternion
+            a = np.concatenate([a[:, :3, 3], matrix_to_quat(a[:, :3, :3])], -1)
+        if a.shape != (len(t), 7):
+            raise ValueError(f"{name}: expected ({len(t)}, 7) or ({len(t)}, 4, 4), got {a.shape}")
+        cols.append(a)
+    valid = None if dev.get("valid") is None else np.asarray(dev["valid"], dtype=bool)
+    return t, np.stack(cols, 1).astype(np.float32), valid
+
+
+def output_fps(timestamps: np.ndarray, truth) -> float:
+    """The ``fps`` `bpg run` records: the motion's rate, else the median input rate."""
+    if truth is not None:
+        return float(truth.fps)
+    dt = np.diff(timestamps)
+    return float(1.0 / np.median(dt)) if len(dt) else 0.0
 
 
 def format_stats(s: wire.StatsReply) -> str:

@@ -30,7 +30,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol, TextIO
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -114,17 +114,19 @@ class PoseServer:
     def __init__(self, factory: EstimatorFactory, host: str = "127.0.0.1",
                  port: int = DEFAULT_PORT, *, max_sessions: int = 8,
                  idle_timeout: float = 10.0, max_connections: int | None = None,
-                 log: TextIO | None = None) -> None:
+                 convention: str = "bpg") -> None:
         if max_sessions < 1:
             raise ValueError("max_sessions must be >= 1")
         if not idle_timeout > 0:
             raise ValueError("idle_timeout must be > 0")
         self.factory = factory
+        if convention not in wire.CONVENTIONS:
+            raise ValueError(f"unknown convention {convention!r}; choose from {wire.CONVENTIONS}")
+        self.convention = convention
         self.host, self.port = host, port
         self.max_sessions = max_sessions
         self.idle_timeout = float(idle_timeout)
         self.max_connections = max_connections or 2 * max_sessions + 2
-        self.log = log or sys.stdout
         self.sessions: dict[int, Session] = {}
         self.finished: deque[Session] = deque(maxlen=FINISHED_KEPT)
         self._spare: list[Estimator] = []  # reset estimators of ended sessions, for reuse
@@ -422,7 +424,7 @@ class PoseServer:
             session_frames=s.frames if s else 0, session_rejects=s.rejects if s else 0,
             total_latency=self.total_latency.stats(),
             session_latency=s.latency.stats() if s else wire.LatencyStats(),
-            connections=len(self.conns),
+            connections=len(self.conns), convention=wire.CONVENTIONS.index(self.convention),
         )
 
     def report(self) -> str:
@@ -500,15 +502,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"bpg serve: cannot load model {args.model}: {e}", file=sys.stderr)
         return 2
     server = PoseServer(factory, args.host, args.port, max_sessions=args.max_sessions,
-                        idle_timeout=args.idle_timeout)
+                        idle_timeout=args.idle_timeout, convention=args.convention)
     try:
         host, port = server.start()
     except OSError as e:
         print(f"bpg serve: cannot listen on {args.host}:{args.port}: {e}", file=sys.stderr)
         return 2
 
-    print(f"bpg serve: listening on {host}:{port} (wire v{wire.VERSION}, max sessions "
-          f"{args.max_sessions}, idle timeout {args.idle_timeout:g} s)", flush=True)
+    print(f"bpg serve: listening on {host}:{port} (wire v{wire.VERSION}, convention "
+          f"{args.convention}, max sessions {args.max_sessions}, idle timeout "
+          f"{args.idle_timeout:g} s)", flush=True)
     serve_until_signal(server)
     return 0
 

@@ -40,6 +40,8 @@ HEADER_SIZE = HEADER.size  # 24
 #: No valid frame is larger; a header announcing more is rejected as oversized.
 MAX_FRAME_SIZE = 1024
 REASON_SIZE = 96
+#: Coordinate conventions by their code in a STATS_REPLY (bpg.runtime.conventions names).
+CONVENTIONS = ("bpg", "openxr", "unity")
 
 #: Bits of a pose request's ``valid_mask``.
 VALID_HEAD, VALID_LEFT, VALID_RIGHT = 1, 2, 4
@@ -207,6 +209,11 @@ class StatsReply:
     total_latency: LatencyStats = field(default_factory=LatencyStats)
     session_latency: LatencyStats = field(default_factory=LatencyStats)
     connections: int = 0
+    convention: int = 0  # index into CONVENTIONS: the frame of the poses on the wire
+
+    @property
+    def convention_name(self) -> str:
+        return CONVENTIONS[self.convention] if self.convention < len(CONVENTIONS) else "?"
 
 
 Message = PoseRequest | PoseReply | ErrorReply | StatsRequest | StatsReply
@@ -254,7 +261,7 @@ def pack_stats_reply(s: StatsReply) -> bytes:
     return _header(MsgType.STATS_REPLY, s.session_id, s.seq) + _STATS_BODY.pack(
         s.uptime_s, s.active_sessions, s.max_sessions, s.total_frames, s.total_rejects,
         s.session_frames, s.session_rejects, t.p50, t.p90, t.p99, t.max,
-        sl.p50, sl.p90, sl.p99, sl.max, s.connections, 0,
+        sl.p50, sl.p90, sl.p99, sl.max, s.connections, s.convention,
     )
 
 
@@ -333,7 +340,7 @@ def decode(frame: bytes | bytearray | memoryview) -> Message:
         return StatsRequest(h.session_id, h.seq)
     v = _STATS_BODY.unpack_from(frame, HEADER_SIZE)
     return StatsReply(h.session_id, h.seq, v[0], v[1], v[2], v[3], v[4], v[5], v[6],
-                      LatencyStats(*v[7:11]), LatencyStats(*v[11:15]), v[15])
+                      LatencyStats(*v[7:11]), LatencyStats(*v[11:15]), v[15], v[16])
 
 
 def check_pose_request(req: PoseRequest) -> None:

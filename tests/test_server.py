@@ -382,3 +382,39 @@ def test_cli_refuses_bad_model_and_warns_on_nonloopback(tmp_path, tiny_model):
         if proc.poll() is None:
             proc.kill()
     assert "WARNING" in err and "not loopback" in err
+
+
+def test_client_output_equals_bpg_run(tmp_path, tiny_model):
+    t, poses, valid = _recording(120)
+    rec = tmp_path / "rec.npz"
+    np.savez(rec, timestamps=t, head=poses[:, 0], left=poses[:, 1], right=poses[:, 2],
+             valid=valid)
+    cli = [sys.executable, "-m", "bpg.runtime.cli"]
+    r = subprocess.run([*cli, "run", "--input", str(rec), "--model", str(tiny_model), "--out",
+                        str(tmp_path / "run.npz")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    proc, port = _start_cli_server(tiny_model)
+    try:
+        r = subprocess.run([*cli, "client", "--input", str(rec), "--port", str(port),
+                            "--rate", "0", "--stats", "--out", str(tmp_path / "client.npz")],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        assert "round trip ms" in r.stdout and "frames 120" in r.stdout
+        np.savez(tmp_path / "xr.npz", timestamps=t, head=poses[:, 0], left=poses[:, 1],
+                 right=poses[:, 2], convention="openxr")
+        r2 = subprocess.run([*cli, "client", "--input", str(tmp_path / "xr.npz"), "--port",
+                             str(port), "--out", str(tmp_path / "xr_out.npz")],
+                            capture_output=True, text=True, timeout=120)
+        assert r2.returncode == 2 and "--convention openxr" in r2.stderr
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=10)
+    with np.load(tmp_path / "run.npz") as a, np.load(tmp_path / "client.npz") as b:
+        assert sorted(a.files) == sorted(b.files)
+        for k in a.files:
+            assert (a[k].shape, a[k].dtype) == (b[k].shape, b[k].dtype), k
+            if a[k].dtype.kind == "f":
+                np.testing.assert_allclose(b[k], a[k], atol=2e-5, err_msg=k)
+            else:
+                np.testing.assert_array_equal(b[k], a[k], err_msg=k)
+        assert a["flags"].any()  # the dropout in the recording shows in both
