@@ -12,13 +12,12 @@ from pathlib import Path
 
 import numpy as np
 import onnx
-from onnx import TensorProto, helper, numpy_helper
-
 from bpg.runtime.features import FEATURE_DIM
 from bpg.runtime.kinematics import forward_kinematics, offsets_from_rest_positions
 from bpg.runtime.metadata import ModelMetadata
 from bpg.runtime.rotations import axis_angle_to_matrix, matrix_to_quat
 from bpg.runtime.skeleton import NUM_JOINTS, SENSOR_JOINTS
+from onnx import TensorProto, helper, numpy_helper
 
 #: Approximate SMPL-22 rest joint positions (metres, pelvis at the origin), for tests only.
 REST_POSITIONS = np.array([
