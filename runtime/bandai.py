@@ -35,12 +35,13 @@ import numpy as np
 from .bvh import BVH, BVHError, read_bvh
 from .metadata import BANDAI_ATTRIBUTION
 from .motion import Motion
-from .rotations import matrix_to_quat, quat_to_matrix, yaw_matrix
+from .rotations import heading_angle, matrix_to_quat, quat_to_matrix, yaw_matrix
 from .skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
 
 CM_TO_M = 0.01
 SPINE3 = JOINT_NAMES.index("spine3")
 _SPINE2 = JOINT_NAMES.index("spine2")
+_HEAD = JOINT_NAMES.index("head")
 
 #: SMPL joint -> Bandai joint (None: spine3, synthesised from Chest).
 SMPL_TO_BANDAI: dict[str, str | None] = {
@@ -90,33 +91,44 @@ _BONE: dict[str, tuple[tuple[float, float, float], str | None]] = {
     "right_foot": ((0, 0, 1), None),
 }
 
-#: C_j as quaternions (w, x, y, z), SMPL joint order. Derived by
-#: ``derive_corrections(read_bvh("dataset-1/data/dataset-1_bow_normal_001.bvh.gz"), 0)``
-#: (frame 0: standing still, legs straight, arms hanging), printed by ``python -m
-#: bpg.runtime.bandai``. spine3's entry equals spine2's.
+#: Reference standing frame and head twist the constants below were derived from.
+REFERENCE_FRAME = ("dataset-1/data/dataset-1_guide_normal_001.bvh.gz", 80)
+HEAD_TWIST_DEG = -8.37053954
+
+#: C_j as quaternions (w, x, y, z), SMPL joint order, from
+#: ``derive_corrections(read_bvh(REFERENCE_FRAME[0]), 80, head_twist_deg=HEAD_TWIST_DEG)``.
+#: Frame 80 of guide_normal_001 is the dataset-1 frame that best scores "standing naturally"
+#: (least spine/neck/head twist against the hips, legs nearly straight, upright trunk, arms
+#: hanging, head level, symmetric feet); HEAD_TWIST_DEG = walk_head_offset(dataset-1 straight-walk
+#: files ``dataset-1_walk_*``, 28 here). Regenerate (prints this table)::
+#:
+#:     python -m bpg.runtime.bandai DATA/dataset-1/data/dataset-1_guide_normal_001.bvh.gz 80 \
+#:         DATA/dataset-1/data/dataset-1_walk_[a-z]*.bvh.gz
+#:
+#: spine3's entry equals spine2's.
 CORRECTION_QUAT = np.array([
-    +0.7071068959, -0.0000019875, -0.0000020123, +0.7071066664,  # pelvis
-    +0.7067057197, -0.0238143327, +0.0238141130, -0.7067055903,  # left_hip
-    +0.0922054221, -0.7010692977, -0.7010692977, +0.0922054221,  # right_hip
-    +0.4799553543, +0.5200316959, +0.4970513701, +0.5021452266,  # spine1
-    +0.7067074081, -0.0237640196, +0.0237638046, -0.7067072889,  # left_knee
-    +0.0933031318, -0.7009241025, -0.7009239840, +0.0933032520,  # right_knee
-    +0.4820313491, +0.5173449553, +0.5173448908, +0.4820313679,  # spine2
-    +0.4744020223, -0.5243498051, -0.4744018889, -0.5243499319,  # left_ankle
-    +0.5332409836, +0.4643853811, +0.5332414608, -0.4643854172,  # right_ankle
-    +0.4820313491, +0.5173449553, +0.5173448908, +0.4820313679,  # spine3
-    +0.4856858435, -0.5139156170, -0.4856858435, -0.5139156170,  # left_foot
-    +0.5190928572, +0.4801485245, +0.5190928572, -0.4801485245,  # right_foot
-    +0.4614397095, +0.5357923262, +0.5357922144, +0.4614397910,  # neck
-    +0.9984325901, -0.0559675179, -0.0000000208, +0.0000006778,  # left_collar
-    +0.0503353015, +0.9987323753, +0.0000001355, +0.0000003488,  # right_collar
-    +0.4385158323, +0.5547106136, +0.5547106136, +0.4385158323,  # head
-    +0.9443066585, -0.3290667633, -0.0000000313, -0.0000003961,  # left_shoulder
-    +0.1170617458, +0.9931246385, -0.0000065554, +0.0000009519,  # right_shoulder
-    +0.9107154438, -0.4130343575, +0.0000001038, -0.0000000227,  # left_elbow
-    +0.2808451764, +0.9597530864, +0.0000023550, -0.0000005844,  # right_elbow
-    +0.9999854925, +0.0053865422, +0.0000000000, +0.0000000000,  # left_wrist
-    +0.0547050897, -0.9985025554, -0.0000000000, +0.0000000000,  # right_wrist
+    +0.7071068696, -0.0001930461, -0.0001930709, +0.7071066401,  # pelvis
+    +0.7056685926, +0.0450766316, -0.0450768629, -0.7056684852,  # left_hip
+    +0.0579973341, -0.7047631181, -0.7047449886, +0.0572691682,  # right_hip
+    +0.4879571285, +0.5118156288, +0.4891983723, +0.5105169492,  # spine1
+    +0.7057049850, +0.0445031817, -0.0445034072, -0.7057048871,  # left_knee
+    +0.0593579339, -0.7046110391, -0.7046109149, +0.0593580483,  # right_knee
+    +0.5021053372, +0.4978857814, +0.4978857177, +0.5021053586,  # spine2
+    +0.5113515724, -0.4883846692, -0.5113514301, -0.4883847860,  # left_ankle
+    +0.4872373648, +0.5124446524, +0.4872378432, -0.5124446435,  # right_ankle
+    +0.5021053372, +0.4978857814, +0.4978857177, +0.5021053586,  # spine3
+    +0.5061655731, -0.4937574431, -0.5061655731, -0.4937574431,  # left_foot
+    +0.4928535345, +0.5070457510, +0.4928535345, -0.5070457510,  # right_foot
+    +0.4988094889, +0.5011876916, +0.5011875860, +0.4988095782,  # neck
+    +0.9996582480, +0.0261416770, -0.0000000764, +0.0000006738,  # left_collar
+    +0.0273149414, -0.9996268774, -0.0000001080, -0.0000003582,  # right_collar
+    +0.5230914983, +0.4757891176, +0.4757891176, +0.5230914983,  # head
+    +0.9919683257, -0.1264865241, +0.0000000513, -0.0000003940,  # left_shoulder
+    +0.0660934323, +0.9978134386, -0.0000065955, +0.0000006152,  # right_shoulder
+    +0.9481444948, -0.3178396089, +0.0000001056, -0.0000000120,  # left_elbow
+    +0.2892288471, +0.9572599824, +0.0000023498, -0.0000006050,  # right_elbow
+    +0.9974633598, -0.0711817810, +0.0000000000, -0.0000000000,  # left_wrist
+    +0.0843004902, +0.9964403782, +0.0000000000, +0.0000000000,  # right_wrist
 ], dtype=np.float64).reshape(-1, 4)
 
 
@@ -166,7 +178,7 @@ def _swing(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + k + k @ k / (1.0 + c)
 
 
-def derive_corrections(bvh: BVH, frame: int = 0) -> np.ndarray:
+def derive_corrections(bvh: BVH, frame: int = 0, head_twist_deg: float = 0.0) -> np.ndarray:
     """Per-joint corrections C_j (22, 3, 3) from a natural standing frame.
 
     With the frame's heading removed (hips' left-right axis turned onto +X), ``W_j`` is the
@@ -174,6 +186,11 @@ def derive_corrections(bvh: BVH, frame: int = 0) -> np.ndarray:
     ``C_j = swing(v -> target) @ W_j``. The rest frame is therefore the standing frame's own
     (heading-free) frame with each bone swung onto its T-pose direction: the twist about the
     bone comes from a natural pose rather than from Bandai's arbitrary bone axes.
+
+    The head is a leaf: where the face points is not observable from joint positions, and a
+    single frame's head turn would bias every head rotation (the VR headset's yaw). So its
+    twist about the (vertical) rest bone is then turned by ``head_twist_deg``, measured by
+    :func:`walk_head_offset` so that on straight walks the head faces the walking direction.
     """
     _require_skeleton(bvh)
     g, p = bvh.world()
@@ -190,7 +207,27 @@ def derive_corrections(bvh: BVH, frame: int = 0) -> np.ndarray:
         target = np.asarray(_BONE[name][0], dtype=np.float64)
         c[j] = _swing(w @ d[j], target) @ w
     c[SPINE3] = c[_SPINE2]
+    c[_HEAD] = yaw_matrix(np.deg2rad(head_twist_deg)) @ c[_HEAD]
     return c
+
+
+def walk_head_offset(files: list[str | os.PathLike], corr: np.ndarray) -> float:
+    """Mean over straight-walk files of (head heading - walking direction), degrees.
+
+    Walking direction = pelvis displacement from first to last frame; per file the circular
+    mean over frames. With ``corr`` from ``derive_corrections(..., head_twist_deg=0)`` this
+    is the ``head_twist_deg`` that makes the head face the walking direction on average.
+    """
+    offs = []
+    for f in files:
+        m = retarget(read_bvh(f), corr)
+        g, p = m.global_pose()
+        d = p[-1, 0] - p[0, 0]
+        rel = heading_angle(g[:, _HEAD]) - np.arctan2(d[0], d[2])
+        offs.append(np.angle(np.exp(1j * rel).mean()))
+    if not offs:
+        raise ValueError("walk_head_offset: no files")
+    return float(np.degrees(np.angle(np.exp(1j * np.asarray(offs)).mean())))
 
 
 def corrections() -> np.ndarray:
@@ -291,16 +328,21 @@ def load_bandai(path: str | os.PathLike) -> Motion:
 
 
 def _main(argv: list[str]) -> int:
-    """Print CORRECTION_QUAT derived from FILE at FRAME (default 0)."""
-    if not argv:
-        print("usage: python -m bpg.runtime.bandai FILE.bvh[.gz] [FRAME]", file=sys.stderr)
+    """Print CORRECTION_QUAT derived from FILE at FRAME, head twist from the WALK files."""
+    if len(argv) < 2:
+        print("usage: python -m bpg.runtime.bandai REF.bvh[.gz] FRAME [WALK.bvh[.gz] ...]",
+              file=sys.stderr)
         return 2
     try:
         bvh = read_bvh(argv[0])
-    except BVHError as e:
+        c = derive_corrections(bvh, int(argv[1]))
+        twist = walk_head_offset(argv[2:], c) if argv[2:] else 0.0
+    except (BVHError, RetargetError) as e:
         print(e, file=sys.stderr)
         return 1
-    q = matrix_to_quat(derive_corrections(bvh, int(argv[1]) if len(argv) > 1 else 0))
+    q = matrix_to_quat(derive_corrections(bvh, int(argv[1]), head_twist_deg=twist))
+    print(f"    # reference {Path(argv[0]).name} frame {argv[1]}; head twist {twist:+.8f} deg "
+          f"from {len(argv) - 2} walk files")
     for j, name in enumerate(JOINT_NAMES):
         print("    " + ", ".join(f"{v:+.10f}" for v in q[j]) + f",  # {name}")
     return 0

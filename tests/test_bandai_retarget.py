@@ -78,26 +78,31 @@ def test_rest_pose_is_t_pose() -> None:
 
 
 def test_standing_frame_pelvis_upright_and_limbs_natural() -> None:
-    f = BANDAI / "dataset-1" / "data" / "dataset-1_bow_normal_001.bvh.gz"
+    f = BANDAI / bandai.REFERENCE_FRAME[0]
     if not f.is_file():
-        f = _sample()[0]
+        pytest.skip(f"{f} absent")
     m = bandai.load_bandai(f)
     g, _ = m.global_pose()
-    tilt = geodesic_angle(yaw_matrix(heading_angle(g[0, 0])), g[0, 0])
+    k = bandai.REFERENCE_FRAME[1]
+    tilt = geodesic_angle(yaw_matrix(heading_angle(g[k, 0])), g[k, 0])
     assert np.degrees(tilt) < 10.0
     # a standing frame's local rotations are moderate (arms hang: ~90 deg at the shoulders)
-    ang = np.degrees(geodesic_angle(np.eye(3), quat_to_matrix(m.local_quat[0].astype(float))))
+    ang = np.degrees(geodesic_angle(np.eye(3), quat_to_matrix(m.local_quat[k].astype(float))))
     assert ang[1:].max() < 120.0
 
 
 def test_hard_coded_corrections_match_derivation() -> None:
-    f = BANDAI / "dataset-1" / "data" / "dataset-1_bow_normal_001.bvh.gz"
+    rel, frame = bandai.REFERENCE_FRAME
+    f = BANDAI / rel
     if not f.is_file():
         pytest.skip(f"{f} (the derivation's reference file) absent")
-    c = bandai.derive_corrections(read_bvh(f), 0)
-    np.testing.assert_allclose(c, bandai.corrections(), atol=1e-7)
+    c = bandai.derive_corrections(read_bvh(f), frame, head_twist_deg=bandai.HEAD_TWIST_DEG)
+    np.testing.assert_allclose(c, bandai.corrections(), atol=1e-8)
     q = bandai.CORRECTION_QUAT
     np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-8)
+    walks = sorted((BANDAI / "dataset-1" / "data").glob("dataset-1_walk_[a-z]*.bvh*"))[:6]
+    if walks:  # with the correction, the head faces the walking direction on average
+        assert abs(bandai.walk_head_offset(walks, bandai.corrections())) < 5.0
 
 
 def test_write_bvh_of_retargeted_motion_reproduces_joints(tmp_path: Path) -> None:
