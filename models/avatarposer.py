@@ -1,0 +1,54 @@
+"""AvatarPoser (Jiang et al., ECCV 2022), the main baseline, as described in REFERENCE section 6.
+
+Linear 54 -> 256, a 3-layer Transformer encoder (8 heads, feed-forward 2048) over the 40-frame
+window, the last token, and two MLP heads: 6 values of root orientation, 126 for the other 21
+joints. About 4.12 M parameters. Same input and output convention as models/bpg.py, without the
+auxiliary position head (no ``aux_pos`` key).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+from bpg.runtime.features import FEATURE_DIM
+from bpg.runtime.skeleton import NUM_JOINTS
+
+
+@dataclass
+class AvatarPoserConfig:
+    """Widths of the published model."""
+
+    window: int = 40
+    width: int = 256
+    layers: int = 3
+    heads: int = 8
+    feedforward: int = 2048
+    dropout: float = 0.1  # torch's TransformerEncoderLayer default, as the original uses
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+class AvatarPoser(nn.Module):
+    """Sensor window (B, W, 54) -> {"rot6d": (B, 22, 6)}."""
+
+    def __init__(self, cfg: AvatarPoserConfig | None = None) -> None:
+        super().__init__()
+        cfg = cfg or AvatarPoserConfig()
+        self.config = cfg
+        w = cfg.width
+        self.embed = nn.Linear(FEATURE_DIM, w)
+        layer = nn.TransformerEncoderLayer(w, cfg.heads, cfg.feedforward, cfg.dropout,
+                                           batch_first=True)
+        self.encoder = nn.TransformerEncoder(layer, cfg.layers, enable_nested_tensor=False)
+        self.root_head = nn.Sequential(nn.Linear(w, w), nn.ReLU(), nn.Linear(w, 6))
+        self.joint_head = nn.Sequential(nn.Linear(w, w), nn.ReLU(),
+                                        nn.Linear(w, 6 * (NUM_JOINTS - 1)))
+
+    def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        h = self.encoder(self.embed(x))[:, -1]  # the current (last) frame's token
+        rot = torch.cat([self.root_head(h), self.joint_head(h)], 1)
+        return {"rot6d": rot.reshape(-1, NUM_JOINTS, 6)}

@@ -1,0 +1,222 @@
+"""Models: shapes for every registry name, ablation structure, losses and gradients, size,
+ONNX export parity with static shapes, checkpoint round trip."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from bpg.models import bpg as bpg_mod
+from bpg.models.losses import LossWeights, bone_symmetry_loss, bpg_loss, make_loss, model_loss
+from bpg.models.registry import (
+    MODELS,
+    build_model,
+    count_parameters,
+    load_checkpoint,
+    model_spec,
+)
+from bpg.models.torch_geometry import matrix_to_sixd
+from bpg.runtime.skeleton import SYMMETRIC_BONES
+
+torch.set_num_threads(1)
+
+FAST_NAMES = [n for n in MODELS if n != "paper"]
+
+
+def _x(b: int = 2, seed: int = 0) -> torch.Tensor:
+    return torch.randn(b, 40, 54, generator=torch.Generator().manual_seed(seed))
+
+
+def _batch(b: int = 4, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    q = torch.randn(b, 22, 3, 3, generator=g)
+    rot = torch.linalg.qr(q).Q  # random orthonormal matrices
+    rot = rot * torch.sign(torch.linalg.det(rot))[..., None, None]
+    return {
+        "x": _x(b, seed),
+        "rot6d": matrix_to_sixd(rot),
+        "pos": torch.randn(b, 22, 3, generator=g) * 0.3,
+        "offsets": torch.randn(b, 22, 3, generator=g) * 0.1,
+    }
+
+
+def _has(model: torch.nn.Module, cls: type) -> bool:
+    return any(isinstance(m, cls) for m in model.modules())
+
+
+@pytest.mark.parametrize("name", FAST_NAMES)
+def test_output_shapes(name: str) -> None:
+    model = build_model(name).eval()
+    out = model(_x(3))
+    assert out["rot6d"].shape == (3, 22, 6)
+    if name != "avatarposer":
+        assert out["aux_pos"].shape == (3, 22, 3)
+        assert torch.allclose(out["aux_pos"][:, 0], torch.zeros(3, 3))  # root-relative
+
+
+@pytest.mark.slow
+def test_paper_config_builds_and_runs() -> None:
+    model = build_model("paper").eval()
+    n = count_parameters(model)
+    assert 150e6 < n < 240e6
+    with torch.no_grad():
+        out = model(_x(1))
+    assert out["rot6d"].shape == (1, 22, 6) and out["aux_pos"].shape == (1, 22, 3)
+
+
+def test_edge_size_and_avatarposer_size() -> None:
+    assert count_parameters(build_model("edge")) <= 3_000_000
+    assert abs(count_parameters(build_model("avatarposer")) - 4.12e6) < 0.02e6
+
+
+def test_ablation_structure() -> None:
+    edge = build_model("edge")
+    assert _has(edge, bpg_mod.FeatureIntegration) and _has(edge, bpg_mod.SCITree)
+    assert _has(edge, bpg_mod.EdgePredictor) and _has(edge, bpg_mod.TrunkGuidance)
+    assert edge.pyramid.paths == 2
+
+    m = build_model("edge-vanilla_gcn")
+    assert not _has(m, bpg_mod.EdgePredictor) and _has(m, bpg_mod.ModulatedGraphConv)
+    m = build_model("edge-no_temporal")
+    assert not _has(m, bpg_mod.SCITree) and _has(m, bpg_mod.PlainExtractor)
+    m = build_model("edge-no_feature_integration")
+    assert not _has(m, bpg_mod.FeatureIntegration) and _has(m, bpg_mod.PlainIntegration)
+    m = build_model("edge-no_spatial")
+    assert not _has(m, bpg_mod.TrunkGuidance) and m.pyramid.paths == 1
+    assert m.pyramid.num_nodes == 22
+    m = build_model("edge-no_bone_loss")
+    assert m.config.no_bone_loss
+    assert sum(p.numel() for p in m.parameters()) == count_parameters(edge)
+
+
+def test_eval_is_deterministic() -> None:
+    model = build_model("edge").eval()
+    x = _x(2)
+    with torch.no_grad():
+        a, b = model(x), model(x)
+    assert torch.equal(a["rot6d"], b["rot6d"]) and torch.equal(a["aux_pos"], b["aux_pos"])
+
+
+def test_untrained_output_is_near_identity() -> None:
+    out = build_model("edge").eval()(_x(2))["rot6d"]
+    ident = torch.tensor([1.0, 0, 0, 0, 1, 0])
+    assert (out - ident).abs().mean() < 0.5
+
+
+def test_loss_gradients_reach_every_parameter() -> None:
+    torch.manual_seed(0)
+    model = build_model("edge").train()
+    batch = _batch()
+    total, parts = make_loss("edge")(model(batch["x"]), batch)
+    assert set(parts) == {"rot", "root", "pos", "aux", "bone"}
+    total.backward()
+    missing = [n for n, p in model.named_parameters()
+               if p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0]
+    assert not missing, missing
+
+
+def _aux_head_grad(name: str, term: str | None = None) -> torch.Tensor:
+    torch.manual_seed(0)
+    model = build_model(name).train()
+    batch = _batch()
+    out = model(batch["x"])
+    w = LossWeights(rot=0, root=0, pos=0, aux=0) if term == "bone" else None
+    total, _ = model_loss(model, out, batch["rot6d"], batch["pos"], batch["offsets"], w)
+    if total.requires_grad:
+        total.backward()
+    g = model.head.out.w.weight.grad
+    return torch.zeros(1) if g is None else g
+
+
+def test_bone_loss_reaches_aux_head_and_flag_removes_it() -> None:
+    assert _aux_head_grad("edge", "bone").abs().sum() > 0
+    # same weights (same seed), only the flag differs: the bone term contributes nothing
+    assert _aux_head_grad("edge-no_bone_loss", "bone").abs().sum() == 0
+    full, no_bone = _aux_head_grad("edge"), _aux_head_grad("edge-no_bone_loss")
+    assert not torch.allclose(full, no_bone)
+
+
+def test_bone_symmetry_loss_values() -> None:
+    pos = torch.zeros(1, 22, 3)
+    assert bone_symmetry_loss(pos) < 1e-5
+    # stretch one right bone by 0.1: loss = 0.1 / number of pairs
+    (r_parent, r_child), _ = SYMMETRIC_BONES[-1]  # child is a leaf: one bone changes
+    pos[0, r_child] = pos[0, r_parent] + torch.tensor([0.1, 0.0, 0.0])
+    assert torch.isclose(bone_symmetry_loss(pos), torch.tensor(0.1 / len(SYMMETRIC_BONES)),
+                         atol=1e-5)
+
+
+def test_loss_is_zero_for_perfect_prediction() -> None:
+    from bpg.models.torch_geometry import forward_kinematics, sixd_to_matrix
+
+    b = _batch()
+    pos = forward_kinematics(sixd_to_matrix(b["rot6d"]), b["offsets"]) + 1.5  # any translation
+    aux = pos - pos[:, :1]
+    # make the aux target symmetric-free: the bone term is not zero in general, so drop it
+    total, parts = bpg_loss({"rot6d": b["rot6d"], "aux_pos": aux}, b["rot6d"], pos,
+                            b["offsets"], no_bone_loss=True)
+    assert total < 1e-5 and parts["pos"] < 1e-6 and parts["aux"] < 1e-6
+
+
+def test_avatarposer_loss_has_no_aux_terms() -> None:
+    model = build_model("avatarposer")
+    batch = _batch()
+    total, parts = make_loss("avatarposer")(model(batch["x"]), batch)
+    assert set(parts) == {"rot", "root", "pos"}
+    total.backward()
+
+
+def test_checkpoint_round_trip(tmp_path) -> None:
+    model = build_model("edge-no_spatial", dropout=0.1).eval()
+    spec = model_spec(model)
+    assert spec["model_name"] == "edge-no_spatial" and spec["model_config"]["dropout"] == 0.1
+    import json
+
+    json.dumps(spec)
+    path = tmp_path / "m.pt"
+    torch.save({**spec, "model_state": model.state_dict(), "step": 7}, path)
+    loaded, ckpt = load_checkpoint(path)
+    assert not loaded.training and ckpt["step"] == 7
+    x = _x(2)
+    with torch.no_grad():
+        assert torch.equal(loaded(x)["rot6d"], model(x)["rot6d"])
+
+
+class _Tuple(torch.nn.Module):
+    def __init__(self, m: torch.nn.Module) -> None:
+        super().__init__()
+        self.m = m
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.m(x)
+        return out["rot6d"], out["aux_pos"]
+
+
+@pytest.mark.parametrize("name", ["edge", "edge-vanilla_gcn"])
+def test_onnx_export_static_and_matches(name: str, tmp_path) -> None:
+    onnx = pytest.importorskip("onnx")
+    ort = pytest.importorskip("onnxruntime")
+    model = _Tuple(build_model(name)).eval()
+    x = _x(1)
+    path = tmp_path / "m.onnx"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(model, (x,), str(path), input_names=["x"],
+                          output_names=["rot6d", "aux_pos"], dynamo=False, opset_version=17)
+    model.eval()  # export restores the wrapper's mode
+    graph = onnx.shape_inference.infer_shapes(onnx.load(str(path))).graph
+    ops = {n.op_type for n in graph.node}
+    assert not ops & {"NonZero", "ScatterND", "ScatterElements", "Where", "Loop", "If"}, ops
+    for v in list(graph.input) + list(graph.output) + list(graph.value_info):
+        dims = v.type.tensor_type.shape.dim
+        assert all(d.HasField("dim_value") for d in dims), v.name
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    got = sess.run(None, {"x": x.numpy()})
+    with torch.no_grad():
+        ref = model(x)
+    for g, r in zip(got, ref, strict=True):
+        assert np.abs(g - r.numpy()).max() < 1e-4
