@@ -122,15 +122,20 @@ def _read_text(path: Path) -> str:
     """File text; a truncated gzip stream raises BVHError at the last line that arrived."""
     raw = path.read_bytes()
     if raw[:2] == b"\x1f\x8b":
-        d = zlib.decompressobj(zlib.MAX_WBITS | 16)
-        try:
-            data = d.decompress(raw)
-        except zlib.error as e:
-            raise BVHError(path, None, f"corrupt gzip data ({e})") from e
-        if not d.eof:
-            n = data.count(b"\n") + 1
-            raise BVHError(path, n, "gzip stream is truncated (file cut off here)")
-        raw = data
+        parts: list[bytes] = []
+        rest = raw
+        while rest:  # a .gz may hold several concatenated members
+            d = zlib.decompressobj(zlib.MAX_WBITS | 16)
+            try:
+                parts.append(d.decompress(rest))
+            except zlib.error as e:
+                n = b"".join(parts).count(b"\n") + 1
+                raise BVHError(path, n, f"corrupt gzip data ({e})") from e
+            if not d.eof:
+                n = b"".join(parts).count(b"\n") + 1
+                raise BVHError(path, n, "gzip stream is truncated (file cut off here)")
+            rest = d.unused_data.lstrip(b"\x00")
+        raw = b"".join(parts)
     try:
         return raw.decode("utf-8")
     except UnicodeDecodeError as e:

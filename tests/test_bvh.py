@@ -75,6 +75,13 @@ def test_tabs_trailing_spaces_crlf_and_gzip(tmp_path: Path) -> None:
         np.testing.assert_array_equal(b.frames, ref.frames)
 
 
+def test_multi_member_gzip(tmp_path: Path) -> None:
+    half = len(TINY) // 2
+    f = tmp_path / "multi.bvh.gz"
+    f.write_bytes(gzip.compress(TINY[:half].encode()) + gzip.compress(TINY[half:].encode()))
+    np.testing.assert_array_equal(read_bvh(f).frames, parse_bvh(TINY).frames)
+
+
 def _err(text: str) -> BVHError:
     with pytest.raises(BVHError) as ei:
         parse_bvh(text, "bad.bvh")
