@@ -274,6 +274,7 @@ class _TrackingFilter:
         self.held: dict[int, tuple | None] = {LEFT: None, RIGHT: None}
         self.last_rel: dict[int, tuple | None] = {LEFT: None, RIGHT: None}
         self.recover: dict[int, tuple | None] = {LEFT: None, RIGHT: None}
+        self._last_world: tuple[np.ndarray, np.ndarray] | None = None
 
     def apply(self, t: float, rot: np.ndarray, pos: np.ndarray, ok: np.ndarray):
         """Fill lost sensors of one frame in place; returns (rot, pos, flags)."""
@@ -283,6 +284,13 @@ class _TrackingFilter:
         else:
             flags |= PoseFlags.HEAD_LOST | PoseFlags.EXTRAPOLATED
             rot[HEAD], pos[HEAD] = self.last_head or self.default_head
+        if ok[LEFT] and ok[RIGHT] and self.recover[LEFT] is None and (
+                self.recover[RIGHT] is None and self.lost_since[LEFT] is None
+                and self.lost_since[RIGHT] is None):
+            # fast path, every frame while tracking is good: relative poses computed lazily
+            self._last_world = (rot.copy(), pos.copy())
+            self.last_rel = {LEFT: None, RIGHT: None}
+            return rot, pos, flags
         yaw = yaw_matrix(heading_angle(rot[HEAD]))
         p_head = pos[HEAD]
         pol = self.policy
@@ -291,7 +299,7 @@ class _TrackingFilter:
                 rel = (yaw.T @ rot[s], yaw.T @ (pos[s] - p_head))
                 if self.lost_since[s] is not None:  # tracking just came back
                     self.lost_since[s] = None
-                    self.recover[s] = (self.last_rel[s], t)
+                    self.recover[s] = (self._rel(s), t)
                 rec = self.recover[s]
                 if rec is not None and rec[0] is not None and t - rec[1] < pol.recover_s:
                     rel = _blend(rec[0], rel, _smoothstep((t - rec[1]) / pol.recover_s))
@@ -304,7 +312,7 @@ class _TrackingFilter:
             flags |= _LOST[s] | PoseFlags.EXTRAPOLATED
             if self.lost_since[s] is None:
                 self.lost_since[s] = t
-                self.held[s] = self.last_rel[s]
+                self.held[s] = self._rel(s)
                 self.recover[s] = None
             held, neutral = self.held[s], self.neutral[s]
             elapsed = t - self.lost_since[s]
@@ -316,7 +324,16 @@ class _TrackingFilter:
                 rel = _blend(held, neutral, _smoothstep((elapsed - pol.hold_s) / pol.decay_s))
             self.last_rel[s] = rel
             rot[s], pos[s] = yaw @ rel[0], p_head + yaw @ rel[1]
+        self._last_world = None
         return rot, pos, flags
+
+    def _rel(self, s: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """Last output pose of hand ``s`` relative to the head's heading frame, if any."""
+        if self.last_rel[s] is None and self._last_world is not None:
+            rot, pos = self._last_world
+            yaw = yaw_matrix(heading_angle(rot[HEAD]))
+            self.last_rel[s] = (yaw.T @ rot[s], yaw.T @ (pos[s] - pos[HEAD]))
+        return self.last_rel[s]
 
 
 # ------------------------------------------------------------------------------ estimator
