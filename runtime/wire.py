@@ -441,6 +441,11 @@ def sample_frames() -> dict[str, bytes]:
                             "timestamp 1.5 is not after the previous frame 1.5",
                             MsgType.POSE_REQUEST),
         "stats_request": pack_stats_request(0x2A, 9),
+        "stats_reply": pack_stats_reply(StatsReply(
+            0x2A, 9, uptime_s=12.5, active_sessions=1, max_sessions=8, total_frames=1125,
+            total_rejects=1, session_frames=1125, session_rejects=1,
+            total_latency=LatencyStats(480.0, 520.0, 900.0, 1500.0),
+            session_latency=LatencyStats(480.0, 520.0, 900.0, 1500.0), connections=1)),
     }
 
 

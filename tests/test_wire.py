@@ -178,3 +178,19 @@ def test_doc_frame_sizes_match_the_code():
                          text), f"doc table row for {MsgType(t).name} ({size} bytes)"
     for c in ErrorCode:
         assert re.search(rf"\|\s*{int(c)}\s*\|\s*`?{c.name}`?\s*\|", text), c.name
+
+
+def test_doc_flag_table_matches_the_estimator():
+    from bpg.runtime.estimator import PoseFlags
+
+    text = DOC.read_text()
+    for f in PoseFlags:
+        if f.value:
+            bit = f.value.bit_length() - 1
+            assert re.search(rf"\|\s*{bit}\s*\|\s*{f.value}\s*\|\s*{f.name}\s*\|", text), f.name
+
+
+def test_wire_conventions_are_the_runtime_ones():
+    from bpg.runtime.conventions import CONVENTIONS
+
+    assert wire.CONVENTIONS == CONVENTIONS

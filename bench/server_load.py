@@ -1,0 +1,273 @@
+"""Load test of `bpg serve` on loopback: N clients streaming at R Hz for D seconds.
+
+    python -m bpg.bench.server_load --clients 8 --rate 90 --duration 60 [--model M]
+
+Starts `bpg serve` as a subprocess (its own process, as an app would see it), runs one
+lock-step client thread per session, each streaming its own synthetic 3-device recording,
+and measures the round trip (send to reply received) per frame. Every reply is checked:
+sequence number, session id and timestamp echo, and, after the run, its values against
+``PoseEstimator.estimate_sequence`` on the same recording (so a reply from the wrong
+session or a stale window counts as wrong). Writes ``server.md`` and ``server.json``.
+
+Without ``--model`` it uses ``runtime/assets/bpg_edge.onnx`` if present, else writes the tiny
+random test model (bench/tiny_model.py) and says so in the results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import platform
+import re
+import shlex
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+from bpg.runtime import wire
+from bpg.runtime.client import PoseClient, ServerError
+
+REPO = Path(__file__).resolve().parents[1]
+REAL_MODEL = REPO / "runtime" / "assets" / "bpg_edge.onnx"
+MAX_CLIENTS, MAX_DURATION, MAX_RATE = 64, 600.0, 1000.0
+ATOL = 2e-5
+
+
+def synthetic_recording(n: int, rate: float, phase: float) -> tuple[np.ndarray, np.ndarray]:
+    """(t (n,), poses (n, 3, 7) float32): a user turning in place and swinging the arms."""
+    t = np.arange(n) / rate + 1.0
+    yaw = 0.4 * np.sin(0.5 * t + phase)
+    swing = 0.3 * np.sin(2.0 * t + phase)
+    poses = np.zeros((n, 3, 7), np.float32)
+    poses[:, 0, :3] = np.stack([0.1 * np.sin(t + phase), 1.6 + 0.02 * np.sin(3 * t),
+                                0.1 * np.cos(t + phase)], -1)
+    poses[:, 0, 3], poses[:, 0, 5] = np.cos(yaw / 2), np.sin(yaw / 2)
+    for d, side in ((1, 1.0), (2, -1.0)):
+        poses[:, d, 0] = poses[:, 0, 0] + side * 0.25
+        poses[:, d, 1] = 1.0 + 0.1 * side * swing
+        poses[:, d, 2] = poses[:, 0, 2] + 0.2 + side * swing * 0.2
+        poses[:, d, 3], poses[:, d, 4] = np.cos(swing / 2), np.sin(side * swing / 2)
+    return t, poses
+
+
+@dataclass
+class ClientResult:
+    session_id: int
+    sent: int = 0
+    replies: list = field(default_factory=list)
+    rtt_us: list = field(default_factory=list)
+    late: int = 0  # ticks sent more than one period late
+    errors: list = field(default_factory=list)
+
+
+def _client(host: str, port: int, sid: int, t: np.ndarray, poses: np.ndarray, rate: float,
+            start_at: float, res: ClientResult) -> None:
+    try:
+        with PoseClient(host, port, session_id=sid, timeout=10.0) as c:
+            period = 1.0 / rate
+            for i in range(len(t)):
+                due = start_at + i * period
+                now = time.perf_counter()
+                if due > now:
+                    time.sleep(due - now)
+                elif now - due > period:
+                    res.late += 1
+                t0 = time.perf_counter_ns()
+                seq = c.send_pose(float(t[i]), poses[i], reset=(i == 0))
+                res.sent += 1
+                msg = c.receive()
+                res.rtt_us.append((time.perf_counter_ns() - t0) / 1000.0)
+                if isinstance(msg, wire.ErrorReply):
+                    res.errors.append(f"frame {i}: {ServerError(msg)}")
+                    continue
+                ok = (isinstance(msg, wire.PoseReply) and msg.seq == seq
+                      and msg.session_id == sid and msg.timestamp == float(t[i]))
+                res.replies.append(msg if ok else None)
+    except (OSError, ConnectionError) as e:
+        res.errors.append(f"connection: {e}")
+
+
+def _start_server(model: Path, clients: int) -> tuple[subprocess.Popen, int]:
+    cmd = [sys.executable, "-m", "bpg.runtime.cli", "serve", "--model", str(model), "--port", "0",
+           "--max-sessions", str(clients), "--idle-timeout", "30"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    line = proc.stdout.readline()
+    m = re.search(r"listening on \S+:(\d+)", line)
+    if not m:
+        proc.kill()
+        raise RuntimeError(f"bpg serve did not start: {line!r} {proc.stderr.read()[-2000:]}")
+    return proc, int(m.group(1))
+
+
+def _pct(a, q) -> float:
+    return float(np.percentile(a, q)) if len(a) else float("nan")
+
+
+def machine() -> dict:
+    cpu = platform.processor() or "?"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(),
+            "python": platform.python_version(),
+            "loadavg_before": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
+
+
+def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
+             model: Path | None = None, verify: bool = True) -> dict:
+    """Run the load test; returns the results dict (see the module doc)."""
+    if not (1 <= clients <= MAX_CLIENTS and 0 < rate <= MAX_RATE
+            and 0 < duration <= MAX_DURATION):
+        raise ValueError(f"need 1 <= clients <= {MAX_CLIENTS}, 0 < rate <= {MAX_RATE}, "
+                         f"0 < duration <= {MAX_DURATION}")
+    info = {"machine": machine()}
+    with tempfile.TemporaryDirectory() as tmp:
+        tiny = False
+        if model is None:
+            if REAL_MODEL.is_file():
+                model = REAL_MODEL
+            else:
+                from bpg.bench.tiny_model import write_tiny_model
+
+                model, tiny = write_tiny_model(Path(tmp) / "tiny.onnx"), True
+        model = Path(model)
+        info["model"] = {"path": str(model), "sha256": hashlib.sha256(
+            model.read_bytes()).hexdigest(), "tiny_test_model": tiny}
+        n = int(round(duration * rate))
+        recs = [synthetic_recording(n, rate, phase=0.7 * k) for k in range(clients)]
+        results = [ClientResult(session_id=1000 + k) for k in range(clients)]
+        proc, port = _start_server(model, clients)
+        try:
+            start_at = time.perf_counter() + 0.2
+            threads = [threading.Thread(target=_client, args=(
+                "127.0.0.1", port, r.session_id, recs[k][0], recs[k][1], rate,
+                start_at + k / (rate * clients), r)) for k, r in enumerate(results)]
+            wall0 = time.perf_counter()
+            for th in threads:
+                th.start()
+            for th in threads:
+                th.join(duration + 60)
+            wall = time.perf_counter() - wall0
+            with PoseClient("127.0.0.1", port, session_id=results[0].session_id) as c:
+                stats = c.stats()
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            out, err = proc.communicate(timeout=30)
+        info["server_exit_code"] = proc.returncode
+        info["server_report"] = out.strip()
+        wrong = 0
+        if verify:
+            from bpg.runtime.estimator import PoseEstimator
+
+            est = PoseEstimator(model)
+            for r, (t, poses) in zip(results, recs, strict=True):
+                ref = est.estimate_sequence(t, poses[:, 0], poses[:, 1], poses[:, 2])
+                for i, rep in enumerate(r.replies):
+                    if rep is None or not (
+                            np.allclose(rep.joints, ref.joints[i], atol=ATOL)
+                            and np.allclose(rep.local_quat, ref.local_quat[i], atol=ATOL)
+                            and np.allclose(rep.root_trans, ref.root_trans[i], atol=ATOL)
+                            and rep.flags == ref.flags[i]):
+                        wrong += 1
+        else:
+            wrong = sum(rep is None for r in results for rep in r.replies)
+    rtt = np.concatenate([np.asarray(r.rtt_us) for r in results])
+    sent = sum(r.sent for r in results)
+    got = sum(len(r.replies) for r in results)
+    info.update({
+        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "params": {"clients": clients, "rate_hz": rate, "duration_s": duration,
+                   "frames_per_client": n, "transport": "TCP loopback, TCP_NODELAY",
+                   "verified_against_estimate_sequence": verify},
+        "frames_expected": clients * n, "sent": sent, "replies": got,
+        "dropped": clients * n - got, "wrong": wrong,
+        "errors": [e for r in results for e in r.errors][:20],
+        "late_ticks": sum(r.late for r in results), "wall_s": round(wall, 2),
+        "achieved_hz_per_client": round(got / clients / wall, 2) if wall > 0 else None,
+        "rtt_us": {"p50": _pct(rtt, 50), "p90": _pct(rtt, 90), "p99": _pct(rtt, 99),
+                   "p99.9": _pct(rtt, 99.9), "max": float(rtt.max()) if len(rtt) else None},
+        "rtt_us_per_client": [{"session": r.session_id, "p50": _pct(r.rtt_us, 50),
+                               "p99": _pct(r.rtt_us, 99)} for r in results],
+        "server_processing_us": {"p50": stats.total_latency.p50, "p90": stats.total_latency.p90,
+                                 "p99": stats.total_latency.p99, "max": stats.total_latency.max,
+                                 "frames": stats.total_frames, "rejects": stats.total_rejects},
+    })
+    return info
+
+
+def to_markdown(r: dict, command: str) -> str:
+    m, p = r["machine"], r["params"]
+    model_line = (f"`{r['model']['path']}` (sha256 {r['model']['sha256'][:16]}...)")
+    if r["model"]["tiny_test_model"]:
+        model_line += ("\n\n**This run used the tiny random test model** (bench/tiny_model.py, "
+                       "one MatMul): runtime/assets/bpg_edge.onnx did not exist yet. The "
+                       "figures measure the server, the wire and the estimator's numpy "
+                       "pre/post-processing, not the real network's inference time.")
+    rt, sp = r["rtt_us"], r["server_processing_us"]
+    lines = [
+        "# `bpg serve` load test", "",
+        f"- command: `{command}`",
+        f"- date: {r['date']}",
+        f"- machine: {m['cpu']}, {m['cores']} cores ({m['platform']}, Python {m['python']}); "
+        f"load average before the run {m['loadavg_before']} (cores shared with other jobs)",
+        f"- model: {model_line}", "",
+        f"- load: {p['clients']} clients x {p['rate_hz']:g} Hz x {p['duration_s']:g} s, "
+        f"{p['transport']}, one lock-step client thread per session in one process",
+        f"- frames expected {r['frames_expected']}, sent {r['sent']}, replies {r['replies']}, "
+        f"**dropped {r['dropped']}, wrong {r['wrong']}** (checked against "
+        f"estimate_sequence: {p['verified_against_estimate_sequence']}), errors "
+        f"{len(r['errors'])}, late ticks {r['late_ticks']}",
+        f"- achieved rate per client {r['achieved_hz_per_client']} Hz over {r['wall_s']} s", "",
+        "| microseconds | p50 | p90 | p99 | p99.9 | max |", "|---|---|---|---|---|---|",
+        f"| round trip (client) | {rt['p50']:.0f} | {rt['p90']:.0f} | {rt['p99']:.0f} | "
+        f"{rt['p99.9']:.0f} | {rt['max']:.0f} |",
+        f"| server processing | {sp['p50']:.0f} | {sp['p90']:.0f} | {sp['p99']:.0f} | - | "
+        f"{sp['max']:.0f} |", "",
+        "Server processing = request decoded to estimate done (PoseEstimator.step), "
+        "over the server's last 65536 frames. Round trip includes the client's own Python.",
+        "", "Server's shutdown report:", "", "```text", r["server_report"], "```", "",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bpg.bench.server_load", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--clients", type=int, default=8)
+    ap.add_argument("--rate", type=float, default=90.0)
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--model", type=Path, default=None)
+    ap.add_argument("--no-verify", action="store_true", help="skip the estimate_sequence check")
+    ap.add_argument("--out", type=Path, default=REPO / "bench" / "results",
+                    help="folder for server.md and server.json")
+    args = ap.parse_args(argv)
+    command = "python -m bpg.bench.server_load " + " ".join(
+        shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
+    try:
+        r = run_load(args.clients, args.rate, args.duration, args.model, not args.no_verify)
+    except ValueError as e:
+        ap.error(str(e))
+    r["command"] = command
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "server.json").write_text(json.dumps(r, indent=2) + "\n")
+    (args.out / "server.md").write_text(to_markdown(r, command))
+    print(to_markdown(r, command))
+    return 0 if r["dropped"] == 0 and r["wrong"] == 0 and not r["errors"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
