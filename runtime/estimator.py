@@ -34,7 +34,7 @@ from .conventions import Calibration, Convention, get_convention
 from .features import FEATURE_DIM, canonicalize_window, frame_features
 from .kinematics import forward_kinematics, rest_positions
 from .metadata import MetadataError, ModelMetadata
-from .resample import TimestampError, interpolate_poses
+from .resample import TimestampError, check_timestamps, interpolate_poses
 from .rotations import (
     heading_angle,
     matrix_to_6d,
@@ -560,11 +560,12 @@ class PoseEstimator:
         Runs as a fresh stream and leaves the streaming state of :meth:`step` untouched; the
         result equals a loop of :meth:`step` calls after :meth:`reset`.
         """
-        t = np.asarray(timestamps, dtype=np.float64) if not isinstance(
-            timestamps, np.ndarray) else timestamps.astype(np.float64)
-        from .resample import check_timestamps
-
-        t = check_timestamps(t)
+        try:
+            t = check_timestamps(np.asarray(timestamps, dtype=np.float64))
+        except (TypeError, ValueError) as e:
+            if isinstance(e, TimestampError):
+                raise
+            raise TimestampError(f"timestamps must be numbers: {e}") from e
         num = len(t)
         v = np.ones((num, 3), bool) if valid is None else _as_valid(valid, num)
         rot = np.tile(np.eye(3), (num, 3, 1, 1))
