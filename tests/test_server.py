@@ -418,3 +418,22 @@ def test_client_output_equals_bpg_run(tmp_path, tiny_model):
             else:
                 np.testing.assert_array_equal(b[k], a[k], err_msg=k)
         assert a["flags"].any()  # the dropout in the recording shows in both
+
+
+def test_load_short_no_drops_no_wrong_replies(tiny_model):
+    from bpg.bench.server_load import run_load, to_markdown
+
+    r = run_load(clients=2, rate=90.0, duration=2.0, model=tiny_model)
+    assert r["errors"] == [] and r["server_exit_code"] == 0
+    assert r["frames_expected"] == r["sent"] == r["replies"] == 360
+    assert r["dropped"] == 0 and r["wrong"] == 0
+    assert r["server_processing_us"]["frames"] == 360
+    assert "dropped 0, wrong 0" in to_markdown(r, "test")
+
+
+@pytest.mark.slow
+def test_load_8_clients(tiny_model):
+    from bpg.bench.server_load import run_load
+
+    r = run_load(clients=8, rate=90.0, duration=10.0, model=tiny_model)
+    assert r["errors"] == [] and r["dropped"] == 0 and r["wrong"] == 0
