@@ -191,10 +191,26 @@ def test_resampling_jitter_close_to_model_rate(est):
 
 def test_dropped_frames_gap_flag(est):
     ts = np.concatenate([np.arange(10) / 90.0, 0.6 + np.arange(10) / 90.0])
-    seq = est.estimate_sequence(ts, *device_poses(ts))
+    h, l, r = device_poses(ts)
+    seq = est.estimate_sequence(ts, h, l, r)
     assert seq.flags[10] & PoseFlags.INPUT_GAP
     assert not seq.flags[11] & PoseFlags.INPUT_GAP
     assert np.isfinite(seq.joints).all()
+    # a gap longer than the window: step() computes only the last ticks, same result
+    res = _loop(est, ts, h, l, r)
+    assert np.abs(np.stack([x.joints for x in res]) - seq.joints).max() < 1e-5
+
+
+def test_tick_count():
+    from bpg.runtime.estimator import _ticks_before
+
+    rng = np.random.default_rng(0)
+    for fps in (30.0, 60.0, 72.0):
+        t0 = rng.uniform(0, 1e4)
+        t = t0 + np.concatenate([rng.uniform(0, 3, 200), np.arange(50) / fps])
+        ticks = t0 + np.arange(400) / fps
+        want = (ticks[None] < t[:, None]).sum(1)
+        assert np.array_equal(_ticks_before(t, t0, fps), want)
 
 
 def test_timestamp_errors(est):
