@@ -220,17 +220,14 @@ class WindowDataset:
             yaw_m = yaw_matrix(np.asarray(yaw, dtype=np.float64)).astype(np.float32)  # (B,3,3)
             start = self.starts[self.seq_of_frame[idx]]
             prev = np.maximum(win - 1, start[:, None])
-            ym = yaw_m[:, None, None]  # (B,1,1,3,3)
-            rot = ym @ self.sensor_rot[win]
-            prot = ym @ self.sensor_rot[prev]
-            p = np.einsum("bij,btsj->btsi", yaw_m, self.sensor_pos[win])
-            pp = np.einsum("bij,btsj->btsi", yaw_m, self.sensor_pos[prev])
+            rot = _rotate(yaw_m, self.sensor_rot[win], axis=-2)
+            prot = _rotate(yaw_m, self.sensor_rot[prev], axis=-2)
+            p = _rotate(yaw_m, self.sensor_pos[win], axis=-1)
+            pp = _rotate(yaw_m, self.sensor_pos[prev], axis=-1)
             x = frame_features(rot, p, prot, pp).astype(np.float32)
             # root orientation target R0 -> Y R0 (6D = its first two columns, so rotate them)
-            r0 = rot6d[:, 0]
-            rot6d[:, 0, :3] = np.einsum("bij,bj->bi", yaw_m, r0[:, :3])
-            rot6d[:, 0, 3:] = np.einsum("bij,bj->bi", yaw_m, r0[:, 3:])
-            pos = np.einsum("bij,bnj->bni", yaw_m, pos)
+            rot6d[:, 0] = _rotate(yaw_m, rot6d[:, 0].reshape(-1, 2, 3), axis=-1).reshape(-1, 6)
+            pos = _rotate(yaw_m, pos, axis=-1)
         x = canonicalize_window(x).astype(np.float32, copy=False)
         offsets = self.seq_offsets[self.seq_of_frame[idx]]
         return {
@@ -240,6 +237,13 @@ class WindowDataset:
             "offsets": offsets.astype(np.float32, copy=False),
             "head_pos": pos[:, SENSOR_JOINTS[0]].astype(np.float32, copy=False),
         }
+
+
+def _rotate(rot: np.ndarray, v: np.ndarray, axis: int) -> np.ndarray:
+    """Apply per-sample rotations (B, 3, 3) to the 3-vectors along ``axis`` of v (B, ...)."""
+    moved = np.moveaxis(v, axis, 1)
+    flat = moved.reshape(moved.shape[0], 3, -1)
+    return np.moveaxis((rot @ flat).reshape(moved.shape), 1, axis)
 
 
 def random_yaw(seed: int, epoch: int, position: int, rank: int, n: int) -> np.ndarray:
