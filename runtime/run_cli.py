@@ -110,6 +110,10 @@ def run(args: argparse.Namespace) -> int:
     from .estimator import InputError, ModelLoadError, PoseEstimator
     from .resample import TimestampError
 
+    if args.model == DEFAULT_MODEL and not DEFAULT_MODEL.is_file():
+        print(f"bpg run: the shipped model {DEFAULT_MODEL} is not there; pass --model PATH "
+              "(an ONNX file written by `bpg export`)", file=sys.stderr)
+        return 2
     try:
         dev, truth = load_input(args.input)
         # a full-body input brings its own skeleton: FK on it, as the evaluation does
