@@ -45,6 +45,9 @@ SNDBUF = 131072  # kernel send buffer per connection
 LATENCY_WINDOW = 4096  # per-session latency samples kept (a ring)
 TOTAL_LATENCY_WINDOW = 65536
 FINISHED_KEPT = 64  # expired sessions remembered for the shutdown report
+#: Frames closer than this are refused, which bounds the estimator's per-session history
+#: (it keeps the input frames of the last model period) whatever timestamps a client sends.
+MIN_FRAME_INTERVAL = 1e-4
 
 
 class Estimator(Protocol):
@@ -90,6 +93,7 @@ class Session:
     created: float
     last_frame: float
     conn: Connection | None = None
+    last_ts: float | None = None
     frames: int = 0
     rejects: int = 0
     latency: LatencyRing = field(default_factory=lambda: LatencyRing(LATENCY_WINDOW))
@@ -304,6 +308,9 @@ class PoseServer:
         self._send_error(conn, err.seq, err.code, err.reason, err.msg_type, err.session_id)
         if err.fatal:
             conn.closing = True
+            if conn.session is not None:  # free the session for a reconnect right away
+                conn.session.conn = None
+                conn.session = None
 
     def _handle(self, conn: Connection, msg: wire.Message) -> None:
         if isinstance(msg, wire.PoseRequest):
@@ -356,9 +363,15 @@ class PoseServer:
             self._reject(conn, e)
             return
         ids = {"seq": req.seq, "session_id": s.session_id, "msg_type": MsgType.POSE_REQUEST}
+        if req.request_flags & wire.REQ_RESET:
+            s.estimator.reset()
+            s.last_ts = None
+        if s.last_ts is not None and not req.timestamp >= s.last_ts + MIN_FRAME_INTERVAL:
+            self._reject(conn, WireError(
+                ErrorCode.BAD_TIMESTAMP, f"timestamp {req.timestamp!r} is not at least "
+                f"{MIN_FRAME_INTERVAL:g} s after the previous frame's {s.last_ts!r}", **ids))
+            return
         try:
-            if req.request_flags & wire.REQ_RESET:
-                s.estimator.reset()
             p = req.poses.astype(np.float64)
             res = s.estimator.step(req.timestamp, p[0], p[1], p[2], valid=req.valid)
             us = (time.perf_counter_ns() - t0) / 1000.0
@@ -371,10 +384,12 @@ class PoseServer:
             return
         except Exception as e:  # noqa: BLE001 - one session's failure must not stop the server
             s.estimator.reset()
+            s.last_ts = None
             self._reject(conn, WireError(ErrorCode.INTERNAL,
                                          f"{type(e).__name__}: {e}; estimator reset", **ids))
             return
         conn.out += reply
+        s.last_ts = req.timestamp
         s.frames += 1
         s.last_frame = now
         s.latency.add(us)

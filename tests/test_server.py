@@ -229,8 +229,11 @@ def test_invalid_input_and_timestamp_errors_keep_the_session():
         assert ei.value.code == ErrorCode.INTERNAL and "reset" in ei.value.reply.reason
         rep = c.estimate(3.0, poses_at(3))  # the estimator was reset after INTERNAL
         check_reply(rep, 3.0, poses_at(3), 1)
+        with pytest.raises(ServerError) as ei:  # closer than MIN_FRAME_INTERVAL
+            c.estimate(3.0 + srv.MIN_FRAME_INTERVAL / 2, poses_at(3))
+        assert ei.value.code == ErrorCode.BAD_TIMESTAMP
         st = c.stats()
-        assert (st.session_frames, st.session_rejects, st.total_rejects) == (2, 4, 4)
+        assert (st.session_frames, st.session_rejects, st.total_rejects) == (2, 5, 5)
         with pytest.raises(ServerError) as ei:  # one connection, one session
             c.sock.sendall(wire.pack_pose_request(4, 99, 4.0, poses_at(4)))
             c._expect(99, wire.PoseReply)
@@ -437,3 +440,15 @@ def test_load_8_clients(tiny_model):
 
     r = run_load(clients=8, rate=90.0, duration=10.0, model=tiny_model)
     assert r["errors"] == [] and r["dropped"] == 0 and r["wrong"] == 0
+
+
+def test_fatal_error_frees_the_session_for_an_immediate_reconnect():
+    with running() as s:
+        c = connect(s, 31)
+        c.estimate(1.0, poses_at(1))
+        c.send_raw(b"JUNK" * 10)
+        msg = c.receive()
+        assert msg.code == ErrorCode.BAD_MAGIC
+        with connect(s, 31) as c2:  # resumes: not SESSION_BUSY, the stream continues
+            check_reply(c2.estimate(2.0, poses_at(2)), 2.0, poses_at(2), 2)
+        c.close()
