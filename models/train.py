@@ -405,7 +405,8 @@ def train(
             if val_ds is not None else {}
         ckpt = trivial_checkpoint(model, train_ds, training_data, metrics)
         summary = {"config": "trivial", "steps": 0, "samples_seen": 0, "metrics": metrics,
-                   "wall_s": time.time() - t_start, "training_data": training_data,
+                   "best_val_mpjpe": metrics.get("val_mpjpe"),
+                   "wall_s_this_session": time.time() - t_start, "training_data": training_data,
                    "machine": machine_info(), "command": " ".join(sys.argv)}
         if dist_info.main:
             save_checkpoint(last_path, ckpt)
