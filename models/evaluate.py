@@ -190,7 +190,7 @@ def markdown_report(report: dict) -> str:
         f"({report['machine'].get('cores')} cores); date: {report['date']}",
         "",
     ]
-    return "\n".join(head) + format_table(m)
+    return "\n".join(head) + "\n" + format_table(m)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
