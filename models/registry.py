@@ -59,3 +59,18 @@ def load_checkpoint(path: str | Path) -> tuple[nn.Module, dict[str, Any]]:
     model = build_model(ckpt["model_name"], **ckpt["model_config"])
     model.load_state_dict(ckpt["model_state"])
     return model.eval(), ckpt
+
+
+def parameter_table(name: str) -> dict[str, int]:
+    """Parameter count of a registry model, in total and per top-level part."""
+    model = build_model(name)
+    table = {"total": count_parameters(model)}
+    table.update({part: count_parameters(m) for part, m in model.named_children()})
+    return table
+
+
+if __name__ == "__main__":  # python -m bpg.models.registry [names...]: the documented counts
+    import sys
+
+    for name in sys.argv[1:] or list(MODELS):
+        print(name, parameter_table(name))
