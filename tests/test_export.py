@@ -405,3 +405,10 @@ def test_shipped_model_parity_on_1000_test_windows():
     assert len(x) >= 1000
     res = torch_vs_onnx(model, SHIPPED, x, meta.rest_offsets)
     assert res.max_abs_6d <= TOL_6D and res.max_fk_mm <= TOL_FK_MM, res
+
+
+def test_cli_missing_checkpoint_fails_cleanly(tmp_path, capsys):
+    from bpg.runtime.cli import main
+
+    rc = main(["export", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "m.onnx")])
+    assert rc == 1 and not (tmp_path / "m.onnx").exists()
