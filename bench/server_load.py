@@ -197,6 +197,7 @@ def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
         "dropped": clients * n - got, "wrong": wrong,
         "errors": [e for r in results for e in r.errors][:20],
         "late_ticks": sum(r.late for r in results), "wall_s": round(wall, 2),
+        "loadavg_after": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
         "achieved_hz_per_client": round(got / clients / wall, 2) if wall > 0 else None,
         "rtt_us": {"p50": _pct(rtt, 50), "p90": _pct(rtt, 90), "p99": _pct(rtt, 99),
                    "p99.9": _pct(rtt, 99.9), "max": float(rtt.max()) if len(rtt) else None},
@@ -231,7 +232,11 @@ def to_markdown(r: dict, command: str) -> str:
         f"**dropped {r['dropped']}, wrong {r['wrong']}** (checked against "
         f"estimate_sequence: {p['verified_against_estimate_sequence']}), errors "
         f"{len(r['errors'])}, late ticks {r['late_ticks']}",
-        f"- achieved rate per client {r['achieved_hz_per_client']} Hz over {r['wall_s']} s", "",
+        f"- achieved rate per client {r['achieved_hz_per_client']} Hz over {r['wall_s']} s"
+        + (f" (**saturated**: {p['rate_hz']:g} Hz requested; the lock-step clients wait for "
+           "the server, nothing is dropped)"
+           if r["achieved_hz_per_client"] < 0.95 * p["rate_hz"] else "")
+        + f"; load average after {r['loadavg_after']}", "",
         "| microseconds | p50 | p90 | p99 | p99.9 | max |", "|---|---|---|---|---|---|",
         f"| round trip (client) | {rt['p50']:.0f} | {rt['p90']:.0f} | {rt['p99']:.0f} | "
         f"{rt['p99.9']:.0f} | {rt['max']:.0f} |",
@@ -253,7 +258,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", type=Path, default=None)
     ap.add_argument("--no-verify", action="store_true", help="skip the estimate_sequence check")
     ap.add_argument("--out", type=Path, default=REPO / "bench" / "results",
-                    help="folder for server.md and server.json")
+                    help="folder for the results")
+    ap.add_argument("--name", default="server", help="results file stem (default server)")
     args = ap.parse_args(argv)
     command = "python -m bpg.bench.server_load " + " ".join(
         shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
@@ -263,8 +269,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(str(e))
     r["command"] = command
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "server.json").write_text(json.dumps(r, indent=2) + "\n")
-    (args.out / "server.md").write_text(to_markdown(r, command))
+    (args.out / f"{args.name}.json").write_text(json.dumps(r, indent=2) + "\n")
+    (args.out / f"{args.name}.md").write_text(to_markdown(r, command))
     print(to_markdown(r, command))
     return 0 if r["dropped"] == 0 and r["wrong"] == 0 and not r["errors"] else 1
 
