@@ -270,10 +270,14 @@ def run(args: argparse.Namespace) -> int:
     from bpg.models.amass import prepare_amass  # another module; imported only when used
 
     datasets = [d.strip() for d in args.datasets.split(",") if d.strip()]
-    summary = prepare_amass(
-        Path(args.root), Path(args.body_models), datasets, out,
-        fps=args.fps, use_subject_betas=(args.betas == "subject"),
-    )
+    try:
+        summary = prepare_amass(
+            Path(args.root), Path(args.body_models), datasets, out,
+            fps=args.fps, use_subject_betas=(args.betas == "subject"),
+        )
+    except (FileNotFoundError, ValueError) as e:  # BodyModelError is a FileNotFoundError
+        print(f"bpg data prepare: {e}", file=sys.stderr)
+        return 2
     print(json.dumps(summary, indent=1, default=str))
     return 0
 
