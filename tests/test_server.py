@@ -452,3 +452,33 @@ def test_fatal_error_frees_the_session_for_an_immediate_reconnect():
         with connect(s, 31) as c2:  # resumes: not SESSION_BUSY, the stream continues
             check_reply(c2.estimate(2.0, poses_at(2)), 2.0, poses_at(2), 2)
         c.close()
+
+
+def test_junk_from_many_connections_leaves_a_streaming_client_correct():
+    rng = np.random.default_rng(7)
+    valid = wire.pack_pose_request(50, 1, 1.0, poses_at(1))
+    junk = [bytes(rng.integers(0, 256, int(rng.integers(1, 3000)), dtype=np.uint8))
+            for _ in range(6)]
+    junk += [valid[:k] for k in (1, 23, 24, 123)]  # truncated frames, then EOF
+    junk += [valid + valid[:60], wire.HEADER.pack(wire.MAGIC, 1, 1, 124, 0, 1, 0) + valid[24:]]
+
+    def attack(data: bytes) -> None:
+        with contextlib.suppress(OSError):
+            sock = raw(s)
+            for i in range(0, len(data), 97):
+                sock.sendall(data[i: i + 97])
+            sock.shutdown(socket.SHUT_WR)
+            read_all(sock)
+            sock.close()
+
+    with running(max_sessions=4) as s, connect(s, 60) as good:
+        threads = [threading.Thread(target=attack, args=(d,)) for d in junk]
+        for th in threads:
+            th.start()
+        for i in range(1, 61):
+            check_reply(good.estimate(i / 90, poses_at(i)), i / 90, poses_at(i), i)
+        for th in threads:
+            th.join(10)
+        st = good.stats()
+        assert st.session_frames == 60 and st.session_rejects == 0
+        assert st.total_rejects == len(junk)  # each junk connection: exactly one reject

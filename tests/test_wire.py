@@ -194,3 +194,38 @@ def test_wire_conventions_are_the_runtime_ones():
     from bpg.runtime.conventions import CONVENTIONS
 
     assert wire.CONVENTIONS == CONVENTIONS
+
+
+def _describe(items) -> list:
+    return [("E", i.code, i.skip) if isinstance(i, WireError) else ("M", wire.pack(i))
+            for i in items]
+
+
+def test_frame_reader_fuzz_chunking_invariant_and_bounded():
+    hyp = pytest.importorskip("hypothesis")
+    st = pytest.importorskip("hypothesis.strategies")
+
+    parts = st.one_of(
+        st.builds(lambda s, q: wire.pack_pose_request(s, q, q * 0.01, np.ones((3, 7))),
+                  st.integers(0, 2**32 - 1), st.integers(0, 2**32 - 1)),
+        st.builds(wire.pack_stats_request, st.integers(0, 2**32 - 1)),
+        st.binary(max_size=64),
+        st.builds(lambda t, n: wire.HEADER.pack(wire.MAGIC, 1, t, n, 1, 1, 0),
+                  st.integers(0, 9), st.integers(0, 3000)),
+    )
+
+    @hyp.settings(max_examples=150, deadline=None)
+    @hyp.given(st.lists(parts, max_size=12), st.lists(st.integers(1, 300), min_size=1))
+    def check(pieces, cuts):
+        data = b"".join(pieces)
+        whole = _describe(wire.FrameReader().feed(data))
+        r = wire.FrameReader()
+        got, i, k = [], 0, 0
+        while i < len(data):
+            n = cuts[k % len(cuts)]
+            got.extend(_describe(r.feed(data[i: i + n])))
+            assert r.pending < wire.MAX_FRAME_SIZE
+            i, k = i + n, k + 1
+        assert got == whole
+
+    check()
