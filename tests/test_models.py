@@ -220,3 +220,70 @@ def test_onnx_export_static_and_matches(name: str, tmp_path) -> None:
         ref = model(x)
     for g, r in zip(got, ref, strict=True):
         assert np.abs(g - r.numpy()).max() < 1e-4
+
+
+def test_placement_matrix_builds_symmetric_expressive_edges() -> None:
+    from bpg.runtime.skeleton import BONES, adjacency
+
+    place, n_skel = bpg_mod._placement()
+    assert place.shape == (253, 484) and n_skel == 43
+    iu, ju = np.triu_indices(22)
+    skel = adjacency(self_loops=True)[iu, ju] > 0
+    pairs = list(zip(iu[skel], ju[skel], strict=True)) + list(
+        zip(iu[~skel], ju[~skel], strict=True))
+    vec = torch.randn(2, 253, generator=torch.Generator().manual_seed(0))
+    upper = torch.zeros(2, 22, 22)
+    for k, (i, j) in enumerate(pairs):
+        upper[:, i, j] = vec[:, k]
+    a = (vec @ place).reshape(2, 22, 22)
+    assert torch.allclose(a, upper + upper.transpose(1, 2))
+    # the first 43 values land exactly on the skeleton (bones and self loops)
+    a_ds = (vec[:, :43] @ place[:43]).reshape(2, 22, 22)
+    mask = torch.from_numpy(adjacency(self_loops=True)) > 0
+    assert (a_ds[:, ~mask] == 0).all() and (a_ds[:, mask] != 0).all()
+    assert len(BONES) + 22 == 43
+
+
+def test_trunk_and_limb_nodes_are_placed_on_their_joints() -> None:
+    from bpg.runtime.skeleton import LIMB_JOINTS, TRUNK_JOINTS
+
+    order = list(TRUNK_JOINTS) + list(LIMB_JOINTS)
+    idx = build_model("edge").to_joint_order.tolist()
+    assert [order[k] for k in idx] == list(range(22))
+
+
+def test_trunk_and_limb_pyramids_are_independent() -> None:
+    """The two paths of the grouped pyramid have separate weights: trunk node features do not
+    depend on the limb path's weights."""
+    model = build_model("edge").eval()
+    pyr = model.pyramid
+    f = model.integrate(_x(2))
+    trunk = pyr(f)[:, :11]
+    trunk.square().sum().backward()
+    for lin in (pyr.frame.time, pyr.clip.time, pyr.current.time):
+        assert lin.weight.grad[0].abs().sum() > 0 and lin.weight.grad[1].abs().sum() == 0
+    conv = pyr.frame.tree.block.phi_psi.net[1]  # groups: even-trunk, even-limb, odd-trunk, odd-limb
+    g = conv.weight.grad.reshape(4, -1)
+    assert g[0].abs().sum() > 0 and g[2].abs().sum() > 0
+    assert g[1].abs().sum() == 0 and g[3].abs().sum() == 0
+
+
+@pytest.mark.slow
+def test_onnx_dynamo_export_matches() -> None:
+    ort = pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnxscript")
+    import tempfile
+
+    model = _Tuple(build_model("edge")).eval()
+    x = _x(1)
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        path = f"{tmp}/m.onnx"
+        torch.onnx.export(model, (x,), path, input_names=["x"], dynamo=True)
+        model.eval()
+        got = ort.InferenceSession(path, providers=["CPUExecutionProvider"]).run(
+            None, {"x": x.numpy()})
+    with torch.no_grad():
+        ref = model(x)
+    for g, r in zip(got, ref, strict=True):
+        assert np.abs(g - r.numpy()).max() < 1e-4
