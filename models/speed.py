@@ -20,16 +20,20 @@ import torch
 from bpg.models.registry import build_model, count_parameters
 
 
-def best_ms(fn: Callable[[], object], rounds: int = 15, reps: int = 100) -> float:
-    """Best mean over ``rounds`` rounds of ``reps`` calls, in ms."""
-    for _ in range(reps):
-        fn()
-    best = float("inf")
-    for _ in range(rounds):
-        t = time.perf_counter()
+def interleaved_best_ms(fns: list[Callable[[], object]], rounds: int = 20,
+                        reps: int = 50) -> list[float]:
+    """Best mean time (ms) of each function over ``rounds`` rounds of ``reps`` calls, the
+    functions taking turns round by round so that load from other processes hits all alike."""
+    for fn in fns:
         for _ in range(reps):
             fn()
-        best = min(best, (time.perf_counter() - t) / reps * 1e3)
+    best = [float("inf")] * len(fns)
+    for _ in range(rounds):
+        for i, fn in enumerate(fns):
+            t = time.perf_counter()
+            for _ in range(reps):
+                fn()
+            best[i] = min(best[i], (time.perf_counter() - t) / reps * 1e3)
     return best
 
 
@@ -44,29 +48,37 @@ class _Outputs(torch.nn.Module):
         return tuple(self.model(x).values())
 
 
-def measure(name: str, **overrides: object) -> dict[str, float | int | str]:
+def measure(names: list[str], **overrides: object) -> list[dict[str, object]]:
+    """Parameters, ONNX node count, torch and onnxruntime ms per batch-1 forward, one thread."""
     import onnx
     import onnxruntime as ort
 
     torch.set_num_threads(1)
-    model = _Outputs(build_model(name, **overrides)).eval()
     x = torch.randn(1, 40, 54)
-    with torch.no_grad():
-        torch_ms = best_ms(lambda: model(x), rounds=5, reps=20 if name == "paper" else 100)
+    rows, torch_fns, ort_fns = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
-        path = str(Path(tmp) / "m.onnx")
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            torch.onnx.export(model, (x,), path, input_names=["x"], dynamo=False,
-                              opset_version=17)
-        ops = len(onnx.load(path).graph.node)
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = so.inter_op_num_threads = 1
-        sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
-        feed = {"x": x.numpy()}
-        ort_ms = best_ms(lambda: sess.run(None, feed), reps=20 if name == "paper" else 200)
-    return {"name": name, "overrides": json.dumps(overrides), "params": count_parameters(model),
-            "onnx_nodes": ops, "torch_ms": round(torch_ms, 3), "ort_ms": round(ort_ms, 3)}
+        for i, name in enumerate(names):
+            model = _Outputs(build_model(name, **overrides)).eval()
+            path = str(Path(tmp) / f"{i}.onnx")
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                torch.onnx.export(model, (x,), path, input_names=["x"], dynamo=False,
+                                  opset_version=17)
+            model.eval()  # the exporter restores the wrapper's mode
+            so = ort.SessionOptions()
+            so.intra_op_num_threads = so.inter_op_num_threads = 1
+            sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+            rows.append({"name": name, "overrides": overrides,
+                         "params": count_parameters(model),
+                         "onnx_nodes": len(onnx.load(path).graph.node)})
+            torch_fns.append(lambda m=model: m(x))
+            ort_fns.append(lambda s=sess: s.run(None, {"x": x.numpy()}))
+        with torch.no_grad():
+            torch_ms = interleaved_best_ms(torch_fns, rounds=5, reps=20)
+        ort_ms = interleaved_best_ms(ort_fns)
+    for row, t, o in zip(rows, torch_ms, ort_ms, strict=True):
+        row.update(torch_ms=round(t, 3), ort_ms=round(o, 3))
+    return rows
 
 
 def main() -> None:
@@ -75,8 +87,8 @@ def main() -> None:
     ap.add_argument("--override", action="append", default=[], help="config key=json value")
     opt = ap.parse_args()
     overrides = {k: json.loads(v) for k, v in (o.split("=", 1) for o in opt.override)}
-    for name in opt.names:
-        print(json.dumps(measure(name, **overrides)), flush=True)
+    for row in measure(opt.names, **overrides):
+        print(json.dumps(row))
 
 
 if __name__ == "__main__":
