@@ -1,0 +1,162 @@
+"""Machine, software and run description attached to every benchmark row; CPU pinning.
+
+Every results row carries: the command line, the CPU model, core count and ISA flags (from
+``/proc/cpuinfo``), the versions of Python/numpy/onnxruntime/torch, the UTC date, the git
+commit, the load average before the run, and the CPU set the process was pinned to.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+#: ISA flags that matter for onnxruntime's / torch's kernels; the full list is kept too.
+KEY_FLAGS = (
+    "sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512vl", "avx512_vnni",
+    "avx_vnni", "avx512_bf16", "avx512_fp16", "amx_tile", "amx_int8", "amx_bf16",
+)
+
+
+def cpu_info() -> dict[str, Any]:
+    """CPU model name, logical core count, ISA flags and cache sizes from /proc/cpuinfo."""
+    model, flags, cache = "unknown", [], ""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+        for line in text.splitlines():
+            key, _, val = line.partition(":")
+            key = key.strip()
+            if key == "model name" and model == "unknown":
+                model = val.strip()
+            elif key == "flags" and not flags:
+                flags = val.split()
+            elif key == "cache size" and not cache:
+                cache = val.strip()
+    except OSError:
+        pass
+    return {
+        "model": model,
+        "logical_cores": os.cpu_count(),
+        "cores_available": sorted(os.sched_getaffinity(0)),
+        "key_flags": [f for f in KEY_FLAGS if f in flags],
+        "flags": " ".join(flags),
+        "cache": cache,
+        "machine": platform.machine(),
+        "kernel": platform.release(),
+    }
+
+
+def versions() -> dict[str, str]:
+    """Versions of the interpreter and of the numerical packages (absent ones omitted)."""
+    out = {"python": platform.python_version()}
+    for name in ("numpy", "onnxruntime", "onnx", "torch"):
+        mod = sys.modules.get(name)
+        if mod is None:
+            try:
+                mod = __import__(name)
+            except ImportError:
+                continue
+        out[name] = str(getattr(mod, "__version__", "?"))
+    return out
+
+
+def git_commit() -> str:
+    """HEAD commit of the checkout (with ``-dirty`` if bench/ has uncommitted changes)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO_ROOT,
+                              capture_output=True, text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "bench"], cwd=REPO_ROOT,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return (head or "unknown") + ("-dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def utc_now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def load_average() -> list[float]:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return []
+
+
+def other_load() -> list[str]:
+    """The busiest other processes right now (``ps``), so a noisy run explains itself."""
+    try:
+        out = subprocess.run(["ps", "-eo", "pid,pcpu,comm", "--sort=-pcpu"],
+                             capture_output=True, text=True, timeout=10).stdout.splitlines()
+    except (OSError, subprocess.SubprocessError):
+        return []
+    me = os.getpid()
+    rows = []
+    for line in out[1:]:
+        parts = line.split(None, 2)
+        if len(parts) == 3 and parts[0].isdigit() and int(parts[0]) != me:
+            try:
+                if float(parts[1]) >= 5.0:
+                    rows.append(f"{parts[2]} ({parts[1]}% cpu)")
+            except ValueError:
+                continue
+    return rows[:5]
+
+
+def pin(cores: list[int] | None) -> list[int]:
+    """Pin every thread of this process (and threads created later) to ``cores``.
+
+    Linux affinity is per thread and inherited at creation, so existing worker threads
+    (onnxruntime / OpenMP pools) are re-pinned one by one through /proc/self/task.
+    Returns the CPU set of the calling thread.
+    """
+    if cores:
+        target = set(cores)
+        try:
+            tids = [int(t) for t in os.listdir("/proc/self/task")]
+        except OSError:
+            tids = [0]
+        for tid in tids:
+            try:
+                os.sched_setaffinity(tid, target)
+            except OSError:  # a thread that exited meanwhile
+                pass
+        os.sched_setaffinity(0, target)
+    return sorted(os.sched_getaffinity(0))
+
+
+def parse_cores(text: str | None) -> list[int] | None:
+    if not text:
+        return None
+    return [int(c) for c in text.split(",") if c.strip() != ""]
+
+
+def describe_run(command: str | None = None) -> dict[str, Any]:
+    """Everything a results row needs besides its numbers."""
+    return {
+        "command": command if command is not None else " ".join(["bpg"] + sys.argv[1:])
+        if Path(sys.argv[0]).name == "bpg" else " ".join(sys.argv),
+        "date": utc_now(),
+        "git": git_commit(),
+        "cpu": cpu_info(),
+        "versions": versions(),
+        "loadavg_before": load_average(),
+        "busy_processes_before": other_load(),
+        "pinned_to": sorted(os.sched_getaffinity(0)),
+    }
+
+
+def machine_line(desc: dict[str, Any]) -> str:
+    """One-line machine summary for Markdown tables."""
+    cpu = desc["cpu"]
+    return (f"{cpu['model']}, {cpu['logical_cores']} logical cores, "
+            f"flags {' '.join(cpu['key_flags'])}")
+
+
+def versions_line(desc: dict[str, Any]) -> str:
+    return ", ".join(f"{k} {v}" for k, v in desc["versions"].items())

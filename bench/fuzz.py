@@ -1,0 +1,570 @@
+"""``bpg bench fuzz``: malformed inputs to ``PoseEstimator.step`` and to the file loaders.
+
+Pass criterion: every call either returns a pose whose arrays are all finite (and whose
+quaternions are unit) or raises one of the documented, typed exceptions (all ``ValueError``
+subclasses): InputError / TimestampError (step), ModelLoadError (model files), BVHError /
+RetargetError (BVH), MotionFormatError (bpg-motion npz). Anything else, a non-finite pose, or
+a dead process (the loader fuzz runs in child processes, so a segfault in a native library is
+caught and attributed to its case) is a failure. Counts are kept per exception type.
+
+step() cases mix valid frames (so the estimator's state gets deep: tracking loss, recovery,
+gaps) with frames broken in one or more ways: NaN / inf / huge values, wrong shapes, ranks
+and dtypes, strings and None, non-unit or zero quaternions, non-rotation matrices, bad
+``valid`` masks, equal / decreasing / non-finite / non-numeric timestamps, random resets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gzip
+import io
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import traceback
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import env
+
+SAMPLE_BVH = Path(__file__).resolve().parent.parent / "runtime" / "assets" / (
+    "sample_dataset-1_walk_happy_001.bvh.gz")
+
+
+def allowed_step_errors() -> tuple[type, ...]:
+    from bpg.runtime.estimator import InputError, TimestampError
+
+    return (InputError, TimestampError)
+
+
+# ------------------------------------------------------------------ step() case generation
+
+
+def _quat(rng: np.random.Generator) -> np.ndarray:
+    q = rng.standard_normal(4)
+    return q / np.linalg.norm(q)
+
+
+def _rotmat(q: np.ndarray) -> np.ndarray:
+    from bpg.runtime.rotations import quat_to_matrix
+
+    return quat_to_matrix(q)
+
+
+def _good_pose(rng: np.random.Generator, base: np.ndarray) -> Any:
+    """A valid pose near ``base`` (7-vector), in a random one of the accepted forms."""
+    p = base[:3] + rng.normal(0, 0.01, 3)
+    q = base[3:] + rng.normal(0, 0.01, 4)
+    q = q / np.linalg.norm(q)
+    form = rng.integers(4)
+    if form == 0:
+        return np.concatenate([p, q])
+    if form == 1:
+        m = np.eye(4)
+        m[:3, :3] = _rotmat(q)
+        m[:3, 3] = p
+        return m
+    if form == 2:
+        return (p, q)
+    return np.concatenate([p, q]).astype(np.float32).tolist()
+
+
+BAD_VALUES = (np.nan, np.inf, -np.inf, 1e30, -1e30, 1e308, 1e4, 5e-324)
+
+
+def _bad_pose(rng: np.random.Generator, base: np.ndarray) -> tuple[str, Any]:
+    """A broken pose and the name of the way it is broken."""
+    kind = int(rng.integers(16))
+    v = np.concatenate([base[:3], base[3:]])
+    if kind == 0:
+        v[rng.integers(7)] = BAD_VALUES[rng.integers(len(BAD_VALUES))]
+        return "bad value", v
+    if kind == 1:
+        v[:] = np.nan
+        return "all nan", v
+    if kind == 2:
+        return "wrong shape", rng.standard_normal(tuple(rng.integers(0, 9, rng.integers(0, 4))))
+    if kind == 3:
+        v[3:] *= [0.0, 1e-9, 0.5, 1.5, 1e6][rng.integers(5)]
+        return "non-unit quaternion", v
+    if kind == 4:
+        return "wrong dtype", v.astype([np.int64, np.complex128, bool, np.float16, object,
+                                        "U8"][rng.integers(6)])
+    if kind == 5:
+        return "none/str/obj", [None, "head", b"\x00", {"a": 1}, object(), 3.0][rng.integers(6)]
+    if kind == 6:
+        m = np.eye(4)
+        m[:3, :3] = rng.standard_normal((3, 3))
+        return "non-rotation matrix", m
+    if kind == 7:
+        m = np.eye(4)
+        m[3] = rng.standard_normal(4)
+        return "bad last row", m
+    if kind == 8:
+        m = np.eye(4)
+        m[:3, :3] = -np.eye(3)
+        return "reflection matrix", m
+    if kind == 9:
+        return "tuple wrong parts", (v[:2], v[3:]) if rng.random() < 0.5 else (v[:3],)
+    if kind == 10:
+        return "nested list", [[float(x)] for x in v]
+    if kind == 11:
+        v[:3] = rng.choice([1e3, 1e5, -1e9, 999.0], 3)
+        return "far position", v
+    if kind == 12:
+        return "float32 nan tuple", (np.array([np.nan, 0, 0], np.float32), v[3:])
+    if kind == 13:
+        m = np.eye(4)
+        m[:3, :3] = _rotmat(v[3:]) * (1 + rng.choice([1e-4, 1e-2, 0.1]))
+        return "scaled rotation", m
+    if kind == 14:
+        return "empty", np.array([])
+    return "5x5 matrix", np.eye(5)
+
+
+def _bad_timestamp(rng: np.random.Generator, last: float) -> tuple[str, Any]:
+    kind = int(rng.integers(7))
+    return [("equal timestamp", last), ("earlier timestamp", last - rng.uniform(1e-6, 10)),
+            ("nan timestamp", np.nan), ("inf timestamp", np.inf), ("str timestamp", "1.0"),
+            ("none timestamp", None), ("huge jump", last + 1e9)][kind]
+
+
+def _bad_valid(rng: np.random.Generator) -> tuple[str, Any]:
+    return [("valid wrong length", (True, True)), ("valid non-bool", ("yes", 1, None)),
+            ("valid array 2d", np.ones((3, 3), bool)), ("valid none", None),
+            ("valid all false", (False, False, False)),
+            ("valid random", tuple(bool(b) for b in rng.integers(0, 2, 3)))][rng.integers(6)]
+
+
+def _finite_result(res) -> str | None:
+    """None if the pose is finite and well-formed, else what is wrong with it."""
+    for name, shape in (("local_quat", (22, 4)), ("joints", (22, 3)), ("root_trans", (3,))):
+        a = np.asarray(getattr(res, name))
+        if a.shape != shape:
+            return f"{name} shape {a.shape}"
+        if not np.isfinite(a).all():
+            return f"{name} not finite"
+    n = np.linalg.norm(np.asarray(res.local_quat, dtype=np.float64), axis=-1)
+    if np.abs(n - 1).max() > 1e-3:
+        return f"local_quat not unit (max |norm-1| {np.abs(n - 1).max():.3g})"
+    return None
+
+
+def fuzz_step(model_path: str | Path, cases: int, seed: int = 0,
+              stream: np.ndarray | None = None) -> dict[str, Any]:
+    """Run ``cases`` step() calls (about half broken); count outcomes and failures."""
+    from bpg.runtime.estimator import PoseEstimator
+
+    from .data import synthetic_sequence
+
+    rng = np.random.default_rng(seed)
+    dev = stream if stream is not None else synthetic_sequence(600, seed=seed).devices
+    est = PoseEstimator(model_path)
+    allowed = allowed_step_errors()
+    outcomes: Counter[str] = Counter()
+    kinds: Counter[str] = Counter()
+    failures: list[dict[str, Any]] = []
+    t, k = 0.0, 0
+    for case in range(cases):
+        if rng.random() < 0.01:
+            est.reset()
+            t = float(rng.uniform(-1e3, 1e3))
+            kinds["reset"] += 1
+        frame = dev[k % len(dev)]
+        k += 1
+        t_next = t + float(rng.choice([1 / 90, 1 / 72, 1 / 30, 0.5, 1e-6]))
+        poses = [_good_pose(rng, frame[s]) for s in range(3)]
+        ts: Any = t_next
+        valid: Any = (True, True, True)
+        broken = []
+        if rng.random() < 0.5:
+            for _ in range(int(rng.integers(1, 3))):
+                what = int(rng.integers(5))
+                if what <= 2:
+                    s = int(rng.integers(3))
+                    name, poses[s] = _bad_pose(rng, frame[s])
+                    broken.append(f"{('head', 'left', 'right')[s]}: {name}")
+                elif what == 3:
+                    name, ts = _bad_timestamp(rng, t)
+                    broken.append(name)
+                else:
+                    name, valid = _bad_valid(rng)
+                    broken.append(name)
+        for b in broken:
+            kinds[b] += 1
+        try:
+            kw = {} if valid is None and rng.random() < 0.5 else {"valid": valid}
+            res = est.step(ts, *poses, **kw)
+        except allowed as e:
+            outcomes[type(e).__name__] += 1
+            continue
+        except Exception as e:  # noqa: BLE001 - anything else is what we are looking for
+            outcomes["CRASH " + type(e).__name__] += 1
+            failures.append({"case": case, "broken": broken, "error": repr(e)[:300],
+                             "where": traceback.format_exc().splitlines()[-3:]})
+            continue
+        bad = _finite_result(res)
+        if bad:
+            outcomes["non-finite pose"] += 1
+            failures.append({"case": case, "broken": broken, "error": bad})
+        else:
+            outcomes["ok"] += 1
+        try:
+            t = float(ts) if np.isfinite(float(ts)) and float(ts) > t else t
+        except (TypeError, ValueError):
+            pass
+    return {"target": "PoseEstimator.step", "cases": cases, "seed": seed,
+            "outcomes": dict(outcomes), "broken_kinds": dict(kinds),
+            "failures": failures[:20], "num_failures": len(failures)}
+
+
+# ------------------------------------------------------------------ file corruption
+
+
+def _corrupt(data: bytes, rng: np.random.Generator) -> tuple[str, bytes]:
+    kind = int(rng.integers(7))
+    n = len(data)
+    if kind == 0:
+        cut = int(rng.integers(0, max(1, n)))
+        return "truncated", data[:cut]
+    if kind == 1:
+        b = bytearray(data)
+        for _ in range(int(rng.integers(1, 64))):
+            i = int(rng.integers(n))
+            b[i] ^= 1 << int(rng.integers(8))
+        return "bit flips", bytes(b)
+    if kind == 2:
+        b = bytearray(data)
+        i = int(rng.integers(n))
+        span = int(rng.integers(1, 4096))
+        b[i:i + span] = rng.integers(0, 256, min(span, n - i), dtype=np.uint8).tobytes()
+        return "random span", bytes(b)
+    if kind == 3:
+        return "empty", b""
+    if kind == 4:
+        return "garbage", rng.integers(0, 256, int(rng.integers(1, 10000)),
+                                       dtype=np.uint8).tobytes()
+    if kind == 5:
+        i = int(rng.integers(n))
+        return "bytes deleted", data[:i] + data[i + int(rng.integers(1, 1000)):]
+    i = int(rng.integers(n))
+    return "bytes duplicated", data[:i] + data[max(0, i - 500):i] + data[i:]
+
+
+def _onnx_variants(model_path: Path, rng: np.random.Generator) -> tuple[str, bytes]:
+    """Structurally valid protobufs with wrong content: metadata and I/O edits."""
+    import onnx
+
+    m = onnx.load(str(model_path))
+    kind = int(rng.integers(5))
+    props = list(m.metadata_props)
+    if kind == 0 and props:
+        del m.metadata_props[int(rng.integers(len(props)))]
+        return "metadata key removed", m.SerializeToString()
+    if kind == 1 and props:
+        p = m.metadata_props[int(rng.integers(len(props)))]
+        p.value = ["", "{", "null", "[1,2]", "-1", "1e999", "\x00"][rng.integers(7)]
+        return "metadata value garbled", m.SerializeToString()
+    if kind == 2:
+        d = m.graph.input[0].type.tensor_type.shape.dim[int(rng.integers(3))]
+        d.dim_value = int(rng.integers(2, 100))
+        return "input shape changed", m.SerializeToString()
+    if kind == 3:
+        m.graph.input[0].name = "other"
+        return "input renamed", m.SerializeToString()
+    del m.graph.node[int(rng.integers(len(m.graph.node)))]
+    return "node removed", m.SerializeToString()
+
+
+def _bvh_text_mutation(text: str, rng: np.random.Generator) -> tuple[str, str]:
+    lines = text.splitlines()
+    kind = int(rng.integers(6))
+    if kind == 0:
+        i = int(rng.integers(len(lines)))
+        del lines[i:i + int(rng.integers(1, 5))]
+        return "lines deleted", "\n".join(lines)
+    if kind == 1:
+        i = int(rng.integers(len(lines)))
+        toks = lines[i].split()
+        if toks:
+            toks[int(rng.integers(len(toks)))] = ["nan", "inf", "-inf", "1e999", "", "{", "}",
+                                                  "JOINT", "x", "0x10", "-"][rng.integers(11)]
+        lines[i] = " ".join(toks)
+        return "token replaced", "\n".join(lines)
+    if kind == 2:
+        for i, ln in enumerate(lines):
+            if ln.strip().startswith("Frames:"):
+                lines[i] = f"Frames: {[0, -1, 10**9, 'x', 3.5][rng.integers(5)]}"
+        return "frame count", "\n".join(lines)
+    if kind == 3:
+        for i, ln in enumerate(lines):
+            if ln.strip().startswith("Frame Time:"):
+                lines[i] = f"Frame Time: {['0', '-0.1', 'nan', 'inf', ''][rng.integers(5)]}"
+        return "frame time", "\n".join(lines)
+    if kind == 4:
+        for i, ln in enumerate(lines):
+            if "CHANNELS" in ln and rng.random() < 0.2:
+                lines[i] = ln.replace("6", str(rng.integers(0, 9)), 1)
+        return "channel count", "\n".join(lines)
+    cut = int(rng.integers(len(text)))
+    return "text truncated", text[:cut]
+
+
+def _npz_variants(good: bytes, rng: np.random.Generator) -> tuple[str, bytes]:
+    with np.load(io.BytesIO(good), allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    kind = int(rng.integers(6))
+    if kind == 0:
+        del arrays[list(arrays)[int(rng.integers(len(arrays)))]]
+        name = "key removed"
+    elif kind == 1:
+        a = arrays["local_quat"].copy()
+        a.flat[int(rng.integers(a.size))] = [np.nan, np.inf, 1e30][rng.integers(3)]
+        arrays["local_quat"] = a
+        name = "non-finite quaternion"
+    elif kind == 2:
+        arrays[["local_quat", "root_trans", "offsets"][rng.integers(3)]] = np.zeros((2, 5))
+        name = "wrong shape"
+    elif kind == 3:
+        arrays["format_version"] = np.array(int(rng.integers(2, 99)))
+        name = "format version"
+    elif kind == 4:
+        arrays["fps"] = np.array([0.0, -30.0, np.nan, np.inf][rng.integers(4)])
+        name = "bad fps"
+    else:
+        arrays["local_quat"] = arrays["local_quat"].astype(object)
+        name = "object array (pickle)"
+    buf = io.BytesIO()
+    try:
+        np.savez(buf, **arrays)
+    except (ValueError, TypeError):
+        return name + " (unsaveable)", good[: len(good) // 2]
+    return name, buf.getvalue()
+
+
+def _motion_bytes() -> bytes:
+    from bpg.runtime.motion import Motion
+
+    from .models import default_rest_offsets
+
+    rng = np.random.default_rng(0)
+    q = rng.standard_normal((50, 22, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    return Motion(q, rng.standard_normal((50, 3)), default_rest_offsets(), 30.0,
+                  name="fuzz").to_bytes()
+
+
+def loader_case(target: str, case: int, seed: int, model_path: str | None, tmp: str
+                ) -> dict[str, Any]:
+    """One corrupted file through one loader; returns outcome + mutation name."""
+    rng = np.random.default_rng([seed, case])
+    path = Path(tmp) / f"case{case}"
+    if target == "onnx":
+        from bpg.runtime.estimator import ModelLoadError, PoseEstimator
+
+        data = Path(model_path).read_bytes()
+        if rng.random() < 0.3:
+            name, blob = _onnx_variants(Path(model_path), rng)
+        else:
+            name, blob = _corrupt(data, rng)
+        path = path.with_suffix(".onnx")
+        path.write_bytes(blob)
+        try:
+            est = PoseEstimator(path)
+        except ModelLoadError as e:
+            return {"mutation": name, "outcome": type(e).__name__}
+        from .data import synthetic_sequence
+
+        dev = synthetic_sequence(60).devices
+        try:
+            for i in range(60):
+                res = est.step(i / 30, dev[i, 0], dev[i, 1], dev[i, 2])
+                bad = _finite_result(res)
+                if bad:
+                    return {"mutation": name, "outcome": "non-finite pose", "error": bad}
+        except ValueError as e:
+            return {"mutation": name, "outcome": "CRASH step after load " + type(e).__name__,
+                    "error": repr(e)[:200]}
+        return {"mutation": name, "outcome": "ok (loaded, finite poses)"}
+    if target == "bvh":
+        from bpg.runtime.bandai import RetargetError, load_bandai
+        from bpg.runtime.bvh import BVHError, read_bvh
+
+        raw = SAMPLE_BVH.read_bytes()
+        text = gzip.decompress(raw).decode()
+        r = rng.random()
+        if r < 0.5:
+            name, t2 = _bvh_text_mutation(text, rng)
+            path = path.with_suffix(".bvh")
+            path.write_text(t2)
+        elif r < 0.85:
+            name, blob = _corrupt(raw, rng)
+            name = "gz " + name
+            path = path.with_suffix(".bvh.gz")
+            path.write_bytes(blob)
+        else:
+            name, blob = _corrupt(text.encode(), rng)
+            name = "text " + name
+            path = path.with_suffix(".bvh")
+            path.write_bytes(blob)
+        try:
+            bvh = read_bvh(path)
+        except BVHError as e:
+            return {"mutation": name, "outcome": type(e).__name__}
+        if not np.isfinite(bvh.frames).all() or not np.isfinite(bvh.offsets).all():
+            return {"mutation": name, "outcome": "non-finite values accepted by read_bvh"}
+        try:
+            m = load_bandai(path)
+        except (BVHError, RetargetError) as e:
+            return {"mutation": name, "outcome": "read ok, " + type(e).__name__}
+        ok = all(np.isfinite(getattr(m, k)).all() for k in ("local_quat", "root_trans"))
+        return {"mutation": name, "outcome": "ok" if ok else "non-finite motion"}
+    if target == "npz":
+        from bpg.runtime.motion import Motion, MotionFormatError
+
+        good = _motion_bytes()
+        if rng.random() < 0.5:
+            name, blob = _npz_variants(good, rng)
+        else:
+            name, blob = _corrupt(good, rng)
+        path = path.with_suffix(".npz")
+        path.write_bytes(blob)
+        try:
+            m = Motion.load(path)
+        except MotionFormatError as e:
+            return {"mutation": name, "outcome": type(e).__name__}
+        ok = all(np.isfinite(getattr(m, k)).all() for k in ("local_quat", "root_trans",
+                                                            "offsets"))
+        return {"mutation": name, "outcome": "ok" if ok else "non-finite motion"}
+    raise ValueError(f"unknown loader target {target!r}")
+
+
+def _worker(target: str, start: int, stop: int, seed: int, model_path: str | None,
+            out_file: str) -> None:
+    """Child process: run cases [start, stop), one JSON line per case, flushed."""
+    with tempfile.TemporaryDirectory(prefix="bpg-fuzz-") as tmp, open(out_file, "a") as f:
+        for case in range(start, stop):
+            f.write(json.dumps({"start": case}) + "\n")
+            f.flush()
+            try:
+                r = loader_case(target, case, seed, model_path, tmp)
+            except Exception as e:  # noqa: BLE001 - untyped exception = a finding
+                r = {"mutation": "?", "outcome": "CRASH " + type(e).__name__,
+                     "error": repr(e)[:300]}
+            r["case"] = case
+            f.write(json.dumps(r) + "\n")
+            f.flush()
+            for p in Path(tmp).iterdir():
+                p.unlink()
+
+
+def fuzz_loader(target: str, cases: int, seed: int = 0, model_path: str | None = None,
+                in_process: bool = False, timeout_s: float = 600) -> dict[str, Any]:
+    """Run ``cases`` corrupted files through a loader in child processes (crash-safe).
+
+    A child runs cases until it finishes or dies; a case that started but did not finish is
+    recorded as a crash and the next child resumes after it.
+    """
+    outcomes: Counter[str] = Counter()
+    mutations: Counter[str] = Counter()
+    failures: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory(prefix="bpg-fuzz-log-") as logdir:
+        log = Path(logdir) / "log.jsonl"
+        done = 0
+        while done < cases:
+            log.write_text("")
+            if in_process:
+                _worker(target, done, cases, seed, model_path, str(log))
+                rc = 0
+            else:
+                cmd = [sys.executable, "-c",
+                       "from bpg.bench.fuzz import _worker; "
+                       f"_worker({target!r}, {done}, {cases}, {seed}, {model_path!r}, "
+                       f"{str(log)!r})"]
+                try:
+                    rc = subprocess.run(cmd, timeout=timeout_s, capture_output=True).returncode
+                except subprocess.TimeoutExpired:
+                    rc = -999
+            last_started = None
+            next_case = done
+            for line in log.read_text().splitlines():
+                r = json.loads(line)
+                if "start" in r:
+                    last_started = r["start"]
+                    continue
+                last_started = None
+                next_case = r["case"] + 1
+                outcomes[r["outcome"]] += 1
+                mutations[r["mutation"]] += 1
+                if r["outcome"].startswith(("CRASH", "non-finite")):
+                    failures.append(r)
+            if last_started is not None or (rc != 0 and next_case < cases):
+                bad = last_started if last_started is not None else next_case
+                outcomes[f"CRASH process died (rc {rc})"] += 1
+                failures.append({"case": bad, "outcome": "CRASH", "error": f"child rc {rc}"})
+                next_case = bad + 1
+            done = next_case
+    return {"target": target, "cases": cases, "seed": seed, "outcomes": dict(outcomes),
+            "mutations": dict(mutations), "failures": failures[:20],
+            "num_failures": len(failures)}
+
+
+def summarize_counts(results: list[dict[str, Any]]) -> dict[str, int]:
+    """Total crashes (untyped exceptions, dead processes) and non-finite poses."""
+    crashes = sum(n for r in results for k, n in r["outcomes"].items() if k.startswith("CRASH"))
+    nonfinite = sum(n for r in results for k, n in r["outcomes"].items()
+                    if k.startswith("non-finite"))
+    return {"crashes": crashes, "non_finite": nonfinite,
+            "cases": sum(r["cases"] for r in results)}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--cases", type=int, default=10000, help="step() cases")
+    parser.add_argument("--file-cases", type=int, default=None,
+                        help="cases per file loader (default: cases / 20, at least 50)")
+    parser.add_argument("--model", default=None,
+                        help="ONNX model (default: the shipped one, else a random-weight edge)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="bench/results")
+
+
+def resolve_model(model: str | None, workdir: Path) -> tuple[Path, str]:
+    """The model file to run: given, shipped, or a random-weight edge exported in a child."""
+    from .models import SHIPPED_FP32
+
+    if model:
+        return Path(model), "given"
+    if SHIPPED_FP32.is_file():
+        return SHIPPED_FP32, "shipped"
+    out = workdir / "edge.onnx"
+    if not out.is_file():
+        code = ("from pathlib import Path; from bpg.bench.models import prepare_models; "
+                f"prepare_models(['edge'], Path({str(workdir)!r}))")
+        subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
+    return out, "random-weight edge (no shipped model)"
+
+
+def run(args: argparse.Namespace) -> int:
+    from .report import write_reliability
+
+    desc = env.describe_run()
+    work = Path(tempfile.mkdtemp(prefix="bpg-fuzz-model-"))
+    model, model_src = resolve_model(args.model, work)
+    file_cases = args.file_cases or max(50, args.cases // 20)
+    t0 = time.perf_counter()
+    results = [fuzz_step(model, args.cases, args.seed)]
+    for target in ("onnx", "bvh", "npz"):
+        results.append(fuzz_loader(target, file_cases, args.seed, str(model)))
+    rec = {**desc, "model": str(model), "model_source": model_src,
+           "duration_s": time.perf_counter() - t0, "results": results,
+           "totals": summarize_counts(results)}
+    md, js = write_reliability("fuzz", rec, Path(args.out))
+    print(json.dumps(rec["totals"]))
+    print(f"wrote {md} and {js}")
+    return 0 if rec["totals"]["crashes"] == 0 and rec["totals"]["non_finite"] == 0 else 1

@@ -1,0 +1,432 @@
+"""``bpg bench latency``: per-frame latency of every model in every execution mode.
+
+Modes per model (same weights in all): ``ort`` = onnxruntime model only (one
+``session.run`` on a prepared window), ``step`` = the full runtime ``PoseEstimator.step``
+(features + onnxruntime + FK + root), ``torch-eager`` (``torch.no_grad``) and
+``torch-inference`` (``torch.inference_mode``). int8 files have no torch counterpart.
+
+Two phases: (1) pinned to the first listed core, 1 intra-op thread (torch 1 thread);
+(2) if two or more cores are listed, pinned to all of them, 2 threads. Inside a phase all
+variants of all models are interleaved: round r runs a block of every variant, in an order
+rotated each round, so drift (thermal, other load) hits every variant alike. Each variant is
+warmed up before the first round. BPG-paper runs fewer frames (``--paper-frames``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import gc
+import json
+import logging
+import math
+import os
+import pstats
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import env
+from .data import benchmark_inputs
+from .models import MODEL_NAMES, SHIPPED_FP32, SHIPPED_INT8, BenchModel, prepare_models
+from .roofline import count_flops, measure_bandwidth, measure_peak
+from .timing import Samples, summarize, time_block
+
+log = logging.getLogger("bpg.bench")
+
+
+def estimator_class() -> tuple[type, str]:
+    """(PoseEstimator, "runtime") or the bench stand-in if the runtime is not there yet."""
+    try:
+        from bpg.runtime.estimator import PoseEstimator
+
+        return PoseEstimator, "bpg.runtime.estimator.PoseEstimator"
+    except ImportError:
+        from .standin_runtime import StandInEstimator
+
+        return StandInEstimator, "bench stand-in estimator (runtime not available)"
+
+
+def make_session(path: Path, threads: int, *, profile_prefix: str | None = None):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    if profile_prefix:
+        so.enable_profiling = True
+        so.profile_file_prefix = profile_prefix
+    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+
+@dataclass
+class Variant:
+    model: str
+    mode: str
+    threads: int
+    frames: int
+    block: int
+    fn: Callable[[int], object]
+    before: Callable[[], None] = lambda: None
+    samples: Samples = field(default_factory=Samples)
+    setup_s: float | None = None
+
+    @property
+    def key(self) -> str:
+        return f"{self.model}/{self.mode}/{self.threads}t"
+
+
+class StreamFeeder:
+    """Feeds one estimator an endless device stream with increasing timestamps."""
+
+    def __init__(self, est, devices: np.ndarray, fps: float) -> None:
+        self.est = est
+        self.frames = [tuple(np.ascontiguousarray(d[s]) for s in range(3)) for d in devices]
+        self.dt = 1.0 / fps
+        self.n = 0
+
+    def __call__(self, _i: int) -> object:
+        h, left, right = self.frames[self.n % len(self.frames)]
+        t = self.n * self.dt
+        self.n += 1
+        return self.est.step(t, h, left, right)
+
+
+def build_variants(models: dict[str, BenchModel], threads: int, pool: np.ndarray, stream,
+                   frames: int, paper_frames: int, rounds: int, modes: list[str]
+                   ) -> list[Variant]:
+    """Create sessions/estimators (timed: setup_s) and the per-frame callables."""
+    est_cls, _ = estimator_class()
+    variants: list[Variant] = []
+    feeds_np = [np.ascontiguousarray(pool[k]) for k in range(len(pool))]
+    for name, bm in models.items():
+        n = paper_frames if name == "paper" else frames
+        block = max(1, math.ceil(n / rounds))
+        if "ort" in modes:
+            t0 = time.perf_counter()
+            sess = make_session(bm.onnx_path, threads)
+            setup = time.perf_counter() - t0
+            in_name = sess.get_inputs()[0].name
+            feeds = [{in_name: x} for x in feeds_np]
+
+            def run_ort(i: int, sess=sess, feeds=feeds) -> object:
+                return sess.run(None, feeds[i % len(feeds)])
+
+            variants.append(Variant(name, "ort", threads, n, block, run_ort, setup_s=setup))
+        if "step" in modes:
+            t0 = time.perf_counter()
+            est = est_cls(str(bm.onnx_path), threads=threads)
+            setup = time.perf_counter() - t0
+            variants.append(Variant(name, "step", threads, n, block,
+                                    StreamFeeder(est, stream.devices, stream.fps),
+                                    setup_s=setup))
+        if bm.torch_module is not None and ({"torch-eager", "torch-inference"} & set(modes)):
+            import torch
+
+            mod = bm.torch_module
+            tpool = [torch.from_numpy(x) for x in feeds_np]
+
+            def set_threads(k: int = threads) -> None:
+                torch.set_num_threads(k)
+
+            def eager(i: int, mod=mod, tpool=tpool) -> object:
+                with torch.no_grad():
+                    return mod(tpool[i % len(tpool)])
+
+            def inference(i: int, mod=mod, tpool=tpool) -> object:
+                with torch.inference_mode():
+                    return mod(tpool[i % len(tpool)])
+
+            if "torch-eager" in modes:
+                variants.append(Variant(name, "torch-eager", threads, n, block, eager,
+                                        set_threads))
+            if "torch-inference" in modes:
+                variants.append(Variant(name, "torch-inference", threads, n, block, inference,
+                                        set_threads))
+    return variants
+
+
+def run_interleaved(variants: list[Variant], rounds: int, warmup: int) -> None:
+    """Warm every variant up, then ``rounds`` rounds of one block per variant (rotated)."""
+    for v in variants:
+        v.before()
+        wu = max(2, min(warmup, v.frames // 10))
+        for i in range(wu):
+            v.fn(i)
+    done = {v.key: 0 for v in variants}
+    for r in range(rounds):
+        order = variants[r % len(variants):] + variants[:r % len(variants)]
+        for v in order:
+            count = min(v.block, v.frames - done[v.key])
+            if count <= 0:
+                continue
+            v.before()
+            time_block(v.fn, done[v.key], count, v.samples)
+            done[v.key] += count
+
+
+def profile_ort(path: Path, threads: int, pool: np.ndarray, frames: int) -> dict[str, Any]:
+    """onnxruntime profiler: share of kernel time per op type over ``frames`` runs."""
+    with tempfile.TemporaryDirectory(prefix="bpg-prof-") as tmp:
+        sess = make_session(path, threads, profile_prefix=os.path.join(tmp, "ort"))
+        name = sess.get_inputs()[0].name
+        for i in range(frames):
+            sess.run(None, {name: pool[i % len(pool)]})
+        prof = sess.end_profiling()
+        events = json.loads(Path(prof).read_text())
+    per_op: dict[str, float] = {}
+    model_run = 0.0
+    for e in events:
+        if e.get("cat") == "Node" and str(e.get("name", "")).endswith("_kernel_time"):
+            op = e.get("args", {}).get("op_name", "?")
+            per_op[op] = per_op.get(op, 0.0) + float(e.get("dur", 0))
+        elif e.get("cat") == "Session" and e.get("name") == "model_run":
+            model_run += float(e.get("dur", 0))
+    kernels = sum(per_op.values())
+    rows = sorted(per_op.items(), key=lambda kv: -kv[1])
+    return {
+        "frames": frames,
+        "model_run_us_per_frame": model_run / frames,
+        "kernel_us_per_frame": kernels / frames,
+        "outside_kernels_us_per_frame": (model_run - kernels) / frames,
+        "ops": [{"op": op, "us_per_frame": d / frames, "share": d / kernels if kernels else 0}
+                for op, d in rows],
+    }
+
+
+def profile_step(path: Path, threads: int, stream, frames: int) -> dict[str, Any]:
+    """cProfile of ``step()``: where the full runtime's time goes, by function (self time)."""
+    est_cls, _ = estimator_class()
+    feed = StreamFeeder(est_cls(str(path), threads=threads), stream.devices, stream.fps)
+    for i in range(50):
+        feed(i)
+    prof = cProfile.Profile()
+    prof.enable()
+    for i in range(frames):
+        feed(i)
+    prof.disable()
+    st = pstats.Stats(prof)
+    total = sum(v[2] for v in st.stats.values())
+    rows = []
+    for (file, line, func), (_cc, nc, tt, ct, _callers) in st.stats.items():
+        rows.append({"function": f"{Path(file).name}:{line}:{func}", "calls_per_frame":
+                     nc / frames, "self_us_per_frame": tt / frames * 1e6,
+                     "cum_us_per_frame": ct / frames * 1e6, "self_share": tt / total})
+    rows.sort(key=lambda r: -r["self_us_per_frame"])
+    return {"frames": frames, "note": "cProfile adds overhead per Python call; shares, not "
+            "absolute times, are meaningful", "top": rows[:15]}
+
+
+def sequence_throughput(path: Path, stream, threads: int) -> dict[str, Any]:
+    """Offline ``estimate_sequence`` frames/s on the stream sequence (if the runtime has it)."""
+    est_cls, src = estimator_class()
+    est = est_cls(str(path), threads=threads)
+    if not hasattr(est, "estimate_sequence"):
+        return {"available": False, "estimator": src}
+    t = np.arange(stream.num_frames) / stream.fps
+    dev = stream.devices
+    t0 = time.perf_counter()
+    c0 = time.thread_time()
+    try:
+        est.estimate_sequence(t, dev[:, 0], dev[:, 1], dev[:, 2])
+    except TypeError as e:
+        return {"available": False, "error": f"estimate_sequence signature: {e}"}
+    dt = time.perf_counter() - t0
+    return {"available": True, "frames": int(stream.num_frames), "seconds": dt,
+            "frames_per_s": stream.num_frames / dt,
+            "thread_cpu_s": time.thread_time() - c0, "threads": threads}
+
+
+def _ratio(res: dict[str, dict], a: str, b: str, stat: str = "p50_us") -> float | None:
+    if a in res and b in res and res[b].get(stat):
+        return res[a][stat] / res[b][stat]
+    return None
+
+
+def ratios(res: dict[str, dict], threads: int) -> list[dict[str, Any]]:
+    """Side-by-side speed ratios from the same run (p50; >1 means the second is slower)."""
+    t = f"{threads}t"
+    pairs = [
+        ("paper vs edge (step)", f"paper/step/{t}", f"edge/step/{t}"),
+        ("paper vs edge (model only)", f"paper/ort/{t}", f"edge/ort/{t}"),
+        ("AvatarPoser vs edge (step)", f"avatarposer/step/{t}", f"edge/step/{t}"),
+        ("AvatarPoser vs edge (model only)", f"avatarposer/ort/{t}", f"edge/ort/{t}"),
+        ("edge: torch eager vs onnxruntime", f"edge/torch-eager/{t}", f"edge/ort/{t}"),
+        ("edge: torch inference_mode vs onnxruntime", f"edge/torch-inference/{t}",
+         f"edge/ort/{t}"),
+        ("AvatarPoser: torch eager vs onnxruntime", f"avatarposer/torch-eager/{t}",
+         f"avatarposer/ort/{t}"),
+        ("paper: torch eager vs onnxruntime", f"paper/torch-eager/{t}", f"paper/ort/{t}"),
+        ("edge: fp32 vs int8 (model only)", f"edge/ort/{t}", f"edge-int8/ort/{t}"),
+        ("edge: fp32 vs int8 (step)", f"edge/step/{t}", f"edge-int8/step/{t}"),
+        ("edge: step vs model only", f"edge/step/{t}", f"edge/ort/{t}"),
+        ("edge-int8: step vs model only", f"edge-int8/step/{t}", f"edge-int8/ort/{t}"),
+        ("AvatarPoser: step vs model only", f"avatarposer/step/{t}", f"avatarposer/ort/{t}"),
+    ]
+    out = []
+    for label, a, b in pairs:
+        r = _ratio(res, a, b)
+        if r is not None:
+            out.append({"threads": threads, "comparison": label, "a": a, "b": b, "ratio": r})
+    return out
+
+
+GOALS = (
+    ("edge full step() p50 <= 600 us (fp32, 1 core)", "edge/step/1t", "p50_us", 600.0),
+    ("edge full step() p99 <= 1000 us (fp32, 1 core)", "edge/step/1t", "p99_us", 1000.0),
+    ("edge-int8 full step() p50 <= 400 us (1 core)", "edge-int8/step/1t", "p50_us", 400.0),
+)
+
+
+def goals(res: dict[str, dict], roof: dict[str, dict]) -> list[dict[str, Any]]:
+    out = []
+    for label, key, stat, limit in GOALS:
+        if key in res:
+            v = res[key][stat]
+            out.append({"goal": label, "value": v, "limit": limit, "met": v <= limit})
+    for label, a, b, need in (
+        ("edge >= 5x faster than AvatarPoser (step, 1 core)", "avatarposer/step/1t",
+         "edge/step/1t", 5.0),
+        ("edge onnxruntime >= 2x faster than torch eager (1 core)", "edge/torch-eager/1t",
+         "edge/ort/1t", 2.0),
+    ):
+        r = _ratio(res, a, b)
+        if r is not None:
+            out.append({"goal": label, "value": r, "limit": need, "met": r >= need})
+    if "edge" in roof and "achieved_fraction_1t" in roof["edge"]:
+        f = roof["edge"]["achieved_fraction_1t"]
+        out.append({"goal": "edge achieves >= 60 % of its compute floor (model only, 1 core)",
+                    "value": f, "limit": 0.6, "met": f >= 0.6})
+    return out
+
+
+def roofline(models: dict[str, BenchModel], res: dict[str, dict], peaks: dict[int, dict],
+             bw: dict[str, float]) -> dict[str, dict]:
+    out = {}
+    for name, bm in models.items():
+        c = count_flops(bm.onnx_path)
+        row: dict[str, Any] = {**c, "file_bytes": bm.file_bytes, "params": bm.params}
+        for t, pk in peaks.items():
+            key = f"{name}/ort/{t}t"
+            compute_floor = c["flops"] / pk["peak"] * 1e6
+            mem_floor = c["weight_bytes"] / bw["read"] * 1e6
+            row[f"compute_floor_us_{t}t"] = compute_floor
+            row[f"memory_floor_us_{t}t"] = mem_floor
+            row[f"bound_{t}t"] = "memory" if mem_floor > compute_floor else "compute"
+            if key in res:
+                p50 = res[key]["p50_us"]
+                row[f"achieved_fraction_{t}t"] = compute_floor / p50
+                row[f"achieved_of_roofline_{t}t"] = max(compute_floor, mem_floor) / p50
+                row[f"achieved_gflops_{t}t"] = c["flops"] / p50 / 1e3
+        out[name] = row
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--models", default=",".join(MODEL_NAMES),
+                        help=f"comma list from {', '.join(MODEL_NAMES)}")
+    parser.add_argument("--frames", type=int, default=10000, help="timed frames per variant")
+    parser.add_argument("--paper-frames", type=int, default=200,
+                        help="timed frames per BPG-paper variant (it is ~1000x slower)")
+    parser.add_argument("--warmup", type=int, default=300, help="warm-up calls per variant")
+    parser.add_argument("--rounds", type=int, default=50, help="interleaving rounds per phase")
+    parser.add_argument("--cores", default="0,1",
+                        help="cores to pin to: '0' (1-thread phase only) or '0,1' (both)")
+    parser.add_argument("--modes", default="ort,step,torch-eager,torch-inference")
+    parser.add_argument("--cache", default=None, help="motion cache (default: ./cache)")
+    parser.add_argument("--standin", action="store_true",
+                        help="use bench stand-in networks even if the registry exists")
+    parser.add_argument("--workdir", default=None, help="where exported models go (temp)")
+    parser.add_argument("--out", default="bench/results", help="results directory")
+    parser.add_argument("--no-profile", action="store_true", help="skip the profiles")
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from .data import DEFAULT_CACHE
+    from .report import write_latency
+
+    names = [m.strip() for m in args.models.split(",") if m.strip()]
+    bad = [m for m in names if m not in MODEL_NAMES]
+    if bad:
+        raise SystemExit(f"unknown models {bad}; choose from {MODEL_NAMES}")
+    cores = env.parse_cores(args.cores) or sorted(os.sched_getaffinity(0))[:1]
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    desc = env.describe_run()
+    env.pin(cores[:1])
+    work = Path(args.workdir or tempfile.mkdtemp(prefix="bpg-bench-"))
+    log.info("exporting %s into %s", names, work)
+    models = prepare_models(names, work, force_standin=args.standin)
+    inputs_desc, pool, stream = benchmark_inputs(Path(args.cache or DEFAULT_CACHE))
+    _, est_src = estimator_class()
+    phases = [(cores[:1], 1)] + ([(cores, 2)] if len(cores) >= 2 else [])
+    results: dict[str, dict] = {}
+    setup: dict[str, float] = {}
+    peaks: dict[int, dict] = {}
+    t_start = time.perf_counter()
+    for phase_cores, threads in phases:
+        env.pin(phase_cores)
+        log.info("phase: cores %s, %d thread(s): measuring GEMM peak", phase_cores, threads)
+        peaks[threads] = measure_peak(threads)
+        variants = build_variants(models, threads, pool, stream, args.frames,
+                                  args.paper_frames, args.rounds, modes)
+        for v in variants:
+            if v.setup_s is not None:
+                setup[v.key] = v.setup_s
+        log.info("phase: %d variants, %d rounds", len(variants), args.rounds)
+        gc.collect()
+        run_interleaved(variants, args.rounds, args.warmup)
+        for v in variants:
+            results[v.key] = summarize(v.samples)
+        del variants
+        gc.collect()
+    env.pin(cores[:1])
+    bw = measure_bandwidth()
+    roof = roofline(models, results, peaks, bw)
+    profiles: dict[str, Any] = {}
+    if not args.no_profile:
+        for name in ("edge", "edge-int8", "avatarposer"):
+            if name in models:
+                profiles[f"{name}/ort/1t"] = profile_ort(models[name].onnx_path, 1, pool, 2000)
+        if "edge" in models and "step" in modes:
+            profiles["edge/step/1t"] = profile_step(models["edge"].onnx_path, 1, stream, 2000)
+    throughput = {}
+    for name in ("edge", "edge-int8"):
+        if name in models:
+            throughput[name] = sequence_throughput(models[name].onnx_path, stream, 1)
+    shipped = {p.name: os.path.getsize(p) for p in (SHIPPED_FP32, SHIPPED_INT8) if p.is_file()}
+    record = {
+        **desc,
+        "duration_s": time.perf_counter() - t_start,
+        "loadavg_after": env.load_average(),
+        "inputs": inputs_desc,
+        "estimator": est_src,
+        "models": {n: {"source": m.source, "precision": m.precision, "params": m.params,
+                       "file_bytes": m.file_bytes, "export_s": m.export_s}
+                   for n, m in models.items()},
+        "shipped_files": shipped,
+        "frames": args.frames, "paper_frames": args.paper_frames, "rounds": args.rounds,
+        "warmup": args.warmup, "phases": [{"cores": c, "threads": t} for c, t in phases],
+        "results": results,
+        "session_setup_s": setup,
+        "ratios": [r for _, t in phases for r in ratios(results, t)],
+        "peak_flops": {str(t): v for t, v in peaks.items()},
+        "bandwidth": bw,
+        "roofline": roof,
+        "goals": goals(results, roof),
+        "profiles": profiles,
+        "sequence_throughput": throughput,
+    }
+    md, js = write_latency(record, Path(args.out))
+    print(f"wrote {md} and {js}")
+    for g in record["goals"]:
+        print(f"{'MET ' if g['met'] else 'MISS'} {g['goal']}: {g['value']:.3g}")
+    return 0

@@ -1,0 +1,166 @@
+"""Distance to the machine's limits: FLOPs and weight bytes per frame from the ONNX graph, and
+the measured fp32 GEMM peak and memory bandwidth of this machine.
+
+FLOPs count the multiply-adds of MatMul / Gemm / Conv (and their int8 forms MatMulInteger,
+DynamicQuantizeMatMul, MatMulIntegerToFloat, QLinearMatMul, ConvInteger, QLinearConv) as 2
+FLOPs each, with shapes from ONNX shape inference; element-wise ops are ignored (a few % at
+most for these networks), so the floor is a lower bound. Weight bytes = the initialisers.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+MATMUL_OPS = {"MatMul", "MatMulInteger", "DynamicQuantizeMatMul", "MatMulIntegerToFloat",
+              "QLinearMatMul", "FusedMatMul"}
+CONV_OPS = {"Conv", "ConvInteger", "QLinearConv"}
+
+
+def _shapes(model) -> dict[str, tuple[int, ...]]:
+    from onnx import numpy_helper, shape_inference
+
+    inferred = shape_inference.infer_shapes(model)
+    g = inferred.graph
+    out: dict[str, tuple[int, ...]] = {}
+    for vi in list(g.input) + list(g.output) + list(g.value_info):
+        dims = vi.type.tensor_type.shape.dim
+        if all(d.HasField("dim_value") for d in dims):
+            out[vi.name] = tuple(int(d.dim_value) for d in dims)
+    for init in g.initializer:
+        out[init.name] = tuple(numpy_helper.to_array(init).shape)
+    return out
+
+
+def count_flops(path: str | Path) -> dict[str, Any]:
+    """FLOPs per frame (batch 1) by op type, weight bytes, and any nodes left uncounted."""
+    import onnx
+
+    model = onnx.load(str(path))
+    shp = _shapes(model)
+    by_op: dict[str, int] = {}
+    unknown: list[str] = []
+    for node in model.graph.node:
+        op = node.op_type
+        flops = None
+        if op in MATMUL_OPS:
+            a_name, b_name = node.input[0], node.input[3 if op == "QLinearMatMul" else 1]
+            a, b = shp.get(a_name), shp.get(b_name)
+            if a is not None and b is not None:
+                m_k = a if len(a) >= 2 else (1,) + a
+                k, n = (b[-2], b[-1]) if len(b) >= 2 else (b[0], 1)
+                batch = np.prod(np.broadcast_shapes(m_k[:-2], b[:-2])) if len(b) > 2 or len(
+                    m_k) > 2 else 1
+                flops = int(2 * batch * m_k[-2] * k * n)
+        elif op == "Gemm":
+            a, b = shp.get(node.input[0]), shp.get(node.input[1])
+            if a is not None and b is not None:
+                trans_a = any(at.name == "transA" and at.i for at in node.attribute)
+                m, k = (a[1], a[0]) if trans_a else (a[0], a[1])
+                trans_b = any(at.name == "transB" and at.i for at in node.attribute)
+                n = b[0] if trans_b else b[1]
+                flops = int(2 * m * k * n)
+        elif op in CONV_OPS:
+            w_name = node.input[3 if op == "QLinearConv" else 1]
+            w, y = shp.get(w_name), shp.get(node.output[0])
+            if w is not None and y is not None:
+                # w: (Cout, Cin/group, *kernel); y: (N, Cout, *spatial)
+                flops = int(2 * y[0] * int(np.prod(y[1:])) * int(np.prod(w[1:])))
+        else:
+            continue
+        if flops is None:
+            unknown.append(f"{op}:{node.name}")
+            continue
+        by_op[op] = by_op.get(op, 0) + flops
+    weight_bytes = sum(
+        int(np.prod(init.dims)) * _itemsize(init.data_type) for init in model.graph.initializer)
+    return {"flops": int(sum(by_op.values())), "flops_by_op": by_op,
+            "weight_bytes": int(weight_bytes), "uncounted_nodes": unknown}
+
+
+def _itemsize(onnx_type: int) -> int:
+    import onnx
+
+    try:
+        return int(np.dtype(onnx.helper.tensor_dtype_to_np_dtype(onnx_type)).itemsize)
+    except (KeyError, TypeError):
+        return 4
+
+
+def _gemm_model(n: int) -> bytes:
+    from onnx import TensorProto, helper
+
+    a = helper.make_tensor_value_info("a", TensorProto.FLOAT, [n, n])
+    b = helper.make_tensor_value_info("b", TensorProto.FLOAT, [n, n])
+    c = helper.make_tensor_value_info("c", TensorProto.FLOAT, [n, n])
+    graph = helper.make_graph([helper.make_node("MatMul", ["a", "b"], ["c"])], "gemm", [a, b],
+                              [c])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 9
+    return model.SerializeToString()
+
+
+def _best_rate(fn, flops: float, repeats: int, min_s: float = 0.5) -> float:
+    fn()  # warm-up
+    best = 0.0
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        k = 0
+        while True:
+            fn()
+            k += 1
+            dt = time.perf_counter() - t0
+            if dt >= min_s:
+                break
+        best = max(best, flops * k / dt)
+    return best
+
+
+def measure_peak(threads: int, n: int = 1024, repeats: int = 3) -> dict[str, float]:
+    """Best sustained fp32 GEMM rate (FLOP/s) of onnxruntime and torch with ``threads``."""
+    import onnxruntime as ort
+
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((n, n), dtype=np.float32)
+    b = rng.standard_normal((n, n), dtype=np.float32)
+    flops = 2.0 * n**3
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    sess = ort.InferenceSession(_gemm_model(n), so, providers=["CPUExecutionProvider"])
+    out = {"onnxruntime": _best_rate(lambda: sess.run(None, {"a": a, "b": b}), flops, repeats)}
+    try:
+        import torch
+
+        prev = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        ta, tb = torch.from_numpy(a), torch.from_numpy(b)
+        out["torch"] = _best_rate(lambda: torch.mm(ta, tb), flops, repeats)
+        torch.set_num_threads(prev)
+    except ImportError:
+        pass
+    out["peak"] = max(out.values())
+    return out
+
+
+def measure_bandwidth(mbytes: int = 256, repeats: int = 5) -> dict[str, float]:
+    """Large-array copy bandwidth (B/s, read + write counted) from one thread (numpy)."""
+    src = np.ones(mbytes * 2**20 // 8, dtype=np.float64)
+    dst = np.empty_like(src)
+    np.copyto(dst, src)
+    best_copy = 0.0
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        np.copyto(dst, src)
+        dt = time.perf_counter() - t0
+        best_copy = max(best_copy, 2 * src.nbytes / dt)
+    best_read = 0.0
+    for _ in range(repeats):  # read-dominated: a reduction over the array
+        t0 = time.perf_counter()
+        float(np.add.reduce(src))
+        dt = time.perf_counter() - t0
+        best_read = max(best_read, src.nbytes / dt)
+    return {"copy": best_copy, "read": best_read, "array_bytes": float(src.nbytes)}
