@@ -70,8 +70,9 @@ class BPGConfig:
 
 
 #: The paper's structure with the widths of the authors' public code (REFERENCE section 5):
-#: 144 channels into the pyramids, SCI-Blocks on 144/288 channels with hidden expansion 4 and
-#: two levels, 40 -> 16 frames, node width 192, edge MLPs on the flattened 22*192 features.
+#: 144 channels into the pyramids, SCI-Blocks on 144/288 channels with hidden expansion 4,
+#: 40 -> 16 frames, node width 192, edge MLPs on the flattened 22*192 features (4224 -> 2112),
+#: 3 graph layers. The tree depths 3/2/2 are ours (docs/model.md).
 PAPER = BPGConfig(
     fi_width=72, channels=144, fi_hidden=4, sci_hidden=4,
     frame_levels=3, clip_levels=2, current_levels=2, frame_steps=16, node_steps=8,
@@ -406,7 +407,7 @@ class EdgePredictor(nn.Module):
 class ModulatedGraphConv(nn.Module):
     """Graph convolution with separate self / neighbour weights and a learned per-node
     modulation of the transformed features (Zou & Tang, ICCV 2021; the authors' choice):
-    out_i = a_ii (m_i * W0 x_i) + sum_{j != i} a_ij (m_i * W1 x_j) + b."""
+    out_i = a_ii (m_i * W0 x_i) + sum_{j != i} a_ij (m_j * W1 x_j) + b."""
 
     def __init__(self, c_in: int, c_out: int) -> None:
         super().__init__()

@@ -116,7 +116,8 @@ def make_loss(
     """
     no_bone = name.endswith("no_bone_loss")
 
-    def loss(output: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]):
+    def loss(output: dict[str, torch.Tensor],
+             batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict]:
         return bpg_loss(output, batch["rot6d"], batch["pos"], batch["offsets"], weights,
                         no_bone_loss=no_bone)
 
