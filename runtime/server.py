@@ -163,6 +163,12 @@ class PoseServer:
         self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
         return self.address
 
+    def preload(self, n: int) -> None:
+        """Build ``n`` estimators now, so that a new session never waits for a model load
+        (which would stall every other session of the loop meanwhile)."""
+        while len(self._spare) < min(n, self.max_sessions):
+            self._spare.append(self.factory())
+
     def stop(self) -> None:
         """Ask the loop to finish; safe from a signal handler or another thread."""
         self._stop.set()
@@ -486,6 +492,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seconds without a pose request before a session expires")
     parser.add_argument("--threads", type=int, default=1,
                         help="onnxruntime intra-op threads per session (default 1)")
+    parser.add_argument("--no-preload", action="store_true",
+                        help="build each session's estimator when the session starts, not all "
+                             "--max-sessions at startup (less memory, a stall per new session)")
     parser.add_argument("--convention", default="bpg",
                         help="coordinate convention of the poses on the wire, in and out: "
                              "bpg, openxr or unity (default bpg)")
@@ -518,6 +527,11 @@ def run(args: argparse.Namespace) -> int:
         return 2
     server = PoseServer(factory, args.host, args.port, max_sessions=args.max_sessions,
                         idle_timeout=args.idle_timeout, convention=args.convention)
+    try:
+        server.preload(1 if args.no_preload else args.max_sessions)
+    except (OSError, ValueError) as e:
+        print(f"bpg serve: cannot load model {args.model}: {e}", file=sys.stderr)
+        return 2
     try:
         host, port = server.start()
     except OSError as e:

@@ -482,3 +482,28 @@ def test_junk_from_many_connections_leaves_a_streaming_client_correct():
         st = good.stats()
         assert st.session_frames == 60 and st.session_rejects == 0
         assert st.total_rejects == len(junk)  # each junk connection: exactly one reject
+
+
+def test_preload_builds_estimators_up_front_and_sessions_reuse_them():
+    made = []
+
+    def factory():
+        made.append(FakeEstimator())
+        return made[-1]
+
+    s = srv.PoseServer(factory, "127.0.0.1", 0, max_sessions=2, idle_timeout=0.3)
+    s.preload(5)
+    assert len(made) == 2  # capped at max_sessions
+    s.start()
+    th = threading.Thread(target=s.serve_forever, daemon=True)
+    th.start()
+    try:
+        for round_ in range(3):  # sessions come and go; their estimators are recycled
+            with connect(s, 100 + round_) as a, connect(s, 200 + round_) as b:
+                a.estimate(1.0, poses_at(1))
+                check_reply(b.estimate(1.0, poses_at(1)), 1.0, poses_at(1), 1)
+            time.sleep(0.7)
+        assert len(made) == 2
+    finally:
+        s.stop()
+        th.join(5)
