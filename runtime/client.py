@@ -148,8 +148,9 @@ def replies_to_arrays(replies: Sequence[wire.PoseReply]) -> dict[str, np.ndarray
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--input", required=True, help="recording, in any format `bpg run` reads")
     parser.add_argument("--out", required=True, help="output .npz, in the `bpg run` format")
-    parser.add_argument("--host", default="127.0.0.1")
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT)
+    parser.add_argument("--host", default="127.0.0.1", help="server address (default loopback)")
+    parser.add_argument("--port", type=int, default=DEFAULT_PORT,
+                        help=f"server port (default {DEFAULT_PORT})")
     parser.add_argument("--rate", type=float, default=90.0,
                         help="frames per second to send (0 = as fast as replies come)")
     parser.add_argument("--session", type=int, default=None,

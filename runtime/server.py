@@ -495,9 +495,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-preload", action="store_true",
                         help="build each session's estimator when the session starts, not all "
                              "--max-sessions at startup (less memory, a stall per new session)")
-    parser.add_argument("--convention", default="bpg",
-                        help="coordinate convention of the poses on the wire, in and out: "
-                             "bpg, openxr or unity (default bpg)")
+    parser.add_argument("--convention", default="bpg", choices=wire.CONVENTIONS,
+                        help="coordinate convention of the poses on the wire, in and out "
+                             "(default bpg)")
 
 
 def estimator_factory(model: str, threads: int = 1, convention: str = "bpg") -> EstimatorFactory:
@@ -516,6 +516,10 @@ def estimator_factory(model: str, threads: int = 1, convention: str = "bpg") -> 
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.max_sessions < 1 or not args.idle_timeout > 0 or not 0 <= args.port <= 65535:
+        print("bpg serve: need --max-sessions >= 1, --idle-timeout > 0, 0 <= --port <= 65535",
+              file=sys.stderr)
+        return 2
     if not is_loopback(args.host):
         print(f"bpg serve: WARNING: binding to {args.host}, not loopback: any machine that can "
               "reach it can stream poses; the protocol has no authentication or encryption.",
