@@ -1,8 +1,9 @@
 """Batch-1, one-thread forward time of registry models, in torch and in onnxruntime.
 
-``python -m bpg.models.speed [name ...] [--override key=value ...]`` prints parameters, ONNX
-operator count and ms per forward (best of several rounds, so other processes on a shared CPU
-inflate it less). This is how the numbers in docs/model.md are measured; the shipping latency
+``python -m bpg.models.speed [name[@key=value,...] ...]`` prints parameters, ONNX operator
+count and ms per forward (models take turns, best of several rounds, so other processes on a
+shared CPU inflate it less); ``edge@channels=24`` overrides config fields of one model.
+This is how the numbers in docs/model.md are measured; the shipping latency
 benchmark of the runtime lives in bench/.
 """
 
@@ -48,7 +49,14 @@ class _Outputs(torch.nn.Module):
         return tuple(self.model(x).values())
 
 
-def measure(names: list[str], **overrides: object) -> list[dict[str, object]]:
+def parse_variant(spec: str) -> tuple[str, dict[str, object]]:
+    """"edge@channels=24,node_steps=8" -> ("edge", {"channels": 24, "node_steps": 8})."""
+    name, _, rest = spec.partition("@")
+    pairs = (kv.split("=", 1) for kv in rest.split(",") if kv)
+    return name, {k: json.loads(v) for k, v in pairs}
+
+
+def measure(specs: list[str]) -> list[dict[str, object]]:
     """Parameters, ONNX node count, torch and onnxruntime ms per batch-1 forward, one thread."""
     import onnx
     import onnxruntime as ort
@@ -57,7 +65,8 @@ def measure(names: list[str], **overrides: object) -> list[dict[str, object]]:
     x = torch.randn(1, 40, 54)
     rows, torch_fns, ort_fns = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
-        for i, name in enumerate(names):
+        for i, spec in enumerate(specs):
+            name, overrides = parse_variant(spec)
             model = _Outputs(build_model(name, **overrides)).eval()
             path = str(Path(tmp) / f"{i}.onnx")
             with warnings.catch_warnings():
@@ -83,11 +92,9 @@ def measure(names: list[str], **overrides: object) -> list[dict[str, object]]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("names", nargs="*", default=["edge"])
-    ap.add_argument("--override", action="append", default=[], help="config key=json value")
+    ap.add_argument("specs", nargs="*", default=["edge"], help="name[@key=value,...]")
     opt = ap.parse_args()
-    overrides = {k: json.loads(v) for k, v in (o.split("=", 1) for o in opt.override)}
-    for row in measure(opt.names, **overrides):
+    for row in measure(opt.specs):
         print(json.dumps(row))
 
 
