@@ -218,6 +218,8 @@ def to_markdown(r: dict, command: str) -> str:
                        "one MatMul): runtime/assets/bpg_edge.onnx did not exist yet. The "
                        "figures measure the server, the wire and the estimator's numpy "
                        "pre/post-processing, not the real network's inference time.")
+    if r["model"].get("note"):
+        model_line += f" -- {r['model']['note']}"
     rt, sp = r["rtt_us"], r["server_processing_us"]
     lines = [
         "# `bpg serve` load test", "",
@@ -256,6 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=90.0)
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--model", type=Path, default=None)
+    ap.add_argument("--model-note", default="", help="what the model is, for the results")
     ap.add_argument("--no-verify", action="store_true", help="skip the estimate_sequence check")
     ap.add_argument("--out", type=Path, default=REPO / "bench" / "results",
                     help="folder for the results")
@@ -268,6 +271,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         ap.error(str(e))
     r["command"] = command
+    r["model"]["note"] = args.model_note
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"{args.name}.json").write_text(json.dumps(r, indent=2) + "\n")
     (args.out / f"{args.name}.md").write_text(to_markdown(r, command))
