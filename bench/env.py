@@ -53,15 +53,18 @@ def cpu_info() -> dict[str, Any]:
 
 def versions() -> dict[str, str]:
     """Versions of the interpreter and of the numerical packages (absent ones omitted)."""
+    from importlib import metadata
+
     out = {"python": platform.python_version()}
     for name in ("numpy", "onnxruntime", "onnx", "torch"):
         mod = sys.modules.get(name)
-        if mod is None:
-            try:
-                mod = __import__(name)
-            except ImportError:
-                continue
-        out[name] = str(getattr(mod, "__version__", "?"))
+        if mod is not None:  # the loaded module is the truth
+            out[name] = str(getattr(mod, "__version__", "?"))
+            continue
+        try:  # without importing it (the soak process must stay torch-free)
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            continue
     return out
 
 

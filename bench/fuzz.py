@@ -363,6 +363,16 @@ def _motion_bytes() -> bytes:
 def loader_case(target: str, case: int, seed: int, model_path: str | None, tmp: str
                 ) -> dict[str, Any]:
     """One corrupted file through one loader; returns outcome + mutation name."""
+    info: dict[str, str] = {"mutation": "?"}
+    try:
+        return _loader_case(target, case, seed, model_path, tmp, info)
+    except Exception as e:  # noqa: BLE001 - an untyped exception is a finding
+        return {"mutation": info["mutation"], "outcome": "CRASH " + type(e).__name__,
+                "error": repr(e)[:300]}
+
+
+def _loader_case(target: str, case: int, seed: int, model_path: str | None, tmp: str,
+                 info: dict[str, str]) -> dict[str, Any]:
     rng = np.random.default_rng([seed, case])
     path = Path(tmp) / f"case{case}"
     if target == "onnx":
@@ -373,6 +383,7 @@ def loader_case(target: str, case: int, seed: int, model_path: str | None, tmp: 
             name, blob = _onnx_variants(Path(model_path), rng)
         else:
             name, blob = _corrupt(data, rng)
+        info["mutation"] = name
         path = path.with_suffix(".onnx")
         path.write_bytes(blob)
         try:
@@ -413,6 +424,7 @@ def loader_case(target: str, case: int, seed: int, model_path: str | None, tmp: 
             name = "text " + name
             path = path.with_suffix(".bvh")
             path.write_bytes(blob)
+        info["mutation"] = name
         try:
             bvh = read_bvh(path)
         except BVHError as e:
@@ -433,6 +445,7 @@ def loader_case(target: str, case: int, seed: int, model_path: str | None, tmp: 
             name, blob = _npz_variants(good, rng)
         else:
             name, blob = _corrupt(good, rng)
+        info["mutation"] = name
         path = path.with_suffix(".npz")
         path.write_bytes(blob)
         try:
@@ -442,6 +455,10 @@ def loader_case(target: str, case: int, seed: int, model_path: str | None, tmp: 
         ok = all(np.isfinite(getattr(m, k)).all() for k in ("local_quat", "root_trans",
                                                             "offsets"))
         return {"mutation": name, "outcome": "ok" if ok else "non-finite motion"}
+    if target == "_selftest":  # case 1 kills its process: tests the crash bookkeeping
+        if case == 1:
+            os.abort()
+        return {"mutation": "none", "outcome": "ok"}
     raise ValueError(f"unknown loader target {target!r}")
 
 
@@ -550,6 +567,22 @@ def resolve_model(model: str | None, workdir: Path) -> tuple[Path, str]:
     return out, "random-weight edge (no shipped model)"
 
 
+def describe_model(path: str | Path) -> dict[str, str]:
+    """What the model file says about itself (config, precision, training data, sha)."""
+    import onnxruntime as ort
+
+    try:
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = 1
+        props = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"]
+                                     ).get_modelmeta().custom_metadata_map
+    except Exception as e:  # noqa: BLE001 - description only
+        return {"error": repr(e)[:200]}
+    return {k.removeprefix("bpg."): props.get(k, "")[:200] for k in (
+        "bpg.config", "bpg.precision", "bpg.training_data", "bpg.weights_sha256",
+        "bpg.export_date")}
+
+
 def run(args: argparse.Namespace) -> int:
     from .report import write_reliability
 
@@ -562,6 +595,7 @@ def run(args: argparse.Namespace) -> int:
     for target in ("onnx", "bvh", "npz"):
         results.append(fuzz_loader(target, file_cases, args.seed, str(model)))
     rec = {**desc, "model": str(model), "model_source": model_src,
+           "model_meta": describe_model(model), "loadavg_after": env.load_average(),
            "duration_s": time.perf_counter() - t0, "results": results,
            "totals": summarize_counts(results)}
     md, js = write_reliability("fuzz", rec, Path(args.out))

@@ -108,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=20)
     p.add_argument("--calls", type=int, default=100)
     p.add_argument("--out", default=str(RESULTS / "int8"), help="output stem (.md, .json)")
+    p.add_argument("--note", default="", help="free text for the report (e.g. model provenance)")
     args = p.parse_args(argv)
     desc = describe_run(" ".join(["python -m bpg.bench.int8_report"] + sys.argv[1:]
                                  if argv is None else ["python -m bpg.bench.int8_report"] + argv))
@@ -162,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
         f"- test split: {len(seqs)} sequences, {acc['fp32']['frames']} frames "
         f"(first {args.max_frames or 'all'} frames of each); metrics from bpg.runtime.metrics, "
         "head-pinned root, per-sequence mean then mean over sequences (cm, deg)",
+        *([f"- note: {args.note}"] if args.note else []),
         f"- timing: 1 intra-op thread, batch 1, interleaved {args.rounds} rounds x "
         f"{args.calls} calls per variant", "",
         *_fmt_table(acc, speed, keys), "",

@@ -225,24 +225,27 @@ def profile_step(path: Path, threads: int, stream, frames: int) -> dict[str, Any
             "absolute times, are meaningful", "top": rows[:15]}
 
 
-def sequence_throughput(path: Path, stream, threads: int) -> dict[str, Any]:
-    """Offline ``estimate_sequence`` frames/s on the stream sequence (if the runtime has it)."""
+def sequence_throughput(path: Path, seqs: list, threads: int) -> dict[str, Any]:
+    """Offline ``estimate_sequence`` frames/s over whole sequences (if the runtime has it)."""
     est_cls, src = estimator_class()
     est = est_cls(str(path), threads=threads)
     if not hasattr(est, "estimate_sequence"):
         return {"available": False, "estimator": src}
-    t = np.arange(stream.num_frames) / stream.fps
-    dev = stream.devices
-    t0 = time.perf_counter()
-    c0 = time.thread_time()
-    try:
-        est.estimate_sequence(t, dev[:, 0], dev[:, 1], dev[:, 2])
-    except TypeError as e:
-        return {"available": False, "error": f"estimate_sequence signature: {e}"}
-    dt = time.perf_counter() - t0
-    return {"available": True, "frames": int(stream.num_frames), "seconds": dt,
-            "frames_per_s": stream.num_frames / dt,
-            "thread_cpu_s": time.thread_time() - c0, "threads": threads}
+    frames, wall, cpu = 0, 0.0, 0.0
+    for s in seqs:
+        t = np.arange(s.num_frames) / s.fps
+        dev = s.devices
+        t0 = time.perf_counter()
+        c0 = time.thread_time()
+        try:
+            est.estimate_sequence(t, dev[:, 0], dev[:, 1], dev[:, 2])
+        except TypeError as e:
+            return {"available": False, "error": f"estimate_sequence signature: {e}"}
+        wall += time.perf_counter() - t0
+        cpu += time.thread_time() - c0
+        frames += s.num_frames
+    return {"available": True, "frames": frames, "sequences": len(seqs), "seconds": wall,
+            "frames_per_s": frames / wall, "thread_cpu_s": cpu, "threads": threads}
 
 
 def _ratio(res: dict[str, dict], a: str, b: str, stat: str = "p50_us") -> float | None:
@@ -345,6 +348,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--standin", action="store_true",
                         help="use bench stand-in networks even if the registry exists")
     parser.add_argument("--workdir", default=None, help="where exported models go (temp)")
+    parser.add_argument("--reuse", action="store_true",
+                        help="reuse ONNX files already exported into --workdir")
     parser.add_argument("--out", default="bench/results", help="results directory")
     parser.add_argument("--no-profile", action="store_true", help="skip the profiles")
 
@@ -364,7 +369,7 @@ def run(args: argparse.Namespace) -> int:
     env.pin(cores[:1])
     work = Path(args.workdir or tempfile.mkdtemp(prefix="bpg-bench-"))
     log.info("exporting %s into %s", names, work)
-    models = prepare_models(names, work, force_standin=args.standin)
+    models = prepare_models(names, work, force_standin=args.standin, reuse=args.reuse)
     inputs_desc, pool, stream = benchmark_inputs(Path(args.cache or DEFAULT_CACHE))
     _, est_src = estimator_class()
     phases = [(cores[:1], 1)] + ([(cores, 2)] if len(cores) >= 2 else [])
@@ -398,10 +403,14 @@ def run(args: argparse.Namespace) -> int:
                 profiles[f"{name}/ort/1t"] = profile_ort(models[name].onnx_path, 1, pool, 2000)
         if "edge" in models and "step" in modes:
             profiles["edge/step/1t"] = profile_step(models["edge"].onnx_path, 1, stream, 2000)
+    from .data import real_test_sequences, synthetic_sequence
+
+    seqs = real_test_sequences(Path(args.cache or DEFAULT_CACHE), limit=8) or [
+        synthetic_sequence()]
     throughput = {}
-    for name in ("edge", "edge-int8"):
+    for name in ("edge", "edge-int8", "avatarposer"):
         if name in models:
-            throughput[name] = sequence_throughput(models[name].onnx_path, stream, 1)
+            throughput[name] = sequence_throughput(models[name].onnx_path, seqs, 1)
     shipped = {p.name: os.path.getsize(p) for p in (SHIPPED_FP32, SHIPPED_INT8) if p.is_file()}
     record = {
         **desc,

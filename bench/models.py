@@ -241,8 +241,12 @@ def build_torch(name: str, seed: int = 0) -> tuple[object, str]:
 
 
 def prepare_models(names: list[str], workdir: Path, seed: int = 0,
-                   force_standin: bool = False) -> dict[str, BenchModel]:
-    """Build, export and (for ``*-int8``) quantise every requested model into ``workdir``."""
+                   force_standin: bool = False, reuse: bool = False) -> dict[str, BenchModel]:
+    """Build, export and (for ``*-int8``) quantise every requested model into ``workdir``.
+
+    ``reuse``: keep ONNX files already in ``workdir`` (exported by an earlier run with the
+    same seed) instead of exporting again; the torch module is rebuilt with the same seed.
+    """
     workdir.mkdir(parents=True, exist_ok=True)
     out: dict[str, BenchModel] = {}
     bases = sorted({n.removesuffix("-int8") for n in names}, key=MODEL_NAMES.index)
@@ -252,13 +256,48 @@ def prepare_models(names: list[str], workdir: Path, seed: int = 0,
             module, source = _standin(base, seed), "stand-in"
         else:
             module, source = build_torch(base, seed)
-        path = export_onnx(module, base, workdir / f"{base}.onnx")
+        path = workdir / f"{base}.onnx"
+        if not (reuse and path.is_file()):
+            path = export_onnx(module, base, path)
         params = sum(p.numel() for p in module.parameters())
         out[base] = BenchModel(base, path, module, source, "fp32", params,
                                time.perf_counter() - t0)
         if f"{base}-int8" in names:
             t0 = time.perf_counter()
-            q = quantize_int8(path, workdir / f"{base}-int8.onnx")
+            q = workdir / f"{base}-int8.onnx"
+            if not (reuse and q.is_file()):
+                q = quantize_int8(path, q)
             out[f"{base}-int8"] = BenchModel(f"{base}-int8", q, None, source, "int8", params,
                                              time.perf_counter() - t0)
     return {n: out[n] for n in names if n in out}
+
+
+def tiny_onnx_model(path: Path, seed: int = 0) -> Path:
+    """A very small valid bpg model built with onnx.helper (no torch): flatten the window,
+    one Gemm to 132 values, reshape to (1, 22, 6), plus an identity-6D bias. For tests."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(seed)
+    n_in = DEFAULT_WINDOW * FEATURE_DIM
+    w = (rng.standard_normal((n_in, NUM_JOINTS * 6)) * 0.01).astype(np.float32)
+    b = np.tile(np.array([1, 0, 0, 0, 1, 0], np.float32), NUM_JOINTS)
+    meta = _metadata("tiny")
+    nodes = [
+        helper.make_node("Flatten", ["features"], ["flat"], axis=1),
+        helper.make_node("Gemm", ["flat", "w", "b"], ["y"]),
+        helper.make_node("Reshape", ["y", "shape"], ["rot6d"]),
+    ]
+    graph = helper.make_graph(
+        nodes, "tiny",
+        [helper.make_tensor_value_info("features", TensorProto.FLOAT, list(meta.input_shape))],
+        [helper.make_tensor_value_info("rot6d", TensorProto.FLOAT, [1, NUM_JOINTS, 6])],
+        initializer=[numpy_helper.from_array(w, "w"), numpy_helper.from_array(b, "b"),
+                     numpy_helper.from_array(np.array([1, NUM_JOINTS, 6], np.int64), "shape")])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 9
+    for k, v in meta.to_props().items():
+        e = model.metadata_props.add()
+        e.key, e.value = k, v
+    onnx.save(model, str(path))
+    return path

@@ -1,0 +1,112 @@
+"""Mechanics of the benchmark harness (no timing is asserted)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("onnxruntime")
+pytest.importorskip("onnx")
+
+from bpg.bench import env, latency, report, roofline, tracking_loss  # noqa: E402
+from bpg.bench.data import synthetic_sequence  # noqa: E402
+from bpg.bench.models import BenchModel, tiny_onnx_model  # noqa: E402
+from bpg.bench.timing import Samples, summarize, time_block  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    return tiny_onnx_model(tmp_path_factory.mktemp("bench") / "tiny.onnx")
+
+
+def test_flops_from_graph(tiny):
+    c = roofline.count_flops(tiny)
+    assert c["flops"] == 2 * 40 * 54 * 132
+    assert c["flops_by_op"] == {"Gemm": 2 * 40 * 54 * 132}
+    assert c["weight_bytes"] == 4 * (40 * 54 * 132 + 132) + 8 * 3
+    assert c["uncounted_nodes"] == []
+
+
+def test_timing_records_every_frame():
+    s = Samples()
+    time_block(lambda i: sum(range(100)), 0, 50, s)
+    time_block(lambda i: None, 50, 25, s)
+    r = summarize(s)
+    assert r["frames"] == 75 and len(s.thread_cpu) == 75 and len(s.block_p50) == 2
+    assert r["p50_us"] <= r["p95_us"] <= r["p99_us"] <= r["max_us"]
+    assert summarize(Samples()) == {"frames": 0}
+
+
+def test_interleaved_variants_and_report(tiny, tmp_path):
+    seq = synthetic_sequence(120)
+    pool = seq.windows()[:16, None]
+    bm = BenchModel("edge", tiny, None, "stand-in", "fp32", 0, 0.0)
+    variants = latency.build_variants({"edge": bm}, 1, pool, seq, frames=40, paper_frames=4,
+                                      rounds=4, modes=["ort", "step"])
+    assert [v.key for v in variants] == ["edge/ort/1t", "edge/step/1t"]
+    latency.run_interleaved(variants, rounds=4, warmup=5)
+    res = {v.key: summarize(v.samples) for v in variants}
+    assert all(r["frames"] == 40 for r in res.values())
+    assert all(len(v.samples.block_p50) == 4 for v in variants)
+    rat = latency.ratios(res, 1)
+    assert [r["comparison"] for r in rat] == ["edge: step vs model only"]
+    peaks = {1: {"peak": 1e11, "onnxruntime": 1e11, "torch": 9e10}}
+    bw = {"copy": 2e10, "read": 1e10, "array_bytes": 2.0**28}
+    roof = latency.roofline({"edge": bm}, res, peaks, bw)
+    g = latency.goals(res, roof)
+    assert {x["goal"] for x in g} >= {"edge full step() p50 <= 600 us (fp32, 1 core)"}
+    prof = latency.profile_ort(tiny, 1, pool, 20)
+    assert prof["ops"] and prof["ops"][0]["op"] in {"Gemm", "Flatten", "Reshape"}
+    rec = {**env.describe_run("test"), "duration_s": 1.0, "loadavg_after": [0.0],
+           "inputs": "synthetic", "estimator": "x",
+           "models": {"edge": {"source": "stand-in", "precision": "fp32", "params": 0,
+                               "file_bytes": bm.file_bytes, "export_s": 0.0}},
+           "shipped_files": {}, "frames": 40, "paper_frames": 4, "rounds": 4, "warmup": 5,
+           "phases": [{"cores": [0], "threads": 1}], "results": res,
+           "session_setup_s": {"edge/ort/1t": 0.01}, "ratios": rat,
+           "peak_flops": {"1": peaks[1]}, "bandwidth": bw, "roofline": roof, "goals": g,
+           "profiles": {"edge/ort/1t": prof}, "sequence_throughput": {}}
+    md, js = report.write_latency(rec, tmp_path)
+    text = md.read_text()
+    assert "edge/step/1t" in text and "command: `test`" in text
+    assert len(json.loads(js.read_text())["runs"]) == 1
+    report.write_latency(rec, tmp_path)
+    assert len(json.loads(js.read_text())["runs"]) == 2
+
+
+def test_frames_to_recover():
+    ref = np.full(100, 5.0)
+    err = ref.copy()
+    err[10:20] = 9.0
+    assert tracking_loss.frames_to_recover(err, ref, 10, 60) == 10
+    assert tracking_loss.frames_to_recover(ref, ref, 10, 60) == 0
+    err[:] = 9.0
+    assert tracking_loss.frames_to_recover(err, ref, 10, 60) is None
+
+
+def test_env_describes_machine():
+    d = env.describe_run("cmd")
+    assert d["command"] == "cmd" and d["cpu"]["logical_cores"] >= 1
+    assert "numpy" in d["versions"] and d["date"].endswith("Z")
+    assert env.parse_cores("0,1") == [0, 1] and env.parse_cores("") is None
+
+
+def test_cli_has_all_subcommands():
+    from bpg.bench import cli
+
+    p = argparse.ArgumentParser()
+    cli.add_arguments(p)
+    for sub in ("latency", "soak", "fuzz", "tracking-loss", "install-size"):
+        args = p.parse_args([sub])
+        assert args._bench_module.startswith("bpg.bench.")
+
+
+def test_install_size_closure():
+    from bpg.bench import install_size
+
+    names = {d.metadata["Name"].lower() for d in install_size.closure()}
+    assert {"onnxruntime", "numpy"} <= names
+    assert "torch" not in names
