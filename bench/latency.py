@@ -343,6 +343,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rounds", type=int, default=50, help="interleaving rounds per phase")
     parser.add_argument("--cores", default="0,1",
                         help="cores to pin to: '0' (1-thread phase only) or '0,1' (both)")
+    parser.add_argument("--threads", default="1,2",
+                        help="phases to run: 1 (first core, 1 thread), 2 (all --cores, 2 "
+                             "threads) or both")
     parser.add_argument("--modes", default="ort,step,torch-eager,torch-inference")
     parser.add_argument("--cache", default=None, help="motion cache (default: ./cache)")
     parser.add_argument("--standin", action="store_true",
@@ -372,7 +375,9 @@ def run(args: argparse.Namespace) -> int:
     models = prepare_models(names, work, force_standin=args.standin, reuse=args.reuse)
     inputs_desc, pool, stream = benchmark_inputs(Path(args.cache or DEFAULT_CACHE))
     _, est_src = estimator_class()
-    phases = [(cores[:1], 1)] + ([(cores, 2)] if len(cores) >= 2 else [])
+    want = {int(t) for t in str(args.threads).split(",") if t.strip()}
+    phases = ([(cores[:1], 1)] if 1 in want else []) + (
+        [(cores, 2)] if len(cores) >= 2 and 2 in want else [])
     results: dict[str, dict] = {}
     setup: dict[str, float] = {}
     peaks: dict[int, dict] = {}
