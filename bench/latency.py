@@ -33,7 +33,14 @@ import numpy as np
 
 from . import env
 from .data import benchmark_inputs
-from .models import MODEL_NAMES, SHIPPED_FP32, SHIPPED_INT8, BenchModel, prepare_models
+from .models import (
+    MODEL_NAMES,
+    SHIPPED_FP32,
+    SHIPPED_INT8,
+    BenchModel,
+    default_model_names,
+    prepare_models,
+)
 from .roofline import count_flops, measure_bandwidth, measure_peak
 from .timing import Samples, summarize, time_block
 
@@ -269,6 +276,10 @@ def ratios(res: dict[str, dict], threads: int) -> list[dict[str, Any]]:
          f"avatarposer/ort/{t}"),
         ("paper: torch eager vs onnxruntime", f"paper/torch-eager/{t}", f"paper/ort/{t}"),
         ("edge: fp32 vs int8 (model only)", f"edge/ort/{t}", f"edge-int8/ort/{t}"),
+        ("shipped: fp32 vs int8 (model only)", f"shipped/ort/{t}", f"shipped-int8/ort/{t}"),
+        ("shipped: fp32 vs int8 (step)", f"shipped/step/{t}", f"shipped-int8/step/{t}"),
+        ("shipped vs random-weight edge (step)", f"shipped/step/{t}", f"edge/step/{t}"),
+        ("shipped: step vs model only", f"shipped/step/{t}", f"shipped/ort/{t}"),
         ("edge: fp32 vs int8 (step)", f"edge/step/{t}", f"edge-int8/step/{t}"),
         ("edge: step vs model only", f"edge/step/{t}", f"edge/ort/{t}"),
         ("edge-int8: step vs model only", f"edge-int8/step/{t}", f"edge-int8/ort/{t}"),
@@ -290,24 +301,31 @@ GOALS = (
 
 
 def goals(res: dict[str, dict], roof: dict[str, dict]) -> list[dict[str, Any]]:
+    """The goals, judged on the shipped files when they were timed, else on edge."""
     out = []
     for label, key, stat, limit in GOALS:
-        if key in res:
-            v = res[key][stat]
-            out.append({"goal": label, "value": v, "limit": limit, "met": v <= limit})
+        for prefix, tag in (("shipped", " [shipped file]"), ("edge", "")):
+            k = key.replace("edge", prefix, 1)
+            if k in res:
+                v = res[k][stat]
+                out.append({"goal": label + tag, "value": v, "limit": limit,
+                            "met": v <= limit})
     for label, a, b, need in (
         ("edge >= 5x faster than AvatarPoser (step, 1 core)", "avatarposer/step/1t",
          "edge/step/1t", 5.0),
+        ("shipped >= 5x faster than AvatarPoser (step, 1 core)", "avatarposer/step/1t",
+         "shipped/step/1t", 5.0),
         ("edge onnxruntime >= 2x faster than torch eager (1 core)", "edge/torch-eager/1t",
          "edge/ort/1t", 2.0),
     ):
         r = _ratio(res, a, b)
         if r is not None:
             out.append({"goal": label, "value": r, "limit": need, "met": r >= need})
-    if "edge" in roof and "achieved_fraction_1t" in roof["edge"]:
-        f = roof["edge"]["achieved_fraction_1t"]
-        out.append({"goal": "edge achieves >= 60 % of its compute floor (model only, 1 core)",
-                    "value": f, "limit": 0.6, "met": f >= 0.6})
+    for name in ("shipped", "edge"):
+        if name in roof and "achieved_fraction_1t" in roof[name]:
+            f = roof[name]["achieved_fraction_1t"]
+            out.append({"goal": f"{name} achieves >= 60 % of its compute floor (model only, "
+                                "1 core)", "value": f, "limit": 0.6, "met": f >= 0.6})
     return out
 
 
@@ -334,8 +352,9 @@ def roofline(models: dict[str, BenchModel], res: dict[str, dict], peaks: dict[in
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--models", default=",".join(MODEL_NAMES),
-                        help=f"comma list from {', '.join(MODEL_NAMES)}")
+    parser.add_argument("--models", default=None,
+                        help=f"comma list from {', '.join(MODEL_NAMES)} (default: the first "
+                             "four, plus shipped / shipped-int8 if runtime/assets has them)")
     parser.add_argument("--frames", type=int, default=10000, help="timed frames per variant")
     parser.add_argument("--paper-frames", type=int, default=200,
                         help="timed frames per BPG-paper variant (it is ~1000x slower)")
@@ -362,7 +381,8 @@ def run(args: argparse.Namespace) -> int:
     from .data import DEFAULT_CACHE
     from .report import write_latency
 
-    names = [m.strip() for m in args.models.split(",") if m.strip()]
+    names = [m.strip() for m in (args.models or ",".join(default_model_names())).split(",")
+             if m.strip()]
     bad = [m for m in names if m not in MODEL_NAMES]
     if bad:
         raise SystemExit(f"unknown models {bad}; choose from {MODEL_NAMES}")
@@ -403,17 +423,19 @@ def run(args: argparse.Namespace) -> int:
     roof = roofline(models, results, peaks, bw)
     profiles: dict[str, Any] = {}
     if not args.no_profile:
-        for name in ("edge", "edge-int8", "avatarposer"):
+        for name in ("edge", "edge-int8", "avatarposer", "shipped", "shipped-int8"):
             if name in models:
                 profiles[f"{name}/ort/1t"] = profile_ort(models[name].onnx_path, 1, pool, 2000)
-        if "edge" in models and "step" in modes:
-            profiles["edge/step/1t"] = profile_step(models["edge"].onnx_path, 1, stream, 2000)
+        step_model = "shipped" if "shipped" in models else "edge"
+        if step_model in models and "step" in modes:
+            profiles[f"{step_model}/step/1t"] = profile_step(models[step_model].onnx_path, 1,
+                                                             stream, 2000)
     from .data import real_test_sequences, synthetic_sequence
 
     seqs = real_test_sequences(Path(args.cache or DEFAULT_CACHE), limit=8) or [
         synthetic_sequence()]
     throughput = {}
-    for name in ("edge", "edge-int8", "avatarposer"):
+    for name in ("edge", "edge-int8", "avatarposer", "shipped", "shipped-int8"):
         if name in models:
             throughput[name] = sequence_throughput(models[name].onnx_path, seqs, 1)
     shipped = {p.name: os.path.getsize(p) for p in (SHIPPED_FP32, SHIPPED_INT8) if p.is_file()}

@@ -29,7 +29,7 @@ from bpg.runtime.skeleton import NUM_JOINTS, PARENTS
 
 log = logging.getLogger("bpg.bench")
 
-MODEL_NAMES = ("edge", "edge-int8", "paper", "avatarposer")
+MODEL_NAMES = ("edge", "edge-int8", "paper", "avatarposer", "shipped", "shipped-int8")
 SHIPPED_FP32 = Path(__file__).resolve().parent.parent / "runtime" / "assets" / "bpg_edge.onnx"
 SHIPPED_INT8 = SHIPPED_FP32.with_name("bpg_edge_int8.onnx")
 
@@ -68,6 +68,21 @@ class BenchModel:
     @property
     def file_bytes(self) -> int:
         return os.path.getsize(self.onnx_path)
+
+
+def onnx_params(path: Path) -> int:
+    """Number of weight values stored in an ONNX file (its initialisers)."""
+    import onnx
+
+    return int(sum(int(np.prod(i.dims)) for i in onnx.load(str(path)).graph.initializer))
+
+
+def default_model_names() -> list[str]:
+    """The four compared networks, plus the shipped file(s) when present."""
+    names = ["edge", "edge-int8", "paper", "avatarposer"]
+    names += [n for n, p in (("shipped", SHIPPED_FP32), ("shipped-int8", SHIPPED_INT8))
+              if p.is_file()]
+    return names
 
 
 def registry_available() -> bool:
@@ -249,7 +264,15 @@ def prepare_models(names: list[str], workdir: Path, seed: int = 0,
     """
     workdir.mkdir(parents=True, exist_ok=True)
     out: dict[str, BenchModel] = {}
-    bases = sorted({n.removesuffix("-int8") for n in names}, key=MODEL_NAMES.index)
+    for name, path in (("shipped", SHIPPED_FP32), ("shipped-int8", SHIPPED_INT8)):
+        if name in names:
+            if not path.is_file():
+                raise FileNotFoundError(f"{path}: no shipped model to benchmark")
+            out[name] = BenchModel(name, path, None, "shipped",
+                                   "int8" if name.endswith("int8") else "fp32",
+                                   onnx_params(path), 0.0)
+    names_built = [n for n in names if not n.startswith("shipped")]
+    bases = sorted({n.removesuffix("-int8") for n in names_built}, key=MODEL_NAMES.index)
     for base in bases:
         t0 = time.perf_counter()
         if force_standin:
