@@ -36,7 +36,7 @@ from bpg.runtime.metadata import BANDAI_LICENCE, ModelMetadata  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 CACHE = REPO / "cache"
-SHIPPED = REPO / "runtime" / "assets" / "bpg_edge.onnx"
+SHIPPED = Path(os.environ.get("BPG_EDGE_ONNX", REPO / "runtime" / "assets" / "bpg_edge.onnx"))
 
 
 def _rest() -> np.ndarray:
