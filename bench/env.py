@@ -51,6 +51,15 @@ def cpu_info() -> dict[str, Any]:
     }
 
 
+def cache_bytes() -> int | None:
+    """Last-level cache size as /proc/cpuinfo reports it ("cache size"), bytes."""
+    text = cpu_info().get("cache", "")
+    parts = text.split()
+    if len(parts) == 2 and parts[0].isdigit():
+        return int(parts[0]) * {"KB": 1024, "MB": 2**20}.get(parts[1].upper(), 1)
+    return None
+
+
 def versions() -> dict[str, str]:
     """Versions of the interpreter and of the numerical packages (absent ones omitted)."""
     from importlib import metadata

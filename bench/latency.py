@@ -330,22 +330,35 @@ def goals(res: dict[str, dict], roof: dict[str, dict]) -> list[dict[str, Any]]:
 
 
 def roofline(models: dict[str, BenchModel], res: dict[str, dict], peaks: dict[int, dict],
-             bw: dict[str, float]) -> dict[str, dict]:
+             bw: dict[str, float], cache_bytes: int | None = None) -> dict[str, dict]:
+    """Compute and memory floors per model and the fraction of them achieved (model only).
+
+    The memory floor (weight bytes / large-array copy bandwidth) applies only to a model whose
+    weights do not fit in the last-level cache (``cache_bytes``); a cache-resident model is
+    judged on its compute floor.
+    """
+    if cache_bytes is None:
+        cache_bytes = env.cache_bytes()
     out = {}
     for name, bm in models.items():
         c = count_flops(bm.onnx_path)
-        row: dict[str, Any] = {**c, "file_bytes": bm.file_bytes, "params": bm.params}
+        resident = cache_bytes is not None and c["weight_bytes"] < cache_bytes
+        row: dict[str, Any] = {**c, "file_bytes": bm.file_bytes, "params": bm.params,
+                               "llc_bytes": cache_bytes, "weights_fit_in_llc": resident}
         for t, pk in peaks.items():
             key = f"{name}/ort/{t}t"
             compute_floor = c["flops"] / pk["peak"] * 1e6
-            mem_floor = c["weight_bytes"] / bw["read"] * 1e6
+            mem_floor = c["weight_bytes"] / bw["copy"] * 1e6
             row[f"compute_floor_us_{t}t"] = compute_floor
             row[f"memory_floor_us_{t}t"] = mem_floor
-            row[f"bound_{t}t"] = "memory" if mem_floor > compute_floor else "compute"
+            memory_bound = not resident and mem_floor > compute_floor
+            row[f"bound_{t}t"] = "memory" if memory_bound else (
+                "compute (weights cache-resident)" if resident else "compute")
             if key in res:
                 p50 = res[key]["p50_us"]
                 row[f"achieved_fraction_{t}t"] = compute_floor / p50
-                row[f"achieved_of_roofline_{t}t"] = max(compute_floor, mem_floor) / p50
+                floor = max(compute_floor, mem_floor) if memory_bound else compute_floor
+                row[f"achieved_of_roofline_{t}t"] = floor / p50
                 row[f"achieved_gflops_{t}t"] = c["flops"] / p50 / 1e3
         out[name] = row
     return out
@@ -374,6 +387,39 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="reuse ONNX files already exported into --workdir")
     parser.add_argument("--out", default="bench/results", help="results directory")
     parser.add_argument("--no-profile", action="store_true", help="skip the profiles")
+    parser.add_argument("--rerender", action="store_true",
+                        help="recompute floors, ratios and goals of the stored runs with this "
+                             "code (model files from each run, or --workdir) and rewrite "
+                             "latency.md; measures nothing")
+
+
+def rerender(out: Path, workdir: str | None) -> Path:
+    """Recompute the derived tables of every stored run from its raw results."""
+    from bpg.runtime.io_utils import atomic_write_text
+
+    from .report import latency_markdown
+
+    js = out / "latency.json"
+    data = json.loads(js.read_text())
+    for rec in data["runs"]:
+        models = {}
+        for n, m in rec["models"].items():
+            path = Path(m.get("path") or Path(workdir or ".") / f"{n}.onnx")
+            if n.startswith("shipped"):
+                path = SHIPPED_FP32 if n == "shipped" else SHIPPED_INT8
+            if path.is_file():
+                m["path"] = str(path)
+                models[n] = BenchModel(n, path, None, m["source"], m["precision"],
+                                       m["params"], m["export_s"])
+        peaks = {int(t): v for t, v in rec["peak_flops"].items()}
+        llc = env.cache_bytes()
+        rec["roofline"] = roofline(models, rec["results"], peaks, rec["bandwidth"], llc)
+        rec["ratios"] = [r for p in rec["phases"] for r in ratios(rec["results"], p["threads"])]
+        rec["goals"] = goals(rec["results"], rec["roofline"])
+    atomic_write_text(js, json.dumps(data, indent=1, default=float) + "\n")
+    md = out / "latency.md"
+    atomic_write_text(md, latency_markdown(data["runs"]))
+    return md
 
 
 def run(args: argparse.Namespace) -> int:
@@ -381,6 +427,9 @@ def run(args: argparse.Namespace) -> int:
     from .data import DEFAULT_CACHE
     from .report import write_latency
 
+    if args.rerender:
+        print(f"rewrote {rerender(Path(args.out), args.workdir)}")
+        return 0
     names = [m.strip() for m in (args.models or ",".join(default_model_names())).split(",")
              if m.strip()]
     bad = [m for m in names if m not in MODEL_NAMES]
@@ -446,7 +495,8 @@ def run(args: argparse.Namespace) -> int:
         "inputs": inputs_desc,
         "estimator": est_src,
         "models": {n: {"source": m.source, "precision": m.precision, "params": m.params,
-                       "file_bytes": m.file_bytes, "export_s": m.export_s}
+                       "file_bytes": m.file_bytes, "export_s": m.export_s,
+                       "path": str(m.onnx_path)}
                    for n, m in models.items()},
         "shipped_files": shipped,
         "frames": args.frames, "paper_frames": args.paper_frames, "rounds": args.rounds,

@@ -99,8 +99,9 @@ def _latency_run(rec: dict[str, Any]) -> list[str]:
           + "; ".join(f"{t} thread(s): {v['peak'] / 1e9:.1f} GFLOP/s (onnxruntime "
                       f"{v['onnxruntime'] / 1e9:.1f}, torch {v.get('torch', 0) / 1e9:.1f})"
                       for t, v in pk.items())
-          + f"; memory: copy {bw['copy'] / 1e9:.1f} GB/s (read+write), read "
-            f"{bw['read'] / 1e9:.1f} GB/s (one thread, {bw['array_bytes'] / 2**20:.0f} MiB).",
+          + f"; memory: copy {bw['copy'] / 1e9:.1f} GB/s (read+write counted; the memory "
+            f"floor uses this), reduction {bw['read'] / 1e9:.1f} GB/s (one thread, "
+            f"{bw['array_bytes'] / 2**20:.0f} MiB arrays).",
           "",
           "| run | model | MFLOP/frame | weight MB | compute floor 1t (µs) | memory floor "
           "(µs) | bound | achieved GFLOP/s 1t | achieved / compute floor 1t | achieved / "
@@ -110,11 +111,14 @@ def _latency_run(rec: dict[str, Any]) -> list[str]:
         roofl = r.get("achieved_of_roofline_1t")
         L.append(
             f"| {run} | {name} | {r['flops'] / 1e6:.2f} | {r['weight_bytes'] / 1e6:.2f} | "
-            f"{_f(r.get('compute_floor_us_1'), 2)} | {_f(r.get('memory_floor_us_1'), 2)} | "
-            f"{r.get('bound_1', '')} | {_f(r.get('achieved_gflops_1t'), 2)} | "
+            f"{_f(r.get('compute_floor_us_1t'), 2)} | {_f(r.get('memory_floor_us_1t'), 2)} | "
+            f"{r.get('bound_1t', '')} | {_f(r.get('achieved_gflops_1t'), 2)} | "
             f"{_f(100 * frac if frac is not None else None)} % | "
             f"{_f(100 * roofl if roofl is not None else None)} % |")
-    L += ["", "int8 rows count integer multiply-adds against the fp32 peak.", "",
+    L += ["", "int8 rows count integer multiply-adds against the fp32 peak. The memory floor "
+          "(weights / DRAM read bandwidth) binds only models whose weights exceed the "
+          "last-level cache that /proc/cpuinfo reports; smaller models are judged on the "
+          "compute floor.", "",
           "#### Goals", "", "| run | goal | measured | limit | met |", "|---|---|---|---|---|"]
     for g in rec["goals"]:
         L.append(f"| {run} | {g['goal']} | {g['value']:.3g} | {g['limit']:.3g} | "

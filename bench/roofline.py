@@ -147,7 +147,8 @@ def measure_peak(threads: int, n: int = 1024, repeats: int = 3) -> dict[str, flo
 
 
 def measure_bandwidth(mbytes: int = 256, repeats: int = 5) -> dict[str, float]:
-    """Large-array copy bandwidth (B/s, read + write counted) from one thread (numpy)."""
+    """Large-array copy bandwidth (B/s, read + write counted) from one thread (numpy), and a
+    one-thread reduction rate (which may be compute-limited; for reference only)."""
     src = np.ones(mbytes * 2**20 // 8, dtype=np.float64)
     dst = np.empty_like(src)
     np.copyto(dst, src)
