@@ -152,7 +152,10 @@ class PoseServer:
         infos = socket.getaddrinfo(self.host, self.port, type=socket.SOCK_STREAM)
         family, _, _, _, addr = infos[0]
         ls = socket.socket(family, socket.SOCK_STREAM)
-        ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        if sys.platform == "win32":  # there SO_REUSEADDR would let another process share it
+            ls.setsockopt(socket.SOL_SOCKET, socket.SO_EXCLUSIVEADDRUSE, 1)
+        else:  # rebind at once after a restart (TIME_WAIT)
+            ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         ls.bind(addr)
         ls.listen(64)
         ls.setblocking(False)
@@ -532,14 +535,14 @@ def run(args: argparse.Namespace) -> int:
     server = PoseServer(factory, args.host, args.port, max_sessions=args.max_sessions,
                         idle_timeout=args.idle_timeout, convention=args.convention)
     try:
-        server.preload(1 if args.no_preload else args.max_sessions)
-    except (OSError, ValueError) as e:
-        print(f"bpg serve: cannot load model {args.model}: {e}", file=sys.stderr)
-        return 2
-    try:
         host, port = server.start()
     except OSError as e:
         print(f"bpg serve: cannot listen on {args.host}:{args.port}: {e}", file=sys.stderr)
+        return 2
+    try:  # connections arriving meanwhile wait in the listen backlog
+        server.preload(1 if args.no_preload else args.max_sessions)
+    except (OSError, ValueError) as e:
+        print(f"bpg serve: cannot load model {args.model}: {e}", file=sys.stderr)
         return 2
 
     print(f"bpg serve: listening on {host}:{port} (wire v{wire.VERSION}, convention "
