@@ -19,9 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from . import wire
-from .io_utils import atomic_write_bytes
 from .rotations import matrix_to_quat
-from .skeleton import JOINT_NAMES
 from .wire import ErrorCode
 
 DEFAULT_PORT = wire.DEFAULT_PORT
@@ -192,11 +190,10 @@ def run(args: argparse.Namespace) -> int:
             return 1
     arrays = replies_to_arrays(replies)
     fps = output_fps(arrays["timestamps"], truth)
-    # the key set of `bpg run`'s pred.npz (run_cli.run writes it inline)
-    atomic_write_bytes(args.out, run_cli._npz_bytes(
-        joints=arrays["joints"], local_rot=arrays["local_rot"],
-        root_trans=arrays["root_trans"], joint_names=np.array(JOINT_NAMES), fps=np.array(fps),
-        timestamps=arrays["timestamps"], flags=arrays["flags"]))
+    run_cli.write_prediction(
+        args.out, joints=arrays["joints"], local_rot=arrays["local_rot"],
+        root_trans=arrays["root_trans"], timestamps=arrays["timestamps"],
+        flags=arrays["flags"], fps=fps)
     ms = rtt * 1000.0
     print(f"bpg client: wrote {args.out}: {len(replies)} frames; round trip ms p50 "
           f"{np.percentile(ms, 50):.3f} p99 {np.percentile(ms, 99):.3f} max {ms.max():.3f}")

@@ -100,10 +100,16 @@ def load_input(path: Path) -> tuple[dict, Motion | None]:
     return dev, None
 
 
-def _npz_bytes(**arrays) -> bytes:
+def write_prediction(path: Path, *, joints: np.ndarray, local_rot: np.ndarray,
+                     root_trans: np.ndarray, timestamps: np.ndarray, flags: np.ndarray,
+                     fps: float) -> None:
+    """Write the ``pred.npz`` of `bpg run` (and `bpg client`) atomically: one key set."""
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    return buf.getvalue()
+    np.savez_compressed(
+        buf, joints=joints, local_rot=local_rot, root_trans=root_trans,
+        joint_names=np.array(JOINT_NAMES), fps=np.array(fps), timestamps=timestamps,
+        flags=flags)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def run(args: argparse.Namespace) -> int:
@@ -129,10 +135,9 @@ def run(args: argparse.Namespace) -> int:
     dt = np.diff(res.timestamps)
     fps = float(truth.fps) if truth is not None else (
         float(1.0 / np.median(dt)) if len(dt) else float(est.fps))
-    atomic_write_bytes(args.out, _npz_bytes(
-        joints=res.joints, local_rot=res.local_quat, root_trans=res.root_trans,
-        joint_names=np.array(JOINT_NAMES), fps=np.array(fps), timestamps=res.timestamps,
-        flags=res.flags))
+    write_prediction(args.out, joints=res.joints, local_rot=res.local_quat,
+                     root_trans=res.root_trans, timestamps=res.timestamps, flags=res.flags,
+                     fps=fps)
     print(f"wrote {args.out}: {len(res)} frames at {fps:.3g} fps "
           f"(model {est.metadata.config!r}, {est.fps:g} fps, window {est.window})")
     if args.bvh_out is not None:
