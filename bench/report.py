@@ -115,8 +115,13 @@ def _latency_run(rec: dict[str, Any]) -> list[str]:
             f"{r.get('bound_1t', '')} | {_f(r.get('achieved_gflops_1t'), 2)} | "
             f"{_f(100 * frac if frac is not None else None)} % | "
             f"{_f(100 * roofl if roofl is not None else None)} % |")
+    if any((r.get("achieved_fraction_1t") or 0) > 1 for r in rec["roofline"].values()):
+        L += ["", "**A fraction above 100 % means the measured peak of this run is an "
+              "underestimate** (the GEMM peak was measured while other processes loaded the "
+              "machine; runs before this code change timed one 0.5 s average instead of the "
+              "best single call)."]
     L += ["", "int8 rows count integer multiply-adds against the fp32 peak. The memory floor "
-          "(weights / DRAM read bandwidth) binds only models whose weights exceed the "
+          "(weights / copy bandwidth) binds only models whose weights exceed the "
           "last-level cache that /proc/cpuinfo reports; smaller models are judged on the "
           "compute floor.", "",
           "#### Goals", "", "| run | goal | measured | limit | met |", "|---|---|---|---|---|"]

@@ -103,24 +103,30 @@ def _gemm_model(n: int) -> bytes:
     return model.SerializeToString()
 
 
-def _best_rate(fn, flops: float, repeats: int, min_s: float = 0.5) -> float:
+def _best_rate(fn, flops: float, calls: int, threads: int) -> dict[str, float]:
+    """Best per-call rate over ``calls`` calls, by wall time and by CPU time.
+
+    Best-of-N single calls (each ~10-50 ms) rather than one long average: on a shared machine
+    some calls run unpreempted, so the best call approaches the unloaded peak. The CPU-time
+    rate (flops per CPU second of the process, times the thread count) is robust to
+    preemption but not to SMT-sibling contention; both are reported, the wall rate is used.
+    """
     fn()  # warm-up
-    best = 0.0
-    for _ in range(repeats):
+    best_wall = best_cpu = 0.0
+    for _ in range(calls):
+        c0 = time.process_time()
         t0 = time.perf_counter()
-        k = 0
-        while True:
-            fn()
-            k += 1
-            dt = time.perf_counter() - t0
-            if dt >= min_s:
-                break
-        best = max(best, flops * k / dt)
-    return best
+        fn()
+        dt = time.perf_counter() - t0
+        dc = time.process_time() - c0
+        best_wall = max(best_wall, flops / dt)
+        if dc > 0:
+            best_cpu = max(best_cpu, flops / (dc / threads))
+    return {"wall": best_wall, "cpu": best_cpu}
 
 
-def measure_peak(threads: int, n: int = 1024, repeats: int = 3) -> dict[str, float]:
-    """Best sustained fp32 GEMM rate (FLOP/s) of onnxruntime and torch with ``threads``."""
+def measure_peak(threads: int, n: int = 1024, calls: int = 40) -> dict[str, float]:
+    """Best fp32 GEMM rate (FLOP/s) of onnxruntime and torch with ``threads`` threads."""
     import onnxruntime as ort
 
     rng = np.random.default_rng(0)
@@ -131,18 +137,20 @@ def measure_peak(threads: int, n: int = 1024, repeats: int = 3) -> dict[str, flo
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
     sess = ort.InferenceSession(_gemm_model(n), so, providers=["CPUExecutionProvider"])
-    out = {"onnxruntime": _best_rate(lambda: sess.run(None, {"a": a, "b": b}), flops, repeats)}
+    r = _best_rate(lambda: sess.run(None, {"a": a, "b": b}), flops, calls, threads)
+    out = {"onnxruntime": r["wall"], "onnxruntime_cpu_time_rate": r["cpu"]}
     try:
         import torch
 
         prev = torch.get_num_threads()
         torch.set_num_threads(threads)
         ta, tb = torch.from_numpy(a), torch.from_numpy(b)
-        out["torch"] = _best_rate(lambda: torch.mm(ta, tb), flops, repeats)
+        r = _best_rate(lambda: torch.mm(ta, tb), flops, calls, threads)
+        out["torch"], out["torch_cpu_time_rate"] = r["wall"], r["cpu"]
         torch.set_num_threads(prev)
     except ImportError:
         pass
-    out["peak"] = max(out.values())
+    out["peak"] = max(out.get("onnxruntime", 0.0), out.get("torch", 0.0))
     return out
 
 
