@@ -2,10 +2,12 @@
 
 For each test sequence (cache + ``models/data_split/bandai_test.txt``) and each side, the
 controller is marked invalid (``valid[:, side] = False``; its reported pose is replaced by
-NaN, as a lost device would give) from frame ``s0`` for ``d`` seconds, where
-``s0 = max(2 s + window, T / 3)``. The same sequence without loss is the reference. Per-frame
-MPJPE (cm, 22 joints, world positions of ``estimate_sequence``, which equals a loop of
-``step``) is compared:
+NaN, as a lost device would give) from frame ``s0 = window + 1 s`` (past the stream-start
+padding, with a settled reference) for ``d`` seconds; a duration is run on a sequence only if
+the loss and the 3 s horizon after it fit (the Bandai test takes are mostly 3-8 s long, so
+the 3 s loss has fewer sequences; the count is in every row). The same sequence without
+loss is the reference. Per-frame MPJPE (cm, 22 joints, world positions of
+``estimate_sequence``, which equals a loop of ``step``) is compared:
 
 - during: mean MPJPE over the lost frames (and the no-loss MPJPE on the same frames);
 - after: mean MPJPE over the 1 s after tracking returns (and the reference on those frames);
@@ -54,7 +56,7 @@ def run_sequence(est, seq, durations=DURATIONS) -> list[dict[str, Any]]:
     dev = seq.devices
     ref = est.estimate_sequence(t, dev[:, 0], dev[:, 1], dev[:, 2])
     err_ref = mpjpe_cm(ref.joints, seq.joints)
-    s0 = max(int(2 * fps) + est.window, seq.num_frames // 3)
+    s0 = est.window + int(round(fps))
     horizon = int(HORIZON_S * fps)
     rows = []
     for d in durations:
@@ -110,7 +112,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", default=None,
                         help="ONNX model (default: shipped, else a random-weight edge)")
     parser.add_argument("--cache", default=None, help="motion cache (default ./cache)")
-    parser.add_argument("--sequences", type=int, default=20, help="test sequences at most")
+    parser.add_argument("--sequences", type=int, default=60, help="test sequences at most")
     parser.add_argument("--out", default="bench/results")
 
 
@@ -124,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     desc = env.describe_run()
     model, src = resolve_model(args.model, Path(tempfile.mkdtemp(prefix="bpg-tl-")))
     seqs = real_test_sequences(Path(args.cache or DEFAULT_CACHE), limit=args.sequences,
-                               min_frames=300)
+                               min_frames=160)
     if not seqs:
         print("tracking-loss: no test sequences (need cache/bandai and the test split)")
         return 2
