@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import enum
 import math
+from bisect import bisect_right
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,17 +33,22 @@ import numpy as np
 
 from .conventions import Calibration, Convention, get_convention
 from .features import FEATURE_DIM, canonicalize_window, frame_features
-from .kinematics import forward_kinematics, rest_positions
+from .kinematics import LevelFK, forward_kinematics, rest_positions
 from .metadata import MetadataError, ModelMetadata
 from .resample import TimestampError, check_timestamps, interpolate_poses
 from .rotations import (
     heading_angle,
     matrix_to_6d,
     matrix_to_quat,
+    matrix_to_quat_1,
+    matrix_to_quat_n,
     orthonormality_error,
     quat_slerp,
+    quat_slerp_1,
     quat_to_matrix,
+    quat_to_matrix_1,
     sixd_to_matrix,
+    sixd_to_matrix_n,
     yaw_matrix,
 )
 from .skeleton import NUM_JOINTS, SENSOR_JOINTS
@@ -231,6 +237,31 @@ def parse_poses(x, what: str, num: int | None = None) -> tuple[np.ndarray, np.nd
     return rot, pos, ok
 
 
+def _parse_fast(x) -> tuple[list[float], list[float]] | None:
+    """The common case of :func:`parse_poses` for one pose, in Python floats: a finite,
+    in-range, near-unit 7-vector (float ndarray or list of floats) -> (9 rotation floats
+    row-major, 3 position floats). None for anything else (parse_poses then decides)."""
+    if type(x) is np.ndarray:
+        if x.shape != (7,) or x.dtype.kind != "f":
+            return None
+        v = x.tolist()
+    elif type(x) is list and len(x) == 7 and all(type(e) is float for e in x):
+        v = x
+    else:
+        return None
+    px, py, pz, w, qx, qy, qz = v
+    if not math.isfinite(px + py + pz + w + qx + qy + qz):
+        return None  # non-finite (or overflowing): the general path
+    if abs(math.sqrt(w * w + (qx * qx + qy * qy + qz * qz)) - 1.0) > QUAT_TOLERANCE * 0.5:
+        return None  # far from unit: the general path checks (and raises) exactly
+    if max(abs(px), abs(py), abs(pz)) > MAX_POSITION:
+        return None
+    return quat_to_matrix_1(w, qx, qy, qz), [px, py, pz]
+
+
+_EYE9 = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+
+
 def _as_valid(valid, n: int | None) -> np.ndarray:
     v = np.asarray(valid)
     shape = (3,) if n is None else (n, 3)
@@ -346,6 +377,14 @@ def _ticks_before(t: np.ndarray, t0: float, fps: float) -> np.ndarray:
     return np.where(t0 + k / fps < t, k + 1, k)
 
 
+def _ticks_before_1(t: float, t0: float, fps: float) -> int:
+    """:func:`_ticks_before` of one time, in Python floats (the same expressions)."""
+    k = max(math.ceil((t - t0) * fps), 0)
+    if k > 0 and t0 + (k - 1) / fps >= t:
+        k -= 1
+    return k + 1 if t0 + k / fps < t else k
+
+
 def _load_session(path: Path, threads: int, spinning: bool):
     import onnxruntime as ort
 
@@ -407,6 +446,9 @@ class PoseEstimator:
         self._in_name = self.metadata.input_name
         self._out_name = self.metadata.output_name
         self._filter = _TrackingFilter(off, self.tracking)
+        self._fast_key: tuple | None = None
+        self._win64 = np.empty((max(self.window, 1), FEATURE_DIM))
+        self._in32 = np.empty((1, max(self.window, 1), FEATURE_DIM), dtype=np.float32)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -415,7 +457,9 @@ class PoseEstimator:
         self._filter.reset()
         self._t0: float | None = None
         self._t_last: float | None = None
-        self._hist: list[tuple[float, np.ndarray, np.ndarray]] = []  # (t, quat (3,4), pos)
+        # (t, quat (3, 4), pos (3, 3), the same as 12 and 9 Python floats)
+        self._hist: list[tuple[float, np.ndarray, np.ndarray, list, list]] = []
+        self._hist_t: list[float] = []  # the times of _hist
         self._next_tick = 0
         self._last_tick: tuple[np.ndarray, np.ndarray] | None = None
         self._ticks = np.zeros((max(self.window - 1, 1), FEATURE_DIM))
@@ -427,6 +471,93 @@ class PoseEstimator:
         """Device poses in the convention (..., 3, 3, 3)/(..., 3, 3) -> bpg joint poses."""
         rot, pos = self.convention.to_bpg(rot, pos)
         return self.calibration.apply(rot, pos)
+
+    def _fast_setup(self) -> None:
+        """Per-frame constants of the fast path, rebuilt if the convention, calibration or
+        rest skeleton object was replaced."""
+        conv, cal = self.convention, self.calibration
+        key = (id(conv), id(conv.basis), id(cal), id(cal.head), id(cal.left), id(cal.right),
+               id(self.rest_offsets))
+        if key == self._fast_key:
+            return
+        b = np.asarray(conv.basis, dtype=np.float64)
+        diag = np.diag(b).copy()
+        self._conv_diag = diag if np.array_equal(b, np.diag(diag)) else None
+        self._conv_identity = bool(np.array_equal(b, np.eye(3)))
+        self._conv_signs = np.outer(diag, diag)
+        r_off, t_off = cal.stacked()
+        self._cal = (r_off.copy(), t_off[..., None].copy())
+        self._cal_identity = bool(np.array_equal(r_off, np.tile(np.eye(3), (3, 1, 1)))
+                                  and not t_off.any())
+        self._fk = LevelFK(self.rest_offsets)
+        self._fast_key = key
+
+    def _joint_poses_1(self, rot: np.ndarray, pos: np.ndarray):
+        """:meth:`_joint_poses` of one frame (3, 3, 3) / (3, 3) with the cached constants."""
+        if not self._conv_identity:
+            if self._conv_diag is None:
+                rot, pos = self.convention.to_bpg(rot, pos)
+            else:  # B R B and p B for a diagonal +-1 B: exact sign flips
+                rot, pos = rot * self._conv_signs, pos * self._conv_diag
+        if self._cal_identity:
+            return rot, pos
+        r_off, t_off = self._cal
+        return rot @ r_off, pos + (rot @ t_off)[..., 0]
+
+    def _interp_1(self, tq: float) -> tuple[list[float], list[float]]:
+        """:func:`interpolate_poses` of the history at one time: 12 quaternion floats (three
+        sensors) and 9 position floats."""
+        ht, hist = self._hist_t, self._hist
+        n = len(ht)
+        if n == 1:
+            return hist[0][3], hist[0][4]
+        i1 = min(max(bisect_right(ht, tq), 1), n - 1)
+        i0 = i1 - 1
+        w = min(max((tq - ht[i0]) / (ht[i1] - ht[i0]), 0.0), 1.0)
+        qa, qb = hist[i0][3], hist[i1][3]
+        pa, pb = hist[i0][4], hist[i1][4]
+        wa = 1 - w
+        p = [a * wa + b * w for a, b in zip(pa, pb, strict=True)]
+        q = (quat_slerp_1(qa[0:4], qb[0:4], w) + quat_slerp_1(qa[4:8], qb[4:8], w)
+             + quat_slerp_1(qa[8:12], qb[8:12], w))
+        return q, p
+
+    @staticmethod
+    def _rot_of(q12: list[float]) -> np.ndarray:
+        """Three quaternions (12 floats) -> (3, 3, 3) as quat_to_matrix."""
+        return np.array(quat_to_matrix_1(*q12[0:4]) + quat_to_matrix_1(*q12[4:8])
+                        + quat_to_matrix_1(*q12[8:12])).reshape(3, 3, 3)
+
+    @staticmethod
+    def _features_into(out: np.ndarray, rot: np.ndarray, pos: np.ndarray,
+                       prev_rot: np.ndarray, prev_pos: np.ndarray) -> None:
+        """:func:`frame_features` of one frame written into ``out`` (54,)."""
+        o = out.reshape(3, 6, 3)  # per sensor: R col 0, col 1, Rvel col 0, col 1, p, dp
+        rt = rot.transpose(0, 2, 1)
+        o[:, 0:2] = rt[:, 0:2]
+        o[:, 2:4] = (rt @ prev_rot)[:, 0:2]  # (prev^T R)^T
+        o[:, 4] = pos
+        np.subtract(pos, prev_pos, out=o[:, 5])
+
+    def _window_fast(self, current: np.ndarray) -> np.ndarray:
+        """:meth:`_window` into preallocated buffers: the (1, window, 54) float32 input."""
+        w = self.window
+        n = self._tick_count
+        win = self._win64[:w]
+        win[-1] = current
+        if w > 1:
+            if n == 0:
+                win[:-1] = current
+            else:
+                c = min(n, w - 1)
+                win[w - 1 - c:w - 1] = self._ticks[w - 1 - c:]
+                win[:w - 1 - c] = self._ticks[w - 1 - c]
+        hx, hz = float(current[12]), float(current[14])
+        win[:, 12::18] -= hx
+        win[:, 14::18] -= hz
+        out = self._in32[:, :w]
+        out[0] = win
+        return out
 
     def _infer(self, win: np.ndarray) -> np.ndarray:
         out = self._session.run([self._out_name], {self._in_name: win[None]})[0]
@@ -488,68 +619,137 @@ class PoseEstimator:
         if self._t_last is not None and t <= self._t_last:
             raise TimestampError(f"timestamps must strictly increase: got {t!r} after "
                                  f"{self._t_last!r} (duplicate or out-of-order frame)")
-        v = _as_valid(valid, None)
-        rot = np.tile(np.eye(3), (3, 1, 1))
-        pos = np.zeros((3, 3))
-        ok = v.copy()
+        if type(valid) is tuple and len(valid) == 3 and all(type(b) is bool for b in valid):
+            v = valid
+        else:
+            v = tuple(_as_valid(valid, None).tolist())
+        self._fast_setup()
+        rots: list[float] = []
+        poss: list[float] = []
+        oks = [False, False, False]
         for s, x in enumerate((head, left, right)):
             if v[s]:
-                r, p, fin = parse_poses(x, _DEVICE_NAMES[s])
-                rot[s], pos[s], ok[s] = r[0], p[0], fin[0]
+                f = _parse_fast(x)
+                if f is None:
+                    r, p, fin = parse_poses(x, _DEVICE_NAMES[s])
+                    f = r[0].ravel().tolist(), p[0].tolist()
+                    oks[s] = bool(fin[0])
+                else:
+                    oks[s] = True
+                rots += f[0]
+                poss += f[1]
+            else:
+                rots += _EYE9
+                poss += (0.0, 0.0, 0.0)
         # ---- input accepted: from here on the state changes
-        rot, pos = self._joint_poses(rot, pos)
-        rot, pos, flags = self._filter.apply(t, rot, pos, ok)
-        quat = matrix_to_quat(rot)
-        rot = quat_to_matrix(quat)
+        rot, pos = self._joint_poses_1(np.array(rots).reshape(3, 3, 3),
+                                       np.array(poss).reshape(3, 3))
+        rot, pos, flags = self._filter.apply(t, rot, pos, np.array(oks))
+        # matrix -> quaternion -> matrix, as the batch path (re-orthonormalises)
+        rl = rot.ravel().tolist()
+        q12 = matrix_to_quat_1(rl[0:9]) + matrix_to_quat_1(rl[9:18]) + matrix_to_quat_1(rl[18:27])
+        rot = self._rot_of(q12)
+        p9 = pos.ravel().tolist()
         dt = 1.0 / self.fps
         if self._t0 is None:
             self._t0 = t
         elif t - self._t_last > GAP_SECONDS:
             flags |= PoseFlags.INPUT_GAP
-        self._hist.append((t, quat, pos))
-        ht = np.array([h[0] for h in self._hist])
-        hq = np.stack([h[1] for h in self._hist])
-        hp = np.stack([h[2] for h in self._hist])
-        n = int(_ticks_before(t, self._t0, self.fps)[0])
+        self._hist.append((t, np.array(q12).reshape(3, 4), pos, q12, p9))
+        self._hist_t.append(t)
+        n = _ticks_before_1(t, self._t0, self.fps)
         if n > self._next_tick:
             k0 = max(self._next_tick, n - max(self.window, 1))
-            ks = np.arange(k0, n)
-            tp, tq = interpolate_poses(ht, hp, hq, self._t0 + ks / self.fps)
-            tr = quat_to_matrix(tq)
-            if k0 == 0:
-                pr, pp = np.concatenate([tr[:1], tr[:-1]]), np.concatenate([tp[:1], tp[:-1]])
+            if n - k0 <= 4:
+                self._new_ticks_fast(k0, n)
             else:
-                if k0 == self._next_tick and self._last_tick is not None:
-                    r_prev, p_prev = self._last_tick
-                else:
-                    p_prev, q_prev = interpolate_poses(ht, hp, hq,
-                                                       self._t0 + (ks[:1] - 1) / self.fps)
-                    r_prev, p_prev = quat_to_matrix(q_prev)[0], p_prev[0]
-                pr = np.concatenate([r_prev[None], tr[:-1]])
-                pp = np.concatenate([p_prev[None], tp[:-1]])
-            self._push_ticks(frame_features(tr, tp, pr, pp))
-            self._last_tick = (tr[-1], tp[-1])
+                self._new_ticks(k0, n)
             self._next_tick = n
-        pp, pq = interpolate_poses(ht, hp, hq, np.array([t - dt]))
-        cur = frame_features(rot, pos, quat_to_matrix(pq[0]), pp[0])
+        pq, pp = self._interp_1(t - dt)
+        cur = np.empty(FEATURE_DIM)
+        self._features_into(cur, rot, pos, self._rot_of(pq), np.array(pp).reshape(3, 3))
         if self._tick_count < self.window - 1:
             flags |= PoseFlags.WARMING_UP
-        win = self._window(cur)
+        win = self._window_fast(cur)
         # prune history: keep the last frame at or before t - dt and everything after it
-        j = int(np.searchsorted(ht, t - dt, side="right")) - 1
+        j = bisect_right(self._hist_t, t - dt) - 1
         if j > 0:
             del self._hist[:j]
+            del self._hist_t[:j]
         self._t_last = t
-        local, bad = self._decode(self._infer(win)[None])
-        local = local[0]
-        if bad[0]:
-            flags |= PoseFlags.OUTPUT_HELD
-            local = self._last_good if self._last_good is not None else np.tile(
-                np.eye(3), (NUM_JOINTS, 1, 1))
-        else:
+        d6 = np.asarray(self._session.run([self._out_name], {self._in_name: win})[0],
+                        dtype=np.float64).reshape(NUM_JOINTS, 6)
+        fk = self._fk
+        if math.isfinite(d6.sum()):
+            if sixd_to_matrix_n(d6, out=fk.local) is None:  # a degenerate pair
+                fk.local_rot[:] = sixd_to_matrix(d6)
+            local = fk.local_rot.copy()
             self._last_good = local
-        q, joints, root = self._outputs(local, pos[HEAD])
-        return PoseResult(t, q, joints, root, flags)
+        else:
+            local, bad = self._decode(d6[None])
+            local = local[0]
+            if bad[0]:
+                flags |= PoseFlags.OUTPUT_HELD
+                local = self._last_good if self._last_good is not None else np.tile(
+                    np.eye(3), (NUM_JOINTS, 1, 1))
+            else:
+                self._last_good = local
+            fk.local_rot[:] = local
+        joints = fk.run().copy()
+        root = pos[HEAD] - joints[SENSOR_JOINTS[HEAD]]
+        joints += root
+        if not self._conv_identity:
+            if self._conv_diag is None:
+                local, joints = self.convention.from_bpg(local, joints)
+                _, root = self.convention.from_bpg(None, root)
+            else:
+                local, joints, root = (local * self._conv_signs, joints * self._conv_diag,
+                                       root * self._conv_diag)
+        return PoseResult(t, matrix_to_quat_n(local).astype(np.float32),
+                          joints.astype(np.float32), root.astype(np.float32), flags)
+
+    def _new_ticks_fast(self, k0: int, n: int) -> None:
+        """Features of model ticks k0..n-1 (a few), one at a time, pushed to the stream."""
+        t0, fps = self._t0, self.fps
+        if k0 == 0:
+            prev = None
+        elif k0 == self._next_tick and self._last_tick is not None:
+            prev = self._last_tick
+        else:
+            q, p = self._interp_1(t0 + (k0 - 1) / fps)
+            prev = (self._rot_of(q), np.array(p).reshape(3, 3))
+        feats = np.empty((n - k0, FEATURE_DIM))
+        for i, k in enumerate(range(k0, n)):
+            q, p = self._interp_1(t0 + k / fps)
+            cur = (self._rot_of(q), np.array(p).reshape(3, 3))
+            if prev is None:
+                prev = cur
+            self._features_into(feats[i], cur[0], cur[1], prev[0], prev[1])
+            prev = cur
+        self._push_ticks(feats)
+        self._last_tick = prev
+
+    def _new_ticks(self, k0: int, n: int) -> None:
+        """Features of model ticks k0..n-1, batched (after a long gap)."""
+        ht = np.array(self._hist_t)
+        hq = np.stack([h[1] for h in self._hist])
+        hp = np.stack([h[2] for h in self._hist])
+        ks = np.arange(k0, n)
+        tp, tq = interpolate_poses(ht, hp, hq, self._t0 + ks / self.fps)
+        tr = quat_to_matrix(tq)
+        if k0 == 0:
+            pr, pp = np.concatenate([tr[:1], tr[:-1]]), np.concatenate([tp[:1], tp[:-1]])
+        else:
+            if k0 == self._next_tick and self._last_tick is not None:
+                r_prev, p_prev = self._last_tick
+            else:
+                p_prev, q_prev = interpolate_poses(ht, hp, hq,
+                                                   self._t0 + (ks[:1] - 1) / self.fps)
+                r_prev, p_prev = quat_to_matrix(q_prev)[0], p_prev[0]
+            pr = np.concatenate([r_prev[None], tr[:-1]])
+            pp = np.concatenate([p_prev[None], tp[:-1]])
+        self._push_ticks(frame_features(tr, tp, pr, pp))
+        self._last_tick = (tr[-1], tp[-1])
 
     # ------------------------------------------------------------------ offline
     def estimate_sequence(self, timestamps, head, left, right,

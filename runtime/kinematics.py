@@ -62,3 +62,59 @@ def offsets_from_rest_positions(rest: np.ndarray) -> np.ndarray:
     for j in range(1, NUM_JOINTS):
         off[j] = rest[j] - rest[PARENTS[j]]
     return off
+
+
+def _tree_levels() -> list[tuple[slice, slice | np.ndarray]]:
+    """Joints by depth as (children, parents): slices where contiguous, else index arrays.
+    SMPL's joint order is breadth-first, so every level's children form one slice."""
+    depth = [0] * NUM_JOINTS
+    for j in range(1, NUM_JOINTS):
+        depth[j] = depth[PARENTS[j]] + 1
+    levels = []
+    for d in range(1, max(depth) + 1):
+        kids = [j for j in range(NUM_JOINTS) if depth[j] == d]
+        if kids != list(range(kids[0], kids[-1] + 1)):
+            raise AssertionError("joints of a tree level are not contiguous")
+        par = [PARENTS[j] for j in kids]
+        if par == list(range(par[0], par[0] + len(par))):
+            p: slice | np.ndarray = slice(par[0], par[0] + len(par))
+        elif len(set(par)) == 1:
+            p = slice(par[0], par[0] + 1)  # broadcasts over the level
+        else:
+            p = np.array(par)
+        levels.append((slice(kids[0], kids[-1] + 1), p))
+    return levels
+
+
+_LEVELS = _tree_levels()
+
+
+class LevelFK:
+    """Single-frame forward kinematics for the streaming runtime: 4x4 transforms, one batched
+    matmul per tree level (7 for SMPL-22) into preallocated buffers.
+
+    Write the local rotations into :attr:`local_rot` (a (22, 3, 3) view), call :meth:`run`,
+    read :attr:`positions` / :attr:`global_rot` (views, overwritten by the next call). Equals
+    :func:`forward_kinematics` for one frame to rounding (tested).
+    """
+
+    def __init__(self, offsets: np.ndarray) -> None:
+        offsets = np.asarray(offsets, dtype=np.float64)
+        if offsets.shape != (NUM_JOINTS, 3):
+            raise ValueError(f"offsets must be (22, 3), got {offsets.shape}")
+        self.local = np.zeros((NUM_JOINTS, 4, 4))
+        self.local[:, :3, 3] = offsets
+        self.local[:, 3, 3] = 1.0
+        self.local[:, :3, :3] = np.eye(3)
+        self.glob = np.empty_like(self.local)
+        self.local_rot = self.local[:, :3, :3]
+        self.global_rot = self.glob[:, :3, :3]
+        self.positions = self.glob[:, :3, 3]
+
+    def run(self) -> np.ndarray:
+        """Global transforms from :attr:`local_rot`; returns :attr:`positions`."""
+        loc, g = self.local, self.glob
+        g[0] = loc[0]
+        for kids, par in _LEVELS:
+            np.matmul(g[par], loc[kids], out=g[kids])
+        return self.positions

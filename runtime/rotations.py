@@ -14,6 +14,9 @@ Every function keeps the input dtype (float32 or float64) and is safe near ident
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+
 import numpy as np
 
 _EPS = {np.dtype(np.float32): 1e-6, np.dtype(np.float64): 1e-12}
@@ -275,3 +278,119 @@ def matrix_to_euler(m: np.ndarray, order: str) -> np.ndarray:
         a = np.where(lock, a_lock, a)
         c = np.where(lock, 0.0, c)
     return np.rad2deg(np.stack([a, b, c], axis=-1)).astype(m.dtype)
+
+
+# ------------------------------------------------------------------ per-frame fast paths
+# Used by the streaming runtime: one pose (Python floats) or a small fixed batch (numpy with
+# few temporaries). They compute the same expressions in the same order as the general
+# functions above (equal to ~1 ulp, tested) for finite input.
+
+def quat_to_matrix_1(w: float, x: float, y: float, z: float) -> list[float]:
+    """One quaternion -> its 3x3 matrix as 9 floats, row-major (as :func:`quat_to_matrix`)."""
+    n = math.sqrt(w * w + (x * x + y * y + z * z))
+    if n < 1e-12:
+        n = 1e-12
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]
+
+
+def matrix_to_quat_1(m: Sequence[float]) -> list[float]:
+    """One row-major 3x3 (9 floats) -> (w, x, y, z), w >= 0 (as :func:`matrix_to_quat`)."""
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = m
+    tr = m00 + m11 + m22
+    eps = 1e-12
+    if tr >= m00 and tr >= m11 and tr >= m22:
+        s = math.sqrt(max(1.0 + tr, 0.0)) * 2
+        d = max(s, eps)
+        q = [0.25 * s, (m21 - m12) / d, (m02 - m20) / d, (m10 - m01) / d]
+    elif m00 >= m11 and m00 >= m22:
+        s = math.sqrt(max(1.0 + m00 - m11 - m22, 0.0)) * 2
+        d = max(s, eps)
+        q = [(m21 - m12) / d, 0.25 * s, (m01 + m10) / d, (m02 + m20) / d]
+    elif m11 >= m22:
+        s = math.sqrt(max(1.0 - m00 + m11 - m22, 0.0)) * 2
+        d = max(s, eps)
+        q = [(m02 - m20) / d, (m01 + m10) / d, 0.25 * s, (m12 + m21) / d]
+    else:
+        s = math.sqrt(max(1.0 - m00 - m11 + m22, 0.0)) * 2
+        d = max(s, eps)
+        q = [(m10 - m01) / d, (m02 + m20) / d, (m12 + m21) / d, 0.25 * s]
+    w, x, y, z = q
+    n = max(math.sqrt(w * w + (x * x + y * y + z * z)), eps)
+    if w / n < 0:
+        n = -n
+    return [w / n, x / n, y / n, z / n]
+
+
+def quat_slerp_1(a: Sequence[float], b: Sequence[float], t: float) -> list[float]:
+    """One pair of unit quaternions (4 floats each), one weight (as :func:`quat_slerp`)."""
+    a0, a1, a2, a3 = a
+    b0, b1, b2, b3 = b
+    dot = a0 * b0 + (a1 * b1 + a2 * b2 + a3 * b3)
+    if dot < 0:
+        b0, b1, b2, b3 = -b0, -b1, -b2, -b3
+    if t == 0.0 or t == 1.0:  # the weights are exactly (1, 0) / (0, 1): no trigonometry
+        q0, q1, q2, q3 = (a0, a1, a2, a3) if t == 0.0 else (b0, b1, b2, b3)
+        n = math.sqrt(q0 * q0 + (q1 * q1 + q2 * q2 + q3 * q3))
+        return [q0 / n, q1 / n, q2 / n, q3 / n]
+    dot = min(abs(dot), 1.0)
+    theta = math.acos(dot)
+    sin_t = math.sin(theta)
+    if sin_t < 1e-6:
+        wa, wb = 1.0 - t, t
+    else:
+        wa, wb = math.sin((1.0 - t) * theta) / sin_t, math.sin(t * theta) / sin_t
+    q0, q1, q2, q3 = wa * a0 + wb * b0, wa * a1 + wb * b1, wa * a2 + wb * b2, wa * a3 + wb * b3
+    n = math.sqrt(q0 * q0 + (q1 * q1 + q2 * q2 + q3 * q3))
+    return [q0 / n, q1 / n, q2 / n, q3 / n]
+
+
+def matrix_to_quat_n(m: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) finite float64 -> (N, 4): :func:`matrix_to_quat`, vectorised for the common
+    case (trace the largest candidate); the other rows go through :func:`matrix_to_quat_1`."""
+    n = m.shape[0]
+    f = m.reshape(n, 9)
+    tr = f[:, 0] + f[:, 4] + f[:, 8]
+    s = np.sqrt(np.maximum(1.0 + tr, 0.0)) * 2
+    q = np.empty((n, 4))
+    np.multiply(s, 0.25, out=q[:, 0])
+    np.subtract(f[:, 7], f[:, 5], out=q[:, 1])
+    np.subtract(f[:, 2], f[:, 6], out=q[:, 2])
+    np.subtract(f[:, 3], f[:, 1], out=q[:, 3])
+    q[:, 1:] /= np.maximum(s, 1e-12)[:, None]
+    q /= np.maximum(np.sqrt(np.add.reduce(q * q, axis=-1)), 1e-12)[:, None]
+    other = np.flatnonzero(tr < f[:, ::4].max(axis=1))
+    for i in other.tolist():
+        q[i] = matrix_to_quat_1(f[i].tolist())
+    return q
+
+
+def sixd_to_matrix_n(d6: np.ndarray, out: np.ndarray | None = None) -> np.ndarray | None:
+    """(N, 6) finite float64 -> (N, 3, 3) as :func:`sixd_to_matrix`, or None if some pair is
+    degenerate (then call the general function). ``out`` (N, >=3, >=3) receives the matrix in
+    its top-left 3x3 block."""
+    eps = 1e-12
+    a1, a2 = d6[:, :3], d6[:, 3:]
+    n1 = np.sqrt(np.einsum("ij,ij->i", a1, a1))
+    if not n1.min() > eps:
+        return None
+    b1 = a1 / n1[:, None]
+    a2 = a2 - np.einsum("ij,ij->i", b1, a2)[:, None] * b1
+    n2 = np.sqrt(np.einsum("ij,ij->i", a2, a2))
+    if not n2.min() > eps:
+        return None
+    b2 = a2 / n2[:, None]
+    if out is None:
+        out = np.empty((len(d6), 3, 3))
+    out[:, :3, 0] = b1
+    out[:, :3, 1] = b2
+    c = out[:, :3, 2]
+    np.multiply(b1[:, 1], b2[:, 2], out=c[:, 0])
+    c[:, 0] -= b1[:, 2] * b2[:, 1]
+    np.multiply(b1[:, 2], b2[:, 0], out=c[:, 1])
+    c[:, 1] -= b1[:, 0] * b2[:, 2]
+    np.multiply(b1[:, 0], b2[:, 1], out=c[:, 2])
+    c[:, 2] -= b1[:, 1] * b2[:, 0]
+    return out

@@ -1,0 +1,102 @@
+"""The runtime's per-frame fast paths equal the general (batched) functions on random input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from bpg.runtime import rotations as R
+from bpg.runtime.estimator import _parse_fast, _ticks_before, _ticks_before_1, parse_poses
+from bpg.runtime.kinematics import LevelFK, forward_kinematics
+
+TOL = dict(rtol=1e-12, atol=1e-12)
+
+
+def _rotations(rng, n):
+    aa = rng.normal(size=(n, 3))
+    aa *= rng.uniform(0, np.pi, (n, 1)) / np.linalg.norm(aa, axis=-1, keepdims=True)
+    aa[: n // 8] *= 1e-9  # near identity
+    aa[n // 8: n // 4] *= np.pi / np.linalg.norm(aa[n // 8: n // 4], axis=-1, keepdims=True)
+    return R.axis_angle_to_matrix(aa)  # near pi: every Shepperd branch is taken
+
+
+def test_quaternion_conversions_one():
+    rng = np.random.default_rng(0)
+    m = _rotations(rng, 400)
+    for mi in m:
+        np.testing.assert_allclose(R.matrix_to_quat_1(mi.ravel().tolist()), R.matrix_to_quat(mi),
+                                   **TOL)
+    q = rng.normal(size=(400, 4)) * rng.uniform(0.5, 2.0, (400, 1))
+    for qi in q:
+        np.testing.assert_allclose(R.quat_to_matrix_1(*qi.tolist()),
+                                   R.quat_to_matrix(qi).ravel(), **TOL)
+
+
+@pytest.mark.parametrize("t", [0.0, 1.0, 0.3, 1e-9])
+def test_slerp_one(t):
+    rng = np.random.default_rng(1)
+    a = R.matrix_to_quat(_rotations(rng, 200))
+    b = R.matrix_to_quat(_rotations(rng, 200))
+    b[:20] = a[:20]  # equal
+    b[20:40] = -a[20:40]  # same rotation, other sign
+    b[40:60] = a[40:60] + 1e-9  # nearly equal
+    b /= np.linalg.norm(b, axis=-1, keepdims=True)
+    want = R.quat_slerp(a, b, np.full(len(a), t))
+    got = [R.quat_slerp_1(x.tolist(), y.tolist(), t) for x, y in zip(a, b, strict=True)]
+    np.testing.assert_allclose(got, want, **TOL)
+
+
+def test_batched_fast_paths():
+    rng = np.random.default_rng(2)
+    m = _rotations(rng, 1000)
+    np.testing.assert_allclose(R.matrix_to_quat_n(m), R.matrix_to_quat(m), **TOL)
+    d6 = R.matrix_to_6d(m) * rng.uniform(0.2, 3, (1000, 1)) + rng.normal(size=(1000, 6)) * 0.3
+    np.testing.assert_allclose(R.sixd_to_matrix_n(d6), R.sixd_to_matrix(d6), **TOL)
+    out = np.full((1000, 4, 4), 7.0)
+    R.sixd_to_matrix_n(d6, out=out)
+    np.testing.assert_allclose(out[:, :3, :3], R.sixd_to_matrix(d6), **TOL)
+    assert (out[:, 3] == 7).all() and (out[:, :, 3] == 7).all()
+    degenerate = d6.copy()
+    degenerate[5, 3:] = degenerate[5, :3] * 2
+    assert R.sixd_to_matrix_n(degenerate) is None
+    degenerate[5] = 0
+    assert R.sixd_to_matrix_n(degenerate) is None
+
+
+def test_level_fk_equals_forward_kinematics():
+    rng = np.random.default_rng(3)
+    off = rng.normal(size=(22, 3)) * 0.2
+    fk = LevelFK(off)
+    for _ in range(20):
+        local = _rotations(rng, 22)
+        fk.local_rot[:] = local
+        pos = fk.run()
+        g, want = forward_kinematics(local, off)
+        np.testing.assert_allclose(pos, want, **TOL)
+        np.testing.assert_allclose(fk.global_rot, g, **TOL)
+
+
+def test_ticks_before_one():
+    rng = np.random.default_rng(4)
+    for fps in (30.0, 60.0, 29.97):
+        t0 = float(rng.uniform(-5, 5))
+        ts = np.concatenate([t0 + np.arange(200) / fps, t0 + rng.uniform(-1, 10, 500)])
+        assert [_ticks_before_1(float(t), t0, fps) for t in ts] == _ticks_before(ts, t0,
+                                                                                 fps).tolist()
+
+
+def test_parse_fast_equals_parse_poses():
+    rng = np.random.default_rng(5)
+    q = R.matrix_to_quat(_rotations(rng, 300)) * rng.uniform(0.996, 1.004, (300, 1))
+    x = np.concatenate([rng.normal(size=(300, 3)) * 2, q], -1)
+    for xi in list(x) + [xi.astype(np.float32) for xi in x[:50]] + [xi.tolist() for xi in x[:50]]:
+        rot, pos = _parse_fast(xi)
+        r, p, ok = parse_poses(xi, "head")
+        assert ok[0]
+        np.testing.assert_allclose(np.reshape(rot, (3, 3)), r[0], **TOL)
+        np.testing.assert_allclose(pos, p[0], **TOL)
+    bad = x[0].copy()
+    for k, v in ((0, np.nan), (4, np.inf), (3, 1.5), (1, 2e3)):
+        b = bad.copy()
+        b[k] = v
+        assert _parse_fast(b) is None  # the general path decides
+    assert _parse_fast(np.eye(4)) is None and _parse_fast((x[0, :3], x[0, 3:])) is None
