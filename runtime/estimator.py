@@ -404,7 +404,11 @@ def _load_session(path: Path, threads: int, spinning: bool):
         raise ModelLoadError(f"{path}: not a loadable ONNX model "
                              f"({type(e).__name__}: {str(e).strip()[:300]})") from e
     try:
-        meta = ModelMetadata.from_props(dict(sess.get_modelmeta().custom_metadata_map))
+        props = dict(sess.get_modelmeta().custom_metadata_map)
+    except UnicodeDecodeError as e:  # a corrupted file can hold metadata that is not UTF-8
+        raise ModelLoadError(f"{path}: model metadata is not valid UTF-8 (corrupt file?)") from e
+    try:
+        meta = ModelMetadata.from_props(props)
     except MetadataError as e:
         raise ModelLoadError(f"{path}: {e}") from e
     ins = {i.name: i for i in sess.get_inputs()}

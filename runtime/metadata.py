@@ -103,7 +103,12 @@ class ModelMetadata:
                 except json.JSONDecodeError as e:
                     raise MetadataError(f"model metadata {key!r} is not valid JSON: {e}") from e
         meta = cls(**kwargs)
-        meta.validate()
+        try:
+            meta.validate()
+        except (TypeError, ValueError) as e:  # well-formed JSON of the wrong type or shape
+            if isinstance(e, MetadataError):
+                raise
+            raise MetadataError(f"model metadata has a value of the wrong type: {e}") from e
         return meta
 
     def validate(self) -> None:

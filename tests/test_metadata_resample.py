@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from bpg.runtime.metadata import MetadataError, ModelMetadata
 from bpg.runtime.resample import TimestampError, interpolate_poses, resample_times
 from bpg.runtime.rotations import axis_angle_to_quat, quat_to_axis_angle
@@ -58,3 +57,11 @@ def test_timestamps_checked():
     with pytest.raises(TimestampError, match="NaN"):
         interpolate_poses(np.array([0.0, np.nan]), np.zeros((2, 3)), None, np.array([0.0]))
     assert len(resample_times(0.0, 1.0, 30.0)) == 31
+
+
+def test_metadata_wrong_types_are_metadata_errors():
+    props = _meta().to_props()
+    for key, value in (("bpg.window", '"forty"'), ("bpg.fps", '"x"'),
+                       ("bpg.rest_offsets", '[["a", "b", "c"]]'), ("bpg.schema_version", "[]")):
+        with pytest.raises(MetadataError):
+            ModelMetadata.from_props(dict(props, **{key: value}))
