@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from bpg.runtime import features as F
 from bpg.runtime import skeleton as S
 from bpg.runtime.kinematics import forward_kinematics, offsets_from_rest_positions, rest_positions
