@@ -3,6 +3,10 @@
 Usage::
 
     python -m bpg.bench.accuracy runs/*/eval-test-best/metrics.json [--out bench/results]
+    python -m bpg.bench.accuracy "BPG-edge 100k=runs/edge-100k/.../metrics.json" ... \
+        --edge "BPG-edge 100k" --baseline "AvatarPoser 100k" --ablation-base "BPG-edge 30k"
+
+Rows given as LABEL=PATH keep the order given and are keyed by LABEL.
 
 Each input is a ``metrics.json`` written by ``bpg eval``. Rows are named by the evaluated
 model's config (trivial, avatarposer, paper, edge, edge-<ablation>) and listed in that order;
@@ -34,12 +38,16 @@ GOALS = {"mpjpe": 0.80, "lower_pe": 0.78}
 
 
 def load_reports(paths: list[str]) -> dict[str, dict]:
+    """Reports by row key: the model's config name, or LABEL for an argument LABEL=PATH."""
     rows: dict[str, dict] = {}
-    for p in paths:
+    for arg in paths:
+        label, sep, p = arg.partition("=")
+        if not sep:
+            label, p = "", arg
         rep = json.loads(Path(p).read_text(encoding="utf-8"))
         if "metrics" not in rep:
             raise ValueError(f"{p}: not a `bpg eval` metrics.json (no 'metrics')")
-        name = str(rep.get("model_name") or Path(p).parent.name)
+        name = label or str(rep.get("model_name") or Path(p).parent.name)
         if name in rows:
             print(f"accuracy: {name} given twice; using {p}", file=sys.stderr)
         rep["_path"] = str(p)
@@ -52,12 +60,13 @@ def _budget(rep: dict) -> str:
     return f"{int(b):,}" if b else ("fit on train" if rep.get("model_name") == "trivial" else "?")
 
 
-def ratios(rows: dict[str, dict]) -> dict[str, dict]:
+def ratios(rows: dict[str, dict], edge: str = "edge",
+           baseline: str = "avatarposer") -> dict[str, dict]:
     out = {}
-    if "edge" in rows and "avatarposer" in rows:
+    if edge in rows and baseline in rows:
         for key, goal in GOALS.items():
-            e = rows["edge"]["metrics"].get(key)
-            a = rows["avatarposer"]["metrics"].get(key)
+            e = rows[edge]["metrics"].get(key)
+            a = rows[baseline]["metrics"].get(key)
             if e is not None and a:
                 r = e / a
                 out[key] = {"edge": e, "avatarposer": a, "ratio": r, "goal": goal,
@@ -65,8 +74,10 @@ def ratios(rows: dict[str, dict]) -> dict[str, dict]:
     return out
 
 
-def build(rows: dict[str, dict]) -> tuple[str, dict]:
-    names = [n for n in ORDER if n in rows] + sorted(n for n in rows if n not in ORDER)
+def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarposer",
+          ablation_base: str | None = None) -> tuple[str, dict]:
+    labelled = any(n not in ORDER for n in rows)
+    names = list(rows) if labelled else [n for n in ORDER if n in rows]
     splits = {rows[n].get("split") for n in names}
     lines = ["# Accuracy on the held-out split", "",
              f"Split: {', '.join(sorted(str(s) for s in splits))}; every frame, causal windows, "
@@ -79,8 +90,8 @@ def build(rows: dict[str, dict]) -> tuple[str, dict]:
         m = rows[n]["metrics"]
         vals = " | ".join(f"{m[k]:.2f}" if k in m else "–" for k, _ in COLUMNS)
         lines.append(f"| {LABELS.get(n, n)} | {vals} | {_budget(rows[n])} |")
-    r = ratios(rows)
-    lines += ["", "## BPG-edge / AvatarPoser", ""]
+    r = ratios(rows, edge, baseline)
+    lines += ["", f"## {LABELS.get(edge, edge)} / {LABELS.get(baseline, baseline)}", ""]
     if r:
         lines += ["| metric | BPG-edge | AvatarPoser | ratio | goal | met |",
                   "|---|---:|---:|---:|---:|---|"]
@@ -88,7 +99,22 @@ def build(rows: dict[str, dict]) -> tuple[str, dict]:
             lines.append(f"| {key} | {v['edge']:.3f} | {v['avatarposer']:.3f} | "
                          f"{v['ratio']:.3f} | ≤ {v['goal']:.2f} | {'yes' if v['met'] else 'no'} |")
     else:
-        lines.append("Not available: needs both an `edge` and an `avatarposer` report.")
+        lines.append(f"Not available: needs both a {edge!r} and a {baseline!r} report.")
+    abl = {}
+    if ablation_base and ablation_base in rows:
+        base = rows[ablation_base]["metrics"]
+        lines += ["", f"## Ablations against {ablation_base} (same budget and recipe)", "",
+                  "| model | MPJPE [cm] | Δ MPJPE | Lower PE [cm] | Δ Lower PE |",
+                  "|---|---:|---:|---:|---:|"]
+        for n in names:
+            if n == ablation_base or rows[n].get("budget_samples") != rows[ablation_base].get(
+                    "budget_samples") or not str(rows[n].get("model_name", "")).startswith("edge"):
+                continue
+            m = rows[n]["metrics"]
+            abl[n] = {"mpjpe": m["mpjpe"], "d_mpjpe": m["mpjpe"] - base["mpjpe"],
+                      "lower_pe": m["lower_pe"], "d_lower_pe": m["lower_pe"] - base["lower_pe"]}
+            lines.append(f"| {n} | {m['mpjpe']:.2f} | {abl[n]['d_mpjpe']:+.2f} | "
+                         f"{m['lower_pe']:.2f} | {abl[n]['d_lower_pe']:+.2f} |")
     lower = [k for k in next(iter(rows.values()))["metrics"] if k.startswith("pe_")] if rows else []
     if lower:
         lines += ["", "## Lower-body per-joint PE [cm] (paper Table 3)", "",
@@ -114,6 +140,8 @@ def build(rows: dict[str, dict]) -> tuple[str, dict]:
                                                   "training_data", "parameters", "_path")}
                  for n in names},
         "ratios_edge_over_avatarposer": r,
+        "ratio_rows": {"edge": edge, "baseline": baseline},
+        "ablations": {"base": ablation_base, "rows": abl},
         "goals": GOALS,
     }
     return "\n".join(lines) + "\n", data
@@ -123,13 +151,17 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bpg.bench.accuracy", description=__doc__)
     p.add_argument("reports", nargs="+", help="metrics.json files written by `bpg eval`")
     p.add_argument("--out", default="bench/results", help="output directory")
+    p.add_argument("--edge", default="edge", help="row key of the BPG-edge model for the ratios")
+    p.add_argument("--baseline", default="avatarposer", help="row key of AvatarPoser")
+    p.add_argument("--ablation-base", default=None,
+                   help="row key of the full model the ablations are compared with")
     args = p.parse_args(argv)
     try:
         rows = load_reports(args.reports)
     except (OSError, ValueError) as e:
         print(f"accuracy: {e}", file=sys.stderr)
         return 2
-    md, data = build(rows)
+    md, data = build(rows, args.edge, args.baseline, args.ablation_base)
     out = Path(args.out)
     atomic_write_text(out / "accuracy.md", md)
     atomic_write_text(out / "accuracy.json", json.dumps(data, indent=2))

@@ -39,3 +39,17 @@ def test_accuracy_rejects_non_reports(tmp_path):
     bad = tmp_path / "x.json"
     bad.write_text("{}")
     assert A.main([str(bad), "--out", str(tmp_path / "o")]) == 2
+
+
+def test_accuracy_labelled_rows_and_ablations(tmp_path):
+    paths = [f"E 1k={_report(tmp_path, 'edge', 4.0, 6.0, 1000)}",
+             f"AP 1k={_report(tmp_path, 'avatarposer', 5.0, 10.0, 1000)}",
+             f"abl={_report(tmp_path, 'edge-vanilla_gcn', 4.5, 7.0, 1000)}"]
+    out = tmp_path / "res"
+    assert A.main([*paths, "--out", str(out), "--edge", "E 1k", "--baseline", "AP 1k",
+                   "--ablation-base", "E 1k"]) == 0
+    data = json.loads((out / "accuracy.json").read_text())
+    assert list(data["rows"]) == ["E 1k", "AP 1k", "abl"]
+    assert abs(data["ratios_edge_over_avatarposer"]["mpjpe"]["ratio"] - 0.8) < 1e-12
+    assert abs(data["ablations"]["rows"]["abl"]["d_mpjpe"] - 0.5) < 1e-12
+    assert "AP 1k" not in data["ablations"]["rows"]
