@@ -78,6 +78,9 @@ def _tracking(rec: dict[str, Any]) -> list[str]:
     L += [f"- model: {rec['model']} ({rec['model_source']}); {len(rec['sequences'])} test "
           f"sequences; MPJPE in cm over 22 joints; recovery = within 10 % (+0.1 cm) of the "
           "no-loss error for the rest of a 3 s horizon", "",
+          *(["**Random-weight model: the MPJPE values only exercise the mechanism; they say "
+              "nothing about accuracy. Rerun with the trained shipped model.**", ""]
+            if "random" in (rec.get("model_meta") or {}).get("training_data", "") else []),
           "| run | lost | side | seqs | MPJPE during (no-loss) | MPJPE 1 s after (no-loss) | "
           "frames to recover median / max | not recovered |",
           "|---|---|---|---|---|---|---|---|"]

@@ -46,8 +46,22 @@ def header(rec: dict[str, Any], title: str) -> list[str]:
         f"- load average before: {rec.get('loadavg_before')}, after: "
         f"{rec.get('loadavg_after')}; busy processes before: "
         f"{', '.join(rec.get('busy_processes_before') or []) or 'none'}",
+        *_load_warning(rec),
         "",
     ]
+
+
+def _load_warning(rec: dict[str, Any]) -> list[str]:
+    """A bold line when the machine was busy: the figures are then upper bounds."""
+    cores = rec["cpu"].get("logical_cores") or 1
+    loads = [x for x in (rec.get("loadavg_before") or [])[:1] + (
+        rec.get("loadavg_after") or [])[:1] if x is not None]
+    if loads and max(loads) > 0.5 * cores:
+        return [f"- **loaded machine** (1-min load average up to {max(loads):.1f} on {cores} "
+                "logical cores, from other jobs): wall-time figures are upper bounds; the "
+                "thread-CPU columns are closer to the cost of a frame (still inflated by "
+                "SMT/cache contention). Rerun on a quiet machine for final figures."]
+    return []
 
 
 def latency_markdown(runs: list[dict[str, Any]]) -> str:
