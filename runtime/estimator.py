@@ -423,6 +423,16 @@ def _load_session(path: Path, threads: int, spinning: bool):
             isinstance(g, int) and g != w for g, w in zip(got, want, strict=False))
         if mismatch:
             raise ModelLoadError(f"{path}: {name!r} has shape {got}, expected {list(want)}")
+    # one inference at load: a file whose weights are corrupt but still parse fails here,
+    # with a typed error, instead of inside the first step(); it also warms the session up
+    try:
+        out = sess.run([meta.output_name],
+                       {meta.input_name: np.zeros(meta.input_shape, dtype=np.float32)})[0]
+    except Exception as e:  # onnxruntime's own exception types
+        raise ModelLoadError(f"{path}: the model does not run "
+                             f"({type(e).__name__}: {str(e).strip()[:300]})") from e
+    if np.shape(out) != (1, NUM_JOINTS, 6):
+        raise ModelLoadError(f"{path}: output has shape {np.shape(out)}, expected (1, 22, 6)")
     return sess, meta
 
 

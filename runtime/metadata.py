@@ -130,7 +130,7 @@ class ModelMetadata:
             raise MetadataError(f"rest_offsets must be finite 22x3, got shape {off.shape}")
         if not (isinstance(self.window, int) and 1 <= self.window <= 10000):
             raise MetadataError(f"bad window length {self.window!r}")
-        if not (float(self.fps) > 0):
+        if not (np.isfinite(float(self.fps)) and float(self.fps) > 0):
             raise MetadataError(f"bad fps {self.fps!r}")
 
     @property

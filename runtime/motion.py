@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import io
 import os
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -127,5 +129,6 @@ class Motion:
             raise
         except FileNotFoundError as e:
             raise MotionFormatError(f"{path}: no such file") from e
-        except (OSError, ValueError, KeyError, EOFError) as e:
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error,
+                NotImplementedError) as e:  # corrupt zip/deflate data, odd compression
             raise MotionFormatError(f"{path}: unreadable motion file ({e})") from e

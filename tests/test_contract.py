@@ -131,3 +131,14 @@ def test_motion_round_trip(tmp_path):
     bad[0, 0, 0] = np.nan
     with pytest.raises(MotionFormatError):
         Motion(bad, np.zeros((7, 3)), np.zeros((22, 3)), fps=30.0)
+
+
+def test_motion_load_corrupt_zip_members(tmp_path):
+    rng = np.random.default_rng(6)
+    q = axis_angle_to_quat(rng.normal(size=(4, 22, 3)) * 0.3)
+    data = bytearray(Motion(q, np.zeros((4, 3)), np.zeros((22, 3)), fps=30.0).to_bytes())
+    for i in range(60, len(data) - 200, 97):  # flip bytes inside the compressed members
+        data[i] ^= 0xFF
+    (tmp_path / "flipped.npz").write_bytes(bytes(data))
+    with pytest.raises(MotionFormatError):
+        Motion.load(tmp_path / "flipped.npz")

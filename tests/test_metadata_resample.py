@@ -65,3 +65,8 @@ def test_metadata_wrong_types_are_metadata_errors():
                        ("bpg.rest_offsets", '[["a", "b", "c"]]'), ("bpg.schema_version", "[]")):
         with pytest.raises(MetadataError):
             ModelMetadata.from_props(dict(props, **{key: value}))
+
+
+def test_metadata_rejects_infinite_fps():
+    with pytest.raises(MetadataError, match="fps"):
+        ModelMetadata.from_props(dict(_meta().to_props(), **{"bpg.fps": "1e999"}))
