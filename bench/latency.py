@@ -48,15 +48,10 @@ log = logging.getLogger("bpg.bench")
 
 
 def estimator_class() -> tuple[type, str]:
-    """(PoseEstimator, "runtime") or the bench stand-in if the runtime is not there yet."""
-    try:
-        from bpg.runtime.estimator import PoseEstimator
+    """The runtime's PoseEstimator, the class every step() figure is measured on."""
+    from bpg.runtime.estimator import PoseEstimator
 
-        return PoseEstimator, "bpg.runtime.estimator.PoseEstimator"
-    except ImportError:
-        from .standin_runtime import StandInEstimator
-
-        return StandInEstimator, "bench stand-in estimator (runtime not available)"
+    return PoseEstimator, "bpg.runtime.estimator.PoseEstimator"
 
 
 def make_session(path: Path, threads: int, *, profile_prefix: str | None = None):
