@@ -1,0 +1,79 @@
+#!/usr/bin/env bash
+# Reproduce every figure of bench/results/ and the shipped model, from the shared data.
+#
+#   bench/reproduce.sh [all|data|train|eval|ship|bench]   (default: all)
+#
+# Run from the repository root in a venv with `pip install -e '.[train,render,dev]'`.
+# Stages are idempotent where the tools are (data prepare skips done files, train --resume
+# continues a killed run). On the project's 2-core CPU machine (2026-12-14): data ~1-3 min,
+# training ~2 h in all (two runs at a time, one thread each), eval ~10 min, bench ~20 min.
+set -euo pipefail
+STAGE="${1:-all}"
+ROOT="${BPG_DATA_ROOT:-../shared/data/bandai-namco-motion}"
+B="bpg"
+T="--threads 1 --no-progress"
+V="--val-every 100 --val-samples 2048 --ckpt-every 100"
+
+train() {  # name out samples [extra...]: start, or resume a killed run
+  local cfg=$1 out=$2 n=$3; shift 3
+  if [ -f "$out/summary.json" ]; then return; fi
+  if [ -f "$out/last.pt" ]; then $B train --config "$cfg" --out "$out" --resume $T "$@";
+  else $B train --config "$cfg" --out "$out" --samples "$n" $T "$@"; fi
+}
+
+if [[ $STAGE == all || $STAGE == data ]]; then
+  $B data prepare --source bandai --root "$ROOT" --out cache
+  $B data check-retarget --root "$ROOT"
+fi
+
+if [[ $STAGE == all || $STAGE == train ]]; then
+  train trivial runs/trivial 0
+  # the shipped model: BPG-edge, 1M samples
+  train edge runs/edge-1m 1000000 --val-every 500 --ckpt-every 250 &
+  # the equal-budget comparison (100k samples each) and the five ablations at that budget
+  train avatarposer runs/avatarposer-100k 100000 --val-every 100 --val-samples 2048 --ckpt-every 50
+  for c in edge edge-no_bone_loss edge-no_spatial edge-no_temporal \
+           edge-no_feature_integration edge-vanilla_gcn; do
+    train $c runs/$c-100k 100000 $V
+  done
+  wait
+  # BPG-paper (175 M parameters) at the budget a CPU allows
+  train paper runs/paper-12800 12800 --val-every 25 --val-samples 512 --ckpt-every 5
+fi
+
+if [[ $STAGE == all || $STAGE == eval ]]; then
+  for r in trivial edge-1m avatarposer-100k edge-100k edge-no_bone_loss-100k \
+           edge-no_spatial-100k edge-no_temporal-100k edge-no_feature_integration-100k \
+           edge-vanilla_gcn-100k paper-12800; do
+    $B eval runs/$r/best.pt --split test $T --out runs/$r/eval-test
+  done
+  python -m bpg.bench.accuracy \
+    "trivial (mean pose)=runs/trivial/eval-test/metrics.json" \
+    "AvatarPoser 100k=runs/avatarposer-100k/eval-test/metrics.json" \
+    "BPG-edge 100k=runs/edge-100k/eval-test/metrics.json" \
+    "BPG-edge 1M (shipped)=runs/edge-1m/eval-test/metrics.json" \
+    "BPG-paper 12.8k=runs/paper-12800/eval-test/metrics.json" \
+    "no bone loss 100k=runs/edge-no_bone_loss-100k/eval-test/metrics.json" \
+    "no spatial 100k=runs/edge-no_spatial-100k/eval-test/metrics.json" \
+    "no temporal 100k=runs/edge-no_temporal-100k/eval-test/metrics.json" \
+    "no feature integration 100k=runs/edge-no_feature_integration-100k/eval-test/metrics.json" \
+    "vanilla GCN 100k=runs/edge-vanilla_gcn-100k/eval-test/metrics.json" \
+    --edge "BPG-edge 100k" --baseline "AvatarPoser 100k" --ablation-base "BPG-edge 100k"
+fi
+
+if [[ $STAGE == all || $STAGE == ship ]]; then
+  $B export runs/edge-1m/best.pt --out runtime/assets/bpg_edge.onnx --int8 \
+    --metrics runs/edge-1m/eval-test/metrics.json
+  python -m bpg.export.make_golden
+  python -m bpg.bench.int8_report --fp32 runtime/assets/bpg_edge.onnx --static
+  BPG_EDGE_CHECKPOINT=runs/edge-1m/best.pt python -m pytest -q -m slow -k shipped
+fi
+
+if [[ $STAGE == all || $STAGE == bench ]]; then
+  $B bench latency
+  $B bench soak --frames 1000000
+  $B bench fuzz --cases 10000
+  $B bench tracking-loss
+  $B bench install-size
+  python -m bpg.bench.server_load
+fi
