@@ -29,7 +29,7 @@ import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -189,7 +189,7 @@ def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
     sent = sum(r.sent for r in results)
     got = sum(len(r.replies) for r in results)
     info.update({
-        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "date": datetime.now(UTC).isoformat(timespec="seconds"),
         "params": {"clients": clients, "rate_hz": rate, "duration_s": duration,
                    "frames_per_client": n, "transport": "TCP loopback, TCP_NODELAY",
                    "verified_against_estimate_sequence": verify},

@@ -79,7 +79,7 @@ def git_commit(cwd: str | os.PathLike = REPO_ROOT) -> str:
 
 
 def utc_now() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+    return _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
 def metadata_from_checkpoint(
