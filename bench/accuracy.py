@@ -60,6 +60,18 @@ def _budget(rep: dict) -> str:
     return f"{int(b):,}" if b else ("fit on train" if rep.get("model_name") == "trivial" else "?")
 
 
+def _training_summary(rep: dict) -> dict:
+    """The `bpg train` summary.json beside the evaluated checkpoint, if there is one."""
+    model = rep.get("model")
+    if not model:
+        return {}
+    path = Path(model).parent / "summary.json"
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+
+
 def ratios(rows: dict[str, dict], edge: str = "edge",
            baseline: str = "avatarposer") -> dict[str, dict]:
     out = {}
@@ -125,19 +137,26 @@ def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarpose
             lines.append(f"| {LABELS.get(n, n)} | "
                          + " | ".join(f"{m[k]:.2f}" if k in m else "–" for k in lower) + " |")
     lines += ["", "## Provenance", "",
-              "| model | command | budget | eval wall [s] | machine | date |",
-              "|---|---|---:|---:|---|---|"]
+              "| model | training command | train wall [s] | eval command | eval wall [s] "
+              "| machine | date |",
+              "|---|---|---:|---|---:|---|---|"]
     for n in names:
         rep = rows[n]
         mach = rep.get("machine", {})
-        lines.append(f"| {LABELS.get(n, n)} | `{rep.get('command', '')}` | {_budget(rep)} | "
+        tr = _training_summary(rep)
+        tw = tr.get("wall_s_this_session") or tr.get("wall_s")
+        lines.append(f"| {LABELS.get(n, n)} | `{tr.get('command', '?')}` | "
+                     f"{'?' if tw is None else f'{tw:.0f}'} | `{rep.get('command', '')}` | "
                      f"{rep.get('wall_s', float('nan')):.0f} | {mach.get('cpu', '?')} "
                      f"({mach.get('cores', '?')} cores) | {rep.get('date', '')} |")
+        rep["_training"] = {k: tr.get(k) for k in ("command", "wall_s_this_session", "date",
+                                                    "threads", "device")}
     data = {
         "rows": {n: {k: rows[n].get(k) for k in ("model", "model_name", "kind", "split",
                                                   "metrics", "budget_samples", "steps", "step",
                                                   "command", "wall_s", "machine", "date",
-                                                  "training_data", "parameters", "_path")}
+                                                  "training_data", "parameters", "_path",
+                                                  "_training")}
                  for n in names},
         "ratios_edge_over_avatarposer": r,
         "ratio_rows": {"edge": edge, "baseline": baseline},
