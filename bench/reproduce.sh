@@ -38,13 +38,13 @@ if [[ $STAGE == all || $STAGE == train ]]; then
   done
   wait
   # BPG-paper (175 M parameters) at the budget a CPU allows
-  train paper runs/paper-12800 12800 --val-every 25 --val-samples 512 --ckpt-every 5
+  train paper runs/paper-2560 2560 --val-every 10 --val-samples 256 --ckpt-every 2
 fi
 
 if [[ $STAGE == all || $STAGE == eval ]]; then
   for r in trivial edge-1m avatarposer-100k edge-100k edge-no_bone_loss-100k \
            edge-no_spatial-100k edge-no_temporal-100k edge-no_feature_integration-100k \
-           edge-vanilla_gcn-100k paper-12800; do
+           edge-vanilla_gcn-100k paper-2560; do
     $B eval runs/$r/best.pt --split test $T --out runs/$r/eval-test
   done
   python -m bpg.bench.accuracy \
@@ -52,7 +52,7 @@ if [[ $STAGE == all || $STAGE == eval ]]; then
     "AvatarPoser 100k=runs/avatarposer-100k/eval-test/metrics.json" \
     "BPG-edge 100k=runs/edge-100k/eval-test/metrics.json" \
     "BPG-edge 1M (shipped)=runs/edge-1m/eval-test/metrics.json" \
-    "BPG-paper 12.8k=runs/paper-12800/eval-test/metrics.json" \
+    "BPG-paper 2.56k=runs/paper-2560/eval-test/metrics.json" \
     "no bone loss 100k=runs/edge-no_bone_loss-100k/eval-test/metrics.json" \
     "no spatial 100k=runs/edge-no_spatial-100k/eval-test/metrics.json" \
     "no temporal 100k=runs/edge-no_temporal-100k/eval-test/metrics.json" \
