@@ -62,7 +62,7 @@ if [[ $STAGE == all || $STAGE == eval ]]; then
 fi
 
 if [[ $STAGE == all || $STAGE == ship ]]; then
-  $B export runs/edge-1m/best.pt --out runtime/assets/bpg_edge.onnx --int8 \
+  $B export runs/edge-1m/best.pt --out runtime/assets/bpg_edge.onnx \
     --metrics runs/edge-1m/eval-test/metrics.json
   python -m bpg.export.make_golden
   python -m bpg.bench.int8_report --fp32 runtime/assets/bpg_edge.onnx --static
