@@ -96,12 +96,14 @@ def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarpose
              "head-pinned root translation; averaged per sequence, then over sequences "
              "(`bpg eval`, definitions in docs/evaluation.md). MPJRE geo is the geodesic "
              "angle; MPJRE aa the field's axis-angle component difference.", ""]
-    lines.append("| model | " + " | ".join(c for _, c in COLUMNS) + " | budget (samples) |")
-    lines.append("|---|" + "---:|" * len(COLUMNS) + "---:|")
+    lines.append("| model | " + " | ".join(c for _, c in COLUMNS)
+                 + " | budget (samples) | split (sequences) |")
+    lines.append("|---|" + "---:|" * len(COLUMNS) + "---:|---|")
     for n in names:
         m = rows[n]["metrics"]
         vals = " | ".join(f"{m[k]:.2f}" if k in m else "–" for k, _ in COLUMNS)
-        lines.append(f"| {LABELS.get(n, n)} | {vals} | {_budget(rows[n])} |")
+        split = f"{Path(str(rows[n].get('split'))).name} ({m.get('sequences', '?')})"
+        lines.append(f"| {LABELS.get(n, n)} | {vals} | {_budget(rows[n])} | {split} |")
     r = ratios(rows, edge, baseline)
     lines += ["", f"## {LABELS.get(edge, edge)} / {LABELS.get(baseline, baseline)}", ""]
     if r:

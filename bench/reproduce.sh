@@ -44,15 +44,21 @@ fi
 if [[ $STAGE == all || $STAGE == eval ]]; then
   for r in trivial edge-1m avatarposer-100k edge-100k edge-no_bone_loss-100k \
            edge-no_spatial-100k edge-no_temporal-100k edge-no_feature_integration-100k \
-           edge-vanilla_gcn-100k paper-2560; do
+           edge-vanilla_gcn-100k; do
     $B eval runs/$r/best.pt --split test $T --out runs/$r/eval-test
   done
+  # BPG-paper costs ~30 ms per window in batched torch: evaluated on every 10th test sequence
+  # (26 sequences, 3417 frames), with the shipped model on the same subset beside it
+  S10=models/data_split/bandai_test_every10th.txt
+  $B eval runs/paper-2560/best.pt --split $S10 $T --batch 64 --out runs/paper-2560/eval-test10
+  $B eval runs/edge-1m/best.pt --split $S10 $T --out runs/edge-1m/eval-test10
   python -m bpg.bench.accuracy \
     "trivial (mean pose)=runs/trivial/eval-test/metrics.json" \
     "AvatarPoser 100k=runs/avatarposer-100k/eval-test/metrics.json" \
     "BPG-edge 100k=runs/edge-100k/eval-test/metrics.json" \
     "BPG-edge 1M (shipped)=runs/edge-1m/eval-test/metrics.json" \
-    "BPG-paper 2.56k=runs/paper-2560/eval-test/metrics.json" \
+    "BPG-paper 2.56k (test subset)=runs/paper-2560/eval-test10/metrics.json" \
+    "BPG-edge 1M (test subset)=runs/edge-1m/eval-test10/metrics.json" \
     "no bone loss 100k=runs/edge-no_bone_loss-100k/eval-test/metrics.json" \
     "no spatial 100k=runs/edge-no_spatial-100k/eval-test/metrics.json" \
     "no temporal 100k=runs/edge-no_temporal-100k/eval-test/metrics.json" \
