@@ -32,7 +32,13 @@ from pathlib import Path
 import numpy as np
 
 from .conventions import Calibration, Convention, get_convention
-from .features import FEATURE_DIM, canonicalize_window, frame_features
+from .features import (
+    FEATURE_DIM,
+    canonicalize_window,
+    canonicalize_window_inplace,
+    frame_features,
+    frame_features_into,
+)
 from .kinematics import LevelFK, forward_kinematics, rest_positions
 from .metadata import MetadataError, ModelMetadata
 from .resample import TimestampError, check_timestamps, interpolate_poses
@@ -542,17 +548,6 @@ class PoseEstimator:
         return np.array(quat_to_matrix_1(*q12[0:4]) + quat_to_matrix_1(*q12[4:8])
                         + quat_to_matrix_1(*q12[8:12])).reshape(3, 3, 3)
 
-    @staticmethod
-    def _features_into(out: np.ndarray, rot: np.ndarray, pos: np.ndarray,
-                       prev_rot: np.ndarray, prev_pos: np.ndarray) -> None:
-        """:func:`frame_features` of one frame written into ``out`` (54,)."""
-        o = out.reshape(3, 6, 3)  # per sensor: R col 0, col 1, Rvel col 0, col 1, p, dp
-        rt = rot.transpose(0, 2, 1)
-        o[:, 0:2] = rt[:, 0:2]
-        o[:, 2:4] = (rt @ prev_rot)[:, 0:2]  # (prev^T R)^T
-        o[:, 4] = pos
-        np.subtract(pos, prev_pos, out=o[:, 5])
-
     def _window_fast(self, current: np.ndarray) -> np.ndarray:
         """:meth:`_window` into preallocated buffers: the (1, window, 54) float32 input."""
         w = self.window
@@ -566,9 +561,7 @@ class PoseEstimator:
                 c = min(n, w - 1)
                 win[w - 1 - c:w - 1] = self._ticks[w - 1 - c:]
                 win[:w - 1 - c] = self._ticks[w - 1 - c]
-        hx, hz = float(current[12]), float(current[14])
-        win[:, 12::18] -= hx
-        win[:, 14::18] -= hz
+        canonicalize_window_inplace(win)
         out = self._in32[:, :w]
         out[0] = win
         return out
@@ -593,20 +586,6 @@ class PoseEstimator:
         _, root_c = self.convention.from_bpg(None, root)
         return (matrix_to_quat(r_c).astype(np.float32), j_c.astype(np.float32),
                 root_c.astype(np.float32))
-
-    def _window(self, current: np.ndarray) -> np.ndarray:
-        w = self.window
-        n = self._tick_count
-        win = np.empty((w, FEATURE_DIM))
-        win[-1] = current
-        if w > 1:
-            if n == 0:
-                win[:-1] = current
-            else:
-                c = min(n, w - 1)
-                win[w - 1 - c:w - 1] = self._ticks[w - 1 - c:]
-                win[:w - 1 - c] = self._ticks[w - 1 - c]
-        return canonicalize_window(win).astype(np.float32)
 
     def _push_ticks(self, feats: np.ndarray) -> None:
         m = len(feats)
@@ -681,7 +660,7 @@ class PoseEstimator:
             self._next_tick = n
         pq, pp = self._interp_1(t - dt)
         cur = np.empty(FEATURE_DIM)
-        self._features_into(cur, rot, pos, self._rot_of(pq), np.array(pp).reshape(3, 3))
+        frame_features_into(cur, rot, pos, self._rot_of(pq), np.array(pp).reshape(3, 3))
         if self._tick_count < self.window - 1:
             flags |= PoseFlags.WARMING_UP
         win = self._window_fast(cur)
@@ -738,7 +717,7 @@ class PoseEstimator:
             cur = (self._rot_of(q), np.array(p).reshape(3, 3))
             if prev is None:
                 prev = cur
-            self._features_into(feats[i], cur[0], cur[1], prev[0], prev[1])
+            frame_features_into(feats[i], cur[0], cur[1], prev[0], prev[1])
             prev = cur
         self._push_ticks(feats)
         self._last_tick = prev

@@ -63,6 +63,21 @@ def frame_features(
     return per_sensor.reshape(per_sensor.shape[:-2] + (FEATURE_DIM,))
 
 
+def frame_features_into(
+    out: np.ndarray, rot: np.ndarray, pos: np.ndarray, prev_rot: np.ndarray,
+    prev_pos: np.ndarray
+) -> np.ndarray:
+    """:func:`frame_features` of ONE frame written into ``out`` (54,), without temporaries
+    beyond one 3x3x3 product: the streaming runtime's per-frame path (equality tested)."""
+    o = out.reshape(NUM_SENSORS, 6, 3)  # per sensor: R col 0, col 1, Rvel col 0, col 1, p, dp
+    rt = rot.transpose(0, 2, 1)
+    o[:, 0:2] = rt[:, 0:2]
+    o[:, 2:4] = (rt @ prev_rot)[:, 0:2]  # columns of prev^T R are rows of R^T prev
+    o[:, 4] = pos
+    np.subtract(pos, prev_pos, out=o[:, 5])
+    return out
+
+
 def sequence_features(rot: np.ndarray, pos: np.ndarray) -> np.ndarray:
     """Features of a whole sequence: rot (T, 3, 3, 3), pos (T, 3, 3) -> (T, 54).
 
@@ -88,12 +103,15 @@ def canonicalize_window(win: np.ndarray) -> np.ndarray:
     win (..., window, 54) -> same shape, new array. This is the only normalisation the
     network input gets.
     """
-    win = np.array(win, copy=True)
-    head_xz = win[..., -1, 12:15][..., [0, 2]].copy()  # head is sensor 0
-    for s in range(NUM_SENSORS):
-        base = s * SENSOR_DIM
-        win[..., base + 12] -= head_xz[..., None, 0]
-        win[..., base + 14] -= head_xz[..., None, 1]
+    return canonicalize_window_inplace(np.array(win, copy=True))
+
+
+def canonicalize_window_inplace(win: np.ndarray) -> np.ndarray:
+    """:func:`canonicalize_window` in place (the streaming runtime's preallocated buffer)."""
+    head_x = win[..., -1:, 12].copy()  # head is sensor 0; x and z of its position
+    head_z = win[..., -1:, 14].copy()
+    win[..., 12::SENSOR_DIM] -= head_x[..., None]
+    win[..., 14::SENSOR_DIM] -= head_z[..., None]
     return win
 
 
