@@ -1,6 +1,6 @@
 """Load test of `bpg serve` on loopback: N clients streaming at R Hz for D seconds.
 
-    python -m bpg.bench.server_load --clients 8 --rate 90 --duration 60 [--model M]
+    python -m bpg.bench.server_load --clients 8 --rate 90 --duration 60 [--model M] [--workers N]
 
 Starts `bpg serve` as a subprocess (its own process, as an app would see it), runs one
 lock-step client thread per session, each streaming its own synthetic 3-device recording,
@@ -8,6 +8,10 @@ and measures the round trip (send to reply received) per frame. Every reply is c
 sequence number, session id and timestamp echo, and, after the run, its values against
 ``PoseEstimator.estimate_sequence`` on the same recording (so a reply from the wrong
 session or a stale window counts as wrong). Writes ``server.md`` and ``server.json``.
+
+``--workers N`` is passed to `bpg serve` (N processes sharing the port); the server
+processing figures are then the total over all workers, from the server's shutdown report
+(a STATS request answers for one worker only).
 
 Without ``--model`` it uses ``runtime/assets/bpg_edge.onnx`` if present, else writes the tiny
 random test model (bench/tiny_model.py) and says so in the results.
@@ -96,9 +100,12 @@ def _client(host: str, port: int, sid: int, t: np.ndarray, poses: np.ndarray, ra
         res.errors.append(f"connection: {e}")
 
 
-def _start_server(model: Path, clients: int) -> tuple[subprocess.Popen, int]:
+def _start_server(model: Path, clients: int, workers: int = 1) -> tuple[subprocess.Popen, int]:
+    # Each worker may hold every session: the kernel's split of connections is not even.
     cmd = [sys.executable, "-m", "bpg.runtime.cli", "serve", "--model", str(model), "--port", "0",
            "--max-sessions", str(clients), "--idle-timeout", "30"]
+    if workers != 1:
+        cmd += ["--workers", str(workers)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     line = proc.stdout.readline()
@@ -107,6 +114,24 @@ def _start_server(model: Path, clients: int) -> tuple[subprocess.Popen, int]:
         proc.kill()
         raise RuntimeError(f"bpg serve did not start: {line!r} {proc.stderr.read()[-2000:]}")
     return proc, int(m.group(1))
+
+
+_TOTAL_RE = re.compile(r"total of \d+ workers: uptime [\d.]+ s, frames (\d+), rejects (\d+)"
+                       r".*\n\s+processing latency us: p50 (\S+)\s+p90 (\S+)\s+p99 (\S+)"
+                       r"\s+max (\S+)")
+_WORKER_RE = re.compile(r"--- worker (\d+) \(pid \d+, exit code (-?\d+)\)\n"
+                        r"bpg serve: uptime [\d.]+ s, frames (\d+), rejects (\d+)")
+
+
+def parse_workers_report(report: str) -> tuple[dict | None, list[dict]]:
+    """(totals, per worker) from the shutdown report of `bpg serve --workers N`."""
+    m = _TOTAL_RE.search(report)
+    total = None if m is None else {
+        "frames": int(m.group(1)), "rejects": int(m.group(2)), "p50": float(m.group(3)),
+        "p90": float(m.group(4)), "p99": float(m.group(5)), "max": float(m.group(6))}
+    per = [{"worker": int(w[0]), "exit_code": int(w[1]), "frames": int(w[2]),
+            "rejects": int(w[3])} for w in _WORKER_RE.findall(report)]
+    return total, per
 
 
 def _pct(a, q) -> float:
@@ -128,12 +153,14 @@ def machine() -> dict:
 
 
 def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
-             model: Path | None = None, verify: bool = True) -> dict:
+             model: Path | None = None, verify: bool = True, workers: int = 1) -> dict:
     """Run the load test; returns the results dict (see the module doc)."""
     if not (1 <= clients <= MAX_CLIENTS and 0 < rate <= MAX_RATE
             and 0 < duration <= MAX_DURATION):
         raise ValueError(f"need 1 <= clients <= {MAX_CLIENTS}, 0 < rate <= {MAX_RATE}, "
                          f"0 < duration <= {MAX_DURATION}")
+    if not 1 <= workers <= 64:
+        raise ValueError("need 1 <= workers <= 64")
     info = {"machine": machine()}
     with tempfile.TemporaryDirectory() as tmp:
         tiny = False
@@ -150,7 +177,7 @@ def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
         n = int(round(duration * rate))
         recs = [synthetic_recording(n, rate, phase=0.7 * k) for k in range(clients)]
         results = [ClientResult(session_id=1000 + k) for k in range(clients)]
-        proc, port = _start_server(model, clients)
+        proc, port = _start_server(model, clients, workers)
         try:
             start_at = time.perf_counter() + 0.2
             threads = [threading.Thread(target=_client, args=(
@@ -192,7 +219,7 @@ def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
         "params": {"clients": clients, "rate_hz": rate, "duration_s": duration,
                    "frames_per_client": n, "transport": "TCP loopback, TCP_NODELAY",
-                   "verified_against_estimate_sequence": verify},
+                   "verified_against_estimate_sequence": verify, "server_workers": workers},
         "frames_expected": clients * n, "sent": sent, "replies": got,
         "dropped": clients * n - got, "wrong": wrong,
         "errors": [e for r in results for e in r.errors][:20],
@@ -207,6 +234,15 @@ def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
                                  "p99": stats.total_latency.p99, "max": stats.total_latency.max,
                                  "frames": stats.total_frames, "rejects": stats.total_rejects},
     })
+    if workers != 1:  # the STATS above came from whichever worker took that connection
+        total, per = parse_workers_report(info["server_report"])
+        info["stats_reply_one_worker"] = info["server_processing_us"]
+        info["per_worker"] = per
+        if total is not None:
+            info["server_processing_us"] = {
+                "p50": total["p50"], "p90": total["p90"], "p99": total["p99"],
+                "max": total["max"], "frames": total["frames"], "rejects": total["rejects"],
+                "source": "shutdown report, all workers"}
     return info
 
 
@@ -230,6 +266,10 @@ def to_markdown(r: dict, command: str) -> str:
         f"- model: {model_line}", "",
         f"- load: {p['clients']} clients x {p['rate_hz']:g} Hz x {p['duration_s']:g} s, "
         f"{p['transport']}, one lock-step client thread per session in one process",
+        f"- server: `bpg serve --workers {p.get('server_workers', 1)}`"
+        + (" (worker processes sharing the port with SO_REUSEPORT; frames per worker "
+           + ", ".join(f"{w['frames']}" for w in r.get("per_worker", [])) + ")"
+           if p.get("server_workers", 1) != 1 else " (one process, one event loop)"),
         f"- frames expected {r['frames_expected']}, sent {r['sent']}, replies {r['replies']}, "
         f"**dropped {r['dropped']}, wrong {r['wrong']}** (checked against "
         f"estimate_sequence: {p['verified_against_estimate_sequence']}), errors "
@@ -245,8 +285,12 @@ def to_markdown(r: dict, command: str) -> str:
         f"| server processing | {sp['p50']:.0f} | {sp['p90']:.0f} | {sp['p99']:.0f} | - | "
         f"{sp['max']:.0f} |", "",
         "Server processing = request decoded to estimate done (PoseEstimator.step), "
-        "over the server's last 65536 frames. Round trip includes the client's own Python.",
-        "", "Server's shutdown report:", "", "```text", r["server_report"], "```", "",
+        "over the server's last 65536 frames"
+        + (" of each worker, all workers together (from the shutdown report)"
+           if p.get("server_workers", 1) != 1 else "")
+        + ". Round trip includes the client's own Python.", "",
+        *([r["note"], ""] if r.get("note") else []),
+        "Server's shutdown report:", "", "```text", r["server_report"], "```", "",
     ]
     return "\n".join(lines)
 
@@ -259,6 +303,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--model", type=Path, default=None)
     ap.add_argument("--model-note", default="", help="what the model is, for the results")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="`bpg serve --workers` of the server started (default 1)")
+    ap.add_argument("--note", default="", help="a paragraph for the results (e.g. other runs)")
     ap.add_argument("--no-verify", action="store_true", help="skip the estimate_sequence check")
     ap.add_argument("--out", type=Path, default=REPO / "bench" / "results",
                     help="folder for the results")
@@ -267,11 +314,13 @@ def main(argv: list[str] | None = None) -> int:
     command = "python -m bpg.bench.server_load " + " ".join(
         shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
     try:
-        r = run_load(args.clients, args.rate, args.duration, args.model, not args.no_verify)
+        r = run_load(args.clients, args.rate, args.duration, args.model, not args.no_verify,
+                     args.workers)
     except ValueError as e:
         ap.error(str(e))
     r["command"] = command
     r["model"]["note"] = args.model_note
+    r["note"] = args.note
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"{args.name}.json").write_text(json.dumps(r, indent=2) + "\n")
     (args.out / f"{args.name}.md").write_text(to_markdown(r, command))

@@ -14,16 +14,26 @@ id within that time resumes the stream (the request flag RESET starts it afresh)
 
 Memory per connection is bounded: the reader holds at most one partial frame plus one read,
 and reading stops while more than ``OUT_LIMIT`` bytes of replies wait to be sent.
+
+``--workers N`` (N > 1) runs N worker processes, each this same loop with its own
+estimators, sessions and metrics, all listening on one address with ``SO_REUSEPORT`` so the
+kernel spreads new connections across them: no shared state, no locks, no hand-off of
+sockets between processes. The parent only starts them, forwards SIGINT/SIGTERM, waits and
+prints their metrics. A session lives in the worker that accepted its connection (see
+docs/wire-format.md, "Several workers").
 """
 
 from __future__ import annotations
 
 import argparse
 import ipaddress
+import json
 import math
+import os
 import selectors
 import signal
 import socket
+import subprocess
 import sys
 import threading
 import time
@@ -45,6 +55,10 @@ SNDBUF = 131072  # kernel send buffer per connection
 LATENCY_WINDOW = 4096  # per-session latency samples kept (a ring)
 TOTAL_LATENCY_WINDOW = 65536
 FINISHED_KEPT = 64  # expired sessions remembered for the shutdown report
+MAX_WORKERS = 64
+WORKER_START_TIMEOUT = 300.0  # seconds for a worker to load its models and listen
+WORKER_STOP_TIMEOUT = 30.0  # seconds for a worker to finish after SIGTERM, then SIGKILL
+WORKER_METRICS = "bpg-serve-worker-metrics "  # prefix of a worker's last stdout line
 #: Frames closer than this are refused, which bounds the estimator's per-session history
 #: (it keeps the input frames of the last model period) whatever timestamps a client sends.
 MIN_FRAME_INTERVAL = 1e-4
@@ -85,6 +99,10 @@ class LatencyRing:
         p50, p90, p99 = np.percentile(self._buf[: min(self._n, len(self._buf))], [50, 90, 99])
         return wire.LatencyStats(float(p50), float(p90), float(p99), float(self.max))
 
+    def samples(self) -> np.ndarray:
+        """The latencies kept (at most ``capacity``), in no particular order."""
+        return self._buf[: min(self._n, len(self._buf))].copy()
+
 
 @dataclass
 class Session:
@@ -118,7 +136,7 @@ class PoseServer:
     def __init__(self, factory: EstimatorFactory, host: str = "127.0.0.1",
                  port: int = DEFAULT_PORT, *, max_sessions: int = 8,
                  idle_timeout: float = 10.0, max_connections: int | None = None,
-                 convention: str = "bpg") -> None:
+                 convention: str = "bpg", reuse_port: bool = False) -> None:
         if max_sessions < 1:
             raise ValueError("max_sessions must be >= 1")
         if not idle_timeout > 0:
@@ -128,6 +146,7 @@ class PoseServer:
             raise ValueError(f"unknown convention {convention!r}; choose from {wire.CONVENTIONS}")
         self.convention = convention
         self.host, self.port = host, port
+        self.reuse_port = reuse_port  # share the address with sibling workers (Linux)
         self.max_sessions = max_sessions
         self.idle_timeout = float(idle_timeout)
         self.max_connections = max_connections or 2 * max_sessions + 2
@@ -156,6 +175,8 @@ class PoseServer:
             ls.setsockopt(socket.SOL_SOCKET, socket.SO_EXCLUSIVEADDRUSE, 1)
         else:  # rebind at once after a restart (TIME_WAIT)
             ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        if self.reuse_port:
+            ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
         ls.bind(addr)
         ls.listen(64)
         ls.setblocking(False)
@@ -470,6 +491,13 @@ class PoseServer:
                          f"{ls.p99:7.0f} {ls.max:7.0f}  {s.ended or 'live'}")
         return "\n".join(lines)
 
+    def metrics(self) -> dict[str, Any]:
+        """The totals as plain data (what a worker hands its parent at shutdown)."""
+        return {"uptime_s": time.monotonic() - self.started, "frames": self.total_frames,
+                "rejects": self.total_rejects, "reject_codes": dict(self.reject_codes),
+                "max_us": None if math.isnan(self.total_latency.max) else self.total_latency.max,
+                "latency_us": [round(float(v), 1) for v in self.total_latency.samples()]}
+
 
 # --- command line -------------------------------------------------------------------------
 
@@ -501,6 +529,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--convention", default="bpg", choices=wire.CONVENTIONS,
                         help="coordinate convention of the poses on the wire, in and out "
                              "(default bpg)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="server processes sharing the port with SO_REUSEPORT, Linux only "
+                             "(default 1); each holds its own sessions, up to --max-sessions, "
+                             "so a reconnect resumes only if it reaches the same worker "
+                             "(docs/wire-format.md)")
+    # Internal: set by the parent of --workers N on each worker it starts.
+    parser.add_argument("--worker-index", type=int, default=None, help=argparse.SUPPRESS)
 
 
 def estimator_factory(model: str, threads: int = 1, convention: str = "bpg") -> EstimatorFactory:
@@ -523,7 +558,18 @@ def run(args: argparse.Namespace) -> int:
         print("bpg serve: need --max-sessions >= 1, --idle-timeout > 0, 0 <= --port <= 65535",
               file=sys.stderr)
         return 2
-    if not is_loopback(args.host):
+    workers = getattr(args, "workers", 1)
+    worker_index = getattr(args, "worker_index", None)
+    if not 1 <= workers <= MAX_WORKERS:
+        print(f"bpg serve: need 1 <= --workers <= {MAX_WORKERS}", file=sys.stderr)
+        return 2
+    if workers > 1 and worker_index is None:
+        return run_workers(args)
+    early: list[int] = []  # a worker's SIGTERM before its loop runs: stop once it does
+    if worker_index is not None:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda signum, _frame: early.append(signum))
+    if worker_index is None and not is_loopback(args.host):
         print(f"bpg serve: WARNING: binding to {args.host}, not loopback: any machine that can "
               "reach it can stream poses; the protocol has no authentication or encryption.",
               file=sys.stderr, flush=True)
@@ -533,7 +579,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"bpg serve: cannot load model {args.model}: {e}", file=sys.stderr)
         return 2
     server = PoseServer(factory, args.host, args.port, max_sessions=args.max_sessions,
-                        idle_timeout=args.idle_timeout, convention=args.convention)
+                        idle_timeout=args.idle_timeout, convention=args.convention,
+                        reuse_port=worker_index is not None)
     try:
         host, port = server.start()
     except OSError as e:
@@ -548,7 +595,15 @@ def run(args: argparse.Namespace) -> int:
     print(f"bpg serve: listening on {host}:{port} (wire v{wire.VERSION}, convention "
           f"{args.convention}, max sessions {args.max_sessions}, idle timeout "
           f"{args.idle_timeout:g} s)", flush=True)
+    if worker_index is not None:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda signum, _frame: server.stop())
+        if early:
+            server.stop()
+        _stop_when_parent_goes(server)
     serve_until_signal(server)
+    if worker_index is not None:
+        print(WORKER_METRICS + json.dumps(server.metrics()), flush=True)
     return 0
 
 
@@ -565,3 +620,200 @@ def serve_until_signal(server: PoseServer) -> None:
         for sig, handler in old.items():
             signal.signal(sig, handler)
     print(server.report(), flush=True)
+
+
+# --- several workers (--workers N) --------------------------------------------------------
+
+def _stop_when_parent_goes(server: PoseServer) -> None:
+    """A worker stops when its stdin (a pipe from the parent, never written) reaches EOF, i.e.
+    when the parent is gone however it died, so a killed parent leaves no orphan worker."""
+
+    fd = sys.stdin.fileno()  # raw reads: a buffered reader's lock would trouble exit
+
+    def watch() -> None:
+        try:
+            while os.read(fd, 4096):
+                pass
+        except OSError:
+            pass
+        server.stop()
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+@dataclass
+class _Worker:
+    index: int
+    proc: subprocess.Popen
+    lines: list[str] = field(default_factory=list)
+    ready: threading.Event = field(default_factory=threading.Event)
+    reader: threading.Thread | None = None
+    reported_exit: bool = False
+    listening: bool = False
+
+    def read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip("\n"))
+            if not self.listening and "listening on" in line:
+                self.listening = True
+                self.ready.set()
+        self.ready.set()  # EOF: it exited (or closed stdout); the caller checks which
+
+    def metrics(self) -> dict[str, Any] | None:
+        for line in reversed(self.lines):
+            if line.startswith(WORKER_METRICS):
+                return json.loads(line[len(WORKER_METRICS):])
+        return None
+
+    def report(self) -> list[str]:
+        return [ln for ln in self.lines if "listening on" not in ln
+                and not ln.startswith(WORKER_METRICS)]
+
+
+def _worker_command(args: argparse.Namespace, port: int, index: int) -> list[str]:
+    cmd = [sys.executable, "-m", f"{__package__ or 'bpg.runtime'}.cli", "serve",
+           "--model", str(args.model), "--host", args.host, "--port", str(port),
+           "--max-sessions", str(args.max_sessions), "--idle-timeout", repr(args.idle_timeout),
+           "--threads", str(args.threads), "--convention", args.convention,
+           "--worker-index", str(index)]
+    if args.no_preload:
+        cmd.append("--no-preload")
+    return cmd
+
+
+def _total_report(workers: list[_Worker], uptime: float) -> str:
+    got = [m for m in (w.metrics() for w in workers) if m is not None]
+    frames = sum(m["frames"] for m in got)
+    rejects = sum(m["rejects"] for m in got)
+    codes: dict[str, int] = {}
+    for m in got:
+        for k, v in m["reject_codes"].items():
+            codes[k] = codes.get(k, 0) + v
+    samples = np.array([v for m in got for v in m["latency_us"]], dtype=np.float64)
+    maxes = [m["max_us"] for m in got if m["max_us"] is not None]
+    if len(samples):
+        p50, p90, p99 = np.percentile(samples, [50, 90, 99])
+    else:
+        p50 = p90 = p99 = math.nan
+    mx = max(maxes) if maxes else math.nan
+    missing = len(workers) - len(got)
+    return "\n".join([
+        f"bpg serve: total of {len(workers)} workers: uptime {uptime:.1f} s, frames {frames}, "
+        f"rejects {rejects}" + (f" {codes}" if codes else "")
+        + (f" ({missing} worker(s) gave no metrics)" if missing else ""),
+        f"  processing latency us: p50 {p50:.0f}  p90 {p90:.0f}  p99 {p99:.0f}  max {mx:.0f}"
+        f"  (over each worker's last {TOTAL_LATENCY_WINDOW} frames)",
+    ])
+
+
+def run_workers(args: argparse.Namespace) -> int:
+    """``--workers N``: start N copies of this server on one address (SO_REUSEPORT), forward
+    SIGINT/SIGTERM to them, wait, print each one's metrics and the total."""
+    n = args.workers
+    if not sys.platform.startswith("linux") or not hasattr(socket, "SO_REUSEPORT"):
+        # elsewhere SO_REUSEPORT does not spread connections across the listeners
+        print("bpg serve: --workers > 1 needs Linux (SO_REUSEPORT load balancing)",
+              file=sys.stderr)
+        return 2
+    if not is_loopback(args.host):
+        print(f"bpg serve: WARNING: binding to {args.host}, not loopback: any machine that can "
+              "reach it can stream poses; the protocol has no authentication or encryption.",
+              file=sys.stderr, flush=True)
+    if not os.path.isfile(args.model):
+        print(f"bpg serve: cannot load model {args.model}: no such file", file=sys.stderr)
+        return 2
+    # Hold the address (port 0: pick the port) in the same SO_REUSEPORT group until every
+    # worker listens; this socket never listens, so the kernel routes nothing to it.
+    hold: socket.socket | None = None
+    try:
+        infos = socket.getaddrinfo(args.host, args.port, type=socket.SOCK_STREAM)
+        family, _, _, _, addr = infos[0]
+        hold = socket.socket(family, socket.SOCK_STREAM)
+        hold.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        hold.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+        hold.bind(addr)
+    except OSError as e:
+        if hold is not None:
+            hold.close()
+        print(f"bpg serve: cannot listen on {args.host}:{args.port}: {e}", file=sys.stderr)
+        return 2
+    host, port = hold.getsockname()[:2]
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        stop.set()
+
+    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    started = time.monotonic()
+    workers: list[_Worker] = []
+    rc = 0
+    try:
+        for k in range(n):
+            # Own session: a terminal's Ctrl-C reaches the parent only, which forwards it as
+            # SIGTERM; stdin is the pipe a worker watches to notice the parent is gone.
+            proc = subprocess.Popen(_worker_command(args, port, k), stdin=subprocess.PIPE,
+                                    stdout=subprocess.PIPE, text=True, start_new_session=True,
+                                    env={**os.environ, "PYTHONUNBUFFERED": "1"})
+            w = _Worker(k, proc)
+            w.reader = threading.Thread(target=w.read, name=f"worker-{k}", daemon=True)
+            w.reader.start()
+            workers.append(w)
+        deadline = time.monotonic() + WORKER_START_TIMEOUT
+        for w in workers:
+            while not w.ready.wait(0.1) and not stop.is_set() and time.monotonic() < deadline:
+                pass
+            if stop.is_set():
+                break
+            if not w.listening:
+                code = w.proc.poll()
+                print(f"bpg serve: worker {w.index} did not start ("
+                      + ("timed out" if code is None else f"exit code {code}")
+                      + "); stopping the others", file=sys.stderr, flush=True)
+                rc = 2
+                break
+        hold.close()
+        if rc == 0 and not stop.is_set():
+            print(f"bpg serve: listening on {host}:{port} (wire v{wire.VERSION}, convention "
+                  f"{args.convention}, {n} workers sharing the port (SO_REUSEPORT), max sessions "
+                  f"{args.max_sessions} per worker, idle timeout {args.idle_timeout:g} s)",
+                  flush=True)
+            while not stop.wait(0.2):
+                alive = 0
+                for w in workers:
+                    code = w.proc.poll()
+                    if code is None:
+                        alive += 1
+                    elif not w.reported_exit:
+                        w.reported_exit = True
+                        print(f"bpg serve: worker {w.index} (pid {w.proc.pid}) exited with "
+                              f"code {code}; its sessions are lost, the other workers go on",
+                              file=sys.stderr, flush=True)
+                if alive == 0:
+                    break
+    finally:
+        hold.close()
+        for w in workers:  # forward the stop (SIGTERM: each worker's clean shutdown)
+            if w.proc.poll() is None:
+                w.proc.send_signal(signal.SIGTERM)
+        for w in workers:
+            try:
+                w.proc.wait(WORKER_STOP_TIMEOUT)
+            except subprocess.TimeoutExpired:
+                w.proc.kill()
+                w.proc.wait()
+            if w.reader is not None:
+                w.reader.join(10)
+            if w.proc.stdin is not None:
+                w.proc.stdin.close()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    if rc:
+        return rc
+    out = []
+    for w in workers:
+        out.append(f"--- worker {w.index} (pid {w.proc.pid}, exit code {w.proc.returncode})")
+        out.extend(w.report())
+    out.append(_total_report(workers, time.monotonic() - started))
+    print("\n".join(out), flush=True)
+    return 0 if all(w.proc.returncode == 0 for w in workers) else 1

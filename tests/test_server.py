@@ -507,3 +507,142 @@ def test_preload_builds_estimators_up_front_and_sessions_reuse_them():
     finally:
         s.stop()
         th.join(5)
+
+
+# --- several workers (--workers N, SO_REUSEPORT) -----------------------------------------------
+
+linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"),
+                                reason="--workers needs Linux SO_REUSEPORT")
+
+
+def _children(pid: int) -> list[int]:
+    """Live (non-zombie) processes whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            fields = stat.rsplit(")", 1)[1].split()
+            if int(fields[1]) == pid and fields[0] != "Z":
+                out.append(int(d.name))
+    return out
+
+
+def _gone(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return True
+    return state == "Z"
+
+
+@linux_only
+def test_cli_workers_serve_clients_and_stop_cleanly_on_sigterm(tiny_model):
+    from bpg.runtime.estimator import PoseEstimator
+
+    proc, port = _start_cli_server(tiny_model, "--workers", "2", "--max-sessions", "2",
+                                   "--idle-timeout", "5")
+    try:
+        workers = _children(proc.pid)
+        assert len(workers) == 2
+        t, poses, valid = _recording(12)
+        ref = PoseEstimator(tiny_model).estimate_sequence(t, poses[:, 0], poses[:, 1],
+                                                          poses[:, 2], valid)
+        got: dict[int, dict] = {}
+
+        def client(sid: int) -> None:
+            with PoseClient("127.0.0.1", port, session_id=sid) as c:
+                got[sid] = replies_to_arrays(stream(c, t, poses, valid)[0])
+
+        threads = [threading.Thread(target=client, args=(sid,)) for sid in (11, 12)]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join(30)
+        assert sorted(got) == [11, 12]
+        for arrays in got.values():  # each session's own stream, whichever worker served it
+            np.testing.assert_allclose(arrays["joints"], ref.joints, atol=2e-5)
+            np.testing.assert_allclose(arrays["root_trans"], ref.root_trans, atol=2e-5)
+            np.testing.assert_array_equal(arrays["flags"], ref.flags)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert "--- worker 0" in out and "--- worker 1" in out and "exit code 0" in out
+    total = next(ln for ln in out.splitlines() if "total of 2 workers: uptime" in ln)
+    assert total.endswith(f"frames {2 * len(t)}, rejects 0")
+    assert "bpg-serve-worker-metrics" not in out
+    assert all(_gone(pid) for pid in workers)
+
+
+@linux_only
+def test_workers_exit_when_the_parent_is_killed(tiny_model):
+    proc, _ = _start_cli_server(tiny_model, "--workers", "2", "--max-sessions", "1",
+                                "--no-preload")
+    workers = _children(proc.pid)
+    assert len(workers) == 2
+    proc.kill()  # no chance to forward anything: the workers see their stdin close
+    proc.wait()
+    deadline = time.monotonic() + 10
+    while not all(_gone(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert all(_gone(pid) for pid in workers)
+
+
+@linux_only
+def test_reuse_port_servers_keep_sessions_apart():
+    """Two workers on one port: a reconnect resumes only in the worker holding the session;
+    one routed to the other worker starts a fresh session there (documented behaviour)."""
+    a = srv.PoseServer(FakeEstimator, "127.0.0.1", 0, idle_timeout=5.0, reuse_port=True)
+    port = a.start()[1]
+    b = srv.PoseServer(FakeEstimator, "127.0.0.1", port, idle_timeout=5.0, reuse_port=True)
+    b.start()
+    threads = [threading.Thread(target=s.serve_forever, daemon=True) for s in (a, b)]
+    for th in threads:
+        th.start()
+    try:
+        with PoseClient("127.0.0.1", port, session_id=9, timeout=5.0) as c:
+            check_reply(c.estimate(1.0, poses_at(1)), 1.0, poses_at(1), 1)
+        home = a if 9 in a.sessions else b
+        other = b if home is a else a
+        resumed = 0
+        for k in range(2, 60):  # a new source port each time: the kernel picks the worker
+            before = home.total_frames
+            with PoseClient("127.0.0.1", port, session_id=9, timeout=5.0) as c:
+                rep = c.estimate(float(k), poses_at(k))
+                st = c.stats(9)
+            if home.total_frames == before + 1:  # same worker: the stream resumed
+                resumed += 1
+                assert rep.root_trans[1] == home.sessions[9].frames == k
+                assert st.session_frames == k
+            else:  # the other worker: a fresh session of the same id, counting from 1
+                assert rep.root_trans[1] == 1 and other.sessions[9].frames == 1
+                assert (st.session_frames, st.total_frames) == (1, 1)  # STATS of that worker
+                assert home.sessions[9].conn is None  # the old state waits, detached
+                break
+        else:
+            raise AssertionError("the kernel sent every connection to one worker")
+    finally:
+        for s in (a, b):
+            s.stop()
+        for th in threads:
+            th.join(5)
+
+
+def test_load_short_with_two_workers(tiny_model):
+    if not sys.platform.startswith("linux"):
+        pytest.skip("--workers needs Linux SO_REUSEPORT")
+    from bpg.bench.server_load import run_load, to_markdown
+
+    r = run_load(clients=2, rate=90.0, duration=1.0, model=tiny_model, workers=2)
+    assert r["errors"] == [] and r["server_exit_code"] == 0
+    assert r["frames_expected"] == r["sent"] == r["replies"] == 180
+    assert r["dropped"] == 0 and r["wrong"] == 0
+    assert r["server_processing_us"]["frames"] == 180  # all workers, from the report
+    assert len(r["per_worker"]) == 2 and sum(w["frames"] for w in r["per_worker"]) == 180
+    assert "bpg serve --workers 2" in to_markdown(r, "test")
