@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 from bpg.runtime.io_utils import atomic_write, atomic_write_text
-from bpg.runtime.kinematics import forward_kinematics
+from bpg.runtime.metrics import head_pinned
 from bpg.runtime.rotations import sixd_to_matrix
 from bpg.runtime.skeleton import SENSOR_JOINTS
 
@@ -267,9 +267,8 @@ def predict_rot6d(model, x: np.ndarray, device, batch: int = 512) -> np.ndarray:
 def head_pinned_error_cm(rot6d: np.ndarray, batch: dict) -> np.ndarray:
     """Per-frame MPJPE [cm] of predictions vs targets, root translation by head pinning."""
     local = sixd_to_matrix(rot6d.astype(np.float64))
-    _, pos = forward_kinematics(local, batch["offsets"].astype(np.float64))
     true = batch["pos"].astype(np.float64)
-    pos = pos - pos[:, HEAD : HEAD + 1] + true[:, HEAD : HEAD + 1]
+    pos, _ = head_pinned(local, batch["offsets"].astype(np.float64), true[:, HEAD])
     return np.linalg.norm(pos - true, axis=-1).mean(-1) * 100.0
 
 
