@@ -168,6 +168,26 @@ def test_avatarposer_loss_has_no_aux_terms() -> None:
     total.backward()
 
 
+def test_avatarposer_last_token_layer_equals_full_encoder() -> None:
+    """The final layer computed for the last token alone gives the full encoder's last token."""
+    torch.manual_seed(3)
+    model = build_model("avatarposer").eval()
+    x = torch.randn(4, 40, 54)
+    with torch.no_grad():
+        h = model.embed(x)
+        for layer in model.encoder.layers:  # the slow path, token by token equal to the paper's
+            h = layer.norm1(h + layer.self_attn(h, h, h, need_weights=False)[0])
+            h = layer.norm2(h + layer.linear2(layer.activation(layer.linear1(h))))
+        full = torch.cat([model.root_head(h[:, -1]), model.joint_head(h[:, -1])], 1)
+        got = model(x)["rot6d"].reshape(4, -1)
+    torch.testing.assert_close(got, full, rtol=1e-5, atol=1e-5)
+    # and the window's earlier frames still matter (keys and values come from all of them)
+    x2 = x.clone()
+    x2[:, 0] += 1.0
+    with torch.no_grad():
+        assert (model(x2)["rot6d"] - model(x)["rot6d"]).abs().max() > 1e-4
+
+
 def test_checkpoint_round_trip(tmp_path) -> None:
     model = build_model("edge-no_spatial", dropout=0.1).eval()
     spec = model_spec(model)
