@@ -72,6 +72,7 @@ class TrainOptions:
     train_split: str = "train"
     val_split: str = "val"
     device: str = "auto"
+    amp: str = "off"  # "bf16": forward under torch.autocast (bfloat16 matmuls), loss in fp32
     stop_after: int | None = None  # stop after this step without a final checkpoint (tests)
     progress: bool = True
     extra: dict = field(default_factory=dict)
@@ -431,7 +432,7 @@ def train(
         saved = resume_ckpt.get("options", {})
         if opt.samples is None:
             opt.samples = int(saved.get("samples") or DEFAULT_SAMPLES)
-        for key in ("batch", "lr", "schedule", "seed", "augment", "warmup", "samples"):
+        for key in ("batch", "lr", "schedule", "seed", "augment", "warmup", "samples", "amp"):
             if key in saved and saved[key] != getattr(opt, key):
                 raise ValueError(
                     f"--resume with {key}={getattr(opt, key)!r} but the run was started with "
@@ -527,6 +528,9 @@ def train(
         bar = tqdm(total=total_steps, initial=step, desc=f"train {opt.config}", unit="step",
                    dynamic_ncols=True, file=sys.stderr)
     net.train()
+    if opt.amp not in ("off", "bf16"):
+        raise ValueError(f"--amp {opt.amp!r}: expected off or bf16")
+    use_amp = opt.amp == "bf16"
     t_window, n_window = time.time(), 0
     sps = 0.0
     train_wall = 0.0
@@ -536,7 +540,10 @@ def train(
         yaw = random_yaw(opt.seed, ep, pos, dist_info.rank, len(idx)) if opt.augment else None
         b = train_ds.batch(idx, yaw)
         tb = {k: torch.from_numpy(v).to(device, non_blocking=True) for k, v in b.items()}
-        out_t = net(tb["x"])
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp):
+            out_t = net(tb["x"])
+        if use_amp:
+            out_t = {k: v.float() for k, v in out_t.items()}
         total, parts = loss(out_t, tb)
         optimizer.zero_grad(set_to_none=True)
         total.backward()
@@ -610,6 +617,7 @@ def train(
         "batch": opt.batch,
         "lr": opt.lr,
         "schedule": opt.schedule,
+        "amp": opt.amp,
         "world_size": dist_info.world,
         "device": str(device),
         "threads": torch.get_num_threads(),
@@ -663,6 +671,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-split", default="val", help="validation split name or .txt list")
     p.add_argument("--no-augment", action="store_true", help="turn the yaw augmentation off")
     p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda")
+    p.add_argument("--amp", choices=["off", "bf16"], default="off",
+                   help="bf16: forward under bfloat16 autocast (AMX/tensor-core matmuls; the "
+                        "loss, gradients and weights stay fp32). Default off")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
 
@@ -674,6 +685,7 @@ def options_from_args(args: argparse.Namespace) -> TrainOptions:
         seed=args.seed, augment=not args.no_augment, val_every=args.val_every,
         val_samples=args.val_samples, log_every=args.log_every, device=args.device,
         progress=not args.no_progress, train_split=args.train_split, val_split=args.val_split,
+        amp=args.amp,
     )
 
 

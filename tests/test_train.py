@@ -173,6 +173,34 @@ def test_resume_refuses_a_different_recipe(cache, tmp_path):
         T.train(_opts(cache_dir, lists, out, resume=True, lr=5e-4), tiny_factory, tiny_loss)
 
 
+def test_bf16_autocast_trains_in_fp32_and_resume_keeps_it(cache, tmp_path):
+    cache_dir, lists = cache
+    out = tmp_path / "amp"
+    seen = []
+
+    def loss(o, b):  # the loss sees fp32 outputs even though the forward ran in bf16
+        seen.append(o["rot6d"].dtype)
+        return tiny_loss(o, b)
+
+    forward_dtypes = []
+
+    def factory(name):
+        net = tiny_factory(name)
+        net.out.register_forward_hook(lambda m, i, o: forward_dtypes.append(o.dtype))
+        return net
+
+    T.train(_opts(cache_dir, lists, out, stop_after=4, amp="bf16"), factory, loss)
+    assert forward_dtypes[0] == torch.bfloat16  # the training forward ran under autocast
+    assert seen and set(seen) == {torch.float32}
+    ck = T.load_checkpoint_dict(out / "last.pt")
+    assert ck["options"]["amp"] == "bf16"
+    assert all(v.dtype == torch.float32 for v in ck["model_state"].values())
+    with pytest.raises(ValueError, match="amp"):
+        T.train(_opts(cache_dir, lists, out, resume=True), tiny_factory, tiny_loss)
+    with pytest.raises(ValueError, match="amp"):
+        T.train(_opts(cache_dir, lists, tmp_path / "x", amp="fp8"), tiny_factory, tiny_loss)
+
+
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
     path = tmp_path / "last.pt"
     T.save_checkpoint(path, {"model_state": {"w": torch.ones(3)}, "step": 1})
