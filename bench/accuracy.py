@@ -6,7 +6,10 @@ Usage::
     python -m bpg.bench.accuracy "BPG-edge 100k=runs/edge-100k/.../metrics.json" ... \
         --edge "BPG-edge 100k" --baseline "AvatarPoser 100k" --ablation-base "BPG-edge 30k"
 
-Rows given as LABEL=PATH keep the order given and are keyed by LABEL.
+Rows given as LABEL=PATH keep the order given and are keyed by LABEL. A row measured earlier,
+whose run directory is gone, is carried over unchanged (its own command, machine and date) as
+``LABEL=bench/results/accuracy.json#OLD_LABEL``. ``--compare EDGE BASELINE`` (repeatable) adds
+one ratio table per pair of row keys.
 
 Each input is a ``metrics.json`` written by ``bpg eval``. Rows are named by the evaluated
 model's config (trivial, avatarposer, paper, edge, edge-<ablation>) and listed in that order;
@@ -44,7 +47,12 @@ def load_reports(paths: list[str]) -> dict[str, dict]:
         label, sep, p = arg.partition("=")
         if not sep:
             label, p = "", arg
+        p, _, old_label = p.partition("#")
         rep = json.loads(Path(p).read_text(encoding="utf-8"))
+        if old_label:
+            if old_label not in rep.get("rows", {}):
+                raise ValueError(f"{p}: no row {old_label!r} in this accuracy.json")
+            rep = dict(rep["rows"][old_label])
         if "metrics" not in rep:
             raise ValueError(f"{p}: not a `bpg eval` metrics.json (no 'metrics')")
         name = label or str(rep.get("model_name") or Path(p).parent.name)
@@ -63,13 +71,12 @@ def _budget(rep: dict) -> str:
 def _training_summary(rep: dict) -> dict:
     """The `bpg train` summary.json beside the evaluated checkpoint, if there is one."""
     model = rep.get("model")
-    if not model:
-        return {}
-    path = Path(model).parent / "summary.json"
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return {}
+    if model:
+        try:
+            return json.loads((Path(model).parent / "summary.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            pass
+    return dict(rep.get("_training") or {})  # a row carried over from an earlier table
 
 
 def ratios(rows: dict[str, dict], edge: str = "edge",
@@ -87,7 +94,8 @@ def ratios(rows: dict[str, dict], edge: str = "edge",
 
 
 def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarposer",
-          ablation_base: str | None = None) -> tuple[str, dict]:
+          ablation_base: str | None = None,
+          compare: list[tuple[str, str]] | None = None) -> tuple[str, dict]:
     labelled = any(n not in ORDER for n in rows)
     names = list(rows) if labelled else [n for n in ORDER if n in rows]
     splits = {rows[n].get("split") for n in names}
@@ -104,16 +112,20 @@ def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarpose
         vals = " | ".join(f"{m[k]:.2f}" if k in m else "–" for k, _ in COLUMNS)
         split = f"{Path(str(rows[n].get('split'))).name} ({m.get('sequences', '?')})"
         lines.append(f"| {LABELS.get(n, n)} | {vals} | {_budget(rows[n])} | {split} |")
-    r = ratios(rows, edge, baseline)
-    lines += ["", f"## {LABELS.get(edge, edge)} / {LABELS.get(baseline, baseline)}", ""]
-    if r:
-        lines += ["| metric | BPG-edge | AvatarPoser | ratio | goal | met |",
-                  "|---|---:|---:|---:|---:|---|"]
-        for key, v in r.items():
-            lines.append(f"| {key} | {v['edge']:.3f} | {v['avatarposer']:.3f} | "
-                         f"{v['ratio']:.3f} | ≤ {v['goal']:.2f} | {'yes' if v['met'] else 'no'} |")
-    else:
-        lines.append(f"Not available: needs both a {edge!r} and a {baseline!r} report.")
+    comparisons = []
+    for e_key, b_key in compare or [(edge, baseline)]:
+        r = ratios(rows, e_key, b_key)
+        comparisons.append({"edge": e_key, "baseline": b_key, "ratios": r})
+        lines += ["", f"## {LABELS.get(e_key, e_key)} / {LABELS.get(b_key, b_key)}", ""]
+        if r:
+            lines += ["| metric | BPG-edge | AvatarPoser | ratio | goal | met |",
+                      "|---|---:|---:|---:|---:|---|"]
+            for key, v in r.items():
+                lines.append(f"| {key} | {v['edge']:.3f} | {v['avatarposer']:.3f} | "
+                             f"{v['ratio']:.3f} | ≤ {v['goal']:.2f} | "
+                             f"{'yes' if v['met'] else 'no'} |")
+        else:
+            lines.append(f"Not available: needs both a {e_key!r} and a {b_key!r} report.")
     abl = {}
     if ablation_base and ablation_base in rows:
         base = rows[ablation_base]["metrics"]
@@ -160,8 +172,9 @@ def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarpose
                                                   "training_data", "parameters", "_path",
                                                   "_training")}
                  for n in names},
-        "ratios_edge_over_avatarposer": r,
-        "ratio_rows": {"edge": edge, "baseline": baseline},
+        "ratios_edge_over_avatarposer": comparisons[0]["ratios"],
+        "ratio_rows": {"edge": comparisons[0]["edge"], "baseline": comparisons[0]["baseline"]},
+        "comparisons": comparisons,
         "ablations": {"base": ablation_base, "rows": abl},
         "goals": GOALS,
     }
@@ -174,6 +187,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="bench/results", help="output directory")
     p.add_argument("--edge", default="edge", help="row key of the BPG-edge model for the ratios")
     p.add_argument("--baseline", default="avatarposer", help="row key of AvatarPoser")
+    p.add_argument("--compare", nargs=2, action="append", metavar=("EDGE", "BASELINE"),
+                   help="row keys of one BPG-edge / AvatarPoser pair (repeatable; replaces "
+                        "--edge/--baseline)")
     p.add_argument("--ablation-base", default=None,
                    help="row key of the full model the ablations are compared with")
     args = p.parse_args(argv)
@@ -182,7 +198,8 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError) as e:
         print(f"accuracy: {e}", file=sys.stderr)
         return 2
-    md, data = build(rows, args.edge, args.baseline, args.ablation_base)
+    md, data = build(rows, args.edge, args.baseline, args.ablation_base,
+                     [tuple(c) for c in args.compare] if args.compare else None)
     out = Path(args.out)
     atomic_write_text(out / "accuracy.md", md)
     atomic_write_text(out / "accuracy.json", json.dumps(data, indent=2))

@@ -53,3 +53,28 @@ def test_accuracy_labelled_rows_and_ablations(tmp_path):
     assert abs(data["ratios_edge_over_avatarposer"]["mpjpe"]["ratio"] - 0.8) < 1e-12
     assert abs(data["ablations"]["rows"]["abl"]["d_mpjpe"] - 0.5) < 1e-12
     assert "AP 1k" not in data["ablations"]["rows"]
+
+
+def test_accuracy_carries_rows_over_and_compares_several_pairs(tmp_path):
+    first = tmp_path / "first"
+    assert A.main([f"E 1k={_report(tmp_path, 'edge', 4.0, 6.0, 1000)}",
+                   f"AP 1k={_report(tmp_path, 'avatarposer', 5.0, 10.0, 1000)}",
+                   "--out", str(first), "--edge", "E 1k", "--baseline", "AP 1k"]) == 0
+    old = first / "accuracy.json"
+    (tmp_path / "edge").rename(tmp_path / "gone")  # the earlier run directory is gone
+    new_ap = tmp_path / "n"
+    new_ap.mkdir()
+    out = tmp_path / "second"
+    assert A.main([f"E 1k={old}#E 1k", f"AP 1k={old}#AP 1k",
+                   f"AP 9k={_report(new_ap, 'avatarposer', 2.0, 3.0, 9000)}",
+                   "--compare", "E 1k", "AP 1k", "--compare", "E 1k", "AP 9k",
+                   "--out", str(out)]) == 0
+    data = json.loads((out / "accuracy.json").read_text())
+    assert list(data["rows"]) == ["E 1k", "AP 1k", "AP 9k"]
+    assert data["rows"]["E 1k"]["metrics"]["mpjpe"] == 4.0
+    assert data["rows"]["E 1k"]["date"] == "2025-01-01"  # its own provenance, kept
+    ratios = [c["ratios"]["mpjpe"]["ratio"] for c in data["comparisons"]]
+    assert abs(ratios[0] - 0.8) < 1e-12 and abs(ratios[1] - 2.0) < 1e-12
+    md = (out / "accuracy.md").read_text()
+    assert "## E 1k / AP 1k" in md and "## E 1k / AP 9k" in md
+    assert A.main([f"x={old}#missing", "--out", str(out)]) == 2
