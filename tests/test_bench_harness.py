@@ -110,3 +110,16 @@ def test_install_size_closure():
     names = {d.metadata["Name"].lower() for d in install_size.closure()}
     assert {"onnxruntime", "numpy"} <= names
     assert "torch" not in names
+
+
+def test_train_throughput_records_both_precisions(tmp_path):
+    from bpg.bench import train_throughput as TT
+
+    assert TT.main(["--models", "edge", "--batch", "4", "--rounds", "1", "--steps", "1",
+                    "--threads", "1", "--out", str(tmp_path)]) == 0
+    data = json.loads((tmp_path / "train_throughput.json").read_text())
+    row = data["runs"][-1]["rows"][0]
+    assert row["model"] == "edge" and row["fp32_samples_per_s"] > 0
+    assert row["bf16_over_fp32"] == row["bf16_samples_per_s"] / row["fp32_samples_per_s"]
+    md = (tmp_path / "train_throughput.md").read_text()
+    assert "| edge |" in md and "python -m bpg.bench.train_throughput" in md
