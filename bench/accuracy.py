@@ -38,6 +38,8 @@ COLUMNS = (("mpjre_geodesic", "MPJRE geo [deg]"), ("mpjre_axis_angle", "MPJRE aa
            ("hand_pe", "Hand PE"), ("upper_pe", "Upper PE"), ("lower_pe", "Lower PE"),
            ("root_pe", "Root PE"))
 GOALS = {"mpjpe": 0.80, "lower_pe": 0.78}
+ABLATIONS = ("edge-no_spatial", "edge-no_temporal", "edge-no_feature_integration",
+             "edge-vanilla_gcn", "edge-no_bone_loss")
 
 
 def load_reports(paths: list[str]) -> dict[str, dict]:
@@ -134,7 +136,7 @@ def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarpose
                   "|---|---:|---:|---:|---:|"]
         for n in names:
             if n == ablation_base or rows[n].get("budget_samples") != rows[ablation_base].get(
-                    "budget_samples") or not str(rows[n].get("model_name", "")).startswith("edge"):
+                    "budget_samples") or rows[n].get("model_name") not in ABLATIONS:
                 continue
             m = rows[n]["metrics"]
             abl[n] = {"mpjpe": m["mpjpe"], "d_mpjpe": m["mpjpe"] - base["mpjpe"],

@@ -23,7 +23,7 @@ from bpg.runtime.io_utils import atomic_write_text
 
 from . import env
 
-DEFAULT_MODELS = ("avatarposer", "edge", "paper")
+DEFAULT_MODELS = ("avatarposer", "edge", "edge-large", "paper")
 DEFAULT_BATCH = {"avatarposer": 128, "edge": 128, "paper": 16}
 
 

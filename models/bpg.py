@@ -80,6 +80,9 @@ PAPER = BPGConfig(
 )
 #: The deployment build: every part kept, sized for a CPU cache and few, small ops.
 EDGE = BPGConfig()
+#: The edge structure at the 3 M-parameter ceiling of the deployment build (2.78 M): twice the
+#: widths of ``EDGE``. A capacity probe for the comparison with AvatarPoser, not shipped.
+EDGE_LARGE = BPGConfig(fi_width=48, channels=64, node_dim=128, edge_proj=16, edge_hidden=256)
 
 
 # --------------------------------------------------------------------------------------------

@@ -14,7 +14,7 @@ from typing import Any
 import torch
 import torch.nn as nn
 from bpg.models.avatarposer import AvatarPoser, AvatarPoserConfig
-from bpg.models.bpg import BPG, EDGE, PAPER, BPGConfig
+from bpg.models.bpg import BPG, EDGE, EDGE_LARGE, PAPER, BPGConfig
 
 _ABLATIONS = ("no_spatial", "no_temporal", "no_feature_integration", "vanilla_gcn",
               "no_bone_loss")
@@ -28,6 +28,7 @@ def _bpg(base: BPGConfig, **flags: bool) -> tuple[type, Callable[[], Any]]:
 MODELS: dict[str, tuple[type, Callable[[], Any]]] = {
     "edge": _bpg(EDGE),
     "paper": _bpg(PAPER),
+    "edge-large": _bpg(EDGE_LARGE),
     "avatarposer": (AvatarPoser, AvatarPoserConfig),
     **{f"edge-{a}": _bpg(EDGE, **{a: True}) for a in _ABLATIONS},
 }
