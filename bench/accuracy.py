@@ -68,7 +68,11 @@ def load_reports(paths: list[str]) -> dict[str, dict]:
 
 def _budget(rep: dict) -> str:
     b = rep.get("budget_samples")
-    return f"{int(b):,}" if b else ("fit on train" if rep.get("model_name") == "trivial" else "?")
+    if b:
+        return f"{int(b):,}"
+    if rep.get("model_name") == "trivial":
+        return "fit on train"
+    return "(not in the ONNX file)" if rep.get("kind") == "onnx" else "?"
 
 
 def _training_summary(rep: dict) -> dict:
@@ -121,7 +125,7 @@ def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarpose
         comparisons.append({"edge": e_key, "baseline": b_key, "ratios": r})
         lines += ["", f"## {LABELS.get(e_key, e_key)} / {LABELS.get(b_key, b_key)}", ""]
         if r:
-            lines += ["| metric | BPG-edge | AvatarPoser | ratio | goal | met |",
+            lines += [f"| metric | {e_key} | {b_key} | ratio | goal | met |",
                       "|---|---:|---:|---:|---:|---|"]
             for key, v in r.items():
                 lines.append(f"| {key} | {v['edge']:.3f} | {v['avatarposer']:.3f} | "
