@@ -5,8 +5,9 @@
 #
 # Run from the repository root in a venv with `pip install -e '.[train,render,dev]'`.
 # Stages are idempotent where the tools are (data prepare skips done files, train --resume
-# continues a killed run). On the project's 2-core CPU machine (2026-12-14): data ~1-3 min,
-# training ~2 h in all (two runs at a time, one thread each), eval ~10 min, bench ~20 min.
+# continues a killed run). On the project's 2-core CPU machine: data ~1-3 min, training
+# ~2 h for the 2026-12-14 runs (two at a time, one thread each) plus ~2.3 h for the 2026-12-16
+# block (one at a time, two threads), eval ~15 min, bench ~30 min.
 set -euo pipefail
 STAGE="${1:-all}"
 ROOT="${BPG_DATA_ROOT:-../shared/data/bandai-namco-motion}"
@@ -39,6 +40,16 @@ if [[ $STAGE == all || $STAGE == train ]]; then
   wait
   # BPG-paper (175 M parameters) at the budget a CPU allows
   train paper runs/paper-2560 2560 --val-every 10 --val-samples 256 --ckpt-every 2
+  # the 1M equal-budget comparison (2026-12-16): AvatarPoser under bf16 autocast (faster on
+  # AMX CPUs, bench/train_throughput.py), its 100k control run in bf16 beside the fp32 one,
+  # and edge-large (2.78 M parameters) at 100k and 1M
+  T="--threads 2 --no-progress"
+  train avatarposer runs/avatarposer-1m 1000000 --amp bf16 --val-every 500 --ckpt-every 250
+  train avatarposer runs/avatarposer-100k-bf16 100000 --amp bf16 --val-every 100 \
+    --val-samples 2048 --ckpt-every 50
+  train edge-large runs/edge-large-100k 100000 $V
+  train edge-large runs/edge-large-1m 1000000 --val-every 500 --ckpt-every 250
+  T="--threads 1 --no-progress"
 fi
 
 if [[ $STAGE == all || $STAGE == eval ]]; then
@@ -46,6 +57,9 @@ if [[ $STAGE == all || $STAGE == eval ]]; then
            edge-no_spatial-100k edge-no_temporal-100k edge-no_feature_integration-100k \
            edge-vanilla_gcn-100k; do
     $B eval runs/$r/best.pt --split test $T --out runs/$r/eval-test
+  done
+  for r in avatarposer-1m avatarposer-100k-bf16 edge-large-100k edge-large-1m; do
+    $B eval runs/$r/best.pt --split test --threads 2 --no-progress --out runs/$r/eval-test
   done
   # BPG-paper costs ~30 ms per window in batched torch: evaluated on every 10th test sequence
   # (26 sequences, 3417 frames), with the shipped model on the same subset beside it
@@ -55,8 +69,12 @@ if [[ $STAGE == all || $STAGE == eval ]]; then
   python -m bpg.bench.accuracy \
     "trivial (mean pose)=runs/trivial/eval-test/metrics.json" \
     "AvatarPoser 100k=runs/avatarposer-100k/eval-test/metrics.json" \
+    "AvatarPoser 100k (bf16 autocast)=runs/avatarposer-100k-bf16/eval-test/metrics.json" \
+    "AvatarPoser 1M (bf16 autocast)=runs/avatarposer-1m/eval-test/metrics.json" \
     "BPG-edge 100k=runs/edge-100k/eval-test/metrics.json" \
+    "BPG-edge-large 100k=runs/edge-large-100k/eval-test/metrics.json" \
     "BPG-edge 1M (shipped)=runs/edge-1m/eval-test/metrics.json" \
+    "BPG-edge-large 1M=runs/edge-large-1m/eval-test/metrics.json" \
     "BPG-paper 2.56k (test subset)=runs/paper-2560/eval-test10/metrics.json" \
     "BPG-edge 1M (test subset)=runs/edge-1m/eval-test10/metrics.json" \
     "no bone loss 100k=runs/edge-no_bone_loss-100k/eval-test/metrics.json" \
@@ -64,7 +82,10 @@ if [[ $STAGE == all || $STAGE == eval ]]; then
     "no temporal 100k=runs/edge-no_temporal-100k/eval-test/metrics.json" \
     "no feature integration 100k=runs/edge-no_feature_integration-100k/eval-test/metrics.json" \
     "vanilla GCN 100k=runs/edge-vanilla_gcn-100k/eval-test/metrics.json" \
-    --edge "BPG-edge 100k" --baseline "AvatarPoser 100k" --ablation-base "BPG-edge 100k"
+    --compare "BPG-edge 1M (shipped)" "AvatarPoser 1M (bf16 autocast)" \
+    --compare "BPG-edge-large 1M" "AvatarPoser 1M (bf16 autocast)" \
+    --compare "BPG-edge 100k" "AvatarPoser 100k" \
+    --compare "BPG-edge-large 100k" "AvatarPoser 100k" --ablation-base "BPG-edge 100k"
 fi
 
 if [[ $STAGE == all || $STAGE == ship ]]; then
@@ -82,4 +103,5 @@ if [[ $STAGE == all || $STAGE == bench ]]; then
   $B bench tracking-loss
   $B bench install-size
   python -m bpg.bench.server_load
+  python -m bpg.bench.train_throughput
 fi
