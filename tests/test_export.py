@@ -387,14 +387,39 @@ def test_precision_mismatch_fails():
 
 # ----------------------------------------------------------------------------- shipped model
 
+#: training steps of the shipped model (1,000,064 samples at batch 128; bench/results/accuracy.json)
+SHIPPED_STEPS = 7813
+
+
+def test_shipped_weights_recover_bit_exactly(tmp_path):
+    """The shipped ONNX file gives back the exact weights it was exported from (its
+    bpg.weights_sha256), and a wrong step count is refused rather than guessed."""
+    if not SHIPPED.is_file():
+        pytest.skip(f"no shipped model at {SHIPPED}")
+    from bpg.export.recover_checkpoint import RecoveryError, main, recover
+    from bpg.models.registry import load_checkpoint
+
+    out = tmp_path / "edge.pt"
+    assert main([str(SHIPPED), "--out", str(out), "--steps", str(SHIPPED_STEPS)]) == 0
+    model, ckpt = load_checkpoint(out)
+    meta = check_model_file(SHIPPED)
+    assert weights_sha256(model.state_dict()) == meta.weights_sha256
+    np.testing.assert_allclose(ckpt["rest_offsets"].numpy(), meta.rest_offsets, atol=0)
+    with pytest.raises(RecoveryError, match="steps"):
+        recover(SHIPPED, SHIPPED_STEPS + 1)
+
+
 @pytest.mark.slow
-def test_shipped_model_parity_on_1000_test_windows():
+def test_shipped_model_parity_on_1000_test_windows(tmp_path):
     if not SHIPPED.is_file():
         pytest.skip(f"no shipped model at {SHIPPED}")
     ckpt_path = Path(os.environ.get("BPG_EDGE_CHECKPOINT", SHIPPED.with_suffix(".pt")))
-    if not ckpt_path.is_file():
-        pytest.skip(f"no checkpoint for the shipped model at {ckpt_path} "
-                    "(set BPG_EDGE_CHECKPOINT)")
+    if not ckpt_path.is_file():  # the exported weights themselves, recovered bit for bit
+        from bpg.export.recover_checkpoint import main as recover_main
+
+        ckpt_path = tmp_path / "recovered.pt"
+        assert recover_main([str(SHIPPED), "--out", str(ckpt_path),
+                             "--steps", str(SHIPPED_STEPS)]) == 0
     from bpg.models.registry import load_checkpoint
 
     meta = check_model_file(SHIPPED)
