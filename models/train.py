@@ -368,6 +368,8 @@ def train(
     )
 
     t_start = time.time()
+    if opt.amp not in ("off", "bf16"):  # before any data is loaded
+        raise ValueError(f"--amp {opt.amp!r}: expected off or bf16")
     if opt.threads:
         torch.set_num_threads(int(opt.threads))
     kind = opt.device if opt.device != "auto" else (
@@ -528,8 +530,6 @@ def train(
         bar = tqdm(total=total_steps, initial=step, desc=f"train {opt.config}", unit="step",
                    dynamic_ncols=True, file=sys.stderr)
     net.train()
-    if opt.amp not in ("off", "bf16"):
-        raise ValueError(f"--amp {opt.amp!r}: expected off or bf16")
     use_amp = opt.amp == "bf16"
     t_window, n_window = time.time(), 0
     sps = 0.0
