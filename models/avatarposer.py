@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
+from bpg.models.input_frame import input_frame_of
 from bpg.runtime.features import FEATURE_DIM
 from bpg.runtime.skeleton import NUM_JOINTS
 
@@ -27,6 +28,8 @@ class AvatarPoserConfig:
     heads: int = 8
     feedforward: int = 2048
     dropout: float = 0.1  # torch's TransformerEncoderLayer default, as the original uses
+    canonical_heading: bool = False  # as BPGConfig: the shared input frame (input_frame.py)
+    standardize: bool = False
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -60,12 +63,17 @@ class AvatarPoser(nn.Module):
         self.root_head = nn.Sequential(nn.Linear(w, w), nn.ReLU(), nn.Linear(w, 6))
         self.joint_head = nn.Sequential(nn.Linear(w, w), nn.ReLU(),
                                         nn.Linear(w, 6 * (NUM_JOINTS - 1)))
+        self.input_frame = input_frame_of(cfg)
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        yaw = None
+        if self.input_frame is not None:
+            x, yaw = self.input_frame.prepare(x)
         h = self.embed(x)
         layers = self.encoder.layers
         for layer in layers[:-1]:
             h = layer(h)
         h = _last_token(layers[-1], h)  # the current (last) frame's token
         rot = torch.cat([self.root_head(h), self.joint_head(h)], 1)
-        return {"rot6d": rot.reshape(-1, NUM_JOINTS, 6)}
+        out = {"rot6d": rot.reshape(-1, NUM_JOINTS, 6)}
+        return out if self.input_frame is None else self.input_frame.finish(out, yaw)

@@ -30,7 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn as nn
-from bpg.runtime.features import NUM_SENSORS, SENSOR_DIM
+from bpg.models.input_frame import input_frame_of
+from bpg.runtime.features import FEATURE_DIM, NUM_SENSORS, SENSOR_DIM
 from bpg.runtime.skeleton import LIMB_JOINTS, NUM_JOINTS, TRUNK_JOINTS, adjacency
 
 # 6D of the identity rotation (first two columns of I); added to the output so that an
@@ -64,6 +65,14 @@ class BPGConfig:
     no_spatial: bool = False              # one shared pyramid for all 22 nodes, no interaction
     vanilla_gcn: bool = False             # static skeleton A_ss only, no learned edges
     no_bone_loss: bool = False            # read by models/losses.py; network unchanged
+    # recipe and decoding options (docs/model.md "Variants"); the defaults are the 2026-12-14
+    # network, so every older checkpoint rebuilds unchanged
+    canonical_heading: bool = False  # window turned into the head's heading frame (input_frame)
+    standardize: bool = False        # per-channel input standardisation (input_frame)
+    aux_head: bool = True            # auxiliary position head (and with it the bone term)
+    joint_head: bool = False         # output: one more graph layer, then a per-joint linear map
+    non_local: bool = False          # the authors' non-local block after the residual blocks
+    frame_skip: bool = False         # the current frame's 54 features mapped into every node
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -464,23 +473,73 @@ class ResGraphBlock(nn.Module):
         return x + self.g2(self.g1(x, a_ss), a_ss)
 
 
+class NonLocalBlock(nn.Module):
+    """Embedded-Gaussian non-local block over the 22 nodes (Wang et al., CVPR 2018), as the
+    BPG authors place one after the residual graph block: every node attends to every other
+    node with weights from its own features. The output map starts at zero (the block starts
+    as the identity)."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        inner = max(1, dim // 2)
+        self.qkv = nn.Linear(dim, 3 * inner, bias=False)
+        self.out = nn.Linear(inner, dim)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+        self.inner = inner
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, 22, D) -> same
+        q, k, v = self.qkv(x).split(self.inner, -1)
+        attn = torch.softmax(q @ k.transpose(1, 2), -1)
+        return x + self.out(attn @ v)
+
+
+class JointLinear(nn.Module):
+    """A separate linear map D -> k with its own bias for each of the 22 joints."""
+
+    def __init__(self, dim: int, k: int) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.randn(NUM_JOINTS, dim, k) * 0.01)
+        self.bias = nn.Parameter(torch.zeros(NUM_JOINTS, k))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, 22, D) -> (B, 22, k)
+        return (x.unsqueeze(2) @ self.weight).squeeze(2) + self.bias
+
+
 class OutputHead(nn.Module):
     """Last graph layer: 6D rotation per node, and, from the same features and the same
-    expressive edges, the auxiliary root-relative joint positions."""
+    expressive edges, the auxiliary root-relative joint positions (``aux_head``).
+
+    ``joint_head``: one more graph layer D -> D (with its own edges), then a per-joint linear
+    map with per-joint bias, instead of one shared graph convolution D -> 9."""
 
     def __init__(self, cfg: BPGConfig) -> None:
         super().__init__()
         d = cfg.node_dim
-        self.edges = None if cfg.vanilla_gcn else EdgePredictor(cfg, d)
-        self.out = ModulatedGraphConv(d, 6 + 3)  # [rot6d | position], one layer
-        nn.init.normal_(self.out.w.weight, std=0.01)  # start near identity / a point
+        k = 6 + 3 if cfg.aux_head else 6
+        self.aux = cfg.aux_head
+        if cfg.joint_head:
+            self.edges = None
+            self.layer = GraphLayer(cfg, d, d)
+            self.out = JointLinear(d, k)
+        else:
+            self.layer = None
+            self.edges = None if cfg.vanilla_gcn else EdgePredictor(cfg, d)
+            self.out = ModulatedGraphConv(d, k)  # [rot6d | position], one layer
+            nn.init.normal_(self.out.w.weight, std=0.01)  # start near identity / a point
         self.register_buffer("identity", torch.tensor(_IDENTITY_6D), persistent=False)
 
     def forward(self, x: torch.Tensor, a_ss: torch.Tensor) -> dict[str, torch.Tensor]:
-        a = a_ss if self.edges is None else a_ss + self.edges(x)
-        y = self.out(x, a)
-        pos = y[..., 6:]
-        return {"rot6d": y[..., :6] + self.identity, "aux_pos": pos - pos[:, :1]}
+        if self.layer is not None:
+            y = self.out(self.layer(x, a_ss))
+        else:
+            a = a_ss if self.edges is None else a_ss + self.edges(x)
+            y = self.out(x, a)
+        out = {"rot6d": y[..., :6] + self.identity}
+        if self.aux:
+            pos = y[..., 6:]
+            out["aux_pos"] = pos - pos[:, :1]
+        return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -511,16 +570,28 @@ class BPG(nn.Module):
                              torch.tensor([order.index(j) for j in range(NUM_JOINTS)]),
                              persistent=False)
         self.register_buffer("a_ss", _static_adjacency()[None], persistent=False)
+        self.skip = nn.Linear(FEATURE_DIM, NUM_JOINTS * cfg.node_dim) if cfg.frame_skip \
+            else None
         self.blocks = nn.ModuleList(ResGraphBlock(cfg) for _ in range(cfg.res_blocks))
+        self.non_local = NonLocalBlock(cfg.node_dim) if cfg.non_local else None
         self.head = OutputHead(cfg)
+        self.input_frame = input_frame_of(cfg)                 # heading frame, standardisation
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        yaw = None
+        if self.input_frame is not None:
+            x, yaw = self.input_frame.prepare(x)
         f = self.integrate(x)                                   # (B, C, W)
         nodes = self.pyramid(f)                                 # (B, 22, D)
         if self.guide is not None:                              # trunk nodes, then limb nodes
             n_t = len(TRUNK_JOINTS)
             f_t, f_l = nodes[:, :n_t], self.guide(nodes[:, :n_t], nodes[:, n_t:])
             nodes = torch.cat([f_t, f_l], 1)[:, self.to_joint_order]
+        if self.skip is not None:                               # the current frame, per node
+            nodes = nodes + self.skip(x[:, -1]).reshape(-1, NUM_JOINTS, self.config.node_dim)
         for block in self.blocks:
             nodes = block(nodes, self.a_ss)
-        return self.head(nodes, self.a_ss)
+        if self.non_local is not None:
+            nodes = self.non_local(nodes)
+        out = self.head(nodes, self.a_ss)
+        return out if self.input_frame is None else self.input_frame.finish(out, yaw)

@@ -39,7 +39,12 @@ def build_model(name: str, **overrides: Any) -> nn.Module:
     if name not in MODELS:
         raise KeyError(f"unknown model {name!r}; known: {sorted(MODELS)}")
     cls, default = MODELS[name]
-    cfg = dataclasses.replace(default(), **overrides)
+    base = default()
+    unknown = sorted(set(overrides) - {f.name for f in dataclasses.fields(base)})
+    if unknown:
+        raise ValueError(f"{name}: unknown config field(s) {unknown}; known: "
+                         f"{[f.name for f in dataclasses.fields(base)]}")
+    cfg = dataclasses.replace(base, **overrides)
     model = cls(cfg)
     model.model_name = name
     return model

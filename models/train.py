@@ -75,6 +75,7 @@ class TrainOptions:
     amp: str = "off"  # "bf16": forward under torch.autocast (bfloat16 matmuls), loss in fp32
     stop_after: int | None = None  # stop after this step without a final checkpoint (tests)
     progress: bool = True
+    model_set: dict = field(default_factory=dict)  # config fields replaced (--set KEY=VALUE)
     extra: dict = field(default_factory=dict)
 
     @property
@@ -419,8 +420,12 @@ def train(
 
     # -- model, optimiser, schedule
     seed_everything(opt.seed)
-    factory = model_factory or default_model_factory
-    model = factory(opt.config).to(device)
+    if model_factory is None:
+        from bpg.models.registry import build_model
+
+        model = build_model(opt.config, **opt.model_set).to(device)
+    else:
+        model = model_factory(opt.config).to(device)
     model_config = model_config_of(model)
     loss = loss_fn or default_loss(opt.config)
     optimizer = torch.optim.Adam(model.parameters(), lr=opt.lr, weight_decay=opt.weight_decay)
@@ -434,7 +439,8 @@ def train(
         saved = resume_ckpt.get("options", {})
         if opt.samples is None:
             opt.samples = int(saved.get("samples") or DEFAULT_SAMPLES)
-        for key in ("batch", "lr", "schedule", "seed", "augment", "warmup", "samples", "amp"):
+        for key in ("batch", "lr", "schedule", "seed", "augment", "warmup", "samples", "amp",
+                    "model_set"):
             if key in saved and saved[key] != getattr(opt, key):
                 raise ValueError(
                     f"--resume with {key}={getattr(opt, key)!r} but the run was started with "
@@ -464,6 +470,7 @@ def train(
             raise ValueError(f"checkpoint has {len(ranks)} ranks, this run {dist_info.world}")
         set_rng_state(ranks[dist_info.rank] if ranks else resume_ckpt["rng"])
     else:
+        fit_input_standardizer(model, train_ds, opt)
         # dropout streams differ per rank; the weights are identical (DDP broadcasts rank 0's)
         torch.manual_seed(opt.seed * 1000 + 1 + dist_info.rank)
 
@@ -675,10 +682,44 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="bf16: forward under bfloat16 autocast (AMX/tensor-core matmuls; the "
                         "loss, gradients and weights stay fp32). Default off")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="replace a field of the model's config (repeatable; JSON values), "
+                        "e.g. --set res_blocks=2 --set non_local=true")
+
+
+def parse_model_set(items: list[str] | None) -> dict:
+    """``["res_blocks=2", "non_local=true"]`` -> {"res_blocks": 2, "non_local": True}.
+
+    Values are JSON (numbers, true/false); anything else is taken as a string.
+    """
+    out: dict = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            out[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key.strip()] = value
+    return out
+
+
+def fit_input_standardizer(model, train_ds, opt: TrainOptions, count: int = 20_000) -> None:
+    """Fit the model's input standardisation (if it has one) on fixed training windows,
+    yaw-augmented like training when augmentation is on (models/input_frame.py)."""
+    from bpg.models.dataset import fixed_subsample, random_yaw
+    from bpg.models.input_frame import fit_standardizer
+
+    if getattr(model, "input_frame", None) is None:
+        return
+    idx = fixed_subsample(len(train_ds), count, seed=opt.seed)
+    yaw = random_yaw(opt.seed, -1, 0, 0, len(idx)) if opt.augment else None
+    fit_standardizer(model, train_ds.batch(idx, yaw=yaw)["x"])
 
 
 def options_from_args(args: argparse.Namespace) -> TrainOptions:
     return TrainOptions(
+        model_set=parse_model_set(args.set),
         config=args.config, data=args.data, out=args.out, samples=args.samples,
         batch=args.batch, lr=args.lr, schedule=args.schedule, warmup=args.warmup,
         clip=args.clip, threads=args.threads, resume=args.resume, ckpt_every=args.ckpt_every,
