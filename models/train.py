@@ -713,7 +713,7 @@ def fit_input_standardizer(model, train_ds, opt: TrainOptions, count: int = 20_0
     if getattr(model, "input_frame", None) is None:
         return
     idx = fixed_subsample(len(train_ds), count, seed=opt.seed)
-    yaw = random_yaw(opt.seed, -1, 0, 0, len(idx)) if opt.augment else None
+    yaw = random_yaw(opt.seed, 10**6, 0, 0, len(idx)) if opt.augment else None  # own stream
     fit_standardizer(model, train_ds.batch(idx, yaw=yaw)["x"])
 
 

@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# The 100k-sample variant sweep of issue #11 (docs/decisions.md, 2026-12-16): every variant x
+# seed is one `bpg train` run, JOBS at a time with one thread each; finished runs are skipped,
+# killed ones resumed (--resume).
+#
+#   bench/sweep.sh [VARIANT ...]      (default: every variant below)
+#
+# Env: DATA (motion cache, default cache), RUNS (default ~/bpg-runs/sweep), SEEDS (default
+# "0 1 2"), SAMPLES (default 100000), TRAIN_SPLIT / VAL_SPLIT (default train-v2 / val-v2),
+# JOBS (parallel runs, default 2), EXTRA (more bpg train flags for every run).
+set -euo pipefail
+export DATA="${DATA:-cache}" RUNS="${RUNS:-$HOME/bpg-runs/sweep}" SAMPLES="${SAMPLES:-100000}"
+export TRAIN_SPLIT="${TRAIN_SPLIT:-train-v2}" VAL_SPLIT="${VAL_SPLIT:-val-v2}" EXTRA="${EXTRA:-}"
+SEEDS="${SEEDS:-0 1 2}"
+JOBS="${JOBS:-2}"
+
+H="--set canonical_heading=true --set standardize=true"
+B="$H --set aux_head=false"
+D="$B --set joint_head=true --set res_blocks=2"
+variant() {  # name -> "config flags..."
+  case $1 in
+    edge) echo "edge" ;;
+    edge-hs) echo "edge $H" ;;
+    edge-hs-noaux) echo "edge $B" ;;
+    edge-hs-noaux-jh2) echo "edge $D" ;;
+    edge-hs-noaux-jh2-nl-skip) echo "edge $D --set non_local=true --set frame_skip=true" ;;
+    edge-hs-noaux-jh2-c36d96) echo "edge $D --set channels=36 --set node_dim=96" ;;
+    edge-hs-noaux-jh2-lowdrop) echo "edge $D --set dropout=0.05 --set sci_dropout=0.0" ;;
+    avatarposer) echo "avatarposer --amp bf16" ;;
+    avatarposer-hs) echo "avatarposer $H --amp bf16" ;;
+    *) return 1 ;;
+  esac
+}
+ALL=(edge edge-hs edge-hs-noaux edge-hs-noaux-jh2 edge-hs-noaux-jh2-nl-skip
+     edge-hs-noaux-jh2-c36d96 edge-hs-noaux-jh2-lowdrop avatarposer avatarposer-hs)
+[ $# -gt 0 ] && ALL=("$@")
+
+run_one() {  # out config flags...
+  local out=$1 cfg=$2; shift 2
+  [ -f "$out/summary.json" ] && return 0
+  mkdir -p "$out"
+  local mode=(--samples "$SAMPLES"); [ -f "$out/last.pt" ] && mode=(--resume)
+  # shellcheck disable=SC2086
+  bpg train --config "$cfg" "$@" --data "$DATA" --out "$out" "${mode[@]}" \
+    --threads 1 --no-progress --val-every 100 --val-samples 2048 --ckpt-every 100 \
+    --train-split "$TRAIN_SPLIT" --val-split "$VAL_SPLIT" $EXTRA >>"$out/train.log" 2>&1 \
+    && echo "done $out" || echo "FAILED $out (see $out/train.log)"
+}
+export -f run_one
+for name in "${ALL[@]}"; do
+  spec=$(variant "$name") || { echo "unknown variant $name" >&2; exit 2; }
+  for s in $SEEDS; do echo "$RUNS/$name-s$s $spec --seed $s"; done
+done | xargs -P "$JOBS" -L 1 bash -c 'run_one "$@"' _
