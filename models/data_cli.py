@@ -5,7 +5,7 @@ Subcommands::
     bpg data prepare --source bandai --root ../shared/data/bandai-namco-motion --out cache
     bpg data prepare --source amass --root AMASS --body-models DIR --datasets CMU,BMLrub,HDM05
     bpg data check-retarget [--root DIR] [--tol-mm 1]
-    bpg data split [--root DIR] [--out models/data_split]
+    bpg data split [--root DIR] [--out models/data_split]   (version 1 and 2 lists)
 
 The Bandai cache is ``OUT/bandai/<dataset-N>/<stem>.npz`` (``Motion.save``) plus
 ``OUT/bandai/summary.json``. See docs/data.md.
@@ -234,13 +234,15 @@ def run_split(root: Path, out: Path, seed: int) -> int:
     if not files:
         print(f"{root}: no *.bvh or *.bvh.gz files found", file=sys.stderr)
         return 2
-    parts = splits.assign([source_name(f)[1] for f in files], seed)
-    for name, stems in parts.items():
-        atomic_write_text(out / f"bandai_{name}.txt", "".join(s + "\n" for s in stems))
-    total = sum(len(v) for v in parts.values())
-    print(f"split (seed {seed}): " + ", ".join(
-        f"{k} {len(v)} ({100.0 * len(v) / total:.1f} %)" for k, v in parts.items()
-    ) + f" -> {out}")
+    names = [source_name(f)[1] for f in files]
+    for version in (1, 2):
+        parts = splits.assign(names, seed, version=version)
+        for name, stems in parts.items():
+            atomic_write_text(out / f"bandai_{name}.txt", "".join(s + "\n" for s in stems))
+        total = sum(len(v) for v in parts.values())
+        print(f"split v{version} (seed {seed}): " + ", ".join(
+            f"{k} {len(v)} ({100.0 * len(v) / total:.1f} %)" for k, v in parts.items()
+        ) + f" -> {out}")
     return 0
 
 

@@ -9,6 +9,11 @@ sequence's *own* rest offsets, and placed in the world by head pinning; the metr
 Torch checkpoints run in batches; ``.onnx`` files run through onnxruntime with batch 1 per
 frame, as the runtime does. Results: ``metrics.json`` (aggregate, per sequence, and the
 provenance: command, wall time, machine, date, training budget) and ``metrics.md``.
+
+Every report is also broken down by domain (:func:`domain_groups`): the split's dataset-1 and
+dataset-2 sequences separately beside the whole split, plus the unseen-content split
+(``--unseen-split``, default ``unseen_content``: motion types held out of version-2 training),
+each as a per-sequence mean (the headline, as ``metrics``) and a frame mean.
 """
 
 from __future__ import annotations
@@ -24,10 +29,49 @@ from pathlib import Path
 import numpy as np
 from bpg.runtime.features import DEFAULT_WINDOW, sequence_windows
 from bpg.runtime.io_utils import atomic_write_text
-from bpg.runtime.metrics import aggregate, format_table, head_pinned, sequence_metrics
+from bpg.runtime.metrics import (
+    METRICS,
+    aggregate,
+    aggregate_frames,
+    format_table,
+    head_pinned,
+    sequence_metrics,
+)
 from bpg.runtime.rotations import sixd_to_matrix
 
 Predictor = Callable[[np.ndarray], np.ndarray]  # windows (N, window, 54) -> (N, 22, 6)
+
+DEFAULT_SPLIT = "test_v2"
+DEFAULT_UNSEEN_SPLIT = "unseen_content"
+#: Report order of the groups; other domains (e.g. ``cmu``) follow the two Bandai datasets.
+GROUP_ORDER = ("all", "dataset-1", "dataset-2", "unseen_content")
+
+
+def domain_groups(per_seq: list[dict], unseen: list[dict] | None = None,
+                  split: str = "", unseen_split: str = "") -> dict[str, dict]:
+    """Metrics of the whole split, of each domain in it, and of the unseen-content split.
+
+    ``{"all" | "dataset-1" | "dataset-2" | ... | "unseen_content": {"split", "sequence_mean",
+    "frame_mean"}}``; the per-sequence dicts carry ``name`` (the domain comes from it via
+    :func:`bpg.models.splits.domain_of`).
+    """
+    from bpg.models.splits import domain_of
+
+    def pack(rows: list[dict], where: str) -> dict:
+        clean = [{k: v for k, v in m.items() if k not in ("name", "domain")} for m in rows]
+        return {"split": where, "sequence_mean": aggregate(clean),
+                "frame_mean": aggregate_frames(clean)}
+
+    out = {"all": pack(per_seq, split)}
+    by: dict[str, list[dict]] = {}
+    for m in per_seq:
+        by.setdefault(domain_of(m["name"]), []).append(m)
+    for dom in sorted(by):
+        out[dom] = pack(by[dom], f"{split} ({dom})")
+    if unseen:
+        out["unseen_content"] = pack(unseen, unseen_split)
+    return {k: out[k] for k in sorted(out, key=lambda k: (
+        GROUP_ORDER.index(k) if k in GROUP_ORDER else len(GROUP_ORDER), k))}
 
 
 def load_torch_model(path: str | os.PathLike):
@@ -103,10 +147,15 @@ def evaluate_sequences(predict: Predictor, seqs, window: int = DEFAULT_WINDOW,
     return agg, per_seq
 
 
-def evaluate(model_path: str, split: str = "test", data: str = "cache", out: str | None = None,
-             threads: int | None = None, device: str = "cpu", batch: int = 1024,
-             progress: bool = True) -> dict:
-    """Evaluate a model file; writes metrics.json and metrics.md and returns the report."""
+def evaluate(model_path: str, split: str = DEFAULT_SPLIT, data: str = "cache",
+             out: str | None = None, threads: int | None = None, device: str = "cpu",
+             batch: int = 1024, progress: bool = True,
+             unseen_split: str | None = DEFAULT_UNSEEN_SPLIT) -> dict:
+    """Evaluate a model file; writes metrics.json and metrics.md and returns the report.
+
+    ``unseen_split`` (None or "none": skip) is evaluated too and reported as its own group;
+    if none of its files is in the cache a warning says so and the group is left out.
+    """
     from bpg.models.dataset import load_sequences
     from bpg.models.train import machine_info
 
@@ -137,7 +186,8 @@ def evaluate(model_path: str, split: str = "test", data: str = "cache", out: str
                      "window": int(ckpt.get("window", DEFAULT_WINDOW)), "fps": ckpt.get("fps"),
                      "training_data": ckpt.get("training_data", ""),
                      "samples_seen": ckpt.get("samples_seen"), "step": ckpt.get("step"),
-                     "best_val_mpjpe": ckpt.get("best_val_mpjpe")}
+                     "best_val_mpjpe": ckpt.get("best_val_mpjpe"),
+                     "train_split": (ckpt.get("options") or {}).get("train_split")}
         try:
             from bpg.models.registry import count_parameters
 
@@ -148,9 +198,25 @@ def evaluate(model_path: str, split: str = "test", data: str = "cache", out: str
     fps = {s.fps for s in seqs}
     if ckpt_info["fps"] is not None and fps != {float(ckpt_info["fps"])}:
         raise ValueError(f"model trained at {ckpt_info['fps']} fps, split {split!r} has {fps}")
+    unseen_seqs, unseen_note = [], None
+    if unseen_split and unseen_split != "none" and unseen_split != split:
+        try:
+            unseen_seqs = load_sequences(data, unseen_split)
+        except FileNotFoundError as e:
+            unseen_note = f"unseen split {unseen_split!r} not evaluated: {e}"
+            print(f"bpg eval: warning: {unseen_note}", file=sys.stderr)
+        if unseen_seqs and ckpt_info["fps"] is not None and {
+                s.fps for s in unseen_seqs} != {float(ckpt_info["fps"])}:
+            raise ValueError(f"model trained at {ckpt_info['fps']} fps, split "
+                             f"{unseen_split!r} has other rates")
     t_eval = time.time()
     agg, per_seq = evaluate_sequences(predict, seqs, ckpt_info["window"], progress)
+    per_unseen = []
+    if unseen_seqs:
+        _, per_unseen = evaluate_sequences(predict, unseen_seqs, ckpt_info["window"], progress)
     eval_s = time.time() - t_eval
+    groups = domain_groups(per_seq, per_unseen, split, unseen_split or "")
+    frames = agg["frames"] + sum(int(m["frames"]) for m in per_unseen)
     report = {
         "model": str(path),
         "kind": kind,
@@ -159,11 +225,18 @@ def evaluate(model_path: str, split: str = "test", data: str = "cache", out: str
         "split": split,
         "data": str(data),
         "metrics": agg,
+        "metrics_frame_mean": groups["all"]["frame_mean"],
+        "groups": groups,
+        "unseen_split": unseen_split if per_unseen else None,
+        "unseen_note": unseen_note,
+        "unseen_in_training": _unseen_in_training(ckpt_info.get("train_split"),
+                                                  [s.name for s in unseen_seqs]),
         "per_sequence": per_seq,
+        "per_sequence_unseen": per_unseen,
         "command": "bpg eval " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["eval"]
         else " ".join(sys.argv),
         "wall_s": time.time() - t0,
-        "eval_frames_per_s": agg["frames"] / max(eval_s, 1e-9),
+        "eval_frames_per_s": frames / max(eval_s, 1e-9),
         "machine": machine_info(),
         "threads": threads,
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -174,6 +247,40 @@ def evaluate(model_path: str, split: str = "test", data: str = "cache", out: str
     atomic_write_text(out_dir / "metrics.md", markdown_report(report))
     report["out"] = str(out_dir)
     return report
+
+
+def _unseen_in_training(train_split: str | None, unseen: list[str]) -> int | None:
+    """How many unseen-split sequences the checkpoint's training list named (None: unknown)."""
+    if not train_split or not unseen:
+        return None
+    from bpg.models.dataset import load_split_stems
+    from bpg.models.splits import sequence_name
+
+    try:
+        stems = load_split_stems(train_split)
+    except (FileNotFoundError, ValueError):
+        return None
+    if stems is None:  # "all"
+        return len(unseen)
+    listed = {sequence_name(s) for s in stems}
+    return sum(sequence_name(n) in listed for n in unseen)
+
+
+def groups_table(groups: dict[str, dict], kind: str = "sequence_mean") -> str:
+    """Markdown: one row per metric, one column per group (all, dataset-1, dataset-2, unseen)."""
+    names = list(groups)
+    lines = ["| metric | unit | " + " | ".join(names) + " |",
+             "|---|---|" + "---:|" * len(names)]
+    for key in ("sequences", "frames"):
+        lines.append(f"| {key} | | " + " | ".join(
+            str(groups[g][kind].get(key, "–")) for g in names) + " |")
+    keys = list(METRICS) + [k for k in groups[names[0]][kind] if k.startswith("pe_")]
+    for k in keys:
+        unit = METRICS[k][0] if k in METRICS else "cm"
+        vals = [groups[g][kind].get(k) for g in names]
+        lines.append(f"| {k} | {unit} | " + " | ".join(
+            "–" if v is None else f"{v:.3f}" for v in vals) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def markdown_report(report: dict) -> str:
@@ -190,13 +297,30 @@ def markdown_report(report: dict) -> str:
         f"({report['machine'].get('cores')} cores); date: {report['date']}",
         "",
     ]
-    return "\n".join(head) + "\n" + format_table(m)
+    text = "\n".join(head) + "\n" + format_table(m)
+    groups = report.get("groups")
+    if groups:
+        text += ("\n## By domain: mean over sequences (each sequence weighs the same; the "
+                 "headline)\n\n" + groups_table(groups, "sequence_mean")
+                 + "\n## By domain: mean over frames (each frame weighs the same)\n\n"
+                 + groups_table(groups, "frame_mean"))
+        seen = report.get("unseen_in_training")
+        if seen:
+            text += (f"\nNote: the model's training list named {seen} of the unseen-content "
+                     "sequences, so that column is not unseen for this model.\n")
+    if report.get("unseen_note"):
+        text += f"\nNote: {report['unseen_note']}\n"
+    return text
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", help="a training checkpoint (.pt) or an exported .onnx file")
-    p.add_argument("--split", default="test",
-                   help="split name or .txt list of stems (default test)")
+    p.add_argument("--split", default=DEFAULT_SPLIT,
+                   help=f"split name or .txt list of stems (default {DEFAULT_SPLIT}; the "
+                        "version-1 list is `test`)")
+    p.add_argument("--unseen-split", default=DEFAULT_UNSEEN_SPLIT,
+                   help=f"also evaluate this split as its own group (default "
+                        f"{DEFAULT_UNSEEN_SPLIT}; `none` to skip)")
     p.add_argument("--data", default="cache", help="motion cache directory (default cache)")
     p.add_argument("--out", default=None, help="output directory (default beside the model)")
     p.add_argument("--threads", type=int, default=None, help="CPU threads (torch / onnxruntime)")
@@ -208,7 +332,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     try:
         report = evaluate(args.model, args.split, args.data, args.out, args.threads,
-                          args.device, args.batch, not args.no_progress)
+                          args.device, args.batch, not args.no_progress, args.unseen_split)
     except (FileNotFoundError, ValueError, KeyError) as e:
         print(f"bpg eval: {e}", file=sys.stderr)
         return 2

@@ -11,6 +11,12 @@ owner keeps some files aside), so adding or removing files never moves another s
 
 The committed lists ``models/data_split/bandai_{train,val,test}.txt`` name the sequences
 present when they were written (``bpg data split``); :func:`split_of` is the rule itself.
+
+Version 2 (2026-12-16, the default of new training runs) adds an **unseen-content** split:
+every dataset-1 sequence whose content is in :data:`UNSEEN_CONTENTS` (motion types that then
+never occur in training or validation), whatever its hash says; every other sequence keeps its
+version-1 side (:func:`split_v2_of`). Lists ``bandai_{train,val,test}_v2.txt`` and
+``bandai_unseen_content.txt``; the version-1 lists stay for reproducing earlier rows.
 """
 
 from __future__ import annotations
@@ -22,6 +28,12 @@ SEED = 2024
 TEST_FRACTION = 0.10
 VAL_FRACTION = 0.05
 SPLITS = ("train", "val", "test")
+#: Version-2 split names (``load_split`` accepts these too).
+SPLITS_V2 = ("train_v2", "val_v2", "test_v2", "unseen_content")
+#: Dataset-1 contents held out of training entirely by version 2 (docs/data.md says why):
+#: the six contents recorded in the "normal" style only, plus bow (15 styles) for frames.
+UNSEEN_CONTENTS = ("kick", "punch", "slash", "dance-short", "call", "respond", "bow")
+UNSEEN_DATASET = "dataset-1"
 SPLIT_DIR = Path(__file__).resolve().parent / "data_split"
 
 
@@ -52,18 +64,56 @@ def split_of(name: str, seed: int = SEED) -> str:
     return "train"
 
 
-def assign(names: list[str], seed: int = SEED) -> dict[str, list[str]]:
-    """Sorted, de-duplicated stems per split."""
-    out: dict[str, list[str]] = {s: [] for s in SPLITS}
+def parse_name(name: str) -> tuple[str, str, str]:
+    """(dataset, content, style) of a Bandai stem ``dataset-N_content_style_take``.
+
+    Names of another form give ``("", stem, "")``: their own group, no dataset.
+    """
+    stem = sequence_name(name)
+    parts = stem.split("_")
+    if len(parts) >= 4 and parts[0].startswith("dataset-"):
+        return parts[0], parts[1], parts[2]
+    return "", stem, ""
+
+
+def domain_of(name: str) -> str:
+    """The data domain of a sequence: ``dataset-1``/``dataset-2`` from a Bandai stem, else the
+    folder above the file (``dataset-1/x`` -> ``dataset-1``, ``cmu/x`` -> ``cmu``), else
+    ``"other"``. Metrics and validation are reported per domain."""
+    ds = parse_name(name)[0]
+    if ds:
+        return ds
+    parent = Path(str(name)).parent.name
+    return parent or "other"
+
+
+def is_unseen_content(name: str) -> bool:
+    """True for a sequence of the version-2 unseen-content split."""
+    ds, content, _ = parse_name(name)
+    return ds == UNSEEN_DATASET and content in UNSEEN_CONTENTS
+
+
+def split_v2_of(name: str, seed: int = SEED) -> str:
+    """"train_v2", "val_v2", "test_v2" or "unseen_content" for a sequence name."""
+    if is_unseen_content(name):
+        return "unseen_content"
+    return split_of(name, seed) + "_v2"
+
+
+def assign(names: list[str], seed: int = SEED, version: int = 1) -> dict[str, list[str]]:
+    """Sorted, de-duplicated stems per split (version 1: train/val/test; 2: ``SPLITS_V2``)."""
+    rule, names_out = (split_of, SPLITS) if version == 1 else (split_v2_of, SPLITS_V2)
+    out: dict[str, list[str]] = {s: [] for s in names_out}
     for stem in sorted({sequence_name(n) for n in names}):
-        out[split_of(stem, seed)].append(stem)
+        out[rule(stem, seed)].append(stem)
     return out
 
 
 def load_split(split: str, dataset: str = "bandai", split_dir: Path | None = None) -> list[str]:
-    """The committed list of present sequences of one split (``train``, ``val``, ``test``)."""
-    if split not in SPLITS:
-        raise ValueError(f"unknown split {split!r}; choose from {SPLITS}")
+    """The committed list of present sequences of one split (``train``, ``val``, ``test``,
+    or version 2's ``train_v2``, ``val_v2``, ``test_v2``, ``unseen_content``)."""
+    if split not in SPLITS + SPLITS_V2:
+        raise ValueError(f"unknown split {split!r}; choose from {SPLITS + SPLITS_V2}")
     path = (split_dir or SPLIT_DIR) / f"{dataset}_{split}.txt"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no split list (write it with `bpg data split`)")

@@ -140,6 +140,33 @@ def aggregate(per_sequence: Sequence[dict[str, float]]) -> dict[str, float]:
     return out
 
 
+#: Terms a sequence of T frames contributes to a metric (velocity: T-1, jitter: T-3).
+_TERMS_LOST = {"mpjve": 1, "jitter": 3, "jitter_gt": 3}
+
+
+def aggregate_frames(per_sequence: Sequence[dict[str, float]]) -> dict[str, float]:
+    """Frame-weighted mean of each metric: every frame counts once, whatever its sequence.
+
+    Each sequence's mean is weighted by the number of terms it averaged (T frames; T-1
+    velocities for ``mpjve``; T-3 third differences for jitter), so the result is the mean
+    over all frames of the set. :func:`aggregate` (per-sequence mean) is the headline figure;
+    this one says how much long sequences weigh.
+    """
+    if not per_sequence:
+        raise ValueError("no sequences to aggregate")
+    keys = [k for k in per_sequence[0] if k != "frames"]
+    frames = np.array([int(s.get("frames", 0)) for s in per_sequence], dtype=np.float64)
+    out: dict[str, float] = {}
+    for k in keys:
+        vals = np.array([s[k] for s in per_sequence], dtype=np.float64)
+        w = np.maximum(frames - _TERMS_LOST.get(k, 0), 0.0)
+        ok = np.isfinite(vals) & (w > 0)
+        out[k] = float((vals[ok] * w[ok]).sum() / w[ok].sum()) if ok.any() else float("nan")
+    out["sequences"] = len(per_sequence)
+    out["frames"] = int(frames.sum())
+    return out
+
+
 def format_table(metrics: dict[str, float]) -> str:
     """Markdown tables: the summary metrics, then the lower-body per-joint errors."""
     lines = ["| metric | value | unit | definition |", "|---|---:|---|---|"]

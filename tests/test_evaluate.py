@@ -111,3 +111,58 @@ def test_eval_trained_tiny_checkpoint_through_registry_format(cache, tmp_path, m
     assert rep["budget_samples"] == 64 and rep["step"] == 4
     assert Path(rep["out"]).parent == out and (Path(rep["out"]) / "metrics.json").is_file()
     assert np.isfinite(rep["metrics"]["mpjpe"])
+
+
+def test_eval_reports_each_domain_and_the_unseen_split(tmp_path, monkeypatch):
+    """Groups all / dataset-1 / dataset-2 / unseen_content, each per sequence and per frame,
+    equal to evaluating that subset alone; unseen overlap with the training list is counted."""
+    from _train_synth import synthetic_motion
+
+    cache_dir = tmp_path / "cache"
+    names = {"dataset-1": ["dataset-1_walk_happy_001", "dataset-1_run_sad_001"],
+             "dataset-2": ["dataset-2_walk_active_001", "dataset-2_walk_active_002",
+                           "dataset-2_run_old_003"]}
+    seed = 0
+    for ds, stems in names.items():
+        for st in stems:
+            synthetic_motion(45 + 11 * seed, seed, name=st).save(
+                cache_dir / "bandai" / ds / f"{st}.npz")
+            seed += 1
+    synthetic_motion(50, 99, name="dataset-1_kick_normal_001").save(
+        cache_dir / "bandai" / "dataset-1" / "dataset-1_kick_normal_001.npz")
+    test_list = tmp_path / "test.txt"
+    test_list.write_text("\n".join(sum(names.values(), [])) + "\n")
+    unseen_list = tmp_path / "unseen.txt"
+    unseen_list.write_text("dataset-1_kick_normal_001\n")
+    train_list = tmp_path / "train.txt"
+    train_list.write_text("dataset-1_kick_normal_001\n")
+    model = TinyNet().eval()
+    ck = {"model_name": "tiny", "window": 40, "fps": 30.0, "samples_seen": 1, "step": 1,
+          "options": {"train_split": str(train_list)}}
+    monkeypatch.setattr(E, "load_torch_model", lambda path: (model, ck))
+    fake = tmp_path / "m.pt"
+    fake.write_bytes(b"")
+    rep = E.evaluate(str(fake), split=str(test_list), data=str(cache_dir), progress=False,
+                     unseen_split=str(unseen_list))
+    g = rep["groups"]
+    assert list(g) == ["all", "dataset-1", "dataset-2", "unseen_content"]
+    assert g["all"]["sequence_mean"] == pytest.approx(rep["metrics"], nan_ok=True)
+    predict = E.torch_predictor(model)
+    for key, stems in (("dataset-1", names["dataset-1"]), ("dataset-2", names["dataset-2"]),
+                       ("unseen_content", ["dataset-1_kick_normal_001"])):
+        alone, per = E.evaluate_sequences(predict, D.load_sequences(cache_dir, None, stems))
+        assert g[key]["sequence_mean"]["mpjpe"] == pytest.approx(alone["mpjpe"], rel=1e-6)
+        assert g[key]["sequence_mean"]["sequences"] == len(stems)
+        w = np.array([m["frames"] for m in per], float)
+        frame_mpjpe = (np.array([m["mpjpe"] for m in per]) * w).sum() / w.sum()
+        assert g[key]["frame_mean"]["mpjpe"] == pytest.approx(frame_mpjpe, rel=1e-6)
+    assert rep["unseen_in_training"] == 1
+    md = (Path(rep["out"]) / "metrics.md").read_text()
+    assert "## By domain: mean over sequences" in md and "| unseen_content |" in md
+    assert "training list named 1 of the unseen-content" in md
+    # an unseen split with no files present: a warning and no group, not a crash
+    missing = tmp_path / "missing.txt"
+    missing.write_text("dataset-1_punch_normal_001\n")
+    rep2 = E.evaluate(str(fake), split=str(test_list), data=str(cache_dir), progress=False,
+                      unseen_split=str(missing), out=str(tmp_path / "ev2"))
+    assert "unseen_content" not in rep2["groups"] and "not evaluated" in rep2["unseen_note"]

@@ -115,6 +115,26 @@ def test_aggregate_is_per_sequence_then_over_sequences():
     assert "| mpjpe | 2.000 | cm |" in M.format_table(agg)
 
 
+def test_frame_mean_equals_the_mean_over_all_frames():
+    """aggregate_frames of per-sequence means = the metric over the concatenated frames."""
+    rng = np.random.default_rng(5)
+    per_seq, errs, vel = [], [], []
+    for t in (5, 40, 9):
+        local = axis_angle_to_matrix(rng.normal(size=(t, 22, 3)) * 0.2)
+        gt = rng.normal(size=(t, 22, 3))
+        pred = gt + rng.normal(size=(t, 22, 3)) * 0.01
+        per_seq.append(M.sequence_metrics(local, local, pred, gt, 30.0))
+        errs.append(np.linalg.norm(pred - gt, axis=-1).mean(-1))
+        vel.append(np.linalg.norm(np.diff(pred - gt, axis=0) * 30.0, axis=-1).mean(-1))
+    fm = M.aggregate_frames(per_seq)
+    assert fm["mpjpe"] == pytest.approx(np.concatenate(errs).mean() * 100, rel=1e-12)
+    assert fm["mpjve"] == pytest.approx(np.concatenate(vel).mean() * 100, rel=1e-12)
+    assert fm["frames"] == 54 and fm["sequences"] == 3
+    assert fm["mpjpe"] != pytest.approx(M.aggregate(per_seq)["mpjpe"], rel=1e-6)
+    with pytest.raises(ValueError):
+        M.aggregate_frames([])
+
+
 def test_shape_errors():
     local, _, pos = _rest()
     with pytest.raises(ValueError):

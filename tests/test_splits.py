@@ -57,3 +57,38 @@ def test_split_cli_writes_present_sequences(tmp_path: Path, capsys) -> None:
     assert sorted(sum(got.values(), [])) == names
     for s, lst in got.items():
         assert all(splits.split_of(n) == s for n in lst)
+
+
+def test_v2_lists_hold_out_the_unseen_contents() -> None:
+    """Version 2: the unseen contents leave train/val/test; everything else keeps its side."""
+    v1 = {s: set(splits.load_split(s)) for s in splits.SPLITS}
+    v2 = {s: splits.load_split(s) for s in splits.SPLITS_V2}
+    unseen = set(v2["unseen_content"])
+    assert unseen and all(splits.is_unseen_content(n) for n in unseen)
+    assert {splits.parse_name(n)[1] for n in unseen} == set(splits.UNSEEN_CONTENTS)
+    assert {splits.domain_of(n) for n in unseen} == {"dataset-1"}
+    seen: set[str] = set()
+    for s, names in v2.items():
+        assert names == sorted(names) and names
+        assert all(splits.split_v2_of(n) == s for n in names)
+        assert not seen & set(names)
+        seen |= set(names)
+    assert seen == set().union(*v1.values())
+    for s in splits.SPLITS:
+        assert set(v2[f"{s}_v2"]) == v1[s] - unseen
+        # no sequence of an unseen content is left where training could read it
+        assert not any(splits.is_unseen_content(n) for n in v2[f"{s}_v2"])
+
+
+def test_name_parsing_and_domains() -> None:
+    assert splits.parse_name("dataset-2_raise-up-both-hands_active_051") == (
+        "dataset-2", "raise-up-both-hands", "active")
+    assert splits.parse_name("x/dataset-1_walk-back_not-confident_001.npz") == (
+        "dataset-1", "walk-back", "not-confident")
+    assert splits.domain_of("dataset-1/dataset-1_bow_sad_001") == "dataset-1"
+    assert splits.domain_of("dataset-1/train_00") == "dataset-1"  # folder when the stem is bare
+    assert splits.domain_of("cmu/01_01") == "cmu"
+    assert splits.domain_of("take") == "other"
+    assert splits.split_v2_of("dataset-1_kick_normal_009") == "unseen_content"
+    assert splits.split_v2_of("dataset-2_kick_normal_009") == splits.split_of(
+        "dataset-2_kick_normal_009") + "_v2"
