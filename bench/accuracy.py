@@ -16,8 +16,14 @@ model's config (trivial, avatarposer, paper, edge, edge-<ablation>) and listed i
 if several reports share a config, the last one given wins (a warning says so). Every row keeps
 its provenance: command, training budget (samples seen), wall time, machine, date.
 
-The ratios BPG-edge / AvatarPoser of MPJPE and of the lower-body PE are compared with the
-project goals (at most 0.80 and 0.78).
+Every metric is also tabled per domain: the split's dataset-1 and dataset-2 sequences and the
+unseen-content split (``groups`` of a ``bpg eval`` report; for an older report they are
+recomputed from its per-sequence metrics, which cannot give the unseen split), each as the
+per-sequence mean (the headline) and, for MPJPE and lower-body PE, the frame mean too.
+
+The ratios BPG-edge / AvatarPoser of MPJPE and of the lower-body PE are given for every group
+and compared with the goals of issue 11 (at most 0.90 on the whole split and on dataset-1; the
+field's target 0.80 beside them).
 """
 
 from __future__ import annotations
@@ -38,7 +44,13 @@ COLUMNS = (("mpjre_geodesic", "MPJRE geo [deg]"), ("mpjre_axis_angle", "MPJRE aa
            ("mpjpe", "MPJPE [cm]"), ("mpjve", "MPJVE [cm/s]"), ("jitter", "Jitter [10² m/s³]"),
            ("hand_pe", "Hand PE"), ("upper_pe", "Upper PE"), ("lower_pe", "Lower PE"),
            ("root_pe", "Root PE"))
-GOALS = {"mpjpe": 0.80, "lower_pe": 0.78}
+GOALS = {"mpjpe": 0.90, "lower_pe": 0.90}
+#: Groups the ratio goals apply to (issue 11); the other groups' ratios are reported only.
+GOAL_GROUPS = ("all", "dataset-1")
+FIELD_TARGET = 0.80
+GROUP_LABELS = {"all": "whole split", "dataset-1": "dataset-1", "dataset-2": "dataset-2",
+                "unseen_content": "unseen content"}
+HEADLINE = (("mpjpe", "MPJPE"), ("lower_pe", "Lower PE"))
 ABLATIONS = ("edge-no_spatial", "edge-no_temporal", "edge-no_feature_integration",
              "edge-vanilla_gcn", "edge-no_bone_loss")
 
@@ -86,18 +98,51 @@ def _training_summary(rep: dict) -> dict:
     return dict(rep.get("_training") or {})  # a row carried over from an earlier table
 
 
+def row_groups(rep: dict) -> dict[str, dict]:
+    """The report's per-domain groups; recomputed from ``per_sequence`` for reports written
+    before `bpg eval` had them; else only ``all`` from the aggregate."""
+    if rep.get("groups"):
+        return rep["groups"]
+    if rep.get("per_sequence"):
+        from bpg.models.evaluate import domain_groups
+
+        return domain_groups(rep["per_sequence"], None, str(rep.get("split", "")))
+    return {"all": {"split": rep.get("split"), "sequence_mean": rep["metrics"],
+                    "frame_mean": rep.get("metrics_frame_mean") or {}}}
+
+
+def _metric(rep: dict, group: str, key: str, kind: str = "sequence_mean") -> float | None:
+    if group == "all" and kind == "sequence_mean":
+        return rep["metrics"].get(key)
+    g = row_groups(rep).get(group)
+    return (g.get(kind) or {}).get(key) if g else None
+
+
 def ratios(rows: dict[str, dict], edge: str = "edge",
-           baseline: str = "avatarposer") -> dict[str, dict]:
+           baseline: str = "avatarposer", group: str = "all") -> dict[str, dict]:
+    """Ratios edge / baseline of the goal metrics in one group (per-sequence means)."""
     out = {}
     if edge in rows and baseline in rows:
         for key, goal in GOALS.items():
-            e = rows[edge]["metrics"].get(key)
-            a = rows[baseline]["metrics"].get(key)
+            e = _metric(rows[edge], group, key)
+            a = _metric(rows[baseline], group, key)
             if e is not None and a:
                 r = e / a
-                out[key] = {"edge": e, "avatarposer": a, "ratio": r, "goal": goal,
-                            "met": bool(r <= goal)}
+                out[key] = {"edge": e, "avatarposer": a, "ratio": r,
+                            "goal": goal if group in GOAL_GROUPS else None,
+                            "met": bool(r <= goal) if group in GOAL_GROUPS else None}
     return out
+
+
+def _group_names(rows: dict[str, dict], names: list[str]) -> list[str]:
+    """Every group any row has, whole split first, then dataset-1, dataset-2, unseen, others."""
+    order = list(GROUP_LABELS)
+    found = {g for n in names for g in row_groups(rows[n])}
+    return sorted(found, key=lambda g: (order.index(g) if g in order else len(order), g))
+
+
+def _fmt(v: float | None) -> str:
+    return "–" if v is None else f"{v:.2f}"
 
 
 def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarposer",
@@ -119,18 +164,73 @@ def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarpose
         vals = " | ".join(f"{m[k]:.2f}" if k in m else "–" for k, _ in COLUMNS)
         split = f"{Path(str(rows[n].get('split'))).name} ({m.get('sequences', '?')})"
         lines.append(f"| {LABELS.get(n, n)} | {vals} | {_budget(rows[n])} | {split} |")
+    groups = _group_names(rows, names)
+    lines += ["", "## By domain: MPJPE and lower-body PE [cm]", "",
+              "Mean over sequences (each sequence weighs the same: the headline) and, in the "
+              "`frames` columns, mean over frames (each frame weighs the same). `dataset-1` and "
+              "`dataset-2` are the split's sequences of each dataset; `unseen content` is the "
+              "unseen-content split (dataset-1 contents no version-2 training run sees). "
+              "A dash: the row's report has no such group.", ""]
+    head = [f"{lab} {GROUP_LABELS.get(g, g)}" for _, lab in HEADLINE for g in groups]
+    head += [f"{lab} whole split, frames" for _, lab in HEADLINE]
+    lines += ["| model | " + " | ".join(head) + " | sequences per group |",
+              "|---|" + "---:|" * len(head) + "---|"]
+    for n in names:
+        rep = rows[n]
+        vals = [_fmt(_metric(rep, g, k)) for k, _ in HEADLINE for g in groups]
+        vals += [_fmt(_metric(rep, "all", k, "frame_mean")) for k, _ in HEADLINE]
+        counts = ", ".join(
+            f"{g}: {row_groups(rep)[g]['sequence_mean'].get('sequences', '?')}"
+            for g in groups if g in row_groups(rep))
+        lines.append(f"| {LABELS.get(n, n)} | " + " | ".join(vals) + f" | {counts} |")
+    saw = [f"{LABELS.get(n, n)} ({rows[n]['unseen_in_training']})" for n in names
+           if rows[n].get("unseen_in_training")]
+    if saw:
+        lines += ["", "Not unseen for: " + ", ".join(saw) + " (number of unseen-content "
+                  "sequences in the row's training list: version-1 runs trained on them)."]
+    for g in groups:
+        if g == "all":
+            continue
+        lines += ["", f"### Every metric, {GROUP_LABELS.get(g, g)} (mean over sequences)", "",
+                  "| model | " + " | ".join(c for _, c in COLUMNS) + " | sequences | frames |",
+                  "|---|" + "---:|" * len(COLUMNS) + "---:|---:|"]
+        for n in names:
+            grp = row_groups(rows[n]).get(g)
+            if not grp:
+                lines.append(f"| {LABELS.get(n, n)} | " + " | ".join("–" for _ in COLUMNS)
+                             + " | – | – |")
+                continue
+            m = grp["sequence_mean"]
+            lines.append(f"| {LABELS.get(n, n)} | "
+                         + " | ".join(_fmt(m.get(k)) for k, _ in COLUMNS)
+                         + f" | {m.get('sequences', '?')} | {m.get('frames', '?')} |")
     comparisons = []
     for e_key, b_key in compare or [(edge, baseline)]:
         r = ratios(rows, e_key, b_key)
-        comparisons.append({"edge": e_key, "baseline": b_key, "ratios": r})
+        by_group = {g: ratios(rows, e_key, b_key, g) for g in groups}
+        comparisons.append({"edge": e_key, "baseline": b_key, "ratios": r,
+                            "ratios_by_group": by_group})
         lines += ["", f"## {LABELS.get(e_key, e_key)} / {LABELS.get(b_key, b_key)}", ""]
         if r:
-            lines += [f"| metric | {e_key} | {b_key} | ratio | goal | met |",
-                      "|---|---:|---:|---:|---:|---|"]
-            for key, v in r.items():
-                lines.append(f"| {key} | {v['edge']:.3f} | {v['avatarposer']:.3f} | "
-                             f"{v['ratio']:.3f} | ≤ {v['goal']:.2f} | "
-                             f"{'yes' if v['met'] else 'no'} |")
+            if e_key in rows and b_key in rows and rows[e_key].get("split") != rows[b_key].get(
+                    "split"):
+                lines += [f"Warning: evaluated on different splits ({rows[e_key].get('split')} "
+                          f"vs {rows[b_key].get('split')}); the ratios compare unlike sets.", ""]
+            lines += [f"Goals (issue 11): ratio ≤ {GOALS['mpjpe']:.2f} on "
+                      f"{' and '.join(GROUP_LABELS[g] for g in GOAL_GROUPS)}; the field's "
+                      f"target is {FIELD_TARGET:.2f}. Per-sequence means.", "",
+                      f"| metric | group | {e_key} | {b_key} | ratio | goal | met |",
+                      "|---|---|---:|---:|---:|---:|---|"]
+            for key in GOALS:
+                for g in groups:
+                    v = by_group[g].get(key)
+                    if not v:
+                        lines.append(f"| {key} | {GROUP_LABELS.get(g, g)} | – | – | – | | |")
+                        continue
+                    goal = f"≤ {v['goal']:.2f}" if v["goal"] is not None else "–"
+                    met = "" if v["met"] is None else ("yes" if v["met"] else "no")
+                    lines.append(f"| {key} | {GROUP_LABELS.get(g, g)} | {v['edge']:.3f} | "
+                                 f"{v['avatarposer']:.3f} | {v['ratio']:.3f} | {goal} | {met} |")
         else:
             lines.append(f"Not available: needs both a {e_key!r} and a {b_key!r} report.")
     abl = {}
@@ -177,13 +277,16 @@ def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarpose
                                                   "metrics", "budget_samples", "steps", "step",
                                                   "command", "wall_s", "machine", "date",
                                                   "training_data", "parameters", "_path",
-                                                  "_training")}
+                                                  "_training", "unseen_in_training")}
+                 | {"groups": row_groups(rows[n])}
                  for n in names},
         "ratios_edge_over_avatarposer": comparisons[0]["ratios"],
         "ratio_rows": {"edge": comparisons[0]["edge"], "baseline": comparisons[0]["baseline"]},
         "comparisons": comparisons,
         "ablations": {"base": ablation_base, "rows": abl},
         "goals": GOALS,
+        "goal_groups": list(GOAL_GROUPS),
+        "field_target": FIELD_TARGET,
     }
     return "\n".join(lines) + "\n", data
 

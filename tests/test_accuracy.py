@@ -78,3 +78,52 @@ def test_accuracy_carries_rows_over_and_compares_several_pairs(tmp_path):
     md = (out / "accuracy.md").read_text()
     assert "## E 1k / AP 1k" in md and "## E 1k / AP 9k" in md
     assert A.main([f"x={old}#missing", "--out", str(out)]) == 2
+
+
+def _group(mpjpe, lower, n):
+    m = {"mpjpe": mpjpe, "lower_pe": lower, "sequences": n, "frames": 10 * n}
+    return {"split": "x", "sequence_mean": m, "frame_mean": dict(m, mpjpe=mpjpe + 0.5)}
+
+
+def test_accuracy_by_domain_and_ratios_per_group(tmp_path):
+    """Per-domain tables and ratios: from a report's groups, or recomputed from the
+    per-sequence metrics of an older report that has none."""
+    new = json.loads(open(_report(tmp_path, "edge", 4.0, 6.0, 1000)).read())
+    new["groups"] = {"all": _group(4.0, 6.0, 3), "dataset-1": _group(8.0, 12.0, 1),
+                     "dataset-2": _group(2.0, 3.0, 2), "unseen_content": _group(9.0, 14.0, 4)}
+    new["unseen_in_training"] = 0
+    p_new = tmp_path / "edge" / "metrics.json"
+    p_new.write_text(json.dumps(new))
+    old = json.loads(open(_report(tmp_path, "avatarposer", 5.0, 10.0, 1000)).read())
+    old["per_sequence"] = [
+        {"name": "dataset-1/dataset-1_walk_happy_001", "mpjpe": 10.0, "lower_pe": 16.0,
+         "frames": 10},
+        {"name": "dataset-2/dataset-2_walk_active_001", "mpjpe": 2.0, "lower_pe": 4.0,
+         "frames": 30},
+        {"name": "dataset-2/dataset-2_walk_active_002", "mpjpe": 3.0, "lower_pe": 10.0,
+         "frames": 10}]
+    old["unseen_in_training"] = 4
+    p_old = tmp_path / "avatarposer" / "metrics.json"
+    p_old.write_text(json.dumps(old))
+    out = tmp_path / "res"
+    assert A.main([str(p_new), str(p_old), "--out", str(out)]) == 0
+    data = json.loads((out / "accuracy.json").read_text())
+    by = data["comparisons"][0]["ratios_by_group"]
+    assert abs(by["all"]["mpjpe"]["ratio"] - 0.8) < 1e-12 and by["all"]["mpjpe"]["met"]
+    assert abs(by["dataset-1"]["mpjpe"]["ratio"] - 0.8) < 1e-12
+    assert abs(by["dataset-1"]["lower_pe"]["ratio"] - 0.75) < 1e-12
+    assert abs(by["dataset-2"]["mpjpe"]["ratio"] - 0.8) < 1e-12  # (2+3)/2 = 2.5
+    assert by["dataset-2"]["mpjpe"]["goal"] is None  # reported, no goal there
+    assert by["unseen_content"] == {}  # the old report has no unseen group
+    ap = data["rows"]["avatarposer"]["groups"]
+    assert abs(ap["dataset-2"]["frame_mean"]["mpjpe"] - 2.25) < 1e-12  # (2*30+3*10)/40
+    md = (out / "accuracy.md").read_text()
+    assert "## By domain: MPJPE and lower-body PE" in md
+    assert "### Every metric, dataset-1 (mean over sequences)" in md
+    assert "| mpjpe | dataset-1 | 8.000 | 10.000 | 0.800 | ≤ 0.90 | yes |" in md
+    assert "Not unseen for: AvatarPoser (4)" in md
+    # carried over, the groups come along
+    again = tmp_path / "again"
+    assert A.main([f"E={out / 'accuracy.json'}#edge", "--out", str(again)]) == 0
+    assert json.loads((again / "accuracy.json").read_text())["rows"]["E"]["groups"][
+        "unseen_content"]["sequence_mean"]["mpjpe"] == 9.0
