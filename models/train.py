@@ -47,6 +47,20 @@ DEFAULT_SAMPLES = 2_000_000
 PAPER_LR = 1e-4
 PAPER_MILESTONE_STEPS = 60_000
 
+#: Recipe keys whose default changed with the version-2 split (2026-12-16): the default of a
+#: new run, and the value a checkpoint written before the key existed was trained with.
+#: ``None`` in TrainOptions means "the default, or the checkpoint's value on --resume".
+RECIPE_DEFAULTS: dict[str, tuple[Any, Any]] = {
+    "train_split": ("train_v2", "train"),
+    "val_split": ("val_v2", "val"),
+    "val_select": ("domains", "frames"),
+    "sampler": ("uniform", "uniform"),
+    "group_power": (0.5, 0.5),
+    "domain_shares": ("", ""),
+    "augment": ("yaw", "yaw"),
+}
+VAL_SELECTS = ("domains", "frames")
+
 
 @dataclass
 class TrainOptions:
@@ -64,13 +78,19 @@ class TrainOptions:
     resume: bool = False
     ckpt_every: int = 500
     seed: int = 0
-    augment: bool = True
+    #: comma-separated augmentations (bpg.models.augment), "none"; True/False = "yaw"/"none"
+    augment: str | bool | None = None
     window: int = 40
     val_every: int = 1000
     val_samples: int = 4096
     log_every: int = 20
-    train_split: str = "train"
-    val_split: str = "val"
+    train_split: str | None = None  # default train_v2 (RECIPE_DEFAULTS)
+    val_split: str | None = None  # default val_v2
+    #: best.pt follows the mean of the per-domain val MPJPEs ("domains") or the frame mean
+    val_select: str | None = None
+    sampler: str | None = None  # uniform | balanced (bpg.models.sampling)
+    group_power: float | None = None  # balanced: group mass = frames ** group_power
+    domain_shares: str | None = None  # balanced: "dataset-1=0.3" fixes domain shares
     device: str = "auto"
     amp: str = "off"  # "bf16": forward under torch.autocast (bfloat16 matmuls), loss in fp32
     stop_after: int | None = None  # stop after this step without a final checkpoint (tests)
@@ -273,14 +293,65 @@ def head_pinned_error_cm(rot6d: np.ndarray, batch: dict) -> np.ndarray:
     return np.linalg.norm(pos - true, axis=-1).mean(-1) * 100.0
 
 
-def validate(model, val_ds, val_idx: np.ndarray, device, chunk: int = 1024) -> dict[str, float]:
-    """Frame-averaged head-pinned MPJPE [cm] on a fixed subsample of validation frames."""
+@dataclass
+class ValPlan:
+    """The fixed validation frames and how their errors become the selection criterion.
+
+    ``select="frames"``: one subsample of ``count`` frames over the whole set, criterion =
+    its frame mean (the version-1 rule). ``"domains"``: a subsample of up to ``count`` frames
+    of each domain (dataset-1, dataset-2, ...), criterion = the mean of the domains' frame
+    means, so the small dataset-1 weighs as much as dataset-2. Either way every domain's own
+    frame mean is reported as ``val_mpjpe_<domain>``.
+    """
+
+    idx: np.ndarray  # sorted sample indices
+    domain: np.ndarray  # domain name of each of them
+    domains: tuple[str, ...]
+    select: str
+
+    @property
+    def columns(self) -> list[str]:
+        return ["val_mpjpe"] + [f"val_mpjpe_{d}" for d in self.domains]
+
+
+def validation_plan(val_ds, count: int, select: str = "domains") -> ValPlan:
+    from bpg.models.dataset import fixed_subsample
+    from bpg.models.splits import domain_of
+
+    if select not in VAL_SELECTS:
+        raise ValueError(f"--val-select {select!r}: expected one of {VAL_SELECTS}")
+    seq_dom = np.array([domain_of(n) for n in val_ds.names])
+    frame_dom = seq_dom[val_ds.seq_of_frame]
+    domains = tuple(sorted(set(seq_dom.tolist())))
+    if select == "frames":
+        idx = fixed_subsample(len(val_ds), count)
+    else:
+        parts = []
+        for d in domains:
+            where = np.flatnonzero(frame_dom == d)
+            parts.append(where[fixed_subsample(len(where), count)])
+        idx = np.sort(np.concatenate(parts))
+    return ValPlan(idx=idx, domain=frame_dom[idx], domains=domains, select=select)
+
+
+def validate(model, val_ds, plan: ValPlan | np.ndarray, device,
+             chunk: int = 1024) -> dict[str, float]:
+    """Head-pinned MPJPE [cm] on the plan's fixed validation frames: ``val_mpjpe`` (the
+    selection criterion), ``val_mpjpe_<domain>`` (each domain's frame mean), ``val_frames``.
+    A bare index array is the version-1 plan (one frame mean)."""
+    if not isinstance(plan, ValPlan):
+        idx = np.asarray(plan)
+        plan = ValPlan(idx=idx, domain=np.full(len(idx), "all"), domains=(), select="frames")
     errs = []
-    for i in range(0, len(val_idx), chunk):
-        b = val_ds.batch(val_idx[i : i + chunk])
+    for i in range(0, len(plan.idx), chunk):
+        b = val_ds.batch(plan.idx[i : i + chunk])
         errs.append(head_pinned_error_cm(predict_rot6d(model, b["x"], device), b))
     e = np.concatenate(errs)
-    return {"val_mpjpe": float(e.mean()), "val_frames": int(len(e))}
+    per = {d: float(e[plan.domain == d].mean()) for d in plan.domains}
+    crit = float(np.mean(list(per.values()))) if plan.select == "domains" else float(e.mean())
+    out = {"val_mpjpe": crit, "val_frames": int(len(e)), "val_select": plan.select}
+    out.update({f"val_mpjpe_{d}": v for d, v in per.items()})
+    return out
 
 
 # --------------------------------------------------------------------------- CSV log
@@ -348,6 +419,54 @@ def machine_info() -> dict:
     return info
 
 
+def _normalise_recipe(key: str, value: Any) -> Any:
+    """Comparable form of a recipe value (old checkpoints stored augment as a bool)."""
+    if key == "augment":
+        from bpg.models.augment import normalise_augment
+
+        return normalise_augment(value)
+    if key == "group_power" and value is not None:
+        return float(value)
+    if key == "domain_shares":
+        from bpg.models.sampling import parse_shares
+
+        return sorted(parse_shares(value or "").items())
+    return value
+
+
+def resolve_recipe(opt: TrainOptions, saved: dict | None) -> None:
+    """Fill the options left at None (RECIPE_DEFAULTS) from the checkpoint on --resume, or the
+    defaults for a new run; refuse an explicit value that differs from the checkpoint's."""
+    for key, (default, legacy) in RECIPE_DEFAULTS.items():
+        mine = getattr(opt, key)
+        if saved is None:
+            value = default if mine is None else mine
+        else:
+            before = saved.get(key, legacy)
+            if before is None:
+                before = legacy
+            if mine is not None and _normalise_recipe(key, mine) != _normalise_recipe(
+                    key, before):
+                raise ValueError(
+                    f"--resume with {key}={mine!r} but the run was started with {before!r}: "
+                    "an exact resume needs the same recipe")
+            value = before
+        if key == "augment":
+            from bpg.models.augment import normalise_augment
+
+            value = normalise_augment(value)
+        setattr(opt, key, value)
+    if opt.val_select not in VAL_SELECTS:
+        raise ValueError(f"--val-select {opt.val_select!r}: expected one of {VAL_SELECTS}")
+    from bpg.models.sampling import SAMPLERS, parse_shares
+
+    if opt.sampler not in SAMPLERS:
+        raise ValueError(f"--sampler {opt.sampler!r}: expected one of {SAMPLERS}")
+    if opt.domain_shares and opt.sampler != "balanced":
+        raise ValueError("--domain-shares needs --sampler balanced")
+    parse_shares(opt.domain_shares)
+
+
 def train(
     opt: TrainOptions,
     model_factory: ModelFactory | None = None,
@@ -360,12 +479,11 @@ def train(
     """
     import torch
     from bpg.models.dataset import (
-        ResumableSampler,
         WindowDataset,
-        fixed_subsample,
         load_sequences,
         random_yaw,
     )
+    from bpg.models.sampling import make_sampler, parse_shares
 
     t_start = time.time()
     if opt.amp not in ("off", "bf16"):  # before any data is loaded
@@ -382,6 +500,13 @@ def train(
         raise ValueError(
             f"--batch {opt.batch} is not divisible by the world size {dist_info.world}")
     local_batch = opt.batch // dist_info.world
+    resume_ckpt = None
+    if opt.resume and last_path.is_file() and opt.config != "trivial":
+        resume_ckpt = load_checkpoint_dict(last_path)
+    resolve_recipe(opt, resume_ckpt.get("options", {}) if resume_ckpt is not None else None)
+    from bpg.models.augment import check_augment
+
+    check_augment(opt.augment)
 
     # -- data
     train_seqs = load_sequences(opt.data, opt.train_split)
@@ -403,7 +528,8 @@ def train(
         from bpg.models.baselines import fit_trivial, trivial_checkpoint
 
         model = fit_trivial(train_ds)
-        metrics = validate(model, val_ds, fixed_subsample(len(val_ds), opt.val_samples), "cpu") \
+        metrics = validate(model, val_ds, validation_plan(val_ds, opt.val_samples,
+                                                          opt.val_select), "cpu") \
             if val_ds is not None else {}
         ckpt = trivial_checkpoint(model, train_ds, training_data, metrics)
         summary = {"config": "trivial", "steps": 0, "samples_seen": 0, "metrics": metrics,
@@ -425,16 +551,14 @@ def train(
     loss = loss_fn or default_loss(opt.config)
     optimizer = torch.optim.Adam(model.parameters(), lr=opt.lr, weight_decay=opt.weight_decay)
 
-    resume_ckpt = None
-    if opt.resume and last_path.is_file():
-        resume_ckpt = load_checkpoint_dict(last_path)
+    if resume_ckpt is not None:
         if resume_ckpt.get("model_name") != opt.config:
             raise ValueError(
                 f"{last_path} is a {resume_ckpt.get('model_name')!r} run, not {opt.config!r}")
         saved = resume_ckpt.get("options", {})
         if opt.samples is None:
             opt.samples = int(saved.get("samples") or DEFAULT_SAMPLES)
-        for key in ("batch", "lr", "schedule", "seed", "augment", "warmup", "samples", "amp"):
+        for key in ("batch", "lr", "schedule", "seed", "warmup", "samples", "amp"):
             if key in saved and saved[key] != getattr(opt, key):
                 raise ValueError(
                     f"--resume with {key}={getattr(opt, key)!r} but the run was started with "
@@ -446,8 +570,14 @@ def train(
         opt.samples = DEFAULT_SAMPLES
     total_steps = max(1, math.ceil(opt.samples / opt.batch))
     scheduler = make_scheduler(optimizer, opt, total_steps)
-    sampler = ResumableSampler(len(train_ds), seed=opt.seed, rank=dist_info.rank,
-                               world=dist_info.world)
+    sampler, sampler_info = make_sampler(
+        opt.sampler, train_ds.names, train_ds.lengths, seed=opt.seed, rank=dist_info.rank,
+        world=dist_info.world, group_power=float(opt.group_power),
+        domain_shares=parse_shares(opt.domain_shares))
+    if dist_info.main and opt.progress:
+        print("bpg train: sampler " + opt.sampler + ": " + ", ".join(
+            f"{d} {v['frame_share']:.1%} of frames -> {v['sampled_share']:.1%} of samples"
+            for d, v in sampler_info.items()), file=sys.stderr)
     step, samples_seen, best_val = 0, 0, float("inf")
     metrics: dict = {}
     if resume_ckpt is not None:
@@ -473,7 +603,9 @@ def train(
 
         net = DDP(model, device_ids=[device.index] if device.type == "cuda" else None)
 
-    val_idx = fixed_subsample(len(val_ds), opt.val_samples) if val_ds is not None else None
+    val_plan = validation_plan(val_ds, opt.val_samples, opt.val_select) \
+        if val_ds is not None else None
+    val_cols = val_plan.columns if val_plan is not None else ["val_mpjpe"]
     if dist_info.main:
         out.mkdir(parents=True, exist_ok=True)
     log = CsvLog(out / "log.csv", step if resume_ckpt is not None else None) \
@@ -510,6 +642,7 @@ def train(
             "options": {k: v for k, v in asdict(opt).items()
                         if k not in ("extra", "resume", "stop_after", "progress")},
             "world_size": dist_info.world,
+            "sampler_info": sampler_info,
         }
 
     def write_ckpt(path: Path) -> None:
@@ -537,7 +670,8 @@ def train(
     while step < total_steps:
         t0 = time.time()
         idx, (ep, pos) = sampler.next_batch(local_batch)
-        yaw = random_yaw(opt.seed, ep, pos, dist_info.rank, len(idx)) if opt.augment else None
+        yaw = random_yaw(opt.seed, ep, pos, dist_info.rank, len(idx)) \
+            if "yaw" in opt.augment.split(",") else None
         b = train_ds.batch(idx, yaw)
         tb = {k: torch.from_numpy(v).to(device, non_blocking=True) for k, v in b.items()}
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp):
@@ -566,18 +700,18 @@ def train(
             row = {"step": step, "samples": samples_seen, "loss": _fmt(float(total.detach()))}
             row.update({k: _fmt(float(v.detach() if hasattr(v, "detach") else v))
                         for k, v in parts.items()})
-            row.update({"lr": _fmt(scheduler.get_last_lr()[0]), "samples_per_s": f"{sps:.1f}",
-                        "val_mpjpe": ""})
+            row.update({"lr": _fmt(scheduler.get_last_lr()[0]), "samples_per_s": f"{sps:.1f}"})
+            row.update({c: "" for c in val_cols})
             if bar is not None:
                 bar.set_postfix(loss=f"{float(total.detach()):.4f}", sps=f"{sps:.0f}")
         if val_ds is not None and (step % opt.val_every == 0 or step == total_steps):
             if dist_info.main:
-                metrics = validate(model, val_ds, val_idx, device)
+                metrics = validate(model, val_ds, val_plan, device)
                 if row is None:
                     row = {"step": step, "samples": samples_seen,
                            "loss": _fmt(float(total.detach())),
                            "lr": _fmt(scheduler.get_last_lr()[0]), "samples_per_s": f"{sps:.1f}"}
-                row["val_mpjpe"] = f"{metrics['val_mpjpe']:.4f}"
+                row.update({c: f"{metrics[c]:.4f}" for c in val_cols})
                 improved = metrics["val_mpjpe"] < best_val
                 if improved:
                     best_val = metrics["val_mpjpe"]
@@ -618,6 +752,12 @@ def train(
         "lr": opt.lr,
         "schedule": opt.schedule,
         "amp": opt.amp,
+        "train_split": opt.train_split,
+        "val_split": opt.val_split,
+        "val_select": opt.val_select,
+        "sampler": opt.sampler,
+        "sampler_info": sampler_info,
+        "augment": opt.augment,
         "world_size": dist_info.world,
         "device": str(device),
         "threads": torch.get_num_threads(),
@@ -666,10 +806,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="fixed validation subsample (frames)")
     p.add_argument("--log-every", type=int, default=20, help="CSV row every N steps")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--train-split", default="train",
-                   help="split name (bpg.models.splits) or a .txt list of stems (default train)")
-    p.add_argument("--val-split", default="val", help="validation split name or .txt list")
-    p.add_argument("--no-augment", action="store_true", help="turn the yaw augmentation off")
+    p.add_argument("--train-split", default=None,
+                   help="split name (bpg.models.splits) or a .txt list of stems (default "
+                        "train_v2; `train` is the version-1 list; on --resume: the run's)")
+    p.add_argument("--val-split", default=None,
+                   help="validation split name or .txt list (default val_v2; version 1: val)")
+    p.add_argument("--val-select", choices=VAL_SELECTS, default=None,
+                   help="best.pt criterion: domains = mean of the per-domain val MPJPEs "
+                        "(default), frames = frame mean of one subsample (version-1 runs)")
+    p.add_argument("--sampler", choices=["uniform", "balanced"], default=None,
+                   help="uniform: every frame once per epoch (default); balanced: weighted "
+                        "by content x style group (docs/training.md)")
+    p.add_argument("--group-power", type=float, default=None,
+                   help="balanced: a group's mass = its frames ** POWER (default 0.5; 1 = "
+                        "uniform frames, 0 = every group alike)")
+    p.add_argument("--domain-shares", default=None,
+                   help="balanced: fixed sample shares, e.g. dataset-1=0.3 (others share "
+                        "the rest)")
+    p.add_argument("--augment", default=None,
+                   help="comma-separated augmentations (default yaw; none = off); "
+                        "docs/training.md lists them with their ranges")
+    p.add_argument("--no-augment", action="store_true", help="same as --augment none")
     p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda")
     p.add_argument("--amp", choices=["off", "bf16"], default="off",
                    help="bf16: forward under bfloat16 autocast (AMX/tensor-core matmuls; the "
@@ -682,7 +839,9 @@ def options_from_args(args: argparse.Namespace) -> TrainOptions:
         config=args.config, data=args.data, out=args.out, samples=args.samples,
         batch=args.batch, lr=args.lr, schedule=args.schedule, warmup=args.warmup,
         clip=args.clip, threads=args.threads, resume=args.resume, ckpt_every=args.ckpt_every,
-        seed=args.seed, augment=not args.no_augment, val_every=args.val_every,
+        seed=args.seed, augment="none" if args.no_augment else args.augment,
+        val_every=args.val_every, val_select=args.val_select, sampler=args.sampler,
+        group_power=args.group_power, domain_shares=args.domain_shares,
         val_samples=args.val_samples, log_every=args.log_every, device=args.device,
         progress=not args.no_progress, train_split=args.train_split, val_split=args.val_split,
         amp=args.amp,

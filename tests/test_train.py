@@ -268,3 +268,89 @@ def test_two_process_gloo_ranks_agree(cache, tmp_path):
     # and the weights moved away from their initialisation
     init = tiny_factory("tiny").state_dict()
     assert any(not torch.equal(init[k], a[k]) for k in ("inp.weight", "out.weight"))
+
+
+# ----------------------------------------------------------------- recipe v2: domains, sampler
+
+
+def _two_domain_val(tmp_path, cache_dir):
+    """A val list with one dataset-1 and two dataset-2 sequences (Bandai-style names)."""
+    stems = []
+    for i, (ds, st) in enumerate((("dataset-1", "dataset-1_bow_sad_001"),
+                                  ("dataset-2", "dataset-2_walk_active_001"),
+                                  ("dataset-2", "dataset-2_walk_active_002"))):
+        synthetic_motion(40 + 9 * i, 50 + i, name=st).save(
+            cache_dir / "bandai" / ds / f"{st}.npz")
+        stems.append(st)
+    path = tmp_path / "val2.txt"
+    path.write_text("\n".join(stems) + "\n")
+    return path
+
+
+def test_validation_reports_each_domain_and_selects_on_their_mean(cache, tmp_path):
+    cache_dir, lists = cache
+    val = _two_domain_val(tmp_path, cache_dir)
+    out = tmp_path / "dom"
+    T.train(_opts(cache_dir, lists, out, val_split=str(val)), tiny_factory, tiny_loss)
+    ck = T.load_checkpoint_dict(out / "last.pt")
+    m = ck["metrics"]
+    assert m["val_select"] == "domains" and ck["options"]["val_select"] == "domains"
+    assert m["val_mpjpe"] == pytest.approx((m["val_mpjpe_dataset-1"]
+                                            + m["val_mpjpe_dataset-2"]) / 2)
+    header = (out / "log.csv").read_text().splitlines()[0].split(",")
+    assert header[-3:] == ["val_mpjpe", "val_mpjpe_dataset-1", "val_mpjpe_dataset-2"]
+    rows = [r.split(",") for r in (out / "log.csv").read_text().splitlines()[1:]]
+    assert all(r[-1] for r in rows if r[-3]) and any(not r[-3] for r in rows)
+    # the version-1 rule on the same frames: one frame mean, domains still reported
+    ds = D.WindowDataset(D.load_sequences(cache_dir, str(val)))
+    plan = T.validation_plan(ds, 64, "frames")
+    np.testing.assert_array_equal(plan.idx, D.fixed_subsample(len(ds), 64))
+    dplan = T.validation_plan(ds, 30, "domains")
+    counts = {d: int((dplan.domain == d).sum()) for d in dplan.domains}
+    assert counts == {"dataset-1": 30, "dataset-2": 30}
+    with pytest.raises(ValueError, match="val-select"):
+        T.validation_plan(ds, 30, "best")
+
+
+def test_balanced_run_resumes_exactly_and_keeps_its_recipe(cache, tmp_path):
+    cache_dir, lists = cache
+    kw = dict(sampler="balanced", group_power=0.0)
+    full = tmp_path / "full"
+    T.train(_opts(cache_dir, lists, full, **kw), tiny_factory, tiny_loss)
+    ref = T.load_checkpoint_dict(full / "last.pt")
+    assert ref["options"]["sampler"] == "balanced" and ref["sampler"]["kind"] == "balanced"
+    assert set(ref["sampler_info"]) == {"dataset-1"}
+    cut = tmp_path / "cut"
+    T.train(_opts(cache_dir, lists, cut, stop_after=6, **kw), tiny_factory, tiny_loss)
+    # resume naming no sampler options: they come from the checkpoint
+    T.train(_opts(cache_dir, lists, cut, resume=True), tiny_factory, tiny_loss)
+    got = T.load_checkpoint_dict(cut / "last.pt")
+    for k, v in ref["model_state"].items():
+        torch.testing.assert_close(got["model_state"][k], v, rtol=0, atol=1e-6)
+    assert got["sampler"] == ref["sampler"]
+    for bad in (dict(sampler="uniform"), dict(group_power=0.5), dict(augment="none"),
+                dict(val_select="frames")):
+        with pytest.raises(ValueError, match="--resume with"):
+            T.train(_opts(cache_dir, lists, cut, resume=True, **bad), tiny_factory, tiny_loss)
+
+
+def test_recipe_defaults_and_checkpoints_from_before_v2():
+    opt = T.TrainOptions(config="x")
+    T.resolve_recipe(opt, None)
+    assert (opt.train_split, opt.val_split, opt.val_select, opt.sampler, opt.augment) == (
+        "train_v2", "val_v2", "domains", "uniform", "yaw")
+    old = {"train_split": "train", "val_split": "val", "augment": True}  # a 2026-12-14 run
+    opt = T.TrainOptions(config="x")
+    T.resolve_recipe(opt, old)
+    assert (opt.train_split, opt.val_split, opt.val_select, opt.sampler, opt.augment) == (
+        "train", "val", "frames", "uniform", "yaw")
+    opt = T.TrainOptions(config="x", augment=False)
+    with pytest.raises(ValueError, match="augment"):
+        T.resolve_recipe(opt, old)
+    opt = T.TrainOptions(config="x", augment=False)
+    T.resolve_recipe(opt, {**old, "augment": False})
+    assert opt.augment == "none"
+    with pytest.raises(ValueError, match="domain-shares"):
+        T.resolve_recipe(T.TrainOptions(config="x", domain_shares="dataset-1=0.3"), None)
+    with pytest.raises(ValueError, match="augment"):
+        T.train(T.TrainOptions(config="x", augment="yaw,wobble", data="/nonexistent"))
