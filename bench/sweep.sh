@@ -6,11 +6,11 @@
 #   bench/sweep.sh [VARIANT ...]      (default: every variant below)
 #
 # Env: DATA (motion cache, default cache), RUNS (default ~/bpg-runs/sweep), SEEDS (default
-# "0 1 2"), SAMPLES (default 100000), TRAIN_SPLIT / VAL_SPLIT (default train-v2 / val-v2),
+# "0 1 2"), SAMPLES (default 100000), TRAIN_SPLIT / VAL_SPLIT (default train_v2 / val_v2),
 # JOBS (parallel runs, default 2), EXTRA (more bpg train flags for every run).
 set -euo pipefail
 export DATA="${DATA:-cache}" RUNS="${RUNS:-$HOME/bpg-runs/sweep}" SAMPLES="${SAMPLES:-100000}"
-export TRAIN_SPLIT="${TRAIN_SPLIT:-train-v2}" VAL_SPLIT="${VAL_SPLIT:-val-v2}" EXTRA="${EXTRA:-}"
+export TRAIN_SPLIT="${TRAIN_SPLIT:-train_v2}" VAL_SPLIT="${VAL_SPLIT:-val_v2}" EXTRA="${EXTRA:-}"
 SEEDS="${SEEDS:-0 1 2}"
 JOBS="${JOBS:-2}"
 
