@@ -1,0 +1,144 @@
+"""Mean ± std over seeds of a variant sweep (bench/sweep.sh), per domain, on one split.
+
+    python -m bpg.bench.sweep_report RUNS_DIR [--split val_v2] [--data cache]
+        [--out bench/results/sweep_100k] [--unseen-split none]
+
+Every run directory ``RUNS_DIR/<variant>-s<seed>`` with a ``best.pt`` is evaluated by
+``bpg eval`` (models/evaluate.py) once, into ``<run>/eval-<split>/metrics.json`` (reused when
+present), and the variants are tabulated: MPJPE, lower-body PE and MPJRE (per-sequence means)
+for the whole split, dataset-1 and dataset-2, each as mean ± sample std over the seeds, with
+the seed count. Model selection reads the validation split only; the test and unseen-content
+splits are for the chosen models (bench/accuracy.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from bpg.runtime.io_utils import atomic_write_text
+
+GROUPS = ("all", "dataset-1", "dataset-2", "unseen_content")
+METRICS = (("mpjpe", "MPJPE"), ("lower_pe", "lower PE"), ("mpjre_geodesic", "MPJRE"))
+_SEED = re.compile(r"^(?P<variant>.+)-s(?P<seed>\d+)$")
+
+
+def run_metrics(run: Path, split: str, data: str, unseen_split: str) -> dict | None:
+    """The eval report of one run's best.pt on ``split`` (computed once, then reused)."""
+    out = run / f"eval-{split}"
+    path = out / "metrics.json"
+    if not path.is_file():
+        if not (run / "best.pt").is_file():
+            return None
+        from bpg.models.evaluate import evaluate
+
+        evaluate(str(run / "best.pt"), split=split, data=data, out=str(out), threads=1,
+                 progress=False, unseen_split=unseen_split)
+    return json.loads(path.read_text())
+
+
+def collect(runs_dir: Path, split: str, data: str, unseen_split: str) -> dict[str, list[dict]]:
+    by_variant: dict[str, list[dict]] = {}
+    for run in sorted(p for p in runs_dir.iterdir() if p.is_dir()):
+        m = _SEED.match(run.name)
+        if not m or not (run / "summary.json").is_file():
+            continue  # not a finished sweep run
+        rep = run_metrics(run, split, data, unseen_split)
+        if rep is None:
+            continue
+        summary = json.loads((run / "summary.json").read_text())
+        row = {"seed": int(m["seed"]), "run": str(run),
+               "samples_seen": summary.get("samples_seen"),
+               "params": (rep.get("training") or {}).get("parameters")}
+        for g in GROUPS:
+            agg = (rep.get("groups", {}).get(g) or {}).get("sequence_mean")
+            if agg:
+                row[g] = {short: agg.get(short) for short, _ in METRICS}
+        by_variant.setdefault(m["variant"], []).append(row)
+    return by_variant
+
+
+def summarise(by_variant: dict[str, list[dict]]) -> dict[str, dict]:
+    out: dict[str, dict] = {}
+    for variant, rows in by_variant.items():
+        entry: dict = {"seeds": sorted(r["seed"] for r in rows), "runs": rows}
+        for g in GROUPS:
+            for short, _ in METRICS:
+                vals = [r[g][short] for r in rows if g in r and r[g].get(short) is not None]
+                if vals:
+                    entry.setdefault(g, {})[short] = {
+                        "mean": float(np.mean(vals)),
+                        "std": float(np.std(vals, ddof=1)) if len(vals) > 1 else None,
+                        "n": len(vals)}
+        out[variant] = entry
+    return out
+
+
+def _pm(cell: dict | None) -> str:
+    if not cell:
+        return "–"
+    std = cell["std"]
+    return f"{cell['mean']:.2f} ± {std:.2f}" if std is not None else f"{cell['mean']:.2f}"
+
+
+def markdown(summary: dict[str, dict], meta: dict) -> str:
+    groups = [g for g in GROUPS if any(g in e for e in summary.values())]
+    head = ["variant", "seeds"] + [f"{g} {name} [cm/deg]" for g in groups
+                                   for _, name in METRICS]
+    lines = [f"# Variant sweep on `{meta['split']}` (selection only)", "",
+             f"- command: `{meta['command']}`", f"- runs: `{meta['runs_dir']}`",
+             f"- date (UTC): {meta['date']}; machine: {meta['machine']}", "",
+             "Per-sequence means; each cell mean ± sample std over the seeds (MPJPE and "
+             "lower-body PE in cm, MPJRE in degrees). Sorted by the mean of the dataset-1 and "
+             "dataset-2 MPJPE (the selection criterion of docs/decisions.md).", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+
+    def key(item):
+        e = item[1]
+        vals = [e[g]["mpjpe"]["mean"] for g in ("dataset-1", "dataset-2")
+                if g in e and "mpjpe" in e[g]]
+        return float(np.mean(vals)) if vals else float("inf")
+
+    for variant, e in sorted(summary.items(), key=key):
+        cells = [variant, str(len(e["seeds"]))]
+        cells += [_pm((e.get(g) or {}).get(short)) for g in groups for short, _ in METRICS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bpg.bench.sweep_report")
+    p.add_argument("runs_dir")
+    p.add_argument("--split", default="val_v2")
+    p.add_argument("--unseen-split", default="none")
+    p.add_argument("--data", default="cache")
+    p.add_argument("--out", default="bench/results/sweep_100k",
+                   help="writes OUT.md and OUT.json (atomically)")
+    args = p.parse_args(argv)
+    runs = Path(args.runs_dir).expanduser()
+    if not runs.is_dir():
+        print(f"sweep_report: {runs} is not a directory", file=sys.stderr)
+        return 2
+    from bpg.models.train import machine_info
+
+    summary = summarise(collect(runs, args.split, args.data, args.unseen_split))
+    mi = machine_info()
+    meta = {"command": "python -m bpg.bench.sweep_report " + " ".join(argv or sys.argv[1:]),
+            "runs_dir": str(runs), "split": args.split,
+            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "machine": f"{mi.get('cpu', '')} ({mi.get('cores', '?')} cores)"}
+    text = markdown(summary, meta)
+    atomic_write_text(Path(args.out + ".md"), text)
+    atomic_write_text(Path(args.out + ".json"),
+                      json.dumps({"meta": meta, "variants": summary}, indent=1) + "\n")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
