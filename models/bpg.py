@@ -62,6 +62,7 @@ class BPGConfig:
     # ablation switches (paper, Ablation Study)
     no_feature_integration: bool = False  # plain per-frame MLP instead of eq. 4
     no_temporal: bool = False             # one plain conv extractor instead of the pyramid
+    no_pyramid: bool = False              # one SCI extractor W -> T3 instead of the pyramid
     no_spatial: bool = False              # one shared pyramid for all 22 nodes, no interaction
     vanilla_gcn: bool = False             # static skeleton A_ss only, no learned edges
     no_bone_loss: bool = False            # read by models/losses.py; network unchanged
@@ -301,6 +302,11 @@ class TemporalPyramid(nn.Module):
         c, h, t1, p = cfg.channels, cfg.sci_hidden, cfg.frame_steps, paths
         if cfg.no_temporal:
             self.plain = PlainExtractor(cfg, node_steps, p)
+        elif cfg.no_pyramid:  # the paper's "w/o temporal pyramid": one SCI level on 2C
+            self.plain = nn.Sequential(
+                nn.Conv1d(p * c, p * 2 * c, 1, groups=p),
+                SCIExtractor(2 * c, h, cfg.current_levels, cfg.window, node_steps,
+                             cfg.sci_dropout, p))
         else:
             self.plain = None
             self.frame = SCIExtractor(c, h, cfg.frame_levels, cfg.window, t1, cfg.sci_dropout, p)

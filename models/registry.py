@@ -16,8 +16,8 @@ import torch.nn as nn
 from bpg.models.avatarposer import AvatarPoser, AvatarPoserConfig
 from bpg.models.bpg import BPG, EDGE, EDGE_LARGE, PAPER, BPGConfig
 
-_ABLATIONS = ("no_spatial", "no_temporal", "no_feature_integration", "vanilla_gcn",
-              "no_bone_loss")
+_ABLATIONS = ("no_spatial", "no_temporal", "no_pyramid", "no_feature_integration",
+              "vanilla_gcn", "no_bone_loss")
 
 
 def _bpg(base: BPGConfig, **flags: bool) -> tuple[type, Callable[[], Any]]:

@@ -81,6 +81,10 @@ def test_ablation_structure() -> None:
     assert not _has(m, bpg_mod.EdgePredictor) and _has(m, bpg_mod.ModulatedGraphConv)
     m = build_model("edge-no_temporal")
     assert not _has(m, bpg_mod.SCITree) and _has(m, bpg_mod.PlainExtractor)
+    m = build_model("edge-no_pyramid")  # one SCI extractor on the window, no pyramid levels
+    extractors = [x for x in m.modules() if isinstance(x, bpg_mod.SCIExtractor)]
+    assert len(extractors) == 1 and extractors[0].time.t_in == m.config.window
+    assert not hasattr(m.pyramid, "frame") and not _has(m, bpg_mod.PlainExtractor)
     m = build_model("edge-no_feature_integration")
     assert not _has(m, bpg_mod.FeatureIntegration) and _has(m, bpg_mod.PlainIntegration)
     m = build_model("edge-no_spatial")
