@@ -109,9 +109,17 @@ def assign(names: list[str], seed: int = SEED, version: int = 1) -> dict[str, li
     return out
 
 
+def canonical_split(split: str) -> str:
+    """A split name with ``-`` accepted for ``_`` (``train-v2`` = ``train_v2``)."""
+    alt = str(split).replace("-", "_")
+    return alt if alt in SPLITS_V2 else str(split)
+
+
 def load_split(split: str, dataset: str = "bandai", split_dir: Path | None = None) -> list[str]:
     """The committed list of present sequences of one split (``train``, ``val``, ``test``,
-    or version 2's ``train_v2``, ``val_v2``, ``test_v2``, ``unseen_content``)."""
+    or version 2's ``train_v2``, ``val_v2``, ``test_v2``, ``unseen_content``; ``-`` may
+    stand for ``_``)."""
+    split = canonical_split(split)
     if split not in SPLITS + SPLITS_V2:
         raise ValueError(f"unknown split {split!r}; choose from {SPLITS + SPLITS_V2}")
     path = (split_dir or SPLIT_DIR) / f"{dataset}_{split}.txt"

@@ -426,6 +426,10 @@ def _normalise_recipe(key: str, value: Any) -> Any:
         from bpg.models.augment import normalise_augment
 
         return normalise_augment(value)
+    if key in ("train_split", "val_split") and value is not None:
+        from bpg.models.splits import canonical_split
+
+        return canonical_split(value)
     if key == "group_power" and value is not None:
         return float(value)
     if key == "domain_shares":
@@ -870,7 +874,8 @@ def fit_input_standardizer(model, train_ds, opt: TrainOptions, count: int = 20_0
     if getattr(model, "input_frame", None) is None:
         return
     idx = fixed_subsample(len(train_ds), count, seed=opt.seed)
-    yaw = random_yaw(opt.seed, 10**6, 0, 0, len(idx)) if opt.augment else None  # own stream
+    yaw = random_yaw(opt.seed, 10**6, 0, 0, len(idx)) \
+        if "yaw" in str(opt.augment).split(",") else None  # own stream
     fit_standardizer(model, train_ds.batch(idx, yaw=yaw)["x"])
 
 

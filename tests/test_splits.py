@@ -74,6 +74,7 @@ def test_v2_lists_hold_out_the_unseen_contents() -> None:
         assert not seen & set(names)
         seen |= set(names)
     assert seen == set().union(*v1.values())
+    assert splits.load_split("train-v2") == v2["train_v2"]  # the hyphen spelling works too
     for s in splits.SPLITS:
         assert set(v2[f"{s}_v2"]) == v1[s] - unseen
         # no sequence of an unseen content is left where training could read it

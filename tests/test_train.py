@@ -354,3 +354,24 @@ def test_recipe_defaults_and_checkpoints_from_before_v2():
         T.resolve_recipe(T.TrainOptions(config="x", domain_shares="dataset-1=0.3"), None)
     with pytest.raises(ValueError, match="augment"):
         T.train(T.TrainOptions(config="x", augment="yaw,wobble", data="/nonexistent"))
+
+
+def test_standardizer_fit_follows_augment_none(monkeypatch):
+    """--augment none must fit the input standardisation on un-rotated windows."""
+    from bpg.models import dataset as Dm
+    from bpg.models import input_frame
+
+    seqs = [D.SequenceData.from_motion(synthetic_motion(30, 1), name="s")]
+    ds = D.WindowDataset(seqs)
+    got = {}
+    monkeypatch.setattr(input_frame, "fit_standardizer", lambda m, x: got.setdefault("x", x))
+    model = type("M", (), {"input_frame": object()})()
+    calls = []
+    real = Dm.random_yaw
+    monkeypatch.setattr(Dm, "random_yaw", lambda *a: calls.append(a) or real(*a))
+    T.fit_input_standardizer(model, ds, T.TrainOptions(config="x", augment="none"), count=8)
+    assert not calls
+    np.testing.assert_array_equal(got["x"], ds.batch(D.fixed_subsample(len(ds), 8))["x"])
+    got.clear()
+    T.fit_input_standardizer(model, ds, T.TrainOptions(config="x", augment="yaw"), count=8)
+    assert calls
