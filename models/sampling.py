@@ -172,5 +172,35 @@ def make_sampler(kind: str, names: Sequence[str], lengths: Sequence[int], seed: 
     return BalancedSampler(p, seed=seed, rank=rank, world=world), describe(names, lengths, p)
 
 
+def main(argv: list[str] | None = None) -> int:
+    """Print the per-domain sample shares a sampler setting gives on a split (no training)."""
+    import argparse
+    import json
+
+    from bpg.models.dataset import find_motion_files, load_split_stems
+
+    ap = argparse.ArgumentParser(prog="python -m bpg.models.sampling", description=main.__doc__)
+    ap.add_argument("--data", default="cache")
+    ap.add_argument("--split", default="train_v2")
+    ap.add_argument("--sampler", choices=SAMPLERS, default="balanced")
+    ap.add_argument("--group-power", type=float, default=DEFAULT_GROUP_POWER)
+    ap.add_argument("--domain-shares", default=None)
+    args = ap.parse_args(argv)
+    files = find_motion_files(args.data, load_split_stems(args.split))
+    names = [f"{f.parent.name}/{f.stem}" for f in files]
+    lengths = []
+    for f in files:
+        with np.load(f) as z:
+            lengths.append(int(z["local_quat"].shape[0]))
+    _, info = make_sampler(args.sampler, names, lengths, group_power=args.group_power,
+                           domain_shares=parse_shares(args.domain_shares))
+    print(json.dumps(info, indent=2))
+    return 0
+
+
 __all__ = ["BalancedSampler", "SAMPLERS", "describe", "frame_probabilities", "group_of",
            "make_sampler", "parse_shares"]
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
