@@ -24,6 +24,10 @@ canonicalised by the last head position afterwards, a rotation about the origin 
 the user. The angles come from a generator seeded by (seed, epoch, position, rank) of the batch,
 so they need no saved state and a resumed run sees the same angles.
 
+The other augmentations (mirror, body proportions, sensor mounting, playback speed) change the
+motion itself and recompute FK and the features: :mod:`bpg.models.augment`, reached through
+``batch(idx, yaw, aug)``.
+
 :class:`ResumableSampler` gives every epoch a permutation drawn from (seed, epoch); its whole
 state is (epoch, position), saved in checkpoints. With several ranks each rank reads its own
 shard ``perm[rank::world]`` of every epoch's permutation.
@@ -187,6 +191,7 @@ class WindowDataset:
         self.sensor_pos = cat([s.sensor_pos for s in seqs])
         self.target_rot6d = cat([s.target_rot6d for s in seqs])
         self.target_pos = cat([s.target_pos for s in seqs])
+        self.root_trans = cat([s.root_trans for s in seqs])
         self.seq_offsets = np.stack([s.offsets for s in seqs])
         self.seq_of_frame = np.repeat(np.arange(len(seqs)), lengths)
         self.rest_offsets = mean_rest_offsets(seqs).astype(np.float32)
@@ -203,13 +208,18 @@ class WindowDataset:
         return start[:, None] + np.maximum(rel, 0)
 
     def batch(
-        self, idx: np.ndarray, yaw: np.ndarray | None = None
+        self, idx: np.ndarray, yaw: np.ndarray | None = None, aug=None
     ) -> dict[str, np.ndarray]:
-        """Inputs and targets of flat frame indices ``idx``; ``yaw`` (B,) radians to augment.
+        """Inputs and targets of flat frame indices ``idx``; ``yaw`` (B,) radians to augment;
+        ``aug`` a :class:`bpg.models.augment.Draw` for the motion augmentations (FK path).
 
         Returns float32 arrays: ``x`` (B, window, 54), ``rot6d`` (B, 22, 6), ``pos`` (B, 22, 3)
         root-relative, ``offsets`` (B, 22, 3), and ``head_pos`` (B, 3) root-relative.
         """
+        if aug is not None:
+            from bpg.models.augment import motion_batch
+
+            return motion_batch(self, idx, yaw, aug)
         idx = np.asarray(idx, dtype=np.int64)
         win = self._window_frames(idx)
         rot6d = self.target_rot6d[idx].copy()

@@ -510,8 +510,9 @@ def train(
         resume_ckpt = load_checkpoint_dict(last_path)
     resolve_recipe(opt, resume_ckpt.get("options", {}) if resume_ckpt is not None else None)
     from bpg.models.augment import check_augment
+    from bpg.models.augment import draw as draw_augment
 
-    check_augment(opt.augment)
+    aug_names = check_augment(opt.augment)
 
     # -- data
     train_seqs = load_sequences(opt.data, opt.train_split)
@@ -682,8 +683,9 @@ def train(
         t0 = time.time()
         idx, (ep, pos) = sampler.next_batch(local_batch)
         yaw = random_yaw(opt.seed, ep, pos, dist_info.rank, len(idx)) \
-            if "yaw" in opt.augment.split(",") else None
-        b = train_ds.batch(idx, yaw)
+            if "yaw" in aug_names else None
+        aug = draw_augment(aug_names, opt.seed, ep, pos, dist_info.rank, len(idx), opt.window)
+        b = train_ds.batch(idx, yaw, aug)
         tb = {k: torch.from_numpy(v).to(device, non_blocking=True) for k, v in b.items()}
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp):
             out_t = net(tb["x"])

@@ -48,6 +48,16 @@ SYMMETRIC_BONES: tuple[tuple[tuple[int, int], tuple[int, int]], ...] = (
     ((8, 11), (7, 10)),
 )
 
+#: Left/right mirror image of each joint (a left joint's partner is the right one; the spine,
+#: neck and head are their own). With the reflection x -> -x of the world (the body's left is
+#: on +X), a pose's mirror image has local rotations ``M R_{MIRROR_JOINTS[j]} M`` and rest
+#: offsets ``M o_{MIRROR_JOINTS[j]}``, ``M = diag(-1, 1, 1)`` (tested).
+MIRROR_JOINTS: tuple[int, ...] = (
+    0, 2, 1, 3, 5, 4, 6, 8, 7, 9, 11, 10, 12, 14, 13, 15, 17, 16, 19, 18, 21, 20,
+)
+#: The reflection that mirrors the world left/right (the sagittal plane is x = 0).
+MIRROR_REFLECTION: tuple[float, float, float] = (-1.0, 1.0, 1.0)
+
 #: Bones as (parent, child) for the 21 non-root joints.
 BONES: tuple[tuple[int, int], ...] = tuple((PARENTS[j], j) for j in range(1, NUM_JOINTS))
 

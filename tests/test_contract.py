@@ -31,6 +31,29 @@ def _random_pose(t, rng):
     return local, offsets, trans
 
 
+def test_mirror_permutation_and_reflection():
+    """MIRROR_JOINTS swaps left/right names, respects the tree, is an involution; the mirrored
+    pose (M R_perm M, M o_perm) has FK positions = the reflected positions, permuted."""
+    perm = S.MIRROR_JOINTS
+    assert sorted(perm) == list(range(22))
+    for j, m in enumerate(perm):
+        assert perm[m] == j
+        swapped = S.JOINT_NAMES[j].replace("left", "@").replace("right", "left").replace(
+            "@", "right")
+        assert S.JOINT_NAMES[m] == swapped
+        if j:
+            assert S.PARENTS[m] == perm[S.PARENTS[j]]
+    assert [perm[j] for j in S.SENSOR_JOINTS] == [15, 21, 20]
+    rng = np.random.default_rng(3)
+    local, offsets, trans = _random_pose(5, rng)
+    g, pos = forward_kinematics(local, offsets, trans)
+    m = np.diag(S.MIRROR_REFLECTION)
+    idx = list(perm)
+    g2, pos2 = forward_kinematics(m @ local[:, idx] @ m, offsets[idx] @ m, trans @ m)
+    np.testing.assert_allclose(pos2, pos[:, idx] @ m, atol=1e-12)
+    np.testing.assert_allclose(g2, m @ g[:, idx] @ m, atol=1e-12)
+
+
 def test_fk_matches_naive_chain():
     rng = np.random.default_rng(0)
     local, offsets, trans = _random_pose(5, rng)

@@ -375,3 +375,23 @@ def test_standardizer_fit_follows_augment_none(monkeypatch):
     got.clear()
     T.fit_input_standardizer(model, ds, T.TrainOptions(config="x", augment="yaw"), count=8)
     assert calls
+
+
+def test_every_augmentation_trains_and_resumes_exactly(cache, tmp_path):
+    cache_dir, lists = cache
+    aug = "yaw,mirror,proportions,mounting,speed"
+    full = tmp_path / "full"
+    T.train(_opts(cache_dir, lists, full, augment=aug, samples=16 * 8), tiny_factory, tiny_loss)
+    ref = T.load_checkpoint_dict(full / "last.pt")
+    assert ref["options"]["augment"] == aug
+    cut = tmp_path / "cut"
+    T.train(_opts(cache_dir, lists, cut, augment="speed,mounting,proportions,mirror,yaw",
+                  samples=16 * 8, stop_after=5), tiny_factory, tiny_loss)
+    T.train(_opts(cache_dir, lists, cut, resume=True, samples=None), tiny_factory, tiny_loss)
+    got = T.load_checkpoint_dict(cut / "last.pt")
+    assert got["step"] == 8
+    for k, v in ref["model_state"].items():
+        torch.testing.assert_close(got["model_state"][k], v, rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="--resume with augment"):
+        T.train(_opts(cache_dir, lists, cut, resume=True, samples=None, augment="yaw,mirror"),
+                tiny_factory, tiny_loss)
