@@ -41,8 +41,18 @@ from dataclasses import dataclass
 
 import numpy as np
 from bpg.runtime.features import canonicalize_window, frame_features
-from bpg.runtime.kinematics import forward_kinematics
-from bpg.runtime.rotations import axis_angle_to_matrix, matrix_to_6d, sixd_to_matrix, yaw_matrix
+from bpg.runtime.kinematics import (
+    ancestors_closure,
+    forward_kinematics,
+    forward_kinematics_joints,
+)
+from bpg.runtime.rotations import (
+    axis_angle_to_matrix,
+    matrix_to_6d,
+    sixd_to_matrix,
+    sixd_to_matrix_n,
+    yaw_matrix,
+)
 from bpg.runtime.skeleton import MIRROR_JOINTS, MIRROR_REFLECTION, SENSOR_JOINTS
 
 #: Known augmentations in canonical order.
@@ -166,9 +176,11 @@ def motion_window(ds, idx: np.ndarray, yaw: np.ndarray | None, d: Draw) -> dict[
     """The changed motion of each sample's window: sensors and targets, before the features.
 
     Returns float32 arrays: ``sensor_rot`` (B, W+1, 3, 3, 3) and ``sensor_pos`` (B, W+1, 3, 3)
-    (position 0 is the previous frame of the window's first frame), ``local`` (B, W+1, 22, 3,
-    3), ``root`` (B, W+1, 3), ``positions`` (B, W+1, 22, 3) world joint positions, ``offsets``
-    (B, 22, 3) and ``step`` (B, W+1) the time-step index k of each position (noise index).
+    (position 0 is the previous frame of the window's first frame, W the target frame),
+    ``local`` (B, W+1, 22, 3, 3; before position W only the sensors' chains are filled, the
+    other joints are 0), ``root`` (B, W+1, 3), ``positions`` (B, 22, 3) world joint positions
+    of the target frame, ``offsets`` (B, 22, 3) and ``step`` (B, W+1) the time-step index k of
+    each position (noise index).
     """
     idx = np.asarray(idx, dtype=np.int64)
     n, w = len(idx), ds.window
@@ -184,8 +196,14 @@ def motion_window(ds, idx: np.ndarray, yaw: np.ndarray | None, d: Draw) -> dict[
     frac = (times - f).astype(np.float32)[..., None]
     lo = start[:, None] + f.astype(np.int64)
     hi = np.minimum(lo + 1, idx[:, None])
-    r6 = ds.target_rot6d[lo] * (1 - frac[..., None]) + ds.target_rot6d[hi] * frac[..., None]
-    local = sixd_to_matrix(r6.astype(np.float32))  # (B, W+1, 22, 3, 3)
+    # window frames: only the joints on the sensors' chains; the target frame (position W,
+    # k = 0, an exact frame): every joint
+    need = list(_SENSOR_CHAINS)
+    r6 = (ds.target_rot6d[lo[..., None], need] * (1 - frac[..., None])
+          + ds.target_rot6d[hi[..., None], need] * frac[..., None])
+    local = np.zeros((n, w + 1, 22, 3, 3), dtype=np.float32)
+    local[:, :, need] = _sixd_to_matrix(r6.reshape(-1, 6)).reshape(n, w + 1, len(need), 3, 3)
+    local[:, -1] = _sixd_to_matrix(ds.target_rot6d[idx].reshape(-1, 6)).reshape(n, 22, 3, 3)
     root = ds.root_trans[lo] * (1 - frac) + ds.root_trans[hi] * frac  # (B, W+1, 3)
     offsets = ds.seq_offsets[seq].astype(np.float32)
     if d.mirror.any():
@@ -198,9 +216,8 @@ def motion_window(ds, idx: np.ndarray, yaw: np.ndarray | None, d: Draw) -> dict[
         y = yaw_matrix(np.asarray(yaw, dtype=np.float64)).astype(np.float32)[:, None]
         local[:, :, 0] = y @ local[:, :, 0]
         root = (y @ root[..., None])[..., 0]
-    g_rot, pos = forward_kinematics(local, offsets[:, None], root)
-    sj = list(SENSOR_JOINTS)
-    s_rot, s_pos = g_rot[:, :, sj], pos[:, :, sj]
+    s_rot, s_pos = forward_kinematics_joints(local, offsets[:, None], SENSOR_JOINTS, root)
+    _, pos = forward_kinematics(local[:, -1], offsets, root[:, -1])  # the target frame
     step = k_eff.astype(np.int64)
     if d.mount_rot is not None:
         mr = d.mount_rot.astype(np.float32)[:, None]  # (B, 1, 3, 3, 3)
@@ -214,13 +231,22 @@ def motion_window(ds, idx: np.ndarray, yaw: np.ndarray | None, d: Draw) -> dict[
             "positions": pos, "offsets": offsets, "step": step}
 
 
+_SENSOR_CHAINS = ancestors_closure(SENSOR_JOINTS)
+
+
+def _sixd_to_matrix(d6: np.ndarray) -> np.ndarray:
+    """(N, 6) -> (N, 3, 3) float32: the runtime's fast path, the general one if degenerate."""
+    out = sixd_to_matrix_n(d6, np.empty((len(d6), 3, 3), dtype=np.float32))
+    return out if out is not None else sixd_to_matrix(d6).astype(np.float32)
+
+
 def motion_batch(ds, idx: np.ndarray, yaw: np.ndarray | None, d: Draw) -> dict[str, np.ndarray]:
     """A training batch (the keys of ``WindowDataset.batch``) from the changed motion."""
     mw = motion_window(ds, idx, yaw, d)
     r, p = mw["sensor_rot"], mw["sensor_pos"]
     x = frame_features(r[:, 1:], p[:, 1:], r[:, :-1], p[:, :-1])
     x = canonicalize_window(x).astype(np.float32, copy=False)
-    pos = (mw["positions"][:, -1] - mw["root"][:, -1, None, :]).astype(np.float32)
+    pos = (mw["positions"] - mw["root"][:, -1, None, :]).astype(np.float32)
     return {
         "x": x,
         "rot6d": matrix_to_6d(mw["local"][:, -1]).astype(np.float32),

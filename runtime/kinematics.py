@@ -44,6 +44,50 @@ def forward_kinematics(
     return g_rot, pos
 
 
+def ancestors_closure(joints) -> tuple[int, ...]:
+    """The joints and all their ancestors, sorted (parents before children)."""
+    need: set[int] = set()
+    for j in joints:
+        j = int(j)
+        while j >= 0 and j not in need:
+            need.add(j)
+            j = PARENTS[j]
+    return tuple(sorted(need))
+
+
+def forward_kinematics_joints(
+    local_rot: np.ndarray,
+    offsets: np.ndarray,
+    joints,
+    root_trans: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`forward_kinematics` of some joints only: (global rotations (..., J, 3, 3),
+    positions (..., J, 3)) of ``joints``, in that order.
+
+    Only the joints on their chains to the root are read from ``local_rot`` (..., 22, 3, 3)
+    and ``offsets`` (22, 3) or (..., 22, 3), so the others may hold anything. For batches that
+    need a few joints of many frames (the training augmentations: the three sensors). Equal
+    to the full FK (tested).
+    """
+    local_rot = np.asarray(local_rot)
+    if local_rot.shape[-3:] != (NUM_JOINTS, 3, 3):
+        raise ValueError(f"local_rot must be (..., 22, 3, 3), got {local_rot.shape}")
+    offsets = np.asarray(offsets, dtype=local_rot.dtype)
+    batch = local_rot.shape[:-3]
+    offsets = np.broadcast_to(offsets, batch + (NUM_JOINTS, 3))
+    g: dict[int, np.ndarray] = {0: local_rot[..., 0, :, :]}
+    p: dict[int, np.ndarray] = {0: offsets[..., 0, :]}
+    for j in ancestors_closure(joints)[1:]:
+        par = PARENTS[j]
+        g[j] = g[par] @ local_rot[..., j, :, :]
+        p[j] = p[par] + (g[par] @ offsets[..., j, :, None])[..., 0]
+    rot = np.stack([g[int(j)] for j in joints], -3)
+    pos = np.stack([p[int(j)] for j in joints], -2)
+    if root_trans is not None:
+        pos = pos + np.asarray(root_trans, dtype=pos.dtype)[..., None, :]
+    return rot, pos
+
+
 def rest_positions(offsets: np.ndarray) -> np.ndarray:
     """Joint positions of the rest pose (identity rotations), (22, 3)."""
     offsets = np.asarray(offsets, dtype=np.float64)

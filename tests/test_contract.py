@@ -54,6 +54,21 @@ def test_mirror_permutation_and_reflection():
     np.testing.assert_allclose(g2, m @ g[:, idx] @ m, atol=1e-12)
 
 
+def test_fk_of_some_joints_equals_the_full_fk():
+    from bpg.runtime.kinematics import ancestors_closure, forward_kinematics_joints
+
+    rng = np.random.default_rng(4)
+    local, offsets, trans = _random_pose(6, rng)
+    g, pos = forward_kinematics(local, offsets, trans)
+    joints = (21, 15, 20)
+    assert ancestors_closure(joints) == (0, 3, 6, 9, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21)
+    garbage = local.copy()
+    garbage[:, [1, 2, 4, 5, 7, 8, 10, 11]] = np.nan  # joints off the chains are never read
+    g2, p2 = forward_kinematics_joints(garbage, offsets, joints, trans)
+    np.testing.assert_allclose(g2, g[:, list(joints)], atol=1e-12)
+    np.testing.assert_allclose(p2, pos[:, list(joints)], atol=1e-12)
+
+
 def test_fk_matches_naive_chain():
     rng = np.random.default_rng(0)
     local, offsets, trans = _random_pose(5, rng)
