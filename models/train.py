@@ -869,16 +869,28 @@ def parse_model_set(items: list[str] | None) -> dict:
 
 def fit_input_standardizer(model, train_ds, opt: TrainOptions, count: int = 20_000) -> None:
     """Fit the model's input standardisation (if it has one) on fixed training windows,
-    yaw-augmented like training when augmentation is on (models/input_frame.py)."""
+    augmented like training (models/input_frame.py). The yaw angles and augmentation draws
+    come from their own stream (epoch 10**6), so training's are unchanged; windows with
+    motion augmentations are built in chunks (their FK path needs more memory per window)."""
+    from bpg.models.augment import check_augment, draw
     from bpg.models.dataset import fixed_subsample, random_yaw
     from bpg.models.input_frame import fit_standardizer
 
     if getattr(model, "input_frame", None) is None:
         return
+    names = check_augment(opt.augment)
     idx = fixed_subsample(len(train_ds), count, seed=opt.seed)
-    yaw = random_yaw(opt.seed, 10**6, 0, 0, len(idx)) \
-        if "yaw" in str(opt.augment).split(",") else None  # own stream
-    fit_standardizer(model, train_ds.batch(idx, yaw=yaw)["x"])
+    yaw = random_yaw(opt.seed, 10**6, 0, 0, len(idx)) if "yaw" in names else None
+    if draw(names, opt.seed, 10**6, 0, 0, 1, train_ds.window) is None:
+        fit_standardizer(model, train_ds.batch(idx, yaw=yaw)["x"])
+        return
+    chunk, parts = 1024, []
+    for i in range(0, len(idx), chunk):
+        sel = idx[i : i + chunk]
+        aug = draw(names, opt.seed, 10**6, i, 0, len(sel), train_ds.window)
+        parts.append(train_ds.batch(sel, None if yaw is None else yaw[i : i + chunk], aug)["x"])
+    fit_standardizer(model, np.concatenate(parts))
+
 
 
 def options_from_args(args: argparse.Namespace) -> TrainOptions:

@@ -375,6 +375,11 @@ def test_standardizer_fit_follows_augment_none(monkeypatch):
     got.clear()
     T.fit_input_standardizer(model, ds, T.TrainOptions(config="x", augment="yaw"), count=8)
     assert calls
+    got.clear()  # with motion augmentations the windows are augmented ones (in chunks)
+    T.fit_input_standardizer(model, ds, T.TrainOptions(config="x", augment="speed,mounting"),
+                             count=8)
+    assert got["x"].shape == (8, 40, 54)
+    assert np.abs(got["x"] - ds.batch(D.fixed_subsample(len(ds), 8))["x"]).max() > 1e-3
 
 
 def test_every_augmentation_trains_and_resumes_exactly(cache, tmp_path):
