@@ -14,12 +14,15 @@ ROOT="${BPG_DATA_ROOT:-../shared/data/bandai-namco-motion}"
 B="bpg"
 T="--threads 1 --no-progress"
 V="--val-every 100 --val-samples 2048 --ckpt-every 100"
+# The 2026-12-14/16 runs below used the version-1 split and selection rule; `bpg train`'s
+# defaults moved to version 2 on 2026-12-16 (docs/training.md), so they are named here.
+V1="--train-split train --val-split val --val-select frames"
 
 train() {  # name out samples [extra...]: start, or resume a killed run
   local cfg=$1 out=$2 n=$3; shift 3
   if [ -f "$out/summary.json" ]; then return; fi
   if [ -f "$out/last.pt" ]; then $B train --config "$cfg" --out "$out" --resume $T "$@";
-  else $B train --config "$cfg" --out "$out" --samples "$n" $T "$@"; fi
+  else $B train --config "$cfg" --out "$out" --samples "$n" $T $V1 "$@"; fi
 }
 
 if [[ $STAGE == all || $STAGE == data ]]; then
