@@ -426,6 +426,10 @@ def _normalise_recipe(key: str, value: Any) -> Any:
         from bpg.models.augment import normalise_augment
 
         return normalise_augment(value)
+    if key in ("train_split", "val_split") and value is not None:
+        from bpg.models.splits import canonical_split
+
+        return canonical_split(value)
     if key == "group_power" and value is not None:
         return float(value)
     if key == "domain_shares":
@@ -506,8 +510,9 @@ def train(
         resume_ckpt = load_checkpoint_dict(last_path)
     resolve_recipe(opt, resume_ckpt.get("options", {}) if resume_ckpt is not None else None)
     from bpg.models.augment import check_augment
+    from bpg.models.augment import draw as draw_augment
 
-    check_augment(opt.augment)
+    aug_names = check_augment(opt.augment)
 
     # -- data
     train_seqs = load_sequences(opt.data, opt.train_split)
@@ -678,8 +683,9 @@ def train(
         t0 = time.time()
         idx, (ep, pos) = sampler.next_batch(local_batch)
         yaw = random_yaw(opt.seed, ep, pos, dist_info.rank, len(idx)) \
-            if "yaw" in opt.augment.split(",") else None
-        b = train_ds.batch(idx, yaw)
+            if "yaw" in aug_names else None
+        aug = draw_augment(aug_names, opt.seed, ep, pos, dist_info.rank, len(idx), opt.window)
+        b = train_ds.batch(idx, yaw, aug)
         tb = {k: torch.from_numpy(v).to(device, non_blocking=True) for k, v in b.items()}
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp):
             out_t = net(tb["x"])
@@ -863,15 +869,28 @@ def parse_model_set(items: list[str] | None) -> dict:
 
 def fit_input_standardizer(model, train_ds, opt: TrainOptions, count: int = 20_000) -> None:
     """Fit the model's input standardisation (if it has one) on fixed training windows,
-    yaw-augmented like training when augmentation is on (models/input_frame.py)."""
+    augmented like training (models/input_frame.py). The yaw angles and augmentation draws
+    come from their own stream (epoch 10**6), so training's are unchanged; windows with
+    motion augmentations are built in chunks (their FK path needs more memory per window)."""
+    from bpg.models.augment import check_augment, draw
     from bpg.models.dataset import fixed_subsample, random_yaw
     from bpg.models.input_frame import fit_standardizer
 
     if getattr(model, "input_frame", None) is None:
         return
+    names = check_augment(opt.augment)
     idx = fixed_subsample(len(train_ds), count, seed=opt.seed)
-    yaw = random_yaw(opt.seed, 10**6, 0, 0, len(idx)) if opt.augment else None  # own stream
-    fit_standardizer(model, train_ds.batch(idx, yaw=yaw)["x"])
+    yaw = random_yaw(opt.seed, 10**6, 0, 0, len(idx)) if "yaw" in names else None
+    if draw(names, opt.seed, 10**6, 0, 0, 1, train_ds.window) is None:
+        fit_standardizer(model, train_ds.batch(idx, yaw=yaw)["x"])
+        return
+    chunk, parts = 1024, []
+    for i in range(0, len(idx), chunk):
+        sel = idx[i : i + chunk]
+        aug = draw(names, opt.seed, 10**6, i, 0, len(sel), train_ds.window)
+        parts.append(train_ds.batch(sel, None if yaw is None else yaw[i : i + chunk], aug)["x"])
+    fit_standardizer(model, np.concatenate(parts))
+
 
 
 def options_from_args(args: argparse.Namespace) -> TrainOptions:

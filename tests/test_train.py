@@ -354,3 +354,49 @@ def test_recipe_defaults_and_checkpoints_from_before_v2():
         T.resolve_recipe(T.TrainOptions(config="x", domain_shares="dataset-1=0.3"), None)
     with pytest.raises(ValueError, match="augment"):
         T.train(T.TrainOptions(config="x", augment="yaw,wobble", data="/nonexistent"))
+
+
+def test_standardizer_fit_follows_augment_none(monkeypatch):
+    """--augment none must fit the input standardisation on un-rotated windows."""
+    from bpg.models import dataset as Dm
+    from bpg.models import input_frame
+
+    seqs = [D.SequenceData.from_motion(synthetic_motion(30, 1), name="s")]
+    ds = D.WindowDataset(seqs)
+    got = {}
+    monkeypatch.setattr(input_frame, "fit_standardizer", lambda m, x: got.setdefault("x", x))
+    model = type("M", (), {"input_frame": object()})()
+    calls = []
+    real = Dm.random_yaw
+    monkeypatch.setattr(Dm, "random_yaw", lambda *a: calls.append(a) or real(*a))
+    T.fit_input_standardizer(model, ds, T.TrainOptions(config="x", augment="none"), count=8)
+    assert not calls
+    np.testing.assert_array_equal(got["x"], ds.batch(D.fixed_subsample(len(ds), 8))["x"])
+    got.clear()
+    T.fit_input_standardizer(model, ds, T.TrainOptions(config="x", augment="yaw"), count=8)
+    assert calls
+    got.clear()  # with motion augmentations the windows are augmented ones (in chunks)
+    T.fit_input_standardizer(model, ds, T.TrainOptions(config="x", augment="speed,mounting"),
+                             count=8)
+    assert got["x"].shape == (8, 40, 54)
+    assert np.abs(got["x"] - ds.batch(D.fixed_subsample(len(ds), 8))["x"]).max() > 1e-3
+
+
+def test_every_augmentation_trains_and_resumes_exactly(cache, tmp_path):
+    cache_dir, lists = cache
+    aug = "yaw,mirror,proportions,mounting,speed"
+    full = tmp_path / "full"
+    T.train(_opts(cache_dir, lists, full, augment=aug, samples=16 * 8), tiny_factory, tiny_loss)
+    ref = T.load_checkpoint_dict(full / "last.pt")
+    assert ref["options"]["augment"] == aug
+    cut = tmp_path / "cut"
+    T.train(_opts(cache_dir, lists, cut, augment="speed,mounting,proportions,mirror,yaw",
+                  samples=16 * 8, stop_after=5), tiny_factory, tiny_loss)
+    T.train(_opts(cache_dir, lists, cut, resume=True, samples=None), tiny_factory, tiny_loss)
+    got = T.load_checkpoint_dict(cut / "last.pt")
+    assert got["step"] == 8
+    for k, v in ref["model_state"].items():
+        torch.testing.assert_close(got["model_state"][k], v, rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="--resume with augment"):
+        T.train(_opts(cache_dir, lists, cut, resume=True, samples=None, augment="yaw,mirror"),
+                tiny_factory, tiny_loss)
