@@ -17,6 +17,7 @@ JOBS="${JOBS:-2}"
 H="--set canonical_heading=true --set standardize=true"
 B="$H --set aux_head=false"
 D="$B --set joint_head=true --set res_blocks=2"
+AUG="yaw,mirror,proportions,mounting,speed"
 variant() {  # name -> "config flags..."
   case $1 in
     edge) echo "edge" ;;
@@ -26,13 +27,17 @@ variant() {  # name -> "config flags..."
     edge-hs-noaux-jh2-nl-skip) echo "edge $D --set non_local=true --set frame_skip=true" ;;
     edge-hs-noaux-jh2-c36d96) echo "edge $D --set channels=36 --set node_dim=96" ;;
     edge-hs-noaux-jh2-lowdrop) echo "edge $D --set dropout=0.05 --set sci_dropout=0.0" ;;
+    edge-hs-noaux-bal) echo "edge $B --sampler balanced" ;;
+    edge-hs-noaux-aug) echo "edge $B --augment $AUG" ;;
+    edge-hs-noaux-bal-aug) echo "edge $B --sampler balanced --augment $AUG" ;;
     avatarposer) echo "avatarposer --amp bf16" ;;
     avatarposer-hs) echo "avatarposer $H --amp bf16" ;;
     *) return 1 ;;
   esac
 }
 ALL=(edge edge-hs edge-hs-noaux edge-hs-noaux-jh2 edge-hs-noaux-jh2-nl-skip
-     edge-hs-noaux-jh2-c36d96 edge-hs-noaux-jh2-lowdrop avatarposer avatarposer-hs)
+     edge-hs-noaux-jh2-c36d96 edge-hs-noaux-jh2-lowdrop edge-hs-noaux-bal edge-hs-noaux-aug
+     edge-hs-noaux-bal-aug avatarposer avatarposer-hs)
 [ $# -gt 0 ] && ALL=("$@")
 
 run_one() {  # out config flags...
