@@ -229,8 +229,9 @@ def evaluate(model_path: str, split: str = DEFAULT_SPLIT, data: str = "cache",
         "groups": groups,
         "unseen_split": unseen_split if per_unseen else None,
         "unseen_note": unseen_note,
-        "unseen_in_training": _unseen_in_training(ckpt_info.get("train_split"),
-                                                  [s.name for s in unseen_seqs]),
+        "unseen_in_training": _unseen_in_training(
+            ckpt_info.get("train_split") or _split_named_in(ckpt_info.get("training_data")),
+            [s.name for s in unseen_seqs]),
         "per_sequence": per_seq,
         "per_sequence_unseen": per_unseen,
         "command": "bpg eval " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["eval"]
@@ -247,6 +248,15 @@ def evaluate(model_path: str, split: str = DEFAULT_SPLIT, data: str = "cache",
     atomic_write_text(out_dir / "metrics.md", markdown_report(report))
     report["out"] = str(out_dir)
     return report
+
+
+def _split_named_in(training_data: str | None) -> str | None:
+    """The training split named in a model's ``training_data`` line (``... split 'NAME': ...``,
+    as `bpg train` writes it into checkpoints and the ONNX metadata), or None."""
+    import re
+
+    m = re.search(r" split '([^']+)'", training_data or "")
+    return m.group(1) if m else None
 
 
 def _unseen_in_training(train_split: str | None, unseen: list[str]) -> int | None:

@@ -157,6 +157,11 @@ def test_eval_reports_each_domain_and_the_unseen_split(tmp_path, monkeypatch):
         frame_mpjpe = (np.array([m["mpjpe"] for m in per]) * w).sum() / w.sum()
         assert g[key]["frame_mean"]["mpjpe"] == pytest.approx(frame_mpjpe, rel=1e-6)
     assert rep["unseen_in_training"] == 1
+    # an ONNX file has no options, only the training_data line: the split is read from it
+    assert E._split_named_in("cache split 'train': 2428 sequences, 1 frames") == "train"
+    assert E._split_named_in("") is None
+    assert E._unseen_in_training(E._split_named_in(f"c split '{train_list}': 1"),
+                                 ["dataset-1/dataset-1_kick_normal_001"]) == 1
     md = (Path(rep["out"]) / "metrics.md").read_text()
     assert "## By domain: mean over sequences" in md and "| unseen_content |" in md
     assert "training list named 1 of the unseen-content" in md
