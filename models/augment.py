@@ -201,14 +201,20 @@ def motion_window(ds, idx: np.ndarray, yaw: np.ndarray | None, d: Draw) -> dict[
     need = list(_SENSOR_CHAINS)
     r6 = (ds.target_rot6d[lo[..., None], need] * (1 - frac[..., None])
           + ds.target_rot6d[hi[..., None], need] * frac[..., None])
-    local = np.zeros((n, w + 1, 22, 3, 3), dtype=np.float32)
-    local[:, :, need] = _sixd_to_matrix(r6.reshape(-1, 6)).reshape(n, w + 1, len(need), 3, 3)
-    local[:, -1] = _sixd_to_matrix(ds.target_rot6d[idx].reshape(-1, 6)).reshape(n, 22, 3, 3)
+    target6 = ds.target_rot6d[idx]
     root = ds.root_trans[lo] * (1 - frac) + ds.root_trans[hi] * frac  # (B, W+1, 3)
     offsets = ds.seq_offsets[seq].astype(np.float32)
-    if d.mirror.any():
+    if d.mirror.any():  # mirror_motion, done on the 6D values (M R M keeps 6D's form)
         sel = np.flatnonzero(d.mirror)
-        local[sel], root[sel], offsets[sel] = mirror_motion(local[sel], root[sel], offsets[sel])
+        m = np.asarray(MIRROR_REFLECTION, dtype=np.float32)
+        r6[sel] = r6[sel][:, :, _NEED_MIRROR] * _MIRROR_6D
+        target6 = target6.copy()
+        target6[sel] = target6[sel][:, list(MIRROR_JOINTS)] * _MIRROR_6D
+        root[sel] = root[sel] * m
+        offsets[sel] = offsets[sel][:, list(MIRROR_JOINTS)] * m
+    local = np.zeros((n, w + 1, 22, 3, 3), dtype=np.float32)
+    local[:, :, need] = _sixd_to_matrix(r6.reshape(-1, 6)).reshape(n, w + 1, len(need), 3, 3)
+    local[:, -1] = _sixd_to_matrix(target6.reshape(-1, 6)).reshape(n, 22, 3, 3)
     scale = _bone_scale(np.asarray(d.scale)).astype(np.float32)
     offsets = offsets * scale[..., None]
     root = root * np.asarray(d.scale, dtype=np.float32)[:, None, 2:3]  # the leg factor
@@ -232,6 +238,10 @@ def motion_window(ds, idx: np.ndarray, yaw: np.ndarray | None, d: Draw) -> dict[
 
 
 _SENSOR_CHAINS = ancestors_closure(SENSOR_JOINTS)
+#: mirror_motion in 6D: the first two columns of M R M are (R00, -R10, -R20), (-R01, R11, R21)
+_MIRROR_6D = np.array([1, -1, -1, -1, 1, 1], dtype=np.float32)
+#: positions in _SENSOR_CHAINS of each chain joint's mirror joint (the chains are symmetric)
+_NEED_MIRROR = [_SENSOR_CHAINS.index(MIRROR_JOINTS[j]) for j in _SENSOR_CHAINS]
 
 
 def _sixd_to_matrix(d6: np.ndarray) -> np.ndarray:

@@ -11,7 +11,7 @@ from bpg.models import augment as A
 from bpg.models import dataset as D
 from bpg.runtime.kinematics import forward_kinematics
 from bpg.runtime.motion import Motion
-from bpg.runtime.rotations import matrix_to_quat, sixd_to_matrix
+from bpg.runtime.rotations import matrix_to_6d, matrix_to_quat, sixd_to_matrix
 from bpg.runtime.skeleton import BONES, SENSOR_JOINTS
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -104,6 +104,10 @@ def test_mirror_twice_is_identity_and_equals_the_mirrored_recording(motions, ds)
     twice = A.mirror_motion(*A.mirror_motion(local, root, off))
     for a, b in zip(twice, (local, root, off), strict=True):
         np.testing.assert_allclose(a, b, atol=1e-12)
+    # the batch code mirrors in 6D: the same as M R M on the matrices
+    once = A.mirror_motion(local, root, off)[0]
+    np.testing.assert_allclose(sixd_to_matrix(matrix_to_6d(local)[:, A.MIRROR_JOINTS]
+                                              * A._MIRROR_6D), once, atol=1e-12)
     # the mirror path on the recording = the plain path on the mirror-image recording
     mirrored = []
     for m in motions:
