@@ -19,7 +19,7 @@ its provenance: command, training budget (samples seen), wall time, machine, dat
 Every metric is also tabled per domain: the split's dataset-1 and dataset-2 sequences and the
 unseen-content split (``groups`` of a ``bpg eval`` report; for an older report they are
 recomputed from its per-sequence metrics, which cannot give the unseen split), each as the
-per-sequence mean (the headline) and, for MPJPE and lower-body PE, the frame mean too.
+per-sequence mean (the headline) and the frame mean.
 
 The ratios BPG-edge / AvatarPoser of MPJPE and of the lower-body PE are given for every group
 and compared with the goals of issue 11 (at most 0.90 on the whole split and on dataset-1; the
@@ -189,21 +189,18 @@ def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarpose
         lines += ["", "Not unseen for: " + ", ".join(saw) + " (number of unseen-content "
                   "sequences in the row's training list: version-1 runs trained on them)."]
     for g in groups:
-        if g == "all":
-            continue
-        lines += ["", f"### Every metric, {GROUP_LABELS.get(g, g)} (mean over sequences)", "",
-                  "| model | " + " | ".join(c for _, c in COLUMNS) + " | sequences | frames |",
-                  "|---|" + "---:|" * len(COLUMNS) + "---:|---:|"]
+        lines += ["", f"### Every metric, {GROUP_LABELS.get(g, g)}", "",
+                  "Per model: the mean over sequences, then (`frames`) the mean over frames.", "",
+                  "| model | mean | " + " | ".join(c for _, c in COLUMNS)
+                  + " | sequences | frames |",
+                  "|---|---|" + "---:|" * len(COLUMNS) + "---:|---:|"]
         for n in names:
             grp = row_groups(rows[n]).get(g)
-            if not grp:
-                lines.append(f"| {LABELS.get(n, n)} | " + " | ".join("–" for _ in COLUMNS)
-                             + " | – | – |")
-                continue
-            m = grp["sequence_mean"]
-            lines.append(f"| {LABELS.get(n, n)} | "
-                         + " | ".join(_fmt(m.get(k)) for k, _ in COLUMNS)
-                         + f" | {m.get('sequences', '?')} | {m.get('frames', '?')} |")
+            for kind, tag in (("sequence_mean", "sequences"), ("frame_mean", "frames")):
+                m = (grp or {}).get(kind) or {}
+                lines.append(f"| {LABELS.get(n, n)} | {tag} | "
+                             + " | ".join(_fmt(m.get(k)) for k, _ in COLUMNS)
+                             + f" | {m.get('sequences', '–')} | {m.get('frames', '–')} |")
     comparisons = []
     for e_key, b_key in compare or [(edge, baseline)]:
         r = ratios(rows, e_key, b_key)

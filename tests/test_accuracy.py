@@ -119,7 +119,9 @@ def test_accuracy_by_domain_and_ratios_per_group(tmp_path):
     assert abs(ap["dataset-2"]["frame_mean"]["mpjpe"] - 2.25) < 1e-12  # (2*30+3*10)/40
     md = (out / "accuracy.md").read_text()
     assert "## By domain: MPJPE and lower-body PE" in md
-    assert "### Every metric, dataset-1 (mean over sequences)" in md
+    assert "### Every metric, dataset-1" in md
+    assert "| BPG-edge | frames | – | – | 8.50 |" in md  # dataset-1 frame mean, beside
+    assert "| BPG-edge | sequences | – | – | 8.00 |" in md  # the per-sequence mean
     assert "| mpjpe | dataset-1 | 8.000 | 10.000 | 0.800 | ≤ 0.90 | yes |" in md
     assert "Not unseen for: AvatarPoser (4)" in md
     # carried over, the groups come along
