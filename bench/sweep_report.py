@@ -42,12 +42,15 @@ def run_metrics(run: Path, split: str, data: str, unseen_split: str) -> dict | N
     return json.loads(path.read_text())
 
 
-def collect(runs_dir: Path, split: str, data: str, unseen_split: str) -> dict[str, list[dict]]:
+def collect(runs_dir: Path, split: str, data: str, unseen_split: str,
+            variants: list[str] | None = None) -> dict[str, list[dict]]:
     by_variant: dict[str, list[dict]] = {}
     for run in sorted(p for p in runs_dir.iterdir() if p.is_dir()):
         m = _SEED.match(run.name)
         if not m or not (run / "summary.json").is_file():
             continue  # not a finished sweep run
+        if variants is not None and m["variant"] not in variants:
+            continue
         rep = run_metrics(run, split, data, unseen_split)
         if rep is None:
             continue
@@ -79,6 +82,17 @@ def summarise(by_variant: dict[str, list[dict]]) -> dict[str, dict]:
     return out
 
 
+def ratios(summary: dict[str, dict], model: str, baseline: str) -> dict[str, dict]:
+    """Ratio of the seed means, model / baseline, per group and metric."""
+    out: dict[str, dict] = {}
+    for g in GROUPS:
+        a, b = summary.get(model, {}).get(g), summary.get(baseline, {}).get(g)
+        if a and b:
+            out[g] = {short: a[short]["mean"] / b[short]["mean"] for short, _ in METRICS
+                      if short in a and short in b and b[short]["mean"]}
+    return out
+
+
 def _pm(cell: dict | None) -> str:
     if not cell:
         return "–"
@@ -90,7 +104,8 @@ def markdown(summary: dict[str, dict], meta: dict) -> str:
     groups = [g for g in GROUPS if any(g in e for e in summary.values())]
     head = ["variant", "seeds"] + [f"{g} {name} [cm/deg]" for g in groups
                                    for _, name in METRICS]
-    lines = [f"# Variant sweep on `{meta['split']}` (selection only)", "",
+    title = meta.get("title") or f"Variant sweep on `{meta['split']}` (selection only)"
+    lines = [f"# {title}", "",
              f"- command: `{meta['command']}`", f"- runs: `{meta['runs_dir']}`",
              f"- date (UTC): {meta['date']}; machine: {meta['machine']}", "",
              "Per-sequence means; each cell mean ± sample std over the seeds (MPJPE and "
@@ -108,6 +123,16 @@ def markdown(summary: dict[str, dict], meta: dict) -> str:
         cells = [variant, str(len(e["seeds"]))]
         cells += [_pm((e.get(g) or {}).get(short)) for g in groups for short, _ in METRICS]
         lines.append("| " + " | ".join(cells) + " |")
+    for model, baseline in meta.get("compare", []):
+        r = ratios(summary, model, baseline)
+        if not r:
+            continue
+        lines += ["", f"Ratio of seed means, `{model}` / `{baseline}`:", "",
+                  "| group | " + " | ".join(name for _, name in METRICS) + " |",
+                  "|---|" + "---|" * len(METRICS)]
+        for g, vals in r.items():
+            lines.append(f"| {g} | " + " | ".join(
+                f"{vals[short]:.2f}" if short in vals else "–" for short, _ in METRICS) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -117,6 +142,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--split", default="val_v2")
     p.add_argument("--unseen-split", default="none")
     p.add_argument("--data", default="cache")
+    p.add_argument("--variants", default=None,
+                   help="comma-separated variants to report (default: every finished one)")
+    p.add_argument("--compare", action="append", default=[], metavar="MODEL=BASELINE",
+                   help="add the ratio table MODEL / BASELINE (repeatable)")
+    p.add_argument("--title", default=None, help="the report's first line")
     p.add_argument("--out", default="bench/results/sweep_100k",
                    help="writes OUT.md and OUT.json (atomically)")
     args = p.parse_args(argv)
@@ -126,10 +156,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from bpg.models.train import machine_info
 
-    summary = summarise(collect(runs, args.split, args.data, args.unseen_split))
+    variants = args.variants.split(",") if args.variants else None
+    compare = [tuple(c.split("=", 1)) for c in args.compare if "=" in c]
+    summary = summarise(collect(runs, args.split, args.data, args.unseen_split, variants))
     mi = machine_info()
     meta = {"command": "python -m bpg.bench.sweep_report " + " ".join(argv or sys.argv[1:]),
-            "runs_dir": str(runs), "split": args.split,
+            "runs_dir": str(runs), "split": args.split, "compare": compare,
+            "title": args.title,
             "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "machine": f"{mi.get('cpu', '')} ({mi.get('cores', '?')} cores)"}
     text = markdown(summary, meta)

@@ -34,3 +34,14 @@ def test_seeds_pooled_per_variant(tmp_path: Path) -> None:
                               "date": "d", "machine": "m"})
     rows = [ln for ln in text.splitlines() if ln.startswith("| a") or ln.startswith("| b")]
     assert rows[0].startswith("| b") and "5.00 ± 1.41" in rows[1]
+
+
+def test_ratio_table(tmp_path: Path) -> None:
+    _run(tmp_path, "edge-s0", 4.0, 2.0)
+    _run(tmp_path, "ap-s0", 5.0, 2.5)
+    _run(tmp_path, "other-s0", 1.0, 1.0)
+    summary = summarise(collect(tmp_path, "val_v2", "cache", "none", ["edge", "ap"]))
+    assert set(summary) == {"edge", "ap"}
+    text = markdown(summary, {"split": "s", "command": "x", "runs_dir": "r", "date": "d",
+                              "machine": "m", "compare": [("edge", "ap")]})
+    assert "| dataset-1 | 0.80 | 0.80 | 0.80 |" in text
