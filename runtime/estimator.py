@@ -70,6 +70,8 @@ QUAT_TOLERANCE = 1e-2
 MATRIX_TOLERANCE = 1e-2
 #: Largest accepted |position| component, metres.
 MAX_POSITION = 1e3
+#: Largest accepted |rest offset| component (one bone), metres.
+MAX_OFFSET = 10.0
 #: A gap between input frames longer than this sets :attr:`PoseFlags.INPUT_GAP`.
 GAP_SECONDS = 0.25
 HEAD, LEFT, RIGHT = 0, 1, 2
@@ -391,6 +393,31 @@ def _ticks_before_1(t: float, t0: float, fps: float) -> int:
     return k + 1 if t0 + k / fps < t else k
 
 
+def _check_rest_offsets(offsets) -> np.ndarray:
+    try:
+        off = np.asarray(offsets, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"rest_offsets must be a (22, 3) array of numbers ({e})") from None
+    if off.shape != (NUM_JOINTS, 3) or not np.isfinite(off).all():
+        raise ValueError(f"rest_offsets must be finite (22, 3), got shape {off.shape}")
+    if np.abs(off).max() > MAX_OFFSET:
+        raise ValueError(f"rest_offsets beyond {MAX_OFFSET:g} m per bone: units must be metres")
+    return off
+
+
+def _feature_scale(offsets: np.ndarray, model_offsets) -> float:
+    """Factor on device positions before the network: the model's rest head-to-feet over the
+    skeleton's, so a fitted (taller or shorter) body is shown to the network at the size it
+    was trained on; the output is FK on the fitted skeleton pinned to the *measured* head.
+    1.0 when either skeleton has no head above its feet (no body size to normalise)."""
+    from .body import BodyFitError, head_to_feet
+
+    try:
+        return float(head_to_feet(model_offsets) / head_to_feet(offsets))
+    except BodyFitError:
+        return 1.0
+
+
 def _load_session(path: Path, threads: int, spinning: bool):
     import onnxruntime as ort
 
@@ -456,10 +483,9 @@ class PoseEstimator:
         self.convention = get_convention(convention)
         self.calibration = calibration or Calibration.for_convention(self.convention)
         off = self.metadata.rest_offsets if rest_offsets is None else rest_offsets
-        off = np.asarray(off, dtype=np.float64)
-        if off.shape != (NUM_JOINTS, 3) or not np.isfinite(off).all():
-            raise ValueError(f"rest_offsets must be finite (22, 3), got shape {off.shape}")
+        off = _check_rest_offsets(off)
         self.rest_offsets = off
+        self._feat_scale = _feature_scale(off, self.metadata.rest_offsets)
         self.tracking = tracking or TrackingPolicy()
         self.fps = float(self.metadata.fps)
         self.window = int(self.metadata.window)
@@ -485,6 +511,61 @@ class PoseEstimator:
         self._ticks = np.zeros((max(self.window - 1, 1), FEATURE_DIM))
         self._tick_count = 0
         self._last_good: np.ndarray | None = None  # (22, 3, 3) local rotations, bpg
+
+    # ------------------------------------------------------------------ body fit
+    def set_rest_offsets(self, offsets: np.ndarray) -> None:
+        """Use ``offsets`` (22, 3) as the rest skeleton from now on; starts a new stream
+        (the tracking filter's neutral poses derive from the skeleton)."""
+        self.rest_offsets = _check_rest_offsets(offsets).copy()
+        self._feat_scale = _feature_scale(self.rest_offsets, self.metadata.rest_offsets)
+        self._filter = _TrackingFilter(self.rest_offsets, self.tracking)
+        self._fast_key = None
+        self.reset()
+
+    def fit_body(self, height_m: float, arm_span_m: float | None = None) -> None:
+        """Fit the model's rest skeleton to a user ``height_m`` tall (standing height, metres),
+        optionally with the fingertip ``arm_span_m``, so the feet reach the floor
+        (:func:`bpg.runtime.body.fit_rest_offsets`). Starts a new stream."""
+        from .body import fit_rest_offsets
+
+        self.set_rest_offsets(fit_rest_offsets(self.metadata.rest_offsets, height_m, arm_span_m))
+
+    def calibrate_body(self, head, left=None, right=None, *, pose: str = "sides",
+                       floor_y: float = 0.0) -> None:
+        """Fit the rest skeleton to a short standing capture: ``head`` (and the controllers
+        ``left``/``right``, arms at the ``pose`` "sides" or "tpose") as sequences of N device
+        poses in this estimator's convention, floor at height ``floor_y`` (its up axis).
+        The poses go through the convention and device->joint calibration, then
+        :func:`bpg.runtime.body.fit_from_standing`. Starts a new stream."""
+        from .body import BodyFitError, fit_from_standing
+
+        joints = []
+        for s, x in enumerate((head, left, right)):
+            if x is None:
+                joints.append(None)
+                continue
+            try:
+                seq = list(x) if not isinstance(x, np.ndarray) or x.ndim > 1 else [x]
+            except TypeError:
+                raise BodyFitError(f"{_DEVICE_NAMES[s]}: a sequence of poses expected") from None
+            if not 1 <= len(seq) <= 10000:
+                raise BodyFitError(f"{_DEVICE_NAMES[s]}: 1 to 10000 poses expected, "
+                                   f"got {len(seq)}")
+            parsed = [parse_poses(p, _DEVICE_NAMES[s]) for p in seq]
+            if not all(bool(f[0]) for _, _, f in parsed):
+                raise BodyFitError(f"{_DEVICE_NAMES[s]}: a pose of the capture is not finite "
+                                   "(tracking lost?)")
+            rot = np.stack([r[0] for r, _, _ in parsed])
+            pos = np.stack([p[0] for _, p, _ in parsed])
+            rot3 = np.tile(np.eye(3), (len(seq), 3, 1, 1))
+            pos3 = np.zeros((len(seq), 3, 3))
+            rot3[:, s], pos3[:, s] = rot, pos
+            _, jpos = self._joint_poses(rot3, pos3)
+            joints.append(jpos[:, s])
+        _, floor = self.convention.to_bpg(None, np.array([0.0, float(floor_y), 0.0]))
+        self.set_rest_offsets(fit_from_standing(self.metadata.rest_offsets, joints[0],
+                                                joints[1], joints[2], pose=pose,
+                                                floor_y=float(floor[1])))
 
     # ------------------------------------------------------------------ helpers
     def _joint_poses(self, rot: np.ndarray, pos: np.ndarray):
@@ -642,6 +723,9 @@ class PoseEstimator:
         rl = rot.ravel().tolist()
         q12 = matrix_to_quat_1(rl[0:9]) + matrix_to_quat_1(rl[9:18]) + matrix_to_quat_1(rl[18:27])
         rot = self._rot_of(q12)
+        p_head = pos[HEAD].copy()
+        if self._feat_scale != 1.0:  # features of the body at the model's size (fit_body)
+            pos = pos * self._feat_scale
         p9 = pos.ravel().tolist()
         dt = 1.0 / self.fps
         if self._t0 is None:
@@ -689,7 +773,7 @@ class PoseEstimator:
                 self._last_good = local
             fk.local_rot[:] = local
         joints = fk.run().copy()
-        root = pos[HEAD] - joints[SENSOR_JOINTS[HEAD]]
+        root = p_head - joints[SENSOR_JOINTS[HEAD]]
         joints += root
         if not self._conv_identity:
             if self._conv_diag is None:
@@ -782,6 +866,9 @@ class PoseEstimator:
             flags[i] = int(f)
         quat = matrix_to_quat(rot)
         rot = quat_to_matrix(quat)
+        p_head = pos[:, HEAD].copy()
+        if self._feat_scale != 1.0:  # as step(): features of the body at the model's size
+            pos = pos * self._feat_scale
         flags[1:][np.diff(t) > GAP_SECONDS] |= int(PoseFlags.INPUT_GAP)
         fps, w = self.fps, self.window
         t0 = float(t[0])
@@ -820,5 +907,5 @@ class PoseEstimator:
                 local[i] = last if last is not None else np.eye(3)
             else:
                 last = local[i]
-        q, joints, root = self._outputs(local, pos[:, HEAD])
+        q, joints, root = self._outputs(local, p_head)
         return SequenceResult(t.copy(), q, joints, root, flags.astype(np.int32))
