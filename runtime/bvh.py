@@ -15,6 +15,7 @@ degrees). Rotation channels compose in the listed order, the first listed outerm
 from __future__ import annotations
 
 import gzip
+import io
 import os
 import zlib
 from dataclasses import dataclass
@@ -118,24 +119,53 @@ class BVH:
         return g_rot, pos
 
 
+#: Largest BVH file read (bytes on disk) and largest text it may decompress to; a file
+#: beyond either raises BVHError before it is read whole. The biggest Bandai Namco file is
+#: 2.4 MB of text. Change these module constants for longer recordings.
+MAX_BVH_FILE_BYTES = 32 << 20
+MAX_BVH_TEXT_BYTES = 32 << 20
+#: Most channel values (frames x channels) a BVH may declare (64 MB as float64).
+MAX_BVH_VALUES = 8 << 20
+#: Most joints in a hierarchy.
+MAX_BVH_JOINTS = 1000
+#: Accepted ``Frame Time`` range, seconds (10 000 fps down to 0.1 fps).
+FRAME_TIME_RANGE = (1e-4, 10.0)
+
+
+def _gunzip(path: Path, raw: bytes) -> bytes:
+    """Decompress every gzip member of ``raw`` (linear in the size: the gzip module streams
+    members), at most MAX_BVH_TEXT_BYTES; trailing zero padding is ignored."""
+    out = bytearray()
+    try:
+        with gzip.GzipFile(fileobj=io.BytesIO(raw)) as g:
+            while True:
+                chunk = g.read(1 << 20)
+                if not chunk:
+                    break
+                out += chunk
+                if len(out) > MAX_BVH_TEXT_BYTES:
+                    raise BVHError(path, None, f"decompresses to more than MAX_BVH_TEXT_BYTES = "
+                                   f"{MAX_BVH_TEXT_BYTES} bytes (a gzip bomb, or too long a "
+                                   "recording for this reader)")
+    except EOFError as e:
+        raise BVHError(path, out.count(b"\n") + 1,
+                       "gzip stream is truncated (file cut off here)") from e
+    except (OSError, zlib.error) as e:  # BadGzipFile is an OSError
+        raise BVHError(path, out.count(b"\n") + 1, f"corrupt gzip data ({e})") from e
+    return bytes(out)
+
+
 def _read_text(path: Path) -> str:
     """File text; a truncated gzip stream raises BVHError at the last line that arrived."""
+    size = path.stat().st_size
+    if size > MAX_BVH_FILE_BYTES:
+        raise BVHError(path, None, f"file is {size} bytes, more than MAX_BVH_FILE_BYTES = "
+                       f"{MAX_BVH_FILE_BYTES}")
     raw = path.read_bytes()
     if raw[:2] == b"\x1f\x8b":
-        parts: list[bytes] = []
-        rest = raw
-        while rest:  # a .gz may hold several concatenated members
-            d = zlib.decompressobj(zlib.MAX_WBITS | 16)
-            try:
-                parts.append(d.decompress(rest))
-            except zlib.error as e:
-                n = b"".join(parts).count(b"\n") + 1
-                raise BVHError(path, n, f"corrupt gzip data ({e})") from e
-            if not d.eof:
-                n = b"".join(parts).count(b"\n") + 1
-                raise BVHError(path, n, "gzip stream is truncated (file cut off here)")
-            rest = d.unused_data.lstrip(b"\x00")
-        raw = b"".join(parts)
+        raw = _gunzip(path, raw)
+    elif len(raw) > MAX_BVH_TEXT_BYTES:
+        raise BVHError(path, None, f"more than MAX_BVH_TEXT_BYTES = {MAX_BVH_TEXT_BYTES} bytes")
     try:
         return raw.decode("utf-8")
     except UnicodeDecodeError as e:
@@ -206,6 +236,8 @@ def parse_bvh(text: str, path: str | os.PathLike = "<string>") -> BVH:
             name = " ".join(toks[1:])
             if name in names:
                 raise err(f"duplicate joint name {name!r}")
+            if len(names) >= MAX_BVH_JOINTS:
+                raise err(f"more than MAX_BVH_JOINTS = {MAX_BVH_JOINTS} joints")
             names.append(name)
             parents.append(stack[-1] if stack else -1)
             offsets.append([np.nan] * 3)
@@ -288,42 +320,63 @@ def parse_bvh(text: str, path: str | os.PathLike = "<string>") -> BVH:
         frame_time = float(val)
     except ValueError:
         raise BVHError(path, k + 1, f"bad frame time {val!r}") from None
-    if not (np.isfinite(frame_time) and frame_time > 0):
-        raise BVHError(path, k + 1, f"frame time must be positive, got {frame_time}")
+    lo, hi = FRAME_TIME_RANGE
+    if not (np.isfinite(frame_time) and lo <= frame_time <= hi):
+        raise BVHError(path, k + 1, f"frame time must be in [{lo:g}, {hi:g}] s, got {val!r}")
     first = k + 1
 
     sizes = [len(c) for c in channels]
     n_ch = int(sum(sizes))
+    if n_frames * max(n_ch, 1) > MAX_BVH_VALUES:
+        raise BVHError(path, motion_line + 2, f"{n_frames} frames x {n_ch} channels is more than "
+                       f"MAX_BVH_VALUES = {MAX_BVH_VALUES}")
     channel_index = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-    body = lines[first:]
-    rows = [ln.split() for ln in body]
-    data_rows = [k for k, r in enumerate(rows) if r]
-    if len(data_rows) < n_frames:
-        raise BVHError(
-            path, len(lines),
-            f"file declares {n_frames} frames but has {len(data_rows)} (truncated)",
-        )
-    if len(data_rows) > n_frames:
-        k = data_rows[n_frames]
-        raise BVHError(path, first + k + 1, f"more frame lines than the declared {n_frames}")
-    for k in data_rows:
-        if len(rows[k]) != n_ch:
-            raise BVHError(
-                path, first + k + 1, f"frame has {len(rows[k])} values, expected {n_ch}"
-            )
-    flat = [tok for r in rows for tok in r]
-    try:
-        frames = np.array(flat, dtype=np.float64).reshape(n_frames, n_ch)
-    except ValueError:
-        for k in data_rows:
-            try:
-                np.array(rows[k], dtype=np.float64)
-            except ValueError as e:
-                raise BVHError(path, first + k + 1, f"not a number ({e})") from None
-        raise
-    if not np.isfinite(frames).all():
-        bad = int(np.argwhere(~np.isfinite(frames).all(axis=1))[0, 0])
-        raise BVHError(path, first + data_rows[bad] + 1, "non-finite value in frame")
+    n_data = sum(1 for ln in lines[first:] if not ln.isspace() and ln)
+    if n_data < n_frames:
+        raise BVHError(path, len(lines),
+                       f"file declares {n_frames} frames but has {n_data} (truncated)")
+    frames = np.empty((n_frames, n_ch))
+    got = 0  # frames parsed so far, in blocks so the token lists stay small
+    block: list[list[str]] = []
+    block_lines: list[int] = []
+
+    def flush() -> None:
+        nonlocal got
+        for r, ln in zip(block, block_lines, strict=True):
+            if len(r) != n_ch:
+                raise BVHError(path, ln, f"frame has {len(r)} values, expected {n_ch}")
+        try:
+            vals = np.array(block, dtype=np.float64).reshape(len(block), n_ch)
+        except ValueError:
+            for r, ln in zip(block, block_lines, strict=True):
+                try:
+                    np.array(r, dtype=np.float64)
+                except ValueError as e:
+                    raise BVHError(path, ln, f"not a number ({e})") from None
+            raise
+        fin = np.isfinite(vals).all(axis=1)
+        if not fin.all():
+            raise BVHError(path, block_lines[int(np.argmin(fin))], "non-finite value in frame")
+        frames[got:got + len(block)] = vals
+        got += len(block)
+        block.clear()
+        block_lines.clear()
+
+    for k in range(first, len(lines)):
+        r = lines[k].split()
+        if not r:
+            continue
+        if got + len(block) >= n_frames:
+            raise BVHError(path, k + 1, f"more frame lines than the declared {n_frames}")
+        block.append(r)
+        block_lines.append(k + 1)
+        if len(block) >= 4096:
+            flush()
+    if block:
+        flush()
+    if got < n_frames:
+        raise BVHError(path, len(lines),
+                       f"file declares {n_frames} frames but has {got} (truncated)")
     return BVH(
         names=names,
         parents=np.array(parents, dtype=np.int64),

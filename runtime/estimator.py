@@ -72,6 +72,13 @@ MATRIX_TOLERANCE = 1e-2
 MAX_POSITION = 1e3
 #: Largest accepted |rest offset| component (one bone), metres.
 MAX_OFFSET = 10.0
+#: Largest accepted |timestamp|, seconds (about 31.7 years: any clock a device keeps).
+MAX_TIMESTAMP = 1e9
+#: Longest recording :meth:`PoseEstimator.estimate_sequence` accepts, seconds of time span;
+#: longer ones raise TimestampError. (Only the model ticks some frame's window uses are
+#: computed, so memory follows the frame count, not the span.)
+#: Set ``bpg.runtime.estimator.MAX_SEQUENCE_SECONDS`` (or split the recording) to change it.
+MAX_SEQUENCE_SECONDS = 24 * 3600.0
 #: A gap between input frames longer than this sets :attr:`PoseFlags.INPUT_GAP`.
 GAP_SECONDS = 0.25
 HEAD, LEFT, RIGHT = 0, 1, 2
@@ -405,6 +412,26 @@ def _check_rest_offsets(offsets) -> np.ndarray:
     return off
 
 
+def check_timestamp_array(timestamps, fps: float) -> np.ndarray:
+    """A recording's timestamps as float64 seconds, checked: numbers (not strings), 1-D,
+    finite, within +-MAX_TIMESTAMP, strictly increasing, a time span of at most
+    MAX_SEQUENCE_SECONDS (the model ticks it needs are allocated), raising TimestampError."""
+    try:
+        a = np.asarray(timestamps)
+    except (TypeError, ValueError, OverflowError) as e:
+        raise TimestampError(f"timestamps must be numbers ({e})") from None
+    if a.dtype.kind not in "fiu":
+        raise TimestampError(f"timestamps must be numbers of seconds, got dtype {a.dtype}")
+    t = check_timestamps(a.astype(np.float64))
+    if np.abs(t).max() > MAX_TIMESTAMP:
+        raise TimestampError(f"timestamps beyond +-{MAX_TIMESTAMP:g} s")
+    span = float(t[-1] - t[0])
+    if span > MAX_SEQUENCE_SECONDS:
+        raise TimestampError(f"recording spans {span:.6g} s, more than MAX_SEQUENCE_SECONDS = "
+                             f"{MAX_SEQUENCE_SECONDS:g} s: split it, or raise the limit")
+    return t
+
+
 def _feature_scale(offsets: np.ndarray, model_offsets) -> float:
     """Factor on device positions before the network: the model's rest head-to-feet over the
     skeleton's, so a fitted (taller or shorter) body is shown to the network at the size it
@@ -472,12 +499,17 @@ def _load_session(path: Path, threads: int, spinning: bool):
 class PoseEstimator:
     """Full-body pose from head + two controllers, one frame at a time. Not thread-safe."""
 
-    def __init__(self, model_path: str | Path, *, threads: int = 1, spinning: bool = False,
+    def __init__(self, model_path: str | Path | None = None, *, threads: int = 1,
+                 spinning: bool = False,
                  convention: str | Convention = "bpg", calibration: Calibration | None = None,
                  rest_offsets: np.ndarray | None = None,
                  tracking: TrackingPolicy | None = None) -> None:
         if not (isinstance(threads, int) and 1 <= threads <= 256):
             raise ValueError(f"threads must be an int in [1, 256], got {threads!r}")
+        if model_path is None:
+            from . import default_model_path
+
+            model_path = default_model_path()
         self.model_path = Path(model_path)
         self._session, self.metadata = _load_session(self.model_path, threads, spinning)
         self.convention = get_convention(convention)
@@ -684,12 +716,16 @@ class PoseEstimator:
     def step(self, timestamp: float, head, left, right, *,
              valid: Sequence[bool] = (True, True, True)) -> PoseResult:
         """Estimate the pose at ``timestamp`` (seconds, strictly increasing) from one frame."""
+        if isinstance(timestamp, (str, bytes, bool)) or (
+                isinstance(timestamp, np.ndarray) and timestamp.dtype.kind not in "fiu"):
+            raise TimestampError(f"timestamp must be a number of seconds, got {timestamp!r}")
         try:
             t = float(timestamp)
-        except (TypeError, ValueError) as e:
-            raise TimestampError(f"timestamp must be a number, got {timestamp!r}") from e
-        if not math.isfinite(t):
-            raise TimestampError(f"timestamp must be finite, got {t!r}")
+        except (TypeError, ValueError, OverflowError) as e:
+            raise TimestampError(f"timestamp must be a number, got {timestamp!r:.60}") from e
+        if not (math.isfinite(t) and abs(t) <= MAX_TIMESTAMP):
+            raise TimestampError(f"timestamp must be finite seconds within +-{MAX_TIMESTAMP:g}, "
+                                 f"got {t!r}")
         if self._t_last is not None and t <= self._t_last:
             raise TimestampError(f"timestamps must strictly increase: got {t!r} after "
                                  f"{self._t_last!r} (duplicate or out-of-order frame)")
@@ -837,12 +873,7 @@ class PoseEstimator:
         Runs as a fresh stream and leaves the streaming state of :meth:`step` untouched; the
         result equals a loop of :meth:`step` calls after :meth:`reset`.
         """
-        try:
-            t = check_timestamps(np.asarray(timestamps, dtype=np.float64))
-        except (TypeError, ValueError) as e:
-            if isinstance(e, TimestampError):
-                raise
-            raise TimestampError(f"timestamps must be numbers: {e}") from e
+        t = check_timestamp_array(timestamps, self.fps)
         num = len(t)
         v = np.ones((num, 3), bool) if valid is None else _as_valid(valid, num)
         rot = np.tile(np.eye(3), (num, 3, 1, 1))
@@ -874,26 +905,32 @@ class PoseEstimator:
         t0 = float(t[0])
         n_i = _ticks_before(t, t0, fps)
         flags[n_i < w - 1] |= int(PoseFlags.WARMING_UP)
-        ks = np.arange(int(n_i[-1]))
+        chunk = 512
+        offs = np.arange(-(w - 1), 0)
+        # only the model ticks some window uses (a long gap or a sparse recording needs at
+        # most window - 1 per frame, not one per 1/fps of the time span)
+        ks = np.zeros(0, dtype=np.int64)
+        if w > 1:
+            used = [np.unique(np.maximum(n_i[a:a + 4096, None] + offs[None], 0)[
+                n_i[a:a + 4096] > 0]) for a in range(0, num, 4096)]
+            ks = np.unique(np.concatenate(used)) if used else ks
         if len(ks):
             tp, tq = interpolate_poses(t, pos, quat, t0 + ks / fps)
-            tr = quat_to_matrix(tq)
-            prev = np.maximum(ks - 1, 0)
-            tick_feat = frame_features(tr, tp, tr[prev], tp[prev])
+            pp0, pq0 = interpolate_poses(t, pos, quat, t0 + np.maximum(ks - 1, 0) / fps)
+            tick_feat = frame_features(quat_to_matrix(tq), tp, quat_to_matrix(pq0), pp0)
         else:
             tick_feat = np.zeros((1, FEATURE_DIM))
         pp, pq = interpolate_poses(t, pos, quat, t - 1.0 / fps)
         cur = frame_features(rot, pos, quat_to_matrix(pq), pp)
         d6 = np.empty((num, NUM_JOINTS, 6))
-        chunk = 512
-        offs = np.arange(-(w - 1), 0)
         for a in range(0, num, chunk):
             b = min(a + chunk, num)
             win = np.empty((b - a, w, FEATURE_DIM))
             win[:, -1] = cur[a:b]
             if w > 1:
                 idx = np.maximum(n_i[a:b, None] + offs[None], 0)
-                win[:, :-1] = tick_feat[np.minimum(idx, len(tick_feat) - 1)]
+                pos_k = np.searchsorted(ks, idx) if len(ks) else np.zeros_like(idx)
+                win[:, :-1] = tick_feat[np.minimum(pos_k, len(tick_feat) - 1)]
                 empty = n_i[a:b] == 0
                 win[empty, :-1] = cur[a:b][empty][:, None]
             win = canonicalize_window(win).astype(np.float32)
