@@ -104,12 +104,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pip-venv", default=None, metavar="WHEEL_DIR",
                         help="also pip-install the runtime wheels from this directory into a "
                              "temporary venv and measure it")
-    parser.add_argument("--out", default="bench/results")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="folder for install_size.md/.json (default: the source "
+                             "checkout's bench/results, wherever the command is run from)")
+
+
+def default_out() -> Path | None:
+    """bench/results of the source checkout this module lives in; None when installed
+    (site-packages has no results folder to write into)."""
+    here = Path(__file__).resolve().parent
+    return here / "results" if (here.parent / "pyproject.toml").is_file() else None
 
 
 def run(args: argparse.Namespace) -> int:
     from .report import write_reliability
 
+    out = args.out if args.out is not None else default_out()
+    if out is None:
+        print("bpg bench install-size: not run from a source checkout; pass --out DIR",
+              file=sys.stderr)
+        return 2
+    args.out = out
     rec = {**env.describe_run(), **measure(args.pip_venv)}
     md, js = write_reliability("install_size", rec, Path(args.out))
     print(f"runtime install: {rec['total_bytes'] / 1e6:.1f} MB; wrote {md} and {js}")

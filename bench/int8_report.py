@@ -30,6 +30,7 @@ import numpy as np
 from bpg.bench.env import describe_run, machine_line, versions_line
 from bpg.export.checks import check_model_file
 from bpg.export.parity import DEFAULT_CACHE, ort_rot6d, ort_session
+from bpg.runtime import default_model_path
 from bpg.runtime.features import sequence_windows
 from bpg.runtime.io_utils import atomic_write_text
 from bpg.runtime.metrics import aggregate, head_pinned, sequence_metrics
@@ -98,7 +99,7 @@ def _fmt_table(acc: dict, speed: dict, keys: list[str]) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--fp32", default=str(REPO / "runtime" / "assets" / "bpg_edge.onnx"))
+    p.add_argument("--fp32", default=str(default_model_path()))
     p.add_argument("--int8", default=None, help="existing int8 file (default: quantise now)")
     p.add_argument("--static", action="store_true", help="also evaluate static QDQ int8")
     p.add_argument("--calib", type=int, default=512, help="static calibration windows (train)")

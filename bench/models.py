@@ -24,13 +24,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from bpg.runtime import default_model_path
 from bpg.runtime.features import DEFAULT_WINDOW, FEATURE_DIM
 from bpg.runtime.skeleton import NUM_JOINTS, PARENTS
 
 log = logging.getLogger("bpg.bench")
 
 MODEL_NAMES = ("edge", "edge-int8", "paper", "avatarposer", "shipped", "shipped-int8")
-SHIPPED_FP32 = Path(__file__).resolve().parent.parent / "runtime" / "assets" / "bpg_edge.onnx"
+SHIPPED_FP32 = default_model_path()
 SHIPPED_INT8 = SHIPPED_FP32.with_name("bpg_edge_int8.onnx")
 
 #: An approximate SMPL-like rest skeleton (metres; child relative to parent), used as the FK

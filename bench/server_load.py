@@ -37,11 +37,11 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
-from bpg.runtime import wire
+from bpg.runtime import default_model_path, wire
 from bpg.runtime.client import PoseClient, ServerError
 
 REPO = Path(__file__).resolve().parents[1]
-REAL_MODEL = REPO / "runtime" / "assets" / "bpg_edge.onnx"
+REAL_MODEL = default_model_path()
 MAX_CLIENTS, MAX_DURATION, MAX_RATE = 64, 600.0, 1000.0
 ATOL = 2e-5
 

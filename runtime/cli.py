@@ -23,6 +23,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+#: top-level module -> the extra of pyproject.toml that installs it
+EXTRA_OF_MODULE: dict[str, str] = {
+    "torch": "train", "onnx": "train", "onnxscript": "train", "smplx": "train",
+    "tqdm": "train", "matplotlib": "render", "PIL": "render", "onnxruntime": "runtime",
+    "hypothesis": "dev",
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="bpg",
@@ -47,12 +55,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as e:
-        missing = e.name or "?"
-        print(
-            f"bpg {name}: needs the module {missing!r}, which is not installed. "
-            "Training-side commands need `pip install 'bpg-edge[train]'`.",
-            file=sys.stderr,
-        )
+        missing = (e.name or "?").split(".")[0]
+        extra = EXTRA_OF_MODULE.get(missing)
+        if extra is None:
+            raise  # not an optional dependency: a real bug, keep the traceback
+        print(f"bpg {name}: needs {missing!r} from the {extra!r} extra: "
+              f"pip install 'bpg-edge[{extra}]'", file=sys.stderr)
         return 2
     sub = argparse.ArgumentParser(prog=f"bpg {name}", description=help_text)
     module.add_arguments(sub)

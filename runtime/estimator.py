@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import enum
 import math
+import threading
 from bisect import bisect_right
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -71,7 +72,9 @@ MATRIX_TOLERANCE = 1e-2
 #: Largest accepted |position| component, metres.
 MAX_POSITION = 1e3
 #: Largest accepted |rest offset| component (one bone), metres.
-MAX_OFFSET = 10.0
+MAX_OFFSET = 2.0
+#: Largest model file loaded, bytes (the shipped one is ~3 MB).
+MAX_MODEL_BYTES = 1 << 30
 #: Largest accepted |timestamp|, seconds (about 31.7 years: any clock a device keeps).
 MAX_TIMESTAMP = 1e9
 #: Longest recording :meth:`PoseEstimator.estimate_sequence` accepts, seconds of time span;
@@ -445,11 +448,36 @@ def _feature_scale(offsets: np.ndarray, model_offsets) -> float:
         return 1.0
 
 
+#: Graph ops whose run time the input or the file can make unbounded; a model using one is
+#: refused at load (the BPG export is a static, loop-free graph).
+UNBOUNDED_OPS = ("Loop", "Scan")
+#: The load-time test inference is stopped (and the model refused) after this many seconds.
+LOAD_RUN_TIMEOUT_S = 10.0
+
+
+def _check_no_loops(path: Path) -> None:
+    """Refuse a model with a Loop or Scan node (or function) without parsing it: a NodeProto's
+    ``op_type`` is protobuf field 4, so the op name appears as the bytes 0x22, length, name."""
+    try:
+        size = path.stat().st_size
+        if size > MAX_MODEL_BYTES:
+            raise ModelLoadError(f"{path}: {size} bytes, more than MAX_MODEL_BYTES = "
+                                 f"{MAX_MODEL_BYTES}")
+        data = path.read_bytes()
+    except OSError as e:
+        raise ModelLoadError(f"{path}: cannot read ({e})") from None
+    for op in UNBOUNDED_OPS:
+        if b"\x22" + bytes([len(op)]) + op.encode() in data:
+            raise ModelLoadError(f"{path}: the graph uses {op!r}, whose run time is unbounded; "
+                                 "this runtime runs static loop-free graphs only")
+
+
 def _load_session(path: Path, threads: int, spinning: bool):
     import onnxruntime as ort
 
     if not path.is_file():
         raise ModelLoadError(f"{path}: no such model file")
+    _check_no_loops(path)
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = int(threads)
     opts.inter_op_num_threads = 1
@@ -485,12 +513,22 @@ def _load_session(path: Path, threads: int, spinning: bool):
             raise ModelLoadError(f"{path}: {name!r} has shape {got}, expected {list(want)}")
     # one inference at load: a file whose weights are corrupt but still parse fails here,
     # with a typed error, instead of inside the first step(); it also warms the session up
+    ro = ort.RunOptions()
+    timer = threading.Timer(LOAD_RUN_TIMEOUT_S, lambda: setattr(ro, "terminate", True))
+    timer.daemon = True
+    timer.start()
     try:
         out = sess.run([meta.output_name],
-                       {meta.input_name: np.zeros(meta.input_shape, dtype=np.float32)})[0]
+                       {meta.input_name: np.zeros(meta.input_shape, dtype=np.float32)}, ro)[0]
     except Exception as e:  # onnxruntime's own exception types
+        if ro.terminate:
+            raise ModelLoadError(f"{path}: one inference did not finish within "
+                                 f"{LOAD_RUN_TIMEOUT_S:g} s (LOAD_RUN_TIMEOUT_S); not a "
+                                 "real-time model") from None
         raise ModelLoadError(f"{path}: the model does not run "
                              f"({type(e).__name__}: {str(e).strip()[:300]})") from e
+    finally:
+        timer.cancel()
     if np.shape(out) != (1, NUM_JOINTS, 6):
         raise ModelLoadError(f"{path}: output has shape {np.shape(out)}, expected (1, 22, 6)")
     return sess, meta

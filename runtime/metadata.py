@@ -29,6 +29,7 @@ structured values are JSON. Keys (all prefixed ``bpg.``):
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -45,6 +46,43 @@ BANDAI_LICENCE = (
     f"Trained on the {BANDAI_ATTRIBUTION}. Non-commercial use only "
     "(https://creativecommons.org/licenses/by-nc/4.0/)."
 )
+
+
+#: Longest metadata value read, characters; deepest JSON nesting; window and fps ranges;
+#: largest |rest offset| component (one bone), metres.
+MAX_VALUE_CHARS = 1 << 20
+MAX_JSON_DEPTH = 32
+MAX_WINDOW = 10000
+FPS_RANGE = (1.0, 1000.0)
+MAX_REST_OFFSET = 2.0
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _check_nesting(raw: str, key: str) -> None:
+    """Refuse JSON nested deeper than MAX_JSON_DEPTH before parsing it (the parser
+    recurses; a crafted value would raise RecursionError)."""
+    depth = 0
+    in_str = esc = False
+    for c in raw:
+        if in_str:
+            if esc:
+                esc = False
+            elif c == "\\":
+                esc = True
+            elif c == '"':
+                in_str = False
+        elif c == '"':
+            in_str = True
+        elif c in "[{":
+            depth += 1
+            if depth > MAX_JSON_DEPTH:
+                raise MetadataError(f"model metadata {key!r} is nested deeper than "
+                                    f"{MAX_JSON_DEPTH}")
+        elif c in "]}":
+            depth -= 1
 
 
 class MetadataError(ValueError):
@@ -95,28 +133,39 @@ class ModelMetadata:
             if key not in props:
                 raise MetadataError(f"model metadata lacks {key!r}")
             raw = props[key]
+            if not isinstance(raw, str) or len(raw) > MAX_VALUE_CHARS:
+                raise MetadataError(f"model metadata {key!r} is longer than {MAX_VALUE_CHARS} "
+                                    "characters")
             if f.type in ("str",):
                 kwargs[name] = raw
             else:
+                _check_nesting(raw, key)
                 try:
                     kwargs[name] = json.loads(raw)
-                except json.JSONDecodeError as e:
-                    raise MetadataError(f"model metadata {key!r} is not valid JSON: {e}") from e
+                except (json.JSONDecodeError, RecursionError, ValueError) as e:
+                    raise MetadataError(f"model metadata {key!r} is not valid JSON: "
+                                        f"{str(e)[:200]}") from None
         meta = cls(**kwargs)
         try:
             meta.validate()
-        except (TypeError, ValueError) as e:  # well-formed JSON of the wrong type or shape
+        except (TypeError, ValueError, OverflowError) as e:  # JSON of the wrong type or shape
             if isinstance(e, MetadataError):
                 raise
-            raise MetadataError(f"model metadata has a value of the wrong type: {e}") from e
+            raise MetadataError(f"model metadata has a value of the wrong type: "
+                                f"{str(e)[:200]}") from None
         return meta
 
     def validate(self) -> None:
         """Check this runtime can run the model; raise MetadataError saying what differs."""
-        if int(self.schema_version) != SCHEMA_VERSION:
-            raise MetadataError(
-                f"model metadata schema {self.schema_version}, this runtime reads {SCHEMA_VERSION}"
-            )
+        if not _is_int(self.schema_version) or self.schema_version != SCHEMA_VERSION:
+            raise MetadataError(f"model metadata schema {str(self.schema_version)[:40]}, "
+                                f"this runtime reads {SCHEMA_VERSION}")
+        for name, f in self.__dataclass_fields__.items():
+            v = getattr(self, name)
+            if f.type == "str" and not isinstance(v, str):
+                raise MetadataError(f"model metadata {name!r} must be a string")
+            if f.type == "dict" and not isinstance(v, dict):
+                raise MetadataError(f"model metadata {name!r} must be a JSON object")
         if list(self.joint_names) != list(JOINT_NAMES) or list(self.parents) != list(PARENTS):
             raise MetadataError("model skeleton differs from the SMPL-22 skeleton of this runtime")
         if list(self.sensor_joints) != list(SENSOR_JOINTS):
@@ -128,10 +177,18 @@ class ModelMetadata:
         off = np.asarray(self.rest_offsets, dtype=np.float64)
         if off.shape != (NUM_JOINTS, 3) or not np.isfinite(off).all():
             raise MetadataError(f"rest_offsets must be finite 22x3, got shape {off.shape}")
-        if not (isinstance(self.window, int) and 1 <= self.window <= 10000):
-            raise MetadataError(f"bad window length {self.window!r}")
-        if not (np.isfinite(float(self.fps)) and float(self.fps) > 0):
-            raise MetadataError(f"bad fps {self.fps!r}")
+        if np.abs(off).max() > MAX_REST_OFFSET:
+            raise MetadataError(f"rest_offsets beyond {MAX_REST_OFFSET:g} m per bone (units "
+                                "must be metres)")
+        if not (_is_int(self.window) and 1 <= self.window <= MAX_WINDOW):
+            raise MetadataError(f"bad window length {str(self.window)[:40]} (1 to {MAX_WINDOW})")
+        lo, hi = FPS_RANGE
+        if not (isinstance(self.fps, (int, float)) and not isinstance(self.fps, bool)
+                and math.isfinite(self.fps) and lo <= self.fps <= hi):
+            raise MetadataError(f"bad fps {str(self.fps)[:40]} (expected {lo:g} to {hi:g})")
+        for name in ("input_name", "output_name"):
+            if not 1 <= len(getattr(self, name)) <= 256:
+                raise MetadataError(f"model metadata {name!r} must be 1 to 256 characters")
 
     @property
     def input_shape(self) -> tuple[int, int, int]:

@@ -52,6 +52,25 @@ def _draw(ax, joints: np.ndarray, err: np.ndarray | None, cmap, title: str, lim)
     ax.set_title(title, fontsize=9)
 
 
+def _legend(fig, axes, cmap) -> None:
+    """Colour bar of the joint-error colours (0 to MAX_ERROR_CM, clipped above)."""
+    import matplotlib as mpl
+
+    sm = mpl.cm.ScalarMappable(norm=mpl.colors.Normalize(0.0, MAX_ERROR_CM), cmap=cmap)
+    bar = fig.colorbar(sm, ax=axes, orientation="horizontal", fraction=0.05, pad=0.02,
+                       aspect=30, extend="max")
+    bar.set_label("joint position error [cm] (grey lines: bones)", fontsize=8)
+    bar.ax.tick_params(labelsize=7)
+
+
+def frame_durations_ms(n: int, stride: int, fps: float) -> list[int]:
+    """GIF frame delays (multiples of 10 ms, the format's unit) whose running sum stays
+    within 5 ms of the true time of frame ``i``, ``i * stride / fps``: e.g. 15 fps plays as
+    70, 70, 60 ms, not 60 ms throughout (10 % fast)."""
+    cs = [round(100.0 * i * stride / fps) for i in range(n + 1)]
+    return [10 * max(1, b - a) for a, b in zip(cs[:-1], cs[1:], strict=True)]
+
+
 def _limits(*arrays: np.ndarray | None):
     a = np.concatenate([x.reshape(-1, 3) for x in arrays if x is not None])
     lo, hi = a.min(0) - 0.2, a.max(0) + 0.2
@@ -83,7 +102,10 @@ def render_strip(path: str | Path, pred: np.ndarray, gt: np.ndarray | None = Non
             _draw(axes[0, c], g[i], None, cmap, f"truth #{i}", lim)
         _draw(axes[rows - 1, c], p[i], None if g is None else err[i], cmap,
               f"pred #{i}" + ("" if g is None else f" {err[i].mean():.1f} cm"), lim)
-    fig.tight_layout()
+    if g is not None:
+        _legend(fig, axes, cmap)
+    else:
+        fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)
     plt.close(fig)
@@ -92,8 +114,12 @@ def render_strip(path: str | Path, pred: np.ndarray, gt: np.ndarray | None = Non
 
 def render_gif(path: str | Path, pred: np.ndarray, gt: np.ndarray | None = None,
                fps: float = 30.0, max_frames: int = 150, out_fps: float = 15.0) -> Path:
-    """Animated GIF, truth left and prediction right, at most ``max_frames`` frames."""
+    """Animated GIF, truth left and prediction right, at most ``max_frames`` frames, with a
+    colour bar of the error colours; frame delays follow the recording's own clock
+    (:func:`frame_durations_ms`)."""
     plt = _setup()
+    if not (np.isfinite(fps) and 0.1 <= fps <= 10000):
+        raise ValueError(f"fps must be in [0.1, 10000], got {fps!r}")
     from PIL import Image
 
     pred = _check(pred, gt)
@@ -102,8 +128,11 @@ def render_gif(path: str | Path, pred: np.ndarray, gt: np.ndarray | None = None,
     idx = np.arange(0, len(p), stride)[:max_frames]
     lim = _limits(p[idx], None if g is None else g[idx])
     cols = 1 if g is None else 2
-    fig, axes = plt.subplots(1, cols, figsize=(2.6 * cols, 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, cols, figsize=(2.6 * cols, 3.6 + (0.5 if g is not None else 0)),
+                             squeeze=False)
     cmap = plt.get_cmap("plasma")
+    if g is not None:
+        _legend(fig, axes, cmap)
     frames = []
     for i in idx:
         if g is not None:
@@ -116,13 +145,17 @@ def render_gif(path: str | Path, pred: np.ndarray, gt: np.ndarray | None = None,
     plt.close(fig)
     buf = io.BytesIO()
     frames[0].save(buf, format="GIF", save_all=True, append_images=frames[1:],
-                   duration=int(1000 * stride / fps), loop=0)
+                   duration=frame_durations_ms(len(frames), stride, fps), loop=0)
     return atomic_write_bytes(path, buf.getvalue())
 
 
 def render(path: str | Path, pred: np.ndarray, gt: np.ndarray | None = None,
            fps: float = 30.0) -> Path:
-    """``.png`` -> :func:`render_strip`, anything else -> :func:`render_gif`."""
-    if str(path).lower().endswith(".png"):
+    """``.png`` -> :func:`render_strip`, ``.gif`` -> :func:`render_gif`; any other name
+    raises ValueError (the bytes would not match the name)."""
+    suffix = Path(path).suffix.lower()
+    if suffix == ".png":
         return render_strip(path, pred, gt)
-    return render_gif(path, pred, gt, fps=fps)
+    if suffix == ".gif":
+        return render_gif(path, pred, gt, fps=fps)
+    raise ValueError(f"{path}: render writes .gif or .png, not {suffix or 'no extension'!r}")

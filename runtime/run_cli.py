@@ -24,12 +24,15 @@ from pathlib import Path
 
 import numpy as np
 
+from . import default_model_path
 from .io_utils import atomic_write_bytes
-from .motion import FORMAT, Motion, MotionFormatError
+from .motion import FORMAT, Motion, MotionFormatError, load_npz
 from .rotations import matrix_to_quat
 from .skeleton import JOINT_NAMES, SENSOR_JOINTS
 
-DEFAULT_MODEL = Path(__file__).resolve().parent / "assets" / "bpg_edge.onnx"
+DEFAULT_MODEL = default_model_path()
+INPUT_SUFFIXES = (".bvh", ".bvh.gz", ".npz")
+RENDER_SUFFIXES = (".gif", ".png")
 
 
 class RunInputError(ValueError):
@@ -46,6 +49,50 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--render", type=Path,
                         help="animated GIF (or .png strip) of truth vs prediction")
     parser.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
+    parser.add_argument("--height", type=float, default=None, metavar="M",
+                        help="fit the skeleton to a user this tall (standing height, metres); "
+                             "replaces a full-body input's own skeleton")
+    parser.add_argument("--arm-span", type=float, default=None, metavar="M",
+                        help="with --height: fingertip-to-fingertip T-pose span, metres")
+
+
+def missing_extra(modules: tuple[str, ...], extra: str) -> str | None:
+    """One line naming the pip install for the first of ``modules`` not installed, or None."""
+    import importlib.util
+
+    for name in modules:
+        try:
+            found = importlib.util.find_spec(name) is not None
+        except (ImportError, ValueError):
+            found = False
+        if not found:
+            return (f"needs {name!r} from the {extra!r} extra: "
+                    f"pip install 'bpg-edge[{extra}]'")
+    return None
+
+
+def check_arguments(args: argparse.Namespace) -> str | None:
+    """Everything decidable before reading or writing anything; the problem, or None."""
+    name = args.input.name.lower()
+    if not name.endswith(INPUT_SUFFIXES):
+        return (f"{args.input}: unknown input type; expected one of "
+                f"{', '.join(INPUT_SUFFIXES)}")
+    if args.out.suffix.lower() != ".npz":
+        return f"--out {args.out}: the prediction is written as .npz; name it *.npz"
+    if args.bvh_out is not None and args.bvh_out.suffix.lower() != ".bvh":
+        return f"--bvh-out {args.bvh_out}: must end in .bvh"
+    if args.render is not None:
+        if args.render.suffix.lower() not in RENDER_SUFFIXES:
+            return (f"--render {args.render}: writes .gif (animation) or .png (strip), "
+                    f"not {args.render.suffix or 'no extension'!r}")
+        problem = missing_extra(("matplotlib", "PIL"), "render")
+        if problem:
+            return f"--render {problem}"
+    if args.arm_span is not None and args.height is None:
+        return "--arm-span needs --height"
+    if not (isinstance(args.threads, int) and 1 <= args.threads <= 256):
+        return f"--threads must be in [1, 256], got {args.threads}"
+    return None
 
 
 def load_motion_bvh(path: Path) -> Motion:
@@ -77,26 +124,26 @@ def load_input(path: Path) -> tuple[dict, Motion | None]:
     if name.endswith(".bvh") or name.endswith(".bvh.gz"):
         motion = load_motion_bvh(path)
         return devices_from_motion(motion), motion
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            keys = set(z.files)
-            if "format" in keys and str(z["format"]) == FORMAT:
-                is_motion = True
-            else:
-                is_motion = False
-                need = {"timestamps", "head", "left", "right"}
-                if not need <= keys:
-                    raise RunInputError(f"{path}: device-pose npz needs keys {sorted(need)}, "
-                                        f"has {sorted(keys)}")
-                dev = {k: np.asarray(z[k]) for k in need | ({"valid"} & keys)}
-                dev["convention"] = str(z["convention"]) if "convention" in keys else "bpg"
-    except RunInputError:
-        raise
-    except (OSError, ValueError, EOFError) as e:
-        raise RunInputError(f"{path}: not a .npz recording ({e})") from e
-    if is_motion:
-        motion = Motion.load(path)
+    if not name.endswith(".npz"):
+        raise RunInputError(f"{path}: unknown input type; expected one of "
+                            f"{', '.join(INPUT_SUFFIXES)}")
+    z = load_npz(path, error=RunInputError)
+    keys = set(z)
+    if "format" in keys and str(z["format"]) == FORMAT:
+        motion = Motion.from_arrays(z, path)
         return devices_from_motion(motion), motion
+    need = {"timestamps", "head", "left", "right"}
+    if not need <= keys:
+        raise RunInputError(f"{path}: device-pose npz needs keys {sorted(need)}, "
+                            f"has {sorted(keys)}")
+    dev = {k: z[k] for k in need | ({"valid"} & keys)}
+    if "convention" in keys:
+        c = z["convention"]
+        if c.shape != () or c.dtype.kind != "U":
+            raise RunInputError(f"{path}: 'convention' must be a string")
+        dev["convention"] = str(c)
+    else:
+        dev["convention"] = "bpg"
     return dev, None
 
 
@@ -113,9 +160,15 @@ def write_prediction(path: Path, *, joints: np.ndarray, local_rot: np.ndarray,
 
 
 def run(args: argparse.Namespace) -> int:
+    from .body import BodyFitError
+    from .bvh import BVHError
     from .estimator import InputError, ModelLoadError, PoseEstimator
     from .resample import TimestampError
 
+    problem = check_arguments(args)
+    if problem:
+        print(f"bpg run: {problem}", file=sys.stderr)
+        return 2
     if args.model == DEFAULT_MODEL and not DEFAULT_MODEL.is_file():
         print(f"bpg run: the shipped model {DEFAULT_MODEL} is not there; pass --model PATH "
               "(an ONNX file written by `bpg export`)", file=sys.stderr)
@@ -126,11 +179,15 @@ def run(args: argparse.Namespace) -> int:
         est = PoseEstimator(args.model, threads=args.threads,
                             convention=dev.get("convention", "bpg"),
                             rest_offsets=None if truth is None else truth.offsets)
+        if args.height is not None:
+            est.fit_body(args.height, args.arm_span)
         res = est.estimate_sequence(dev["timestamps"], dev["head"], dev["left"], dev["right"],
                                     dev.get("valid"))
-    except (RunInputError, MotionFormatError, ModelLoadError, InputError, TimestampError,
-            ValueError) as e:
-        print(f"bpg run: {e}", file=sys.stderr)
+    except (RunInputError, MotionFormatError, BVHError, ModelLoadError, InputError,
+            TimestampError, BodyFitError, ValueError, OverflowError, RecursionError,
+            MemoryError) as e:
+        print(f"bpg run: {type(e).__name__ + ': ' if isinstance(e, ArithmeticError) else ''}"
+              f"{str(e)[:500]}", file=sys.stderr)
         return 2
     dt = np.diff(res.timestamps)
     fps = float(truth.fps) if truth is not None else (

@@ -44,7 +44,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from . import wire
+from . import default_model_path, wire
 from .resample import TimestampError
 from .wire import ErrorCode, MsgType, WireError
 
@@ -511,7 +511,9 @@ def is_loopback(host: str) -> bool:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", required=True, help="ONNX model (bpg export output)")
+    parser.add_argument("--model", default=str(default_model_path()),
+                        help="ONNX model (bpg export output; default: the shipped model, "
+                             "bpg.runtime.default_model_path())")
     parser.add_argument("--host", default="127.0.0.1",
                         help="address to bind (default loopback; anything else is exposed to "
                              "the network without authentication)")
