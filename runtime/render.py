@@ -138,7 +138,7 @@ def render_gif(path: str | Path, pred: np.ndarray, gt: np.ndarray | None = None,
         if g is not None:
             _draw(axes[0, 0], g[i], None, cmap, "ground truth", lim)
         _draw(axes[0, cols - 1], p[i], None if g is None else err[i], cmap,
-              "prediction" + ("" if g is None else f" {err[i].mean():.1f} cm"), lim)
+              "prediction" + ("" if g is None else f", mean error {err[i].mean():.1f} cm"), lim)
         fig.canvas.draw()
         rgba = np.asarray(fig.canvas.buffer_rgba())
         frames.append(Image.fromarray(rgba[..., :3].copy()))
