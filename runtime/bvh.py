@@ -124,8 +124,9 @@ class BVH:
 #: 2.4 MB of text. Change these module constants for longer recordings.
 MAX_BVH_FILE_BYTES = 32 << 20
 MAX_BVH_TEXT_BYTES = 32 << 20
-#: Most channel values (frames x channels) a BVH may declare (64 MB as float64).
-MAX_BVH_VALUES = 8 << 20
+#: Most channel values (frames x channels) a BVH may declare (32 MB as float64; 15x the
+#: largest Bandai file, 32 min of a 69-channel SMPL-22 BVH at 30 fps).
+MAX_BVH_VALUES = 4 << 20
 #: Most joints in a hierarchy.
 MAX_BVH_JOINTS = 1000
 #: Accepted ``Frame Time`` range, seconds (10 000 fps down to 0.1 fps).

@@ -31,6 +31,13 @@ EXTRA_OF_MODULE: dict[str, str] = {
 }
 
 
+#: optional packages a subcommand cannot start without (checked after its arguments parse)
+NEEDS: dict[str, tuple[str, ...]] = {
+    "train": ("torch",), "eval": ("torch",), "export": ("torch", "onnx"),
+    "run": ("onnxruntime",), "serve": ("onnxruntime",), "client": (),
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="bpg",
@@ -54,18 +61,40 @@ def main(argv: list[str] | None = None) -> int:
     module_name, help_text = COMMANDS[name]
     try:
         module = importlib.import_module(module_name)
-    except ModuleNotFoundError as e:
+    except ImportError as e:  # ModuleNotFoundError, or a blocked/broken optional package
         missing = (e.name or "?").split(".")[0]
-        extra = EXTRA_OF_MODULE.get(missing)
-        if extra is None:
+        if missing not in EXTRA_OF_MODULE:
             raise  # not an optional dependency: a real bug, keep the traceback
-        print(f"bpg {name}: needs {missing!r} from the {extra!r} extra: "
-              f"pip install 'bpg-edge[{extra}]'", file=sys.stderr)
-        return 2
+        return _missing(name, missing)
     sub = argparse.ArgumentParser(prog=f"bpg {name}", description=help_text)
     module.add_arguments(sub)
     args = sub.parse_args(argv[1:])
-    return int(module.run(args) or 0)
+    for needed in NEEDS.get(name, ()):  # before the command reads or writes anything
+        if not _importable(needed):
+            return _missing(name, needed)
+    try:
+        return int(module.run(args) or 0)
+    except ImportError as e:  # an optional package imported late, inside the command
+        missing = (e.name or "?").split(".")[0]
+        if missing not in EXTRA_OF_MODULE:
+            raise
+        return _missing(name, missing)
+
+
+def _importable(module: str) -> bool:
+    import importlib.util
+
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def _missing(command: str, module: str) -> int:
+    extra = EXTRA_OF_MODULE[module]
+    print(f"bpg {command}: needs {module!r} from the {extra!r} extra: "
+          f"pip install 'bpg-edge[{extra}]'", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

@@ -457,3 +457,11 @@ def test_gif_frame_timing_and_legend(tmp_path):
     rgb = np.asarray(im.convert("RGB")).reshape(-1, 3).astype(int)
     yellow = np.array([240, 249, 33])  # plasma(1.0): only the colour bar holds it
     assert (np.abs(rgb - yellow).sum(-1) < 60).any()
+
+
+def test_bad_models_in_bpg_serve(tmp_path, capsys):
+    for m in (_save_with_props(tmp_path / "s.onnx", _props(schema_version="1e999")),
+              _loop_model(tmp_path / "loop.onnx")):
+        assert main(["serve", "--model", str(m), "--port", "0"]) == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err

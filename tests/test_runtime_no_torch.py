@@ -84,3 +84,26 @@ def test_bpg_run_without_torch(tmp_path):
     with np.load(tmp_path / "pred.npz") as z:
         assert z["joints"].shape == (20, 22, 3)
     assert (tmp_path / "pred.bvh").stat().st_size > 0
+
+
+def test_missing_extras_are_one_line_exit_2(tmp_path):
+    """`bpg run --render` without matplotlib/pillow and `bpg train` without torch: one line
+    naming the pip install, exit 2, and no output file written."""
+    model = save_tiny_model(tmp_path / "tiny.onnx", window=8, fps=30.0)
+    ts = np.arange(12) / 30.0
+    h, l, r = device_poses(ts)
+    np.savez(tmp_path / "dev.npz", timestamps=ts, head=h, left=l, right=r)
+    for argv, extra in (
+            (["run", "--input", "dev.npz", "--model", str(model), "--out", "pred.npz",
+              "--render", "pred.gif"], "render"),
+            (["train", "--config", "edge"], "train")):
+        proc = _run(f"""
+            import sys
+            from bpg.runtime.cli import main
+            sys.exit(main({argv!r}))
+        """, tmp_path)
+        assert proc.returncode == 2, proc.stderr
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and f"pip install 'bpg-edge[{extra}]'" in lines[0], lines
+        assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "pred.npz").exists() and not (tmp_path / "pred.gif").exists()
