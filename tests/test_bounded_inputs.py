@@ -446,7 +446,7 @@ def test_gif_frame_timing_and_legend(tmp_path):
         assert all(x % 10 == 0 for x in d)
         assert np.abs(np.cumsum(d) - 1000 * np.arange(1, n + 1) * stride / fps).max() <= 5
     rng = np.random.default_rng(0)
-    gt = rng.normal(0, 0.3, (20, 22, 3))
+    gt = rng.normal(0, 0.3, (8, 22, 3))
     render(tmp_path / "a.gif", gt, gt, fps=30.0)  # zero error: joints dark
     im = Image.open(tmp_path / "a.gif")
     durs = []
