@@ -109,13 +109,22 @@ def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, path: Path, error) 
     if not info.filename.endswith(".npy"):
         raise error(f"{path}: member {info.filename!r} is not a .npy array")
     with zf.open(info) as m:
-        version = np.lib.format.read_magic(m)
-        if version == (1, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_1_0(m, max_header_size=10000)
-        elif version in ((2, 0), (3, 0)):
-            shape, fortran, dtype = np.lib.format.read_array_header_2_0(m, max_header_size=10000)
-        else:
-            raise error(f"{path}: member {info.filename!r}: unknown .npy version {version}")
+        try:
+            version = np.lib.format.read_magic(m)
+            if version == (1, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(
+                    m, max_header_size=10000)
+            elif version in ((2, 0), (3, 0)):
+                shape, fortran, dtype = np.lib.format.read_array_header_2_0(
+                    m, max_header_size=10000)
+            else:
+                raise error(f"{path}: member {info.filename!r}: unknown .npy version {version}")
+        except error:
+            raise
+        except Exception as e:  # numpy's header parser (a Python literal) raises many types:
+            # ValueError, SyntaxError, tokenize.TokenError, TypeError, ...
+            raise error(f"{path}: member {info.filename!r} has a corrupt .npy header "
+                        f"({type(e).__name__})") from None
         if dtype.hasobject:
             raise error(f"{path}: member {info.filename!r} holds Python objects (pickle), "
                         "which are never loaded")

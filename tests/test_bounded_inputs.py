@@ -465,3 +465,15 @@ def test_bad_models_in_bpg_serve(tmp_path, capsys):
         assert main(["serve", "--model", str(m), "--port", "0"]) == 2
         err = capsys.readouterr().err
         assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+
+
+def test_npz_corrupt_npy_header_typed(tmp_path):
+    """A bit flip inside the .npy header's dict (found by `bpg bench fuzz`: TokenError)."""
+    z = io.BytesIO()
+    with zipfile.ZipFile(z, "w") as zf:
+        zf.writestr("timestamps.npy", b"\x93NUMPY\x01\x00\x76\x00{'descr': '<f8', 'fortran_"
+                    b"order': False, 'shape': (5,\n" + b" " * 60 + b"\n" + b"\0" * 40)
+    p = tmp_path / "h.npz"
+    p.write_bytes(z.getvalue())
+    with pytest.raises(MotionFormatError, match="header"):
+        load_npz(p)
