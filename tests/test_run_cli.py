@@ -119,3 +119,23 @@ def test_run_render(tmp_path, model):
         assert rc == 0
     assert (tmp_path / "r.gif").read_bytes()[:3] == b"GIF"
     assert (tmp_path / "r.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_run_height_fits_the_skeleton(tmp_path, model, capsys):
+    ts = np.arange(12) / 30.0
+    h, l, r = device_poses(ts)
+    np.savez(tmp_path / "d.npz", timestamps=ts, head=h, left=l, right=r)
+    base = ["run", "--input", str(tmp_path / "d.npz"), "--model", str(model)]
+    assert main(base + ["--out", str(tmp_path / "a.npz")]) == 0
+    assert main(base + ["--out", str(tmp_path / "b.npz"), "--height", "2.2",
+                        "--arm-span", "2.25"]) == 0
+    a, b = _check_pred(tmp_path / "a.npz", 12), _check_pred(tmp_path / "b.npz", 12)
+    # same head (pinned), a longer body: the feet end up lower
+    np.testing.assert_allclose(a["joints"][:, 15], b["joints"][:, 15], atol=1e-5)
+    assert (b["joints"][:, [10, 11], 1] < a["joints"][:, [10, 11], 1] - 0.05).all()
+    capsys.readouterr()
+    for extra in (["--height", "7"], ["--arm-span", "1.8"], ["--height", "1.7",
+                                                           "--arm-span", "4"]):
+        assert main(base + ["--out", str(tmp_path / "c.npz"), *extra]) == 2
+        assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert not (tmp_path / "c.npz").exists()
