@@ -1,6 +1,7 @@
 """Body fit: simulated users of 1.50 / 1.70 / 1.90 m keep their feet on the floor.
 
-A simulated user is a real motion (the shipped Bandai sample walk, and a standing clip) whose
+A simulated user is a real motion (the shipped Bandai sample walk, its double-support frame
+held still, and real standing clips of the test split when ../shared/data is present) whose
 skeleton and root path are scaled uniformly so the standing head joint sits where a person of
 that height carries it (``body.head_height_for``); its device poses are its head and wrist
 joints by FK (sensor = joint, convention "bpg"), run through the shipped model with
@@ -22,12 +23,17 @@ from bpg.runtime.estimator import PoseEstimator
 from bpg.runtime.kinematics import forward_kinematics, rest_positions
 from bpg.runtime.motion import Motion
 from bpg.runtime.rotations import matrix_to_quat
-from bpg.runtime.run_cli import DEFAULT_MODEL, devices_from_motion, load_motion_bvh
+from bpg.runtime.run_cli import DEFAULT_MODEL, load_motion_bvh
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "runtime" / "assets" / "sample_dataset-1_walk_happy_001.bvh.gz"
-STANDING = (ROOT.parent / "shared" / "data" / "bandai-namco-motion" / "dataset-1" / "data"
-            / "dataset-1_bye_old_001.bvh.gz")  # a test-split clip: waving while standing
+BANDAI = ROOT.parent / "shared" / "data" / "bandai-namco-motion"
+#: test-split clips (versions 1 and 2 of the split) of people standing: waving, arms raised
+STANDING_REAL = [BANDAI / "dataset-2" / "data" / f"dataset-2_{n}.bvh.gz" for n in
+                 ("wave-right-hand_normal_021", "wave-left-hand_normal_005",
+                  "raise-up-both-hands_normal_011")]
+#: a stylised one (a stooped old man waving): the model itself misplaces its feet
+STANDING = BANDAI / "dataset-1" / "data" / "dataset-1_bye_old_001.bvh.gz"
 HEIGHTS = (1.50, 1.70, 1.90)
 FEET = [10, 11]
 
@@ -44,9 +50,8 @@ def walk() -> Motion:
     return load_motion_bvh(SAMPLE)
 
 
-def scaled_user(m: Motion, height: float) -> Motion:
-    s = body.head_height_for(height) / body.standing_head_height(m.offsets)
-    return Motion(m.local_quat, m.root_trans * s, m.offsets * s, m.fps)
+scaled_user = body.simulated_user
+floor_error = body.floor_error
 
 
 def held_frame(m: Motion, seconds: float = 3.0) -> Motion:
@@ -57,13 +62,6 @@ def held_frame(m: Motion, seconds: float = 3.0) -> Motion:
     n = int(seconds * m.fps)
     return Motion(np.repeat(m.local_quat[i:i + 1], n, 0), np.repeat(m.root_trans[i:i + 1], n, 0),
                   m.offsets, m.fps)
-
-
-def floor_error(est: PoseEstimator, user: Motion) -> np.ndarray:
-    dev = devices_from_motion(user)
-    res = est.estimate_sequence(dev["timestamps"], dev["head"], dev["left"], dev["right"])
-    _, gt = user.global_pose()
-    return res.joints[:, FEET, 1].min(1) - gt[:, FEET, 1].min(1)
 
 
 def _check_feet(est, motion, height, what):
@@ -88,6 +86,14 @@ def test_feet_on_floor_walking(est, walk, height):
 @pytest.mark.parametrize("height", HEIGHTS)
 def test_feet_on_floor_standing_generated(est, walk, height):
     _check_feet(est, held_frame(walk), height, "standing (held frame)")
+
+
+@pytest.mark.skipif(not all(p.is_file() for p in STANDING_REAL),
+                    reason="../shared/data Bandai dataset-2 absent")
+@pytest.mark.parametrize("height", HEIGHTS)
+def test_feet_on_floor_standing_real(est, height):
+    for p in STANDING_REAL:
+        _check_feet(est, load_motion_bvh(p), height, f"standing ({p.name})")
 
 
 @pytest.mark.skipif(not STANDING.is_file(), reason="../shared/data Bandai dataset-1 absent")
