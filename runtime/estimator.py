@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import enum
 import math
+import mmap
 import threading
 from bisect import bisect_right
 from collections.abc import Sequence
@@ -463,13 +464,16 @@ def _check_no_loops(path: Path) -> None:
         if size > MAX_MODEL_BYTES:
             raise ModelLoadError(f"{path}: {size} bytes, more than MAX_MODEL_BYTES = "
                                  f"{MAX_MODEL_BYTES}")
-        data = path.read_bytes()
-    except OSError as e:
+        if size == 0:
+            return  # onnxruntime reports the empty file
+        with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+            found = [op for op in UNBOUNDED_OPS
+                     if data.find(b"\x22" + bytes([len(op)]) + op.encode()) >= 0]
+    except (OSError, ValueError) as e:
         raise ModelLoadError(f"{path}: cannot read ({e})") from None
-    for op in UNBOUNDED_OPS:
-        if b"\x22" + bytes([len(op)]) + op.encode() in data:
-            raise ModelLoadError(f"{path}: the graph uses {op!r}, whose run time is unbounded; "
-                                 "this runtime runs static loop-free graphs only")
+    if found:
+        raise ModelLoadError(f"{path}: the graph uses {found[0]!r}, whose run time is "
+                             "unbounded; this runtime runs static loop-free graphs only")
 
 
 def _load_session(path: Path, threads: int, spinning: bool):
