@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from bpg.runtime import default_model_path
 
 
 def _stream(n: int) -> list:
@@ -43,7 +44,8 @@ def _baseline_class(rev: str, tmp: Path):
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("model")
+    ap.add_argument("model", nargs="?", default=str(default_model_path()),
+                    help="ONNX model (default: the shipped one)")
     ap.add_argument("--baseline-rev", default=None, help="git revision to compare with")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--frames", type=int, default=600)
