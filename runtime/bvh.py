@@ -129,6 +129,8 @@ MAX_BVH_TEXT_BYTES = 32 << 20
 MAX_BVH_VALUES = 4 << 20
 #: Most joints in a hierarchy.
 MAX_BVH_JOINTS = 1000
+#: Most lines in a file (4.6 h of frames at 30 fps, 70 min at 120 fps).
+MAX_BVH_LINES = 500_000
 #: Accepted ``Frame Time`` range, seconds (10 000 fps down to 0.1 fps).
 FRAME_TIME_RANGE = (1e-4, 10.0)
 
@@ -188,6 +190,9 @@ def read_bvh(path: str | os.PathLike) -> BVH:
 
 def parse_bvh(text: str, path: str | os.PathLike = "<string>") -> BVH:
     """Parse BVH text; ``path`` only names the source in error messages."""
+    n_lines = text.count("\n") + 1
+    if n_lines > MAX_BVH_LINES:  # before splitting: each line costs a Python string
+        raise BVHError(path, None, f"{n_lines} lines, more than MAX_BVH_LINES = {MAX_BVH_LINES}")
     lines = text.splitlines()
     names: list[str] = []
     parents: list[int] = []

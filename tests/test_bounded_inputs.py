@@ -424,6 +424,17 @@ def test_rejected_inputs_peak_rss_under_200mb(tmp_path, model):
     ft = tmp_path / "ft.bvh"
     ft.write_text(_bvh_text("1e-7"))
     files.append(ft)
+    hdr = _bvh_text(frames=0).split("MOTION")[0] + "MOTION\n"
+    short = tmp_path / "lines.bvh.gz"  # 15 M two-byte lines in 29 KB
+    short.write_bytes(gzip.compress((hdr + "Frames: 1\nFrame Time: 0.03\n" + "0\n" * 15_000_000)
+                                    .encode()))
+    files.append(short)
+    # near every cap at once (32 MB of text, 3.6 M values, 400 k lines), bad at the end
+    n, row = 400_000, " ".join(["0.000000"] * 9) + "\n"
+    big = tmp_path / "near_caps.bvh.gz"
+    big.write_bytes(gzip.compress((hdr + f"Frames: {n}\nFrame Time: 0.03\n" + row * (n - 1)
+                                   + row.replace("0.000000\n", "x\n")).encode(), 1))
+    files.append(big)
     for f in files:
         out = subprocess.run([sys.executable, "-c", _RSS_CHILD, str(f), str(model),
                               str(tmp_path / "p.npz")], capture_output=True, text=True,
