@@ -76,8 +76,9 @@ MAX_POSITION = 1e3
 MAX_OFFSET = 2.0
 #: Largest model file loaded, bytes (the shipped one is ~3 MB).
 MAX_MODEL_BYTES = 1 << 30
-#: Largest accepted |timestamp|, seconds (about 31.7 years: any clock a device keeps).
-MAX_TIMESTAMP = 1e9
+#: Largest accepted |timestamp|, seconds: Unix time (1.8e9 s now) fits with room to spare, and
+#: float64 still resolves 15 us there.
+MAX_TIMESTAMP = 1e11
 #: Longest recording :meth:`PoseEstimator.estimate_sequence` accepts, seconds of time span;
 #: longer ones raise TimestampError. (Only the model ticks some frame's window uses are
 #: computed, so memory follows the frame count, not the span.)

@@ -488,3 +488,14 @@ def test_npz_corrupt_npy_header_typed(tmp_path):
     p.write_bytes(z.getvalue())
     with pytest.raises(MotionFormatError, match="header"):
         load_npz(p)
+
+
+def test_unix_time_timestamps_accepted(model):
+    """Devices that stamp frames with Unix time (1.8e9 s) are not caught by the range."""
+    est = PoseEstimator(model)
+    ts = 1.7659e9 + np.arange(6) / 30.0
+    h, l, r = device_poses(np.arange(6) / 30.0)
+    seq = est.estimate_sequence(ts, h, l, r)
+    est.reset()
+    last = [est.step(float(t), h[i], l[i], r[i]) for i, t in enumerate(ts)][-1]
+    np.testing.assert_allclose(last.joints, seq.joints[-1], atol=1e-5)
