@@ -24,7 +24,8 @@ import numpy as np
 from bpg.runtime.io_utils import atomic_write_text
 
 GROUPS = ("all", "dataset-1", "dataset-2", "unseen_content")
-METRICS = (("mpjpe", "MPJPE"), ("lower_pe", "lower PE"), ("mpjre_geodesic", "MPJRE"))
+METRICS = (("mpjpe", "MPJPE [cm]"), ("lower_pe", "lower PE [cm]"),
+           ("mpjre_geodesic", "MPJRE [deg]"))
 _SEED = re.compile(r"^(?P<variant>.+)-s(?P<seed>\d+)$")
 
 
@@ -102,7 +103,7 @@ def _pm(cell: dict | None) -> str:
 
 def markdown(summary: dict[str, dict], meta: dict) -> str:
     groups = [g for g in GROUPS if any(g in e for e in summary.values())]
-    head = ["variant", "seeds"] + [f"{g} {name} [cm/deg]" for g in groups
+    head = ["variant", "seeds"] + [f"{g} {name}" for g in groups
                                    for _, name in METRICS]
     title = meta.get("title") or f"Variant sweep on `{meta['split']}` (selection only)"
     lines = [f"# {title}", "",
