@@ -93,16 +93,34 @@ class SequenceData:
         )
 
 
-def find_motion_files(data_dir: str | os.PathLike, stems: Sequence[str] | None) -> list[Path]:
-    """Motion files of the Bandai cache (``<data>/bandai/<dataset-N>/<stem>.npz``).
+def bvh_dataset_dirs(root: Path) -> list[Path]:
+    """``<data>/<name>/`` folders written by ``bpg data prepare --source bvh`` (e.g. cmu)."""
+    import json
 
-    ``stems`` selects files by stem or by ``<dataset-N>/<stem>``; ``None`` takes every file.
-    Listed stems that are absent are skipped (the project owner keeps some files aside); if none
-    is found a FileNotFoundError says where we looked.
+    out = []
+    for d in sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []:
+        try:
+            if json.loads((d / "summary.json").read_text()).get("source") == "bvh":
+                out.append(d)
+        except (OSError, ValueError, AttributeError):
+            continue
+    return out
+
+
+def find_motion_files(data_dir: str | os.PathLike, stems: Sequence[str] | None) -> list[Path]:
+    """Motion files of the cache: Bandai (``<data>/bandai/<dataset-N>/<stem>.npz``) and any
+    BVH dataset prepared next to it (``<data>/cmu/<folder>/<stem>.npz``).
+
+    ``stems`` selects files by stem or by ``<folder>/<stem>`` (``dataset-1/x``, ``salsa/01``);
+    ``None`` takes every file. Listed stems that are absent are skipped (the project owner
+    keeps some files aside); if none is found a FileNotFoundError says where we looked.
     """
     root = Path(data_dir)
-    base = root / "bandai" if (root / "bandai").is_dir() else root
+    extra = bvh_dataset_dirs(root)
+    base = root / "bandai" if (root / "bandai").is_dir() or extra else root
     files = sorted(base.glob("*/*.npz")) + sorted(base.glob("*.npz"))
+    for d in extra:
+        files += sorted(d.glob("*/*.npz")) + sorted(d.glob("*.npz"))
     if stems is None:
         found = files
     else:

@@ -17,6 +17,12 @@ every dataset-1 sequence whose content is in :data:`UNSEEN_CONTENTS` (motion typ
 never occur in training or validation), whatever its hash says; every other sequence keeps its
 version-1 side (:func:`split_v2_of`). Lists ``bandai_{train,val,test}_v2.txt`` and
 ``bandai_unseen_content.txt``; the version-1 lists stay for reproducing earlier rows.
+
+Other BVH datasets (``bpg data prepare --source bvh``, e.g. the CMU clips) are split *by
+take* (:func:`assign_by_take`): recordings of one take (the two dancers of a CMU salsa take)
+always fall on the same side, and every sub folder (style) gives takes to test and val.
+Their lists are ``<dataset>_{train,val,test}.txt``; :func:`load_split` reads
+``"cmu_test"`` and joins lists with ``+`` (``"train+cmu_train"``).
 """
 
 from __future__ import annotations
@@ -115,14 +121,72 @@ def canonical_split(split: str) -> str:
     return alt if alt in SPLITS_V2 else str(split)
 
 
+#: Fractions of the takes of each sub folder of a BVH dataset held out (at least one take
+#: each once a folder has 3 or more takes).
+TAKE_TEST_FRACTION = 0.20
+TAKE_VAL_FRACTION = 0.10
+
+
+def take_of(name: str, dataset: str) -> str:
+    """The take a sequence ``<folder>/<stem>`` belongs to.
+
+    CMU (../shared/data/cmu-acrnn/README.md): salsa NN and salsa NN+15 are the two dancers
+    of one take (CMU subjects 60 and 61), so ``salsa/16`` -> ``salsa/01``. Every other
+    sequence is its own take.
+    """
+    group, _, stem = name.rpartition("/")
+    if dataset.startswith("cmu") and group == "salsa" and stem.isdigit() and int(stem) > 15:
+        return f"{group}/{int(stem) - 15:0{len(stem)}d}"
+    return name
+
+
+def assign_by_take(names: list[str], dataset: str, seed: int = SEED) -> dict[str, list[str]]:
+    """Sequences ``<folder>/<stem>`` per split, whole takes at a time, per folder.
+
+    In each folder the takes are ordered by a seeded hash of (dataset, take); the first
+    ``round(TAKE_TEST_FRACTION * n)`` (at least 1) go to test, the next
+    ``round(TAKE_VAL_FRACTION * n)`` (at least 1) to val, the rest to train. Folders with
+    fewer than 3 takes go to train.
+    """
+    takes: dict[str, dict[str, list[str]]] = {}
+    for n in sorted(set(names)):
+        t = take_of(n, dataset)
+        takes.setdefault(t.rpartition("/")[0], {}).setdefault(t, []).append(n)
+    out: dict[str, list[str]] = {s: [] for s in SPLITS}
+    for _group, by_take in sorted(takes.items()):
+        order = sorted(by_take, key=lambda t: _unit(seed, f"{dataset}-take", t))
+        n = len(order)
+        n_test = max(1, round(TAKE_TEST_FRACTION * n)) if n >= 3 else 0
+        n_val = max(1, round(TAKE_VAL_FRACTION * n)) if n >= 3 else 0
+        for i, t in enumerate(order):
+            side = "test" if i < n_test else "val" if i < n_test + n_val else "train"
+            out[side].extend(by_take[t])
+    return {k: sorted(v) for k, v in out.items()}
+
+
 def load_split(split: str, dataset: str = "bandai", split_dir: Path | None = None) -> list[str]:
-    """The committed list of present sequences of one split (``train``, ``val``, ``test``,
-    or version 2's ``train_v2``, ``val_v2``, ``test_v2``, ``unseen_content``; ``-`` may
-    stand for ``_``)."""
+    """The committed list of present sequences of one split.
+
+    ``split`` is ``train``, ``val``, ``test`` or version 2's ``train_v2``, ``val_v2``,
+    ``test_v2``, ``unseen_content`` (of ``dataset``; ``-`` may stand for ``_``), or
+    ``<dataset>_<split>`` (e.g. ``cmu_test``), or several joined by ``+``
+    (``train+cmu_train``; order kept, no repeats).
+    """
+    if "+" in split:
+        seen: dict[str, None] = {}
+        for part in split.split("+"):
+            for s in load_split(part.strip(), dataset, split_dir):
+                seen.setdefault(s, None)
+        return list(seen)
     split = canonical_split(split)
-    if split not in SPLITS + SPLITS_V2:
-        raise ValueError(f"unknown split {split!r}; choose from {SPLITS + SPLITS_V2}")
-    path = (split_dir or SPLIT_DIR) / f"{dataset}_{split}.txt"
+    if split in SPLITS + SPLITS_V2:
+        stem = f"{dataset}_{split}"
+    elif split.rpartition("_")[2] in SPLITS and split.rpartition("_")[0]:
+        stem = split
+    else:
+        raise ValueError(f"unknown split {split!r}; choose from {SPLITS + SPLITS_V2}, "
+                         "<dataset>_<split> (e.g. cmu_test) or parts joined by '+'")
+    path = (split_dir or SPLIT_DIR) / f"{stem}.txt"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no split list (write it with `bpg data split`)")
     lines = path.read_text(encoding="utf-8").splitlines()

@@ -36,10 +36,11 @@ from pathlib import Path
 
 import numpy as np
 
+from .bandai import RetargetError
 from .bvh import BVH, read_bvh
 from .motion import Motion
 from .resample import interpolate_poses, resample_times
-from .rotations import geodesic_angle, matrix_to_quat
+from .rotations import geodesic_angle, matrix_to_quat, quat_to_matrix
 from .skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS, SENSOR_JOINTS
 
 RIG_DIR = Path(__file__).resolve().parent / "rigs"
@@ -89,8 +90,8 @@ _AXES = {"+X": (1, 0, 0), "-X": (-1, 0, 0), "+Y": (0, 1, 0), "-Y": (0, -1, 0),
          "+Z": (0, 0, 1), "-Z": (0, 0, -1)}
 
 
-class RigError(ValueError):
-    """A rig map is malformed, or a BVH file does not fit the rig asked for."""
+class RigError(RetargetError):
+    """A rig map is malformed, or a BVH file does not fit the rig asked for (a ValueError)."""
 
 
 class UnknownRigError(RigError):
@@ -427,6 +428,8 @@ class RetargetInfo:
     dropped: list[str]  # BVH joints not used and not in the map's ignore list
     moving_unmapped: dict[str, float]  # unused joints between mapped ones that rotate: max deg
     offset_spread_m: float  # largest frame-to-frame change of a rest offset (0 if exact)
+    rig_map: RigMap | None = None
+    bind_frames: int = 0  # leading frames in the zero pose (see trim_bind_pose)
 
     @property
     def mapped_joints(self) -> list[int]:
@@ -521,7 +524,8 @@ def retarget_bvh(bvh: BVH, rig: str | os.PathLike | RigMap = "auto",
         bvh_index=list(plan.idx), corrections=corr,
         mapped={JOINT_NAMES[j]: bvh.names[i] for j, i in enumerate(plan.idx) if i >= 0},
         synthesized=[JOINT_NAMES[j] for j in sorted(plan.synth)], dropped=plan.dropped,
-        moving_unmapped=_moving_unmapped(bvh, plan, rot), offset_spread_m=spread)
+        moving_unmapped=_moving_unmapped(bvh, plan, rot), offset_spread_m=spread,
+        rig_map=rig_map, bind_frames=_bind_frames(plan, rot))
     return motion, info
 
 
@@ -559,7 +563,8 @@ def _bandai(bvh: BVH, plan: _Plan, units: str | None, name: str, source: str,
         bvh_index=list(plan.idx), corrections=bandai.corrections(),
         mapped={JOINT_NAMES[j]: bvh.names[i] for j, i in enumerate(plan.idx) if i >= 0},
         synthesized=[JOINT_NAMES[j] for j in sorted(plan.synth)], dropped=plan.dropped,
-        moving_unmapped=_moving_unmapped(bvh, plan, rot), offset_spread_m=0.0)
+        moving_unmapped=_moving_unmapped(bvh, plan, rot), offset_spread_m=0.0,
+        rig_map=plan.rig, bind_frames=_bind_frames(plan, rot))
     return m, info
 
 
@@ -635,12 +640,11 @@ class TPoseCheck:
     worst_bone: str
 
 
-def tpose_check(bvh: BVH, rig: str | os.PathLike | RigMap, units: str | None = None
-                ) -> TPoseCheck:
-    """Pose the file in its rig's T-pose (:func:`tpose_bvh`), retarget it, measure."""
-    _, info = retarget_bvh(bvh, rig, units=units)
+def tpose_check(bvh: BVH, info: RetargetInfo) -> TPoseCheck:
+    """Pose the file in its rig's T-pose (:func:`tpose_bvh`), retarget that frame with the
+    same rig and units (``info`` from :func:`retarget_bvh` of this file), measure."""
     tp = tpose_bvh(bvh, info)
-    m, tinfo = retarget_bvh(tp, rig, units=info.units)
+    m, tinfo = retarget_bvh(tp, info.rig_map or info.rig, units=info.units)
     g, _ = m.global_pose(np.float64)
     dev = {JOINT_NAMES[j]: float(np.degrees(geodesic_angle(g[0, j], np.eye(3))))
            for j in SENSOR_JOINTS}
@@ -675,6 +679,48 @@ def resample_motion(motion: Motion, fps: float) -> Motion:
                                   motion.local_quat.astype(np.float64), t_dst)
     return Motion(quat, pos, motion.offsets, float(fps), motion.source, motion.licence,
                   motion.name)
+
+
+#: A leading frame is a bind pose when every mapped joint is within this many degrees of
+#: the rig's zero pose (a T-pose-like rest no motion passes through).
+BIND_POSE_DEG = 10.0
+#: After a bind pose, leading frames that step (worst joint) more than
+#: max(TRANSIENT_MIN_DEG, TRANSIENT_FACTOR x the clip's 99th-percentile step), within the
+#: first TRIM_WINDOW_S, are the settling transient of the export and are dropped too.
+TRANSIENT_MIN_DEG = 10.0
+TRANSIENT_FACTOR = 2.0
+TRIM_WINDOW_S = 0.5
+
+
+def trim_bind_pose(motion: Motion, info: RetargetInfo) -> tuple[Motion, int]:
+    """Drop leading bind-pose frames (:attr:`RetargetInfo.bind_frames`) and the transient
+    after them; returns (motion, frames dropped). Every CMU clip of
+    ../shared/data/cmu-acrnn starts with one rest frame, then 3-8 frames of 15-35 deg steps
+    at 120 fps. A clip without a bind pose is returned whole."""
+    n = int(info.bind_frames)
+    if n == 0 or motion.num_frames - n < 8:
+        return motion, 0
+    r = quat_to_matrix(motion.local_quat[n:].astype(np.float64))
+    step = np.degrees(geodesic_angle(r[1:], r[:-1]).max(axis=1))  # (T-n-1,) worst joint
+    window = max(1, int(TRIM_WINDOW_S * float(motion.fps)))
+    tail = step[window:] if len(step) > 2 * window else step
+    limit = max(TRANSIENT_MIN_DEG, TRANSIENT_FACTOR * float(np.percentile(tail, 99)))
+    big = np.nonzero(step[:window] > limit)[0]
+    n += 0 if len(big) == 0 else int(big.max()) + 1
+    return Motion(motion.local_quat[n:], motion.root_trans[n:], motion.offsets, motion.fps,
+                  motion.source, motion.licence, motion.name), n
+
+
+def _bind_frames(plan: _Plan, rot: np.ndarray, max_frames: int = 5) -> int:
+    """Leading frames with every mapped joint within BIND_POSE_DEG of the zero pose."""
+    js = [i for i in plan.idx if i >= 0]
+    n = 0
+    for k in range(min(max_frames, len(rot) - 1)):
+        ang = np.degrees(geodesic_angle(rot[k, js], np.eye(3)).max())
+        if ang > BIND_POSE_DEG:
+            break
+        n = k + 1
+    return n
 
 
 def load_bvh_motion(path: str | os.PathLike, rig: str | os.PathLike | RigMap = "auto",

@@ -2,8 +2,9 @@
 
 Inputs (by content, not only by name):
 
-- ``.bvh`` / ``.bvh.gz``: a Bandai Namco Research file (retargeted by :mod:`.bandai`) or an
-  SMPL-22 BVH written by ``--bvh-out``;
+- ``.bvh`` / ``.bvh.gz``: any rig with a rig map (Bandai Namco, CMU Daz / MotionBuilder /
+  3dsMax, Mixamo-style, or ``--rig FILE.json``; retargeted by :mod:`.retarget`, the rig
+  detected by its joint names) or an SMPL-22 BVH written by ``--bvh-out``;
 - a bpg-motion ``.npz`` (:class:`bpg.runtime.motion.Motion`);
 - an ``.npz`` of device poses: ``timestamps`` (T,), ``head``/``left``/``right`` (T, 7)
   [px, py, pz, qw, qx, qy, qz] or (T, 4, 4), optional ``valid`` (T, 3), optional
@@ -54,6 +55,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "replaces a full-body input's own skeleton")
     parser.add_argument("--arm-span", type=float, default=None, metavar="M",
                         help="with --height: fingertip-to-fingertip T-pose span, metres")
+    parser.add_argument("--rig", default="auto",
+                        help="BVH rig: auto (default), a built-in name (bandai, cmu-daz, "
+                             "cmu-motionbuilder, cmu-3dsmax, mixamo) or a rig map .json "
+                             "(docs/own-mocap.md)")
+    from .retarget import UNITS
+
+    parser.add_argument("--units", default=None, choices=sorted(UNITS),
+                        help="BVH length unit (default: detected from the bone lengths)")
 
 
 def missing_extra(modules: tuple[str, ...], extra: str) -> str | None:
@@ -92,19 +101,43 @@ def check_arguments(args: argparse.Namespace) -> str | None:
         return "--arm-span needs --height"
     if not (isinstance(args.threads, int) and 1 <= args.threads <= 256):
         return f"--threads must be in [1, 256], got {args.threads}"
+    if getattr(args, "rig", "auto") != "auto":
+        from .retarget import RigError, get_rig
+
+        try:
+            get_rig(args.rig)
+        except RigError as err:
+            return f"--rig: {err}"
     return None
 
 
-def load_motion_bvh(path: Path) -> Motion:
-    """A BVH file as a Motion: SMPL-named (our writer) or Bandai Namco."""
+def load_motion_bvh(path: Path, rig: str = "auto", units: str | None = None,
+                    notes: list[str] | None = None) -> Motion:
+    """A BVH file as a Motion: SMPL-named (our writer) or any rig with a rig map
+    (:mod:`.retarget`; ``rig`` = "auto", a built-in name or a map file). A line on how it
+    was read (rig, units, fps) is appended to ``notes``."""
     from .bvh import read_bvh, smpl_bvh_to_motion
 
     bvh = read_bvh(path)
-    if all(n in bvh.names for n in JOINT_NAMES):
+    if rig == "auto" and all(n in bvh.names for n in JOINT_NAMES):
         return smpl_bvh_to_motion(bvh)
-    from .bandai import load_bandai
+    from .bandai import source_name
+    from .retarget import describe, detect_rig, get_rig, retarget_bvh, trim_bind_pose
 
-    return load_bandai(path)
+    rig_map = detect_rig(bvh) if rig == "auto" else get_rig(rig)
+    if rig_map.corrections == "bandai":  # the names load_bandai gives
+        dataset, stem = source_name(path)
+        name, source = stem, f"bandai-namco/{dataset}/{Path(path).name}"
+    else:
+        name, source = Path(path).name, str(path)
+    motion, info = retarget_bvh(bvh, rig_map, units=units, name=name, source=source)
+    motion, n_trim = trim_bind_pose(motion, info)
+    if notes is not None:
+        notes.append(f"{path}: {describe(info)}")
+        if n_trim:
+            notes.append(f"{path}: dropped {n_trim} leading frames (a bind pose and the "
+                         "settling transient after it)")
+    return motion
 
 
 def devices_from_motion(motion: Motion) -> dict[str, np.ndarray]:
@@ -116,13 +149,14 @@ def devices_from_motion(motion: Motion) -> dict[str, np.ndarray]:
     return out
 
 
-def load_input(path: Path) -> tuple[dict, Motion | None]:
+def load_input(path: Path, rig: str = "auto", units: str | None = None,
+               notes: list[str] | None = None) -> tuple[dict, Motion | None]:
     """(device poses dict, ground-truth Motion or None) of an input file."""
     if not path.is_file():
         raise RunInputError(f"{path}: no such input file")
     name = path.name.lower()
     if name.endswith(".bvh") or name.endswith(".bvh.gz"):
-        motion = load_motion_bvh(path)
+        motion = load_motion_bvh(path, rig, units, notes)
         return devices_from_motion(motion), motion
     if not name.endswith(".npz"):
         raise RunInputError(f"{path}: unknown input type; expected one of "
@@ -174,7 +208,11 @@ def run(args: argparse.Namespace) -> int:
               "(an ONNX file written by `bpg export`)", file=sys.stderr)
         return 2
     try:
-        dev, truth = load_input(args.input)
+        notes: list[str] = []
+        dev, truth = load_input(args.input, getattr(args, "rig", "auto"),
+                                getattr(args, "units", None), notes)
+        for line in notes:
+            print(line)
         # a full-body input brings its own skeleton: FK on it, as the evaluation does
         est = PoseEstimator(args.model, threads=args.threads,
                             convention=dev.get("convention", "bpg"),
