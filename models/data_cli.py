@@ -108,7 +108,9 @@ def dataset_name(root: Path) -> str:
 
 
 def find_bvh(root: Path) -> list[Path]:
-    """Every ``*.bvh`` / ``*.bvh.gz`` under root, recursively, sorted."""
+    """Every ``*.bvh`` / ``*.bvh.gz`` under root, recursively, sorted (root itself if a file)."""
+    if root.is_file():
+        return [root]
     files = {p for pat in ("*.bvh", "*.bvh.gz") for p in root.rglob(pat) if p.is_file()}
     return sorted(files)
 
@@ -146,6 +148,7 @@ def _check(src: str, rig: str = "auto", units: str | None = None) -> dict:
         tp = tpose_check(bvh, info)
         rec.update(status="ok", frames=bvh.num_frames, err=err, joint=joint, frame=frame,
                    rig=info.rig, how=describe(info), tpose_deg=tp.device_deg,
+                   zero_pose_deg=tp.zero_pose_deg,
                    tpose_bone_deg=tp.worst_bone_deg, tpose_bone=tp.worst_bone)
     except (BVHError, RetargetError, MotionFormatError) as e:
         rec.update(status="bad", error=str(e))
@@ -278,9 +281,11 @@ def run_check_retarget(root: Path, tol_mm: float, workers: int, rig: str = "auto
     if per_file:
         for r in ok:
             dev = ", ".join(f"{k} {v:.1e}" for k, v in r["tpose_deg"].items())
+            zero = ", ".join(f"{k} {v:.1f}" for k, v in r["zero_pose_deg"].items())
             print(f"{r['file']}: FK error {r['err'] * 1e3:.2e} mm ({r['joint']} frame "
                   f"{r['frame']}); T-pose device rotations [deg] {dev}; worst T-pose bone "
-                  f"{r['tpose_bone_deg']:.1e} deg; {r['how']}")
+                  f"{r['tpose_bone_deg']:.1e} deg; zero pose -> T-pose swing [deg] {zero}; "
+                  f"{r['how']}")
     if not ok:
         print("no file could be retargeted", file=sys.stderr)
         return 1

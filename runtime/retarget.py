@@ -638,6 +638,7 @@ class TPoseCheck:
     device_deg: dict[str, float]
     worst_bone_deg: float
     worst_bone: str
+    zero_pose_deg: dict[str, float] = field(default_factory=dict)  # device swing zero -> T
 
 
 def tpose_check(bvh: BVH, info: RetargetInfo) -> TPoseCheck:
@@ -662,7 +663,10 @@ def tpose_check(bvh: BVH, info: RetargetInfo) -> TPoseCheck:
             if a > worst:
                 worst, wname = a, f"{JOINT_NAMES[j]}->{c}"
             break
-    return TPoseCheck(dev, worst, wname)
+    zero = {JOINT_NAMES[j]: float(np.degrees(geodesic_angle(info.corrections[j] @ info.r0.T,
+                                                              np.eye(3))))
+            for j in SENSOR_JOINTS}
+    return TPoseCheck(dev, worst, wname, zero)
 
 
 # ------------------------------------------------------------------------------ loading
