@@ -308,15 +308,16 @@ def _bind(rig: RigMap, bvh: BVH) -> _Plan:
 
 
 def detect_rig(bvh: BVH, rigs: dict[str, RigMap] | None = None) -> RigMap:
-    """The built-in rig whose joints the file has (the most specific one if several fit)."""
+    """The built-in rig whose joints the file has; if several fit, the one that accounts
+    for most of the file's joints (fewest unmapped, un-ignored ones)."""
     rigs = builtin_rigs() if rigs is None else rigs
     fits = []
     for r in rigs.values():
         try:
-            _bind(r, bvh)
+            plan = _bind(r, bvh)
         except RigError:
             continue
-        fits.append((sum(len(v) > 0 for v in r.joints.values()) + len(r.synthesize), r))
+        fits.append((bvh.num_joints - len(plan.dropped), r))
     if not fits:
         shown = ", ".join(bvh.names[:8]) + (", ..." if bvh.num_joints > 8 else "")
         known = "; ".join(f"{r.name} ({r.title})" for r in rigs.values())
