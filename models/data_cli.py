@@ -11,7 +11,7 @@ Subcommands::
 
 The Bandai cache is ``OUT/bandai/<dataset-N>/<stem>.npz`` (``Motion.save``) plus
 ``OUT/bandai/summary.json``; any other BVH folder (``--source bvh``, any rig of
-:mod:`bpg.runtime.retarget`) goes to ``OUT/<dataset>/<sub folder>/<stem>.npz`` plus
+:mod:`bpg.runtime.retarget`) goes to ``OUT/<dataset>/<sub folder>_<stem>.npz`` plus
 ``OUT/<dataset>/summary.json``. See docs/data.md and docs/own-mocap.md.
 """
 
@@ -326,7 +326,7 @@ def run_split_bvh(root: Path, dataset: str, out: Path, seed: int) -> int:
     if not files:
         print(f"{root}: no *.bvh or *.bvh.gz files found", file=sys.stderr)
         return 2
-    parts = splits.assign_by_take([bvh_sequence_name(root, f) for f in files], dataset, seed)
+    parts = splits.assign_by_take([bvh_sequence(root, f) for f in files], dataset, seed)
     for name, seqs in parts.items():
         head = (f"# {dataset} {name}: by take, per sub folder, seed {seed} "
                 f"(bpg data split --source bvh --dataset {dataset})\n")
@@ -340,13 +340,14 @@ def run_split_bvh(root: Path, dataset: str, out: Path, seed: int) -> int:
 
 # ------------------------------------------------------------------ any BVH folder (--source bvh)
 
-def bvh_sequence_name(root: Path, src: Path) -> str:
-    """``<sub folder>/<stem>`` of a file under root (``salsa/01``); sub folders deeper than
-    one level are joined with '_'; a file directly under root is just its stem."""
+def bvh_sequence(root: Path, src: Path) -> tuple[str, str, str]:
+    """(sub folder, file stem, sequence name) of a file under root: ``salsa/01.bvh.gz`` ->
+    ("salsa", "01", "salsa_01"); deeper sub folders are joined with '_'; a file directly
+    under root is just its stem. The cache file is ``OUT/<dataset>/<sequence name>.npz``."""
     rel = Path(src).resolve().relative_to(Path(root).resolve())
     stem = splits.sequence_name(rel.name)
     group = "_".join(rel.parent.parts)
-    return f"{group}/{stem}" if group else stem
+    return group, stem, (f"{group}_{stem}" if group else stem)
 
 
 def _convert_bvh(src: str, dst: str, rig: str, units: str | None, fps: float, name: str,
@@ -395,7 +396,7 @@ def prepare_bvh(root: Path, out: Path, dataset: str, rig: str = "auto",
             previous = {}
     jobs, records, claimed = [], [], {}
     for src in files:
-        seq = bvh_sequence_name(root, src)
+        _, _, seq = bvh_sequence(root, src)
         dst = base / f"{seq}.npz"
         key = str(dst.relative_to(out))
         if dst in claimed:
@@ -419,7 +420,7 @@ def prepare_bvh(root: Path, out: Path, dataset: str, rig: str = "auto",
     worst = max(ok, key=lambda r: r["retarget_err_m"]) if ok else None
     per_group: dict[str, int] = {}
     for r in ok:
-        g = bvh_sequence_name(root, Path(r["file"])).rpartition("/")[0] or "."
+        g = bvh_sequence(root, Path(r["file"]))[0] or "."
         per_group[g] = per_group.get(g, 0) + 1
     summary = {
         "source": "bvh",

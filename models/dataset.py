@@ -109,9 +109,10 @@ def bvh_dataset_dirs(root: Path) -> list[Path]:
 
 def find_motion_files(data_dir: str | os.PathLike, stems: Sequence[str] | None) -> list[Path]:
     """Motion files of the cache: Bandai (``<data>/bandai/<dataset-N>/<stem>.npz``) and any
-    BVH dataset prepared next to it (``<data>/cmu/<folder>/<stem>.npz``).
+    BVH dataset prepared next to it (``<data>/cmu/<stem>.npz``, ``bpg data prepare --source
+    bvh``).
 
-    ``stems`` selects files by stem or by ``<folder>/<stem>`` (``dataset-1/x``, ``salsa/01``);
+    ``stems`` selects files by stem or by ``<folder>/<stem>`` (``dataset-1/x``, ``cmu/salsa_01``);
     ``None`` takes every file. Listed stems that are absent are skipped (the project owner
     keeps some files aside); if none is found a FileNotFoundError says where we looked.
     """

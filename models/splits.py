@@ -127,31 +127,31 @@ TAKE_TEST_FRACTION = 0.20
 TAKE_VAL_FRACTION = 0.10
 
 
-def take_of(name: str, dataset: str) -> str:
-    """The take a sequence ``<folder>/<stem>`` belongs to.
+def take_of(group: str, stem: str, dataset: str) -> str:
+    """The take a recording (sub folder ``group``, file stem) belongs to, as ``group/stem``.
 
     CMU (../shared/data/cmu-acrnn/README.md): salsa NN and salsa NN+15 are the two dancers
-    of one take (CMU subjects 60 and 61), so ``salsa/16`` -> ``salsa/01``. Every other
-    sequence is its own take.
+    of one take (CMU subjects 60 and 61), so salsa 16 -> ``salsa/01``. Every other recording
+    is its own take.
     """
-    group, _, stem = name.rpartition("/")
     if dataset.startswith("cmu") and group == "salsa" and stem.isdigit() and int(stem) > 15:
-        return f"{group}/{int(stem) - 15:0{len(stem)}d}"
-    return name
+        stem = f"{int(stem) - 15:0{len(stem)}d}"
+    return f"{group}/{stem}"
 
 
-def assign_by_take(names: list[str], dataset: str, seed: int = SEED) -> dict[str, list[str]]:
-    """Sequences ``<folder>/<stem>`` per split, whole takes at a time, per folder.
+def assign_by_take(items: list[tuple[str, str, str]], dataset: str,
+                   seed: int = SEED) -> dict[str, list[str]]:
+    """Sequence names per split, whole takes at a time, per sub folder.
 
-    In each folder the takes are ordered by a seeded hash of (dataset, take); the first
+    ``items`` are (sub folder, file stem, sequence name). In each sub folder the takes
+    (:func:`take_of`) are ordered by a seeded hash of (dataset, take); the first
     ``round(TAKE_TEST_FRACTION * n)`` (at least 1) go to test, the next
-    ``round(TAKE_VAL_FRACTION * n)`` (at least 1) to val, the rest to train. Folders with
+    ``round(TAKE_VAL_FRACTION * n)`` (at least 1) to val, the rest to train. Sub folders with
     fewer than 3 takes go to train.
     """
     takes: dict[str, dict[str, list[str]]] = {}
-    for n in sorted(set(names)):
-        t = take_of(n, dataset)
-        takes.setdefault(t.rpartition("/")[0], {}).setdefault(t, []).append(n)
+    for group, stem, seq in sorted(set(items)):
+        takes.setdefault(group, {}).setdefault(take_of(group, stem, dataset), []).append(seq)
     out: dict[str, list[str]] = {s: [] for s in SPLITS}
     for _group, by_take in sorted(takes.items()):
         order = sorted(by_take, key=lambda t: _unit(seed, f"{dataset}-take", t))

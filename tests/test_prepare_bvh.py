@@ -39,11 +39,11 @@ def test_prepare_bvh_writes_motion_files(gen_root: Path, tmp_path: Path, capsys)
     text = capsys.readouterr()
     assert "cmu: 2 sequences" in text.out and "skipped 1" in text.out
     assert "02.bvh" in text.err
-    m = Motion.load(out / "cmu" / "salsa" / "01.npz")
-    assert m.fps == 30.0 and m.name == "salsa/01" and m.source == "cmu/salsa/01.bvh"
+    m = Motion.load(out / "cmu" / "salsa_01.npz")
+    assert m.fps == 30.0 and m.name == "salsa_01" and m.source == "cmu/salsa/01.bvh"
     assert m.licence == data_cli.CMU_ACKNOWLEDGEMENT and "mocap.cs.cmu.edu" in m.licence
     assert m.num_frames == int(24 / 120 * 30) + 1  # 25 frames at 120 fps -> 0.2 s at 30 fps
-    mb = Motion.load(out / "cmu" / "mb" / "a.npz")
+    mb = Motion.load(out / "cmu" / "mb_a.npz")
     assert mb.num_frames == int(24 / 60 * 30) + 1
     s = json.loads((out / "cmu" / "summary.json").read_text())
     assert s["source"] == "bvh" and s["rigs"] == ["cmu-daz", "cmu-motionbuilder"]
@@ -60,8 +60,13 @@ def test_prepare_bvh_writes_motion_files(gen_root: Path, tmp_path: Path, capsys)
     bandai.mkdir(parents=True)
     Motion(m.local_quat, m.root_trans, m.offsets, 30.0, name="x").save(bandai / "x.npz")
     every = find_motion_files(out, None)
-    assert {f"{f.parent.name}/{f.stem}" for f in every} == {"dataset-1/x", "salsa/01", "mb/a"}
-    assert find_motion_files(out, ["salsa/01"]) == [out / "cmu" / "salsa" / "01.npz"]
+    assert {f"{f.parent.name}/{f.stem}" for f in every} == {"dataset-1/x", "cmu/salsa_01",
+                                                            "cmu/mb_a"}
+    assert find_motion_files(out, ["salsa_01"]) == [out / "cmu" / "salsa_01.npz"]
+    assert find_motion_files(out, ["cmu/mb_a"]) == [out / "cmu" / "mb_a.npz"]
+    # the per-domain evaluation sees one "cmu" domain
+    assert {splits.domain_of(f"{f.parent.name}/{f.stem}") for f in every} == {"dataset-1",
+                                                                              "cmu"}
     assert find_motion_files(out, ["x"]) == [bandai / "x.npz"]
 
 
@@ -70,7 +75,7 @@ def test_prepare_bvh_unknown_licence_is_said(gen_root: Path, tmp_path: Path, cap
     assert bpg_main(["data", "prepare", "--source", "bvh", "--root", str(root), "--out",
                      str(tmp_path / "c"), "--workers", "1"]) == 0
     assert "no --licence given" in capsys.readouterr().err
-    assert Motion.load(tmp_path / "c" / "studio" / "mb" / "a.npz").licence.startswith("unknown")
+    assert Motion.load(tmp_path / "c" / "studio" / "mb_a.npz").licence.startswith("unknown")
 
 
 def test_check_retarget_any_rig(gen_root: Path, tmp_path: Path, capsys) -> None:
@@ -93,23 +98,25 @@ def test_check_retarget_any_rig(gen_root: Path, tmp_path: Path, capsys) -> None:
 
 
 def test_take_rule_keeps_salsa_pairs() -> None:
-    assert splits.take_of("salsa/16", "cmu") == "salsa/01"
-    assert splits.take_of("salsa/30", "cmu") == "salsa/15"
-    assert splits.take_of("salsa/07", "cmu") == "salsa/07"
-    assert splits.take_of("indian/16", "cmu") == "indian/16"
-    assert splits.take_of("salsa/16", "other") == "salsa/16"
-    names = [f"salsa/{i:02d}" for i in range(1, 31)] + [f"indian/{i:02d}" for i in range(1, 8)]
-    parts = splits.assign_by_take(names, "cmu")
+    assert splits.take_of("salsa", "16", "cmu") == "salsa/01"
+    assert splits.take_of("salsa", "30", "cmu") == "salsa/15"
+    assert splits.take_of("salsa", "07", "cmu") == "salsa/07"
+    assert splits.take_of("indian", "16", "cmu") == "indian/16"
+    assert splits.take_of("salsa", "16", "other") == "salsa/16"
+    items = [("salsa", f"{i:02d}", f"salsa_{i:02d}") for i in range(1, 31)]
+    items += [("indian", f"{i:02d}", f"indian_{i:02d}") for i in range(1, 8)]
+    names = [q for _, _, q in items]
+    parts = splits.assign_by_take(items, "cmu")
     side = {n: k for k, v in parts.items() for n in v}
     assert sorted(side) == sorted(names)
     for i in range(1, 16):
-        assert side[f"salsa/{i:02d}"] == side[f"salsa/{i + 15:02d}"]
+        assert side[f"salsa_{i:02d}"] == side[f"salsa_{i + 15:02d}"]
     for group in ("salsa", "indian"):
         assert {side[n] for n in names if n.startswith(group)} == {"train", "val", "test"}
     # whole takes per side: adding or removing a partner moves nothing else
-    less = splits.assign_by_take([n for n in names if n != "salsa/30"], "cmu")
+    less = splits.assign_by_take([t for t in items if t[2] != "salsa_30"], "cmu")
     assert {n: k for k, v in less.items() for n in v} == {
-        n: k for n, k in side.items() if n != "salsa/30"}
+        n: k for n, k in side.items() if n != "salsa_30"}
 
 
 def test_committed_cmu_split() -> None:
@@ -117,7 +124,8 @@ def test_committed_cmu_split() -> None:
     lists = {k: splits.load_split(f"cmu_{k}") for k in splits.SPLITS}
     every = [n for v in lists.values() for n in v]
     assert len(every) == len(set(every)) == 43
-    assert lists == splits.assign_by_take(every, "cmu")
+    items = [(n.rpartition("_")[0], n.rpartition("_")[2], n) for n in every]
+    assert lists == splits.assign_by_take(items, "cmu")
     assert len(lists["test"]) >= 6 and len(lists["val"]) >= 3
     both = splits.load_split("train+cmu_train")
     assert both[: len(splits.load_split("train"))] == splits.load_split("train")
@@ -127,7 +135,7 @@ def test_committed_cmu_split() -> None:
         splits.load_split("cmu")
     files = sorted(CMU.rglob("*.bvh.gz"))
     if files:  # the lists name exactly the clips present
-        assert sorted(every) == sorted(data_cli.bvh_sequence_name(CMU, f) for f in files)
+        assert sorted(every) == sorted(data_cli.bvh_sequence(CMU, f)[2] for f in files)
 
 
 def test_split_command_writes_lists(gen_root: Path, tmp_path: Path) -> None:
@@ -136,4 +144,4 @@ def test_split_command_writes_lists(gen_root: Path, tmp_path: Path) -> None:
     assert rc == 0
     got = {k: splits.load_split(f"cmu_{k}", split_dir=tmp_path / "s") for k in splits.SPLITS}
     # folders with fewer than 3 takes are not split: everything trains
-    assert got == {"train": ["mb/a", "salsa/01", "salsa/02"], "val": [], "test": []}
+    assert got == {"train": ["mb_a", "salsa_01", "salsa_02"], "val": [], "test": []}
