@@ -28,7 +28,7 @@ import numpy as np
 import onnx
 import torch
 from bpg.runtime.io_utils import atomic_write_bytes
-from bpg.runtime.metadata import BANDAI_LICENCE, ModelMetadata
+from bpg.runtime.metadata import ModelMetadata, licence_for
 from torch import nn
 
 from .checks import check_model
@@ -108,7 +108,7 @@ def metadata_from_checkpoint(
         fps=float(ckpt["fps"]),
         rest_offsets=rest.tolist(),
         training_data=training,
-        licence=BANDAI_LICENCE,
+        licence=licence_for(training),
         metrics=_jsonable(metrics),
         normalization=_jsonable(ckpt.get("normalization") or {}),
         weights_sha256=weights_sha256(model.state_dict()),

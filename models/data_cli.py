@@ -29,6 +29,7 @@ import numpy as np
 from bpg.runtime.bandai import RetargetError, retarget, retarget_error, source_name
 from bpg.runtime.bvh import BVHError, read_bvh
 from bpg.runtime.io_utils import atomic_write_text
+from bpg.runtime.metadata import CMU_ACKNOWLEDGEMENT
 from bpg.runtime.motion import MotionFormatError
 from bpg.runtime.retarget import (
     UNITS,
@@ -45,12 +46,6 @@ from bpg.runtime.retarget import (
 from . import splits
 
 DEFAULT_BANDAI_ROOT = "../shared/data/bandai-namco-motion"
-#: The acknowledgement the CMU Graphics Lab Motion Capture Database asks for
-#: (../shared/data/cmu-acrnn/README.md); stored as the licence of every CMU motion file.
-CMU_ACKNOWLEDGEMENT = (
-    "CMU Graphics Lab Motion Capture Database: The data used in this project was obtained "
-    "from mocap.cs.cmu.edu. The database was created with funding from NSF EIA-0196217."
-)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -46,6 +46,20 @@ BANDAI_LICENCE = (
     f"Trained on the {BANDAI_ATTRIBUTION}. Non-commercial use only "
     "(https://creativecommons.org/licenses/by-nc/4.0/)."
 )
+#: The acknowledgement the CMU Graphics Lab Motion Capture Database asks for
+#: (../shared/data/cmu-acrnn/README.md): in every CMU motion file and CMU-trained model.
+CMU_ACKNOWLEDGEMENT = (
+    "CMU Graphics Lab Motion Capture Database: The data used in this project was obtained "
+    "from mocap.cs.cmu.edu. The database was created with funding from NSF EIA-0196217."
+)
+
+
+def licence_for(training_data: str) -> str:
+    """A model's licence text: the Bandai terms, plus the CMU acknowledgement when its
+    training data (the checkpoint's description, which names the split) includes CMU."""
+    if "cmu" in str(training_data).lower():
+        return f"{BANDAI_LICENCE} Also trained on CMU data. {CMU_ACKNOWLEDGEMENT}"
+    return BANDAI_LICENCE
 
 
 #: Longest metadata value read, characters; deepest JSON nesting; window and fps ranges;

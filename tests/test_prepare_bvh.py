@@ -145,3 +145,13 @@ def test_split_command_writes_lists(gen_root: Path, tmp_path: Path) -> None:
     got = {k: splits.load_split(f"cmu_{k}", split_dir=tmp_path / "s") for k in splits.SPLITS}
     # folders with fewer than 3 takes are not split: everything trains
     assert got == {"train": ["mb_a", "salsa_01", "salsa_02"], "val": [], "test": []}
+
+
+def test_cmu_trained_model_carries_the_acknowledgement() -> None:
+    """The exported model's licence (bpg.licence) adds CMU's sentence when CMU was trained on."""
+    from bpg.runtime.metadata import BANDAI_LICENCE, CMU_ACKNOWLEDGEMENT, licence_for
+
+    bandai_only = "cache split 'train_v2': 2407 sequences, 324230 frames at 30 fps"
+    both = "cache split 'train_v2+cmu_train': 2437 sequences, 340701 frames at 30 fps"
+    assert licence_for(bandai_only) == BANDAI_LICENCE
+    assert licence_for(both).startswith(BANDAI_LICENCE) and CMU_ACKNOWLEDGEMENT in licence_for(both)
