@@ -374,15 +374,18 @@ def _rig_frame(plan: _Plan, bvh: BVH, z: np.ndarray) -> np.ndarray:
         raise RigError(f"{bvh.path}: zero pose has the head on the pelvis or the hips on "
                        "one point; give the rig map \"axes\"")
     up = up / np.linalg.norm(up)
-    left = left - (left @ up) * up
-    left /= np.linalg.norm(left)
+    side = left - (left @ up) * up
+    if np.linalg.norm(side) < 1e-3 * np.linalg.norm(left):
+        raise RigError(f"{bvh.path}: zero pose has the hips in line with the spine; give the "
+                       "rig map \"axes\"")
+    left = side / np.linalg.norm(side)
     r = np.stack([left, up, np.cross(left, up)])
     # snap to the nearest signed permutation with det +1 (rig axes are axis-aligned)
     snapped = np.zeros((3, 3))
     for row in range(3):
         k = int(np.argmax(np.abs(r[row])))
         snapped[row, k] = np.sign(r[row, k])
-    if abs(np.linalg.det(snapped) - 1.0) > 1e-9:
+    if not abs(np.linalg.det(snapped) - 1.0) < 1e-9:
         raise RigError(f"{bvh.path}: cannot tell the rig's up and left axes from its zero "
                        "pose; give the rig map \"axes\"")
     return snapped

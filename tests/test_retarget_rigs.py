@@ -265,3 +265,43 @@ def test_bpg_run_real_cmu(tmp_path: Path, capsys, model: Path) -> None:
                  "--out", str(tmp_path / "p.npz")]) == 0
     out = capsys.readouterr().out
     assert "rig cmu-daz, units cm" in out and "dropped" in out
+
+
+def test_odd_rigs_give_typed_errors_or_finite_motion() -> None:
+    """Zeroed / rescaled / mirrored offsets, renamed joints, huge angles, other channel
+    orders: a typed error or a finite Motion, never another exception or a warning."""
+    import random
+    import warnings
+
+    from bpg.runtime.bvh import BVHError
+    from bpg.runtime.motion import MotionFormatError
+
+    rng = random.Random(15)
+    texts = [generate(f(), 4, seed=i).text for i, f in enumerate(FAMILIES.values())]
+    outcomes = {"ok": 0, "typed": 0}
+    for _ in range(60):
+        lines = rng.choice(texts).split("\n")
+        op, k = rng.randrange(4), rng.choice([0.0, 1e-6, 1e6, -1.0])
+        for i, ln in enumerate(lines):
+            toks = ln.split()
+            if op == 0 and toks[:1] == ["OFFSET"] and rng.random() < 0.4:
+                lines[i] = " ".join(["OFFSET"] + [repr(float(x) * k) for x in toks[1:]])
+            elif op == 1 and toks[:1] == ["JOINT"] and rng.random() < 0.2:
+                lines[i] = ln + "X"
+            elif op == 2 and toks and toks[0][0] in "-0123456789" and rng.random() < 0.3:
+                lines[i] = " ".join(repr(float(x) * 1e4) for x in toks)
+            elif op == 3 and "Zrotation Xrotation Yrotation" in ln:
+                lines[i] = ln.replace("Zrotation Xrotation Yrotation",
+                                      "Xrotation Zrotation Yrotation")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            try:
+                bvh = parse_bvh("\n".join(lines), "odd.bvh")
+                m, info = retarget.retarget_bvh(bvh)
+                retarget.retarget_error(bvh, m, info)
+                retarget.tpose_check(bvh, info)
+                assert np.isfinite(m.local_quat).all() and np.isfinite(m.offsets).all()
+                outcomes["ok"] += 1
+            except (BVHError, retarget.RigError, MotionFormatError):
+                outcomes["typed"] += 1
+    assert outcomes["ok"] > 0 and outcomes["typed"] > 0
