@@ -27,7 +27,7 @@ train() {  # name out samples [extra...]: start, or resume a killed run
 
 if [[ $STAGE == all || $STAGE == data ]]; then
   $B data prepare --source bandai --root "$ROOT" --out cache
-  $B data check-retarget --root "$ROOT"
+  $B data check-retarget --root "$ROOT" --summary-only
 fi
 
 if [[ $STAGE == all || $STAGE == train ]]; then
