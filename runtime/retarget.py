@@ -319,11 +319,11 @@ def detect_rig(bvh: BVH, rigs: dict[str, RigMap] | None = None) -> RigMap:
             continue
         fits.append((bvh.num_joints - len(plan.dropped), r))
     if not fits:
-        shown = ", ".join(bvh.names[:8]) + (", ..." if bvh.num_joints > 8 else "")
-        known = "; ".join(f"{r.name} ({r.title})" for r in rigs.values())
+        shown = ", ".join(n[:24] for n in bvh.names[:6]) + (", ..." if bvh.num_joints > 6
+                                                            else "")
         raise UnknownRigError(
-            f"{bvh.path}: unknown BVH rig (joints {shown}). Known rigs: {known}. "
-            f"Write a rig map for it and pass --rig FILE.json: see {DOCS_HINT}")
+            f"{bvh.path}: unknown BVH rig. Known rigs: {', '.join(rigs)}. Write a rig map "
+            f"for it and pass --rig FILE.json: see {DOCS_HINT}. Its joints: {shown}")
     fits.sort(key=lambda x: -x[0])
     return fits[0][1]
 

@@ -18,6 +18,7 @@ from _rig_synth import FAMILIES, generate
 from bpg.runtime import bandai, retarget
 from bpg.runtime.bvh import parse_bvh, read_bvh
 from bpg.runtime.cli import main
+from bpg.runtime.motion import MotionFormatError
 from bpg.runtime.rotations import geodesic_angle
 from bpg.runtime.skeleton import JOINT_NAMES, SENSOR_JOINTS
 from tiny_onnx import save_tiny_model
@@ -92,8 +93,12 @@ def test_units_follow_the_file() -> None:
     bvh = parse_bvh(generate(fam).text, "tiny.bvh")
     with pytest.raises(retarget.UnitError, match="--units"):
         retarget.retarget_bvh(bvh)
-    _, info = retarget.retarget_bvh(bvh, units="mm")
-    assert info.units == "mm" and info.size_m == pytest.approx(1.42 * 1e-3 / 1e-5, rel=0.01)
+    with pytest.raises(MotionFormatError, match="units must be metres"):  # a 142 m body
+        retarget.retarget_bvh(bvh, units="mm")
+    inch = parse_bvh(generate(dataclasses.replace(fam, unit="in", scale=0.0254)).text, "i.bvh")
+    assert retarget.retarget_bvh(inch)[1].units == "in"
+    _, info = retarget.retarget_bvh(inch, units="cmu")  # the override wins
+    assert info.units == "cmu" and info.size_m == pytest.approx(1.42 / 0.45, rel=0.01)
 
 
 def test_resampled_to_the_model_rate(tmp_path: Path) -> None:
@@ -274,7 +279,6 @@ def test_odd_rigs_give_typed_errors_or_finite_motion() -> None:
     import warnings
 
     from bpg.runtime.bvh import BVHError
-    from bpg.runtime.motion import MotionFormatError
 
     rng = random.Random(15)
     texts = [generate(f(), 4, seed=i).text for i, f in enumerate(FAMILIES.values())]
