@@ -18,6 +18,7 @@ H="--set canonical_heading=true --set standardize=true"
 B="$H --set aux_head=false"
 D="$B --set joint_head=true --set res_blocks=2"
 AUG="yaw,mirror,proportions,mounting,speed"
+CMU="--train-split train_v2+cmu_train --val-split val_v2+cmu_val"  # Bandai + CMU (issue #15)
 variant() {  # name -> "config flags..."
   case $1 in
     edge) echo "edge" ;;
@@ -30,6 +31,8 @@ variant() {  # name -> "config flags..."
     edge-hs-noaux-bal) echo "edge $B --sampler balanced" ;;
     edge-hs-noaux-aug) echo "edge $B --augment $AUG" ;;
     edge-hs-noaux-bal-aug) echo "edge $B --sampler balanced --augment $AUG" ;;
+    edge-hs-noaux-bal-cmu) echo "edge $B --sampler balanced $CMU" ;;
+    edge-hs-noaux-bal-aug-cmu) echo "edge $B --sampler balanced --augment $AUG $CMU" ;;
     avatarposer) echo "avatarposer --amp bf16" ;;
     avatarposer-hs) echo "avatarposer $H --amp bf16" ;;
     *) return 1 ;;
@@ -37,7 +40,8 @@ variant() {  # name -> "config flags..."
 }
 ALL=(edge edge-hs edge-hs-noaux edge-hs-noaux-jh2 edge-hs-noaux-jh2-nl-skip
      edge-hs-noaux-jh2-c36d96 edge-hs-noaux-jh2-lowdrop edge-hs-noaux-bal edge-hs-noaux-aug
-     edge-hs-noaux-bal-aug avatarposer avatarposer-hs)
+     edge-hs-noaux-bal-aug edge-hs-noaux-bal-cmu edge-hs-noaux-bal-aug-cmu avatarposer
+     avatarposer-hs)
 [ $# -gt 0 ] && ALL=("$@")
 
 run_one() {  # out config flags...
@@ -45,10 +49,12 @@ run_one() {  # out config flags...
   [ -f "$out/summary.json" ] && return 0
   mkdir -p "$out"
   local mode=(--samples "$SAMPLES"); [ -f "$out/last.pt" ] && mode=(--resume)
+  local splits=(--train-split "$TRAIN_SPLIT" --val-split "$VAL_SPLIT")
+  [[ " $* " == *" --train-split "* ]] && splits=()  # the variant names its own
   # shellcheck disable=SC2086
   bpg train --config "$cfg" "$@" --data "$DATA" --out "$out" "${mode[@]}" \
     --threads 1 --no-progress --val-every 100 --val-samples 2048 --ckpt-every 100 \
-    --train-split "$TRAIN_SPLIT" --val-split "$VAL_SPLIT" $EXTRA >>"$out/train.log" 2>&1 \
+    "${splits[@]}" $EXTRA >>"$out/train.log" 2>&1 \
     && echo "done $out" || echo "FAILED $out (see $out/train.log)"
 }
 export -f run_one
