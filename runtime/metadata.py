@@ -15,7 +15,9 @@ structured values are JSON. Keys (all prefixed ``bpg.``):
 ``bpg.joint_names``    JSON list of the 22 joint names
 ``bpg.parents``        JSON list of the 22 parents
 ``bpg.rest_offsets``   JSON 22x3 list, metres: the default rest skeleton for FK
-``bpg.input_name`` / ``bpg.output_name``  graph input (1, window, 54) and output (1, 22, 6)
+``bpg.input_name`` / ``bpg.output_name``  the device-window input ``poses`` (1, window + 2,
+                       3, 7) and the first output ``local_quat`` (1, 22, 4) of the one-graph
+                       file (all inputs and outputs: ``bpg.runtime.posegraph``)
 ``bpg.rotation_repr``  "6d_first_two_columns_gram_schmidt"
 ``bpg.normalization``  JSON object of normalisation constants, or "{}" if none
 ``bpg.training_data``  free text: dataset(s) and split
@@ -37,7 +39,9 @@ import numpy as np
 from .features import FEATURE_DIM, FEATURE_LAYOUT
 from .skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS, SENSOR_JOINTS, SENSOR_NAMES
 
-SCHEMA_VERSION = 1
+#: 2 = one-graph files (device window + rest skeleton in, body out; docs/export.md). Schema 1
+#: files (features (1, W, 54) in, rot6d out) are refused with a message to re-export.
+SCHEMA_VERSION = 2
 PREFIX = "bpg."
 BANDAI_ATTRIBUTION = (
     "Bandai-Namco-Research-Motiondataset, \u00a9 Bandai Namco Research Inc., CC BY-NC 4.0"
@@ -117,8 +121,8 @@ class ModelMetadata:
     git_commit: str = ""
     export_date: str = ""
     precision: str = "fp32"
-    input_name: str = "features"
-    output_name: str = "rot6d"
+    input_name: str = "poses"
+    output_name: str = "local_quat"
     schema_version: int = SCHEMA_VERSION
     sensors: list[str] = field(default_factory=lambda: list(SENSOR_NAMES))
     sensor_joints: list[int] = field(default_factory=lambda: list(SENSOR_JOINTS))
@@ -171,6 +175,13 @@ class ModelMetadata:
 
     def validate(self) -> None:
         """Check this runtime can run the model; raise MetadataError saying what differs."""
+        if _is_int(self.schema_version) and self.schema_version == 1:
+            raise MetadataError(
+                "model file is in the schema-1 format (features (1, W, 54) -> rot6d), which "
+                "this runtime no longer runs: re-export it with `bpg export CHECKPOINT` (the "
+                "checkpoint of a shipped schema-1 file can be recovered with "
+                "`python -m bpg.export.recover_checkpoint`, docs/export.md)"
+            )
         if not _is_int(self.schema_version) or self.schema_version != SCHEMA_VERSION:
             raise MetadataError(f"model metadata schema {str(self.schema_version)[:40]}, "
                                 f"this runtime reads {SCHEMA_VERSION}")
@@ -205,5 +216,11 @@ class ModelMetadata:
                 raise MetadataError(f"model metadata {name!r} must be 1 to 256 characters")
 
     @property
-    def input_shape(self) -> tuple[int, int, int]:
+    def input_shape(self) -> tuple[int, int, int, int]:
+        """Shape of the ``poses`` input: (1, window + 2, 3 sensors, 7)."""
+        return (1, int(self.window) + 2, len(SENSOR_NAMES), 7)
+
+    @property
+    def feature_shape(self) -> tuple[int, int, int]:
+        """Shape of the network's feature window inside the graph (1, window, 54)."""
         return (1, int(self.window), FEATURE_DIM)
