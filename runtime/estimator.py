@@ -33,15 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
+from . import posegraph as pg
 from .conventions import Calibration, Convention, get_convention
-from .features import (
-    FEATURE_DIM,
-    canonicalize_window,
-    canonicalize_window_inplace,
-    frame_features,
-    frame_features_into,
-)
-from .kinematics import LevelFK, forward_kinematics, rest_positions
+from .kinematics import rest_positions
 from .metadata import MetadataError, ModelMetadata
 from .resample import TimestampError, check_timestamps, interpolate_poses
 from .rotations import (
@@ -49,14 +43,12 @@ from .rotations import (
     matrix_to_6d,
     matrix_to_quat,
     matrix_to_quat_1,
-    matrix_to_quat_n,
     orthonormality_error,
     quat_slerp,
     quat_slerp_1,
     quat_to_matrix,
     quat_to_matrix_1,
     sixd_to_matrix,
-    sixd_to_matrix_n,
     yaw_matrix,
 )
 from .skeleton import NUM_JOINTS, SENSOR_JOINTS
@@ -307,6 +299,11 @@ class _TrackingFilter:
 
     def __init__(self, offsets: np.ndarray, policy: TrackingPolicy) -> None:
         self.policy = policy
+        self.set_offsets(offsets)
+        self.reset()
+
+    def set_offsets(self, offsets: np.ndarray) -> None:
+        """Default head and neutral arm poses of the rest skeleton ``offsets``."""
         rest = rest_positions(offsets)
         head = rest[SENSOR_JOINTS[HEAD]]
         self.default_head = (np.eye(3), np.array([0.0, head[1] - rest[:, 1].min(), 0.0]))
@@ -317,7 +314,6 @@ class _TrackingFilter:
             pos = rest[sh] - head + np.array([0.0, -arm, 0.0])
             c, s = np.cos(angle), np.sin(angle)  # hanging arm: the T-pose arm turned about Z
             self.neutral[side] = (np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), pos)
-        self.reset()
 
     def reset(self) -> None:
         self.last_head: tuple[np.ndarray, np.ndarray] | None = None
@@ -506,25 +502,30 @@ def _load_session(path: Path, threads: int, spinning: bool):
         raise ModelLoadError(f"{path}: {e}") from e
     ins = {i.name: i for i in sess.get_inputs()}
     outs = {o.name: o for o in sess.get_outputs()}
-    if meta.input_name not in ins or len(ins) != 1:
-        raise ModelLoadError(f"{path}: graph inputs {list(ins)} != [{meta.input_name!r}]")
-    if meta.output_name not in outs:
-        raise ModelLoadError(f"{path}: graph has no output {meta.output_name!r} ({list(outs)})")
-    for name, got, want in ((meta.input_name, ins[meta.input_name].shape, meta.input_shape),
-                            (meta.output_name, outs[meta.output_name].shape, (1, NUM_JOINTS, 6))):
+    want_in = pg.graph_inputs(int(meta.window))
+    if set(ins) != set(want_in):
+        raise ModelLoadError(f"{path}: graph inputs {sorted(ins)} != {sorted(want_in)}")
+    want_out = pg.graph_outputs()
+    missing = sorted(set(want_out) - set(outs))
+    if missing:
+        raise ModelLoadError(f"{path}: graph lacks the outputs {missing} ({sorted(outs)})")
+    for name, got, want in ([(n, ins[n].shape, s) for n, s in want_in.items()]
+                            + [(n, outs[n].shape, s) for n, s in want_out.items()]):
         mismatch = len(got) != len(want) or any(
-            isinstance(g, int) and g != w for g, w in zip(got, want, strict=False))
+            not isinstance(g, int) or g != w for g, w in zip(got, want, strict=False))
         if mismatch:
             raise ModelLoadError(f"{path}: {name!r} has shape {got}, expected {list(want)}")
     # one inference at load: a file whose weights are corrupt but still parse fails here,
     # with a typed error, instead of inside the first step(); it also warms the session up
+    feeds = {pg.INPUT_POSES: np.zeros(want_in[pg.INPUT_POSES], np.float32),
+             pg.INPUT_REST: np.asarray(meta.rest_offsets, np.float32)}
+    feeds[pg.INPUT_POSES][..., 3] = 1.0
     ro = ort.RunOptions()
     timer = threading.Timer(LOAD_RUN_TIMEOUT_S, lambda: setattr(ro, "terminate", True))
     timer.daemon = True
     timer.start()
     try:
-        out = sess.run([meta.output_name],
-                       {meta.input_name: np.zeros(meta.input_shape, dtype=np.float32)}, ro)[0]
+        out = sess.run(list(want_out), feeds, ro)
     except Exception as e:  # onnxruntime's own exception types
         if ro.terminate:
             raise ModelLoadError(f"{path}: one inference did not finish within "
@@ -534,9 +535,16 @@ def _load_session(path: Path, threads: int, spinning: bool):
                              f"({type(e).__name__}: {str(e).strip()[:300]})") from e
     finally:
         timer.cancel()
-    if np.shape(out) != (1, NUM_JOINTS, 6):
-        raise ModelLoadError(f"{path}: output has shape {np.shape(out)}, expected (1, 22, 6)")
+    for name, arr in zip(want_out, out, strict=True):
+        if np.shape(arr) != want_out[name]:
+            raise ModelLoadError(f"{path}: output {name!r} has shape {np.shape(arr)}, "
+                                 f"expected {want_out[name]}")
     return sess, meta
+
+
+#: Largest accepted distance of a timestamp from the stream start, in model ticks (~1000
+#: years at 30 fps): beyond it tick arithmetic loses integer precision.
+MAX_TICKS = 2**50
 
 
 class PoseEstimator:
@@ -546,7 +554,7 @@ class PoseEstimator:
                  spinning: bool = False,
                  convention: str | Convention = "bpg", calibration: Calibration | None = None,
                  rest_offsets: np.ndarray | None = None,
-                 tracking: TrackingPolicy | None = None) -> None:
+                 tracking: TrackingPolicy | None = None, io_binding: bool = True) -> None:
         if not (isinstance(threads, int) and 1 <= threads <= 256):
             raise ValueError(f"threads must be an int in [1, 256], got {threads!r}")
         if model_path is None:
@@ -557,22 +565,59 @@ class PoseEstimator:
         self._session, self.metadata = _load_session(self.model_path, threads, spinning)
         self.convention = get_convention(convention)
         self.calibration = calibration or Calibration.for_convention(self.convention)
-        off = self.metadata.rest_offsets if rest_offsets is None else rest_offsets
-        off = _check_rest_offsets(off)
-        self.rest_offsets = off
-        self._feat_scale = _feature_scale(off, self.metadata.rest_offsets)
         self.tracking = tracking or TrackingPolicy()
         self.fps = float(self.metadata.fps)
         self.window = int(self.metadata.window)
-        self._in_name = self.metadata.input_name
-        self._out_name = self.metadata.output_name
-        self._filter = _TrackingFilter(off, self.tracking)
+        w = self.window
+        # the graph's input and output buffers, preallocated; slots 0..W-1 of _in are the
+        # model-tick buffer (shifted in place per tick), W the pose at t - 1/fps, W+1 now
+        self._in = np.zeros(pg.graph_inputs(w)[pg.INPUT_POSES], dtype=np.float32)
+        self._ticks = self._in[0, :w]
+        self._rest32 = np.zeros((NUM_JOINTS, 3), dtype=np.float32)
+        # rot6d too: the decode in the graph turns a non-finite network output into some
+        # valid rotation, so the hold below checks the network's own output
+        self._outs = {n: np.zeros(s, dtype=np.float32) for n, s in pg.graph_outputs().items()}
+        self._out_names = list(self._outs)
+        self._binding = None
+        if io_binding:
+            self._bind()
+        self._filter: _TrackingFilter | None = None
         self._fast_key: tuple | None = None
-        self._win64 = np.empty((max(self.window, 1), FEATURE_DIM))
-        self._in32 = np.empty((1, max(self.window, 1), FEATURE_DIM), dtype=np.float32)
+        self.rest_offsets = self.metadata.rest_offsets if rest_offsets is None else rest_offsets
         self.reset()
 
+    def _bind(self) -> None:
+        """IOBinding: the graph reads _in/_rest32 and writes the output arrays in place."""
+        import onnxruntime as ort
+
+        b = self._session.io_binding()
+        for name, arr in ((pg.INPUT_POSES, self._in), (pg.INPUT_REST, self._rest32)):
+            b.bind_ortvalue_input(name, ort.OrtValue.ortvalue_from_numpy(arr))
+        for name, arr in self._outs.items():
+            b.bind_ortvalue_output(name, ort.OrtValue.ortvalue_from_numpy(arr))
+        self._binding = b
+
     # ------------------------------------------------------------------ state
+    @property
+    def rest_offsets(self) -> np.ndarray:
+        """(22, 3) rest skeleton of the output body (metres, joint relative to its parent in
+        the parent's rest frame); settable, e.g. to the user's own body."""
+        return self._rest
+
+    @rest_offsets.setter
+    def rest_offsets(self, value) -> None:
+        off = _check_rest_offsets(value).copy()
+        self._rest = off
+        self._feat_scale = _feature_scale(off, self.metadata.rest_offsets)
+        self._rest32[:] = off
+        rest = rest_positions(off)
+        self._rest_head = rest[SENSOR_JOINTS[HEAD]]
+        self._rest_rel = rest - self._rest_head  # rest pose, head at the origin
+        if self._filter is None:
+            self._filter = _TrackingFilter(off, self.tracking)
+        else:
+            self._filter.set_offsets(off)
+
     def reset(self) -> None:
         """Forget the stream: the next step() starts a new one (padding, t0, tracking)."""
         self._filter.reset()
@@ -582,18 +627,15 @@ class PoseEstimator:
         self._hist: list[tuple[float, np.ndarray, np.ndarray, list, list]] = []
         self._hist_t: list[float] = []  # the times of _hist
         self._next_tick = 0
-        self._last_tick: tuple[np.ndarray, np.ndarray] | None = None
-        self._ticks = np.zeros((max(self.window - 1, 1), FEATURE_DIM))
         self._tick_count = 0
-        self._last_good: np.ndarray | None = None  # (22, 3, 3) local rotations, bpg
+        # last good output, bpg frame: local quats, joints and root relative to the head
+        self._last_good: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # ------------------------------------------------------------------ body fit
     def set_rest_offsets(self, offsets: np.ndarray) -> None:
         """Use ``offsets`` (22, 3) as the rest skeleton from now on; starts a new stream
         (the tracking filter's neutral poses derive from the skeleton)."""
-        self.rest_offsets = _check_rest_offsets(offsets).copy()
-        self._feat_scale = _feature_scale(self.rest_offsets, self.metadata.rest_offsets)
-        self._filter = _TrackingFilter(self.rest_offsets, self.tracking)
+        self.rest_offsets = offsets  # checked; the graph's rest_offsets input and the filter
         self._fast_key = None
         self.reset()
 
@@ -649,11 +691,9 @@ class PoseEstimator:
         return self.calibration.apply(rot, pos)
 
     def _fast_setup(self) -> None:
-        """Per-frame constants of the fast path, rebuilt if the convention, calibration or
-        rest skeleton object was replaced."""
+        """Per-frame constants, rebuilt if the convention or calibration object was replaced."""
         conv, cal = self.convention, self.calibration
-        key = (id(conv), id(conv.basis), id(cal), id(cal.head), id(cal.left), id(cal.right),
-               id(self.rest_offsets))
+        key = (id(conv), id(conv.basis), id(cal), id(cal.head), id(cal.left), id(cal.right))
         if key == self._fast_key:
             return
         b = np.asarray(conv.basis, dtype=np.float64)
@@ -661,11 +701,12 @@ class PoseEstimator:
         self._conv_diag = diag if np.array_equal(b, np.diag(diag)) else None
         self._conv_identity = bool(np.array_equal(b, np.eye(3)))
         self._conv_signs = np.outer(diag, diag)
+        if self._conv_diag is not None:  # B R B of a quaternion (w, v): (w, det(B) B v)
+            self._quat_signs = np.concatenate([[1.0], np.prod(diag) * diag])
         r_off, t_off = cal.stacked()
         self._cal = (r_off.copy(), t_off[..., None].copy())
         self._cal_identity = bool(np.array_equal(r_off, np.tile(np.eye(3), (3, 1, 1)))
                                   and not t_off.any())
-        self._fk = LevelFK(self.rest_offsets)
         self._fast_key = key
 
     def _joint_poses_1(self, rot: np.ndarray, pos: np.ndarray):
@@ -699,66 +740,80 @@ class PoseEstimator:
         return q, p
 
     @staticmethod
-    def _rot_of(q12: list[float]) -> np.ndarray:
-        """Three quaternions (12 floats) -> (3, 3, 3) as quat_to_matrix."""
-        return np.array(quat_to_matrix_1(*q12[0:4]) + quat_to_matrix_1(*q12[4:8])
-                        + quat_to_matrix_1(*q12[8:12])).reshape(3, 3, 3)
+    def _pose7(q12: list[float], p9: list[float]) -> list[float]:
+        """Three sensors' (pos, quat) as the graph's (3, 7) rows, flattened."""
+        return (p9[0:3] + q12[0:4] + p9[3:6] + q12[4:8] + p9[6:9] + q12[8:12])
 
-    def _window_fast(self, current: np.ndarray) -> np.ndarray:
-        """:meth:`_window` into preallocated buffers: the (1, window, 54) float32 input."""
+    def _push_ticks(self, k0: int, n: int) -> None:
+        """Poses of model ticks k0..n-1 (interpolated on the history) into the tick buffer."""
         w = self.window
-        n = self._tick_count
-        win = self._win64[:w]
-        win[-1] = current
-        if w > 1:
-            if n == 0:
-                win[:-1] = current
-            else:
-                c = min(n, w - 1)
-                win[w - 1 - c:w - 1] = self._ticks[w - 1 - c:]
-                win[:w - 1 - c] = self._ticks[w - 1 - c]
-        canonicalize_window_inplace(win)
-        out = self._in32[:, :w]
-        out[0] = win
-        return out
+        t0, fps = self._t0, self.fps
+        ks = range(max(k0, n - w), n)
+        m = len(ks)
+        buf = self._ticks
+        if m < w:
+            buf[:w - m] = buf[m:].copy()
+        rows = [self._pose7(*self._interp_1(t0 + k / fps)) for k in ks]
+        buf[w - m:] = np.array(rows, dtype=np.float32).reshape(m, 3, 7)
+        self._tick_count += n - k0
+        c = self._tick_count
+        if c < w:  # stream start: slots before the first tick repeat it
+            buf[:w - c] = buf[w - c]
 
-    def _infer(self, win: np.ndarray) -> np.ndarray:
-        out = self._session.run([self._out_name], {self._in_name: win[None]})[0]
-        return np.asarray(out, dtype=np.float64).reshape(NUM_JOINTS, 6)
+    def _run(self) -> dict[str, np.ndarray]:
+        """One session run on the prepared input buffers; returns the output arrays."""
+        if self._binding is not None:
+            self._session.run_with_iobinding(self._binding)
+            return self._outs
+        res = self._session.run(self._out_names, {pg.INPUT_POSES: self._in,
+                                                  pg.INPUT_REST: self._rest32})
+        return dict(zip(self._out_names, res, strict=True))
 
-    @staticmethod
-    def _decode(d6: np.ndarray):
-        """(..., 22, 6) -> local rotations and a mask of non-finite outputs (left identity)."""
-        bad = ~np.isfinite(d6).all(axis=(-1, -2))
-        rot = sixd_to_matrix(np.where(bad[..., None, None], 0.0, d6))
-        return rot, bad
+    def _guard(self, out: dict[str, np.ndarray], p_head: np.ndarray, fed_head: np.ndarray):
+        """Outputs (bpg frame) of one frame, with the non-finite-output hold; returns
+        (local_quat (22, 4), joints (22, 3), root (3,), held). The graph pins the body to the
+        head it was fed (``fed_head``, scaled by fit_body's feature scale); the output is
+        pinned to the measured ``p_head``."""
+        q = out[pg.OUTPUT_QUAT][0]
+        j = out[pg.OUTPUT_JOINTS][0]
+        r = out[pg.OUTPUT_ROOT][0]
+        total = float(q.sum()) + float(j.sum()) + float(r.sum()) + float(out[pg.OUTPUT_ROT6D].sum())
+        if math.isfinite(total):
+            q, j, r = q.copy(), j.copy(), r.copy()
+            if self._feat_scale != 1.0:
+                delta = (p_head - fed_head).astype(np.float32)
+                j += delta
+                r += delta
+            self._last_good = (q, j - j[SENSOR_JOINTS[HEAD]], r - j[SENSOR_JOINTS[HEAD]])
+            return q, j, r, False
+        if self._last_good is None:  # the rest pose, pinned to the head
+            q = np.zeros((NUM_JOINTS, 4), np.float32)
+            q[:, 0] = 1.0
+            j_rel, r_rel = self._rest_rel, -self._rest_head
+        else:
+            q, j_rel, r_rel = self._last_good
+            q = q.copy()
+        return (q, (j_rel + p_head).astype(np.float32), (r_rel + p_head).astype(np.float32),
+                True)
 
-    def _outputs(self, local: np.ndarray, p_head: np.ndarray):
-        """Local rotations (..., 22, 3, 3) + measured head (..., 3) -> outputs in convention."""
-        _, pos = forward_kinematics(local, self.rest_offsets)
-        root = p_head - pos[..., SENSOR_JOINTS[HEAD], :]
-        joints = pos + root[..., None, :]
-        r_c, j_c = self.convention.from_bpg(local, joints)
-        _, root_c = self.convention.from_bpg(None, root)
-        return (matrix_to_quat(r_c).astype(np.float32), j_c.astype(np.float32),
-                root_c.astype(np.float32))
-
-    def _push_ticks(self, feats: np.ndarray) -> None:
-        m = len(feats)
-        if self.window <= 1 or m == 0:
-            self._tick_count += m
-            return
-        keep = self._ticks.shape[0]
-        feats = feats[-keep:]
-        k = len(feats)
-        self._ticks[:-k] = self._ticks[k:]
-        self._ticks[-k:] = feats
-        self._tick_count += m
+    def _to_convention(self, q: np.ndarray, j: np.ndarray, r: np.ndarray):
+        """bpg-frame outputs -> the estimator's convention (float32)."""
+        if self._conv_identity:
+            return q, j, r
+        if self._conv_diag is not None:
+            s = self._quat_signs
+            d = self._conv_diag
+            return ((q * s).astype(np.float32), (j * d).astype(np.float32),
+                    (r * d).astype(np.float32))
+        local, joints = self.convention.from_bpg(quat_to_matrix(q.astype(np.float64)), j)
+        _, root = self.convention.from_bpg(None, r)
+        return (matrix_to_quat(local).astype(np.float32), joints.astype(np.float32),
+                root.astype(np.float32))
 
     # ------------------------------------------------------------------ streaming
-    def step(self, timestamp: float, head, left, right, *,
-             valid: Sequence[bool] = (True, True, True)) -> PoseResult:
-        """Estimate the pose at ``timestamp`` (seconds, strictly increasing) from one frame."""
+    def _check_time(self, timestamp) -> tuple[float, int]:
+        """The timestamp as a float and the number of model ticks strictly before it; raises
+        TimestampError (and changes nothing) for anything unusable."""
         if isinstance(timestamp, (str, bytes, bool)) or (
                 isinstance(timestamp, np.ndarray) and timestamp.dtype.kind not in "fiu"):
             raise TimestampError(f"timestamp must be a number of seconds, got {timestamp!r}")
@@ -772,6 +827,21 @@ class PoseEstimator:
         if self._t_last is not None and t <= self._t_last:
             raise TimestampError(f"timestamps must strictly increase: got {t!r} after "
                                  f"{self._t_last!r} (duplicate or out-of-order frame)")
+        if self._t0 is None:
+            return t, 0
+        span = (t - self._t0) * self.fps
+        if not (math.isfinite(span) and span < MAX_TICKS):
+            raise TimestampError(f"timestamp {t!r} is too far from the stream start "
+                                 f"{self._t0!r} (reset() to start a new stream)")
+        return t, _ticks_before_1(t, self._t0, self.fps)
+
+    def step(self, timestamp: float, head, left, right, *,
+             valid: Sequence[bool] = (True, True, True)) -> PoseResult:
+        """Estimate the pose at ``timestamp`` (seconds, strictly increasing) from one frame.
+
+        Transactional: a call that raises (TimestampError, InputError) leaves the stream
+        exactly as it was, so the next good frame continues it."""
+        t, n = self._check_time(timestamp)
         if type(valid) is tuple and len(valid) == 3 and all(type(b) is bool for b in valid):
             v = valid
         else:
@@ -794,118 +864,45 @@ class PoseEstimator:
             else:
                 rots += _EYE9
                 poss += (0.0, 0.0, 0.0)
-        # ---- input accepted: from here on the state changes
+        # ---- input accepted: from here on the state changes (nothing below raises)
         rot, pos = self._joint_poses_1(np.array(rots).reshape(3, 3, 3),
                                        np.array(poss).reshape(3, 3))
         rot, pos, flags = self._filter.apply(t, rot, pos, np.array(oks))
-        # matrix -> quaternion -> matrix, as the batch path (re-orthonormalises)
         rl = rot.ravel().tolist()
         q12 = matrix_to_quat_1(rl[0:9]) + matrix_to_quat_1(rl[9:18]) + matrix_to_quat_1(rl[18:27])
-        rot = self._rot_of(q12)
         p_head = pos[HEAD].copy()
         if self._feat_scale != 1.0:  # features of the body at the model's size (fit_body)
             pos = pos * self._feat_scale
         p9 = pos.ravel().tolist()
-        dt = 1.0 / self.fps
         if self._t0 is None:
             self._t0 = t
         elif t - self._t_last > GAP_SECONDS:
             flags |= PoseFlags.INPUT_GAP
         self._hist.append((t, np.array(q12).reshape(3, 4), pos, q12, p9))
         self._hist_t.append(t)
-        n = _ticks_before_1(t, self._t0, self.fps)
         if n > self._next_tick:
-            k0 = max(self._next_tick, n - max(self.window, 1))
-            if n - k0 <= 4:
-                self._new_ticks_fast(k0, n)
-            else:
-                self._new_ticks(k0, n)
+            self._push_ticks(self._next_tick, n)
             self._next_tick = n
-        pq, pp = self._interp_1(t - dt)
-        cur = np.empty(FEATURE_DIM)
-        frame_features_into(cur, rot, pos, self._rot_of(pq), np.array(pp).reshape(3, 3))
-        if self._tick_count < self.window - 1:
+        w = self.window
+        cur = np.array(self._pose7(q12, p9), dtype=np.float32).reshape(3, 7)
+        if self._tick_count == 0:
+            self._ticks[:] = cur
+        self._in[0, w] = np.array(self._pose7(*self._interp_1(t - 1.0 / self.fps)),
+                                  dtype=np.float32).reshape(3, 7)
+        self._in[0, w + 1] = cur
+        if self._tick_count < w - 1:
             flags |= PoseFlags.WARMING_UP
-        win = self._window_fast(cur)
         # prune history: keep the last frame at or before t - dt and everything after it
-        j = bisect_right(self._hist_t, t - dt) - 1
+        j = bisect_right(self._hist_t, t - 1.0 / self.fps) - 1
         if j > 0:
             del self._hist[:j]
             del self._hist_t[:j]
         self._t_last = t
-        d6 = np.asarray(self._session.run([self._out_name], {self._in_name: win})[0],
-                        dtype=np.float64).reshape(NUM_JOINTS, 6)
-        fk = self._fk
-        if math.isfinite(d6.sum()):
-            if sixd_to_matrix_n(d6, out=fk.local) is None:  # a degenerate pair
-                fk.local_rot[:] = sixd_to_matrix(d6)
-            local = fk.local_rot.copy()
-            self._last_good = local
-        else:
-            local, bad = self._decode(d6[None])
-            local = local[0]
-            if bad[0]:
-                flags |= PoseFlags.OUTPUT_HELD
-                local = self._last_good if self._last_good is not None else np.tile(
-                    np.eye(3), (NUM_JOINTS, 1, 1))
-            else:
-                self._last_good = local
-            fk.local_rot[:] = local
-        joints = fk.run().copy()
-        root = p_head - joints[SENSOR_JOINTS[HEAD]]
-        joints += root
-        if not self._conv_identity:
-            if self._conv_diag is None:
-                local, joints = self.convention.from_bpg(local, joints)
-                _, root = self.convention.from_bpg(None, root)
-            else:
-                local, joints, root = (local * self._conv_signs, joints * self._conv_diag,
-                                       root * self._conv_diag)
-        return PoseResult(t, matrix_to_quat_n(local).astype(np.float32),
-                          joints.astype(np.float32), root.astype(np.float32), flags)
-
-    def _new_ticks_fast(self, k0: int, n: int) -> None:
-        """Features of model ticks k0..n-1 (a few), one at a time, pushed to the stream."""
-        t0, fps = self._t0, self.fps
-        if k0 == 0:
-            prev = None
-        elif k0 == self._next_tick and self._last_tick is not None:
-            prev = self._last_tick
-        else:
-            q, p = self._interp_1(t0 + (k0 - 1) / fps)
-            prev = (self._rot_of(q), np.array(p).reshape(3, 3))
-        feats = np.empty((n - k0, FEATURE_DIM))
-        for i, k in enumerate(range(k0, n)):
-            q, p = self._interp_1(t0 + k / fps)
-            cur = (self._rot_of(q), np.array(p).reshape(3, 3))
-            if prev is None:
-                prev = cur
-            frame_features_into(feats[i], cur[0], cur[1], prev[0], prev[1])
-            prev = cur
-        self._push_ticks(feats)
-        self._last_tick = prev
-
-    def _new_ticks(self, k0: int, n: int) -> None:
-        """Features of model ticks k0..n-1, batched (after a long gap)."""
-        ht = np.array(self._hist_t)
-        hq = np.stack([h[1] for h in self._hist])
-        hp = np.stack([h[2] for h in self._hist])
-        ks = np.arange(k0, n)
-        tp, tq = interpolate_poses(ht, hp, hq, self._t0 + ks / self.fps)
-        tr = quat_to_matrix(tq)
-        if k0 == 0:
-            pr, pp = np.concatenate([tr[:1], tr[:-1]]), np.concatenate([tp[:1], tp[:-1]])
-        else:
-            if k0 == self._next_tick and self._last_tick is not None:
-                r_prev, p_prev = self._last_tick
-            else:
-                p_prev, q_prev = interpolate_poses(ht, hp, hq,
-                                                   self._t0 + (ks[:1] - 1) / self.fps)
-                r_prev, p_prev = quat_to_matrix(q_prev)[0], p_prev[0]
-            pr = np.concatenate([r_prev[None], tr[:-1]])
-            pp = np.concatenate([p_prev[None], tp[:-1]])
-        self._push_ticks(frame_features(tr, tp, pr, pp))
-        self._last_tick = (tr[-1], tp[-1])
+        q, jo, r, held = self._guard(self._run(), p_head, pos[HEAD])
+        if held:
+            flags |= PoseFlags.OUTPUT_HELD
+        q, jo, r = self._to_convention(q, jo, r)
+        return PoseResult(t, q, jo, r, flags)
 
     # ------------------------------------------------------------------ offline
     def estimate_sequence(self, timestamps, head, left, right,
@@ -932,14 +929,14 @@ class PoseEstimator:
                 a[~v[:, s]] = np.nan  # unchecked, as step() ignores poses marked invalid
             r, p, fin = parse_poses(a, _DEVICE_NAMES[s], num)
             rot[:, s], pos[:, s], ok[:, s] = r, p, fin & v[:, s]
+        self._fast_setup()
         rot, pos = self._joint_poses(rot, pos)
-        filt = _TrackingFilter(self.rest_offsets, self.tracking)
+        filt = _TrackingFilter(self._rest, self.tracking)
         flags = np.zeros(num, dtype=np.int64)
         for i in range(num):
             rot[i], pos[i], f = filt.apply(float(t[i]), rot[i], pos[i], ok[i])
             flags[i] = int(f)
         quat = matrix_to_quat(rot)
-        rot = quat_to_matrix(quat)
         p_head = pos[:, HEAD].copy()
         if self._feat_scale != 1.0:  # as step(): features of the body at the model's size
             pos = pos * self._feat_scale
@@ -948,44 +945,39 @@ class PoseEstimator:
         t0 = float(t[0])
         n_i = _ticks_before(t, t0, fps)
         flags[n_i < w - 1] |= int(PoseFlags.WARMING_UP)
-        chunk = 512
-        offs = np.arange(-(w - 1), 0)
+        cur = np.concatenate([pos, quat], -1)  # (T, 3, 7)
+        offs = np.arange(-w, 0)
         # only the model ticks some window uses (a long gap or a sparse recording needs at
-        # most window - 1 per frame, not one per 1/fps of the time span)
-        ks = np.zeros(0, dtype=np.int64)
-        if w > 1:
-            used = [np.unique(np.maximum(n_i[a:a + 4096, None] + offs[None], 0)[
-                n_i[a:a + 4096] > 0]) for a in range(0, num, 4096)]
-            ks = np.unique(np.concatenate(used)) if used else ks
+        # most `window` per frame, not one per 1/fps of the time span)
+        used = [np.unique(np.maximum(n_i[a:a + 4096, None] + offs[None], 0)[
+            n_i[a:a + 4096] > 0]) for a in range(0, num, 4096)]
+        ks = np.unique(np.concatenate(used)) if used else np.zeros(0, np.int64)
         if len(ks):
             tp, tq = interpolate_poses(t, pos, quat, t0 + ks / fps)
-            pp0, pq0 = interpolate_poses(t, pos, quat, t0 + np.maximum(ks - 1, 0) / fps)
-            tick_feat = frame_features(quat_to_matrix(tq), tp, quat_to_matrix(pq0), pp0)
+            ticks = np.concatenate([tp, tq], -1)
         else:
-            tick_feat = np.zeros((1, FEATURE_DIM))
+            ticks = cur[:1]
         pp, pq = interpolate_poses(t, pos, quat, t - 1.0 / fps)
-        cur = frame_features(rot, pos, quat_to_matrix(pq), pp)
-        d6 = np.empty((num, NUM_JOINTS, 6))
-        for a in range(0, num, chunk):
-            b = min(a + chunk, num)
-            win = np.empty((b - a, w, FEATURE_DIM))
-            win[:, -1] = cur[a:b]
-            if w > 1:
-                idx = np.maximum(n_i[a:b, None] + offs[None], 0)
-                pos_k = np.searchsorted(ks, idx) if len(ks) else np.zeros_like(idx)
-                win[:, :-1] = tick_feat[np.minimum(pos_k, len(tick_feat) - 1)]
-                empty = n_i[a:b] == 0
-                win[empty, :-1] = cur[a:b][empty][:, None]
-            win = canonicalize_window(win).astype(np.float32)
-            for i in range(b - a):
-                d6[a + i] = self._infer(win[i])
-        local, bad = self._decode(d6)
-        last = None
-        for i in range(num):
-            if bad[i]:
-                flags[i] |= int(PoseFlags.OUTPUT_HELD)
-                local[i] = last if last is not None else np.eye(3)
-            else:
-                last = local[i]
-        q, joints, root = self._outputs(local, p_head)
-        return SequenceResult(t.copy(), q, joints, root, flags.astype(np.int32))
+        prev = np.concatenate([pp, pq], -1)
+        q_out = np.empty((num, NUM_JOINTS, 4), np.float32)
+        j_out = np.empty((num, NUM_JOINTS, 3), np.float32)
+        r_out = np.empty((num, 3), np.float32)
+        saved = self._last_good, self._in.copy()
+        self._last_good = None
+        try:
+            for i in range(num):
+                if n_i[i] == 0:
+                    self._in[0, :w] = cur[i]
+                else:
+                    idx = np.searchsorted(ks, np.maximum(n_i[i] + offs, 0))
+                    self._in[0, :w] = ticks[idx]
+                self._in[0, w] = prev[i]
+                self._in[0, w + 1] = cur[i]
+                q, jo, r, held = self._guard(self._run(), p_head[i], pos[i, HEAD])
+                if held:
+                    flags[i] |= int(PoseFlags.OUTPUT_HELD)
+                q_out[i], j_out[i], r_out[i] = self._to_convention(q, jo, r)
+        finally:  # the stream of step() continues as if this call had not happened
+            self._last_good = saved[0]
+            self._in[:] = saved[1]
+        return SequenceResult(t.copy(), q_out, j_out, r_out, flags.astype(np.int32))

@@ -24,7 +24,14 @@ from bpg.runtime.rotations import (
     yaw_matrix,
 )
 from bpg.runtime.skeleton import SENSOR_JOINTS
-from tiny_onnx import device_poses, save_tiny_model, synthetic_body, tiny_metadata, tiny_model
+from tiny_onnx import (
+    device_poses,
+    save_tiny_model,
+    synthetic_body,
+    tiny_core,
+    tiny_metadata,
+    tiny_model,
+)
 
 FPS, WIN = 30.0, 8
 
@@ -132,7 +139,8 @@ def test_model_rate_matches_training_windows(est, model_path):
     g, p = synthetic_body(ts)
     idx = list(SENSOR_JOINTS)
     win = sequence_windows(sequence_features(g[:, idx], p[:, idx]), WIN).astype(np.float32)
-    sess = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
+    core = tiny_core(WIN).SerializeToString()  # the network alone, on the numpy windows
+    sess = ort.InferenceSession(core, providers=["CPUExecutionProvider"])
     d6 = np.stack([sess.run(None, {"features": w[None]})[0][0] for w in win])
     q = matrix_to_quat(sixd_to_matrix(d6.astype(np.float64)))
     assert np.abs(q - seq.local_quat).max() < 1e-5

@@ -1,8 +1,10 @@
 """Tiny ONNX models with valid bpg metadata, built with ``onnx.helper`` (no torch), for tests.
 
-``features (1, W, 54) -> rot6d (1, 22, 6)``: a fixed random linear map of the window added to
-the identity 6D, so outputs are valid rotations that depend on every input value. With
-``nan_above`` the output becomes NaN whenever the last frame's head height exceeds it.
+The network is ``features (1, W, 54) -> rot6d (1, 22, 6)``: a fixed random linear map of the
+window added to the identity 6D, so outputs are valid rotations that depend on every input
+value; :func:`tiny_model` wraps it into a one-graph file (``bpg.export.onegraph.assemble``:
+device window + rest skeleton in, body out). With ``nan_above`` the output becomes NaN
+whenever the last frame's head height exceeds it.
 Also a synthetic full-body motion to derive device poses from.
 """
 
@@ -38,6 +40,20 @@ def tiny_metadata(window: int = 8, fps: float = 30.0, **kw) -> ModelMetadata:
 
 def tiny_model(window: int = 8, fps: float = 30.0, *, seed: int = 0, scale: float = 0.02,
                nan_above: float | None = None, metadata: bool = True) -> onnx.ModelProto:
+    """The one-graph file of :func:`tiny_core` (without bpg metadata if not ``metadata``)."""
+    from bpg.export.onegraph import assemble
+
+    model = assemble(tiny_core(window, seed=seed, scale=scale, nan_above=nan_above),
+                     tiny_metadata(window, fps))
+    if not metadata:
+        del model.metadata_props[:]
+    onnx.checker.check_model(model)
+    return model
+
+
+def tiny_core(window: int = 8, *, seed: int = 0, scale: float = 0.02,
+              nan_above: float | None = None) -> onnx.ModelProto:
+    """The network graph alone: features (1, W, 54) -> rot6d (1, 22, 6)."""
     rng = np.random.default_rng(seed)
     w = (rng.standard_normal((window * FEATURE_DIM, NUM_JOINTS * 6)) * scale).astype(np.float32)
     bias = np.tile(np.array([1, 0, 0, 0, 1, 0], np.float32), NUM_JOINTS)
@@ -76,10 +92,8 @@ def tiny_model(window: int = 8, fps: float = 30.0, *, seed: int = 0, scale: floa
         [helper.make_tensor_value_info("rot6d", TensorProto.FLOAT, [1, NUM_JOINTS, 6])],
         inits,
     )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
     model.ir_version = 8
-    if metadata:
-        helper.set_model_props(model, tiny_metadata(window, fps).to_props())
     onnx.checker.check_model(model)
     return model
 
