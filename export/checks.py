@@ -4,8 +4,9 @@ A file passes if: ``onnx.checker`` (full check) accepts it; strict, type-checked
 inference succeeds; every tensor (graph inputs, outputs, initialisers and every node output,
 subgraphs included) has a fully static shape; every op is in the default ONNX domain (plus
 ``com.microsoft`` for int8 files, where onnxruntime's quantiser may emit contrib ops); no
-data-dependent op (NonZero, ScatterND, Compress) is present; the graph input and output
-match the metadata; and the ``bpg.*`` metadata is present and valid.
+data-dependent op (NonZero, ScatterND, Compress) is present; the graph inputs and outputs
+are those of a one-graph file (``bpg.runtime.posegraph.graph_inputs`` / ``graph_outputs``,
+float32, static); and the ``bpg.*`` metadata is present and valid.
 """
 
 from __future__ import annotations
@@ -14,9 +15,8 @@ import os
 from pathlib import Path
 
 import onnx
-from bpg.runtime.features import FEATURE_DIM
+from bpg.runtime import posegraph as pg
 from bpg.runtime.metadata import MetadataError, ModelMetadata
-from bpg.runtime.skeleton import NUM_JOINTS
 from onnx import shape_inference
 
 DEFAULT_DOMAINS = frozenset({"", "ai.onnx"})
@@ -155,14 +155,22 @@ def check_model(
     g = model.graph
     init_names = {i.name for i in g.initializer}
     real_inputs = [i for i in g.input if i.name not in init_names]
-    if len(real_inputs) != 1 or len(g.output) != 1:
-        raise ExportCheckError(
-            f"model must have exactly one input and one output, has {len(real_inputs)} "
-            f"and {len(g.output)}"
-        )
-    _expect_io(real_inputs[0], meta.input_name, meta.input_shape, "input")
-    _expect_io(g.output[0], meta.output_name, (1, NUM_JOINTS, 6), "output")
-    assert meta.input_shape[2] == FEATURE_DIM
+    want_in = pg.graph_inputs(int(meta.window))
+    want_out = pg.graph_outputs()
+    if [i.name for i in real_inputs] != list(want_in):
+        raise ExportCheckError(f"graph inputs {[i.name for i in real_inputs]}, a one-graph "
+                               f"file has {list(want_in)}")
+    if [o.name for o in g.output] != list(want_out):
+        raise ExportCheckError(f"graph outputs {[o.name for o in g.output]}, a one-graph "
+                               f"file has {list(want_out)}")
+    for vi in real_inputs:
+        _expect_io(vi, vi.name, want_in[vi.name], "input")
+    for vi in g.output:
+        _expect_io(vi, vi.name, want_out[vi.name], "output")
+    if meta.input_name != pg.INPUT_POSES or meta.output_name != pg.OUTPUT_QUAT:
+        raise ExportCheckError(f"metadata names input {meta.input_name!r} / output "
+                               f"{meta.output_name!r}, the graph has {pg.INPUT_POSES!r} / "
+                               f"{pg.OUTPUT_QUAT!r}")
     return meta
 
 

@@ -1,11 +1,15 @@
 """``bpg export``: a trained checkpoint -> one self-contained, static-shape ONNX file.
 
-The graph has one input ``features`` (1, window, 54) float32 and one output ``rot6d``
-(1, 22, 6) float32; the auxiliary position head is dropped (the runtime does not use it).
-The exporter is torch's recommended one, ``torch.onnx.export(..., dynamo=True)`` (the default
-in torch 2.13), at a pinned opset (:data:`DEFAULT_OPSET`); if it fails for a model we log the
-reason and fall back to the TorchScript exporter (``dynamo=False``). Every file passes
-:func:`bpg.export.checks.check_model` before it is written, atomically, under its final name.
+The file is one graph (``bpg.export.onegraph``): the device window ``poses`` (1, W + 2, 3, 7)
+and the rest skeleton ``rest_offsets`` (22, 3) in; ``local_quat``, ``joints``, ``root_trans``
+and the network's ``rot6d`` out. The network part (``features`` (1, W, 54) -> ``rot6d``; the
+auxiliary position head is dropped) is first rewritten into a lean inference form
+(``bpg.export.lean``, exact, checked) and exported with torch's recommended exporter,
+``torch.onnx.export(..., dynamo=True)`` (the default in torch 2.13), at a pinned opset
+(:data:`DEFAULT_OPSET`); if that fails for a model we log the reason and fall back to the
+TorchScript exporter (``dynamo=False``). Every file passes :func:`bpg.export.checks.check_model`
+and an equivalence check against the training forward before it is written, atomically,
+under its final name.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ from bpg.runtime.io_utils import atomic_write_bytes
 from bpg.runtime.metadata import ModelMetadata, licence_for
 from torch import nn
 
-from .checks import check_model
+from .checks import ExportCheckError, check_model
 
 log = logging.getLogger("bpg.export")
 
@@ -164,27 +168,9 @@ def _torch_export(
     return "torchscript"
 
 
-def _finalise(proto: onnx.ModelProto, meta: ModelMetadata) -> onnx.ModelProto:
-    """Rename the single input/output to the metadata's names and attach the metadata."""
-    g = proto.graph
-    init_names = {i.name for i in g.initializer}
-    inputs = [i for i in g.input if i.name not in init_names]
-    if len(inputs) != 1 or len(g.output) != 1:
-        raise RuntimeError(f"exported graph has {len(inputs)} inputs, {len(g.output)} outputs")
-    renames = {inputs[0].name: meta.input_name, g.output[0].name: meta.output_name}
-    for old, new in renames.items():
-        if old == new:
-            continue
-        for vi in list(g.input) + list(g.output) + list(g.value_info):
-            if vi.name == old:
-                vi.name = new
-        for node in g.node:
-            node.input[:] = [new if n == old else n for n in node.input]
-            node.output[:] = [new if n == old else n for n in node.output]
-    del proto.metadata_props[:]
-    onnx.helper.set_model_props(proto, meta.to_props())
-    proto.producer_name = "bpg-edge"
-    return proto
+#: Export-time equivalence of the written file with the training forward (max |Δ 6D|).
+EQUIV_TOL = 1e-5
+EQUIV_WINDOWS = 32
 
 
 def export_model(
@@ -193,40 +179,81 @@ def export_model(
     out_path: str | os.PathLike,
     opset: int = DEFAULT_OPSET,
     exporter: str = "auto",
+    lean: bool = True,
 ) -> Path:
     """Export ``model`` (forward -> {"rot6d", ...}) with ``meta``; return the written path.
 
-    ``exporter``: "auto" (dynamo, falling back to TorchScript), "dynamo" or "torchscript".
-    The file is checked before it replaces ``out_path``; a failed check raises
-    :class:`bpg.export.checks.ExportCheckError` and leaves any previous file untouched.
+    ``exporter``: "auto" (dynamo, falling back to TorchScript), "dynamo" or "torchscript";
+    ``lean``: rewrite the network into its lean inference form first (``export/lean.py``).
+    The file is checked (structure, then ``rot6d`` of onnxruntime against the training
+    forward on :data:`EQUIV_WINDOWS` windows, <= :data:`EQUIV_TOL`) before it replaces
+    ``out_path``; a failed check raises :class:`bpg.export.checks.ExportCheckError` and leaves
+    any previous file untouched.
     """
+    from .lean import lean_network
+    from .onegraph import assemble, node_counts, ort_node_counts
+
     if exporter not in ("auto", "dynamo", "torchscript"):
         raise ValueError(f"unknown exporter {exporter!r}")
     meta.validate()
     out_path = Path(out_path)
     model = model.eval()
     wrapped = Rot6dOnly(model).eval()
-    dummy = torch.zeros(meta.input_shape, dtype=torch.float32)
+    dummy = torch.zeros(meta.feature_shape, dtype=torch.float32)
     with torch.no_grad():
         ref = wrapped(dummy)
     if tuple(ref.shape) != (1, 22, 6):
         raise ValueError(f"model rot6d output has shape {tuple(ref.shape)}, expected (1, 22, 6)")
+    core = lean_network(model) if lean else wrapped
     with tempfile.TemporaryDirectory(prefix="bpg-export-") as tmp:
         raw = Path(tmp) / "raw.onnx"
         with torch.no_grad():
-            used = _torch_export(wrapped, dummy, raw, opset, exporter)
-        proto = onnx.load(str(raw), load_external_data=True)  # inline any sidecar data
-    for init in proto.graph.initializer:
-        if init.data_location == onnx.TensorProto.EXTERNAL:
-            raise RuntimeError(f"initializer {init.name!r} still external after loading")
-    got_opset = {o.domain: o.version for o in proto.opset_import}.get("", None)
-    if got_opset != opset:
-        raise RuntimeError(f"exporter wrote opset {got_opset}, requested {opset}")
-    proto = _finalise(proto, meta)
-    check_model(proto, precision=meta.precision)
-    log.info("exported %s with the %s exporter, opset %d", out_path, used, opset)
+            used = _torch_export(core, dummy, raw, opset, exporter)
+        net = onnx.load(str(raw), load_external_data=True)  # inline any sidecar data
+        for init in net.graph.initializer:
+            if init.data_location == onnx.TensorProto.EXTERNAL:
+                raise RuntimeError(f"initializer {init.name!r} still external after loading")
+        got_opset = {o.domain: o.version for o in net.opset_import}.get("", None)
+        if got_opset != opset:
+            raise RuntimeError(f"exporter wrote opset {got_opset}, requested {opset}")
+        proto = assemble(net, meta)
+        check_model(proto, precision=meta.precision)
+        err = equivalence_error(proto, model, meta)
+        if not err <= EQUIV_TOL:
+            raise ExportCheckError(f"exported graph differs from the training forward: max "
+                                   f"|d rot6d| {err:.3g} > {EQUIV_TOL:g} on {EQUIV_WINDOWS} "
+                                   "windows")
+        counts = node_counts(proto)
+        opt = Path(tmp) / "check.onnx"
+        opt.write_bytes(proto.SerializeToString())
+        ort_counts = ort_node_counts(opt)
+    log.info("exported %s with the %s exporter, opset %d%s; max |d rot6d| vs the training "
+             "forward %.2g", out_path, used, opset, ", lean network" if lean else "", err)
+    log.info("nodes: %d in the file (%s); %d after onnxruntime's fusions (%s)",
+             sum(counts.values()), _top(counts), sum(ort_counts.values()), _top(ort_counts))
     atomic_write_bytes(out_path, proto.SerializeToString())
     return out_path
+
+
+def _top(counts: dict[str, int], k: int = 8) -> str:
+    return ", ".join(f"{op} {n}" for op, n in list(counts.items())[:k])
+
+
+def equivalence_error(proto: onnx.ModelProto, model: nn.Module, meta: ModelMetadata,
+                      n: int = EQUIV_WINDOWS) -> float:
+    """max |rot6d(file) - rot6d(training forward)| on ``n`` random device windows."""
+    import onnxruntime as ort
+    from bpg.runtime.posegraph import NUMPY, window_features
+
+    from .onegraph import run_onegraph
+    from .parity import random_pose_windows, torch_rot6d
+
+    poses = random_pose_windows(n, meta.window, seed=7)
+    sess = ort.InferenceSession(proto.SerializeToString(), providers=["CPUExecutionProvider"])
+    got = run_onegraph(sess, poses, np.asarray(meta.rest_offsets))["rot6d"]
+    feats = window_features(NUMPY, poses.astype(np.float64), meta.window)
+    want = torch_rot6d(model, feats.astype(np.float32))
+    return float(np.abs(got - want).max())
 
 
 def load_metrics_file(path: str | os.PathLike) -> dict:
@@ -247,6 +274,7 @@ def export_checkpoint(
     int8: bool = False,
     exporter: str = "auto",
     calib_dir: str | os.PathLike | None = None,
+    lean: bool = True,
 ) -> list[Path]:
     """Checkpoint -> fp32 ONNX at ``out_path`` (+ ``<stem>.int8.onnx`` if ``int8``)."""
     from bpg.models.registry import load_checkpoint
@@ -254,7 +282,7 @@ def export_checkpoint(
     model, ckpt = load_checkpoint(checkpoint)
     metrics = load_metrics_file(metrics_file) if metrics_file else None
     meta = metadata_from_checkpoint(model, ckpt, metrics=metrics)
-    written = [export_model(model, meta, out_path, opset=opset, exporter=exporter)]
+    written = [export_model(model, meta, out_path, opset=opset, exporter=exporter, lean=lean)]
     if int8:
         from .quantize import quantize_dynamic_int8
 
@@ -275,17 +303,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default: the checkpoint's 'metrics')")
     parser.add_argument("--exporter", choices=("auto", "dynamo", "torchscript"), default="auto",
                         help="auto = dynamo, falling back to TorchScript with a log line")
+    parser.add_argument("--no-lean", action="store_true",
+                        help="export the training network as it is (no lean rewrite)")
 
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     log.setLevel(logging.INFO)  # our progress lines; the exporter's own INFO chatter stays off
-    from .checks import ExportCheckError
-
     try:
         paths = export_checkpoint(
             args.checkpoint, args.out, opset=args.opset, metrics_file=args.metrics,
-            int8=args.int8, exporter=args.exporter,
+            int8=args.int8, exporter=args.exporter, lean=not args.no_lean,
         )
     except (ExportCheckError, FileNotFoundError, ValueError) as e:
         log.error("export failed: %s", e)

@@ -12,9 +12,15 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from bpg.runtime.features import DEFAULT_WINDOW, sequence_features, sequence_windows
+from bpg.runtime.features import DEFAULT_WINDOW
 from bpg.runtime.kinematics import forward_kinematics
-from bpg.runtime.rotations import axis_angle_to_matrix, sixd_to_matrix
+from bpg.runtime.posegraph import (
+    NUMPY,
+    sequence_pose_windows,
+    window_features,
+    window_slots,
+)
+from bpg.runtime.rotations import axis_angle_to_quat, matrix_to_quat, sixd_to_matrix
 
 #: Acceptance thresholds of an fp32 export.
 TOL_6D = 1e-4
@@ -101,28 +107,54 @@ def torch_vs_onnx(model, onnx_path, windows: np.ndarray, rest_offsets) -> Parity
     return compare_rot6d(torch_rot6d(model, windows), ort_rot6d(onnx_path, windows), rest_offsets)
 
 
-def random_windows(n: int, window: int = DEFAULT_WINDOW, seed: int = 0) -> np.ndarray:
-    """``n`` plausible random input windows (N, window, 54) float32.
+def random_pose_windows(n: int, window: int = DEFAULT_WINDOW, seed: int = 0) -> np.ndarray:
+    """``n`` plausible random device windows (N, window + 2, 3, 7) float32.
 
-    Built with the runtime's own feature code from random smooth sensor trajectories (a head
-    around 1.6 m and hands within arm's reach), so rotation columns are orthonormal and
-    velocities small, as in real data.
+    Random smooth sensor trajectories (a head around 1.6 m and hands within arm's reach), so
+    quaternions are unit and velocities small, as in real data; the last window of each.
     """
     rng = np.random.default_rng(seed)
     t = window + 1
-    out = np.empty((n, window, 54), dtype=np.float32)
+    out = np.empty((n, window + 2, 3, 7), dtype=np.float32)
     for i in range(n):
         aa0 = rng.normal(0, 1.0, (1, 3, 3))
         aa = aa0 + np.cumsum(rng.normal(0, 0.03, (t, 3, 3)), axis=0)
-        rot = axis_angle_to_matrix(aa)
+        quat = axis_angle_to_quat(aa)
         base = np.array([[0.0, 1.6, 0.0], [0.25, 1.1, 0.2], [-0.25, 1.1, 0.2]])
         pos = base + rng.normal(0, 0.15, (1, 3, 3)) + np.cumsum(
             rng.normal(0, 0.01, (t, 3, 3)), axis=0
         )
         pos[..., [0, 2]] += rng.uniform(-2, 2, (1, 1, 2))
-        feats = sequence_features(rot, pos)
-        out[i] = sequence_windows(feats, window)[-1]
+        out[i] = sequence_pose_windows(quat, pos, window)[-1]
     return out
+
+
+def random_windows(n: int, window: int = DEFAULT_WINDOW, seed: int = 0) -> np.ndarray:
+    """The network inputs (N, window, 54) float32 of :func:`random_pose_windows`, computed
+    by the runtime's feature code."""
+    poses = random_pose_windows(n, window, seed).astype(np.float64)
+    return window_features(NUMPY, poses, window).astype(np.float32)
+
+
+def real_pose_windows(
+    n: int,
+    split: str = "test",
+    cache_dir: str | os.PathLike = DEFAULT_CACHE,
+    window: int = DEFAULT_WINDOW,
+    seed: int = 0,
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The device windows (N, window + 2, 3, 7) of ``n`` fixed windows of a split, and the
+    dataset batch of the same frames (:func:`real_windows`)."""
+    from bpg.models.dataset import WindowDataset, fixed_subsample, load_sequences
+
+    seqs = load_sequences(cache_dir, split=split)
+    ds = WindowDataset(seqs, window=window)
+    idx = fixed_subsample(len(ds), n, seed=seed)
+    starts = ds.starts[ds.seq_of_frame[idx]]
+    slots = window_slots(idx, starts, window)
+    quat = matrix_to_quat(ds.sensor_rot.astype(np.float64))
+    poses = np.concatenate([ds.sensor_pos.astype(np.float64), quat], -1)[slots]
+    return poses.astype(np.float32), ds.batch(idx)
 
 
 def real_windows(

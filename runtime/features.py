@@ -63,21 +63,6 @@ def frame_features(
     return per_sensor.reshape(per_sensor.shape[:-2] + (FEATURE_DIM,))
 
 
-def frame_features_into(
-    out: np.ndarray, rot: np.ndarray, pos: np.ndarray, prev_rot: np.ndarray,
-    prev_pos: np.ndarray
-) -> np.ndarray:
-    """:func:`frame_features` of ONE frame written into ``out`` (54,), without temporaries
-    beyond one 3x3x3 product: the streaming runtime's per-frame path (equality tested)."""
-    o = out.reshape(NUM_SENSORS, 6, 3)  # per sensor: R col 0, col 1, Rvel col 0, col 1, p, dp
-    rt = rot.transpose(0, 2, 1)
-    o[:, 0:2] = rt[:, 0:2]
-    o[:, 2:4] = (rt @ prev_rot)[:, 0:2]  # columns of prev^T R are rows of R^T prev
-    o[:, 4] = pos
-    np.subtract(pos, prev_pos, out=o[:, 5])
-    return out
-
-
 def sequence_features(rot: np.ndarray, pos: np.ndarray) -> np.ndarray:
     """Features of a whole sequence: rot (T, 3, 3, 3), pos (T, 3, 3) -> (T, 54).
 
@@ -103,11 +88,7 @@ def canonicalize_window(win: np.ndarray) -> np.ndarray:
     win (..., window, 54) -> same shape, new array. This is the only normalisation the
     network input gets.
     """
-    return canonicalize_window_inplace(np.array(win, copy=True))
-
-
-def canonicalize_window_inplace(win: np.ndarray) -> np.ndarray:
-    """:func:`canonicalize_window` in place (the streaming runtime's preallocated buffer)."""
+    win = np.array(win, copy=True)
     head_x = win[..., -1:, 12].copy()  # head is sensor 0; x and z of its position
     head_z = win[..., -1:, 14].copy()
     win[..., 12::SENSOR_DIM] -= head_x[..., None]
@@ -118,39 +99,6 @@ def canonicalize_window_inplace(win: np.ndarray) -> np.ndarray:
 def sequence_windows(features: np.ndarray, window: int = DEFAULT_WINDOW) -> np.ndarray:
     """All causal network inputs of a sequence: (T, 54) -> (T, window, 54), canonicalised."""
     return canonicalize_window(features[window_indices(len(features), window)])
-
-
-class WindowBuffer:
-    """Ring buffer of feature frames for streaming; each step adds one frame's features.
-
-    ``window()`` returns the canonicalised (window, 54) float32 input, padded at stream start
-    by repeating the first frame, identical to :func:`sequence_windows` on the same frames.
-    """
-
-    def __init__(self, window: int = DEFAULT_WINDOW) -> None:
-        self.size = window
-        self._buf = np.zeros((window, FEATURE_DIM), dtype=np.float32)
-        self._count = 0
-
-    def reset(self) -> None:
-        self._count = 0
-
-    @property
-    def count(self) -> int:
-        return self._count
-
-    def push(self, feat: np.ndarray) -> None:
-        if self._count == 0:
-            self._buf[:] = feat
-        else:
-            self._buf[:-1] = self._buf[1:]
-            self._buf[-1] = feat
-        self._count += 1
-
-    def window(self) -> np.ndarray:
-        if self._count == 0:
-            raise RuntimeError("window() before any frame was pushed")
-        return canonicalize_window(self._buf).astype(np.float32, copy=False)
 
 
 def sensors_from_pose(

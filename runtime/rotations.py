@@ -281,9 +281,10 @@ def matrix_to_euler(m: np.ndarray, order: str) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ per-frame fast paths
-# Used by the streaming runtime: one pose (Python floats) or a small fixed batch (numpy with
-# few temporaries). They compute the same expressions in the same order as the general
-# functions above (equal to ~1 ulp, tested) for finite input.
+# Used by the streaming runtime's input side (parsing, resampling one frame of three
+# sensors), where numpy's per-call overhead dominates; everything after resampling runs in the
+# model graph. They compute the same expressions in the same order as the general functions
+# above (equal to ~1 ulp, tested) for finite input.
 
 def quat_to_matrix_1(w: float, x: float, y: float, z: float) -> list[float]:
     """One quaternion -> its 3x3 matrix as 9 floats, row-major (as :func:`quat_to_matrix`)."""
@@ -345,52 +346,3 @@ def quat_slerp_1(a: Sequence[float], b: Sequence[float], t: float) -> list[float
     q0, q1, q2, q3 = wa * a0 + wb * b0, wa * a1 + wb * b1, wa * a2 + wb * b2, wa * a3 + wb * b3
     n = math.sqrt(q0 * q0 + (q1 * q1 + q2 * q2 + q3 * q3))
     return [q0 / n, q1 / n, q2 / n, q3 / n]
-
-
-def matrix_to_quat_n(m: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) finite float64 -> (N, 4): :func:`matrix_to_quat`, vectorised for the common
-    case (trace the largest candidate); the other rows go through :func:`matrix_to_quat_1`."""
-    n = m.shape[0]
-    f = m.reshape(n, 9)
-    tr = f[:, 0] + f[:, 4] + f[:, 8]
-    s = np.sqrt(np.maximum(1.0 + tr, 0.0)) * 2
-    q = np.empty((n, 4))
-    np.multiply(s, 0.25, out=q[:, 0])
-    np.subtract(f[:, 7], f[:, 5], out=q[:, 1])
-    np.subtract(f[:, 2], f[:, 6], out=q[:, 2])
-    np.subtract(f[:, 3], f[:, 1], out=q[:, 3])
-    q[:, 1:] /= np.maximum(s, 1e-12)[:, None]
-    q /= np.maximum(np.sqrt(np.add.reduce(q * q, axis=-1)), 1e-12)[:, None]
-    other = np.flatnonzero(tr < f[:, ::4].max(axis=1))
-    for i in other.tolist():
-        q[i] = matrix_to_quat_1(f[i].tolist())
-    return q
-
-
-def sixd_to_matrix_n(d6: np.ndarray, out: np.ndarray | None = None) -> np.ndarray | None:
-    """(N, 6) finite float64 -> (N, 3, 3) as :func:`sixd_to_matrix`, or None if some pair is
-    degenerate (then call the general function). ``out`` (N, >=3, >=3) receives the matrix in
-    its top-left 3x3 block."""
-    eps = 1e-12
-    a1, a2 = d6[:, :3], d6[:, 3:]
-    n1 = np.sqrt(np.einsum("ij,ij->i", a1, a1))
-    if not n1.min() > eps:
-        return None
-    b1 = a1 / n1[:, None]
-    a2 = a2 - np.einsum("ij,ij->i", b1, a2)[:, None] * b1
-    n2 = np.sqrt(np.einsum("ij,ij->i", a2, a2))
-    if not n2.min() > eps:
-        return None
-    b2 = a2 / n2[:, None]
-    if out is None:
-        out = np.empty((len(d6), 3, 3))
-    out[:, :3, 0] = b1
-    out[:, :3, 1] = b2
-    c = out[:, :3, 2]
-    np.multiply(b1[:, 1], b2[:, 2], out=c[:, 0])
-    c[:, 0] -= b1[:, 2] * b2[:, 1]
-    np.multiply(b1[:, 2], b2[:, 0], out=c[:, 1])
-    c[:, 1] -= b1[:, 0] * b2[:, 2]
-    np.multiply(b1[:, 0], b2[:, 1], out=c[:, 2])
-    c[:, 2] -= b1[:, 1] * b2[:, 0]
-    return out

@@ -137,18 +137,6 @@ def test_window_padding_and_canonicalization():
     np.testing.assert_allclose(F.sequence_windows(shifted, 4), win, atol=1e-9)
 
 
-def test_window_buffer_matches_offline():
-    rng = np.random.default_rng(4)
-    feats = rng.normal(size=(12, 54)).astype(np.float32)
-    offline = F.sequence_windows(feats, 5)
-    buf = F.WindowBuffer(5)
-    with pytest.raises(RuntimeError):
-        buf.window()
-    for t in range(12):
-        buf.push(feats[t])
-        np.testing.assert_allclose(buf.window(), offline[t], atol=1e-6)
-
-
 def test_motion_round_trip(tmp_path):
     rng = np.random.default_rng(5)
     q = axis_angle_to_quat(rng.normal(size=(7, 22, 3)) * 0.3)
@@ -180,17 +168,3 @@ def test_motion_load_corrupt_zip_members(tmp_path):
     (tmp_path / "flipped.npz").write_bytes(bytes(data))
     with pytest.raises(MotionFormatError):
         Motion.load(tmp_path / "flipped.npz")
-
-
-def test_single_frame_writer_equals_batched_features():
-    rng = np.random.default_rng(7)
-    rot = axis_angle_to_matrix(rng.normal(size=(2, 3, 3)))
-    pos = rng.normal(size=(2, 3, 3))
-    out = np.full(54, np.nan)
-    F.frame_features_into(out, rot[1], pos[1], rot[0], pos[0])
-    np.testing.assert_allclose(out, F.frame_features(rot[1], pos[1], rot[0], pos[0]),
-                               rtol=0, atol=1e-12)
-    win = rng.normal(size=(3, 5, 54))
-    expect = F.canonicalize_window(win)
-    assert F.canonicalize_window_inplace(win) is win
-    np.testing.assert_array_equal(win, expect)

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 from bpg.runtime import rotations as R
 from bpg.runtime.estimator import _parse_fast, _ticks_before, _ticks_before_1, parse_poses
-from bpg.runtime.kinematics import LevelFK, forward_kinematics
 
 TOL = dict(rtol=1e-12, atol=1e-12)
 
@@ -43,36 +42,6 @@ def test_slerp_one(t):
     want = R.quat_slerp(a, b, np.full(len(a), t))
     got = [R.quat_slerp_1(x.tolist(), y.tolist(), t) for x, y in zip(a, b, strict=True)]
     np.testing.assert_allclose(got, want, **TOL)
-
-
-def test_batched_fast_paths():
-    rng = np.random.default_rng(2)
-    m = _rotations(rng, 1000)
-    np.testing.assert_allclose(R.matrix_to_quat_n(m), R.matrix_to_quat(m), **TOL)
-    d6 = R.matrix_to_6d(m) * rng.uniform(0.2, 3, (1000, 1)) + rng.normal(size=(1000, 6)) * 0.3
-    np.testing.assert_allclose(R.sixd_to_matrix_n(d6), R.sixd_to_matrix(d6), **TOL)
-    out = np.full((1000, 4, 4), 7.0)
-    R.sixd_to_matrix_n(d6, out=out)
-    np.testing.assert_allclose(out[:, :3, :3], R.sixd_to_matrix(d6), **TOL)
-    assert (out[:, 3] == 7).all() and (out[:, :, 3] == 7).all()
-    degenerate = d6.copy()
-    degenerate[5, 3:] = degenerate[5, :3] * 2
-    assert R.sixd_to_matrix_n(degenerate) is None
-    degenerate[5] = 0
-    assert R.sixd_to_matrix_n(degenerate) is None
-
-
-def test_level_fk_equals_forward_kinematics():
-    rng = np.random.default_rng(3)
-    off = rng.normal(size=(22, 3)) * 0.2
-    fk = LevelFK(off)
-    for _ in range(20):
-        local = _rotations(rng, 22)
-        fk.local_rot[:] = local
-        pos = fk.run()
-        g, want = forward_kinematics(local, off)
-        np.testing.assert_allclose(pos, want, **TOL)
-        np.testing.assert_allclose(fk.global_rot, g, **TOL)
 
 
 def test_ticks_before_one():
