@@ -1,8 +1,12 @@
-"""Golden files: a few input windows and the shipped model's expected outputs, as .npy.
+"""Golden files: a few device windows and the shipped model's expected outputs, as .npy.
 
-``tests/golden/`` holds ``inputs.npy`` (K, window, 54) float32, ``expected_rot6d.npy``
-(K, 22, 6) float32 (onnxruntime output, one window at a time) and ``manifest.json`` naming the
-ONNX file they came from and its sha256, so runtime tests can check a model without torch.
+``tests/golden/`` holds ``poses.npy`` (K, window + 2, 3, 7) float32 and ``rest_offsets.npy``
+(22, 3) float32 (the graph's two inputs; the model's own rest skeleton), one
+``expected_<output>.npy`` per graph output (``local_quat`` (K, 22, 4), ``joints`` (K, 22, 3),
+``root_trans`` (K, 3), ``rot6d`` (K, 22, 6); onnxruntime, one window at a time) and
+``manifest.json`` naming the ONNX file they came from and its sha256, so runtimes can check a
+model without torch: ``tests/test_golden.py`` (Python) and ``tests/node/golden.mjs``
+(onnxruntime-node).
 
     python -m bpg.export.make_golden                   # from runtime/assets/bpg_edge.onnx
     python -m bpg.export.make_golden --random          # a tiny random-weight stand-in model
@@ -26,7 +30,7 @@ from pathlib import Path
 import numpy as np
 from bpg.runtime.io_utils import atomic_write_bytes, atomic_write_text
 
-from .parity import DEFAULT_CACHE, cache_available, ort_rot6d, random_windows, real_windows
+from .parity import DEFAULT_CACHE, cache_available, random_pose_windows, real_pose_windows
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 SHIPPED_MODEL = REPO_ROOT / "runtime" / "assets" / "bpg_edge.onnx"
@@ -58,20 +62,35 @@ def _rel(path: Path) -> str:
 
 
 def make_golden(
-    onnx_path: str | os.PathLike, out_dir: str | os.PathLike, windows: np.ndarray, source: str
+    onnx_path: str | os.PathLike, out_dir: str | os.PathLike, poses: np.ndarray, source: str
 ) -> Path:
     """Write inputs, onnxruntime outputs and the manifest for ``onnx_path`` into ``out_dir``."""
+    from bpg.runtime import posegraph as pg
+
+    from .checks import check_model_file
+    from .onegraph import run_onegraph
+    from .parity import ort_session
+
     onnx_path, out_dir = Path(onnx_path), Path(out_dir)
-    windows = np.ascontiguousarray(windows, dtype=np.float32)
-    expected = ort_rot6d(onnx_path, windows).astype(np.float32)
+    meta = check_model_file(onnx_path)
+    poses = np.ascontiguousarray(poses, dtype=np.float32)
+    rest = np.asarray(meta.rest_offsets, dtype=np.float32)
+    outs = run_onegraph(ort_session(onnx_path), poses, rest)
     out_dir.mkdir(parents=True, exist_ok=True)
-    _save_npy(out_dir / "inputs.npy", windows)
-    _save_npy(out_dir / "expected_rot6d.npy", expected)
+    for stale in ("inputs.npy",):  # schema-1 golden files
+        if (out_dir / stale).exists():
+            (out_dir / stale).unlink()
+    _save_npy(out_dir / "poses.npy", poses)
+    _save_npy(out_dir / "rest_offsets.npy", rest)
+    for name, arr in outs.items():
+        _save_npy(out_dir / f"expected_{name}.npy", arr.astype(np.float32))
     manifest = {
         "onnx_file": _rel(onnx_path),
         "onnx_sha256": file_sha256(onnx_path),
-        "num_windows": int(len(windows)),
+        "num_windows": int(len(poses)),
         "window_source": source,
+        "inputs": {pg.INPUT_POSES: "poses.npy", pg.INPUT_REST: "rest_offsets.npy"},
+        "outputs": {name: f"expected_{name}.npy" for name in outs},
         "tolerance": GOLDEN_TOL,
         "generator": "python -m bpg.export.make_golden",
     }
@@ -80,13 +99,14 @@ def make_golden(
 
 
 def golden_windows(n: int, window: int, cache_dir: Path = DEFAULT_CACHE) -> tuple[np.ndarray, str]:
-    """``n`` test-split windows if the cache exists, else seeded random ones."""
+    """``n`` test-split device windows if the cache exists, else seeded random ones."""
     if cache_available(cache_dir):
         try:
-            return real_windows(n, "test", cache_dir, window, seed=1234)["x"], "bandai test split"
+            poses, _ = real_pose_windows(n, "test", cache_dir, window, seed=1234)
+            return poses, "bandai test split"
         except (FileNotFoundError, ImportError) as e:
             print(f"cache unusable ({e}); using random windows", file=sys.stderr)
-    return random_windows(n, window, seed=1234), "random_windows(seed=1234)"
+    return random_pose_windows(n, window, seed=1234), "random_pose_windows(seed=1234)"
 
 
 def export_random_model(path: Path) -> Path:
@@ -114,6 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--random", action="store_true", help="use a random-weight stand-in model")
     p.add_argument("--out", default=str(GOLDEN_DIR), help="golden directory")
     p.add_argument("--n", type=int, default=8, help="number of windows (default 8)")
+    p.add_argument("--cache", default=str(DEFAULT_CACHE),
+                   help="motion cache with the test split (default: ./cache)")
     args = p.parse_args(argv)
     out = Path(args.out)
     if args.random:
@@ -126,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     from .checks import check_model_file
 
     meta = check_model_file(model)
-    windows, source = golden_windows(args.n, meta.window)
+    windows, source = golden_windows(args.n, meta.window, Path(args.cache))
     manifest = make_golden(model, out, windows, source)
     stale = out / RANDOM_MODEL_NAME
     if not args.random and stale.exists():
