@@ -215,11 +215,14 @@ def export_onnx(module, config: str, path: Path) -> Path:
             out = self.m(x)
             return out["rot6d"] if isinstance(out, dict) else out
 
+    import onnx
+    from bpg.export.onegraph import assemble
+
     with torch.no_grad():
-        torch.onnx.export(Wrap(module).eval(), (torch.zeros(meta.input_shape),), str(path),
+        torch.onnx.export(Wrap(module).eval(), (torch.zeros(meta.feature_shape),), str(path),
                           input_names=["features"], output_names=["rot6d"],
                           opset_version=18, dynamo=False)
-    _attach_metadata(path, meta)
+    onnx.save(assemble(onnx.load(str(path)), meta), str(path))
     return path
 
 
@@ -314,14 +317,13 @@ def tiny_onnx_model(path: Path, seed: int = 0) -> Path:
     ]
     graph = helper.make_graph(
         nodes, "tiny",
-        [helper.make_tensor_value_info("features", TensorProto.FLOAT, list(meta.input_shape))],
+        [helper.make_tensor_value_info("features", TensorProto.FLOAT, list(meta.feature_shape))],
         [helper.make_tensor_value_info("rot6d", TensorProto.FLOAT, [1, NUM_JOINTS, 6])],
         initializer=[numpy_helper.from_array(w, "w"), numpy_helper.from_array(b, "b"),
                      numpy_helper.from_array(np.array([1, NUM_JOINTS, 6], np.int64), "shape")])
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
-    model.ir_version = 9
-    for k, v in meta.to_props().items():
-        e = model.metadata_props.add()
-        e.key, e.value = k, v
-    onnx.save(model, str(path))
+    from bpg.export.onegraph import assemble
+
+    core = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    core.ir_version = 9
+    onnx.save(assemble(core, meta), str(path))
     return path

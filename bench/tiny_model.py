@@ -1,7 +1,8 @@
 """A tiny ONNX model with the bpg model interface, for server tests and load tests.
 
-features (1, window, 54) -> one MatMul + bias -> rot6d (1, 22, 6), with valid bpg metadata
-and a plausible rest skeleton. Its outputs depend on every input value, so a wrong window
+The network features (1, window, 54) -> one MatMul + bias -> rot6d (1, 22, 6), wrapped into a
+one-graph file (``bpg.export.onegraph.assemble``), with valid bpg metadata and a plausible rest
+skeleton. Its outputs depend on every input value, so a wrong window
 shows up in comparisons; its weights are random (seeded), so the poses mean nothing. Needs
 the ``onnx`` package (train/dev side), not the runtime.
 """
@@ -65,10 +66,11 @@ def write_tiny_model(path: str | os.PathLike, *, window: int = DEFAULT_WINDOW, f
             numpy_helper.from_array(b, "b"),
         ],
     )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
-    for k, v in meta.to_props().items():
-        model.metadata_props.add(key=k, value=v)
+    from bpg.export.onegraph import assemble
+
+    core = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    core.ir_version = 8
+    model = assemble(core, meta)
     onnx.checker.check_model(model)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

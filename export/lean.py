@@ -222,7 +222,8 @@ def lean_network(model: nn.Module, windows: torch.Tensor | None = None,
     if windows is None:
         from .parity import random_windows
 
-        window = int(getattr(model.config, "window", 40))
+        window = int(getattr(getattr(model, "config", None), "window", 0)
+                     or getattr(model, "window", 40))
         windows = torch.from_numpy(random_windows(32, window, seed=11))
     with torch.no_grad():
         want = _Rot6d(model)(windows)

@@ -12,8 +12,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+from bpg.runtime import posegraph as pg
 from bpg.runtime.features import DEFAULT_WINDOW
 from bpg.runtime.kinematics import forward_kinematics
+from bpg.runtime.metadata import ModelMetadata
 from bpg.runtime.posegraph import (
     NUMPY,
     sequence_pose_windows,
@@ -53,15 +55,30 @@ def ort_session(onnx_path: str | os.PathLike, threads: int = 1):
     return ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
 
 
-def ort_rot6d(session_or_path, windows: np.ndarray) -> np.ndarray:
-    """Run the (batch-1) ONNX model on every window: (N, window, 54) -> (N, 22, 6) float32."""
+def as_pose_windows(windows: np.ndarray) -> np.ndarray:
+    """Device windows (N, W + 2, 3, 7) as they are, or feature windows (N, W, 54) turned into
+    the device windows with the same features (to float32 rounding)."""
+    w = np.asarray(windows)
+    return pg.poses_from_feature_windows(w) if w.ndim == 3 else w.astype(np.float32)
+
+
+def ort_outputs(session_or_path, windows: np.ndarray, rest_offsets=None) -> dict[str, np.ndarray]:
+    """Every output of a one-graph model on each window (batch 1), name -> (N, ...).
+    ``rest_offsets`` defaults to the model's own (metadata)."""
+    from .onegraph import run_onegraph
+
     sess = (
         session_or_path if hasattr(session_or_path, "run") else ort_session(session_or_path)
     )
-    inp = sess.get_inputs()[0].name
-    out = sess.get_outputs()[0].name
-    w = np.ascontiguousarray(windows, dtype=np.float32)
-    return np.stack([sess.run([out], {inp: w[i : i + 1]})[0][0] for i in range(len(w))])
+    if rest_offsets is None:
+        props = sess.get_modelmeta().custom_metadata_map
+        rest_offsets = ModelMetadata.from_props(dict(props)).rest_offsets
+    return run_onegraph(sess, as_pose_windows(windows), np.asarray(rest_offsets))
+
+
+def ort_rot6d(session_or_path, windows: np.ndarray) -> np.ndarray:
+    """The network output ``rot6d`` (N, 22, 6) float32 of a one-graph model on each window."""
+    return ort_outputs(session_or_path, windows)[pg.OUTPUT_ROT6D]
 
 
 def torch_rot6d(model, windows: np.ndarray, batch: int = 256) -> np.ndarray:
@@ -179,3 +196,62 @@ def real_windows(
 def cache_available(cache_dir: str | os.PathLike = DEFAULT_CACHE) -> bool:
     base = Path(cache_dir) / "bandai"
     return base.is_dir() and any(base.glob("*/*.npz"))
+
+
+def onegraph_parity(model, onnx_path, poses: np.ndarray, windows: np.ndarray) -> dict:
+    """The one-graph file on device windows against the training forward on the training
+    path's feature windows of the same frames: max |Δ rot6d|, and the joints in mm against
+    the numpy contract (Gram-Schmidt decode + FK on the file's rest skeleton + head pin) of the
+    training forward's 6D; also the file's own 6D through the numpy contract."""
+    from bpg.runtime.kinematics import forward_kinematics as fk
+
+    sess = ort_session(onnx_path)
+    rest = np.asarray(ModelMetadata.from_props(
+        dict(sess.get_modelmeta().custom_metadata_map)).rest_offsets, dtype=np.float64)
+    got = ort_outputs(sess, poses, rest)
+    want6 = torch_rot6d(model, windows).astype(np.float64)
+    head = poses[:, -1, 0, :3].astype(np.float64)
+
+    def body(d6):
+        pos = fk(sixd_to_matrix(d6), rest)[1]
+        return pos + (head - pos[:, 15])[:, None]
+
+    d_joint = np.linalg.norm(got["joints"] - body(want6), axis=-1) * 1000.0
+    d_contract = np.linalg.norm(got["joints"] - body(got["rot6d"].astype(np.float64)),
+                                axis=-1) * 1000.0
+    return {"n": int(len(poses)),
+            "max_abs_6d_vs_training_forward": float(np.abs(got["rot6d"] - want6).max()),
+            "max_joint_mm_vs_training_forward": float(d_joint.max()),
+            "mean_joint_mm_vs_training_forward": float(d_joint.mean()),
+            "max_joint_mm_graph_vs_numpy_contract": float(d_contract.max())}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """python -m bpg.export.parity MODEL.onnx CKPT.pt --cache DIR [--n 1000]: the one-graph
+    parity on real test-split windows, as JSON."""
+    import argparse
+    import json
+
+    p = argparse.ArgumentParser(prog="python -m bpg.export.parity", description=main.__doc__)
+    p.add_argument("model")
+    p.add_argument("checkpoint")
+    p.add_argument("--cache", default=str(DEFAULT_CACHE))
+    p.add_argument("--n", type=int, default=1000)
+    args = p.parse_args(argv)
+    import torch
+    from bpg.models.registry import load_checkpoint
+
+    torch.set_num_threads(1)
+    model, _ = load_checkpoint(args.checkpoint)
+    meta = ModelMetadata.from_props(dict(ort_session(args.model).get_modelmeta()
+                                         .custom_metadata_map))
+    poses, batch = real_pose_windows(args.n, "test", args.cache, meta.window)
+    res = onegraph_parity(model, args.model, poses, batch["x"])
+    print(json.dumps(res, indent=2))
+    ok = (res["max_abs_6d_vs_training_forward"] <= 1e-5
+          and res["max_joint_mm_vs_training_forward"] <= TOL_FK_MM)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

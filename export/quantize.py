@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import onnx
+from bpg.runtime import posegraph as pg
 from bpg.runtime.io_utils import atomic_write_bytes
 from onnxruntime.quantization import (
     CalibrationDataReader,
@@ -39,12 +40,25 @@ log = logging.getLogger("bpg.export")
 DYNAMIC_OPS = ["MatMul", "Gemm"]
 
 
-class WindowCalibrationReader(CalibrationDataReader):
-    """Feeds (N, window, 54) windows one at a time as the model's batch-1 input."""
+def shell_nodes(path: str | os.PathLike) -> list[str]:
+    """Names of the one-graph file's pre- and post-processing nodes (features, decode, FK):
+    never quantised, only the network is."""
+    model = onnx.load(str(path), load_external_data=False)
+    return [n.name for n in model.graph.node if n.name.split("/")[0] in ("pre", "post")
+            or n.name in pg.OUTPUTS]
 
-    def __init__(self, windows: np.ndarray, input_name: str = "features") -> None:
-        self.windows = np.ascontiguousarray(windows, dtype=np.float32)
-        self.input_name = input_name
+
+class WindowCalibrationReader(CalibrationDataReader):
+    """Feeds windows one at a time as the model's batch-1 inputs: device windows (N, W + 2,
+    3, 7), or feature windows (N, W, 54) (turned into device windows with the same
+    features), with the model's rest skeleton."""
+
+    def __init__(self, windows: np.ndarray, rest_offsets) -> None:
+        w = np.asarray(windows)
+        if w.ndim == 3:
+            w = pg.poses_from_feature_windows(w)
+        self.windows = np.ascontiguousarray(w, dtype=np.float32)
+        self.rest = np.asarray(rest_offsets, dtype=np.float32)
         self._i = 0
 
     def get_next(self) -> dict[str, np.ndarray] | None:
@@ -52,7 +66,7 @@ class WindowCalibrationReader(CalibrationDataReader):
             return None
         x = self.windows[self._i : self._i + 1]
         self._i += 1
-        return {self.input_name: x}
+        return {pg.INPUT_POSES: x, pg.INPUT_REST: self.rest}
 
     def rewind(self) -> None:
         self._i = 0
@@ -81,7 +95,7 @@ def quantize_dynamic_int8(
         quantize_dynamic(
             str(fp32_path), str(raw), op_types_to_quantize=list(DYNAMIC_OPS),
             per_channel=per_channel, weight_type=QuantType.QInt8,
-            extra_options={"MatMulConstBOnly": True},
+            nodes_to_exclude=shell_nodes(fp32_path), extra_options={"MatMulConstBOnly": True},
         )
         path = _finish(fp32_path, raw, out_path)
     log.info("wrote dynamic int8 %s", path)
@@ -95,7 +109,7 @@ def quantize_static_qdq(
     op_types: list[str] | None = None,
     per_channel: bool = True,
 ) -> Path:
-    """Static QDQ int8 calibrated (min-max) on ``calib_windows`` (N, window, 54).
+    """Static QDQ int8 calibrated (min-max) on ``calib_windows`` (device or feature windows).
 
     ``op_types`` defaults to MatMul/Gemm (Conv stays fp32, as for the dynamic variant).
     """
@@ -103,14 +117,14 @@ def quantize_static_qdq(
     meta = check_model_file(fp32_path, precision="fp32")
     if len(calib_windows) == 0:
         raise ValueError("static quantisation needs at least one calibration window")
-    reader = WindowCalibrationReader(calib_windows, meta.input_name)
+    reader = WindowCalibrationReader(calib_windows, meta.rest_offsets)
     with tempfile.TemporaryDirectory(prefix="bpg-quant-") as tmp:
         raw = Path(tmp) / "q.onnx"
         quantize_static(
             str(fp32_path), str(raw), reader, quant_format=QuantFormat.QDQ,
             op_types_to_quantize=list(op_types or DYNAMIC_OPS), per_channel=per_channel,
             activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
-            calibrate_method=CalibrationMethod.MinMax,
+            calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=shell_nodes(fp32_path),
             extra_options={"ActivationSymmetric": True, "MatMulConstBOnly": True},
         )
         path = _finish(fp32_path, raw, out_path)

@@ -13,6 +13,11 @@ state dict hashes to the file's ``bpg.weights_sha256`` (written at export from t
 checkpoint) is kept. No match means no output: the result is exactly the exported weights or an
 error.
 
+A one-graph file (schema 2, ``bpg.export.onegraph``) holds the weights rewritten into the
+lean inference form (``export/lean.py``), which is not inverted here: for it the schema-1 file
+with the same ``bpg.weights_sha256`` is taken from git history (:data:`LEGACY_FILES`) and
+recovered instead.
+
 The checkpoint holds the weights and the model's metadata (window, fps, rest offsets, training
 data, metrics), not the optimiser state: enough for ``bpg export``, ``bpg eval`` and the
 parity tests, not for ``bpg train --resume``.
@@ -33,6 +38,12 @@ from bpg.export.onnx_export import weights_sha256
 from bpg.runtime.io_utils import atomic_write_bytes
 
 MAX_ASSIGNMENTS = 100_000
+REPO_ROOT = Path(__file__).resolve().parent.parent
+#: Schema-1 files in git history, by bpg.weights_sha256: (commit, path).
+LEGACY_FILES = {
+    "1303b640dfd367ef0dda60ddd91b9d88a955d49cd28bb2b9d73568812d1cd3be":
+        ("eafd9d9f267502c3c67e6d1ff62a41c5a7cde57b", "runtime/assets/bpg_edge.onnx"),
+}
 
 
 class RecoveryError(RuntimeError):
@@ -68,6 +79,12 @@ def recover(path: Path, steps: int) -> dict:
     inits, props = _read(path)
     if "bpg.config" not in props or "bpg.weights_sha256" not in props:
         raise RecoveryError(f"{path}: no bpg.config / bpg.weights_sha256 metadata")
+    if props.get("bpg.schema_version") != "1":
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="bpg-recover-") as tmp:
+            legacy = legacy_file(props["bpg.weights_sha256"], Path(tmp) / "legacy.onnx")
+            return recover(legacy, steps)
     model = build_model(props["bpg.config"]).eval()
     state = model.state_dict()
     named = {k[len("model."):]: v for k, v in inits.items() if k.startswith("model.")}
@@ -109,6 +126,26 @@ def recover(path: Path, steps: int) -> dict:
             }
     raise RecoveryError(f"{path}: no assignment of the unnamed initializers reproduces "
                         f"bpg.weights_sha256 (is --steps {steps} the training step count?)")
+
+
+def legacy_file(weights_sha: str, out: Path) -> Path:
+    """The schema-1 file with these weights, written to ``out`` from git history."""
+    import subprocess
+
+    if weights_sha not in LEGACY_FILES:
+        raise RecoveryError(f"a one-graph file's lean weights cannot be mapped back, and no "
+                            f"schema-1 file with bpg.weights_sha256 {weights_sha} is known")
+    rev, rel = LEGACY_FILES[weights_sha]
+    try:
+        res = subprocess.run(["git", "show", f"{rev}:{rel}"], cwd=REPO_ROOT,
+                             capture_output=True, timeout=60)
+    except (OSError, subprocess.SubprocessError) as e:
+        raise RecoveryError(f"git show {rev}:{rel} failed ({e})") from e
+    if res.returncode != 0:
+        raise RecoveryError(f"git show {rev}:{rel} failed (no git history here?): "
+                            f"{res.stderr.decode(errors='replace').strip()[:200]}")
+    out.write_bytes(res.stdout)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,9 +24,10 @@ def tiny(tmp_path_factory):
 
 def test_flops_from_graph(tiny):
     c = roofline.count_flops(tiny)
-    assert c["flops"] == 2 * 40 * 54 * 132
-    assert c["flops_by_op"] == {"Gemm": 2 * 40 * 54 * 132}
-    assert c["weight_bytes"] == 4 * (40 * 54 * 132 + 132) + 8 * 3
+    # the network's Gemm, plus the one-graph shell's small products (features, decode, FK)
+    assert c["flops_by_op"]["Gemm"] == 2 * 40 * 54 * 132
+    assert 0 < c["flops"] - 2 * 40 * 54 * 132 < 0.1 * c["flops"]
+    assert c["weight_bytes"] > 4 * (40 * 54 * 132 + 132)
     assert c["uncounted_nodes"] == []
 
 

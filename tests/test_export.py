@@ -25,17 +25,22 @@ from bpg.export.parity import (  # noqa: E402
     TOL_6D,
     TOL_FK_MM,
     cache_available,
+    onegraph_parity,
+    ort_outputs,
     ort_rot6d,
+    random_pose_windows,
     random_windows,
+    real_pose_windows,
     real_windows,
     torch_rot6d,
     torch_vs_onnx,
 )
 from bpg.export.standin import standin_model  # noqa: E402
 from bpg.runtime.metadata import BANDAI_LICENCE, ModelMetadata  # noqa: E402
+from bpg.runtime.posegraph import NUMPY, window_features  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
-CACHE = REPO / "cache"
+CACHE = Path(os.environ.get("BPG_CACHE", REPO / "cache"))
 SHIPPED = Path(os.environ.get("BPG_EDGE_ONNX", REPO / "runtime" / "assets" / "bpg_edge.onnx"))
 
 
@@ -109,11 +114,25 @@ def test_export_is_one_checked_static_file(edge_export):
     meta = check_model_file(path, precision="fp32")
     proto = onnx.load(str(path))
     assert [(o.domain, o.version) for o in proto.opset_import] == [("", DEFAULT_OPSET)]
-    (inp,), (out,) = proto.graph.input, proto.graph.output
-    dims = [d.dim_value for d in inp.type.tensor_type.shape.dim]
-    assert (inp.name, dims) == ("features", [1, 40, 54])
-    assert (out.name, [d.dim_value for d in out.type.tensor_type.shape.dim]) == (
-        "rot6d", [1, 22, 6])
+    def dims(vi):
+        return [d.dim_value for d in vi.type.tensor_type.shape.dim]
+
+    assert [(i.name, dims(i)) for i in proto.graph.input] == [
+        ("poses", [1, 42, 3, 7]), ("rest_offsets", [22, 3])]
+    assert [(o.name, dims(o)) for o in proto.graph.output] == [
+        ("local_quat", [1, 22, 4]), ("joints", [1, 22, 3]), ("root_trans", [1, 3]),
+        ("rot6d", [1, 22, 6])]
+    # the lean network: 1xk convolutions only; no element-indexed gathers (replication pads),
+    # only the one gather of whole node rows back into joint order (22 indices)
+    net = [n for n in proto.graph.node if n.name.startswith("net/")]
+    inits = {i.name: i for i in proto.graph.initializer}
+    gathers = [n for n in net if n.op_type.startswith("Gather")]
+    assert len(gathers) <= 1
+    for n in gathers:
+        assert n.input[1] in inits and np.prod(inits[n.input[1]].dims) <= 22
+    kernels = [next(list(a.ints) for a in n.attribute if a.name == "kernel_shape")
+               for n in net if n.op_type == "Conv"]
+    assert kernels and all(k[0] == 1 and len(k) == 2 for k in kernels if k != [1]), kernels
     # every metadata field filled from the checkpoint and the export environment
     assert meta.window == 40 and meta.fps == 30.0 and meta.precision == "fp32"
     assert meta.licence == BANDAI_LICENCE and meta.training_data == "bandai train split"
@@ -176,11 +195,16 @@ def test_tiny_model_matches_onnx_reference_evaluator(tiny_export):
     from onnx.reference import ReferenceEvaluator
 
     model, path = tiny_export
-    x = random_windows(4, seed=7)
+    poses = random_pose_windows(4, seed=7)
+    x = window_features(NUMPY, poses.astype(np.float64), 40).astype(np.float32)
     ref = ReferenceEvaluator(str(path))
-    got = np.stack([ref.run(None, {"features": x[i : i + 1]})[0][0] for i in range(len(x))])
-    np.testing.assert_allclose(got, torch_rot6d(model, x), atol=1e-5)
-    np.testing.assert_allclose(ort_rot6d(path, x), got, atol=1e-5)
+    rest = _rest().astype(np.float32)
+    got = [ref.run(None, {"poses": poses[i:i + 1], "rest_offsets": rest}) for i in range(4)]
+    np.testing.assert_allclose(np.concatenate([g[3] for g in got]), torch_rot6d(model, x),
+                               atol=1e-5)
+    outs = ort_outputs(path, poses, rest)
+    for k, name in enumerate(("local_quat", "joints", "root_trans", "rot6d")):
+        np.testing.assert_allclose(outs[name], np.concatenate([g[k] for g in got]), atol=1e-5)
 
 
 def test_torchscript_fallback_exporter_also_passes(tiny_export, tmp_path):
@@ -233,10 +257,11 @@ def test_make_golden_random_mechanism(tmp_path):
     man = json.loads((tmp_path / "manifest.json").read_text())
     model = tmp_path / "random_model.onnx"
     assert man["onnx_sha256"] == file_sha256(model) and man["num_windows"] == 3
-    x = np.load(tmp_path / "inputs.npy")
-    exp = np.load(tmp_path / "expected_rot6d.npy")
-    assert x.shape == (3, 40, 54) and exp.shape == (3, 22, 6)
-    assert np.abs(ort_rot6d(model, x) - exp).max() <= GOLDEN_TOL
+    x = np.load(tmp_path / "poses.npy")
+    exp = np.load(tmp_path / "expected_joints.npy")
+    assert x.shape == (3, 42, 3, 7) and exp.shape == (3, 22, 3)
+    rest = np.load(tmp_path / "rest_offsets.npy")
+    assert np.abs(ort_outputs(model, x, rest)["joints"] - exp).max() <= GOLDEN_TOL
 
 
 # ----------------------------------------------------------------------------- check failures
@@ -257,18 +282,35 @@ def _good_model(
         *extra_nodes,
     ]
     last = nodes[-1].output[0] if extra_nodes else "r"
-    nodes.append(helper.make_node("Identity", [last], [out_name], name="out"))
+    nodes.append(helper.make_node("Identity", [last], ["rot6d"], name="out"))
     graph = helper.make_graph(
         nodes, "g",
-        [helper.make_tensor_value_info("features", TensorProto.FLOAT, list(in_dims))],
-        [helper.make_tensor_value_info(out_name, TensorProto.FLOAT, list(out_dims))],
+        [helper.make_tensor_value_info("features", TensorProto.FLOAT, [1, 40, 54])],
+        [helper.make_tensor_value_info("rot6d", TensorProto.FLOAT, list(out_dims))],
         initializer=[w, shape, axes, *extra_inits],
     )
-    model = helper.make_model(
+    core = helper.make_model(
         graph, opset_imports=opsets or [helper.make_opsetid("", 18)], ir_version=9
     )
+    from bpg.export.onegraph import assemble
+
+    model = assemble(core, _meta())  # the one-graph file around this network
+    del model.metadata_props[:]
     if meta is not False:
         helper.set_model_props(model, (meta or _meta()).to_props())
+    if in_dims != (1, 40, 54):  # make the graph input's shape what the test asks for
+        dim = model.graph.input[0].type.tensor_type.shape.dim
+        for d, v in zip(dim, in_dims, strict=False):
+            d.Clear()
+            if isinstance(v, str):
+                d.dim_param = v
+            elif v is not None:
+                d.dim_value = v
+    if out_name != "rot6d":
+        model.graph.output[3].name = out_name
+        for n in model.graph.node:
+            n.input[:] = [out_name if i == "rot6d" else i for i in n.input]
+            n.output[:] = [out_name if o == "rot6d" else o for o in n.output]
     return model
 
 
@@ -276,7 +318,7 @@ def test_good_hand_made_model_passes():
     assert check_model(_good_model()).config == "standin"
 
 
-@pytest.mark.parametrize("dims", [("batch", 40, 54), (1, None, 54)])
+@pytest.mark.parametrize("dims", [("batch", 42, 3, 7), (1, None, 3, 7)])
 def test_dynamic_input_dimension_fails(dims):
     with pytest.raises(ExportCheckError, match="dimension"):
         check_model(_good_model(in_dims=dims))
@@ -350,18 +392,18 @@ def test_invalid_metadata_fails():
 
 
 def test_metadata_window_must_match_input():
-    with pytest.raises(ExportCheckError, match="input 'features' has shape"):
+    with pytest.raises(ExportCheckError, match="input 'poses' has shape"):
         check_model(_good_model(meta=_meta(window=60)))
 
 
 def test_output_name_must_match_metadata():
-    with pytest.raises(ExportCheckError, match="named 'pose'"):
+    with pytest.raises(ExportCheckError, match="one-graph file has"):
         check_model(_good_model(out_name="pose"))
 
 
 def test_checker_failure_is_reported():
     m = _good_model()
-    m.graph.node[1].input[1] = "undefined_weight"
+    next(n for n in m.graph.node if n.name == "net/mm").input[1] = "undefined_weight"
     with pytest.raises(ExportCheckError, match="onnx.checker"):
         check_model(m)
 
@@ -426,10 +468,12 @@ def test_shipped_model_parity_on_1000_test_windows(tmp_path):
     model, _ = load_checkpoint(ckpt_path)
     assert weights_sha256(model.state_dict()) == meta.weights_sha256, (
         "checkpoint is not the one the shipped ONNX was exported from")
-    x = _real_test_windows(1000)
-    assert len(x) >= 1000
-    res = torch_vs_onnx(model, SHIPPED, x, meta.rest_offsets)
-    assert res.max_abs_6d <= TOL_6D and res.max_fk_mm <= TOL_FK_MM, res
+    _real_test_windows(1)  # skips without the cache
+    poses, batch = real_pose_windows(1000, "test", CACHE, meta.window)
+    assert len(poses) >= 1000
+    res = onegraph_parity(model, SHIPPED, poses, batch["x"])
+    assert res["max_abs_6d_vs_training_forward"] <= 1e-5, res
+    assert res["max_joint_mm_vs_training_forward"] <= TOL_FK_MM, res
 
 
 def test_cli_missing_checkpoint_fails_cleanly(tmp_path, capsys):
