@@ -34,6 +34,7 @@ from bpg.runtime import default_model_path
 from bpg.runtime.features import sequence_windows
 from bpg.runtime.io_utils import atomic_write_text
 from bpg.runtime.metrics import aggregate, head_pinned, sequence_metrics
+from bpg.runtime.posegraph import session_feeds
 from bpg.runtime.rotations import sixd_to_matrix
 
 REPO = Path(__file__).resolve().parent.parent
@@ -61,19 +62,19 @@ def accuracy(models: dict[str, Path], seqs, window: int, max_frames: int) -> dic
 def timing(models: dict[str, Path], x: np.ndarray, rounds: int, calls: int) -> dict[str, dict]:
     """Interleaved per-call latency (µs) of each variant, 1 thread, batch 1."""
     sessions = {k: ort_session(p, threads=1) for k, p in models.items()}
-    names = {k: (s.get_inputs()[0].name, s.get_outputs()[0].name) for k, s in sessions.items()}
+    feeds = {k: session_feeds(s, x) for k, s in sessions.items()}
     times: dict[str, list[float]] = {k: [] for k in models}
     order = list(models)
     for k, s in sessions.items():  # warm-up
         for i in range(20):
-            s.run([names[k][1]], {names[k][0]: x[i % len(x)][None]})
+            s.run(None, feeds[k][i % len(x)])
     for r in range(rounds):
         for k in order if r % 2 == 0 else order[::-1]:
-            s, (i_name, o_name) = sessions[k], names[k]
+            s = sessions[k]
             for i in range(calls):
-                inp = {i_name: x[(r * calls + i) % len(x)][None]}
+                inp = feeds[k][(r * calls + i) % len(x)]
                 t0 = time.perf_counter()
-                s.run([o_name], inp)
+                s.run(None, inp)
                 times[k].append(time.perf_counter() - t0)
     out = {}
     for k, t in times.items():

@@ -1,9 +1,10 @@
 """``bpg bench latency``: per-frame latency of every model in every execution mode.
 
-Modes per model (same weights in all): ``ort`` = onnxruntime model only (one
-``session.run`` on a prepared window), ``step`` = the full runtime ``PoseEstimator.step``
-(features + onnxruntime + FK + root), ``torch-eager`` (``torch.no_grad``) and
-``torch-inference`` (``torch.inference_mode``). int8 files have no torch counterpart.
+Modes per model (same weights in all): ``ort`` = onnxruntime alone (one ``session.run`` of
+the one-graph file on a prepared device window: features, network, decode, FK), ``step`` =
+the full runtime ``PoseEstimator.step`` (checks, tracking policy, resampling, one run),
+``torch-eager`` (``torch.no_grad``) and ``torch-inference`` (``torch.inference_mode``). int8
+files have no torch counterpart.
 
 Two phases: (1) pinned to the first listed core, 1 intra-op thread (torch 1 thread);
 (2) if two or more cores are listed, pinned to all of them, 2 threads. Inside a phase all
@@ -30,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from bpg.runtime.posegraph import session_feeds
 
 from . import env
 from .data import benchmark_inputs
@@ -116,8 +118,7 @@ def build_variants(models: dict[str, BenchModel], threads: int, pool: np.ndarray
             t0 = time.perf_counter()
             sess = make_session(bm.onnx_path, threads)
             setup = time.perf_counter() - t0
-            in_name = sess.get_inputs()[0].name
-            feeds = [{in_name: x} for x in feeds_np]
+            feeds = session_feeds(sess, pool)  # the whole graph: device window -> body
 
             def run_ort(i: int, sess=sess, feeds=feeds) -> object:
                 return sess.run(None, feeds[i % len(feeds)])
@@ -179,9 +180,9 @@ def profile_ort(path: Path, threads: int, pool: np.ndarray, frames: int) -> dict
     """onnxruntime profiler: share of kernel time per op type over ``frames`` runs."""
     with tempfile.TemporaryDirectory(prefix="bpg-prof-") as tmp:
         sess = make_session(path, threads, profile_prefix=os.path.join(tmp, "ort"))
-        name = sess.get_inputs()[0].name
+        feeds = session_feeds(sess, pool)
         for i in range(frames):
-            sess.run(None, {name: pool[i % len(pool)]})
+            sess.run(None, feeds[i % len(feeds)])
         prof = sess.end_profiling()
         events = json.loads(Path(prof).read_text())
     per_op: dict[str, float] = {}

@@ -60,8 +60,11 @@ def main(argv: list[str] | None = None) -> int:
             ests[f"step@{args.baseline_rev}"] = cls(args.model, threads=1)
         stream = _stream(args.frames)
         est = ests["step"]
+        from bpg.runtime.posegraph import session_feeds
+
         x = np.zeros((1, est.window, 54), np.float32)
-        feeds, outs = {est.metadata.input_name: x}, [est.metadata.output_name]
+        x[..., 0] = x[..., 4] = 1.0  # identity rotations
+        feeds, outs = session_feeds(est._session, x)[0], None
         res: dict[str, list[float]] = {"model-only": [], **{k: [] for k in ests}}
         for _ in range(args.rounds):
             for name, e in ests.items():

@@ -355,3 +355,20 @@ def graph_outputs() -> dict[str, tuple[int, ...]]:
     """Name -> static shape of a one-graph model's outputs (float32), in graph order."""
     return {OUTPUT_QUAT: (1, NUM_JOINTS, 4), OUTPUT_JOINTS: (1, NUM_JOINTS, 3),
             OUTPUT_ROOT: (1, 3), OUTPUT_ROT6D: (1, NUM_JOINTS, 6)}
+
+
+def session_feeds(session, windows) -> list[dict[str, np.ndarray]]:
+    """Batch-1 feeds of a one-graph onnxruntime session, one per window: device windows
+    (N, W + 2, 3, 7), or feature windows (N, W, 54) / (N, 1, W, 54) turned into the device
+    windows with those features; with the model's own rest skeleton (its metadata)."""
+    from .metadata import ModelMetadata
+
+    meta = ModelMetadata.from_props(dict(session.get_modelmeta().custom_metadata_map))
+    rest = np.asarray(meta.rest_offsets, dtype=np.float32)
+    w = np.asarray(windows)
+    if w.ndim == 4 and w.shape[1] == 1:
+        w = w[:, 0]
+    if w.ndim == 3:
+        w = poses_from_feature_windows(w)
+    w = np.ascontiguousarray(w, dtype=np.float32)
+    return [{INPUT_POSES: w[i:i + 1], INPUT_REST: rest} for i in range(len(w))]
