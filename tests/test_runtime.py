@@ -442,3 +442,93 @@ def test_invalid_device_pose_is_not_checked(est):
     est.reset()
     x = est.step(0.0, h, l, np.full(7, 1e9), valid=(True, True, False))
     assert x.flags & PoseFlags.RIGHT_LOST and np.isfinite(x.joints).all()
+
+
+# ------------------------------------------------------------------- transactional step()
+
+def test_failed_steps_leave_the_stream_unchanged(est):
+    """A stream replayed with bad calls interleaved (absurd or overflowing timestamps,
+    duplicates, malformed poses) gives exactly the clean stream's outputs: every bad call
+    raises a typed error and changes nothing."""
+    ts = _jitter_times(n=120, drop=(50, 51))
+    h, l, r = device_poses(ts)
+    clean = _loop(est, ts, h, l, r)
+    est.reset()
+    bad_poses = [np.zeros(6), np.array([0, 1, 0, 2.0, 0, 0, 0]), np.full(7, "x"),
+                 np.concatenate([[5e3, 0, 0], h[0, 3:]])]
+    got = []
+    for i, t in enumerate(ts):
+        if i % 7 == 3:
+            for bad_t in (1e308, 10**400, float("inf"), float("nan"), t - 10.0, "soon",
+                          -1e308, None):
+                with pytest.raises(TimestampError):
+                    est.step(bad_t, h[i], l[i], r[i])
+        if i % 11 == 5:
+            for bad in bad_poses:
+                with pytest.raises(InputError):
+                    est.step(t, h[i], bad, r[i])
+            with pytest.raises(InputError):
+                est.step(t, h[i], l[i], r[i], valid=(True, 1.5, True))
+        got.append(est.step(t, h[i], l[i], r[i]))
+        if i % 13 == 6:
+            with pytest.raises(TimestampError, match="strictly increase"):
+                est.step(t, h[i], l[i], r[i])  # the same frame again
+    for a, b in zip(clean, got, strict=True):
+        assert a.flags == b.flags
+        np.testing.assert_array_equal(a.local_quat, b.local_quat)
+        np.testing.assert_array_equal(a.joints, b.joints)
+        np.testing.assert_array_equal(a.root_trans, b.root_trans)
+
+
+def test_sequence_call_leaves_the_stream_unchanged(est):
+    ts = np.arange(40) / FPS
+    h, l, r = device_poses(ts)
+    clean = _loop(est, ts, h, l, r)
+    est.reset()
+    got = []
+    for i, t in enumerate(ts):
+        if i == 20:
+            est.estimate_sequence(ts[:10] + 100.0, h[:10], l[:10], r[:10])
+        got.append(est.step(t, h[i], l[i], r[i]))
+    assert np.array_equal(np.stack([x.joints for x in clean]), np.stack([x.joints for x in got]))
+
+
+def test_rest_skeleton_input_changes_the_body_not_the_rotations(model_path):
+    """The rest skeleton is a graph input: a scaled body gives the same local rotations and
+    joints that equal numpy FK on the new skeleton, pinned to the head."""
+    from bpg.runtime.kinematics import forward_kinematics
+
+    e = PoseEstimator(model_path)
+    ts = np.arange(12) / FPS
+    h, l, r = device_poses(ts)
+    a = _loop(e, ts, h, l, r)[-1]
+    e.rest_offsets = np.asarray(e.metadata.rest_offsets) * 1.1
+    b = _loop(e, ts, h, l, r)[-1]
+    np.testing.assert_allclose(a.local_quat, b.local_quat, atol=1e-6)
+    _, pos = forward_kinematics(quat_to_matrix(b.local_quat.astype(np.float64)),
+                                e.rest_offsets)
+    want = pos + (h[-1, :3] - pos[15])
+    np.testing.assert_allclose(b.joints, want, atol=1e-5)
+    assert np.abs(a.joints - b.joints).max() > 0.01
+    with pytest.raises(ValueError, match="rest_offsets"):
+        e.rest_offsets = np.zeros((21, 3))
+
+
+def test_io_binding_and_plain_run_agree(model_path):
+    ts = _jitter_times(n=60, drop=())
+    h, l, r = device_poses(ts)
+    a = _loop(PoseEstimator(model_path, io_binding=True), ts, h, l, r)
+    b = _loop(PoseEstimator(model_path, io_binding=False), ts, h, l, r)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x.joints, y.joints)
+
+
+def test_schema1_model_is_refused_with_a_clear_error(tmp_path):
+    m = tiny_model(WIN, FPS)
+    props = tiny_metadata(WIN, FPS).to_props()
+    props["bpg.schema_version"] = "1"
+    m.ClearField("metadata_props")
+    onnx.helper.set_model_props(m, props)
+    onnx.save(m, str(tmp_path / "old.onnx"))
+    with pytest.raises(ModelLoadError, match="schema-1 format.*re-export"):
+        PoseEstimator(tmp_path / "old.onnx")
