@@ -115,8 +115,16 @@ def onnx_predictor(path: str | os.PathLike, threads: int | None = None) -> tuple
                 "training_data": meta.training_data, "precision": meta.precision,
                 "metrics": meta.metrics}
 
+    one_graph = "rest_offsets" in {i.name for i in sess.get_inputs()}
+
     def predict(x: np.ndarray) -> np.ndarray:
         out = np.empty((len(x), 22, 6), dtype=np.float32)
+        if one_graph:  # device windows with the same features -> the network's rot6d
+            from bpg.runtime.posegraph import OUTPUT_ROT6D, session_feeds
+
+            for i, feeds in enumerate(session_feeds(sess, x)):
+                out[i] = sess.run([OUTPUT_ROT6D], feeds)[0].reshape(22, 6)
+            return out
         for i in range(len(x)):
             y = sess.run([out_name], {in_name: x[i : i + 1].astype(np.float32)})[0]
             out[i] = np.asarray(y).reshape(22, 6)

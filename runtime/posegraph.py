@@ -87,11 +87,22 @@ NUMPY = _NumpyOps()
 
 # ------------------------------------------------------------------------------ rotations
 
+def _cross_form() -> np.ndarray:
+    """(9, 3) constant: ``a x b = (a b^T).ravel() @ C`` (the Levi-Civita symbol)."""
+    c = np.zeros((3, 3, 3))
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        c[i, j, k], c[j, i, k] = 1.0, -1.0
+    return c.reshape(9, 3)
+
+
+CROSS_FORM = _cross_form()
+
+
 def cross(ops: Any, a, b):
-    """Cross product on the last axis, written out (plain arithmetic in a graph)."""
-    ax, ay, az = a[..., 0:1], a[..., 1:2], a[..., 2:3]
-    bx, by, bz = b[..., 0:1], b[..., 1:2], b[..., 2:3]
-    return ops.cat([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], -1)
+    """Cross product on the last axis as one product with a constant (few graph nodes)."""
+    shape = tuple(np.broadcast_shapes(tuple(a.shape), tuple(b.shape))[:-1])
+    outer = ops.reshape(a[..., :, None] * b[..., None, :], shape + (9,))
+    return outer @ ops.const(CROSS_FORM, outer)
 
 
 def _quat_forms() -> np.ndarray:

@@ -481,3 +481,14 @@ def test_cli_missing_checkpoint_fails_cleanly(tmp_path, capsys):
 
     rc = main(["export", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "m.onnx")])
     assert rc == 1 and not (tmp_path / "m.onnx").exists()
+
+
+def test_eval_predictor_runs_one_graph_files(tiny_export):
+    """`bpg eval` on a one-graph file: feature windows in, the network's rot6d out."""
+    from bpg.models.evaluate import onnx_predictor
+
+    model, path = tiny_export
+    predict, info = onnx_predictor(path)
+    x = random_windows(6, seed=9)
+    np.testing.assert_allclose(predict(x), torch_rot6d(model, x), atol=1e-5)
+    assert info["window"] == 40
