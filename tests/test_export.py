@@ -492,3 +492,55 @@ def test_eval_predictor_runs_one_graph_files(tiny_export):
     x = random_windows(6, seed=9)
     np.testing.assert_allclose(predict(x), torch_rot6d(model, x), atol=1e-5)
     assert info["window"] == 40
+
+
+# ----------------------------------------------------------------------------- registry
+
+def _registry_variants():
+    from bpg.models.registry import MODELS
+
+    out = [(n, {}) for n in MODELS if n != "paper"]
+    out += [("edge", {"canonical_heading": True, "standardize": True}),
+            ("edge", {"joint_head": True, "non_local": True, "frame_skip": True,
+                      "aux_head": False}),
+            ("avatarposer", {"canonical_heading": True, "standardize": True})]
+    return out
+
+
+def _random_model(name, over):
+    from bpg.models.registry import build_model
+
+    torch.manual_seed(0)
+    m = build_model(name, **over).eval()
+    with torch.no_grad():
+        for mod in m.modules():  # statistics away from their identity defaults
+            if isinstance(mod, torch.nn.BatchNorm1d):
+                mod.running_mean.uniform_(-0.5, 0.5)
+                mod.running_var.uniform_(0.5, 2.0)
+            if type(mod).__name__ == "Standardizer":
+                mod.mean.uniform_(-0.3, 0.3)
+                mod.std.uniform_(0.5, 2.0)
+    return m
+
+
+def test_every_registry_config_has_an_exact_lean_form():
+    from bpg.export.lean import lean_network
+
+    x = torch.from_numpy(random_windows(4, seed=12))
+    for name, over in _registry_variants():
+        if name == "edge-no_bone_loss" or (name == "avatarposer" and not over):
+            continue  # the same networks as edge / the heading-frame AvatarPoser
+        m = _random_model(name, over)
+        lean = lean_network(m, x)  # raises if it differs by more than 1e-5
+        with torch.no_grad():
+            assert torch.equal(lean(x), lean(x))
+
+
+@pytest.mark.slow
+def test_every_registry_config_exports(tmp_path):
+    for i, (name, over) in enumerate(_registry_variants()):
+        m = _random_model(name, over)
+        meta = metadata_from_checkpoint(m, {"model_name": name, "rest_offsets": _rest(),
+                                            "fps": 30.0, "window": 40})
+        path = export_model(m, meta, tmp_path / f"{i}.onnx")  # checks + 1e-5 equivalence
+        assert check_model_file(path).config == name
