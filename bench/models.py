@@ -30,7 +30,10 @@ from bpg.runtime.skeleton import NUM_JOINTS, PARENTS
 
 log = logging.getLogger("bpg.bench")
 
-MODEL_NAMES = ("edge", "edge-int8", "paper", "avatarposer", "shipped", "shipped-int8")
+#: ``edge-nolean``: the edge network exported without the lean rewrite (bpg export --no-lean),
+#: for the lean-vs-plain comparison of the one-graph file.
+MODEL_NAMES = ("edge", "edge-int8", "edge-nolean", "paper", "avatarposer", "shipped",
+               "shipped-int8")
 SHIPPED_FP32 = default_model_path()
 SHIPPED_INT8 = SHIPPED_FP32.with_name("bpg_edge_int8.onnx")
 
@@ -103,6 +106,7 @@ def _standin(name: str, seed: int = 0):
     from torch import nn
 
     torch.manual_seed(seed)
+    name = name.removesuffix("-nolean")
     if name == "edge":
         from bpg.export.standin import standin_model
 
@@ -192,7 +196,7 @@ def _attach_metadata(path: Path, meta) -> None:
     onnx.save(proto, str(path))
 
 
-def export_onnx(module, config: str, path: Path) -> Path:
+def export_onnx(module, config: str, path: Path, lean: bool = True) -> Path:
     """Export ``module`` with the project exporter if present, else plain torch.onnx."""
     import torch
 
@@ -200,7 +204,7 @@ def export_onnx(module, config: str, path: Path) -> Path:
     try:
         from bpg.export.onnx_export import export_model
 
-        return export_model(module, meta, path)
+        return export_model(module, meta, path, lean=lean)
     except ImportError:
         pass
     except Exception as e:  # the project exporter rejected a stand-in: fall back, say so
@@ -255,7 +259,7 @@ def build_torch(name: str, seed: int = 0) -> tuple[object, str]:
         from bpg.models.registry import build_model
 
         torch.manual_seed(seed)
-        return build_model(name).eval(), "registry"
+        return build_model(name.removesuffix("-nolean")).eval(), "registry"
     return _standin(name, seed), "stand-in"
 
 
@@ -285,7 +289,8 @@ def prepare_models(names: list[str], workdir: Path, seed: int = 0,
             module, source = build_torch(base, seed)
         path = workdir / f"{base}.onnx"
         if not (reuse and path.is_file()):
-            path = export_onnx(module, base, path)
+            path = export_onnx(module, base.removesuffix("-nolean"), path,
+                               lean=not base.endswith("-nolean"))
         params = sum(p.numel() for p in module.parameters())
         out[base] = BenchModel(base, path, module, source, "fp32", params,
                                time.perf_counter() - t0)

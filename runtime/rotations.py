@@ -346,3 +346,32 @@ def quat_slerp_1(a: Sequence[float], b: Sequence[float], t: float) -> list[float
     q0, q1, q2, q3 = wa * a0 + wb * b0, wa * a1 + wb * b1, wa * a2 + wb * b2, wa * a3 + wb * b3
     n = math.sqrt(q0 * q0 + (q1 * q1 + q2 * q2 + q3 * q3))
     return [q0 / n, q1 / n, q2 / n, q3 / n]
+
+
+def sixd_to_matrix_n(d6: np.ndarray, out: np.ndarray | None = None) -> np.ndarray | None:
+    """(N, 6) finite float64 -> (N, 3, 3) as :func:`sixd_to_matrix`, or None if some pair is
+    degenerate (then call the general function); the training augmentations' fast decode.
+    ``out`` (N, >=3, >=3) receives the matrix in its top-left 3x3 block."""
+    eps = 1e-12
+    a1, a2 = d6[:, :3], d6[:, 3:]
+    n1 = np.sqrt(np.einsum("ij,ij->i", a1, a1))
+    if not n1.min() > eps:
+        return None
+    b1 = a1 / n1[:, None]
+    a2 = a2 - np.einsum("ij,ij->i", b1, a2)[:, None] * b1
+    n2 = np.sqrt(np.einsum("ij,ij->i", a2, a2))
+    if not n2.min() > eps:
+        return None
+    b2 = a2 / n2[:, None]
+    if out is None:
+        out = np.empty((len(d6), 3, 3))
+    out[:, :3, 0] = b1
+    out[:, :3, 1] = b2
+    c = out[:, :3, 2]
+    np.multiply(b1[:, 1], b2[:, 2], out=c[:, 0])
+    c[:, 0] -= b1[:, 2] * b2[:, 1]
+    np.multiply(b1[:, 2], b2[:, 0], out=c[:, 1])
+    c[:, 1] -= b1[:, 0] * b2[:, 2]
+    np.multiply(b1[:, 0], b2[:, 1], out=c[:, 2])
+    c[:, 2] -= b1[:, 1] * b2[:, 0]
+    return out

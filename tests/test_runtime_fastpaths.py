@@ -44,6 +44,22 @@ def test_slerp_one(t):
     np.testing.assert_allclose(got, want, **TOL)
 
 
+def test_batched_sixd_fast_path():
+    rng = np.random.default_rng(2)
+    m = _rotations(rng, 1000)
+    d6 = R.matrix_to_6d(m) * rng.uniform(0.2, 3, (1000, 1)) + rng.normal(size=(1000, 6)) * 0.3
+    np.testing.assert_allclose(R.sixd_to_matrix_n(d6), R.sixd_to_matrix(d6), **TOL)
+    out = np.full((1000, 4, 4), 7.0)
+    R.sixd_to_matrix_n(d6, out=out)
+    np.testing.assert_allclose(out[:, :3, :3], R.sixd_to_matrix(d6), **TOL)
+    assert (out[:, 3] == 7).all() and (out[:, :, 3] == 7).all()
+    degenerate = d6.copy()
+    degenerate[5, 3:] = degenerate[5, :3] * 2
+    assert R.sixd_to_matrix_n(degenerate) is None
+    degenerate[5] = 0
+    assert R.sixd_to_matrix_n(degenerate) is None
+
+
 def test_ticks_before_one():
     rng = np.random.default_rng(4)
     for fps in (30.0, 60.0, 29.97):
