@@ -141,9 +141,9 @@ def quat_to_matrix(ops: Any, q):
 
 
 def matrix_to_6d(ops: Any, m):
-    """(..., 3, 3) -> (..., 6): first column then second column."""
-    mt = ops.t(m)
-    return ops.cat([mt[..., 0, :], mt[..., 1, :]], -1)
+    """(..., 3, 3) -> (..., 6): first column then second column (the first two rows of the
+    transpose, one slice and one reshape in a graph)."""
+    return ops.reshape(ops.t(m)[..., 0:2, :], tuple(m.shape[:-2]) + (6,))
 
 
 def sixd_to_matrix(ops: Any, d6):
@@ -210,10 +210,25 @@ def matrix_to_quat(ops: Any, m):
 def frame_features(ops: Any, rot, pos, prev_rot, prev_pos):
     """Per frame and sensor ``[rot6d(R), rot6d(R_prev^T R), p, p - p_prev]``: rot (..., 3, 3, 3),
     pos (..., 3, 3) -> (..., 54), the layout of :func:`bpg.runtime.features.frame_features`."""
-    rotvel = ops.t(prev_rot) @ rot
-    per_sensor = ops.cat([matrix_to_6d(ops, rot), matrix_to_6d(ops, rotvel), pos,
-                          pos - prev_pos], -1)  # (..., 3, 18)
+    rot_t = ops.t(rot)
+    lead = tuple(rot.shape[:-2])
+    sixd = ops.reshape(rot_t[..., 0:2, :], lead + (6,))
+    # rot6d(R_prev^T R) = the first two rows of its transpose R^T R_prev
+    vel6d = ops.reshape((rot_t @ prev_rot)[..., 0:2, :], lead + (6,))
+    per_sensor = ops.cat([sixd, vel6d, pos, pos - prev_pos], -1)  # (..., 3, 18)
     return ops.reshape(per_sensor, tuple(per_sensor.shape[:-2]) + (FEATURE_DIM,))
+
+
+def _pair_selection(window: int) -> np.ndarray:
+    """(2W, W + 2) 0/1: rows 0..W-1 pick each feature frame's pose, rows W..2W-1 its
+    previous pose, from the window's slots (layout in the module docstring)."""
+    w = window
+    sel = np.zeros((2 * w, w + 2))
+    cur = list(range(1, w)) + [w + 1]
+    prev = list(range(0, w - 1)) + [w]
+    sel[np.arange(w), cur] = 1.0
+    sel[w + np.arange(w), prev] = 1.0
+    return sel
 
 
 def window_features(ops: Any, poses, window: int):
@@ -221,12 +236,14 @@ def window_features(ops: Any, poses, window: int):
     frame's horizontal head position subtracted from every position, as
     :func:`bpg.runtime.features.canonicalize_window`)."""
     w = window
-    cur = ops.cat([poses[:, 1:w], poses[:, w + 1:w + 2]], 1)   # (B, W, 3, 7)
-    prev = ops.cat([poses[:, 0:w - 1], poses[:, w:w + 1]], 1)
+    b = tuple(poses.shape[:1])
+    flat = ops.reshape(poses, b + (w + 2, 21))
+    pairs = ops.reshape(ops.const(_pair_selection(w), poses) @ flat, b + (2 * w, 3, 7))
+    rot = quat_to_matrix(ops, pairs[..., 3:7])                  # current and previous at once
     head = poses[:, w + 1:w + 2, 0:1, 0:3]                     # current head position
     shift = head * ops.const([1.0, 0.0, 1.0], poses)           # its x and z only
-    return frame_features(ops, quat_to_matrix(ops, cur[..., 3:7]), cur[..., 0:3] - shift,
-                          quat_to_matrix(ops, prev[..., 3:7]), prev[..., 0:3] - shift)
+    pos = pairs[..., 0:3] - shift
+    return frame_features(ops, rot[:, 0:w], pos[:, 0:w], rot[:, w:2 * w], pos[:, w:2 * w])
 
 
 # -------------------------------------------------------------------- forward kinematics
