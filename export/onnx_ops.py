@@ -230,6 +230,12 @@ class _Ops:
         shape = tuple(int(d) for d in shape)
         return self.b.node("Reshape", [x.name, self.b.ints(list(shape))], shape, x.dtype)
 
+    def broadcast_to(self, x: Sym, shape) -> Sym:
+        shape = tuple(int(d) for d in shape)
+        if tuple(x.shape) == shape:
+            return x
+        return self.b.node("Expand", [x.name, self.b.ints(list(shape))], shape, x.dtype)
+
     def take(self, x: Sym, idx, axis: int) -> Sym:
         idx = list(idx)
         ax = axis % x.ndim

@@ -68,6 +68,10 @@ class _NumpyOps:
         return np.reshape(x, shape)
 
     @staticmethod
+    def broadcast_to(x, shape):
+        return np.broadcast_to(x, shape)
+
+    @staticmethod
     def take(x, idx, axis: int):
         return np.take(x, idx, axis=axis)
 
@@ -248,34 +252,6 @@ def window_features(ops: Any, poses, window: int):
 
 # -------------------------------------------------------------------- forward kinematics
 
-def _levels() -> list[tuple[list[int], list[int]]]:
-    """Joints by tree depth: (joints of the level, index of each one's parent inside the
-    previous level). SMPL's joint order is breadth-first, so levels concatenate to 0..21."""
-    depth = [0] * NUM_JOINTS
-    for j in range(1, NUM_JOINTS):
-        depth[j] = depth[PARENTS[j]] + 1
-    levels = [[j for j in range(NUM_JOINTS) if depth[j] == d] for d in range(max(depth) + 1)]
-    if [j for lv in levels for j in lv] != list(range(NUM_JOINTS)):
-        raise AssertionError("the skeleton's joint order is not breadth-first")
-    out = [(levels[0], [])]
-    for d in range(1, len(levels)):
-        out.append((levels[d], [levels[d - 1].index(PARENTS[j]) for j in levels[d]]))
-    return out
-
-
-LEVELS = _levels()
-
-
-def _gather(ops: Any, x, idx: list[int]):
-    """Rows ``idx`` of axis 1 (whole 3x3 blocks): a slice where the indices are a run or one
-    repeated row (which broadcasts), else one Gather."""
-    if len(set(idx)) == 1:
-        return x[:, idx[0]:idx[0] + 1]
-    if idx == list(range(idx[0], idx[0] + len(idx))):
-        return x[:, idx[0]:idx[0] + len(idx)]
-    return ops.take(x, idx, 1)
-
-
 def _ancestors() -> np.ndarray:
     """(22, 21) 0/1: ANC[j, a - 1] = 1 when joint a >= 1 is j or one of its ancestors."""
     anc = np.zeros((NUM_JOINTS, NUM_JOINTS - 1))
@@ -290,21 +266,44 @@ def _ancestors() -> np.ndarray:
 ANCESTORS = _ancestors()
 
 
+def _doubling_steps() -> list[list[int]]:
+    """Ancestor indices of FK by pointer doubling over 23 slots (22 joints + an identity
+    slot 22 above the root): step k maps slot j to its 2^k-th ancestor (22 past the root)."""
+    up = [PARENTS[j] if j > 0 else NUM_JOINTS for j in range(NUM_JOINTS)] + [NUM_JOINTS]
+    depth = max(len(_path(j)) for j in range(NUM_JOINTS))
+    steps = []
+    while (1 << len(steps)) < depth:
+        steps.append(up)
+        up = [up[u] for u in up]
+    return steps
+
+
+def _path(j: int) -> list[int]:
+    out = [j]
+    while out[-1] != 0:
+        out.append(PARENTS[out[-1]])
+    return out
+
+
+DOUBLING = _doubling_steps()
+
+
 def forward_kinematics(ops: Any, local_rot, offsets):
     """Local rotations (B, 22, 3, 3), rest offsets (22, 3) -> global rotations (B, 22, 3, 3)
     and positions (B, 22, 3) with the pelvis at ``offsets[0]`` (as
-    :func:`bpg.runtime.kinematics.forward_kinematics`): one batched product per tree level for
-    the rotations, then every bone vector ``G_parent @ offset`` at once, summed along the
-    ancestors by one constant product."""
-    g_levels = [local_rot[:, 0:1]]
-    for joints, par in LEVELS[1:]:
-        j0, n = joints[0], len(joints)
-        g_levels.append(_gather(ops, g_levels[-1], par) @ local_rot[:, j0:j0 + n])
-    g = ops.cat(g_levels, 1)
+    :func:`bpg.runtime.kinematics.forward_kinematics`). Global rotations by pointer doubling
+    (``G_j <- G_{a(j)} G_j`` with a(j) the 2^k-th ancestor: 3 batched products for SMPL's
+    depth 8, an identity slot above the root), then every bone vector ``G_parent @ offset``
+    at once, summed along the ancestors by one constant product."""
+    eye = ops.broadcast_to(ops.const(np.eye(3)[None, None], local_rot),
+                           tuple(local_rot.shape[:1]) + (1, 3, 3))
+    g = ops.cat([local_rot, eye], 1)                             # (B, 23, 3, 3)
+    for up in DOUBLING:
+        g = ops.take(g, up, 1) @ g
     g_par = ops.take(g, list(PARENTS[1:]), 1)                  # (B, 21, 3, 3)
     bones = (g_par @ offsets[None, 1:, :, None])[..., 0]        # (B, 21, 3)
     pos = ops.const(ANCESTORS, bones) @ bones + offsets[None, 0:1]
-    return g, pos
+    return g[:, 0:NUM_JOINTS], pos
 
 
 def body_outputs(ops: Any, rot6d, offsets, head_pos):
