@@ -16,10 +16,14 @@ rewrite exact up to float rounding and the whole checked against the training fo
   the self and neighbour transforms as one batched product, so the layer is
   ``[diag | off] @ [h_self; h_nb] + b`` with no slicing;
 - the output head: only its six 6D channels (the auxiliary position head is dropped), the
-  identity 6D folded into the bias.
+  identity 6D folded into the bias;
+- the heading frame (``models/input_frame.py``): the turned and standardised window is linear
+  in the window with coefficients (1, cos, sin) of the head's yaw, so it is one product with a
+  constant 54x162 matrix (standardisation folded in) and two scalings, the yaw itself from the
+  training code's own ``_yaw_cos_sin``.
 
-Modules without a rewrite (heading frame, standardisation, SCI splits, time maps, AvatarPoser,
-the ablations' extra parts) are kept as they are.
+Modules without a rewrite (SCI splits, time maps, AvatarPoser's encoder, the ablations' extra
+parts) are kept as they are.
 """
 
 from __future__ import annotations
@@ -178,12 +182,67 @@ class LeanOutputHead(nn.Module):
         return {"rot6d": self.conv(x)}
 
 
+def _heading_maps() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(54, 54) constants A0, Ac, As with turn(x) = x A0 + cos x Ac + sin x As: the window
+    turned about +Y by yaw^-1 (x' = cos x - sin z, z' = sin x + cos z for the two rotation
+    columns, the position and the velocity of each sensor; everything else unchanged)."""
+    from bpg.runtime.features import FEATURE_DIM, NUM_SENSORS, SENSOR_DIM
+
+    a0, ac, a_s = (torch.zeros(FEATURE_DIM, FEATURE_DIM) for _ in range(3))
+    turned = set()
+    for s in range(NUM_SENSORS):
+        for off in (0, 3, 12, 15):  # col 0, col 1, position, velocity
+            x, y, z = (s * SENSOR_DIM + off + i for i in range(3))
+            ac[x, x] = ac[z, z] = 1.0
+            a_s[z, x] = -1.0  # x' = cos x - sin z
+            a_s[x, z] = 1.0   # z' = sin x + cos z
+            a0[y, y] = 1.0
+            turned.update((x, y, z))
+    for i in range(FEATURE_DIM):
+        if i not in turned:
+            a0[i, i] = 1.0
+    return a0, ac, a_s
+
+
+class LeanInputFrame(nn.Module):
+    """``InputFrame`` with a heading frame: the turn (and standardisation) as one product with
+    a constant (54, 162) matrix; ``finish`` is the training code's."""
+
+    def __init__(self, frame: nn.Module) -> None:
+        super().__init__()
+        a0, ac, a_s = _heading_maps()
+        scale = torch.ones(a0.shape[0])
+        shift = torch.zeros(a0.shape[0])
+        if frame.standardizer is not None:
+            scale = 1.0 / frame.standardizer.std
+            shift = -frame.standardizer.mean * scale
+        self.register_buffer("w", torch.cat([a0 * scale, ac * scale, a_s * scale], 1))
+        self.register_buffer("b", shift.clone())
+        self.frame = frame
+        self.n = a0.shape[0]
+
+    def prepare(self, x: torch.Tensor):
+        from bpg.models.input_frame import _yaw_cos_sin
+
+        cos, sin = _yaw_cos_sin(x)
+        y = x @ self.w
+        n = self.n
+        out = y[..., :n] + cos[:, :, None] * y[..., n:2 * n] + sin[:, :, None] * y[..., 2 * n:]
+        return out + self.b, (cos, sin)
+
+    def finish(self, out, yaw):
+        return self.frame.finish(out, yaw)
+
+
 def _rewrite(module: nn.Module, a_ss: torch.Tensor | None) -> None:
     """Replace, in place, every submodule that has a lean form."""
     from bpg.models import bpg as B
+    from bpg.models.input_frame import InputFrame
 
     for name, child in list(module.named_children()):
-        if isinstance(child, B.PairBranch):
+        if isinstance(child, InputFrame) and child.heading is not None:
+            setattr(module, name, LeanInputFrame(child))
+        elif isinstance(child, B.PairBranch):
             setattr(module, name, LeanPairBranch(child))
         elif isinstance(child, B.EdgePad):
             setattr(module, name, MatPad(child.idx, int(child.idx.max()) + 1))
