@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from .rotations import matrix_to_6d
-
 NUM_SENSORS = 3
 SENSOR_DIM = 18
 FEATURE_DIM = NUM_SENSORS * SENSOR_DIM  # 54
@@ -48,19 +46,20 @@ def frame_features(
     """Features of one or many frames.
 
     rot (..., 3, 3, 3) sensor global rotations, pos (..., 3, 3) positions, and the same for
-    the previous frame. Returns (..., 54).
+    the previous frame. Returns (..., 54). The maths is
+    :func:`bpg.runtime.posegraph.frame_features`, the function the one-graph model file is
+    built from, run here on numpy arrays: training data and the shipped graph share it.
     """
+    from .posegraph import NUMPY
+    from .posegraph import frame_features as generic
+
     rot = np.asarray(rot)
     dtype = rot.dtype if rot.dtype in (np.float32, np.float64) else np.float64
     rot = rot.astype(dtype, copy=False)
     pos = np.asarray(pos, dtype=dtype)
     prev_rot = np.asarray(prev_rot, dtype=dtype)
     prev_pos = np.asarray(prev_pos, dtype=dtype)
-    rotvel = np.swapaxes(prev_rot, -1, -2) @ rot
-    per_sensor = np.concatenate(
-        [matrix_to_6d(rot), matrix_to_6d(rotvel), pos, pos - prev_pos], axis=-1
-    )  # (..., 3, 18)
-    return per_sensor.reshape(per_sensor.shape[:-2] + (FEATURE_DIM,))
+    return generic(NUMPY, rot, pos, prev_rot, prev_pos)
 
 
 def sequence_features(rot: np.ndarray, pos: np.ndarray) -> np.ndarray:

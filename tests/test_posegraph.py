@@ -149,3 +149,15 @@ def test_torch_twins_equal_posegraph():
     pos_t = TG.forward_kinematics(loc_t, torch.from_numpy(off[None]))
     _, pos = G.forward_kinematics(NUMPY, G.sixd_to_matrix(NUMPY, d6)[None], off)
     np.testing.assert_allclose(pos_t.numpy(), pos - off[0], atol=1e-12)  # root-relative
+
+
+def test_frame_features_follow_the_written_contract():
+    """features.frame_features (= posegraph.frame_features on numpy) against the contract
+    spelled out with rotations.matrix_to_6d: per sensor [6D(R), 6D(R_prev^T R), p, p - p_prev]."""
+    rng = np.random.default_rng(6)
+    rot, prev = R.quat_to_matrix(rng.normal(size=(2, 10, 3, 4)))
+    pos, ppos = rng.normal(size=(2, 10, 3, 3))
+    want = np.concatenate([R.matrix_to_6d(rot), R.matrix_to_6d(np.swapaxes(prev, -1, -2) @ rot),
+                           pos, pos - ppos], -1).reshape(10, 54)
+    np.testing.assert_allclose(F.frame_features(rot, pos, prev, ppos), want, atol=1e-15)
+    assert F.frame_features(rot.astype(np.float32), pos, prev, ppos).dtype == np.float32
