@@ -289,9 +289,12 @@ def ratios(res: dict[str, dict], threads: int) -> list[dict[str, Any]]:
     return out
 
 
+#: Issue #12's goals (one-graph file): step() p50 <= 0.5 ms, p99 <= 0.9 ms, the graph alone
+#: (``ort``: features, network, decode, FK) <= 0.30 ms; and the older int8 goal.
 GOALS = (
-    ("edge full step() p50 <= 600 us (fp32, 1 core)", "edge/step/1t", "p50_us", 600.0),
-    ("edge full step() p99 <= 1000 us (fp32, 1 core)", "edge/step/1t", "p99_us", 1000.0),
+    ("edge full step() p50 <= 500 us (fp32, 1 core)", "edge/step/1t", "p50_us", 500.0),
+    ("edge full step() p99 <= 900 us (fp32, 1 core)", "edge/step/1t", "p99_us", 900.0),
+    ("edge one-graph run p50 <= 300 us (fp32, 1 core)", "edge/ort/1t", "p50_us", 300.0),
     ("edge-int8 full step() p50 <= 400 us (1 core)", "edge-int8/step/1t", "p50_us", 400.0),
 )
 
@@ -320,8 +323,8 @@ def goals(res: dict[str, dict], roof: dict[str, dict]) -> list[dict[str, Any]]:
     for name in ("shipped", "edge"):
         if name in roof and "achieved_fraction_1t" in roof[name]:
             f = roof[name]["achieved_fraction_1t"]
-            out.append({"goal": f"{name} achieves >= 60 % of its compute floor (model only, "
-                                "1 core)", "value": f, "limit": 0.6, "met": f >= 0.6})
+            out.append({"goal": f"{name} achieves >= 33 % of its compute floor (one graph, "
+                                "1 core)", "value": f, "limit": 0.33, "met": f >= 0.33})
     return out
 
 

@@ -58,7 +58,7 @@ def test_interleaved_variants_and_report(tiny, tmp_path):
     bw = {"copy": 2e10, "read": 1e10, "array_bytes": 2.0**28}
     roof = latency.roofline({"edge": bm}, res, peaks, bw)
     g = latency.goals(res, roof)
-    assert {x["goal"] for x in g} >= {"edge full step() p50 <= 600 us (fp32, 1 core)"}
+    assert {x["goal"] for x in g} >= {"edge full step() p50 <= 500 us (fp32, 1 core)"}
     prof = latency.profile_ort(tiny, 1, pool, 20)
     assert prof["ops"] and "Gemm" in {o["op"] for o in prof["ops"]}
     rec = {**env.describe_run("test"), "duration_s": 1.0, "loadavg_after": [0.0],
