@@ -493,25 +493,26 @@ def test_sequence_call_leaves_the_stream_unchanged(est):
     assert np.array_equal(np.stack([x.joints for x in clean]), np.stack([x.joints for x in got]))
 
 
-def test_rest_skeleton_input_changes_the_body_not_the_rotations(model_path):
-    """The rest skeleton is a graph input: a scaled body gives the same local rotations and
-    joints that equal numpy FK on the new skeleton, pinned to the head."""
+def test_rest_skeleton_input_poses_the_given_body(model_path):
+    """The rest skeleton is a graph input: after set_rest_offsets the joints are numpy FK of
+    the output rotations on the new skeleton, pinned to the measured head (also with the
+    feature scale fit_body's skeletons get)."""
     from bpg.runtime.kinematics import forward_kinematics
 
     e = PoseEstimator(model_path)
     ts = np.arange(12) / FPS
     h, l, r = device_poses(ts)
     a = _loop(e, ts, h, l, r)[-1]
-    e.rest_offsets = np.asarray(e.metadata.rest_offsets) * 1.1
+    e.set_rest_offsets(np.asarray(e.metadata.rest_offsets) * 1.1)
     b = _loop(e, ts, h, l, r)[-1]
-    np.testing.assert_allclose(a.local_quat, b.local_quat, atol=1e-6)
     _, pos = forward_kinematics(quat_to_matrix(b.local_quat.astype(np.float64)),
                                 e.rest_offsets)
     want = pos + (h[-1, :3] - pos[15])
     np.testing.assert_allclose(b.joints, want, atol=1e-5)
+    np.testing.assert_allclose(b.root_trans, h[-1, :3] - pos[15], atol=1e-5)
     assert np.abs(a.joints - b.joints).max() > 0.01
     with pytest.raises(ValueError, match="rest_offsets"):
-        e.rest_offsets = np.zeros((21, 3))
+        e.set_rest_offsets(np.zeros((21, 3)))
 
 
 def test_io_binding_and_plain_run_agree(model_path):
