@@ -400,3 +400,36 @@ def test_every_augmentation_trains_and_resumes_exactly(cache, tmp_path):
     with pytest.raises(ValueError, match="--resume with augment"):
         T.train(_opts(cache_dir, lists, cut, resume=True, samples=None, augment="yaw,mirror"),
                 tiny_factory, tiny_loss)
+
+
+# ----------------------------------------------------------------- checkpoint format
+
+GOLDEN_V1 = Path(__file__).parent / "golden" / "train_v1"
+
+
+def test_checkpoint_from_before_the_split_resumes_exactly(tmp_path, monkeypatch):
+    """A checkpoint written by the code before models/checkpoint.py (tests/make_train_golden.py)
+    resumes with today's code to the weights its uninterrupted run ended with, and today's
+    checkpoints hold the same keys."""
+    import shutil
+
+    from make_train_golden import OPTIONS
+
+    monkeypatch.chdir(tmp_path)
+    write_cache(Path("cache"))
+    Path("run").mkdir()
+    shutil.copy(GOLDEN_V1 / "last_step4.pt", "run/last.pt")
+    old = T.load_checkpoint_dict("run/last.pt")
+    assert old["step"] == 4 and old["format_version"] == T.CHECKPOINT_VERSION
+    T.train(T.TrainOptions(**OPTIONS, resume=True), tiny_factory, tiny_loss)
+    got = T.load_checkpoint_dict("run/last.pt")
+    ref = torch.load(GOLDEN_V1 / "final_step12.pt", weights_only=True)
+    assert got["step"] == ref["step"] == 12
+    for k, v in ref["model_state"].items():
+        torch.testing.assert_close(got["model_state"][k], v, rtol=0, atol=1e-5)
+    assert got["sampler"] == ref["sampler"]
+    assert got["best_val_mpjpe"] == pytest.approx(ref["best_val_mpjpe"], abs=1e-4)
+    steps = [int(r.split(",")[0]) for r in Path("run/log.csv").read_text().splitlines()[1:]]
+    assert steps == [s for s in ref["log_steps"] if s > 4]
+    assert set(got) == set(old) and set(got["options"]) == set(old["options"])
+    assert set(got["rng"]) == set(old["rng"]) and len(got["rng"]["per_rank"]) == 1
