@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     if not runs.is_dir():
         print(f"sweep_report: {runs} is not a directory", file=sys.stderr)
         return 2
-    from bpg.models.train import machine_info
+    from bpg.models.run_log import machine_info
 
     variants = args.variants.split(",") if args.variants else None
     compare = [tuple(c.split("=", 1)) for c in args.compare if "=" in c]

@@ -6,8 +6,9 @@ on local rotations, lerp on the translation), converts AMASS's Z-up world to our
 writes ``out/amass/<dataset>/<rel path with / -> __>.npz`` via :meth:`Motion.save`.
 
 Rest skeleton: the first 22 joints of the SMPL+H model at zero pose, computed by smplx. By
-default the male model with zero betas for everyone (the public baselines' protocol, REFERENCE
-section 2); ``use_subject_betas=True`` uses each subject's betas and gender model instead.
+default the male model with zero betas for everyone (the protocol of the public baselines,
+AvatarPoser and BPG); ``use_subject_betas=True`` uses each subject's betas and gender model
+instead.
 
 See docs/amass.md for the folder layout and the licences.
 """

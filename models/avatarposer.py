@@ -1,4 +1,4 @@
-"""AvatarPoser (Jiang et al., ECCV 2022), the main baseline, as described in REFERENCE section 6.
+"""AvatarPoser (Jiang et al., ECCV 2022), the main baseline, as its paper and code describe it.
 
 Linear 54 -> 256, a 3-layer Transformer encoder (8 heads, feed-forward 2048) over the 40-frame
 window, the last token, and two MLP heads: 6 values of root orientation, 126 for the other 21

@@ -17,10 +17,17 @@ and evaluated by ``bpg eval`` like the others.
 
 from __future__ import annotations
 
+import json
+import sys
+import time
+from pathlib import Path
+
 import numpy as np
 import torch
+from bpg.models.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_checkpoint
+from bpg.runtime.io_utils import atomic_write_text
 from bpg.runtime.rotations import heading_angle, matrix_to_6d, sixd_to_matrix, yaw_matrix
-from bpg.runtime.skeleton import NUM_JOINTS
+from bpg.runtime.skeleton import HEAD_SENSOR, NUM_JOINTS
 from torch import nn
 
 TRIVIAL = "trivial"
@@ -50,7 +57,7 @@ class TrivialModel(nn.Module):
         self.config = {"name": TRIVIAL}
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        head6 = x[:, -1, 0:6]  # head is sensor 0: its rot6d leads the frame
+        head6 = x[:, -1, 6 * HEAD_SENSOR : 6 * HEAD_SENSOR + 6]  # the head's rot6d, last frame
         c0, c1 = head6[:, :3], head6[:, 3:]
         fwd = torch.linalg.cross(c0, c1, dim=-1)  # third column up to a positive scale
         h = torch.atan2(fwd[:, 0], fwd[:, 2])
@@ -73,7 +80,7 @@ def fit_trivial(ds, max_frames: int = _FIT_FRAMES, seed: int = 0) -> TrivialMode
         idx = np.sort(np.random.default_rng(seed).choice(n, max_frames, replace=False))
     local = sixd_to_matrix(ds.target_rot6d[idx].astype(np.float64))  # (N, 22, 3, 3)
     mean_local = project_to_rotation(local.mean(0))
-    head = ds.sensor_rot[idx, 0].astype(np.float64)
+    head = ds.sensor_rot[idx, HEAD_SENSOR].astype(np.float64)
     unyaw = yaw_matrix(-heading_angle(head))
     root_c = project_to_rotation((unyaw @ local[:, 0]).mean(0))
     return TrivialModel(matrix_to_6d(mean_local).astype(np.float32),
@@ -82,8 +89,6 @@ def fit_trivial(ds, max_frames: int = _FIT_FRAMES, seed: int = 0) -> TrivialMode
 
 def trivial_checkpoint(model: TrivialModel, ds, training_data: str, metrics: dict) -> dict:
     """A checkpoint in the training format (no optimizer: nothing was optimised)."""
-    from bpg.models.train import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
-
     return {
         "format": CHECKPOINT_FORMAT,
         "format_version": CHECKPOINT_VERSION,
@@ -103,6 +108,30 @@ def trivial_checkpoint(model: TrivialModel, ds, training_data: str, metrics: dic
         "training_data": training_data,
         "metrics": metrics,
     }
+
+
+def train_trivial(train_ds, val_ds, out: Path, training_data: str, val_samples: int,
+                  val_select: str, started: float, write: bool = True) -> dict:
+    """``bpg train --config trivial``: fit, validate like a trained model, write ``last.pt`` =
+    ``best.pt`` and ``summary.json`` into ``out`` (``write``: rank 0); return the summary.
+    ``started``: ``time.time()`` when the command started (the summary's wall time)."""
+    from bpg.models.run_log import machine_info
+    from bpg.models.validation import validate, validation_plan
+
+    model = fit_trivial(train_ds)
+    metrics = validate(model, val_ds, validation_plan(val_ds, val_samples, val_select),
+                       "cpu") if val_ds is not None else {}
+    ckpt = trivial_checkpoint(model, train_ds, training_data, metrics)
+    summary = {"config": TRIVIAL, "steps": 0, "samples_seen": 0, "metrics": metrics,
+               "best_val_mpjpe": metrics.get("val_mpjpe"),
+               "wall_s_this_session": time.time() - started, "training_data": training_data,
+               "machine": machine_info(), "command": " ".join(sys.argv)}
+    if write:
+        save_checkpoint(out / "last.pt", ckpt)
+        save_checkpoint(out / "best.pt", ckpt)
+        atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+        print(json.dumps(metrics))
+    return summary
 
 
 def trivial_from_checkpoint(ckpt: dict) -> TrivialModel:

@@ -76,7 +76,7 @@ def domain_groups(per_seq: list[dict], unseen: list[dict] | None = None,
 
 def load_torch_model(path: str | os.PathLike):
     """(model in eval mode, checkpoint dict) of a training checkpoint, trivial included."""
-    from bpg.models.train import load_checkpoint_dict
+    from bpg.models.checkpoint import load_checkpoint_dict
 
     ckpt = load_checkpoint_dict(path)
     if ckpt.get("model_name") == "trivial":
@@ -89,7 +89,7 @@ def load_torch_model(path: str | os.PathLike):
 
 
 def torch_predictor(model, device: str = "cpu", batch: int = 1024) -> Predictor:
-    from bpg.models.train import predict_rot6d
+    from bpg.models.validation import predict_rot6d
 
     return lambda x: predict_rot6d(model, x, device, batch)
 
@@ -165,7 +165,7 @@ def evaluate(model_path: str, split: str = DEFAULT_SPLIT, data: str = "cache",
     if none of its files is in the cache a warning says so and the group is left out.
     """
     from bpg.models.dataset import load_sequences
-    from bpg.models.train import machine_info
+    from bpg.models.run_log import machine_info
 
     t0 = time.time()
     path = Path(model_path)

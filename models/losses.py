@@ -3,8 +3,8 @@
 Parts and weights (``LossWeights``; every weight is documented in docs/model.md):
 
 - ``rot``  1.0   L1 on the raw predicted 6D of all 22 joints vs the target 6D (paper, AvatarPoser).
-- ``root`` 0.02  extra L1 on joint 0's 6D, the global root orientation (authors' code and
-                 AvatarPoser, REFERENCE section 5).
+- ``root`` 0.02  extra L1 on joint 0's 6D, the global root orientation (the BPG authors' code
+                 and AvatarPoser; docs/model.md).
 - ``pos``  1.0   L1 on joint positions from torch FK of the (Gram-Schmidt decoded) predicted
                  rotations on the sample's own rest offsets vs the target positions, both
                  root-relative (pelvis at the origin), in metres.
@@ -12,7 +12,7 @@ Parts and weights (``LossWeights``; every weight is documented in docs/model.md)
                  | ||p_i - p_j|| (right) - ||p_k - p_l|| (left) |. With |.| (the paper's
                  signed sum is unbounded below) and on positions the network predicts directly
                  (on FK of a fixed skeleton bone lengths are constant: no gradient);
-                 REFERENCE section 5. Off with ``no_bone_loss``.
+                 docs/model.md. Off with ``no_bone_loss``.
 - ``aux``  1.0   L1 of the auxiliary positions vs the target positions (root-relative), so the
                  auxiliary head is supervised and the bone term acts on meaningful positions.
 

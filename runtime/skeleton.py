@@ -2,7 +2,7 @@
 
 Joint order, parents and joint sets follow the SMPL body model (first 22 joints) and the
 BPG paper (AAAI 2024, Methods: trunk and limb nodes; Ablation: lower-body set); the symmetric
-bone pairs are those of the authors' public code (see ``../shared/REFERENCE.md`` section 1).
+bone pairs are those of the BPG authors' public code (the bone loss of docs/model.md).
 """
 
 from __future__ import annotations
@@ -25,6 +25,10 @@ PARENTS: tuple[int, ...] = (
 #: Tracked joints, in the order the features and the runtime use: head, left, right controller.
 SENSOR_JOINTS: tuple[int, ...] = (15, 20, 21)
 SENSOR_NAMES: tuple[str, ...] = ("head", "left_hand", "right_hand")
+#: Position of the headset in that trio (device arguments, features, ``valid`` masks) ...
+HEAD_SENSOR = 0
+#: ... and the SMPL joint it tracks (15, ``head``): the joint head pinning anchors.
+HEAD_JOINT: int = SENSOR_JOINTS[HEAD_SENSOR]
 
 #: BPG paper, Node Spatial Property: trunk nodes and limb nodes.
 TRUNK_JOINTS: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 9, 12, 13, 14)

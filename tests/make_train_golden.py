@@ -31,6 +31,7 @@ OPTIONS = dict(config="tiny", data="cache", out="run", samples=16 * 12, batch=16
 def main() -> int:
     from _train_synth import tiny_factory, tiny_loss, write_cache
     from bpg.models import train as T
+    from bpg.models.checkpoint import load_checkpoint_dict
 
     torch.set_num_threads(1)
     OUT.mkdir(parents=True, exist_ok=True)
@@ -38,7 +39,7 @@ def main() -> int:
         os.chdir(tmp)
         write_cache(Path("cache"))
         T.train(T.TrainOptions(**{**OPTIONS, "out": "full"}), tiny_factory, tiny_loss)
-        full = T.load_checkpoint_dict("full/last.pt")
+        full = load_checkpoint_dict("full/last.pt")
         T.train(T.TrainOptions(**OPTIONS, stop_after=6), tiny_factory, tiny_loss)
         (OUT / "last_step4.pt").write_bytes(Path("run/last.pt").read_bytes())
         torch.save({"step": full["step"], "model_state": full["model_state"],

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from bpg.models import checkpoint as C
 from bpg.models import dataset as D
 from bpg.models import evaluate as E
 from bpg.models import train as T
@@ -100,7 +101,7 @@ def test_eval_trained_tiny_checkpoint_through_registry_format(cache, tmp_path, m
             tiny_factory, tiny_loss)
 
     def fake_load(path):
-        ck = T.load_checkpoint_dict(path)
+        ck = C.load_checkpoint_dict(path)
         m = TinyNet()
         m.load_state_dict(ck["model_state"])
         return m.eval(), ck

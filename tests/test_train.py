@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -10,8 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from bpg.models import checkpoint as C
 from bpg.models import dataset as D
 from bpg.models import train as T
+from bpg.models import validation as V
 from bpg.runtime import features as F
 from bpg.runtime.rotations import sixd_to_matrix, yaw_matrix
 
@@ -126,7 +129,7 @@ def test_train_writes_log_checkpoints_and_summary(cache, tmp_path):
     assert summary["steps"] == 12 and summary["samples_seen"] == 192
     for name in ("last.pt", "best.pt", "log.csv", "summary.json"):
         assert (out / name).is_file(), name
-    ck = T.load_checkpoint_dict(out / "last.pt")
+    ck = C.load_checkpoint_dict(out / "last.pt")
     for key in ("model_name", "model_config", "model_state", "optimizer", "scheduler", "rng",
                 "sampler", "step", "samples_seen", "best_val_mpjpe", "rest_offsets", "fps",
                 "window", "training_data", "metrics"):
@@ -145,15 +148,15 @@ def test_resume_after_kill_is_exact(cache, tmp_path):
     cache_dir, lists = cache
     full = tmp_path / "full"
     T.train(_opts(cache_dir, lists, full), tiny_factory, tiny_loss)
-    ref = T.load_checkpoint_dict(full / "last.pt")
+    ref = C.load_checkpoint_dict(full / "last.pt")
 
     cut = tmp_path / "cut"
     # "killed" at step 6: the last checkpoint is the one of step 4, steps 5-6 are lost
     assert T.train(_opts(cache_dir, lists, cut, stop_after=6), tiny_factory,
                    tiny_loss) == {"stopped_at": 6}
-    assert T.load_checkpoint_dict(cut / "last.pt")["step"] == 4
+    assert C.load_checkpoint_dict(cut / "last.pt")["step"] == 4
     T.train(_opts(cache_dir, lists, cut, resume=True), tiny_factory, tiny_loss)
-    got = T.load_checkpoint_dict(cut / "last.pt")
+    got = C.load_checkpoint_dict(cut / "last.pt")
     assert got["step"] == ref["step"] == 12
     for k, v in ref["model_state"].items():
         torch.testing.assert_close(got["model_state"][k], v, rtol=0, atol=1e-6)
@@ -192,7 +195,7 @@ def test_bf16_autocast_trains_in_fp32_and_resume_keeps_it(cache, tmp_path):
     T.train(_opts(cache_dir, lists, out, stop_after=4, amp="bf16"), factory, loss)
     assert forward_dtypes[0] == torch.bfloat16  # the training forward ran under autocast
     assert seen and set(seen) == {torch.float32}
-    ck = T.load_checkpoint_dict(out / "last.pt")
+    ck = C.load_checkpoint_dict(out / "last.pt")
     assert ck["options"]["amp"] == "bf16"
     assert all(v.dtype == torch.float32 for v in ck["model_state"].values())
     with pytest.raises(ValueError, match="amp"):
@@ -203,7 +206,7 @@ def test_bf16_autocast_trains_in_fp32_and_resume_keeps_it(cache, tmp_path):
 
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
     path = tmp_path / "last.pt"
-    T.save_checkpoint(path, {"model_state": {"w": torch.ones(3)}, "step": 1})
+    C.save_checkpoint(path, {"model_state": {"w": torch.ones(3)}, "step": 1})
 
     def boom(obj, f, *a, **k):
         f.write(b"partial")
@@ -211,9 +214,9 @@ def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
 
     monkeypatch.setattr(torch, "save", boom)
     with pytest.raises(KeyboardInterrupt):
-        T.save_checkpoint(path, {"model_state": {"w": torch.zeros(3)}, "step": 2})
+        C.save_checkpoint(path, {"model_state": {"w": torch.zeros(3)}, "step": 2})
     monkeypatch.undo()
-    assert T.load_checkpoint_dict(path)["step"] == 1
+    assert C.load_checkpoint_dict(path)["step"] == 1
     assert [p.name for p in tmp_path.iterdir()] == ["last.pt"]
 
 
@@ -221,7 +224,7 @@ def test_trivial_config_checkpoint(cache, tmp_path):
     cache_dir, lists = cache
     out = tmp_path / "triv"
     T.train(_opts(cache_dir, lists, out, config="trivial"))
-    ck = T.load_checkpoint_dict(out / "last.pt")
+    ck = C.load_checkpoint_dict(out / "last.pt")
     assert ck["model_name"] == "trivial" and ck["samples_seen"] == 0
     assert np.isfinite(ck["metrics"]["val_mpjpe"])
 
@@ -263,7 +266,7 @@ def test_two_process_gloo_ranks_agree(cache, tmp_path):
     a, b = torch.load(out / "rank0.pt"), torch.load(out / "rank1.pt")
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
-    ck = T.load_checkpoint_dict(out / "last.pt")
+    ck = C.load_checkpoint_dict(out / "last.pt")
     assert ck["world_size"] == 2 and ck["samples_seen"] == 96 and len(ck["rng"]["per_rank"]) == 2
     # and the weights moved away from their initialisation
     init = tiny_factory("tiny").state_dict()
@@ -292,7 +295,7 @@ def test_validation_reports_each_domain_and_selects_on_their_mean(cache, tmp_pat
     val = _two_domain_val(tmp_path, cache_dir)
     out = tmp_path / "dom"
     T.train(_opts(cache_dir, lists, out, val_split=str(val)), tiny_factory, tiny_loss)
-    ck = T.load_checkpoint_dict(out / "last.pt")
+    ck = C.load_checkpoint_dict(out / "last.pt")
     m = ck["metrics"]
     assert m["val_select"] == "domains" and ck["options"]["val_select"] == "domains"
     assert m["val_mpjpe"] == pytest.approx((m["val_mpjpe_dataset-1"]
@@ -303,13 +306,13 @@ def test_validation_reports_each_domain_and_selects_on_their_mean(cache, tmp_pat
     assert all(r[-1] for r in rows if r[-3]) and any(not r[-3] for r in rows)
     # the version-1 rule on the same frames: one frame mean, domains still reported
     ds = D.WindowDataset(D.load_sequences(cache_dir, str(val)))
-    plan = T.validation_plan(ds, 64, "frames")
+    plan = V.validation_plan(ds, 64, "frames")
     np.testing.assert_array_equal(plan.idx, D.fixed_subsample(len(ds), 64))
-    dplan = T.validation_plan(ds, 30, "domains")
+    dplan = V.validation_plan(ds, 30, "domains")
     counts = {d: int((dplan.domain == d).sum()) for d in dplan.domains}
     assert counts == {"dataset-1": 30, "dataset-2": 30}
     with pytest.raises(ValueError, match="val-select"):
-        T.validation_plan(ds, 30, "best")
+        V.validation_plan(ds, 30, "best")
 
 
 def test_balanced_run_resumes_exactly_and_keeps_its_recipe(cache, tmp_path):
@@ -317,14 +320,14 @@ def test_balanced_run_resumes_exactly_and_keeps_its_recipe(cache, tmp_path):
     kw = dict(sampler="balanced", group_power=0.0)
     full = tmp_path / "full"
     T.train(_opts(cache_dir, lists, full, **kw), tiny_factory, tiny_loss)
-    ref = T.load_checkpoint_dict(full / "last.pt")
+    ref = C.load_checkpoint_dict(full / "last.pt")
     assert ref["options"]["sampler"] == "balanced" and ref["sampler"]["kind"] == "balanced"
     assert set(ref["sampler_info"]) == {"dataset-1"}
     cut = tmp_path / "cut"
     T.train(_opts(cache_dir, lists, cut, stop_after=6, **kw), tiny_factory, tiny_loss)
     # resume naming no sampler options: they come from the checkpoint
     T.train(_opts(cache_dir, lists, cut, resume=True), tiny_factory, tiny_loss)
-    got = T.load_checkpoint_dict(cut / "last.pt")
+    got = C.load_checkpoint_dict(cut / "last.pt")
     for k, v in ref["model_state"].items():
         torch.testing.assert_close(got["model_state"][k], v, rtol=0, atol=1e-6)
     assert got["sampler"] == ref["sampler"]
@@ -336,22 +339,22 @@ def test_balanced_run_resumes_exactly_and_keeps_its_recipe(cache, tmp_path):
 
 def test_recipe_defaults_and_checkpoints_from_before_v2():
     opt = T.TrainOptions(config="x")
-    T.resolve_recipe(opt, None)
+    C.resolve_recipe(opt, None)
     assert (opt.train_split, opt.val_split, opt.val_select, opt.sampler, opt.augment) == (
         "train_v2", "val_v2", "domains", "uniform", "yaw")
     old = {"train_split": "train", "val_split": "val", "augment": True}  # a 2026-12-14 run
     opt = T.TrainOptions(config="x")
-    T.resolve_recipe(opt, old)
+    C.resolve_recipe(opt, old)
     assert (opt.train_split, opt.val_split, opt.val_select, opt.sampler, opt.augment) == (
         "train", "val", "frames", "uniform", "yaw")
     opt = T.TrainOptions(config="x", augment=False)
     with pytest.raises(ValueError, match="augment"):
-        T.resolve_recipe(opt, old)
+        C.resolve_recipe(opt, old)
     opt = T.TrainOptions(config="x", augment=False)
-    T.resolve_recipe(opt, {**old, "augment": False})
+    C.resolve_recipe(opt, {**old, "augment": False})
     assert opt.augment == "none"
     with pytest.raises(ValueError, match="domain-shares"):
-        T.resolve_recipe(T.TrainOptions(config="x", domain_shares="dataset-1=0.3"), None)
+        C.resolve_recipe(T.TrainOptions(config="x", domain_shares="dataset-1=0.3"), None)
     with pytest.raises(ValueError, match="augment"):
         T.train(T.TrainOptions(config="x", augment="yaw,wobble", data="/nonexistent"))
 
@@ -387,13 +390,13 @@ def test_every_augmentation_trains_and_resumes_exactly(cache, tmp_path):
     aug = "yaw,mirror,proportions,mounting,speed"
     full = tmp_path / "full"
     T.train(_opts(cache_dir, lists, full, augment=aug, samples=16 * 8), tiny_factory, tiny_loss)
-    ref = T.load_checkpoint_dict(full / "last.pt")
+    ref = C.load_checkpoint_dict(full / "last.pt")
     assert ref["options"]["augment"] == aug
     cut = tmp_path / "cut"
     T.train(_opts(cache_dir, lists, cut, augment="speed,mounting,proportions,mirror,yaw",
                   samples=16 * 8, stop_after=5), tiny_factory, tiny_loss)
     T.train(_opts(cache_dir, lists, cut, resume=True, samples=None), tiny_factory, tiny_loss)
-    got = T.load_checkpoint_dict(cut / "last.pt")
+    got = C.load_checkpoint_dict(cut / "last.pt")
     assert got["step"] == 8
     for k, v in ref["model_state"].items():
         torch.testing.assert_close(got["model_state"][k], v, rtol=0, atol=1e-6)
@@ -419,10 +422,10 @@ def test_checkpoint_from_before_the_split_resumes_exactly(tmp_path, monkeypatch)
     write_cache(Path("cache"))
     Path("run").mkdir()
     shutil.copy(GOLDEN_V1 / "last_step4.pt", "run/last.pt")
-    old = T.load_checkpoint_dict("run/last.pt")
-    assert old["step"] == 4 and old["format_version"] == T.CHECKPOINT_VERSION
+    old = C.load_checkpoint_dict("run/last.pt")
+    assert old["step"] == 4 and old["format_version"] == C.CHECKPOINT_VERSION
     T.train(T.TrainOptions(**OPTIONS, resume=True), tiny_factory, tiny_loss)
-    got = T.load_checkpoint_dict("run/last.pt")
+    got = C.load_checkpoint_dict("run/last.pt")
     ref = torch.load(GOLDEN_V1 / "final_step12.pt", weights_only=True)
     assert got["step"] == ref["step"] == 12
     for k, v in ref["model_state"].items():
@@ -433,3 +436,10 @@ def test_checkpoint_from_before_the_split_resumes_exactly(tmp_path, monkeypatch)
     assert steps == [s for s in ref["log_steps"] if s > 4]
     assert set(got) == set(old) and set(got["options"]) == set(old["options"])
     assert set(got["rng"]) == set(old["rng"]) and len(got["rng"]["per_rank"]) == 1
+    summary = json.loads(Path("run/summary.json").read_text())
+    assert set(summary) == {  # the keys of summary.json before the split
+        "config", "steps", "samples_seen", "budget_samples", "batch", "lr", "schedule", "amp",
+        "train_split", "val_split", "val_select", "sampler", "sampler_info", "augment",
+        "world_size", "device", "threads", "best_val_mpjpe", "metrics",
+        "train_samples_per_s_this_session", "wall_s_this_session", "training_data", "machine",
+        "command", "date"}
