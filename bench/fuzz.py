@@ -46,11 +46,6 @@ def allowed_step_errors() -> tuple[type, ...]:
 # ------------------------------------------------------------------ step() case generation
 
 
-def _quat(rng: np.random.Generator) -> np.ndarray:
-    q = rng.standard_normal(4)
-    return q / np.linalg.norm(q)
-
-
 def _rotmat(q: np.ndarray) -> np.ndarray:
     from bpg.runtime.rotations import quat_to_matrix
 
@@ -551,40 +546,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="bench/results")
 
 
-def resolve_model(model: str | None, workdir: Path) -> tuple[Path, str]:
-    """The model file to run: given, shipped, or a random-weight edge exported in a child."""
-    from .models import SHIPPED_FP32
-
-    if model:
-        return Path(model), "given"
-    if SHIPPED_FP32.is_file():
-        return SHIPPED_FP32, "shipped"
-    out = workdir / "edge.onnx"
-    if not out.is_file():
-        code = ("from pathlib import Path; from bpg.bench.models import prepare_models; "
-                f"prepare_models(['edge'], Path({str(workdir)!r}))")
-        subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
-    return out, "random-weight edge (no shipped model)"
-
-
-def describe_model(path: str | Path) -> dict[str, str]:
-    """What the model file says about itself (config, precision, training data, sha)."""
-    import onnxruntime as ort
-
-    try:
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = 1
-        props = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"]
-                                     ).get_modelmeta().custom_metadata_map
-    except Exception as e:  # noqa: BLE001 - description only
-        return {"error": repr(e)[:200]}
-    return {k.removeprefix("bpg."): props.get(k, "")[:200] for k in (
-        "bpg.config", "bpg.precision", "bpg.training_data", "bpg.weights_sha256",
-        "bpg.export_date")}
-
-
 def run(args: argparse.Namespace) -> int:
-    from .report import write_reliability
+    from .model_under_test import describe_model, resolve_model
+    from .reliability_report import write_reliability
 
     desc = env.describe_run()
     work = Path(tempfile.mkdtemp(prefix="bpg-fuzz-model-"))

@@ -117,7 +117,7 @@ def default_out() -> Path | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .report import write_reliability
+    from .reliability_report import write_reliability
 
     out = args.out if args.out is not None else default_out()
     if out is None:

@@ -1,22 +1,14 @@
-"""Markdown for ``bench/results/reliability.md``: the newest soak, fuzz, tracking-loss and
-install-size runs, each with its command, machine, versions, date and load."""
+"""``bench/results/reliability.md`` and ``.json``: the newest soak, fuzz, tracking-loss and
+install-size runs, each under the common run header of bench/report.py."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
-from .report import header as _header
+from bpg.runtime.io_utils import atomic_write_text
 
-
-def header(rec: dict[str, Any], title: str) -> list[str]:
-    """Run header plus what the model file says it was trained on."""
-    L = _header(rec, title)
-    meta = rec.get("model_meta") or {}
-    if meta:
-        L.insert(-1, f"- model metadata: config {meta.get('config', '?')}, "
-                     f"{meta.get('precision', '?')}, trained on: "
-                     f"{meta.get('training_data') or '?'}")
-    return L
+from .report import append_run, header
 
 
 def _soak(rec: dict[str, Any]) -> list[str]:
@@ -123,3 +115,12 @@ def reliability_markdown(data: dict[str, list[dict[str, Any]]]) -> str:
         if data.get(kind):
             L += RENDER[kind](data[kind][-1])
     return "\n".join(L) + "\n"
+
+
+def write_reliability(kind: str, rec: dict[str, Any], out: Path) -> tuple[Path, Path]:
+    """Append a soak / fuzz / tracking-loss / install-size record and re-render the md."""
+    js = out / "reliability.json"
+    data = append_run(js, kind, rec)
+    md = out / "reliability.md"
+    atomic_write_text(md, reliability_markdown(data))
+    return md, js

@@ -1,5 +1,7 @@
-"""Results files: ``<name>.json`` keeps every run (newest last); ``<name>.md`` shows the newest
-run of each kind in full, with its command, machine, versions, date and load."""
+"""Results files, one way for every benchmark: ``<name>.json`` keeps every run (newest last),
+appended atomically by :func:`append_run`; ``<name>.md`` is re-rendered from it, each run under
+the same header (:func:`header`: command, machine, versions, date, load, model metadata).
+This module renders the latency tables; bench/reliability_report.py the reliability ones."""
 
 from __future__ import annotations
 
@@ -12,7 +14,10 @@ from bpg.runtime.io_utils import atomic_write_text
 from . import env
 
 
-def _append_json(path: Path, key: str, record: dict[str, Any]) -> dict[str, Any]:
+def append_run(path: Path, key: str, record: dict[str, Any]) -> dict[str, Any]:
+    """Add ``record`` to the list ``key`` of the JSON file ``path`` (created if absent, an
+    unreadable one started afresh), written atomically; returns the whole file's data."""
+    path.parent.mkdir(parents=True, exist_ok=True)
     data: dict[str, Any] = {}
     if path.is_file():
         try:
@@ -35,6 +40,12 @@ def _f(x: Any, nd: int = 1) -> str:
 
 
 def header(rec: dict[str, Any], title: str) -> list[str]:
+    """The Markdown lines that open every run: what ran, where, when, on what load (and, for a
+    run of one model file, what that file says it was trained on)."""
+    meta = rec.get("model_meta") or {}
+    model = ([f"- model metadata: config {meta.get('config', '?')}, "
+              f"{meta.get('precision', '?')}, trained on: {meta.get('training_data') or '?'}"]
+             if meta else [])
     return [
         f"### {title}",
         "",
@@ -47,6 +58,7 @@ def header(rec: dict[str, Any], title: str) -> list[str]:
         f"{rec.get('loadavg_after')}; busy processes before: "
         f"{', '.join(rec.get('busy_processes_before') or []) or 'none'}",
         *_load_warning(rec),
+        *model,
         "",
     ]
 
@@ -173,21 +185,8 @@ def _latency_run(rec: dict[str, Any]) -> list[str]:
 
 
 def write_latency(rec: dict[str, Any], out: Path) -> tuple[Path, Path]:
-    out.mkdir(parents=True, exist_ok=True)
     js = out / "latency.json"
-    data = _append_json(js, "runs", rec)
+    data = append_run(js, "runs", rec)
     md = out / "latency.md"
     atomic_write_text(md, latency_markdown(data["runs"]))
-    return md, js
-
-
-def write_reliability(kind: str, rec: dict[str, Any], out: Path) -> tuple[Path, Path]:
-    """Append a soak / fuzz / tracking-loss / install-size record and re-render the md."""
-    from .reliability_report import reliability_markdown
-
-    out.mkdir(parents=True, exist_ok=True)
-    js = out / "reliability.json"
-    data = _append_json(js, kind, rec)
-    md = out / "reliability.md"
-    atomic_write_text(md, reliability_markdown(data))
     return md, js

@@ -107,8 +107,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .fuzz import describe_model, resolve_model
-    from .report import write_reliability
+    from .model_under_test import describe_model, resolve_model
+    from .reliability_report import write_reliability
 
     desc = env.describe_run()
     env.pin(env.parse_cores(args.cores))

@@ -120,8 +120,8 @@ def run(args: argparse.Namespace) -> int:
     from bpg.runtime.estimator import PoseEstimator
 
     from .data import DEFAULT_CACHE, real_test_sequences
-    from .fuzz import describe_model, resolve_model
-    from .report import write_reliability
+    from .model_under_test import describe_model, resolve_model
+    from .reliability_report import write_reliability
 
     desc = env.describe_run()
     model, src = resolve_model(args.model, Path(tempfile.mkdtemp(prefix="bpg-tl-")))
