@@ -1,9 +1,17 @@
-"""``bpg bench``: latency, soak, fuzz, tracking-loss and install-size benchmarks."""
+"""``bpg bench``: every benchmark and results report, one subcommand each.
+
+Each module has ``add_arguments(parser)`` and ``run(args) -> int``; the ones that also run as
+``python -m bpg.bench.NAME`` get their ``main(argv)`` from :func:`standalone`. ``run`` finds
+the command line that started it in ``args.command_line`` (results quote it).
+"""
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import shlex
+import sys
+from collections.abc import Callable
 
 #: sub-subcommand -> (module, help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -12,7 +20,17 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "fuzz": ("bpg.bench.fuzz", "random malformed inputs to step() and the file loaders"),
     "tracking-loss": ("bpg.bench.tracking_loss", "error during/after a controller loss"),
     "install-size": ("bpg.bench.install_size", "size of a runtime-only installation"),
+    "train-throughput": ("bpg.bench.train_throughput",
+                         "training samples/s of registry models, fp32 and bf16 autocast"),
+    "loader-throughput": ("bpg.bench.loader_throughput",
+                          "samples/s of the training data loader per augmentation setting"),
+    "accuracy": ("bpg.bench.accuracy", "gather `bpg eval` reports into accuracy.md/.json"),
+    "sweep-report": ("bpg.bench.sweep_report", "mean ± std over seeds of a variant sweep"),
 }
+
+
+def _quoted(argv: list[str]) -> str:
+    return " ".join(shlex.quote(a) for a in argv)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -24,4 +42,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if getattr(args, "command_line", None) is None:
+        args.command_line = f"bpg {_quoted(sys.argv[1:])}"
     return int(importlib.import_module(args._bench_module).run(args) or 0)
+
+
+def standalone(module: str, description: str, add: Callable[[argparse.ArgumentParser], None],
+               run_fn: Callable[[argparse.Namespace], int],
+               argv: list[str] | None = None) -> int:
+    """``python -m bpg.bench.MODULE ARGS``: the same arguments and run as ``bpg bench``."""
+    prog = f"python -m bpg.bench.{module}"
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    add(parser)
+    args = parser.parse_args(argv)
+    args.command_line = f"{prog} {_quoted(sys.argv[1:] if argv is None else argv)}".rstrip()
+    return int(run_fn(args) or 0)

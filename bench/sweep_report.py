@@ -1,7 +1,9 @@
 """Mean ± std over seeds of a variant sweep (bench/sweep.sh), per domain, on one split.
 
-    python -m bpg.bench.sweep_report RUNS_DIR [--split val_v2] [--data cache]
+    bpg bench sweep-report RUNS_DIR [--split val_v2] [--data cache]
         [--out bench/results/sweep_100k] [--unseen-split none]
+
+(or ``python -m bpg.bench.sweep_report ...``).
 
 Every run directory ``RUNS_DIR/<variant>-s<seed>`` with a ``best.pt`` is evaluated by
 ``bpg eval`` (models/evaluate.py) once, into ``<run>/eval-<split>/metrics.json`` (reused when
@@ -137,8 +139,7 @@ def markdown(summary: dict[str, dict], meta: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m bpg.bench.sweep_report")
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("runs_dir")
     p.add_argument("--split", default="val_v2")
     p.add_argument("--unseen-split", default="none")
@@ -150,7 +151,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--title", default=None, help="the report's first line")
     p.add_argument("--out", default="bench/results/sweep_100k",
                    help="writes OUT.md and OUT.json (atomically)")
-    args = p.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> int:
     runs = Path(args.runs_dir).expanduser()
     if not runs.is_dir():
         print(f"sweep_report: {runs} is not a directory", file=sys.stderr)
@@ -161,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     compare = [tuple(c.split("=", 1)) for c in args.compare if "=" in c]
     summary = summarise(collect(runs, args.split, args.data, args.unseen_split, variants))
     mi = machine_info()
-    meta = {"command": "python -m bpg.bench.sweep_report " + " ".join(argv or sys.argv[1:]),
+    meta = {"command": args.command_line,
             "runs_dir": str(runs), "split": args.split, "compare": compare,
             "title": args.title,
             "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -172,6 +175,12 @@ def main(argv: list[str] | None = None) -> int:
                       json.dumps({"meta": meta, "variants": summary}, indent=1) + "\n")
     print(text)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .cli import standalone
+
+    return standalone("sweep_report", __doc__.splitlines()[0], add_arguments, run, argv)
 
 
 if __name__ == "__main__":

@@ -124,3 +124,38 @@ def test_train_throughput_records_both_precisions(tmp_path):
     assert row["bf16_over_fp32"] == row["bf16_samples_per_s"] / row["fp32_samples_per_s"]
     md = (tmp_path / "train_throughput.md").read_text()
     assert "| edge |" in md and "python -m bpg.bench.train_throughput" in md
+
+
+def test_python_m_benchmarks_are_bpg_bench_subcommands(tmp_path, capsys):
+    """train-throughput, loader-throughput, accuracy and sweep-report run through `bpg bench`
+    as through `python -m` (small inputs; nothing timed is asserted)."""
+    import sys
+    from pathlib import Path
+
+    from bpg.runtime.cli import main as bpg
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from _train_synth import write_cache
+    from test_sweep_report import _run
+
+    lists = write_cache(tmp_path / "cache", n_train=2, n_val=0, n_test=0, frames=45)
+    assert bpg(["bench", "loader-throughput", "--data", str(tmp_path / "cache"), "--split",
+                str(lists["train"]), "--batches", "2", "--batch", "8", "--augment", "none",
+                "yaw,mirror"]) == 0
+    last = json.loads(capsys.readouterr().out.splitlines()[-1])
+    assert set(last["rows"]) == {"none", "yaw,mirror"}
+    assert all(r["samples_per_s"] > 0 for r in last["rows"].values())
+
+    runs = tmp_path / "runs"
+    _run(runs, "edge-s0", 4.0, 2.0)
+    _run(runs, "edge-s1", 5.0, 2.0)
+    out = tmp_path / "sweep"
+    assert bpg(["bench", "sweep-report", str(runs), "--out", str(out)]) == 0
+    data = json.loads(out.with_suffix(".json").read_text())
+    assert data["variants"]["edge"]["seeds"] == [0, 1]
+    assert data["meta"]["command"].startswith("bpg ")
+
+    rep = {"model_name": "edge", "split": "test", "metrics": {"mpjpe": 4.0, "lower_pe": 6.0}}
+    (tmp_path / "m.json").write_text(json.dumps(rep))
+    assert bpg(["bench", "accuracy", str(tmp_path / "m.json"), "--out", str(tmp_path)]) == 0
+    assert "| BPG-edge |" in (tmp_path / "accuracy.md").read_text()
