@@ -156,7 +156,7 @@ def fuzz_step(model_path: str | Path, cases: int, seed: int = 0,
     """Run ``cases`` step() calls (about half broken); count outcomes and failures."""
     from bpg.runtime.estimator import PoseEstimator
 
-    from .data import synthetic_sequence
+    from .fixtures import synthetic_sequence
 
     rng = np.random.default_rng(seed)
     dev = stream if stream is not None else synthetic_sequence(600, seed=seed).devices
@@ -346,12 +346,12 @@ def _npz_variants(good: bytes, rng: np.random.Generator) -> tuple[str, bytes]:
 def _motion_bytes() -> bytes:
     from bpg.runtime.motion import Motion
 
-    from .models import default_rest_offsets
+    from .fixtures import rest_offsets
 
     rng = np.random.default_rng(0)
     q = rng.standard_normal((50, 22, 4))
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    return Motion(q, rng.standard_normal((50, 3)), default_rest_offsets(), 30.0,
+    return Motion(q, rng.standard_normal((50, 3)), rest_offsets(), 30.0,
                   name="fuzz").to_bytes()
 
 
@@ -385,7 +385,7 @@ def _loader_case(target: str, case: int, seed: int, model_path: str | None, tmp:
             est = PoseEstimator(path)
         except ModelLoadError as e:
             return {"mutation": name, "outcome": type(e).__name__}
-        from .data import synthetic_sequence
+        from .fixtures import synthetic_sequence
 
         dev = synthetic_sequence(60).devices
         try:

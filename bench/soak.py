@@ -37,7 +37,8 @@ def soak(model_path: Path, frames: int, threads: int = 1, slices: int = 10,
          cache: Path | None = None) -> dict[str, Any]:
     from bpg.runtime.estimator import PoseEstimator
 
-    from .data import DEFAULT_CACHE, real_test_sequences, synthetic_sequence
+    from .data import DEFAULT_CACHE, real_test_sequences
+    from .fixtures import synthetic_sequence
 
     seqs = real_test_sequences(cache or DEFAULT_CACHE, limit=4)
     stream = seqs[0] if seqs else synthetic_sequence(3000)

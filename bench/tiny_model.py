@@ -15,26 +15,9 @@ from pathlib import Path
 import numpy as np
 from bpg.runtime.features import DEFAULT_WINDOW, FEATURE_DIM
 from bpg.runtime.metadata import ModelMetadata
-from bpg.runtime.skeleton import NUM_JOINTS, PARENTS
+from bpg.runtime.skeleton import NUM_JOINTS
 
-#: A rough adult SMPL-like rest skeleton (metres, Y up, left on +X), for FK only.
-_REST_POSITIONS = {
-    0: (0.0, 0.95, 0.0), 1: (0.09, 0.86, 0.0), 2: (-0.09, 0.86, 0.0), 3: (0.0, 1.06, 0.0),
-    4: (0.10, 0.48, 0.0), 5: (-0.10, 0.48, 0.0), 6: (0.0, 1.19, 0.0), 7: (0.10, 0.08, 0.0),
-    8: (-0.10, 0.08, 0.0), 9: (0.0, 1.25, 0.0), 10: (0.10, 0.02, 0.12),
-    11: (-0.10, 0.02, 0.12), 12: (0.0, 1.47, 0.0), 13: (0.08, 1.38, 0.0),
-    14: (-0.08, 1.38, 0.0), 15: (0.0, 1.60, 0.03), 16: (0.18, 1.40, 0.0),
-    17: (-0.18, 1.40, 0.0), 18: (0.44, 1.40, 0.0), 19: (-0.44, 1.40, 0.0),
-    20: (0.69, 1.40, 0.0), 21: (-0.69, 1.40, 0.0),
-}
-
-
-def tiny_rest_offsets() -> np.ndarray:
-    pos = np.array([_REST_POSITIONS[j] for j in range(NUM_JOINTS)])
-    off = np.zeros_like(pos)
-    for j in range(1, NUM_JOINTS):
-        off[j] = pos[j] - pos[PARENTS[j]]
-    return off
+from .fixtures import rest_offsets
 
 
 def write_tiny_model(path: str | os.PathLike, *, window: int = DEFAULT_WINDOW, fps: float = 60.0,
@@ -47,7 +30,7 @@ def write_tiny_model(path: str | os.PathLike, *, window: int = DEFAULT_WINDOW, f
     w = (rng.standard_normal((window * FEATURE_DIM, NUM_JOINTS * 6)) * scale).astype(np.float32)
     b = np.tile(np.array([1, 0, 0, 0, 1, 0], np.float32), NUM_JOINTS)
     meta = ModelMetadata(config="tiny-test", window=window, fps=fps,
-                         rest_offsets=tiny_rest_offsets().tolist(),
+                         rest_offsets=rest_offsets().tolist(),
                          training_data="none (random weights, tests only)")
     graph = helper.make_graph(
         [

@@ -6,23 +6,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from bpg.runtime.kinematics import offsets_from_rest_positions
+from bpg.bench.fixtures import rest_offsets
 from bpg.runtime.motion import Motion
 from bpg.runtime.rotations import axis_angle_to_quat
-from bpg.runtime.skeleton import NUM_JOINTS, PARENTS
+from bpg.runtime.skeleton import NUM_JOINTS
 from torch import nn
 
-# a rough T-pose (metres, +Y up, facing +Z, left on +X)
-_REST = np.zeros((NUM_JOINTS, 3))
-for _j, _d in {
-    1: (0.08, -0.08, 0), 2: (-0.08, -0.08, 0), 3: (0, 0.1, 0), 4: (0, -0.4, 0),
-    5: (0, -0.4, 0), 6: (0, 0.12, 0), 7: (0, -0.4, 0), 8: (0, -0.4, 0), 9: (0, 0.05, 0),
-    10: (0, -0.05, 0.12), 11: (0, -0.05, 0.12), 12: (0, 0.2, 0), 13: (0.07, 0.12, 0),
-    14: (-0.07, 0.12, 0), 15: (0, 0.1, 0.03), 16: (0.1, 0, 0), 17: (-0.1, 0, 0),
-    18: (0.25, 0, 0), 19: (-0.25, 0, 0), 20: (0.25, 0, 0), 21: (-0.25, 0, 0),
-}.items():
-    _REST[_j] = _REST[PARENTS[_j]] + np.array(_d)
-REST_OFFSETS = offsets_from_rest_positions(_REST)
+#: the rest skeleton of bench/fixtures.py (each synthetic motion scales it by 0.9-1.1)
+REST_OFFSETS = rest_offsets()
 
 
 def synthetic_motion(frames: int, seed: int, fps: float = 30.0, name: str = "") -> Motion:

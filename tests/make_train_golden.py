@@ -4,7 +4,8 @@
 ``tests/test_train.py::test_checkpoint_from_before_the_split_resumes_exactly`` resumes the
 first with today's code and compares with the second, so a change to the checkpoint contents,
 the recipe checks or the RNG streams that breaks a running sweep's ``--resume`` fails a test.
-The committed files were written by commit 51cb7d9 (before models/checkpoint.py existed);
+The committed files were written with models/train.py of commit 51cb7d9, before the split
+into models/checkpoint.py (``git show 51cb7d9:models/train.py > models/train.py``, run, restore);
 rerun only on purpose (``python tests/make_train_golden.py``), never to make a test pass.
 """
 

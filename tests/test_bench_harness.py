@@ -12,7 +12,7 @@ pytest.importorskip("onnxruntime")
 pytest.importorskip("onnx")
 
 from bpg.bench import env, latency, report, roofline, tracking_loss  # noqa: E402
-from bpg.bench.data import synthetic_sequence  # noqa: E402
+from bpg.bench.fixtures import synthetic_sequence  # noqa: E402
 from bpg.bench.models import BenchModel, tiny_onnx_model  # noqa: E402
 from bpg.bench.timing import Samples, summarize, time_block  # noqa: E402
 

@@ -14,23 +14,16 @@ from pathlib import Path
 
 import numpy as np
 import onnx
+from bpg.bench.fixtures import rest_offsets
 from bpg.runtime.features import FEATURE_DIM
-from bpg.runtime.kinematics import forward_kinematics, offsets_from_rest_positions
+from bpg.runtime.kinematics import forward_kinematics
 from bpg.runtime.metadata import ModelMetadata
 from bpg.runtime.rotations import axis_angle_to_matrix, matrix_to_quat
 from bpg.runtime.skeleton import NUM_JOINTS, SENSOR_JOINTS
 from onnx import TensorProto, helper, numpy_helper
 
-#: Approximate SMPL-22 rest joint positions (metres, pelvis at the origin), for tests only.
-REST_POSITIONS = np.array([
-    [0.0, 0.0, 0.0], [0.06, -0.09, -0.01], [-0.06, -0.09, -0.01], [0.0, 0.11, -0.03],
-    [0.10, -0.47, 0.0], [-0.10, -0.47, 0.0], [0.0, 0.24, -0.02], [0.09, -0.87, -0.04],
-    [-0.09, -0.87, -0.04], [0.0, 0.30, 0.0], [0.11, -0.93, 0.08], [-0.11, -0.93, 0.08],
-    [0.0, 0.51, -0.03], [0.08, 0.42, -0.01], [-0.08, 0.42, -0.01], [0.0, 0.60, 0.02],
-    [0.18, 0.45, -0.02], [-0.18, 0.45, -0.02], [0.44, 0.43, -0.04], [-0.44, 0.43, -0.04],
-    [0.70, 0.44, -0.04], [-0.70, 0.44, -0.04],
-])
-REST_OFFSETS = offsets_from_rest_positions(REST_POSITIONS)
+#: The rest skeleton of bench/fixtures.py (the pelvis at the root translation).
+REST_OFFSETS = rest_offsets()
 
 
 def tiny_metadata(window: int = 8, fps: float = 30.0, **kw) -> ModelMetadata:

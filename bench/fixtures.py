@@ -1,0 +1,161 @@
+"""What benchmarks and tests run on when no trained model or motion data is at hand: one rest
+skeleton, synthetic motion streams, and a tiny ONNX model with the bpg model interface.
+
+Needs numpy and the runtime only (``onnx`` for the tiny model, imported when it is built);
+never torch, so the runtime-only benchmarks can use it.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from bpg.runtime.features import DEFAULT_WINDOW, FEATURE_DIM, sequence_features, sequence_windows
+from bpg.runtime.kinematics import forward_kinematics, offsets_from_rest_positions
+from bpg.runtime.metadata import ModelMetadata
+from bpg.runtime.rotations import axis_angle_to_matrix, matrix_to_quat
+from bpg.runtime.skeleton import NUM_JOINTS, SENSOR_JOINTS
+
+#: An approximate SMPL-like rest skeleton: world joint positions in metres (Y up, facing +Z,
+#: left on +X), round numbers of adult proportions. The FK skeleton of random-weight models
+#: and of the synthetic streams; it means nothing anatomically precise.
+REST_POSITIONS = np.array([
+    [0.00, 0.93, 0.00], [0.07, 0.85, 0.00], [-0.07, 0.85, 0.00], [0.00, 1.04, -0.01],
+    [0.09, 0.47, 0.00], [-0.09, 0.47, 0.00], [0.00, 1.17, 0.00], [0.08, 0.07, -0.02],
+    [-0.08, 0.07, -0.02], [0.00, 1.23, 0.02], [0.09, 0.02, 0.10], [-0.09, 0.02, 0.10],
+    [0.00, 1.44, 0.00], [0.07, 1.36, 0.00], [-0.07, 1.36, 0.00], [0.00, 1.58, 0.03],
+    [0.17, 1.39, -0.01], [-0.17, 1.39, -0.01], [0.43, 1.38, -0.03], [-0.43, 1.38, -0.03],
+    [0.69, 1.39, -0.02], [-0.69, 1.39, -0.02],
+])
+
+
+def rest_offsets() -> np.ndarray:
+    """(22, 3) parent-relative offsets of :data:`REST_POSITIONS`; offsets[0] is zero (the
+    pelvis at the root translation)."""
+    off = offsets_from_rest_positions(REST_POSITIONS)
+    off[0] = 0.0
+    return off
+
+
+# --------------------------------------------------------------------------- motion streams
+
+
+@dataclass
+class TrackedMotion:
+    """One motion: ground-truth joints and the three device poses per frame."""
+
+    name: str
+    fps: float
+    joints: np.ndarray  # (T, 22, 3) world positions, metres
+    devices: np.ndarray  # (T, 3, 7) [px, py, pz, qw, qx, qy, qz] for head, left, right
+    sensor_rot: np.ndarray  # (T, 3, 3, 3)
+    sensor_pos: np.ndarray  # (T, 3, 3)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.joints.shape[0])
+
+    def windows(self, window: int = DEFAULT_WINDOW) -> np.ndarray:
+        """All causal network inputs (T, window, 54) float32, as the runtime builds them."""
+        feats = sequence_features(self.sensor_rot, self.sensor_pos)
+        return sequence_windows(feats, window).astype(np.float32)
+
+
+def tracked_motion(name: str, fps: float, g_rot: np.ndarray, pos: np.ndarray) -> TrackedMotion:
+    """A motion's world joint rotations (T, 22, 3, 3) and positions (T, 22, 3) as the devices
+    on the head and both wrists would report them."""
+    idx = list(SENSOR_JOINTS)
+    s_rot, s_pos = g_rot[:, idx], pos[:, idx]
+    dev = np.concatenate([s_pos, matrix_to_quat(s_rot)], axis=-1)
+    return TrackedMotion(name, fps, pos.astype(np.float32), dev.astype(np.float64),
+                         s_rot.astype(np.float64), s_pos.astype(np.float64))
+
+
+def synthetic_sequence(num_frames: int = 3000, fps: float = 30.0, seed: int = 0) -> TrackedMotion:
+    """A smooth pseudo-motion: every joint swings on its own sinusoids; the root walks."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(num_frames) / fps
+    amp = rng.uniform(0.05, 0.4, size=(NUM_JOINTS, 3))
+    freq = rng.uniform(0.2, 1.5, size=(NUM_JOINTS, 3))
+    phase = rng.uniform(0, 2 * np.pi, size=(NUM_JOINTS, 3))
+    aa = amp * np.sin(2 * np.pi * freq * t[:, None, None] + phase)
+    aa[:, 0, 1] = 0.3 * t  # slow turn of the whole body
+    local = axis_angle_to_matrix(aa)
+    root = np.stack([0.5 * np.sin(0.2 * t), 0.93 + 0.02 * np.sin(3 * t), 0.3 * t], -1)
+    g_rot, pos = forward_kinematics(local, rest_offsets(), root)
+    return tracked_motion(f"synthetic-{seed}", fps, g_rot, pos)
+
+
+# --------------------------------------------------------------------------- tiny ONNX model
+
+
+def tiny_model_proto(window: int = DEFAULT_WINDOW, *, seed: int = 0, scale: float = 0.002,
+                     metadata: ModelMetadata | None = None, nan_above: float | None = None):
+    """``features (1, window, 54) -> rot6d (1, 22, 6)``: a fixed random linear map of the
+    window (seeded) added to the identity 6D, so the outputs are valid rotations that depend on
+    every input value (a wrong window shows in comparisons) and mean nothing as poses. With
+    ``nan_above`` the output is NaN whenever the last frame's head height exceeds it (tests of
+    non-finite model outputs). ``metadata`` becomes the model's ``bpg.*`` properties."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(seed)
+    w = (rng.standard_normal((window * FEATURE_DIM, NUM_JOINTS * 6)) * scale).astype(np.float32)
+    bias = np.tile(np.array([1, 0, 0, 0, 1, 0], np.float32), NUM_JOINTS)
+    inits = [
+        numpy_helper.from_array(np.array([1, window * FEATURE_DIM], np.int64), "shape_in"),
+        numpy_helper.from_array(np.array([1, NUM_JOINTS, 6], np.int64), "shape_out"),
+        numpy_helper.from_array(w, "W"),
+        numpy_helper.from_array(bias, "b"),
+    ]
+    nodes = [
+        helper.make_node("Reshape", ["features", "shape_in"], ["flat"]),
+        helper.make_node("MatMul", ["flat", "W"], ["mm"]),
+        helper.make_node("Add", ["mm", "b"], ["lin"]),
+    ]
+    if nan_above is None:
+        nodes.append(helper.make_node("Reshape", ["lin", "shape_out"], ["rot6d"]))
+    else:  # + 0 * sqrt(threshold - head height): NaN above the threshold
+        inits += [
+            numpy_helper.from_array(np.array([window - 1, 13], np.int64), "st"),
+            numpy_helper.from_array(np.array([window, 14], np.int64), "en"),
+            numpy_helper.from_array(np.array([1, 2], np.int64), "ax"),
+            numpy_helper.from_array(np.array(nan_above, np.float32), "thr"),
+            numpy_helper.from_array(np.array(0.0, np.float32), "zero"),
+        ]
+        nodes += [
+            helper.make_node("Reshape", ["lin", "shape_out"], ["r0"]),
+            helper.make_node("Slice", ["features", "st", "en", "ax"], ["hy"]),
+            helper.make_node("Sub", ["thr", "hy"], ["d"]),
+            helper.make_node("Sqrt", ["d"], ["sq"]),
+            helper.make_node("Mul", ["sq", "zero"], ["z"]),
+            helper.make_node("Add", ["r0", "z"], ["rot6d"]),
+        ]
+    graph = helper.make_graph(
+        nodes, "tiny_bpg",
+        [helper.make_tensor_value_info("features", TensorProto.FLOAT, [1, window, FEATURE_DIM])],
+        [helper.make_tensor_value_info("rot6d", TensorProto.FLOAT, [1, NUM_JOINTS, 6])],
+        inits,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    if metadata is not None:
+        helper.set_model_props(model, metadata.to_props())
+    onnx.checker.check_model(model)
+    return model
+
+
+def write_tiny_model(path: str | os.PathLike, *, window: int = DEFAULT_WINDOW, fps: float = 60.0,
+                     seed: int = 0, scale: float = 0.002) -> Path:
+    """Write the tiny model, with valid metadata on :func:`rest_offsets`, to ``path``."""
+    import onnx
+
+    meta = ModelMetadata(config="tiny-test", window=window, fps=fps,
+                         rest_offsets=rest_offsets().tolist(),
+                         training_data="none (random weights, tests only)")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(tiny_model_proto(window, seed=seed, scale=scale, metadata=meta), path)
+    return path
