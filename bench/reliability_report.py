@@ -13,93 +13,94 @@ from .report import append_run, header
 
 def _soak(rec: dict[str, Any]) -> list[str]:
     run = rec["date"]
-    L = header(rec, f"Soak, run {run}")
-    L += [f"- model: {rec['model']} ({rec['model_source']}); stream {rec['stream']}; "
-          f"{rec['frames']:,} frames, {rec['threads']} thread(s), pinned to {rec['pinned_to']}; "
-          f"wall {rec['duration_s']:.0f} s; torch imported in the soak process: "
-          f"{rec['torch_imported']}", "",
-          "| run | RSS before load | after load | after 2000-frame warm-up | after N frames | "
-          "growth after warm-up | growth after load | < 1 MB |",
-          "|---|---|---|---|---|---|---|---|",
-          f"| {run} | {rec['rss_before_load'] / 2**20:.1f} MiB | "
-          f"{rec['rss_after_load'] / 2**20:.1f} MiB | {rec['rss_after_warmup'] / 2**20:.1f} MiB"
-          f" | {rec['rss_end'] / 2**20:.1f} MiB | "
-          f"{rec['growth_after_warmup_bytes'] / 1024:.0f} KiB | "
-          f"{rec['growth_after_load_bytes'] / 1024:.0f} KiB | "
-          f"{'yes' if rec['growth_ok'] else '**no**'} |", "",
-          "| run | slice (frames) | p50 µs | p95 µs | p99 µs | max µs | thread CPU p50 µs |",
-          "|---|---|---|---|---|---|---|"]
+    lines = header(rec, f"Soak, run {run}")
+    lines += [f"- model: {rec['model']} ({rec['model_source']}); stream {rec['stream']}; "
+              f"{rec['frames']:,} frames, {rec['threads']} thread(s), "
+              f"pinned to {rec['pinned_to']}; "
+              f"wall {rec['duration_s']:.0f} s; torch imported in the soak process: "
+              f"{rec['torch_imported']}", "",
+              "| run | RSS before load | after load | after 2000-frame warm-up | after N frames | "
+              "growth after warm-up | growth after load | < 1 MB |",
+              "|---|---|---|---|---|---|---|---|",
+              f"| {run} | {rec['rss_before_load'] / 2**20:.1f} MiB | "
+              f"{rec['rss_after_load'] / 2**20:.1f} MiB | {rec['rss_after_warmup'] / 2**20:.1f} MiB"
+              f" | {rec['rss_end'] / 2**20:.1f} MiB | "
+              f"{rec['growth_after_warmup_bytes'] / 1024:.0f} KiB | "
+              f"{rec['growth_after_load_bytes'] / 1024:.0f} KiB | "
+              f"{'yes' if rec['growth_ok'] else '**no**'} |", "",
+              "| run | slice (frames) | p50 µs | p95 µs | p99 µs | max µs | thread CPU p50 µs |",
+              "|---|---|---|---|---|---|---|"]
     for s in rec["slices"]:
-        L.append(f"| {run} | {s['frames'][0]:,}–{s['frames'][1]:,} | {s['p50_us']:.0f} | "
-                 f"{s['p95_us']:.0f} | {s['p99_us']:.0f} | {s['max_us']:.0f} | "
-                 f"{s['thread_cpu_p50_us']:.0f} |")
-    return L + [""]
+        lines.append(f"| {run} | {s['frames'][0]:,}–{s['frames'][1]:,} | {s['p50_us']:.0f} | "
+                     f"{s['p95_us']:.0f} | {s['p99_us']:.0f} | {s['max_us']:.0f} | "
+                     f"{s['thread_cpu_p50_us']:.0f} |")
+    return lines + [""]
 
 
 def _fuzz(rec: dict[str, Any]) -> list[str]:
     run = rec["date"]
     tot = rec["totals"]
-    L = header(rec, f"Fuzz, run {run}")
-    L += [f"- model: {rec['model']} ({rec['model_source']}); wall {rec['duration_s']:.0f} s",
-          f"- totals: {tot['cases']:,} cases, **{tot['crashes']} crashes** (untyped exceptions "
-          f"or dead processes), **{tot['non_finite']} non-finite poses/values**", "",
-          "| run | target | cases | outcome counts | failures |", "|---|---|---|---|---|"]
+    lines = header(rec, f"Fuzz, run {run}")
+    lines += [f"- model: {rec['model']} ({rec['model_source']}); wall {rec['duration_s']:.0f} s",
+              f"- totals: {tot['cases']:,} cases, **{tot['crashes']} crashes** (untyped exceptions "
+              f"or dead processes), **{tot['non_finite']} non-finite poses/values**", "",
+              "| run | target | cases | outcome counts | failures |", "|---|---|---|---|---|"]
     for r in rec["results"]:
         counts = ", ".join(f"{k}: {v}" for k, v in sorted(r["outcomes"].items()))
-        L.append(f"| {run} | {r['target']} | {r['cases']:,} | {counts} | {r['num_failures']} |")
+        lines.append(f"| {run} | {r['target']} | {r['cases']:,} | {counts} | {r['num_failures']} |")
     fails = [(r["target"], f) for r in rec["results"] for f in r["failures"]]
     if fails:
-        L += ["", "First failures (the full list is in reliability.json):", ""]
+        lines += ["", "First failures (the full list is in reliability.json):", ""]
         seen = set()
         for target, f in fails:
             key = (target, f.get("outcome"), f.get("mutation"), str(f.get("error"))[:60])
             if key in seen:
                 continue
             seen.add(key)
-            L.append(f"- {target} case {f.get('case')}: {f.get('outcome', '')} "
-                     f"({f.get('mutation') or ', '.join(f.get('broken', []))}): "
-                     f"`{str(f.get('error'))[:160]}`")
+            lines.append(f"- {target} case {f.get('case')}: {f.get('outcome', '')} "
+                         f"({f.get('mutation') or ', '.join(f.get('broken', []))}): "
+                         f"`{str(f.get('error'))[:160]}`")
             if len(seen) >= 10:
                 break
-    return L + [""]
+    return lines + [""]
 
 
 def _tracking(rec: dict[str, Any]) -> list[str]:
     run = rec["date"]
-    L = header(rec, f"Tracking loss, run {run}")
-    L += [f"- model: {rec['model']} ({rec['model_source']}); {len(rec['sequences'])} test "
-          f"sequences; MPJPE in cm over 22 joints; recovery = within 10 % (+0.1 cm) of the "
-          "no-loss error for the rest of a 3 s horizon", "",
-          *(["**Random-weight model: the MPJPE values only exercise the mechanism; they say "
-              "nothing about accuracy. Rerun with the trained shipped model.**", ""]
-            if "random" in (rec.get("model_meta") or {}).get("training_data", "") else []),
-          "| run | lost | side | seqs | MPJPE during (no-loss) | MPJPE 1 s after (no-loss) | "
-          "frames to recover median / max | not recovered |",
-          "|---|---|---|---|---|---|---|---|"]
+    lines = header(rec, f"Tracking loss, run {run}")
+    lines += [f"- model: {rec['model']} ({rec['model_source']}); {len(rec['sequences'])} test "
+              f"sequences; MPJPE in cm over 22 joints; recovery = within 10 % (+0.1 cm) of the "
+              "no-loss error for the rest of a 3 s horizon", "",
+              *(["**Random-weight model: the MPJPE values only exercise the mechanism; they say "
+                  "nothing about accuracy. Rerun with the trained shipped model.**", ""]
+                if "random" in (rec.get("model_meta") or {}).get("training_data", "") else []),
+              "| run | lost | side | seqs | MPJPE during (no-loss) | MPJPE 1 s after (no-loss) | "
+              "frames to recover median / max | not recovered |",
+              "|---|---|---|---|---|---|---|---|"]
     for s in rec["summary"]:
         med = "–" if s["recover_frames_median"] is None else f"{s['recover_frames_median']:.0f}"
         mx = "–" if s["recover_frames_max"] is None else str(s["recover_frames_max"])
-        L.append(f"| {run} | {s['duration_s']} s | {s['side']} | {s['sequences']} | "
-                 f"{s['mpjpe_during']:.2f} ({s['ref_during']:.2f}) | "
-                 f"{s['mpjpe_after_1s']:.2f} ({s['ref_after_1s']:.2f}) | {med} / {mx} "
-                 f"(at {s['fps']:g} fps) | {s['not_recovered']} |")
-    return L + [""]
+        lines.append(f"| {run} | {s['duration_s']} s | {s['side']} | {s['sequences']} | "
+                     f"{s['mpjpe_during']:.2f} ({s['ref_during']:.2f}) | "
+                     f"{s['mpjpe_after_1s']:.2f} ({s['ref_after_1s']:.2f}) | {med} / {mx} "
+                     f"(at {s['fps']:g} fps) | {s['not_recovered']} |")
+    return lines + [""]
 
 
 def _install(rec: dict[str, Any]) -> list[str]:
     run = rec["date"]
-    L = header(rec, f"Install size, run {run}")
-    L += [f"- method: {rec['method']}", "",
-          "| run | component | version | MB |", "|---|---|---|---|"]
+    lines = header(rec, f"Install size, run {run}")
+    lines += [f"- method: {rec['method']}", "",
+              "| run | component | version | MB |", "|---|---|---|---|"]
     for d in rec["distributions"]:
-        L.append(f"| {run} | {d['name']} | {d['version']} | {d['bytes'] / 1e6:.1f} |")
-    L.append(f"| {run} | bpg runtime/ (code + assets) | – | "
-             f"{rec['bpg_runtime_dir_bytes'] / 1e6:.2f} |")
-    L.append(f"| {run} | bare venv (--without-pip) | – | {rec['bare_venv_bytes'] / 1e6:.2f} |")
-    L.append(f"| {run} | **total** | – | **{rec['total_bytes'] / 1e6:.1f}** |")
+        lines.append(f"| {run} | {d['name']} | {d['version']} | {d['bytes'] / 1e6:.1f} |")
+    lines.append(f"| {run} | bpg runtime/ (code + assets) | – | "
+                 f"{rec['bpg_runtime_dir_bytes'] / 1e6:.2f} |")
+    lines.append(f"| {run} | bare venv (--without-pip) | – | {rec['bare_venv_bytes'] / 1e6:.2f} |")
+    lines.append(f"| {run} | **total** | – | **{rec['total_bytes'] / 1e6:.1f}** |")
     if rec.get("pip_venv_bytes"):
-        L.append(f"| {run} | pip-installed venv | – | {rec['pip_venv_bytes'] / 1e6:.1f} |")
-    return L + [""]
+        lines.append(f"| {run} | pip-installed venv | – | {rec['pip_venv_bytes'] / 1e6:.1f} |")
+    return lines + [""]
 
 
 RENDER = {"soak": _soak, "fuzz": _fuzz, "tracking_loss": _tracking,
@@ -107,14 +108,14 @@ RENDER = {"soak": _soak, "fuzz": _fuzz, "tracking_loss": _tracking,
 
 
 def reliability_markdown(data: dict[str, list[dict[str, Any]]]) -> str:
-    L = ["# Reliability results", "",
-         "Generated by `bpg bench soak`, `fuzz`, `tracking-loss` and `install-size`; "
-         "methodology in `docs/benchmarks.md`. The newest run of each kind is shown; "
-         "`bench/results/reliability.json` keeps every run.", ""]
+    lines = ["# Reliability results", "",
+             "Generated by `bpg bench soak`, `fuzz`, `tracking-loss` and `install-size`; "
+             "methodology in `docs/benchmarks.md`. The newest run of each kind is shown; "
+             "`bench/results/reliability.json` keeps every run.", ""]
     for kind in ("soak", "fuzz", "tracking_loss", "install_size"):
         if data.get(kind):
-            L += RENDER[kind](data[kind][-1])
-    return "\n".join(L) + "\n"
+            lines += RENDER[kind](data[kind][-1])
+    return "\n".join(lines) + "\n"
 
 
 def write_reliability(kind: str, rec: dict[str, Any], out: Path) -> tuple[Path, Path]:
