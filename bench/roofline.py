@@ -106,8 +106,8 @@ def _gemm_model(n: int) -> bytes:
 def _best_rate(fn, flops: float, calls: int, threads: int) -> dict[str, float]:
     """Best per-call rate over ``calls`` calls, by wall time and by CPU time.
 
-    Best-of-N single calls (each ~10-50 ms) rather than one long average: on a shared machine
-    some calls run unpreempted, so the best call approaches the unloaded peak. The CPU-time
+    Best-of-N single calls (each one whole GEMM) rather than one long average: on a shared
+    machine some calls run unpreempted, so the best call approaches the unloaded peak. The CPU-time
     rate (flops per CPU second of the process, times the thread count) is robust to
     preemption but not to SMT-sibling contention; both are reported, the wall rate is used.
     """

@@ -49,7 +49,7 @@ from bpg.runtime.features import (
 )
 from bpg.runtime.motion import Motion
 from bpg.runtime.rotations import matrix_to_6d, yaw_matrix
-from bpg.runtime.skeleton import NUM_JOINTS, SENSOR_JOINTS
+from bpg.runtime.skeleton import HEAD_JOINT, NUM_JOINTS, SENSOR_JOINTS
 
 
 @dataclass
@@ -264,7 +264,7 @@ class WindowDataset:
             "rot6d": rot6d.astype(np.float32, copy=False),
             "pos": pos.astype(np.float32, copy=False),
             "offsets": offsets.astype(np.float32, copy=False),
-            "head_pos": pos[:, SENSOR_JOINTS[0]].astype(np.float32, copy=False),
+            "head_pos": pos[:, HEAD_JOINT].astype(np.float32, copy=False),
         }
 
 
