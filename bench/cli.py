@@ -16,21 +16,17 @@ from collections.abc import Callable
 #: sub-subcommand -> (module, help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "latency": ("bpg.bench.latency", "per-frame latency of every model and execution mode"),
-    "soak": ("bpg.bench.soak", "memory growth and latency drift over a long stream"),
-    "fuzz": ("bpg.bench.fuzz", "random malformed inputs to step() and the file loaders"),
-    "tracking-loss": ("bpg.bench.tracking_loss", "error during/after a controller loss"),
-    "install-size": ("bpg.bench.install_size", "size of a runtime-only installation"),
     "train-throughput": ("bpg.bench.train_throughput",
                          "training samples/s of registry models, fp32 and bf16 autocast"),
     "loader-throughput": ("bpg.bench.loader_throughput",
                           "samples/s of the training data loader per augmentation setting"),
     "accuracy": ("bpg.bench.accuracy", "gather `bpg eval` reports into accuracy.md/.json"),
     "sweep-report": ("bpg.bench.sweep_report", "mean ± std over seeds of a variant sweep"),
+    "soak": ("bpg.bench.soak", "memory growth and latency drift over a long stream"),
+    "fuzz": ("bpg.bench.fuzz", "random malformed inputs to step() and the file loaders"),
+    "tracking-loss": ("bpg.bench.tracking_loss", "error during/after a controller loss"),
+    "install-size": ("bpg.bench.install_size", "size of a runtime-only installation"),
 }
-
-
-def _quoted(argv: list[str]) -> str:
-    return " ".join(shlex.quote(a) for a in argv)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,6 +35,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p = sub.add_parser(name, help=help_text, description=help_text)
         importlib.import_module(module).add_arguments(p)
         p.set_defaults(_bench_module=module)
+
+
+def _quoted(argv: list[str]) -> str:
+    return " ".join(shlex.quote(a) for a in argv)
 
 
 def run(args: argparse.Namespace) -> int:
