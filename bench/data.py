@@ -33,11 +33,9 @@ def real_test_sequences(cache: Path = DEFAULT_CACHE, limit: int | None = None,
     stems = test_split_stems()
     if stems is None or not Path(cache).is_dir():
         return []
-    try:
-        from bpg.models.dataset import find_motion_files
-        from bpg.runtime.motion import Motion
-    except ImportError:
-        return []
+    from bpg.models.dataset import find_motion_files  # numpy + runtime only, like this module
+    from bpg.runtime.motion import Motion
+
     try:
         files = find_motion_files(cache, stems)
     except FileNotFoundError:
