@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from . import env
+from .timing import wall_summary
 
 GROWTH_LIMIT_BYTES = 1 << 20
 WARMUP = 2000
@@ -33,7 +34,7 @@ def rss_bytes() -> int:
     raise RuntimeError("VmRSS not found in /proc/self/status")
 
 
-def soak(model_path: Path, frames: int, threads: int = 1, slices: int = 10,
+def soak(model_path: Path, frames: int, threads: int = 1, num_slices: int = 10,
          cache: Path | None = None) -> dict[str, Any]:
     from bpg.runtime.estimator import PoseEstimator
 
@@ -75,13 +76,11 @@ def soak(model_path: Path, frames: int, threads: int = 1, slices: int = 10,
             rss_trace.append([i + 1, rss_bytes()])
     gc.collect()
     rss_end = rss_bytes()
-    bounds = np.linspace(0, frames, slices + 1).astype(int)
-    sl = []
+    bounds = np.linspace(0, frames, num_slices + 1).astype(int)
+    slices = []
     for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-        w = wall[a:b] / 1e3
-        sl.append({"frames": [int(a), int(b)], "p50_us": float(np.percentile(w, 50)),
-                   "p95_us": float(np.percentile(w, 95)), "p99_us": float(np.percentile(w, 99)),
-                   "max_us": float(w.max()), "thread_cpu_p50_us": float(np.median(cpu[a:b]) / 1e3)})
+        slices.append({"frames": [int(a), int(b)], **wall_summary(wall[a:b] / 1e3),
+                   "thread_cpu_p50_us": float(np.median(cpu[a:b]) / 1e3)})
     growth = rss_end - rss_warm
     return {
         "model": str(model_path), "frames": frames, "threads": threads,
@@ -90,7 +89,7 @@ def soak(model_path: Path, frames: int, threads: int = 1, slices: int = 10,
         "rss_after_warmup": rss_warm, "rss_end": rss_end,
         "growth_after_warmup_bytes": growth, "growth_after_load_bytes": rss_end - rss_load,
         "growth_ok": bool(growth < GROWTH_LIMIT_BYTES),
-        "rss_trace": rss_trace, "slices": sl,
+        "rss_trace": rss_trace, "slices": slices,
         "overall": {"p50_us": float(np.percentile(wall, 50) / 1e3),
                     "p99_us": float(np.percentile(wall, 99) / 1e3),
                     "max_us": float(wall.max() / 1e3)},

@@ -51,6 +51,13 @@ def time_block(fn: Callable[[int], object], start: int, count: int, out: Samples
         out.block_p50.append(float(np.median(wall)) / 1e3)
 
 
+def wall_summary(wall_us: np.ndarray) -> dict[str, float]:
+    """p50 / p95 / p99 / max of per-call wall times given in µs."""
+    out = {f"p{p}_us": float(np.percentile(wall_us, p)) for p in PERCENTILES}
+    out["max_us"] = float(wall_us.max())
+    return out
+
+
 def summarize(s: Samples) -> dict[str, float]:
     """p50/p95/p99/max/mean wall in µs, CPU time per frame, and signs of preemption."""
     if not len(s):
@@ -58,10 +65,7 @@ def summarize(s: Samples) -> dict[str, float]:
     w = np.asarray(s.wall, dtype=np.float64) / 1e3
     tc = np.asarray(s.thread_cpu, dtype=np.float64) / 1e3
     pc = np.asarray(s.process_cpu, dtype=np.float64) / 1e3
-    out: dict[str, float] = {"frames": int(len(w))}
-    for p in PERCENTILES:
-        out[f"p{p}_us"] = float(np.percentile(w, p))
-    out["max_us"] = float(w.max())
+    out: dict[str, float] = {"frames": int(len(w)), **wall_summary(w)}
     out["mean_us"] = float(w.mean())
     out["thread_cpu_p50_us"] = float(np.median(tc))
     out["thread_cpu_mean_us"] = float(tc.mean())

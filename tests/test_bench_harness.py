@@ -159,3 +159,22 @@ def test_python_m_benchmarks_are_bpg_bench_subcommands(tmp_path, capsys):
     (tmp_path / "m.json").write_text(json.dumps(rep))
     assert bpg(["bench", "accuracy", str(tmp_path / "m.json"), "--out", str(tmp_path)]) == 0
     assert "| BPG-edge |" in (tmp_path / "accuracy.md").read_text()
+
+
+def test_soak_through_bpg_bench_writes_the_reliability_record(tmp_path):
+    """`bpg bench soak` on a tiny model and 200 frames: slices from bench/timing, the record
+    appended to reliability.json and rendered under the common run header."""
+    from bpg.bench.tiny_model import write_tiny_model
+    from bpg.runtime.cli import main as bpg
+
+    model = write_tiny_model(tmp_path / "tiny.onnx")
+    out = tmp_path / "res"
+    bpg(["bench", "soak", "--frames", "200", "--model", str(model), "--cores", "",
+         "--out", str(out)])
+    rec = json.loads((out / "reliability.json").read_text())["soak"][-1]
+    assert rec["frames"] == 200 and len(rec["slices"]) == 10
+    s = rec["slices"][0]
+    assert s["frames"] == [0, 20] and s["p50_us"] <= s["p95_us"] <= s["p99_us"] <= s["max_us"]
+    assert rec["model_meta"]["config"] == "tiny-test" and rec["model_source"] == "given"
+    md = (out / "reliability.md").read_text()
+    assert "### Soak, run" in md and "- model metadata: config tiny-test" in md
