@@ -69,7 +69,7 @@ if [[ $STAGE == all || $STAGE == eval ]]; then
   S10=models/data_split/bandai_test_every10th.txt
   $B eval runs/paper-2560/best.pt --split $S10 $T --batch 64 --out runs/paper-2560/eval-test10
   $B eval runs/edge-1m/best.pt --split $S10 $T --out runs/edge-1m/eval-test10
-  python -m bpg.bench.accuracy \
+  $B bench accuracy \
     "trivial (mean pose)=runs/trivial/eval-test/metrics.json" \
     "AvatarPoser 100k=runs/avatarposer-100k/eval-test/metrics.json" \
     "AvatarPoser 100k (bf16 autocast)=runs/avatarposer-100k-bf16/eval-test/metrics.json" \
@@ -106,5 +106,5 @@ if [[ $STAGE == all || $STAGE == bench ]]; then
   $B bench tracking-loss
   $B bench install-size
   python -m bpg.bench.server_load
-  python -m bpg.bench.train_throughput
+  $B bench train-throughput
 fi

@@ -484,8 +484,3 @@ def smpl_bvh_to_motion(bvh: BVH, scale: float = 0.01) -> Motion:
         source=bvh.path,
         name=Path(bvh.path).name,
     )
-
-
-def gzip_text(text: str) -> bytes:
-    """Gzip-compress text (used by tests and tools that write ``.bvh.gz``)."""
-    return gzip.compress(text.encode("utf-8"), mtime=0)
