@@ -259,49 +259,16 @@ def run_summary(opt: TrainOptions, state: TrainState, dist, device, sampler_info
     }
 
 
-def train(
-    opt: TrainOptions,
-    model_factory: ModelFactory | None = None,
-    loss_fn: LossFn | None = None,
-    return_model: bool = False,
-) -> dict:
-    """Train one configuration; returns the summary dict (also written as summary.json).
-
-    ``return_model`` adds the trained module under ``"model"`` to the returned dict (tests).
-    """
+def start_or_resume(opt: TrainOptions, train_ds, training_data: str, dist, device,
+                    model_factory: ModelFactory | None, loss_fn: LossFn | None,
+                    resume_ckpt: dict | None, last_path: Path):
+    """Model, optimiser, schedule and sampler, fresh (seeded, input standardisation fitted)
+    or restored from ``resume_ckpt``; returns (TrainState, RunRecord, loss function)."""
     import torch
-    from bpg.models.augment import check_augment
-    from bpg.models.augment import draw as draw_augment
-    from bpg.models.dataset import random_yaw
     from bpg.models.losses import make_loss
     from bpg.models.registry import build_model
     from bpg.models.sampling import make_sampler, parse_shares
 
-    t_start = time.time()
-    if opt.amp not in AMP_MODES:  # before any data is loaded
-        raise ValueError(f"--amp {opt.amp!r}: expected off or bf16")
-    if opt.threads:
-        torch.set_num_threads(int(opt.threads))
-    dist = distributed.init_distributed(distributed.device_kind(opt.device))
-    device = distributed.pick_device(opt.device, dist.local_rank)
-    out = opt.out_dir
-    last_path, best_path = out / "last.pt", out / "best.pt"
-    if opt.batch % dist.world:
-        raise ValueError(f"--batch {opt.batch} is not divisible by the world size {dist.world}")
-    local_batch = opt.batch // dist.world
-    resume_ckpt = None
-    if opt.resume and last_path.is_file() and opt.config != TRIVIAL:
-        resume_ckpt = load_checkpoint_dict(last_path)
-    resolve_recipe(opt, resume_ckpt.get("options", {}) if resume_ckpt is not None else None)
-    aug_names = check_augment(opt.augment)
-    train_ds, val_ds, training_data = load_data(opt, dist.main)
-    if opt.config == TRIVIAL:
-        from bpg.models.baselines import train_trivial
-
-        return train_trivial(train_ds, val_ds, out, training_data, opt.val_samples,
-                             opt.val_select, started=t_start, write=dist.main)
-
-    # -- model, optimiser, schedule, sampler; restored from last.pt on --resume
     seed_everything(opt.seed)
     model = (build_model(opt.config, **opt.model_set) if model_factory is None
              else model_factory(opt.config)).to(device)
@@ -335,6 +302,63 @@ def train(
         rest_offsets=train_ds.rest_offsets, fps=train_ds.fps, window=opt.window,
         training_data=training_data, world_size=dist.world, sampler_info=sampler_info,
         options={k: v for k, v in asdict(opt).items() if k not in NOT_RECORDED})
+    return state, run, loss
+
+
+def next_batch(sampler, train_ds, aug_names, opt: TrainOptions, rank: int, size: int,
+               device) -> dict:
+    """The next training batch of this rank, augmented, as tensors on ``device``."""
+    import torch
+    from bpg.models.augment import draw
+    from bpg.models.dataset import random_yaw
+
+    idx, (ep, pos) = sampler.next_batch(size)
+    yaw = random_yaw(opt.seed, ep, pos, rank, len(idx)) if "yaw" in aug_names else None
+    aug = draw(aug_names, opt.seed, ep, pos, rank, len(idx), opt.window)
+    return {k: torch.from_numpy(v).to(device, non_blocking=True)
+            for k, v in train_ds.batch(idx, yaw, aug).items()}
+
+
+def train(
+    opt: TrainOptions,
+    model_factory: ModelFactory | None = None,
+    loss_fn: LossFn | None = None,
+    return_model: bool = False,
+) -> dict:
+    """Train one configuration; returns the summary dict (also written as summary.json).
+
+    ``return_model`` adds the trained module under ``"model"`` to the returned dict (tests).
+    """
+    import torch
+    from bpg.models.augment import check_augment
+
+    t_start = time.time()
+    if opt.amp not in AMP_MODES:  # before any data is loaded
+        raise ValueError(f"--amp {opt.amp!r}: expected off or bf16")
+    if opt.threads:
+        torch.set_num_threads(int(opt.threads))
+    dist = distributed.init_distributed(distributed.device_kind(opt.device))
+    device = distributed.pick_device(opt.device, dist.local_rank)
+    out = opt.out_dir
+    last_path, best_path = out / "last.pt", out / "best.pt"
+    if opt.batch % dist.world:
+        raise ValueError(f"--batch {opt.batch} is not divisible by the world size {dist.world}")
+    local_batch = opt.batch // dist.world
+    resume_ckpt = None
+    if opt.resume and last_path.is_file() and opt.config != TRIVIAL:
+        resume_ckpt = load_checkpoint_dict(last_path)
+    resolve_recipe(opt, resume_ckpt.get("options", {}) if resume_ckpt is not None else None)
+    aug_names = check_augment(opt.augment)
+    train_ds, val_ds, training_data = load_data(opt, dist.main)
+    if opt.config == TRIVIAL:
+        from bpg.models.baselines import train_trivial
+
+        return train_trivial(train_ds, val_ds, out, training_data, opt.val_samples,
+                             opt.val_select, started=t_start, write=dist.main)
+
+    state, run, loss = start_or_resume(opt, train_ds, training_data, dist, device,
+                                       model_factory, loss_fn, resume_ckpt, last_path)
+    model, total_steps = state.model, run.total_steps
     net = distributed.wrap(model, dist, device)
     val_plan = validation_plan(val_ds, opt.val_samples, opt.val_select) \
         if val_ds is not None else None
@@ -356,12 +380,9 @@ def train(
     t_window, n_window, sps, train_wall = time.time(), 0, 0.0, 0.0
     while state.step < total_steps:
         t0 = time.time()
-        idx, (ep, pos) = sampler.next_batch(local_batch)
-        yaw = random_yaw(opt.seed, ep, pos, dist.rank, len(idx)) if "yaw" in aug_names else None
-        aug = draw_augment(aug_names, opt.seed, ep, pos, dist.rank, len(idx), opt.window)
-        batch = {k: torch.from_numpy(v).to(device, non_blocking=True)
-                 for k, v in train_ds.batch(idx, yaw, aug).items()}
-        total, parts = train_step(net, model.parameters(), batch, loss, optimizer,
+        batch = next_batch(state.sampler, train_ds, aug_names, opt, dist.rank, local_batch,
+                           device)
+        total, parts = train_step(net, model.parameters(), batch, loss, state.optimizer,
                                   state.scheduler, opt.clip, opt.amp == "bf16")
         state.step += 1
         state.samples_seen += opt.batch
@@ -401,7 +422,7 @@ def train(
     if val_ds is None:
         write_checkpoint(best_path, state, run, dist)
     distributed.barrier(dist)
-    summary = run_summary(opt, state, dist, device, sampler_info, training_data,
+    summary = run_summary(opt, state, dist, device, run.sampler_info, training_data,
                           (state.samples_seen - samples_at_start) / max(train_wall, 1e-9),
                           time.time() - t_start)
     if dist.main:
