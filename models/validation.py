@@ -85,13 +85,14 @@ def validate(model, val_ds, plan: ValPlan | np.ndarray, device,
     if not isinstance(plan, ValPlan):
         idx = np.asarray(plan)
         plan = ValPlan(idx=idx, domain=np.full(len(idx), "all"), domains=(), select="frames")
-    errs = []
+    chunks = []
     for i in range(0, len(plan.idx), chunk):
-        b = val_ds.batch(plan.idx[i : i + chunk])
-        errs.append(head_pinned_error_cm(predict_rot6d(model, b["x"], device), b))
-    e = np.concatenate(errs)
-    per = {d: float(e[plan.domain == d].mean()) for d in plan.domains}
-    crit = float(np.mean(list(per.values()))) if plan.select == "domains" else float(e.mean())
-    out = {"val_mpjpe": crit, "val_frames": int(len(e)), "val_select": plan.select}
-    out.update({f"val_mpjpe_{d}": v for d, v in per.items()})
+        batch = val_ds.batch(plan.idx[i : i + chunk])
+        chunks.append(head_pinned_error_cm(predict_rot6d(model, batch["x"], device), batch))
+    errors_cm = np.concatenate(chunks)
+    per_domain = {d: float(errors_cm[plan.domain == d].mean()) for d in plan.domains}
+    criterion = (float(np.mean(list(per_domain.values()))) if plan.select == "domains"
+                 else float(errors_cm.mean()))
+    out = {"val_mpjpe": criterion, "val_frames": int(len(errors_cm)), "val_select": plan.select}
+    out.update({f"val_mpjpe_{d}": v for d, v in per_domain.items()})
     return out
