@@ -9,11 +9,12 @@ most for these networks), so the floor is a lower bound. Weight bytes = the init
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from .timing import Samples, time_block
 
 MATMUL_OPS = {"MatMul", "MatMulInteger", "DynamicQuantizeMatMul", "MatMulIntegerToFloat",
               "QLinearMatMul", "FusedMatMul"}
@@ -112,16 +113,11 @@ def _best_rate(fn, flops: float, calls: int, threads: int) -> dict[str, float]:
     preemption but not to SMT-sibling contention; both are reported, the wall rate is used.
     """
     fn()  # warm-up
-    best_wall = best_cpu = 0.0
-    for _ in range(calls):
-        c0 = time.process_time()
-        t0 = time.perf_counter()
-        fn()
-        dt = time.perf_counter() - t0
-        dc = time.process_time() - c0
-        best_wall = max(best_wall, flops / dt)
-        if dc > 0:
-            best_cpu = max(best_cpu, flops / (dc / threads))
+    timed = Samples()
+    time_block(lambda _: fn(), 0, calls, timed)
+    cpu_ns = [c for c in timed.process_cpu if c > 0]
+    best_wall = flops / (min(timed.wall) / 1e9) if timed.wall else 0.0
+    best_cpu = flops / (min(cpu_ns) / 1e9 / threads) if cpu_ns else 0.0
     return {"wall": best_wall, "cpu": best_cpu}
 
 
@@ -160,16 +156,10 @@ def measure_bandwidth(mbytes: int = 256, repeats: int = 5) -> dict[str, float]:
     src = np.ones(mbytes * 2**20 // 8, dtype=np.float64)
     dst = np.empty_like(src)
     np.copyto(dst, src)
-    best_copy = 0.0
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        np.copyto(dst, src)
-        dt = time.perf_counter() - t0
-        best_copy = max(best_copy, 2 * src.nbytes / dt)
-    best_read = 0.0
-    for _ in range(repeats):  # read-dominated: a reduction over the array
-        t0 = time.perf_counter()
-        float(np.add.reduce(src))
-        dt = time.perf_counter() - t0
-        best_read = max(best_read, src.nbytes / dt)
+    copies, reductions = Samples(), Samples()
+    time_block(lambda _: np.copyto(dst, src), 0, repeats, copies)
+    # read-dominated: a reduction over the array
+    time_block(lambda _: float(np.add.reduce(src)), 0, repeats, reductions)
+    best_copy = 2 * src.nbytes / (min(copies.wall) / 1e9)
+    best_read = src.nbytes / (min(reductions.wall) / 1e9)
     return {"copy": best_copy, "read": best_read, "array_bytes": float(src.nbytes)}

@@ -16,13 +16,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
 from bpg.runtime.io_utils import atomic_write_text
 
 from . import env
+from .timing import Samples, time_block
 
 DEFAULT_MODELS = ("avatarposer", "edge", "edge-large", "paper")
 DEFAULT_BATCH = {"avatarposer": 128, "edge": 128, "paper": 16}
@@ -70,10 +70,9 @@ def measure(name: str, batch: int, rounds: int, steps: int) -> dict[str, Any]:
     best = {False: 0.0, True: 0.0}
     for _ in range(rounds):
         for amp in (False, True):
-            t = time.perf_counter()
-            for _ in range(steps):
-                step(amp)
-            best[amp] = max(best[amp], steps * batch / (time.perf_counter() - t))
+            timed = Samples()
+            time_block(lambda _, amp=amp: step(amp), 0, steps, timed)
+            best[amp] = max(best[amp], steps * batch / (sum(timed.wall) / 1e9))
     return {"model": name, "parameters": count_parameters(runs[False][0]), "batch": batch,
             "fp32_samples_per_s": best[False], "bf16_samples_per_s": best[True],
             "bf16_over_fp32": best[True] / best[False]}
