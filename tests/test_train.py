@@ -443,3 +443,24 @@ def test_checkpoint_from_before_the_split_resumes_exactly(tmp_path, monkeypatch)
         "world_size", "device", "threads", "best_val_mpjpe", "metrics",
         "train_samples_per_s_this_session", "wall_s_this_session", "training_data", "machine",
         "command", "date"}
+
+
+def test_a_new_run_writes_the_pre_split_checkpoint(tmp_path, monkeypatch):
+    """The same tiny run from scratch, killed after step 6, writes the checkpoint the pre-split
+    code wrote: same keys in the same order, same options, weights, sampler and RNG states."""
+    from make_train_golden import OPTIONS
+
+    monkeypatch.chdir(tmp_path)
+    write_cache(Path("cache"))
+    T.train(T.TrainOptions(**OPTIONS, stop_after=6), tiny_factory, tiny_loss)
+    new = C.load_checkpoint_dict("run/last.pt")
+    old = C.load_checkpoint_dict(GOLDEN_V1 / "last_step4.pt")
+    assert list(new) == list(old) and new["options"] == old["options"]
+    for k in ("step", "samples_seen", "sampler", "total_steps", "training_data", "fps",
+              "window", "world_size", "sampler_info", "model_config", "model_name"):
+        assert new[k] == old[k], k
+    for k, v in old["model_state"].items():
+        torch.testing.assert_close(new["model_state"][k], v, rtol=0, atol=1e-5)
+    assert new["rng"]["numpy"] == old["rng"]["numpy"] and new["rng"]["python"] == old["rng"][
+        "python"]
+    assert torch.equal(new["rng"]["torch"], old["rng"]["torch"])
