@@ -355,6 +355,16 @@ def _motion_bytes() -> bytes:
                   name="fuzz").to_bytes()
 
 
+def _write_mutation(path: Path, good: bytes, structured, p_structured: float,
+                    rng: np.random.Generator, info: dict[str, str]) -> tuple[str, Path]:
+    """Write to ``path`` a structured variant (``structured()``, with probability
+    ``p_structured``) or a byte-level corruption of ``good``; records and returns its name."""
+    name, blob = structured() if rng.random() < p_structured else _corrupt(good, rng)
+    info["mutation"] = name
+    path.write_bytes(blob)
+    return name, path
+
+
 def loader_case(target: str, case: int, seed: int, model_path: str | None, tmp: str
                 ) -> dict[str, Any]:
     """One corrupted file through one loader; returns outcome + mutation name."""
@@ -373,14 +383,9 @@ def _loader_case(target: str, case: int, seed: int, model_path: str | None, tmp:
     if target == "onnx":
         from bpg.runtime.estimator import ModelLoadError, PoseEstimator
 
-        data = Path(model_path).read_bytes()
-        if rng.random() < 0.3:
-            name, blob = _onnx_variants(Path(model_path), rng)
-        else:
-            name, blob = _corrupt(data, rng)
-        info["mutation"] = name
-        path = path.with_suffix(".onnx")
-        path.write_bytes(blob)
+        name, path = _write_mutation(path.with_suffix(".onnx"), Path(model_path).read_bytes(),
+                                     lambda: _onnx_variants(Path(model_path), rng), 0.3, rng,
+                                     info)
         try:
             est = PoseEstimator(path)
         except ModelLoadError as e:
@@ -436,13 +441,8 @@ def _loader_case(target: str, case: int, seed: int, model_path: str | None, tmp:
         from bpg.runtime.motion import Motion, MotionFormatError
 
         good = _motion_bytes()
-        if rng.random() < 0.5:
-            name, blob = _npz_variants(good, rng)
-        else:
-            name, blob = _corrupt(good, rng)
-        info["mutation"] = name
-        path = path.with_suffix(".npz")
-        path.write_bytes(blob)
+        name, path = _write_mutation(path.with_suffix(".npz"), good,
+                                     lambda: _npz_variants(good, rng), 0.5, rng, info)
         try:
             m = Motion.load(path)
         except MotionFormatError as e:
