@@ -1,16 +1,25 @@
-"""What benchmarks and tests run on when no motion data is at hand: one rest skeleton and
-synthetic tracked-motion streams. Needs numpy and the runtime only, never torch, so the
-runtime-only benchmarks can use it. (The tiny ONNX models, bench/tiny_model.py and
-tests/tiny_onnx.py, join it once the one-graph export work on them has landed.)
+"""What benchmarks and tests run on when no trained model or motion data is at hand: one rest
+skeleton, synthetic tracked-motion streams, and a tiny ONNX model with the bpg interface.
+
+Needs numpy and the runtime only, never torch, so the runtime-only benchmarks can use it; the
+tiny model needs ``onnx`` and ``bpg.export`` (train/dev side), imported when it is built.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
-from bpg.runtime.features import DEFAULT_WINDOW, sequence_features, sequence_windows
+from bpg.runtime.features import (
+    DEFAULT_WINDOW,
+    FEATURE_DIM,
+    sequence_features,
+    sequence_windows,
+)
 from bpg.runtime.kinematics import forward_kinematics, offsets_from_rest_positions
+from bpg.runtime.metadata import ModelMetadata
 from bpg.runtime.rotations import axis_angle_to_matrix, matrix_to_quat
 from bpg.runtime.skeleton import NUM_JOINTS, SENSOR_JOINTS
 
@@ -82,3 +91,87 @@ def synthetic_sequence(num_frames: int = 3000, fps: float = 30.0, seed: int = 0)
     root = np.stack([0.5 * np.sin(0.2 * t), 0.93 + 0.02 * np.sin(3 * t), 0.3 * t], -1)
     g_rot, pos = forward_kinematics(local, rest_offsets(), root)
     return tracked_motion(f"synthetic-{seed}", fps, g_rot, pos)
+
+
+# --------------------------------------------------------------------------- tiny ONNX model
+
+
+def tiny_network(window: int = DEFAULT_WINDOW, *, seed: int = 0, scale: float = 0.002,
+                 nan_above: float | None = None):
+    """The network alone, ``features (1, window, 54) -> rot6d (1, 22, 6)``: a fixed random
+    linear map of the window (seeded) added to the identity 6D, so the outputs are valid
+    rotations that depend on every input value (a wrong window shows in comparisons) and mean
+    nothing as poses. With ``nan_above`` the output is NaN whenever the last frame's head
+    height exceeds it (tests of non-finite model outputs)."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(seed)
+    w = (rng.standard_normal((window * FEATURE_DIM, NUM_JOINTS * 6)) * scale).astype(np.float32)
+    bias = np.tile(np.array([1, 0, 0, 0, 1, 0], np.float32), NUM_JOINTS)
+    inits = [
+        numpy_helper.from_array(np.array([1, window * FEATURE_DIM], np.int64), "shape_in"),
+        numpy_helper.from_array(np.array([1, NUM_JOINTS, 6], np.int64), "shape_out"),
+        numpy_helper.from_array(w, "W"),
+        numpy_helper.from_array(bias, "b"),
+    ]
+    nodes = [
+        helper.make_node("Reshape", ["features", "shape_in"], ["flat"]),
+        helper.make_node("MatMul", ["flat", "W"], ["mm"]),
+        helper.make_node("Add", ["mm", "b"], ["lin"]),
+    ]
+    if nan_above is None:
+        nodes.append(helper.make_node("Reshape", ["lin", "shape_out"], ["rot6d"]))
+    else:
+        inits += [
+            numpy_helper.from_array(np.array([window - 1, 13], np.int64), "st"),
+            numpy_helper.from_array(np.array([window, 14], np.int64), "en"),
+            numpy_helper.from_array(np.array([1, 2], np.int64), "ax"),
+            numpy_helper.from_array(np.array(nan_above, np.float32), "thr"),
+            numpy_helper.from_array(np.array(0.0, np.float32), "zero"),
+        ]
+        nodes += [
+            helper.make_node("Reshape", ["lin", "shape_out"], ["r0"]),
+            helper.make_node("Slice", ["features", "st", "en", "ax"], ["hy"]),
+            helper.make_node("Sub", ["thr", "hy"], ["d"]),
+            helper.make_node("Sqrt", ["d"], ["sq"]),
+            helper.make_node("Mul", ["sq", "zero"], ["z"]),
+            helper.make_node("Add", ["r0", "z"], ["rot6d"]),
+        ]
+    graph = helper.make_graph(
+        nodes, "tiny_bpg",
+        [helper.make_tensor_value_info("features", TensorProto.FLOAT, [1, window, FEATURE_DIM])],
+        [helper.make_tensor_value_info("rot6d", TensorProto.FLOAT, [1, NUM_JOINTS, 6])],
+        inits,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    return model
+
+
+def tiny_model(metadata: ModelMetadata, *, seed: int = 0, scale: float = 0.002,
+               nan_above: float | None = None):
+    """The one-graph file of :func:`tiny_network` (``bpg.export.onegraph.assemble``: device
+    window + rest skeleton in, body out) with ``metadata`` as its ``bpg.*`` properties."""
+    import onnx
+    from bpg.export.onegraph import assemble
+
+    model = assemble(tiny_network(metadata.window, seed=seed, scale=scale, nan_above=nan_above),
+                     metadata)
+    onnx.checker.check_model(model)
+    return model
+
+
+def write_tiny_model(path: str | os.PathLike, *, window: int = DEFAULT_WINDOW, fps: float = 60.0,
+                     seed: int = 0, scale: float = 0.002) -> Path:
+    """Write the tiny model, with valid metadata on :func:`rest_offsets`, to ``path``."""
+    import onnx
+
+    meta = ModelMetadata(config="tiny-test", window=window, fps=fps,
+                         rest_offsets=rest_offsets().tolist(),
+                         training_data="none (random weights, tests only)")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(tiny_model(meta, seed=seed, scale=scale), path)
+    return path

@@ -1,12 +1,5 @@
-"""Tiny ONNX models with valid bpg metadata, built with ``onnx.helper`` (no torch), for tests.
-
-The network is ``features (1, W, 54) -> rot6d (1, 22, 6)``: a fixed random linear map of the
-window added to the identity 6D, so outputs are valid rotations that depend on every input
-value; :func:`tiny_model` wraps it into a one-graph file (``bpg.export.onegraph.assemble``:
-device window + rest skeleton in, body out). With ``nan_above`` the output becomes NaN
-whenever the last frame's head height exceeds it.
-Also a synthetic full-body motion to derive device poses from.
-"""
+"""The tests' tiny ONNX models (bench/fixtures.py's, with the tests' defaults; no torch) and a
+synthetic full-body motion to derive device poses from."""
 
 from __future__ import annotations
 
@@ -14,13 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import onnx
+from bpg.bench import fixtures
 from bpg.bench.fixtures import rest_offsets
-from bpg.runtime.features import FEATURE_DIM
 from bpg.runtime.kinematics import forward_kinematics
 from bpg.runtime.metadata import ModelMetadata
 from bpg.runtime.rotations import axis_angle_to_matrix, matrix_to_quat
 from bpg.runtime.skeleton import NUM_JOINTS, SENSOR_JOINTS
-from onnx import TensorProto, helper, numpy_helper
 
 #: The rest skeleton of bench/fixtures.py (the pelvis at the root translation).
 REST_OFFSETS = rest_offsets()
@@ -33,62 +25,19 @@ def tiny_metadata(window: int = 8, fps: float = 30.0, **kw) -> ModelMetadata:
 
 def tiny_model(window: int = 8, fps: float = 30.0, *, seed: int = 0, scale: float = 0.02,
                nan_above: float | None = None, metadata: bool = True) -> onnx.ModelProto:
-    """The one-graph file of :func:`tiny_core` (without bpg metadata if not ``metadata``)."""
-    from bpg.export.onegraph import assemble
-
-    model = assemble(tiny_core(window, seed=seed, scale=scale, nan_above=nan_above),
-                     tiny_metadata(window, fps))
+    """The one-graph tiny model of bench/fixtures.py with the tests' defaults (an 8-frame
+    window, larger weights); without bpg metadata if not ``metadata``."""
+    model = fixtures.tiny_model(tiny_metadata(window, fps), seed=seed, scale=scale,
+                                nan_above=nan_above)
     if not metadata:
         del model.metadata_props[:]
-    onnx.checker.check_model(model)
     return model
 
 
 def tiny_core(window: int = 8, *, seed: int = 0, scale: float = 0.02,
               nan_above: float | None = None) -> onnx.ModelProto:
     """The network graph alone: features (1, W, 54) -> rot6d (1, 22, 6)."""
-    rng = np.random.default_rng(seed)
-    w = (rng.standard_normal((window * FEATURE_DIM, NUM_JOINTS * 6)) * scale).astype(np.float32)
-    bias = np.tile(np.array([1, 0, 0, 0, 1, 0], np.float32), NUM_JOINTS)
-    inits = [
-        numpy_helper.from_array(np.array([1, window * FEATURE_DIM], np.int64), "shape_in"),
-        numpy_helper.from_array(np.array([1, NUM_JOINTS, 6], np.int64), "shape_out"),
-        numpy_helper.from_array(w, "W"),
-        numpy_helper.from_array(bias, "b"),
-    ]
-    nodes = [
-        helper.make_node("Reshape", ["features", "shape_in"], ["flat"]),
-        helper.make_node("MatMul", ["flat", "W"], ["mm"]),
-        helper.make_node("Add", ["mm", "b"], ["lin"]),
-    ]
-    if nan_above is None:
-        nodes.append(helper.make_node("Reshape", ["lin", "shape_out"], ["rot6d"]))
-    else:
-        inits += [
-            numpy_helper.from_array(np.array([window - 1, 13], np.int64), "st"),
-            numpy_helper.from_array(np.array([window, 14], np.int64), "en"),
-            numpy_helper.from_array(np.array([1, 2], np.int64), "ax"),
-            numpy_helper.from_array(np.array(nan_above, np.float32), "thr"),
-            numpy_helper.from_array(np.array(0.0, np.float32), "zero"),
-        ]
-        nodes += [
-            helper.make_node("Reshape", ["lin", "shape_out"], ["r0"]),
-            helper.make_node("Slice", ["features", "st", "en", "ax"], ["hy"]),
-            helper.make_node("Sub", ["thr", "hy"], ["d"]),
-            helper.make_node("Sqrt", ["d"], ["sq"]),
-            helper.make_node("Mul", ["sq", "zero"], ["z"]),
-            helper.make_node("Add", ["r0", "z"], ["rot6d"]),
-        ]
-    graph = helper.make_graph(
-        nodes, "tiny_bpg",
-        [helper.make_tensor_value_info("features", TensorProto.FLOAT, [1, window, FEATURE_DIM])],
-        [helper.make_tensor_value_info("rot6d", TensorProto.FLOAT, [1, NUM_JOINTS, 6])],
-        inits,
-    )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
-    model.ir_version = 8
-    onnx.checker.check_model(model)
-    return model
+    return fixtures.tiny_network(window, seed=seed, scale=scale, nan_above=nan_above)
 
 
 def save_tiny_model(path: str | Path, **kw) -> Path:
