@@ -2,7 +2,9 @@
 
 Each module has ``add_arguments(parser)`` and ``run(args) -> int``; the ones that also run as
 ``python -m bpg.bench.NAME`` get their ``main(argv)`` from :func:`standalone`. ``run`` finds
-the command line that started it in ``args.command_line`` (results quote it).
+the command line that started it in ``args.command_line`` (results quote it). The modules of
+:data:`MAIN_ONLY` have only ``main(argv)``: their arguments go to it unparsed, and they are
+imported only when they run (int8-report needs the ``train`` extra).
 """
 
 from __future__ import annotations
@@ -35,6 +37,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p = sub.add_parser(name, help=help_text, description=help_text)
         importlib.import_module(module).add_arguments(p)
         p.set_defaults(_bench_module=module)
+    for name, (module, help_text) in MAIN_ONLY.items():
+        p = sub.add_parser(name, help=help_text, add_help=False, prefix_chars="\0")
+        p.add_argument("argv", nargs="*", help="the arguments of " + module)
+        p.set_defaults(_bench_module=module)
+
+
+#: sub-subcommand -> (module with only ``main(argv)``, help)
+MAIN_ONLY: dict[str, tuple[str, str]] = {
+    "int8-report": ("bpg.bench.int8_report", "int8 against fp32: accuracy cost and speed-up"),
+    "step-cpu": ("bpg.bench.step_cpu", "CPU per step() against model-only onnxruntime"),
+}
 
 
 def _quoted(argv: list[str]) -> str:
@@ -44,7 +57,10 @@ def _quoted(argv: list[str]) -> str:
 def run(args: argparse.Namespace) -> int:
     if getattr(args, "command_line", None) is None:
         args.command_line = f"bpg {_quoted(sys.argv[1:])}"
-    return int(importlib.import_module(args._bench_module).run(args) or 0)
+    module = importlib.import_module(args._bench_module)
+    if args._bench_module in {m for m, _ in MAIN_ONLY.values()}:
+        return int(module.main(args.argv) or 0)
+    return int(module.run(args) or 0)
 
 
 def standalone(module: str, description: str, add: Callable[[argparse.ArgumentParser], None],

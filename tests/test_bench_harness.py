@@ -178,3 +178,13 @@ def test_soak_through_bpg_bench_writes_the_reliability_record(tmp_path):
     assert rec["model_meta"]["config"] == "tiny-test" and rec["model_source"] == "given"
     md = (out / "reliability.md").read_text()
     assert "### Soak, run" in md and "- model metadata: config tiny-test" in md
+
+
+def test_main_only_benchmarks_get_their_arguments_unparsed(capsys):
+    """`bpg bench int8-report ARGS` and `step-cpu ARGS` hand ARGS to the module's own main."""
+    from bpg.runtime.cli import main as bpg
+
+    for name, prog in (("int8-report", "--fp32"), ("step-cpu", "--baseline-rev")):
+        with pytest.raises(SystemExit) as e:
+            bpg(["bench", name, "--help"])
+        assert e.value.code == 0 and prog in capsys.readouterr().out
