@@ -49,7 +49,7 @@ DEFAULT_BATCH = 128
 PAPER_LR = 1e-4
 PAPER_MILESTONE_STEPS = 60_000
 AMP_MODES = ("off", "bf16")
-TRIVIAL = "trivial"  # the config fitted by models/baselines.py, not trained
+TRIVIAL = "trivial"  # = baselines.TRIVIAL (fitted, not trained; that module needs torch)
 
 
 @dataclass
