@@ -188,3 +188,19 @@ def test_main_only_benchmarks_get_their_arguments_unparsed(capsys):
         with pytest.raises(SystemExit) as e:
             bpg(["bench", name, "--help"])
         assert e.value.code == 0 and prog in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("name", ["latency", "reliability", "train_throughput"])
+def test_committed_results_are_rendered_from_their_json(name):
+    """Every table of these results files comes from its JSON (no hand edits): rendering the
+    committed JSON with today's code gives the committed Markdown."""
+    from pathlib import Path
+
+    from bpg.bench import reliability_report, train_throughput
+
+    render = {"latency": lambda d: report.latency_markdown(d["runs"]),
+              "reliability": reliability_report.reliability_markdown,
+              "train_throughput": lambda d: train_throughput.markdown(d["runs"])}[name]
+    results = Path(__file__).resolve().parent.parent / "bench" / "results"
+    data = json.loads((results / f"{name}.json").read_text(encoding="utf-8"))
+    assert render(data) == (results / f"{name}.md").read_text(encoding="utf-8")
