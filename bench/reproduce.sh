@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Reproduce every figure of bench/results/ and the shipped model, from the shared data.
 #
-#   bench/reproduce.sh [all|data|train|eval|ship|bench]   (default: all)
+#   bench/reproduce.sh [all|data|train|eval|sweep|ship|bench]   (default: all)
 #
 # Run from the repository root in a venv with `pip install -e '.[train,render,dev]'`.
 # Stages are idempotent where the tools are (data prepare skips done files, train --resume
@@ -28,6 +28,8 @@ train() {  # name out samples [extra...]: start, or resume a killed run
 if [[ $STAGE == all || $STAGE == data ]]; then
   $B data prepare --source bandai --root "$ROOT" --out cache
   $B data check-retarget --root "$ROOT" --summary-only
+  # CMU (a second studio, issue #15): cache/cmu/ beside cache/bandai/
+  $B data prepare --source bvh --root ../shared/data/cmu-acrnn --out cache
 fi
 
 if [[ $STAGE == all || $STAGE == train ]]; then
@@ -89,6 +91,32 @@ if [[ $STAGE == all || $STAGE == eval ]]; then
     --compare "BPG-edge-large 1M" "AvatarPoser 1M (bf16 autocast)" \
     --compare "BPG-edge 100k" "AvatarPoser 100k" \
     --compare "BPG-edge-large 100k" "AvatarPoser 100k" --ablation-base "BPG-edge 100k"
+fi
+
+if [[ $STAGE == all || $STAGE == sweep ]]; then
+  # 2026-12-16 (issue #11): the new recipe. 100k-sample variants x seeds 0-2 on the v2 split
+  # (unseen contents held out; best.pt on the mean of the dataset-1/dataset-2 validation MPJPE),
+  # one thread per run, run directories under ~/bpg-runs (outside the work tree, resumable).
+  DATA=cache bench/sweep.sh edge edge-hs-noaux edge-hs-noaux-jh2 avatarposer-hs \
+    edge-hs-noaux-bal edge-hs-noaux-aug edge-hs-noaux-bal-cmu edge-hs-noaux-nl-skip \
+    edge-hs-noaux-c36d96
+  # selection: validation only
+  $B bench sweep-report ~/bpg-runs/sweep --data cache --split val_v2 \
+    --out bench/results/sweep_100k
+  # the chosen comparisons on the test split, the unseen contents and CMU's test takes
+  $B bench sweep-report ~/bpg-runs/sweep --data cache --split test_v2+cmu_test \
+    --unseen-split unseen_content --out bench/results/accuracy_100k_seeds \
+    --variants edge,edge-hs-noaux,avatarposer-hs,edge-hs-noaux-bal,edge-hs-noaux-aug,edge-hs-noaux-bal-cmu \
+    --compare edge-hs-noaux=avatarposer-hs --compare edge=avatarposer-hs \
+    --title "Test split by domain, 100k samples, mean ± std over 3 seeds"
+  # the new recipe at 1M samples (the shipped model since 2026-12-16)
+  R=~/bpg-runs/edge-hs-noaux-1m-s0
+  F="--set canonical_heading=true --set standardize=true --set aux_head=false"
+  if [ ! -f $R/summary.json ]; then
+    $B train --config edge $F --data cache --out $R --samples 1000000 --seed 0 $T \
+      --val-every 500 --ckpt-every 250 --val-samples 2048 $( [ -f $R/last.pt ] && echo --resume )
+  fi
+  $B eval $R/best.pt --split test_v2+cmu_test --data cache $T --out $R/eval-test
 fi
 
 if [[ $STAGE == all || $STAGE == ship ]]; then
