@@ -18,7 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("bpg.models.evaluate", "evaluate a checkpoint or ONNX model on the test split"),
     "export": ("bpg.export.onnx_export", "export a BPG checkpoint to a static-shape ONNX file"),
     "bench": ("bpg.bench.cli", "latency, memory, soak and fuzz benchmarks"),
-    "serve": ("bpg.runtime.server", "serve the runtime to companion apps over a local socket"),
+    "serve": ("bpg.runtime.serve_cli", "serve the runtime to companion apps over a local socket"),
     "client": ("bpg.runtime.client", "reference client: stream a recording to `bpg serve`"),
 }
 

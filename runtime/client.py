@@ -3,13 +3,12 @@
 ``bpg client --input REC --out pred.npz`` streams a recording (any input `bpg run` reads) to
 a running server at ``--rate`` frames per second and writes the replies as `bpg run` writes
 its output, so the two files can be compared. :class:`PoseClient` is the same protocol as a
-library: one TCP connection, one session, lock-step request/reply.
+library: one TCP connection, one session (handshake, then lock-step request/reply).
 """
 
 from __future__ import annotations
 
 import argparse
-import random
 import socket
 import sys
 import time
@@ -26,29 +25,71 @@ DEFAULT_PORT = wire.DEFAULT_PORT
 
 
 class ServerError(RuntimeError):
-    """The server answered a request with an ERROR frame."""
+    """The server answered a request with an ERROR frame, or closed with a NOTICE."""
 
-    def __init__(self, reply: wire.ErrorReply) -> None:
+    def __init__(self, reply: wire.ErrorReply | wire.Notice) -> None:
+        enum_t = wire.NoticeCode if isinstance(reply, wire.Notice) else ErrorCode
         try:
-            name = ErrorCode(reply.code).name
+            name = enum_t(reply.code).name
         except ValueError:
             name = f"code {reply.code}"
-        super().__init__(f"server error {name} (seq {reply.seq}): {reply.reason}")
+        kind = "notice" if isinstance(reply, wire.Notice) else "error"
+        super().__init__(f"server {kind} {name} (seq {reply.seq}): {reply.reason}")
         self.reply = reply
         self.code = reply.code
+        self.notice = isinstance(reply, wire.Notice)
+
+
+def read_secret_file(path: str | Path) -> bytes:
+    """A shared secret as `bpg serve --secret-file` reads it (surrounding whitespace off)."""
+    return Path(path).read_bytes().strip()
 
 
 class PoseClient:
-    """A blocking client: ``estimate()`` sends one frame and waits for its reply."""
+    """A blocking client: connects, does the handshake, then ``estimate()`` sends one frame
+    and waits for its reply.
+
+    ``token`` (from an earlier client's ``.token``) resumes that session; ``reset=True``
+    with it restarts the stream but keeps the session (and its body fit). ``secret`` answers
+    the server's challenge when it has one. After connecting, ``.welcome`` holds the
+    server's WELCOME (``.resumed``, ``.convention_name``, timeouts).
+    """
 
     def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *,
-                 session_id: int | None = None, timeout: float = 5.0) -> None:
-        self.session_id = session_id or random.randint(1, 0xFFFFFFFF)
+                 token: bytes | None = None, secret: bytes | str | None = None,
+                 reset: bool = False, timeout: float = 5.0) -> None:
         self.sock = socket.create_connection((host, port), timeout=timeout)
-        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self.reader = wire.FrameReader()
-        self.seq = 0
-        self._pending: list[wire.Message | wire.WireError] = []
+        try:
+            self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self.reader = wire.FrameReader()
+            self.seq = 0
+            self._pending: list[wire.Message | wire.WireError] = []
+            self.welcome = self._handshake(token, secret, reset)
+        except BaseException:
+            self.sock.close()
+            raise
+        self.token = self.welcome.token
+        self.session_number = self.welcome.session_id
+
+    def _handshake(self, token: bytes | None, secret: bytes | str | None,
+                   reset: bool) -> wire.Welcome:
+        tok = bytes(wire.TOKEN_SIZE) if token is None else bytes(token)
+        seq = self._next_seq()
+        self.sock.sendall(wire.pack_hello(seq, tok, wire.HELLO_RESET if reset else 0))
+        msg = self._expect(seq, (wire.Welcome, wire.Challenge))
+        if isinstance(msg, wire.Welcome):
+            return msg
+        if secret is None:
+            raise ConnectionError("the server requires a shared secret (its --secret-file); "
+                                  "pass secret=...")
+        key = secret.encode("utf-8") if isinstance(secret, str) else bytes(secret)
+        seq = self._next_seq()
+        self.sock.sendall(wire.pack_auth(seq, wire.auth_mac(key, msg.nonce, tok)))
+        return self._expect(seq, wire.Welcome)
+
+    @property
+    def resumed(self) -> bool:
+        return self.welcome.resumed
 
     def close(self) -> None:
         self.sock.close()
@@ -75,15 +116,14 @@ class PoseClient:
         return item
 
     def _next_seq(self) -> int:
-        self.seq = (self.seq + 1) & 0xFFFFFFFF
+        self.seq = (self.seq + 1) & 0xFFFFFFFF or 1
         return self.seq
 
     def send_pose(self, timestamp: float, poses: np.ndarray, valid_mask: int = wire.VALID_ALL,
                   reset: bool = False) -> int:
         seq = self._next_seq()
         self.sock.sendall(wire.pack_pose_request(
-            self.session_id, seq, timestamp, poses, valid_mask,
-            wire.REQ_RESET if reset else 0))
+            0, seq, timestamp, poses, valid_mask, wire.REQ_RESET if reset else 0))
         return seq
 
     def estimate(self, timestamp: float, poses: np.ndarray, valid_mask: int = wire.VALID_ALL,
@@ -92,17 +132,25 @@ class PoseClient:
         seq = self.send_pose(timestamp, poses, valid_mask, reset)
         return self._expect(seq, wire.PoseReply)
 
-    def stats(self, session: bool = True) -> wire.StatsReply:
+    def stats(self) -> wire.StatsReply:
+        """Server totals and this connection's own session."""
         seq = self._next_seq()
-        self.sock.sendall(wire.pack_stats_request(self.session_id if session else 0, seq))
+        self.sock.sendall(wire.pack_stats_request(0, seq))
         return self._expect(seq, wire.StatsReply)
 
-    def _expect(self, seq: int, kind: type) -> wire.Message:
+    def body(self, height_m: float, arm_span_m: float | None = None) -> wire.BodyReply:
+        """Fit this session's rest skeleton to the user; the reply carries the new offsets."""
+        seq = self._next_seq()
+        self.sock.sendall(wire.pack_body(seq, height_m, arm_span_m))
+        return self._expect(seq, wire.BodyReply)
+
+    def _expect(self, seq: int, kind) -> wire.Message:
         msg = self.receive()
-        if isinstance(msg, wire.ErrorReply):
+        if isinstance(msg, (wire.ErrorReply, wire.Notice)):
             raise ServerError(msg)
         if not isinstance(msg, kind) or msg.seq != seq:
-            raise ConnectionError(f"expected {kind.__name__} seq {seq}, got {msg!r:.120}")
+            name = kind.__name__ if isinstance(kind, type) else "/".join(k.__name__ for k in kind)
+            raise ConnectionError(f"expected {name} seq {seq}, got {msg!r:.120}")
         return msg
 
 
@@ -151,8 +199,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"server port (default {DEFAULT_PORT})")
     parser.add_argument("--rate", type=float, default=90.0,
                         help="frames per second to send (0 = as fast as replies come)")
-    parser.add_argument("--session", type=int, default=None,
-                        help="session id (default: random)")
+    parser.add_argument("--secret-file", default=None,
+                        help="file holding the server's shared secret (its --secret-file)")
+    parser.add_argument("--secret", default=None,
+                        help="the shared secret itself (visible in the process list)")
+    parser.add_argument("--height", type=float, default=None,
+                        help="the user's height in metres: fit the session's skeleton first")
+    parser.add_argument("--arm-span", type=float, default=None,
+                        help="the user's arm span in metres (with --height)")
     parser.add_argument("--stats", action="store_true", help="print the server's stats at the end")
 
 
@@ -169,20 +223,34 @@ def run(args: argparse.Namespace) -> int:
         print("bpg client: note: a full-body input; the server does FK on the model's rest "
               "skeleton, `bpg run` on the recording's, so joints/root_trans may differ from "
               "`bpg run` (local_rot does not)", file=sys.stderr)
+    if args.arm_span is not None and args.height is None:
+        print("bpg client: --arm-span needs --height", file=sys.stderr)
+        return 2
     try:
-        client = PoseClient(args.host, args.port, session_id=args.session)
+        secret = (read_secret_file(args.secret_file) if args.secret_file is not None
+                  else args.secret)
     except OSError as e:
+        print(f"bpg client: cannot read --secret-file: {e}", file=sys.stderr)
+        return 2
+    try:
+        client = PoseClient(args.host, args.port, secret=secret)
+    except ServerError as e:
+        print(f"bpg client: {e}", file=sys.stderr)
+        return 2
+    except (OSError, ConnectionError) as e:
         print(f"bpg client: cannot connect to {args.host}:{args.port}: {e} "
               "(is `bpg serve` running?)", file=sys.stderr)
         return 2
     with client:
         try:
-            served = client.stats().convention_name
+            served = client.welcome.convention_name
             if served != dev.get("convention", "bpg"):
                 print(f"bpg client: the recording's poses are in the {dev['convention']!r} "
                       f"convention, the server expects {served!r}: run `bpg serve --convention "
                       f"{dev['convention']}`", file=sys.stderr)
                 return 2
+            if args.height is not None:
+                client.body(args.height, args.arm_span)
             replies, rtt = stream(client, t, poses, valid, args.rate)
             stats = client.stats() if args.stats else None
         except (ServerError, ConnectionError, OSError) as e:
@@ -230,5 +298,6 @@ def format_stats(s: wire.StatsReply) -> str:
     return (f"server: uptime {s.uptime_s:.1f} s, sessions {s.active_sessions}/{s.max_sessions}, "
             f"connections {s.connections}, frames {s.total_frames}, rejects {s.total_rejects}, "
             f"processing us p50 {t.p50:.0f} p99 {t.p99:.0f}\n"
-            f"session {s.session_id}: frames {s.session_frames}, rejects {s.session_rejects}, "
+            f"this session ({s.session_id}): frames {s.session_frames}, "
+            f"rejects {s.session_rejects}, "
             f"processing us p50 {sl.p50:.0f} p99 {sl.p99:.0f}")

@@ -1,197 +1,180 @@
-"""`bpg serve`: the pose runtime over a local TCP socket, for apps that cannot embed Python.
+"""`bpg serve`'s event loop: the pose runtime over TCP, fair and bounded per connection.
 
-One single-threaded ``selectors`` event loop serves every connection (see
-``docs/wire-format.md`` for the protocol). Why not threads or asyncio: inference is about
-0.5 ms a frame, so 8 clients at 90 Hz need ~0.4 s of one core per second; the machine has two
-cores shared with other work, so threads would only add GIL hand-offs and locking, and
-asyncio would add a framework for what is a plain read-estimate-write loop. One thread keeps
-sessions isolated by construction (no shared mutable state besides the counters) and makes
-latency deterministic: a frame waits at most for the frames already queued before it.
+One single-threaded ``selectors`` loop serves every connection of a process (see
+``docs/wire-format.md`` for the protocol). Why not threads or asyncio: a frame costs about
+1.3 ms of one core with the shipped model, the work is a plain read-estimate-write loop, and
+one thread keeps sessions isolated by construction (no shared mutable state besides the
+counters) with a deterministic order.
 
-Each session (client-chosen id) owns one estimator state; it survives a dropped connection
-until it has had no pose request for ``--idle-timeout`` seconds, so a reconnect with the same
-id within that time resumes the stream (the request flag RESET starts it afresh).
+Fairness and bounds, per connection (the numbers are module constants or options):
 
-Memory per connection is bounded: the reader holds at most one partial frame plus one read,
-and reading stops while more than ``OUT_LIMIT`` bytes of replies wait to be sent.
+- the loop works in *turns*: each turn handles at most one complete frame of every
+  connection that has one buffered, so one client's burst delays another's frame by at most
+  one frame per other connection;
+- at most ``IN_LIMIT`` bytes of requests are buffered (reading stops beyond it: TCP pushes
+  back on a client that pipelines deeply) and at most ``OUT_LIMIT`` bytes of replies wait
+  unsent (its requests are not processed beyond it); a connection whose replies stay over the
+  limit for ``frame_timeout`` seconds stopped reading and is closed;
+- deadlines: the handshake must finish within ``handshake_timeout`` of connecting, every
+  frame must arrive whole within ``frame_timeout`` of its first byte (a byte trickler cannot
+  hold a slot), a session with no pose request for ``idle_timeout`` is closed, and a closing
+  connection that cannot flush its last frame is dropped after ``frame_timeout``;
+- the connection table keeps room for clients: when it is full, the oldest connection still
+  in its handshake is evicted for the new one;
+- ``accept()`` failures (EMFILE, ENFILE, ENOBUFS, ...) pause accepting for ``ACCEPT_PAUSE``
+  seconds; the loop never exits on load. An exception while handling one frame closes that
+  connection only.
 
-``--workers N`` (N > 1) runs N worker processes, each this same loop with its own
-estimators, sessions and metrics, all listening on one address with ``SO_REUSEPORT`` so the
-kernel spreads new connections across them: no shared state, no locks, no hand-off of
-sockets between processes. The parent only starts them, forwards SIGINT/SIGTERM, waits and
-prints their metrics. A session lives in the worker that accepted its connection (see
-docs/wire-format.md, "Several workers").
+Sessions (``server_sessions``) are named by a 128-bit token issued in WELCOME; a reconnect
+that presents it resumes the stream, and nothing else can. With a shared secret every
+connection proves it knows the secret (HMAC challenge) before it gets a session.
 """
 
 from __future__ import annotations
 
-import argparse
-import ipaddress
-import json
+import errno
+import hmac
 import math
-import os
+import secrets
 import selectors
-import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
-from collections import deque
-from collections.abc import Callable
+import traceback
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
-from . import default_model_path, wire
+from . import wire
+from .quantiles import LatencyHistogram
 from .resample import TimestampError
-from .wire import ErrorCode, MsgType, WireError
+from .server_sessions import (
+    NO_TOKEN,
+    Estimator,
+    EstimatorFactory,
+    Session,
+    SessionTable,
+)
+from .wire import ErrorCode, MsgType, NoticeCode, WireError
+
+__all__ = ["PoseServer", "Connection", "Estimator", "EstimatorFactory", "is_loopback"]
 
 DEFAULT_PORT = wire.DEFAULT_PORT
 READ_SIZE = 16384
-OUT_LIMIT = 65536  # reading pauses while more replies than this wait
+IN_LIMIT = 4096  # request bytes buffered per connection (about 33 pose requests)
+OUT_LIMIT = 65536  # reply bytes waiting per connection before its requests wait
 SNDBUF = 131072  # kernel send buffer per connection
-LATENCY_WINDOW = 4096  # per-session latency samples kept (a ring)
-TOTAL_LATENCY_WINDOW = 65536
-FINISHED_KEPT = 64  # expired sessions remembered for the shutdown report
-MAX_WORKERS = 64
-WORKER_START_TIMEOUT = 300.0  # seconds for a worker to load its models and listen
-WORKER_STOP_TIMEOUT = 30.0  # seconds for a worker to finish after SIGTERM, then SIGKILL
-WORKER_METRICS = "bpg-serve-worker-metrics "  # prefix of a worker's last stdout line
-#: Frames closer than this are refused, which bounds the estimator's per-session history
-#: (it keeps the input frames of the last model period) whatever timestamps a client sends.
-MIN_FRAME_INTERVAL = 1e-4
-
-
-class Estimator(Protocol):
-    """What the server needs of an estimator (bpg.runtime.estimator.PoseEstimator fits)."""
-
-    def step(self, timestamp: float, head: Any, left: Any, right: Any, *,
-             valid: tuple[bool, bool, bool] = (True, True, True)) -> Any: ...
-
-    def reset(self) -> None: ...
-
-
-EstimatorFactory = Callable[[], Estimator]
+ACCEPT_BATCH = 32  # connections accepted per readiness event
+ACCEPT_PAUSE = 0.1  # seconds without accept() after it failed for lack of resources
+CLOSING_EXTRA = 64  # closing connections allowed beyond max_connections
+MIN_FRAME_INTERVAL = wire.MIN_FRAME_INTERVAL
+_RESOURCE_ERRNOS = {errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM}
 _REPLY_TYPES = {wire.PoseReply: MsgType.POSE_REPLY, wire.ErrorReply: MsgType.ERROR,
-                wire.StatsReply: MsgType.STATS_REPLY}
+                wire.StatsReply: MsgType.STATS_REPLY, wire.Challenge: MsgType.CHALLENGE,
+                wire.Welcome: MsgType.WELCOME, wire.BodyReply: MsgType.BODY_REPLY,
+                wire.Notice: MsgType.NOTICE}
+HELLO, AUTH, READY = "hello", "auth", "ready"  # handshake states of a connection
 
 
-
-
-class LatencyRing:
-    """The last ``capacity`` latencies (microseconds) and the all-time count and maximum."""
-
-    def __init__(self, capacity: int) -> None:
-        self._buf = np.zeros(capacity, dtype=np.float64)
-        self._n = 0
-        self.max = math.nan
-
-    def add(self, us: float) -> None:
-        self._buf[self._n % len(self._buf)] = us
-        self._n += 1
-        self.max = us if not self.max >= us else self.max
-
-    def stats(self) -> wire.LatencyStats:
-        if self._n == 0:
-            return wire.LatencyStats()
-        p50, p90, p99 = np.percentile(self._buf[: min(self._n, len(self._buf))], [50, 90, 99])
-        return wire.LatencyStats(float(p50), float(p90), float(p99), float(self.max))
-
-    def samples(self) -> np.ndarray:
-        """The latencies kept (at most ``capacity``), in no particular order."""
-        return self._buf[: min(self._n, len(self._buf))].copy()
-
-
-@dataclass
-class Session:
-    session_id: int
-    estimator: Estimator
-    created: float
-    last_frame: float
-    conn: Connection | None = None
-    last_ts: float | None = None
-    frames: int = 0
-    rejects: int = 0
-    latency: LatencyRing = field(default_factory=lambda: LatencyRing(LATENCY_WINDOW))
-    ended: str = ""
-
-
-@dataclass
+@dataclass(eq=False)
 class Connection:
     sock: socket.socket
     peer: str
-    last_rx: float
+    accepted: float
     reader: wire.FrameReader = field(default_factory=wire.FrameReader)
     out: bytearray = field(default_factory=bytearray)
+    state: str = HELLO
     session: Session | None = None
-    closing: bool = False  # close once ``out`` is flushed
+    hello: wire.Hello | None = None  # kept between HELLO and AUTH
+    nonce: bytes = b""
+    closing: bool = False  # close once ``out`` is flushed (or at close_deadline)
+    close_deadline: float = math.inf
+    read_eof: bool = False
+    frame_started: float | None = None  # first byte of the incomplete frame buffered
+    blocked_since: float | None = None  # replies over OUT_LIMIT since then
+    events: int = 0
     rejects: int = 0
+
+    @property
+    def fd(self) -> int:
+        return self.sock.fileno()
 
 
 class PoseServer:
-    """The event loop. ``start()`` binds, ``serve_forever()`` runs until ``stop()``."""
+    """The event loop. ``start()`` binds (or adopts ``listener``), ``serve_forever()`` runs
+    until ``stop()``."""
 
     def __init__(self, factory: EstimatorFactory, host: str = "127.0.0.1",
                  port: int = DEFAULT_PORT, *, max_sessions: int = 8,
-                 idle_timeout: float = 10.0, max_connections: int | None = None,
-                 convention: str = "bpg", reuse_port: bool = False) -> None:
-        if max_sessions < 1:
-            raise ValueError("max_sessions must be >= 1")
-        if not idle_timeout > 0:
-            raise ValueError("idle_timeout must be > 0")
-        self.factory = factory
+                 idle_timeout: float = 10.0, handshake_timeout: float = 5.0,
+                 frame_timeout: float = 2.0, max_connections: int | None = None,
+                 convention: str = "bpg", secret: bytes | None = None,
+                 listener: socket.socket | None = None, first_session_number: int = 1,
+                 log=None) -> None:
+        for name, v in (("idle_timeout", idle_timeout), ("handshake_timeout", handshake_timeout),
+                        ("frame_timeout", frame_timeout)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         if convention not in wire.CONVENTIONS:
             raise ValueError(f"unknown convention {convention!r}; choose from {wire.CONVENTIONS}")
+        if secret is not None and not secret:
+            raise ValueError("secret must not be empty")
+        self.table = SessionTable(factory, max_sessions, first_session_number)
         self.convention = convention
         self.host, self.port = host, port
-        self.reuse_port = reuse_port  # share the address with sibling workers (Linux)
         self.max_sessions = max_sessions
         self.idle_timeout = float(idle_timeout)
+        self.handshake_timeout = float(handshake_timeout)
+        self.frame_timeout = float(frame_timeout)
+        # every READY connection holds a session, so at most max_sessions of them; the rest
+        # of the table is for connections in their handshake (evictable, oldest first)
         self.max_connections = max_connections or 2 * max_sessions + 2
-        self.sessions: dict[int, Session] = {}
-        self.finished: deque[Session] = deque(maxlen=FINISHED_KEPT)
-        self._spare: list[Estimator] = []  # reset estimators of ended sessions, for reuse
+        self.secret = secret
         self.conns: dict[int, Connection] = {}
+        self._ready: dict[int, Connection] = {}  # connections with bytes to process, in order
         self.total_frames = 0
         self.total_rejects = 0
         self.reject_codes: dict[str, int] = {}
-        self.total_latency = LatencyRing(TOTAL_LATENCY_WINDOW)
+        self.notice_codes: dict[str, int] = {}
+        self.accept_errors = 0
+        self.internal_errors = 0
+        self.total_latency = LatencyHistogram()
         self.started = time.monotonic()
         self._sel = selectors.DefaultSelector()
         self._stop = threading.Event()
         self._wake_r, self._wake_w = socket.socketpair()
-        self._listener: socket.socket | None = None
+        self._listener = listener
+        self._listening = False
+        self._accept_resume = 0.0
+        self._last_accept_log = -math.inf
         self.address: tuple[str, int] | None = None
+        self._log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+        self._conv = None
 
     # --- lifecycle ------------------------------------------------------------------------
 
+    @property
+    def sessions(self) -> dict[bytes, Session]:
+        """Live and detached sessions by token (a copy)."""
+        return {s.token: s for s in self.table}
+
+    @property
+    def finished(self):
+        return self.table.finished
+
     def start(self) -> tuple[str, int]:
-        infos = socket.getaddrinfo(self.host, self.port, type=socket.SOCK_STREAM)
-        family, _, _, _, addr = infos[0]
-        ls = socket.socket(family, socket.SOCK_STREAM)
-        if sys.platform == "win32":  # there SO_REUSEADDR would let another process share it
-            ls.setsockopt(socket.SOL_SOCKET, socket.SO_EXCLUSIVEADDRUSE, 1)
-        else:  # rebind at once after a restart (TIME_WAIT)
-            ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        if self.reuse_port:
-            ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-        ls.bind(addr)
-        ls.listen(64)
+        if self._listener is None:
+            self._listener = bind_listener(self.host, self.port)
+        ls = self._listener
         ls.setblocking(False)
-        self._listener = ls
         self.address = ls.getsockname()[:2]
         self._sel.register(ls, selectors.EVENT_READ, "listen")
+        self._listening = True
         self._wake_r.setblocking(False)
         self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
         return self.address
-
-    def preload(self, n: int) -> None:
-        """Build ``n`` estimators now, so that a new session never waits for a model load
-        (which would stall every other session of the loop meanwhile)."""
-        while len(self._spare) < min(n, self.max_sessions):
-            self._spare.append(self.factory())
 
     def stop(self) -> None:
         """Ask the loop to finish; safe from a signal handler or another thread."""
@@ -202,14 +185,17 @@ class PoseServer:
             pass
 
     def serve_forever(self) -> None:
-        if self._listener is None:
+        if self._listener is None or self.address is None:
             self.start()
-        tick = min(0.25, self.idle_timeout / 4)
+        tick = min(0.05, self.frame_timeout / 4, self.handshake_timeout / 4,
+                   self.idle_timeout / 4)
+        next_check = 0.0
         try:
             while not self._stop.is_set():
-                for key, mask in self._sel.select(timeout=tick):
+                timeout = 0.0 if self._ready else tick
+                for key, mask in self._sel.select(timeout=timeout):
                     if key.data == "listen":
-                        self._accept()
+                        self._accept_some()
                     elif key.data == "wake":
                         try:
                             self._wake_r.recv(64)
@@ -220,75 +206,168 @@ class PoseServer:
                         if conn is None:
                             continue
                         if mask & selectors.EVENT_READ:
-                            self._on_readable(conn)
-                        if mask & selectors.EVENT_WRITE and conn.sock.fileno() != -1:
+                            self._read(conn)
+                        if mask & selectors.EVENT_WRITE and conn.fd != -1:
                             self._flush(conn)
-                self._expire(time.monotonic())
+                self._turn()
+                now = time.monotonic()
+                if now >= next_check:
+                    self._check_deadlines(now)
+                    next_check = now + tick
+                if not self._listening and now >= self._accept_resume:
+                    self._resume_accept()
         finally:
             self._shutdown()
 
     def _shutdown(self) -> None:
         for conn in list(self.conns.values()):
-            self._send_error(conn, 0, ErrorCode.SHUTTING_DOWN, "server is shutting down")
-            self._flush(conn)
-            self._close(conn, "server shutdown")
-        for s in list(self.sessions.values()):
-            self._end_session(s, "server shutdown")
+            self._notice(conn, NoticeCode.SHUTTING_DOWN, "server is shutting down")
+            self._try_send(conn)
+            self._close(conn)
+        for s in self.table:
+            self.table.end(s, "server shutdown")
         if self._listener is not None:
-            self._sel.unregister(self._listener)
+            if self._listening:
+                self._sel.unregister(self._listener)
             self._listener.close()
             self._listener = None
         self._sel.close()
         self._wake_r.close()
         self._wake_w.close()
 
-    # --- sockets --------------------------------------------------------------------------
+    # --- accepting ------------------------------------------------------------------------
 
-    def _accept(self) -> None:
+    def _accept_some(self) -> None:
         assert self._listener is not None
-        try:
-            sock, peer = self._listener.accept()
-        except (BlockingIOError, InterruptedError):
-            return
-        sock.setblocking(False)
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SNDBUF)  # bounded kernel buffer
-        conn = Connection(sock, f"{peer[0]}:{peer[1]}", time.monotonic())
+        for _ in range(ACCEPT_BATCH):
+            try:
+                sock, peer = self._listener.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except ConnectionAbortedError:  # the peer gave up while queued
+                continue
+            except OSError as e:  # EMFILE, ENFILE, ENOBUFS, ...: wait, never exit
+                self._pause_accept(e)
+                return
+            try:
+                sock.setblocking(False)
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SNDBUF)
+            except OSError:  # reset before we could set it up
+                sock.close()
+                continue
+            self._admit(sock, peer)
+
+    def _pause_accept(self, e: OSError) -> None:
+        self.accept_errors += 1
+        now = time.monotonic()
+        if self._listening:
+            self._sel.unregister(self._listener)
+            self._listening = False
+        self._accept_resume = now + ACCEPT_PAUSE
+        if now - self._last_accept_log > 5.0:
+            self._last_accept_log = now
+            kind = "out of resources" if e.errno in _RESOURCE_ERRNOS else "failed"
+            self._log(f"bpg serve: accept() {kind} ({e}); pausing new connections for "
+                      f"{ACCEPT_PAUSE:g} s ({self.accept_errors} such errors so far); "
+                      "connected clients are still served")
+
+    def _resume_accept(self) -> None:
+        if self._listener is not None and not self._listening:
+            self._sel.register(self._listener, selectors.EVENT_READ, "listen")
+            self._listening = True
+
+    def _admit(self, sock: socket.socket, peer: Any) -> None:
+        now = time.monotonic()
+        peer_s = f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) else str(peer)
+        conn = Connection(sock, peer_s, now)
+        live = [c for c in self.conns.values() if not c.closing]
+        if len(live) >= self.max_connections:
+            pending = [c for c in live if c.state != READY]
+            if pending:  # make room: the oldest connection still in its handshake goes
+                victim = min(pending, key=lambda c: c.accepted)
+                self._notice(victim, NoticeCode.EVICTED,
+                             "evicted for a newer connection: the server is full of "
+                             "connections that have not finished their handshake")
+            else:
+                full = wire.pack_notice(0, NoticeCode.SERVER_FULL,
+                                        f"server has {self.max_connections} connections")
+                self._count_notice(NoticeCode.SERVER_FULL)
+                if len(self.conns) >= self.max_connections + CLOSING_EXTRA:
+                    sock.close()  # too many already closing: no courtesy frame
+                    return
+                conn.out += full
+                conn.closing = True
+                conn.close_deadline = now + self.frame_timeout
         self.conns[sock.fileno()] = conn
-        self._sel.register(sock, selectors.EVENT_READ, "conn")
-        if len(self.conns) > self.max_connections:
-            self._reject(conn, WireError(ErrorCode.SERVER_FULL,
-                                         f"server has {self.max_connections} connections"))
+        conn.events = selectors.EVENT_READ
+        self._sel.register(sock, conn.events, "conn")
+        if conn.closing:
             self._flush(conn)
 
-    def _on_readable(self, conn: Connection) -> None:
+    # --- reading, turns, writing ----------------------------------------------------------
+
+    def _read(self, conn: Connection) -> None:
+        room = IN_LIMIT - conn.reader.buffered
+        if room <= 0 or conn.closing or conn.read_eof:
+            self._update_events(conn)
+            return
         try:
-            data = conn.sock.recv(READ_SIZE)
+            data = conn.sock.recv(min(READ_SIZE, room))
         except (BlockingIOError, InterruptedError):
             return
         except OSError:
-            self._close(conn, "connection reset")
+            self._close(conn)
             return
-        now = time.monotonic()
         if not data:
-            err = conn.reader.eof()
-            if err is not None:
-                self._reject(conn, err)
-                self._flush(conn)
-            self._close(conn, "peer closed")
-            return
-        conn.last_rx = now
-        for item in conn.reader.feed(data):
-            if isinstance(item, WireError):
-                self._reject(conn, item)
-            elif not conn.closing:
-                self._handle(conn, item)
+            conn.read_eof = True  # frames already buffered are still answered
+        else:
+            conn.reader.push(data)
+            if conn.frame_started is None:
+                conn.frame_started = time.monotonic()
+        self._ready[conn.fd] = conn
+        self._update_events(conn)
+
+    def _turn(self) -> None:
+        """One frame of every connection that has one (round robin), then flush."""
+        for fd, conn in list(self._ready.items()):
+            if conn.fd == -1 or conn.closing or conn.blocked_since is not None:
+                self._ready.pop(fd, None)
+                continue
+            item = conn.reader.pop()
+            if item is None:
+                self._ready.pop(fd, None)
+                if not conn.reader.pending:  # a partial frame keeps its first byte's time
+                    conn.frame_started = None
+                if conn.read_eof:
+                    self._on_eof(conn)
+                else:
+                    self._update_events(conn)
+                continue
+            conn.frame_started = time.monotonic() if conn.reader.pending else None
+            try:
+                if isinstance(item, WireError):
+                    self._reject(conn, item)
+                else:
+                    self._handle(conn, item)
+            except Exception as e:  # noqa: BLE001 - one connection's failure, not the server's
+                self.internal_errors += 1
+                self._log(f"bpg serve: internal error on {conn.peer}, closing it: "
+                          f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=4)}")
+                self._send_error(conn, 0, ErrorCode.INTERNAL, f"{type(e).__name__}: {e}")
+                self._begin_close(conn)
+            self._flush(conn)
+
+    def _on_eof(self, conn: Connection) -> None:
+        err = conn.reader.eof()
+        if err is not None:
+            self._reject(conn, err)
+        self._begin_close(conn)
         self._flush(conn)
 
-    def _flush(self, conn: Connection) -> None:
-        if conn.sock.fileno() == -1:
-            return
-        if conn.out:
+    def _try_send(self, conn: Connection) -> bool:
+        """Send what the socket takes now; False when the connection broke."""
+        if conn.out and conn.fd != -1:
             try:
                 n = conn.sock.send(conn.out)
                 del conn.out[:n]
@@ -296,38 +375,93 @@ class PoseServer:
                 pass
             except OSError:
                 conn.out.clear()
-                self._close(conn, "send failed")
-                return
-        if conn.closing and not conn.out:
-            self._close(conn, "closed after error")
+                return False
+        return True
+
+    def _flush(self, conn: Connection) -> None:
+        if conn.fd == -1:
             return
-        want_read = not conn.closing and len(conn.out) <= OUT_LIMIT
+        if not self._try_send(conn):
+            self._close(conn)
+            return
+        if conn.closing and not conn.out:
+            self._close(conn)
+            return
+        if len(conn.out) > OUT_LIMIT:
+            if conn.blocked_since is None:
+                conn.blocked_since = time.monotonic()
+        elif conn.blocked_since is not None:
+            conn.blocked_since = None
+            if conn.reader.buffered or conn.read_eof:
+                self._ready[conn.fd] = conn
+        self._update_events(conn)
+
+    def _update_events(self, conn: Connection) -> None:
+        if conn.fd == -1:
+            return
+        want_read = (not conn.closing and not conn.read_eof and conn.blocked_since is None
+                     and conn.reader.buffered < IN_LIMIT)
         events = (selectors.EVENT_READ if want_read else 0) | (
             selectors.EVENT_WRITE if conn.out else 0)
-        if events == 0:  # closing with nothing to read; wait for the write side
+        if events == 0 and conn.closing:
             events = selectors.EVENT_WRITE
-        self._sel.modify(conn.sock, events, "conn")
+        if events != conn.events:
+            if events == 0:
+                self._sel.unregister(conn.sock)
+            elif conn.events == 0:
+                self._sel.register(conn.sock, events, "conn")
+            else:
+                self._sel.modify(conn.sock, events, "conn")
+            conn.events = events
 
-    def _close(self, conn: Connection, why: str) -> None:
-        fd = conn.sock.fileno()
+    def _begin_close(self, conn: Connection) -> None:
+        if not conn.closing:
+            conn.closing = True
+            conn.close_deadline = time.monotonic() + self.frame_timeout
+        self._ready.pop(conn.fd, None)
+        self._detach(conn)
+
+    def _detach(self, conn: Connection) -> None:
+        s = conn.session
+        if s is not None:
+            s.conn = None
+            s.detached_at = time.monotonic()
+            conn.session = None
+
+    def _close(self, conn: Connection) -> None:
+        fd = conn.fd
         if fd == -1:
             return
         self.conns.pop(fd, None)
-        try:
-            self._sel.unregister(conn.sock)
-        except (KeyError, ValueError):
-            pass
+        self._ready.pop(fd, None)
+        if conn.events:
+            try:
+                self._sel.unregister(conn.sock)
+            except (KeyError, ValueError):
+                pass
+        conn.events = 0
         conn.sock.close()
-        if conn.session is not None:
-            conn.session.conn = None  # detached: resumable until it expires
-            conn.session = None
+        self._detach(conn)
 
-    # --- messages -------------------------------------------------------------------------
+    # --- replies --------------------------------------------------------------------------
+
+    def _number(self, conn: Connection) -> int:
+        return conn.session.number if conn.session is not None else 0
 
     def _send_error(self, conn: Connection, seq: int, code: ErrorCode, reason: str,
-                    msg_type: int = 0, session_id: int = 0) -> None:
-        sid = session_id or (conn.session.session_id if conn.session else 0)
-        conn.out += wire.pack_error(sid, seq, code, reason, msg_type)
+                    msg_type: int = 0, version: int = wire.VERSION) -> None:
+        conn.out += wire.pack_error(self._number(conn), seq, code, reason, msg_type, version)
+
+    def _count_notice(self, code: NoticeCode) -> None:
+        self.notice_codes[code.name] = self.notice_codes.get(code.name, 0) + 1
+
+    def _notice(self, conn: Connection, code: NoticeCode, reason: str) -> None:
+        """Tell the client why, unprompted, and close the connection after the frame."""
+        self._count_notice(code)
+        if not conn.closing:
+            conn.out += wire.pack_notice(self._number(conn), code, reason)
+        self._begin_close(conn)
+        self._flush(conn)
 
     def _reject(self, conn: Connection, err: WireError) -> None:
         self.total_rejects += 1
@@ -335,64 +469,127 @@ class PoseServer:
         conn.rejects += 1
         if conn.session is not None:
             conn.session.rejects += 1
-        self._send_error(conn, err.seq, err.code, err.reason, err.msg_type, err.session_id)
+        self._send_error(conn, err.seq, err.code, err.reason, err.msg_type, err.reply_version)
         if err.fatal:
-            conn.closing = True
-            if conn.session is not None:  # free the session for a reconnect right away
-                conn.session.conn = None
-                conn.session = None
+            self._begin_close(conn)
+
+    # --- requests -------------------------------------------------------------------------
 
     def _handle(self, conn: Connection, msg: wire.Message) -> None:
         if isinstance(msg, wire.PoseRequest):
-            self._handle_pose(conn, msg)
+            if self._need_session(conn, msg):
+                self._handle_pose(conn, msg)
+        elif isinstance(msg, wire.Hello):
+            self._handle_hello(conn, msg)
+        elif isinstance(msg, wire.Auth):
+            self._handle_auth(conn, msg)
         elif isinstance(msg, wire.StatsRequest):
-            conn.out += wire.pack_stats_reply(self.stats(msg.session_id, msg.seq))
+            if self._need_session(conn, msg):
+                conn.out += wire.pack_stats_reply(self.stats(conn.session, msg.seq))
+        elif isinstance(msg, wire.BodyRequest):
+            if self._need_session(conn, msg):
+                self._handle_body(conn, msg)
         else:
             mt = _REPLY_TYPES[type(msg)]
             self._reject(conn, WireError(ErrorCode.WRONG_DIRECTION,
                                          f"{MsgType(mt).name} is a server-to-client message",
                                          seq=msg.seq, msg_type=mt))
 
-    def _bind(self, conn: Connection, req: wire.PoseRequest, now: float) -> Session:
-        sid = req.session_id
-        ids = {"seq": req.seq, "session_id": sid, "msg_type": MsgType.POSE_REQUEST}
-        if conn.session is not None:
-            if conn.session.session_id != sid:
-                raise WireError(ErrorCode.SESSION_MISMATCH,
-                                f"connection is bound to session {conn.session.session_id}",
-                                **ids)
-            return conn.session
-        s = self.sessions.get(sid)
-        if s is not None and s.conn is not None:
-            raise WireError(ErrorCode.SESSION_BUSY,
-                            f"session {sid} is in use by another connection", **ids)
-        if s is None:
-            self._expire(now)
-            if len(self.sessions) >= self.max_sessions:
-                raise WireError(ErrorCode.SESSION_LIMIT,
-                                f"server holds its maximum of {self.max_sessions} sessions",
-                                **ids)
+    def _need_session(self, conn: Connection, msg: Any) -> bool:
+        if conn.state == READY and conn.session is not None:
+            return True
+        mt = {wire.PoseRequest: MsgType.POSE_REQUEST, wire.StatsRequest: MsgType.STATS_REQUEST,
+              wire.BodyRequest: MsgType.BODY}[type(msg)]
+        self._reject(conn, WireError(
+            ErrorCode.NO_SESSION, "no session on this connection: send HELLO first"
+            + (" and answer the CHALLENGE" if conn.state == AUTH else ""),
+            seq=msg.seq, msg_type=mt))
+        return False
+
+    def _handle_hello(self, conn: Connection, msg: wire.Hello) -> None:
+        ids = {"seq": msg.seq, "msg_type": MsgType.HELLO}
+        if conn.state == READY:
+            self._reject(conn, WireError(ErrorCode.SESSION_MISMATCH,
+                                         "this connection already has a session", **ids))
+            return
+        if conn.state != HELLO:
+            self._reject(conn, WireError(ErrorCode.OUT_OF_ORDER,
+                                         "HELLO while a CHALLENGE is unanswered", **ids))
+            return
+        if msg.hello_flags & ~wire.HELLO_FLAGS_KNOWN:
+            self._reject(conn, WireError(ErrorCode.INVALID_INPUT, wire._unknown_bits(
+                "hello_flags", msg.hello_flags, wire.HELLO_FLAGS_KNOWN), **ids))
+            return
+        if self.secret is None:
+            self._welcome(conn, msg, msg.seq)
+            return
+        conn.state, conn.hello = AUTH, msg
+        conn.nonce = secrets.token_bytes(wire.NONCE_SIZE)
+        conn.out += wire.pack_challenge(msg.seq, conn.nonce)
+
+    def _handle_auth(self, conn: Connection, msg: wire.Auth) -> None:
+        ids = {"seq": msg.seq, "msg_type": MsgType.AUTH}
+        if conn.state != AUTH or conn.hello is None:
+            self._reject(conn, WireError(ErrorCode.OUT_OF_ORDER,
+                                         "AUTH without a CHALLENGE to answer", **ids))
+            return
+        assert self.secret is not None
+        want = wire.auth_mac(self.secret, conn.nonce, conn.hello.token)
+        if not hmac.compare_digest(want, bytes(msg.mac)):
+            self._reject(conn, WireError(ErrorCode.AUTH_FAILED,
+                                         "AUTH proof does not match the server's secret", **ids))
+            return
+        self._welcome(conn, conn.hello, msg.seq)
+
+    def _welcome(self, conn: Connection, hello: wire.Hello, seq: int) -> None:
+        now = time.monotonic()
+        ids = {"seq": seq, "msg_type": MsgType.HELLO if self.secret is None else MsgType.AUTH}
+        s = self.table.get(hello.token) if hello.token != NO_TOKEN else None
+        resumed = s is not None
+        if s is not None:
+            old = s.conn
+            if old is not None:  # the token's holder is back on a new connection
+                self._notice(old, NoticeCode.SESSION_MOVED,
+                             "the session was resumed on another connection")
+            if hello.hello_flags & wire.HELLO_RESET:
+                s.estimator.reset()
+                s.last_ts = None
+            s.last_frame = now  # the idle clock restarts at a resume
+        else:
+            if len(self.table) >= self.max_sessions:
+                stale = self.table.oldest_detached()
+                if stale is None:
+                    self._reject(conn, WireError(
+                        ErrorCode.SESSION_LIMIT, f"server holds its maximum of "
+                        f"{self.max_sessions} live sessions; retry later", **ids))
+                    return
+                self.table.end(stale, "evicted for a new session")
             try:
-                est = self._spare.pop() if self._spare else self.factory()
+                s = self.table.create(now)
             except Exception as e:  # noqa: BLE001 - reported to the client, server goes on
-                raise WireError(ErrorCode.INTERNAL, f"cannot create estimator: {e}",
-                                **ids) from e
-            s = Session(sid, est, created=now, last_frame=now)
-            self.sessions[sid] = s
-        s.conn = conn
-        conn.session = s
-        return s
+                self._reject(conn, WireError(ErrorCode.INTERNAL,
+                                             f"cannot create an estimator: {e}", **ids))
+                self._begin_close(conn)
+                return
+        s.conn, s.detached_at = conn, None
+        conn.session, conn.state, conn.hello = s, READY, None
+        flags = (wire.WELCOME_RESUMED if resumed else 0) | (
+            wire.WELCOME_AUTHENTICATED if self.secret is not None else 0)
+        conn.out += wire.pack_welcome(wire.Welcome(
+            s.number, seq, s.token, flags, wire.CONVENTIONS.index(self.convention),
+            self.idle_timeout, self.frame_timeout))
 
     def _handle_pose(self, conn: Connection, req: wire.PoseRequest) -> None:
         t0 = time.perf_counter_ns()
         now = time.monotonic()
+        s = conn.session
+        assert s is not None
+        ids = {"seq": req.seq, "msg_type": MsgType.POSE_REQUEST}
         try:
             wire.check_pose_request(req)
-            s = self._bind(conn, req, now)
         except WireError as e:
             self._reject(conn, e)
             return
-        ids = {"seq": req.seq, "session_id": s.session_id, "msg_type": MsgType.POSE_REQUEST}
         if req.request_flags & wire.REQ_RESET:
             s.estimator.reset()
             s.last_ts = None
@@ -405,7 +602,7 @@ class PoseServer:
             p = req.poses.astype(np.float64)
             res = s.estimator.step(req.timestamp, p[0], p[1], p[2], valid=req.valid)
             us = (time.perf_counter_ns() - t0) / 1000.0
-            reply = wire.pack_pose_reply(s.session_id, req.seq, res.timestamp, int(res.flags),
+            reply = wire.pack_pose_reply(s.number, req.seq, res.timestamp, int(res.flags),
                                          res.local_quat, res.joints, res.root_trans, int(us))
         except ValueError as e:
             bad_t = isinstance(e, TimestampError)
@@ -416,7 +613,7 @@ class PoseServer:
             s.estimator.reset()
             s.last_ts = None
             self._reject(conn, WireError(ErrorCode.INTERNAL,
-                                         f"{type(e).__name__}: {e}; estimator reset", **ids))
+                                         f"{type(e).__name__}: {e}; stream reset", **ids))
             return
         conn.out += reply
         s.last_ts = req.timestamp
@@ -426,45 +623,77 @@ class PoseServer:
         self.total_frames += 1
         self.total_latency.add(us)
 
-    # --- expiry and metrics ---------------------------------------------------------------
+    def _handle_body(self, conn: Connection, req: wire.BodyRequest) -> None:
+        s = conn.session
+        assert s is not None
+        ids = {"seq": req.seq, "msg_type": MsgType.BODY}
+        h, span = float(req.height_m), float(req.arm_span_m)
+        if not (math.isfinite(h) and h > 0 and math.isfinite(span) and span >= 0):
+            self._reject(conn, WireError(
+                ErrorCode.INVALID_INPUT, f"height {h!r} m must be finite and > 0, arm span "
+                f"{span!r} m finite and >= 0 (0 = not given)", **ids))
+            return
+        fit = getattr(s.estimator, "fit_body", None)
+        if fit is None:
+            self._reject(conn, WireError(ErrorCode.INVALID_INPUT,
+                                         "this server's estimator cannot fit a body", **ids))
+            return
+        try:
+            fit(h, span if span > 0 else None)
+            offsets = np.asarray(s.estimator.rest_offsets, dtype=np.float64)  # type: ignore
+        except ValueError as e:  # out-of-range sizes: InputError is a ValueError
+            self._reject(conn, WireError(ErrorCode.INVALID_INPUT, str(e), **ids))
+            return
+        s.body = (h, span)
+        conn.out += wire.pack_body_reply(s.number, req.seq, h, span,
+                                         self._to_wire_vectors(offsets))
 
-    def _expire(self, now: float) -> None:
-        limit = now - self.idle_timeout
+    def _to_wire_vectors(self, v: np.ndarray) -> np.ndarray:
+        """bpg-axes vectors (offsets) in the wire's convention."""
+        if self._conv is None:
+            from .conventions import get_convention
+
+            self._conv = get_convention(self.convention)
+        return self._conv.from_bpg(None, v)[1]
+
+    # --- deadlines and metrics ------------------------------------------------------------
+
+    def _check_deadlines(self, now: float) -> None:
         for conn in list(self.conns.values()):
+            if conn.fd == -1:
+                continue
             if conn.closing:
+                if now > conn.close_deadline:  # its last frame could not be flushed
+                    self._close(conn)
+                continue
+            if conn.blocked_since is not None and now - conn.blocked_since > self.frame_timeout:
+                self._count_notice(NoticeCode.STALLED)  # it does not read: no frame fits
+                self._close(conn)
+                continue
+            if conn.state != READY and now - conn.accepted > self.handshake_timeout:
+                self._notice(conn, NoticeCode.HANDSHAKE_TIMEOUT,
+                             f"no handshake within {self.handshake_timeout:g} s")
+                continue
+            if (conn.frame_started is not None and conn.events & selectors.EVENT_READ
+                    and now - conn.frame_started > self.frame_timeout):
+                self._notice(conn, NoticeCode.FRAME_TIMEOUT, f"a frame took more than "
+                             f"{self.frame_timeout:g} s to arrive")
                 continue
             s = conn.session
-            if (s.last_frame if s is not None else conn.last_rx) < limit:
-                self._send_error(conn, 0, ErrorCode.IDLE_TIMEOUT,
-                                 f"no pose request for {self.idle_timeout:g} s")
-                conn.closing = True
-                if s is not None:
-                    s.conn = None
-                    conn.session = None
-                    self._end_session(s, "idle timeout")
-                self._flush(conn)
-        for s in list(self.sessions.values()):
-            if s.conn is None and s.last_frame < limit:
-                self._end_session(s, "idle timeout")
+            if s is not None and now - s.last_frame > self.idle_timeout:
+                self._notice(conn, NoticeCode.IDLE_TIMEOUT,
+                             f"no pose request for {self.idle_timeout:g} s")
+                self.table.end(s, "idle timeout")
+        for s in self.table:
+            if s.conn is None and now - s.last_frame > self.idle_timeout:
+                self.table.end(s, "idle timeout")
 
-    def _end_session(self, s: Session, why: str) -> None:
-        if self.sessions.get(s.session_id) is s:
-            del self.sessions[s.session_id]
-            s.ended = why
-            self.finished.append(s)
-            est, s.estimator = s.estimator, None  # type: ignore[assignment]
-            if len(self._spare) < self.max_sessions:
-                try:
-                    est.reset()
-                    self._spare.append(est)
-                except Exception:  # noqa: BLE001 - a broken estimator is just dropped
-                    pass
-
-    def stats(self, session_id: int = 0, seq: int = 0) -> wire.StatsReply:
-        s = self.sessions.get(session_id) if session_id else None
+    def stats(self, s: Session | None, seq: int = 0) -> wire.StatsReply:
+        """Server totals plus the caller's own session (nothing of any other session)."""
         return wire.StatsReply(
-            session_id=session_id, seq=seq, uptime_s=time.monotonic() - self.started,
-            active_sessions=len(self.sessions), max_sessions=self.max_sessions,
+            session_id=s.number if s else 0, seq=seq,
+            uptime_s=time.monotonic() - self.started,
+            active_sessions=len(self.table), max_sessions=self.max_sessions,
             total_frames=self.total_frames, total_rejects=self.total_rejects,
             session_frames=s.frames if s else 0, session_rejects=s.rejects if s else 0,
             total_latency=self.total_latency.stats(),
@@ -475,6 +704,9 @@ class PoseServer:
     def report(self) -> str:
         """Human-readable metrics: totals, then each live and recently ended session."""
         t = self.total_latency.stats()
+        extra = {k: v for k, v in (("notices", self.notice_codes),
+                                   ("accept errors", self.accept_errors),
+                                   ("internal errors", self.internal_errors)) if v}
         lines = [
             f"bpg serve: uptime {time.monotonic() - self.started:.1f} s, "
             f"frames {self.total_frames}, rejects {self.total_rejects}"
@@ -482,12 +714,14 @@ class PoseServer:
             f"  processing latency us: p50 {t.p50:.0f}  p90 {t.p90:.0f}  p99 {t.p99:.0f}  "
             f"max {t.max:.0f}",
         ]
-        rows = list(self.finished) + list(self.sessions.values())
+        if extra:
+            lines.append("  " + ", ".join(f"{k} {v}" for k, v in extra.items()))
+        rows = list(self.finished) + list(self.table)
         if rows:
             lines.append("  session     frames  rejects   p50us   p99us   maxus  ended")
         for s in rows:
             ls = s.latency.stats()
-            lines.append(f"  {s.session_id:<10d} {s.frames:7d} {s.rejects:8d} {ls.p50:7.0f} "
+            lines.append(f"  {s.number:<10d} {s.frames:7d} {s.rejects:8d} {ls.p50:7.0f} "
                          f"{ls.p99:7.0f} {ls.max:7.0f}  {s.ended or 'live'}")
         return "\n".join(lines)
 
@@ -495,327 +729,34 @@ class PoseServer:
         """The totals as plain data (what a worker hands its parent at shutdown)."""
         return {"uptime_s": time.monotonic() - self.started, "frames": self.total_frames,
                 "rejects": self.total_rejects, "reject_codes": dict(self.reject_codes),
-                "max_us": None if math.isnan(self.total_latency.max) else self.total_latency.max,
-                "latency_us": [round(float(v), 1) for v in self.total_latency.samples()]}
+                "notice_codes": dict(self.notice_codes), "accept_errors": self.accept_errors,
+                "latency": self.total_latency.to_dict()}
 
 
-# --- command line -------------------------------------------------------------------------
+def bind_listener(host: str, port: int, backlog: int = 128) -> socket.socket:
+    """A listening TCP socket that no other process can share (no SO_REUSEPORT)."""
+    infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    family, _, _, _, addr = infos[0]
+    ls = socket.socket(family, socket.SOCK_STREAM)
+    try:
+        if sys.platform == "win32":  # there SO_REUSEADDR would let another process share it
+            ls.setsockopt(socket.SOL_SOCKET, socket.SO_EXCLUSIVEADDRUSE, 1)
+        else:  # rebind at once after a restart (TIME_WAIT); does not allow a second listener
+            ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        ls.bind(addr)
+        ls.listen(backlog)
+    except OSError:
+        ls.close()
+        raise
+    return ls
+
 
 def is_loopback(host: str) -> bool:
     """True when every address ``host`` resolves to is a loopback address."""
+    import ipaddress
+
     try:
         infos = socket.getaddrinfo(host, None, type=socket.SOCK_STREAM)
     except socket.gaierror:
         return False
     return all(ipaddress.ip_address(i[4][0]).is_loopback for i in infos)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", default=str(default_model_path()),
-                        help="ONNX model (bpg export output; default: the shipped model, "
-                             "bpg.runtime.default_model_path())")
-    parser.add_argument("--host", default="127.0.0.1",
-                        help="address to bind (default loopback; anything else is exposed to "
-                             "the network without authentication)")
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT,
-                        help=f"TCP port (default {DEFAULT_PORT}; 0 = any free port)")
-    parser.add_argument("--max-sessions", type=int, default=8,
-                        help="sessions (estimator states) held at once (default 8)")
-    parser.add_argument("--idle-timeout", type=float, default=10.0,
-                        help="seconds without a pose request before a session expires")
-    parser.add_argument("--threads", type=int, default=1,
-                        help="onnxruntime intra-op threads per session (default 1)")
-    parser.add_argument("--no-preload", action="store_true",
-                        help="build each session's estimator when the session starts, not all "
-                             "--max-sessions at startup (less memory, a stall per new session)")
-    parser.add_argument("--convention", default="bpg", choices=wire.CONVENTIONS,
-                        help="coordinate convention of the poses on the wire, in and out "
-                             "(default bpg)")
-    parser.add_argument("--workers", type=int, default=1,
-                        help="server processes sharing the port with SO_REUSEPORT, Linux only "
-                             "(default 1); each holds its own sessions, up to --max-sessions, "
-                             "so a reconnect resumes only if it reaches the same worker "
-                             "(docs/wire-format.md)")
-    # Internal: set by the parent of --workers N on each worker it starts.
-    parser.add_argument("--worker-index", type=int, default=None, help=argparse.SUPPRESS)
-
-
-def estimator_factory(model: str, threads: int = 1, convention: str = "bpg") -> EstimatorFactory:
-    """A factory of real PoseEstimators; the first is built now so a bad model fails early."""
-    from .estimator import PoseEstimator
-
-    def new() -> Estimator:
-        return PoseEstimator(model, threads=threads, convention=convention)
-
-    first: list[Estimator] = [new()]
-
-    def make() -> Estimator:
-        return first.pop() if first else new()
-
-    return make
-
-
-def run(args: argparse.Namespace) -> int:
-    if args.max_sessions < 1 or not args.idle_timeout > 0 or not 0 <= args.port <= 65535:
-        print("bpg serve: need --max-sessions >= 1, --idle-timeout > 0, 0 <= --port <= 65535",
-              file=sys.stderr)
-        return 2
-    workers = getattr(args, "workers", 1)
-    worker_index = getattr(args, "worker_index", None)
-    if not 1 <= workers <= MAX_WORKERS:
-        print(f"bpg serve: need 1 <= --workers <= {MAX_WORKERS}", file=sys.stderr)
-        return 2
-    if workers > 1 and worker_index is None:
-        return run_workers(args)
-    early: list[int] = []  # a worker's SIGTERM before its loop runs: stop once it does
-    if worker_index is not None:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda signum, _frame: early.append(signum))
-    if worker_index is None and not is_loopback(args.host):
-        print(f"bpg serve: WARNING: binding to {args.host}, not loopback: any machine that can "
-              "reach it can stream poses; the protocol has no authentication or encryption.",
-              file=sys.stderr, flush=True)
-    try:
-        factory = estimator_factory(args.model, args.threads, args.convention)
-    except (OSError, ValueError) as e:
-        print(f"bpg serve: cannot load model {args.model}: {e}", file=sys.stderr)
-        return 2
-    server = PoseServer(factory, args.host, args.port, max_sessions=args.max_sessions,
-                        idle_timeout=args.idle_timeout, convention=args.convention,
-                        reuse_port=worker_index is not None)
-    try:
-        host, port = server.start()
-    except OSError as e:
-        print(f"bpg serve: cannot listen on {args.host}:{args.port}: {e}", file=sys.stderr)
-        return 2
-    try:  # connections arriving meanwhile wait in the listen backlog
-        server.preload(1 if args.no_preload else args.max_sessions)
-    except (OSError, ValueError) as e:
-        print(f"bpg serve: cannot load model {args.model}: {e}", file=sys.stderr)
-        return 2
-
-    print(f"bpg serve: listening on {host}:{port} (wire v{wire.VERSION}, convention "
-          f"{args.convention}, max sessions {args.max_sessions}, idle timeout "
-          f"{args.idle_timeout:g} s)", flush=True)
-    if worker_index is not None:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda signum, _frame: server.stop())
-        if early:
-            server.stop()
-        _stop_when_parent_goes(server)
-    serve_until_signal(server)
-    if worker_index is not None:
-        print(WORKER_METRICS + json.dumps(server.metrics()), flush=True)
-    return 0
-
-
-def serve_until_signal(server: PoseServer) -> None:
-    """Run the loop in this (main) thread until SIGINT or SIGTERM, then print the metrics."""
-
-    def on_signal(signum: int, _frame: object) -> None:
-        server.stop()
-
-    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        server.serve_forever()
-    finally:
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
-    print(server.report(), flush=True)
-
-
-# --- several workers (--workers N) --------------------------------------------------------
-
-def _stop_when_parent_goes(server: PoseServer) -> None:
-    """A worker stops when its stdin (a pipe from the parent, never written) reaches EOF, i.e.
-    when the parent is gone however it died, so a killed parent leaves no orphan worker."""
-
-    fd = sys.stdin.fileno()  # raw reads: a buffered reader's lock would trouble exit
-
-    def watch() -> None:
-        try:
-            while os.read(fd, 4096):
-                pass
-        except OSError:
-            pass
-        server.stop()
-
-    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
-
-
-@dataclass
-class _Worker:
-    index: int
-    proc: subprocess.Popen
-    lines: list[str] = field(default_factory=list)
-    ready: threading.Event = field(default_factory=threading.Event)
-    reader: threading.Thread | None = None
-    reported_exit: bool = False
-    listening: bool = False
-
-    def read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip("\n"))
-            if not self.listening and "listening on" in line:
-                self.listening = True
-                self.ready.set()
-        self.ready.set()  # EOF: it exited (or closed stdout); the caller checks which
-
-    def metrics(self) -> dict[str, Any] | None:
-        for line in reversed(self.lines):
-            if line.startswith(WORKER_METRICS):
-                return json.loads(line[len(WORKER_METRICS):])
-        return None
-
-    def report(self) -> list[str]:
-        return [ln for ln in self.lines if "listening on" not in ln
-                and not ln.startswith(WORKER_METRICS)]
-
-
-def _worker_command(args: argparse.Namespace, port: int, index: int) -> list[str]:
-    cmd = [sys.executable, "-m", f"{__package__ or 'bpg.runtime'}.cli", "serve",
-           "--model", str(args.model), "--host", args.host, "--port", str(port),
-           "--max-sessions", str(args.max_sessions), "--idle-timeout", repr(args.idle_timeout),
-           "--threads", str(args.threads), "--convention", args.convention,
-           "--worker-index", str(index)]
-    if args.no_preload:
-        cmd.append("--no-preload")
-    return cmd
-
-
-def _total_report(workers: list[_Worker], uptime: float) -> str:
-    got = [m for m in (w.metrics() for w in workers) if m is not None]
-    frames = sum(m["frames"] for m in got)
-    rejects = sum(m["rejects"] for m in got)
-    codes: dict[str, int] = {}
-    for m in got:
-        for k, v in m["reject_codes"].items():
-            codes[k] = codes.get(k, 0) + v
-    samples = np.array([v for m in got for v in m["latency_us"]], dtype=np.float64)
-    maxes = [m["max_us"] for m in got if m["max_us"] is not None]
-    if len(samples):
-        p50, p90, p99 = np.percentile(samples, [50, 90, 99])
-    else:
-        p50 = p90 = p99 = math.nan
-    mx = max(maxes) if maxes else math.nan
-    missing = len(workers) - len(got)
-    return "\n".join([
-        f"bpg serve: total of {len(workers)} workers: uptime {uptime:.1f} s, frames {frames}, "
-        f"rejects {rejects}" + (f" {codes}" if codes else "")
-        + (f" ({missing} worker(s) gave no metrics)" if missing else ""),
-        f"  processing latency us: p50 {p50:.0f}  p90 {p90:.0f}  p99 {p99:.0f}  max {mx:.0f}"
-        f"  (over each worker's last {TOTAL_LATENCY_WINDOW} frames)",
-    ])
-
-
-def run_workers(args: argparse.Namespace) -> int:
-    """``--workers N``: start N copies of this server on one address (SO_REUSEPORT), forward
-    SIGINT/SIGTERM to them, wait, print each one's metrics and the total."""
-    n = args.workers
-    if not sys.platform.startswith("linux") or not hasattr(socket, "SO_REUSEPORT"):
-        # elsewhere SO_REUSEPORT does not spread connections across the listeners
-        print("bpg serve: --workers > 1 needs Linux (SO_REUSEPORT load balancing)",
-              file=sys.stderr)
-        return 2
-    if not is_loopback(args.host):
-        print(f"bpg serve: WARNING: binding to {args.host}, not loopback: any machine that can "
-              "reach it can stream poses; the protocol has no authentication or encryption.",
-              file=sys.stderr, flush=True)
-    if not os.path.isfile(args.model):
-        print(f"bpg serve: cannot load model {args.model}: no such file", file=sys.stderr)
-        return 2
-    # Hold the address (port 0: pick the port) in the same SO_REUSEPORT group until every
-    # worker listens; this socket never listens, so the kernel routes nothing to it.
-    hold: socket.socket | None = None
-    try:
-        infos = socket.getaddrinfo(args.host, args.port, type=socket.SOCK_STREAM)
-        family, _, _, _, addr = infos[0]
-        hold = socket.socket(family, socket.SOCK_STREAM)
-        hold.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        hold.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-        hold.bind(addr)
-    except OSError as e:
-        if hold is not None:
-            hold.close()
-        print(f"bpg serve: cannot listen on {args.host}:{args.port}: {e}", file=sys.stderr)
-        return 2
-    host, port = hold.getsockname()[:2]
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        stop.set()
-
-    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    started = time.monotonic()
-    workers: list[_Worker] = []
-    rc = 0
-    try:
-        for k in range(n):
-            # Own session: a terminal's Ctrl-C reaches the parent only, which forwards it as
-            # SIGTERM; stdin is the pipe a worker watches to notice the parent is gone.
-            proc = subprocess.Popen(_worker_command(args, port, k), stdin=subprocess.PIPE,
-                                    stdout=subprocess.PIPE, text=True, start_new_session=True,
-                                    env={**os.environ, "PYTHONUNBUFFERED": "1"})
-            w = _Worker(k, proc)
-            w.reader = threading.Thread(target=w.read, name=f"worker-{k}", daemon=True)
-            w.reader.start()
-            workers.append(w)
-        deadline = time.monotonic() + WORKER_START_TIMEOUT
-        for w in workers:
-            while not w.ready.wait(0.1) and not stop.is_set() and time.monotonic() < deadline:
-                pass
-            if stop.is_set():
-                break
-            if not w.listening:
-                code = w.proc.poll()
-                print(f"bpg serve: worker {w.index} did not start ("
-                      + ("timed out" if code is None else f"exit code {code}")
-                      + "); stopping the others", file=sys.stderr, flush=True)
-                rc = 2
-                break
-        hold.close()
-        if rc == 0 and not stop.is_set():
-            print(f"bpg serve: listening on {host}:{port} (wire v{wire.VERSION}, convention "
-                  f"{args.convention}, {n} workers sharing the port (SO_REUSEPORT), max sessions "
-                  f"{args.max_sessions} per worker, idle timeout {args.idle_timeout:g} s)",
-                  flush=True)
-            while not stop.wait(0.2):
-                alive = 0
-                for w in workers:
-                    code = w.proc.poll()
-                    if code is None:
-                        alive += 1
-                    elif not w.reported_exit:
-                        w.reported_exit = True
-                        print(f"bpg serve: worker {w.index} (pid {w.proc.pid}) exited with "
-                              f"code {code}; its sessions are lost, the other workers go on",
-                              file=sys.stderr, flush=True)
-                if alive == 0:
-                    break
-    finally:
-        hold.close()
-        for w in workers:  # forward the stop (SIGTERM: each worker's clean shutdown)
-            if w.proc.poll() is None:
-                w.proc.send_signal(signal.SIGTERM)
-        for w in workers:
-            try:
-                w.proc.wait(WORKER_STOP_TIMEOUT)
-            except subprocess.TimeoutExpired:
-                w.proc.kill()
-                w.proc.wait()
-            if w.reader is not None:
-                w.reader.join(10)
-            if w.proc.stdin is not None:
-                w.proc.stdin.close()
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
-    if rc:
-        return rc
-    out = []
-    for w in workers:
-        out.append(f"--- worker {w.index} (pid {w.proc.pid}, exit code {w.proc.returncode})")
-        out.extend(w.report())
-    out.append(_total_report(workers, time.monotonic() - started))
-    print("\n".join(out), flush=True)
-    return 0 if all(w.proc.returncode == 0 for w in workers) else 1

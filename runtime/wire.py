@@ -1,27 +1,33 @@
 """The bpg wire format: fixed-size little-endian binary frames between an app and `bpg serve`.
 
-Version 1. The normative description (offsets, types, ordering, errors, session rules) is
-``docs/wire-format.md``; this module is its reference implementation and the doc's hex
-samples are generated from :func:`sample_frames` (a test keeps them in step).
+Version 2. The normative description (offsets, types, handshake, ordering, errors, session
+rules) is ``docs/wire-format.md``; this module is its reference implementation, and the doc's
+hex samples are generated from :mod:`bpg.runtime.wire_samples` (a test keeps them in step).
 
 Every frame starts with the same 24-byte header::
 
     offset size type   field
     0      4    bytes  magic       b"BPGW"
-    4      2    u16    version     1
+    4      2    u16    version     2
     6      2    u16    type        MsgType
     8      4    u32    length      total frame size in bytes, header included
-    12     4    u32    session_id  client-chosen session id (0 = none)
+    12     4    u32    session     server to client: the session's number (for logs); 0 from
+                                   a client (ignored)
     16     4    u32    seq         sequence number, echoed in the reply
     20     4    u32    reserved    0
 
-Each message type has exactly one size (``FRAME_SIZE``). Only the standard library and numpy
-are used, so an app-side Python client needs nothing else.
+A connection starts with a handshake (HELLO, optionally CHALLENGE/AUTH, then WELCOME, which
+carries the 128-bit session token that resumes the session later). Each message type has
+exactly one size (``FRAME_SIZE``). Only the standard library and numpy are used, so an
+app-side Python client needs nothing else. Version 1 frames are answered with one v1-format
+BAD_VERSION error and the connection is closed.
 """
 
 from __future__ import annotations
 
 import enum
+import hashlib
+import hmac
 import math
 import struct
 from collections.abc import Iterator
@@ -31,7 +37,8 @@ import numpy as np
 
 MAGIC = b"BPGW"
 DEFAULT_PORT = 8790  # TCP, loopback
-VERSION = 1
+VERSION = 2
+LEGACY_VERSION = 1  # refused with a v1-format BAD_VERSION error
 NUM_JOINTS = 22
 NUM_DEVICES = 3
 POSE_FLOATS = 7  # px, py, pz, qw, qx, qy, qz
@@ -39,16 +46,30 @@ HEADER = struct.Struct("<4sHHIIII")
 HEADER_SIZE = HEADER.size  # 24
 #: No valid frame is larger; a header announcing more is rejected as oversized.
 MAX_FRAME_SIZE = 1024
-REASON_SIZE = 96
-#: Coordinate conventions by their code in a STATS_REPLY (bpg.runtime.conventions names).
+REASON_SIZE = 96  # UTF-8, NUL-terminated: at most 95 bytes of text
+TOKEN_SIZE = 16  # 128-bit session token, issued by the server
+NONCE_SIZE = 16
+MAC_SIZE = 32  # HMAC-SHA256
+AUTH_CONTEXT = b"bpg-wire-v2 auth\0"
+#: Coordinate conventions by their code in WELCOME and STATS_REPLY (bpg.runtime.conventions).
 CONVENTIONS = ("bpg", "openxr", "unity")
+#: Frames of one session must be at least this far apart (seconds); bounds the history.
+MIN_FRAME_INTERVAL = 1e-4
+#: |timestamp| above this is refused (about 317 years: epoch seconds still fit).
+MAX_TIMESTAMP = 1e10
 
 #: Bits of a pose request's ``valid_mask``.
 VALID_HEAD, VALID_LEFT, VALID_RIGHT = 1, 2, 4
 VALID_ALL = VALID_HEAD | VALID_LEFT | VALID_RIGHT
 #: Bits of a pose request's ``request_flags``.
-REQ_RESET = 1  # reset this session's estimator before estimating this frame
+REQ_RESET = 1  # reset this session's stream before estimating this frame
 REQ_FLAGS_KNOWN = REQ_RESET
+#: Bits of HELLO's ``hello_flags``.
+HELLO_RESET = 1  # resuming: forget the stream (the body fit is kept)
+HELLO_FLAGS_KNOWN = HELLO_RESET
+#: Bits of WELCOME's ``welcome_flags``.
+WELCOME_RESUMED = 1  # the token named a session this server holds: its stream goes on
+WELCOME_AUTHENTICATED = 2  # the server checked a shared secret (--secret)
 
 
 class MsgType(enum.IntEnum):
@@ -57,47 +78,67 @@ class MsgType(enum.IntEnum):
     ERROR = 3
     STATS_REQUEST = 4
     STATS_REPLY = 5
+    HELLO = 6
+    CHALLENGE = 7
+    AUTH = 8
+    WELCOME = 9
+    BODY = 10
+    BODY_REPLY = 11
+    NOTICE = 12
 
 
 class ErrorCode(enum.IntEnum):
-    """Codes of an ERROR frame. ``FATAL_CODES`` are followed by the server closing the socket."""
+    """Codes of an ERROR frame (a reply to one request). ``FATAL_CODES`` are followed by the
+    server closing the connection. Numbers 9, 14, 15, 16 were v1 codes and are not sent."""
 
     BAD_MAGIC = 1  # fatal: the byte stream cannot be re-synchronised
     BAD_VERSION = 2  # fatal
     BAD_LENGTH = 3  # length != size of the type (frame skipped); fatal if < header size
     OVERSIZED = 4  # fatal: length > MAX_FRAME_SIZE
     UNKNOWN_TYPE = 5  # frame skipped
-    INVALID_INPUT = 6  # non-finite value, bad quaternion, unknown mask/flag bits, ...
-    BAD_TIMESTAMP = 7  # not finite or not strictly after the session's previous frame
-    SESSION_LIMIT = 8  # the server already holds --max-sessions sessions
-    SESSION_BUSY = 9  # this session id is attached to another connection
-    SESSION_MISMATCH = 10  # connection already bound to another session id
-    BAD_SESSION = 11  # session id 0 in a pose request
-    INTERNAL = 12  # estimator failure; the session's estimator is reset
+    INVALID_INPUT = 6  # bad quaternion/position/body size, unknown mask/flag bits
+    BAD_TIMESTAMP = 7  # not finite, out of range, or < 0.1 ms after the previous frame
+    SESSION_LIMIT = 8  # fatal: the server holds --max-sessions live sessions
+    SESSION_MISMATCH = 10  # HELLO on a connection that already has a session
+    NO_SESSION = 11  # a pose, body or stats request before the handshake finished
+    INTERNAL = 12  # estimator failure; the session's stream was reset
     TRUNCATED = 13  # fatal: the peer half-closed in the middle of a frame
-    SERVER_FULL = 14  # fatal: too many connections
-    IDLE_TIMEOUT = 15  # fatal: nothing received for --idle-timeout seconds
-    SHUTTING_DOWN = 16  # fatal: the server is stopping
     WRONG_DIRECTION = 17  # a server-to-client type was sent to the server (frame skipped)
+    AUTH_FAILED = 18  # fatal: the AUTH proof does not match the server's secret
+    OUT_OF_ORDER = 19  # fatal: a handshake message at the wrong point of the handshake
 
 
-FATAL_CODES = frozenset(
-    {
-        ErrorCode.BAD_MAGIC,
-        ErrorCode.BAD_VERSION,
-        ErrorCode.OVERSIZED,
-        ErrorCode.TRUNCATED,
-        ErrorCode.SERVER_FULL,
-        ErrorCode.IDLE_TIMEOUT,
-        ErrorCode.SHUTTING_DOWN,
-    }
-)
+class NoticeCode(enum.IntEnum):
+    """Codes of a NOTICE: a frame the server sends unprompted (seq 0), always followed by the
+    server closing the connection."""
+
+    IDLE_TIMEOUT = 1  # no pose request for --idle-timeout seconds
+    SHUTTING_DOWN = 2  # the server is stopping
+    SERVER_FULL = 3  # too many connections
+    HANDSHAKE_TIMEOUT = 4  # no WELCOME reached within --handshake-timeout of connecting
+    FRAME_TIMEOUT = 5  # a frame did not arrive whole within --frame-timeout of its first byte
+    STALLED = 6  # replies were not read: unsent bytes over the limit for --frame-timeout
+    SESSION_MOVED = 7  # the session's token was presented on a newer connection
+    EVICTED = 8  # a connection still in its handshake, closed to admit a newer one
+
+
+FATAL_CODES = frozenset({
+    ErrorCode.BAD_MAGIC, ErrorCode.BAD_VERSION, ErrorCode.OVERSIZED, ErrorCode.TRUNCATED,
+    ErrorCode.SESSION_LIMIT, ErrorCode.AUTH_FAILED, ErrorCode.OUT_OF_ORDER,
+})
 
 # Bodies, following the header (offsets below are from the frame start).
 _REQ_BODY = struct.Struct("<dII21f")  # 24 timestamp, 32 valid_mask, 36 request_flags, 40 poses
 _REPLY_HEAD = struct.Struct("<dII")  # 24 timestamp, 32 flags, 36 server_us; 40.. f32 arrays
 _ERROR_BODY = struct.Struct(f"<II{REASON_SIZE}s")  # 24 code, 28 offending type, 32 reason
 _STATS_BODY = struct.Struct("<dIIQQQQ8fII")
+_HELLO_BODY = struct.Struct(f"<II{TOKEN_SIZE}s")  # 24 hello_flags, 28 reserved, 32 token
+_CHALLENGE_BODY = struct.Struct(f"<{NONCE_SIZE}s")  # 24 nonce
+_AUTH_BODY = struct.Struct(f"<{MAC_SIZE}s")  # 24 mac
+_WELCOME_BODY = struct.Struct(f"<{TOKEN_SIZE}sIIff")  # 24 token, 40 flags, 44 conv, 48, 52
+_BODY_BODY = struct.Struct("<ff")  # 24 height_m, 28 arm_span_m (0 = not given)
+_BODY_REPLY_BODY = struct.Struct(f"<ff{NUM_JOINTS * 3}f")  # 24, 28, 32 rest offsets
+_NOTICE_BODY = struct.Struct(f"<II{REASON_SIZE}s")  # 24 code, 28 reserved, 32 reason
 _REPLY_FLOATS = NUM_JOINTS * 4 + NUM_JOINTS * 3 + 3  # 157
 
 FRAME_SIZE: dict[int, int] = {
@@ -106,15 +147,26 @@ FRAME_SIZE: dict[int, int] = {
     MsgType.ERROR: HEADER_SIZE + _ERROR_BODY.size,  # 128
     MsgType.STATS_REQUEST: HEADER_SIZE,  # 24
     MsgType.STATS_REPLY: HEADER_SIZE + _STATS_BODY.size,  # 112
+    MsgType.HELLO: HEADER_SIZE + _HELLO_BODY.size,  # 48
+    MsgType.CHALLENGE: HEADER_SIZE + _CHALLENGE_BODY.size,  # 40
+    MsgType.AUTH: HEADER_SIZE + _AUTH_BODY.size,  # 56
+    MsgType.WELCOME: HEADER_SIZE + _WELCOME_BODY.size,  # 56
+    MsgType.BODY: HEADER_SIZE + _BODY_BODY.size,  # 32
+    MsgType.BODY_REPLY: HEADER_SIZE + _BODY_REPLY_BODY.size,  # 296
+    MsgType.NOTICE: HEADER_SIZE + _NOTICE_BODY.size,  # 128
 }
-CLIENT_TO_SERVER = frozenset({MsgType.POSE_REQUEST, MsgType.STATS_REQUEST})
+CLIENT_TO_SERVER = frozenset({MsgType.POSE_REQUEST, MsgType.STATS_REQUEST, MsgType.HELLO,
+                              MsgType.AUTH, MsgType.BODY})
 
 
 class WireError(ValueError):
-    """A frame that breaks the format; ``code`` says how, ``fatal`` whether the stream is lost."""
+    """A frame that breaks the format; ``code`` says how, ``fatal`` whether the stream is lost.
+
+    ``reply_version`` is the version the ERROR answering it must carry (1 for a v1 frame, so
+    that a v1 client can read why it is refused)."""
 
     def __init__(self, code: ErrorCode, reason: str, *, seq: int = 0, session_id: int = 0,
-                 msg_type: int = 0, skip: int = 0) -> None:
+                 msg_type: int = 0, skip: int = 0, reply_version: int = VERSION) -> None:
         super().__init__(f"{code.name}: {reason}")
         self.code = code
         self.reason = reason
@@ -122,6 +174,7 @@ class WireError(ValueError):
         self.session_id = session_id
         self.msg_type = msg_type
         self.skip = skip  # bytes to drop to reach the next frame (0 when fatal)
+        self.reply_version = reply_version
 
     @property
     def fatal(self) -> bool:
@@ -173,6 +226,7 @@ class ErrorReply:
     code: int
     reason: str
     msg_type: int = 0  # type of the offending frame, 0 if unknown
+    version: int = VERSION
 
     @property
     def fatal(self) -> bool:
@@ -187,7 +241,7 @@ class StatsRequest:
 
 @dataclass
 class LatencyStats:
-    """Server-side processing time percentiles in microseconds (NaN when no frame yet)."""
+    """Server-side processing time quantiles in microseconds (NaN when no frame yet)."""
 
     p50: float = math.nan
     p90: float = math.nan
@@ -216,12 +270,97 @@ class StatsReply:
         return CONVENTIONS[self.convention] if self.convention < len(CONVENTIONS) else "?"
 
 
-Message = PoseRequest | PoseReply | ErrorReply | StatsRequest | StatsReply
+@dataclass
+class Hello:
+    session_id: int = 0
+    seq: int = 0
+    token: bytes = bytes(TOKEN_SIZE)  # all zero: a new session
+    hello_flags: int = 0
 
 
-def _header(msg_type: MsgType, session_id: int, seq: int) -> bytes:
-    return HEADER.pack(MAGIC, VERSION, int(msg_type), FRAME_SIZE[msg_type],
+@dataclass
+class Challenge:
+    session_id: int = 0
+    seq: int = 0
+    nonce: bytes = bytes(NONCE_SIZE)
+
+
+@dataclass
+class Auth:
+    session_id: int = 0
+    seq: int = 0
+    mac: bytes = bytes(MAC_SIZE)
+
+
+@dataclass
+class Welcome:
+    session_id: int = 0
+    seq: int = 0
+    token: bytes = bytes(TOKEN_SIZE)
+    welcome_flags: int = 0
+    convention: int = 0
+    idle_timeout_s: float = 0.0
+    frame_timeout_s: float = 0.0
+
+    @property
+    def resumed(self) -> bool:
+        return bool(self.welcome_flags & WELCOME_RESUMED)
+
+    @property
+    def convention_name(self) -> str:
+        return CONVENTIONS[self.convention] if self.convention < len(CONVENTIONS) else "?"
+
+
+@dataclass
+class BodyRequest:
+    session_id: int = 0
+    seq: int = 0
+    height_m: float = 0.0
+    arm_span_m: float = 0.0  # 0: not given (proportions from the model's skeleton)
+
+
+@dataclass
+class BodyReply:
+    session_id: int = 0
+    seq: int = 0
+    height_m: float = 0.0
+    arm_span_m: float = 0.0
+    rest_offsets: np.ndarray = field(default_factory=lambda: np.zeros((NUM_JOINTS, 3),
+                                                                      np.float32))
+
+
+@dataclass
+class Notice:
+    session_id: int = 0
+    seq: int = 0
+    code: int = 0
+    reason: str = ""
+
+
+Message = (PoseRequest | PoseReply | ErrorReply | StatsRequest | StatsReply | Hello | Challenge
+           | Auth | Welcome | BodyRequest | BodyReply | Notice)
+
+
+def _header(msg_type: MsgType, session_id: int, seq: int, version: int = VERSION) -> bytes:
+    return HEADER.pack(MAGIC, version, int(msg_type), FRAME_SIZE[msg_type],
                        session_id & 0xFFFFFFFF, seq & 0xFFFFFFFF, 0)
+
+
+def encode_reason(reason: str) -> bytes:
+    """UTF-8, cut at a character boundary to at most REASON_SIZE - 1 bytes (NUL follows)."""
+    raw = reason.encode("utf-8", "replace")
+    if len(raw) < REASON_SIZE:
+        return raw
+    return raw[: REASON_SIZE - 1].decode("utf-8", "ignore").encode("utf-8")
+
+
+def _decode_reason(raw: bytes) -> str:
+    return raw.split(b"\0", 1)[0].decode("utf-8", "replace")
+
+
+def auth_mac(secret: bytes, nonce: bytes, token: bytes) -> bytes:
+    """The AUTH proof: HMAC-SHA256(secret, "bpg-wire-v2 auth\\0" + nonce + HELLO's token)."""
+    return hmac.new(secret, AUTH_CONTEXT + bytes(nonce) + bytes(token), hashlib.sha256).digest()
 
 
 def pack_pose_request(session_id: int, seq: int, timestamp: float, poses,
@@ -247,9 +386,16 @@ def pack_pose_reply(session_id: int, seq: int, timestamp: float, flags: int, loc
             + arrays.tobytes())
 
 
-def pack_error(session_id: int, seq: int, code: int, reason: str, msg_type: int = 0) -> bytes:
-    raw = reason.encode("ascii", "replace")[: REASON_SIZE - 1]  # always NUL-terminated
-    return _header(MsgType.ERROR, session_id, seq) + _ERROR_BODY.pack(int(code), msg_type, raw)
+def pack_error(session_id: int, seq: int, code: int, reason: str, msg_type: int = 0,
+               version: int = VERSION) -> bytes:
+    """An ERROR; ``version=1`` gives the v1 frame (same layout) a v1 client can read."""
+    return _header(MsgType.ERROR, session_id, seq, version) + _ERROR_BODY.pack(
+        int(code), msg_type, encode_reason(reason))
+
+
+def pack_notice(session_id: int, code: int, reason: str) -> bytes:
+    return _header(MsgType.NOTICE, session_id, 0) + _NOTICE_BODY.pack(
+        int(code), 0, encode_reason(reason))
 
 
 def pack_stats_request(session_id: int = 0, seq: int = 0) -> bytes:
@@ -265,6 +411,45 @@ def pack_stats_reply(s: StatsReply) -> bytes:
     )
 
 
+def _bytes(b: bytes, n: int, what: str) -> bytes:
+    b = bytes(b)
+    if len(b) != n:
+        raise ValueError(f"{what} must be {n} bytes, got {len(b)}")
+    return b
+
+
+def pack_hello(seq: int = 0, token: bytes = bytes(TOKEN_SIZE), hello_flags: int = 0) -> bytes:
+    return _header(MsgType.HELLO, 0, seq) + _HELLO_BODY.pack(
+        hello_flags, 0, _bytes(token, TOKEN_SIZE, "token"))
+
+
+def pack_challenge(seq: int, nonce: bytes) -> bytes:
+    return _header(MsgType.CHALLENGE, 0, seq) + _CHALLENGE_BODY.pack(
+        _bytes(nonce, NONCE_SIZE, "nonce"))
+
+
+def pack_auth(seq: int, mac: bytes) -> bytes:
+    return _header(MsgType.AUTH, 0, seq) + _AUTH_BODY.pack(_bytes(mac, MAC_SIZE, "mac"))
+
+
+def pack_welcome(w: Welcome) -> bytes:
+    return _header(MsgType.WELCOME, w.session_id, w.seq) + _WELCOME_BODY.pack(
+        _bytes(w.token, TOKEN_SIZE, "token"), w.welcome_flags, w.convention,
+        w.idle_timeout_s, w.frame_timeout_s)
+
+
+def pack_body(seq: int, height_m: float, arm_span_m: float | None = None) -> bytes:
+    return _header(MsgType.BODY, 0, seq) + _BODY_BODY.pack(
+        float(height_m), 0.0 if arm_span_m is None else float(arm_span_m))
+
+
+def pack_body_reply(session_id: int, seq: int, height_m: float, arm_span_m: float,
+                    rest_offsets) -> bytes:
+    off = np.asarray(rest_offsets, dtype=np.float64).reshape(NUM_JOINTS * 3)
+    return _header(MsgType.BODY_REPLY, session_id, seq) + _BODY_REPLY_BODY.pack(
+        float(height_m), float(arm_span_m), *off.tolist())
+
+
 def pack(msg: Message) -> bytes:
     """Frame any message object."""
     if isinstance(msg, PoseRequest):
@@ -274,11 +459,27 @@ def pack(msg: Message) -> bytes:
         return pack_pose_reply(msg.session_id, msg.seq, msg.timestamp, msg.flags,
                                msg.local_quat, msg.joints, msg.root_trans, msg.server_us)
     if isinstance(msg, ErrorReply):
-        return pack_error(msg.session_id, msg.seq, msg.code, msg.reason, msg.msg_type)
+        return pack_error(msg.session_id, msg.seq, msg.code, msg.reason, msg.msg_type,
+                          msg.version)
     if isinstance(msg, StatsRequest):
         return pack_stats_request(msg.session_id, msg.seq)
     if isinstance(msg, StatsReply):
         return pack_stats_reply(msg)
+    if isinstance(msg, Hello):
+        return pack_hello(msg.seq, msg.token, msg.hello_flags)
+    if isinstance(msg, Challenge):
+        return pack_challenge(msg.seq, msg.nonce)
+    if isinstance(msg, Auth):
+        return pack_auth(msg.seq, msg.mac)
+    if isinstance(msg, Welcome):
+        return pack_welcome(msg)
+    if isinstance(msg, BodyRequest):
+        return pack_body(msg.seq, msg.height_m, msg.arm_span_m)
+    if isinstance(msg, BodyReply):
+        return pack_body_reply(msg.session_id, msg.seq, msg.height_m, msg.arm_span_m,
+                               msg.rest_offsets)
+    if isinstance(msg, Notice):
+        return pack_notice(msg.session_id, msg.code, msg.reason)
     raise TypeError(f"not a wire message: {type(msg).__name__}")
 
 
@@ -291,10 +492,12 @@ def parse_header(buf: bytes | bytearray | memoryview) -> Header:
     if len(buf) < HEADER_SIZE:
         raise WireError(ErrorCode.TRUNCATED, f"{len(buf)} bytes, a header needs {HEADER_SIZE}")
     magic, version, msg_type, length, session_id, seq, _ = HEADER.unpack_from(buf, 0)
-    ids = {"seq": seq, "session_id": session_id, "msg_type": msg_type}
+    ids = {"seq": seq, "session_id": 0, "msg_type": msg_type}
     if magic != MAGIC:
-        raise WireError(ErrorCode.BAD_MAGIC, f"magic {magic!r}, expected {MAGIC!r}",
-                        session_id=0, seq=0, msg_type=0)
+        raise WireError(ErrorCode.BAD_MAGIC, f"magic {bytes(magic)!r}, expected {MAGIC!r}")
+    if version == LEGACY_VERSION:
+        raise WireError(ErrorCode.BAD_VERSION, "wire v1 is no longer served; this server "
+                        "speaks v2 (docs/wire-format.md)", reply_version=LEGACY_VERSION, **ids)
     if version != VERSION:
         raise WireError(ErrorCode.BAD_VERSION,
                         f"wire version {version}, this server speaks {VERSION}", **ids)
@@ -319,134 +522,150 @@ def decode(frame: bytes | bytearray | memoryview) -> Message:
     if len(frame) != h.length:
         raise WireError(ErrorCode.TRUNCATED if len(frame) < h.length else ErrorCode.BAD_LENGTH,
                         f"frame has {len(frame)} bytes, header says {h.length}",
-                        seq=h.seq, session_id=h.session_id, msg_type=h.msg_type)
-    t = h.msg_type
+                        seq=h.seq, msg_type=h.msg_type)
+    t, sid, seq = h.msg_type, h.session_id, h.seq
     if t == MsgType.POSE_REQUEST:
         ts, mask, rflags, *vals = _REQ_BODY.unpack_from(frame, HEADER_SIZE)
         poses = np.array(vals, dtype=np.float32).reshape(NUM_DEVICES, POSE_FLOATS)
-        return PoseRequest(h.session_id, h.seq, ts, poses, mask, rflags)
+        return PoseRequest(sid, seq, ts, poses, mask, rflags)
     if t == MsgType.POSE_REPLY:
         ts, flags, us = _REPLY_HEAD.unpack_from(frame, HEADER_SIZE)
         a = np.frombuffer(frame, dtype="<f4", count=_REPLY_FLOATS,
                           offset=HEADER_SIZE + _REPLY_HEAD.size).astype(np.float32)
         q = a[: NUM_JOINTS * 4].reshape(NUM_JOINTS, 4)
         j = a[NUM_JOINTS * 4: NUM_JOINTS * 7].reshape(NUM_JOINTS, 3)
-        return PoseReply(h.session_id, h.seq, ts, flags, q, j, a[NUM_JOINTS * 7:].copy(), us)
+        return PoseReply(sid, seq, ts, flags, q, j, a[NUM_JOINTS * 7:].copy(), us)
     if t == MsgType.ERROR:
         code, mtype, raw = _ERROR_BODY.unpack_from(frame, HEADER_SIZE)
-        reason = raw.split(b"\0", 1)[0].decode("ascii", "replace")
-        return ErrorReply(h.session_id, h.seq, code, reason, mtype)
+        return ErrorReply(sid, seq, code, _decode_reason(raw), mtype, h.version)
     if t == MsgType.STATS_REQUEST:
-        return StatsRequest(h.session_id, h.seq)
-    v = _STATS_BODY.unpack_from(frame, HEADER_SIZE)
-    return StatsReply(h.session_id, h.seq, v[0], v[1], v[2], v[3], v[4], v[5], v[6],
-                      LatencyStats(*v[7:11]), LatencyStats(*v[11:15]), v[15], v[16])
+        return StatsRequest(sid, seq)
+    if t == MsgType.STATS_REPLY:
+        v = _STATS_BODY.unpack_from(frame, HEADER_SIZE)
+        return StatsReply(sid, seq, v[0], v[1], v[2], v[3], v[4], v[5], v[6],
+                          LatencyStats(*v[7:11]), LatencyStats(*v[11:15]), v[15], v[16])
+    if t == MsgType.HELLO:
+        flags, _, token = _HELLO_BODY.unpack_from(frame, HEADER_SIZE)
+        return Hello(sid, seq, token, flags)
+    if t == MsgType.CHALLENGE:
+        return Challenge(sid, seq, _CHALLENGE_BODY.unpack_from(frame, HEADER_SIZE)[0])
+    if t == MsgType.AUTH:
+        return Auth(sid, seq, _AUTH_BODY.unpack_from(frame, HEADER_SIZE)[0])
+    if t == MsgType.WELCOME:
+        token, flags, conv, idle, ft = _WELCOME_BODY.unpack_from(frame, HEADER_SIZE)
+        return Welcome(sid, seq, token, flags, conv, idle, ft)
+    if t == MsgType.BODY:
+        height, span = _BODY_BODY.unpack_from(frame, HEADER_SIZE)
+        return BodyRequest(sid, seq, height, span)
+    if t == MsgType.BODY_REPLY:
+        height, span, *off = _BODY_REPLY_BODY.unpack_from(frame, HEADER_SIZE)
+        return BodyReply(sid, seq, height, span,
+                         np.array(off, dtype=np.float32).reshape(NUM_JOINTS, 3))
+    code, _, raw = _NOTICE_BODY.unpack_from(frame, HEADER_SIZE)
+    return Notice(sid, seq, code, _decode_reason(raw))
+
+
+def _unknown_bits(name: str, value: int, known: int) -> str:
+    return (f"{name} {value:#x} has unknown bits {value & ~known:#x} (the known bits are "
+            f"{known:#x})")
 
 
 def check_pose_request(req: PoseRequest) -> None:
-    """Checks a server applies before estimation: session id, bits, timestamp. Raises WireError."""
-    ids = {"seq": req.seq, "session_id": req.session_id, "msg_type": MsgType.POSE_REQUEST}
-    if req.session_id == 0:
-        raise WireError(ErrorCode.BAD_SESSION, "session id 0 is reserved", **ids)
+    """Checks a server applies before estimation: bits and timestamp. Raises WireError."""
+    ids = {"seq": req.seq, "msg_type": MsgType.POSE_REQUEST}
     if req.valid_mask & ~VALID_ALL:
-        raise WireError(ErrorCode.INVALID_INPUT, f"unknown valid_mask bits {req.valid_mask:#x}",
-                        **ids)
+        raise WireError(ErrorCode.INVALID_INPUT,
+                        _unknown_bits("valid_mask", req.valid_mask, VALID_ALL), **ids)
     if req.request_flags & ~REQ_FLAGS_KNOWN:
         raise WireError(ErrorCode.INVALID_INPUT,
-                        f"unknown request_flags bits {req.request_flags:#x}", **ids)
+                        _unknown_bits("request_flags", req.request_flags, REQ_FLAGS_KNOWN),
+                        **ids)
     if not math.isfinite(req.timestamp):
         raise WireError(ErrorCode.BAD_TIMESTAMP, "timestamp is not finite", **ids)
+    if abs(req.timestamp) > MAX_TIMESTAMP:
+        raise WireError(ErrorCode.BAD_TIMESTAMP,
+                        f"|timestamp| {req.timestamp!r} is above {MAX_TIMESTAMP:g} s", **ids)
     # Non-finite pose values are not an error: the estimator treats them as tracking loss.
 
 
 class FrameReader:
     """Incremental splitter of a byte stream into messages, with a bounded buffer.
 
-    ``feed(data)`` yields decoded messages, or :class:`WireError` objects for rejected frames
-    (yielded, not raised, so the caller can count and answer them). After a fatal error the
-    reader is ``broken`` and ignores further input. The buffer never holds more than
-    ``MAX_FRAME_SIZE`` bytes beyond the bytes of one ``feed`` call.
+    ``push(data)`` stores bytes; ``pop()`` returns the next decoded message, a
+    :class:`WireError` for a rejected frame (returned, not raised, so the caller can count
+    and answer it), or None when no complete frame is buffered. ``feed(data)`` does both and
+    yields every complete item. After a fatal error the reader is ``broken`` and ignores
+    further input. The caller bounds what it pushes; the reader holds no more than that.
     """
 
     def __init__(self) -> None:
         self._buf = bytearray()
+        self._pos = 0  # start of the unread part of _buf
         self._skip = 0
         self.broken = False
 
     @property
     def pending(self) -> int:
-        """Bytes of an incomplete frame held."""
-        return len(self._buf)
+        """Bytes of incomplete frames held, plus bytes still to skip of a rejected frame."""
+        return len(self._buf) - self._pos + self._skip
 
-    def feed(self, data: bytes) -> Iterator[Message | WireError]:
+    @property
+    def buffered(self) -> int:
+        """Bytes held in memory."""
+        return len(self._buf) - self._pos
+
+    def push(self, data: bytes) -> None:
         if self.broken:
             return
         if self._skip:
             n = min(self._skip, len(data))
             data = data[n:]
             self._skip -= n
+        if self._pos and self._pos >= len(self._buf) // 2:  # compact: amortised O(1) per byte
+            del self._buf[: self._pos]
+            self._pos = 0
         self._buf += data
-        while not self.broken and len(self._buf) >= HEADER_SIZE:
+
+    def pop(self) -> Message | WireError | None:
+        if self.broken or len(self._buf) - self._pos < HEADER_SIZE:
+            return None
+        view = memoryview(self._buf)[self._pos:]
+        try:
             try:
-                h = parse_header(self._buf)
+                h = parse_header(view)
             except WireError as e:
                 if e.fatal:
                     self.broken = True
                     self._buf.clear()
+                    self._pos = 0
                 else:
-                    n = min(e.skip, len(self._buf))
-                    del self._buf[:n]
-                    self._skip = e.skip - n
-                    if self._skip:  # rest of the skipped frame is still to come
-                        self._buf.clear()
-                yield e
-                continue
-            if len(self._buf) < h.length:
-                return
-            frame = bytes(self._buf[: h.length])
-            del self._buf[: h.length]
-            try:
-                yield decode(frame)
-            except WireError as e:  # cannot happen after parse_header, kept for safety
-                yield e
+                    n = min(e.skip, len(view))
+                    self._pos += n
+                    self._skip = e.skip - n  # rest of the skipped frame is still to come
+                return e
+            if len(view) < h.length:
+                return None
+            frame = bytes(view[: h.length])
+        finally:
+            view.release()
+        self._pos += h.length
+        return decode(frame)
+
+    def feed(self, data: bytes) -> Iterator[Message | WireError]:
+        self.push(data)
+        while (item := self.pop()) is not None:
+            yield item
 
     def eof(self) -> WireError | None:
         """The peer closed its side: a half-received frame is a TRUNCATED error."""
-        if not self.broken and (self._buf or self._skip):
-            n = len(self._buf) + self._skip
+        if not self.broken and self.pending:
+            n = self.pending
             self._buf.clear()
+            self._pos = 0
             self._skip = 0
             self.broken = True
             return WireError(ErrorCode.TRUNCATED, f"stream ended inside a frame ({n} bytes)")
         return None
-
-
-# --- documentation samples ----------------------------------------------------------------
-
-def sample_frames() -> dict[str, bytes]:
-    """The sample frames printed in docs/wire-format.md, built from fixed values."""
-    poses = np.array(
-        [[0.0, 1.6, 0.0, 1.0, 0.0, 0.0, 0.0],
-         [0.25, 1.0, 0.25, 0.5, 0.5, 0.5, 0.5],
-         [-0.25, 1.0, 0.25, 0.5, -0.5, -0.5, -0.5]], dtype=np.float32)
-    quat = np.zeros((NUM_JOINTS, 4), dtype=np.float32)
-    quat[:, 0] = 1.0
-    joints = np.zeros((NUM_JOINTS, 3), dtype=np.float32)
-    joints[:, 1] = np.linspace(0.0, 1.05, NUM_JOINTS, dtype=np.float32)
-    root = np.array([0.0, 0.95, 0.0], dtype=np.float32)
-    return {
-        "pose_request": pack_pose_request(0x2A, 7, 1.5, poses),
-        "pose_reply": pack_pose_reply(0x2A, 7, 1.5, 0, quat, joints, root, server_us=480),
-        "error": pack_error(0x2A, 8, ErrorCode.BAD_TIMESTAMP,
-                            "timestamp 1.5 is not after the previous frame 1.5",
-                            MsgType.POSE_REQUEST),
-        "stats_request": pack_stats_request(0x2A, 9),
-        "stats_reply": pack_stats_reply(StatsReply(
-            0x2A, 9, uptime_s=12.5, active_sessions=1, max_sessions=8, total_frames=1125,
-            total_rejects=1, session_frames=1125, session_rejects=1,
-            total_latency=LatencyStats(480.0, 520.0, 900.0, 1500.0),
-            session_latency=LatencyStats(480.0, 520.0, 900.0, 1500.0), connections=1)),
-    }
 
 
 def hexdump(data: bytes, width: int = 16) -> str:
@@ -455,8 +674,3 @@ def hexdump(data: bytes, width: int = 16) -> str:
         f"{i:04x}: " + " ".join(f"{b:02x}" for b in data[i: i + width])
         for i in range(0, len(data), width)
     )
-
-
-if __name__ == "__main__":  # print the doc samples
-    for name, frame in sample_frames().items():
-        print(f"{name} ({len(frame)} bytes)\n{hexdump(frame)}\n")
