@@ -629,25 +629,22 @@ class FrameReader:
     def pop(self) -> Message | WireError | None:
         if self.broken or len(self._buf) - self._pos < HEADER_SIZE:
             return None
-        view = memoryview(self._buf)[self._pos:]
+        avail = len(self._buf) - self._pos
         try:
-            try:
-                h = parse_header(view)
-            except WireError as e:
-                if e.fatal:
-                    self.broken = True
-                    self._buf.clear()
-                    self._pos = 0
-                else:
-                    n = min(e.skip, len(view))
-                    self._pos += n
-                    self._skip = e.skip - n  # rest of the skipped frame is still to come
-                return e
-            if len(view) < h.length:
-                return None
-            frame = bytes(view[: h.length])
-        finally:
-            view.release()
+            h = parse_header(bytes(self._buf[self._pos: self._pos + HEADER_SIZE]))
+        except WireError as e:
+            if e.fatal:
+                self.broken = True
+                self._buf.clear()
+                self._pos = 0
+            else:
+                n = min(e.skip, avail)
+                self._pos += n
+                self._skip = e.skip - n  # rest of the skipped frame is still to come
+            return e
+        if avail < h.length:
+            return None
+        frame = bytes(self._buf[self._pos: self._pos + h.length])
         self._pos += h.length
         return decode(frame)
 
