@@ -9,7 +9,7 @@ sequence number, session id and timestamp echo, and, after the run, its values a
 ``PoseEstimator.estimate_sequence`` on the same recording (so a reply from the wrong
 session or a stale window counts as wrong). Writes ``server.md`` and ``server.json``.
 
-``--workers N`` is passed to `bpg serve` (N processes sharing the port); the server
+``--workers N`` is passed to `bpg serve` (N processes on one listening socket); the server
 processing figures are then the total over all workers, from the server's shutdown report
 (a STATS request answers for one worker only).
 
@@ -76,7 +76,7 @@ class ClientResult:
 def _client(host: str, port: int, sid: int, t: np.ndarray, poses: np.ndarray, rate: float,
             start_at: float, res: ClientResult) -> None:
     try:
-        with PoseClient(host, port, session_id=sid, timeout=10.0) as c:
+        with PoseClient(host, port, timeout=10.0) as c:
             period = 1.0 / rate
             for i in range(len(t)):
                 due = start_at + i * period
@@ -94,7 +94,7 @@ def _client(host: str, port: int, sid: int, t: np.ndarray, poses: np.ndarray, ra
                     res.errors.append(f"frame {i}: {ServerError(msg)}")
                     continue
                 ok = (isinstance(msg, wire.PoseReply) and msg.seq == seq
-                      and msg.session_id == sid and msg.timestamp == float(t[i]))
+                      and msg.session_id == c.session_number and msg.timestamp == float(t[i]))
                 res.replies.append(msg if ok else None)
     except (OSError, ConnectionError) as e:
         res.errors.append(f"connection: {e}")
@@ -189,7 +189,7 @@ def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
             for th in threads:
                 th.join(duration + 60)
             wall = time.perf_counter() - wall0
-            with PoseClient("127.0.0.1", port, session_id=results[0].session_id) as c:
+            with PoseClient("127.0.0.1", port) as c:
                 stats = c.stats()
         finally:
             proc.send_signal(signal.SIGTERM)
@@ -267,7 +267,7 @@ def to_markdown(r: dict, command: str) -> str:
         f"- load: {p['clients']} clients x {p['rate_hz']:g} Hz x {p['duration_s']:g} s, "
         f"{p['transport']}, one lock-step client thread per session in one process",
         f"- server: `bpg serve --workers {p.get('server_workers', 1)}`"
-        + (" (worker processes sharing the port with SO_REUSEPORT; frames per worker "
+        + (" (worker processes accepting on one listening socket; frames per worker "
            + ", ".join(f"{w['frames']}" for w in r.get("per_worker", [])) + ")"
            if p.get("server_workers", 1) != 1 else " (one process, one event loop)"),
         f"- frames expected {r['frames_expected']}, sent {r['sent']}, replies {r['replies']}, "
@@ -285,7 +285,7 @@ def to_markdown(r: dict, command: str) -> str:
         f"| server processing | {sp['p50']:.0f} | {sp['p90']:.0f} | {sp['p99']:.0f} | - | "
         f"{sp['max']:.0f} |", "",
         "Server processing = request decoded to estimate done (PoseEstimator.step), "
-        "over the server's last 65536 frames"
+        "over all the server's frames (running histogram, within 1 %)"
         + (" of each worker, all workers together (from the shutdown report)"
            if p.get("server_workers", 1) != 1 else "")
         + ". Round trip includes the client's own Python.", "",

@@ -6,6 +6,7 @@ import contextlib
 import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -19,7 +20,7 @@ from bpg.runtime import server as srv
 from bpg.runtime import wire
 from bpg.runtime.client import PoseClient, ServerError, replies_to_arrays, stream
 from bpg.runtime.resample import TimestampError
-from bpg.runtime.wire import ErrorCode
+from bpg.runtime.wire import ErrorCode, NoticeCode
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -28,11 +29,19 @@ class FakeEstimator:
     """Deterministic and stateful: root_trans[1] counts the frames since the last reset."""
 
     def __init__(self) -> None:
+        self.rest_offsets = np.zeros((22, 3))
         self.reset()
 
     def reset(self) -> None:
         self.count = 0
         self.last: float | None = None
+
+    def fit_body(self, height_m, arm_span_m=None):
+        if not 1.0 <= height_m <= 2.5:
+            raise ValueError(f"height {height_m} m is out of range")
+        self.rest_offsets = np.full((22, 3), height_m / 10)
+        self.rest_offsets[:, 2] = arm_span_m or 0.0
+        self.reset()
 
     def step(self, timestamp, head, left, right, *, valid=(True, True, True)):
         if self.last is not None and timestamp <= self.last:
@@ -68,7 +77,7 @@ def poses_at(i: int) -> np.ndarray:
 @contextlib.contextmanager
 def running(**kw):
     kw.setdefault("idle_timeout", 5.0)
-    s = srv.PoseServer(FakeEstimator, "127.0.0.1", 0, **kw)
+    s = srv.PoseServer(kw.pop("factory", FakeEstimator), "127.0.0.1", 0, **kw)
     s.start()
     th = threading.Thread(target=s.serve_forever, daemon=True)
     th.start()
@@ -80,13 +89,22 @@ def running(**kw):
         assert not th.is_alive()
 
 
-def connect(s: srv.PoseServer, sid: int | None = None) -> PoseClient:
-    return PoseClient(*s.address, session_id=sid, timeout=5.0)
+def connect(s: srv.PoseServer, **kw) -> PoseClient:
+    kw.setdefault("timeout", 5.0)
+    return PoseClient(*s.address, **kw)
 
 
 def raw(s: srv.PoseServer) -> socket.socket:
-    sock = socket.create_connection(s.address, timeout=5.0)
-    return sock
+    return socket.create_connection(s.address, timeout=5.0)
+
+
+def raw_ready(s: srv.PoseServer, token: bytes = bytes(16)) -> tuple[socket.socket, wire.Welcome]:
+    """A raw socket that has done the (secret-less) handshake."""
+    sock = raw(s)
+    sock.sendall(wire.pack_hello(1, token))
+    w = read_one(sock)
+    assert isinstance(w, wire.Welcome), w
+    return sock, w
 
 
 def read_all(sock: socket.socket) -> list:
@@ -94,7 +112,10 @@ def read_all(sock: socket.socket) -> list:
     r = wire.FrameReader()
     out = []
     while True:
-        data = sock.recv(65536)
+        try:
+            data = sock.recv(65536)
+        except ConnectionResetError:
+            return out
         if not data:
             return out
         out.extend(r.feed(data))
@@ -120,10 +141,13 @@ def check_reply(rep, t, poses, count):
 
 
 def test_round_trip_and_stats():
-    with running() as s, connect(s, 77) as c:
+    with running() as s, connect(s) as c:
+        assert len(c.token) == 16 and c.token != bytes(16) and not c.resumed
+        assert c.welcome.convention_name == "bpg" and c.welcome.idle_timeout_s == 5.0
         for i in range(1, 21):
             rep = c.estimate(i / 90, poses_at(i))
-            assert rep.seq == c.seq and rep.session_id == 77 and rep.server_us >= 0
+            assert rep.seq == c.seq and rep.session_id == c.session_number
+            assert rep.server_us >= 0
             check_reply(rep, i / 90, poses_at(i), i)
         st = c.stats()
         assert (st.total_frames, st.session_frames, st.total_rejects) == (20, 20, 0)
@@ -134,41 +158,51 @@ def test_round_trip_and_stats():
 
 def test_pipelined_requests_get_in_order_replies_with_bounded_buffers():
     n = 3000
-    with running() as s, connect(s, 5) as c:
+    with running() as s, connect(s) as c:
         c.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 16384)
-        data = b"".join(wire.pack_pose_request(5, i, i / 90, poses_at(i)) for i in range(1, n + 1))
+        data = b"".join(wire.pack_pose_request(0, i, i / 90, poses_at(i)) for i in range(1, n + 1))
         sender = threading.Thread(target=c.send_raw, args=(data,))
         sender.start()
-        time.sleep(0.5)  # let the server fill its output buffer and stop reading
+        time.sleep(0.5)  # the server fills its output buffer and stops taking requests
         conn = next(iter(s.conns.values()))
-        assert s.total_frames < n  # the server stopped reading: the client reads nothing yet
-        assert len(conn.out) <= srv.OUT_LIMIT + srv.READ_SIZE // 124 * 668
-        assert conn.reader.pending <= wire.MAX_FRAME_SIZE
-        for i in range(1, n + 1):
+        assert s.total_frames < n  # the client reads nothing yet
+        assert len(conn.out) <= srv.OUT_LIMIT + wire.FRAME_SIZE[wire.MsgType.POSE_REPLY]
+        assert conn.reader.buffered <= srv.IN_LIMIT
+        for i in range(1, n + 1):  # reading within --frame-timeout: nothing is lost
             rep = c.receive()
             assert isinstance(rep, wire.PoseReply) and rep.seq == i
             check_reply(rep, i / 90, poses_at(i), i)
         sender.join()
 
 
+def _v1(msg_type: int, length: int, sid: int = 3, seq: int = 1) -> bytes:
+    return wire.HEADER.pack(wire.MAGIC, 1, msg_type, length, sid, seq, 0)
+
+
+def _v2(msg_type: int, length: int, seq: int = 1) -> bytes:
+    return wire.HEADER.pack(wire.MAGIC, 2, msg_type, length, 0, seq, 0)
+
+
 BAD_FRAMES = {
     "wrong_magic": (b"XXXX" + wire.pack_stats_request()[4:], ErrorCode.BAD_MAGIC, True),
-    "wrong_version": (wire.pack_stats_request()[:4] + b"\x02\x00" + wire.pack_stats_request()[6:],
+    "v1_frame": (_v1(4, 24), ErrorCode.BAD_VERSION, True),
+    "wrong_version": (wire.pack_stats_request()[:4] + b"\x03\x00" + wire.pack_stats_request()[6:],
                       ErrorCode.BAD_VERSION, True),
-    "oversized": (wire.HEADER.pack(wire.MAGIC, 1, 1, 100000, 3, 1, 0) + b"\0" * 1000,
-                  ErrorCode.OVERSIZED, True),
+    "oversized": (_v2(1, 100000) + b"\0" * 1000, ErrorCode.OVERSIZED, True),
     "garbage": (bytes(np.random.default_rng(1).integers(0, 256, 500, dtype=np.uint8)),
                 ErrorCode.BAD_MAGIC, True),
-    "bad_length": (wire.HEADER.pack(wire.MAGIC, 1, 1, 60, 3, 1, 0) + b"\0" * 36,
-                   ErrorCode.BAD_LENGTH, False),
-    "unknown_type": (wire.HEADER.pack(wire.MAGIC, 1, 77, 24, 3, 1, 0), ErrorCode.UNKNOWN_TYPE,
-                     False),
+    "bad_length": (_v2(1, 60) + b"\0" * 36, ErrorCode.BAD_LENGTH, False),
+    "unknown_type": (_v2(77, 24), ErrorCode.UNKNOWN_TYPE, False),
     "reply_sent_to_server": (wire.pack_error(3, 1, 1, "x"), ErrorCode.WRONG_DIRECTION, False),
+    "pose_before_hello": (wire.pack_pose_request(0, 1, 1.0, poses_at(1)), ErrorCode.NO_SESSION,
+                          False),
+    "stats_before_hello": (wire.pack_stats_request(0, 1), ErrorCode.NO_SESSION, False),
+    "auth_without_challenge": (wire.pack_auth(1, bytes(32)), ErrorCode.OUT_OF_ORDER, True),
 }
 
 
 def test_rejects_are_counted_answered_and_leave_other_clients_unaffected():
-    with running() as s, connect(s, 1) as good:
+    with running() as s, connect(s) as good:
         n_good = 0
 
         def good_frame():
@@ -181,7 +215,13 @@ def test_rejects_are_counted_answered_and_leave_other_clients_unaffected():
         for name, (data, code, fatal) in BAD_FRAMES.items():
             sock = raw(s)
             sock.sendall(data)
-            if fatal:
+            if name == "v1_frame":  # answered in v1 layout so that a v1 client can read it
+                got = b"".join(iter(lambda: sock.recv(4096), b""))
+                assert len(got) == 128 and struct.unpack_from("<4sHHI", got) == (
+                    b"BPGW", 1, wire.MsgType.ERROR, 128)
+                assert struct.unpack_from("<I", got, 24)[0] == code
+                assert b"speaks v2" in got[32:]
+            elif fatal:
                 msgs = read_all(sock)  # the server answers, then closes
                 assert [m.code for m in msgs] == [code], name
                 assert msgs[0].fatal
@@ -189,14 +229,14 @@ def test_rejects_are_counted_answered_and_leave_other_clients_unaffected():
                 msg = read_one(sock)
                 assert msg.code == code and not msg.fatal, name
                 # the connection is still usable
-                sock.sendall(wire.pack_stats_request(0, 42))
-                st = read_one(sock)
-                assert isinstance(st, wire.StatsReply) and st.seq == 42
+                sock.sendall(wire.pack_hello(42))
+                w = read_one(sock)
+                assert isinstance(w, wire.Welcome) and w.seq == 42, name
             sock.close()
             good_frame()
         # truncated: half a frame, then the client half-closes
         sock = raw(s)
-        sock.sendall(wire.pack_pose_request(9, 1, 0.0, poses_at(0))[:50])
+        sock.sendall(wire.pack_pose_request(0, 1, 0.0, poses_at(0))[:50])
         sock.shutdown(socket.SHUT_WR)
         assert [m.code for m in read_all(sock)] == [ErrorCode.TRUNCATED]
         sock.close()
@@ -209,7 +249,7 @@ def test_rejects_are_counted_answered_and_leave_other_clients_unaffected():
 
 
 def test_invalid_input_and_timestamp_errors_keep_the_session():
-    with running() as s, connect(s, 3) as c:
+    with running() as s, connect(s) as c:
         c.estimate(1.0, poses_at(1))
         with pytest.raises(ServerError) as ei:
             c.estimate(1.0, poses_at(2))  # not after the previous frame
@@ -221,84 +261,171 @@ def test_invalid_input_and_timestamp_errors_keep_the_session():
         assert ei.value.code == ErrorCode.INVALID_INPUT
         with pytest.raises(ServerError) as ei:
             c.estimate(2.0, poses_at(2), valid_mask=0xF0)
-        assert ei.value.code == ErrorCode.INVALID_INPUT
+        assert ei.value.code == ErrorCode.INVALID_INPUT and "unknown bits 0xf0" in str(ei.value)
         boom = poses_at(2)
         boom[0, 0] = 666.0
         with pytest.raises(ServerError) as ei:
             c.estimate(2.0, boom)
         assert ei.value.code == ErrorCode.INTERNAL and "reset" in ei.value.reply.reason
-        rep = c.estimate(3.0, poses_at(3))  # the estimator was reset after INTERNAL
+        rep = c.estimate(3.0, poses_at(3))  # the stream was reset after INTERNAL
         check_reply(rep, 3.0, poses_at(3), 1)
         with pytest.raises(ServerError) as ei:  # closer than MIN_FRAME_INTERVAL
             c.estimate(3.0 + srv.MIN_FRAME_INTERVAL / 2, poses_at(3))
         assert ei.value.code == ErrorCode.BAD_TIMESTAMP
+        with pytest.raises(ServerError) as ei:  # beyond the timestamp range
+            c.estimate(1e300, poses_at(3))
+        assert ei.value.code == ErrorCode.BAD_TIMESTAMP
         st = c.stats()
-        assert (st.session_frames, st.session_rejects, st.total_rejects) == (2, 5, 5)
-        with pytest.raises(ServerError) as ei:  # one connection, one session
-            c.sock.sendall(wire.pack_pose_request(4, 99, 4.0, poses_at(4)))
-            c._expect(99, wire.PoseReply)
+        assert (st.session_frames, st.session_rejects, st.total_rejects) == (2, 6, 6)
+        c.sock.sendall(wire.pack_hello(99))  # one connection, one session
+        with pytest.raises(ServerError) as ei:
+            c._expect(99, wire.Welcome)
         assert ei.value.code == ErrorCode.SESSION_MISMATCH
+        check_reply(c.estimate(4.0, poses_at(4)), 4.0, poses_at(4), 2)
 
 
-def test_session_limit_busy_and_resume():
-    with running(max_sessions=2, idle_timeout=0.6) as s:
-        a, b = connect(s, 10), connect(s, 11)
+def test_tokens_resume_move_and_limit():
+    with running(max_sessions=2, idle_timeout=0.8) as s:
+        a, b = connect(s), connect(s)
         for i in (1, 2, 3):
             a.estimate(float(i), poses_at(i))
         b.estimate(1.0, poses_at(1))
-        with connect(s, 12) as c, pytest.raises(ServerError) as ei:
-            c.estimate(1.0, poses_at(1))
-        assert ei.value.code == ErrorCode.SESSION_LIMIT
-        with connect(s, 10) as dup, pytest.raises(ServerError) as ei:
-            dup.estimate(9.0, poses_at(9))
-        assert ei.value.code == ErrorCode.SESSION_BUSY
+        with pytest.raises(ServerError) as ei:  # two live sessions: a third is refused
+            connect(s)
+        assert ei.value.code == ErrorCode.SESSION_LIMIT and ei.value.reply.fatal
         a.close()
         time.sleep(0.1)
-        with connect(s, 10) as a2:  # reconnect within the idle timeout: the stream resumes
+        with connect(s, token=a.token) as a2:  # the token resumes the stream
+            assert a2.resumed and a2.token == a.token
             check_reply(a2.estimate(4.0, poses_at(4)), 4.0, poses_at(4), 4)
-            check_reply(a2.estimate(5.0, poses_at(5), reset=True), 5.0, poses_at(5), 1)
+            # the token on a new connection while a2 is open: the session moves, a2 is told
+            with connect(s, token=a.token) as a3:
+                assert a3.resumed
+                msg = a2.receive()
+                assert isinstance(msg, wire.Notice) and msg.code == NoticeCode.SESSION_MOVED
+                check_reply(a3.estimate(5.0, poses_at(5)), 5.0, poses_at(5), 5)
+        with connect(s, token=a.token, reset=True) as a4:  # resume with a fresh stream
+            assert a4.resumed
+            check_reply(a4.estimate(1.0, poses_at(1)), 1.0, poses_at(1), 1)
         b.close()
-        time.sleep(1.2)  # both detached sessions expire
-        with connect(s, 10) as a3, connect(s, 12) as c:
-            check_reply(a3.estimate(1.0, poses_at(1)), 1.0, poses_at(1), 1)  # fresh
+        time.sleep(1.5)  # both detached sessions expire
+        with connect(s, token=a.token) as a5, connect(s) as c:
+            assert not a5.resumed and a5.token != a.token  # unknown token: a new session
+            check_reply(a5.estimate(1.0, poses_at(1)), 1.0, poses_at(1), 1)
             check_reply(c.estimate(1.0, poses_at(1)), 1.0, poses_at(1), 1)
             assert c.stats().active_sessions == 2
-    assert len(s._spare) <= 2
+
+
+def test_a_full_table_evicts_the_oldest_detached_session_for_a_new_one():
+    with running(max_sessions=1, idle_timeout=5.0) as s:
+        a = connect(s)
+        a.estimate(1.0, poses_at(1))
+        a.close()
+        time.sleep(0.1)
+        with connect(s) as b:  # a is detached: it makes room
+            check_reply(b.estimate(1.0, poses_at(1)), 1.0, poses_at(1), 1)
+        assert s.finished[-1].ended == "evicted for a new session"
 
 
 def test_idle_connections_and_sessions_expire():
-    with running(idle_timeout=0.3) as s:
-        sock = raw(s)
-        sock.sendall(wire.pack_pose_request(21, 1, 0.0, poses_at(0)))
+    with running(idle_timeout=0.3, handshake_timeout=0.3) as s:
+        sock, _ = raw_ready(s)
+        sock.sendall(wire.pack_pose_request(0, 1, 0.0, poses_at(0)))
         assert isinstance(read_one(sock), wire.PoseReply)
         idle = raw(s)  # never sends anything
         t0 = time.monotonic()
         msgs = read_all(sock)
-        assert [m.code for m in msgs] == [ErrorCode.IDLE_TIMEOUT]
-        assert 0.2 < time.monotonic() - t0 < 2.0
-        assert [m.code for m in read_all(idle)] == [ErrorCode.IDLE_TIMEOUT]
-        with connect(s, 22) as c:
-            assert c.stats().active_sessions == 0
-        assert s.finished[-1].session_id == 21 and s.finished[-1].ended == "idle timeout"
+        assert [(type(m), m.code, m.seq) for m in msgs] == [
+            (wire.Notice, NoticeCode.IDLE_TIMEOUT, 0)]
+        assert 0.2 < time.monotonic() - t0 < 3.0
+        assert [m.code for m in read_all(idle)] == [NoticeCode.HANDSHAKE_TIMEOUT]
+        with connect(s) as c:
+            assert c.stats().active_sessions == 1  # only its own
+        assert s.finished[-1].ended == "idle timeout"
 
 
-def test_connection_limit():
+def test_connection_limit_evicts_handshaking_connections_first():
     with running(max_sessions=1, max_connections=2) as s:
-        keep = [raw(s), raw(s)]
-        extra = raw(s)
-        assert [m.code for m in read_all(extra)] == [ErrorCode.SERVER_FULL]
-        for k in keep:
+        p1, p2 = raw(s), raw(s)  # two connections that never say HELLO
+        time.sleep(0.1)
+        with connect(s) as c:  # the table is full of handshakes: the oldest is evicted
+            assert [m.code for m in read_all(p1)] == [NoticeCode.EVICTED]
+            check_reply(c.estimate(1.0, poses_at(1)), 1.0, poses_at(1), 1)
+            p3 = raw(s)  # p2 evicted for p3
+            assert [m.code for m in read_all(p2)] == [NoticeCode.EVICTED]
+            p3.sendall(wire.pack_hello(1))  # no session left: refused, closed
+            assert [m.code for m in read_all(p3)] == [ErrorCode.SESSION_LIMIT]
+            time.sleep(0.1)  # p3 is closed
+            p4, p5 = raw(s), raw(s)  # p4 takes the free place, p5 evicts p4
+            assert [m.code for m in read_all(p4)] == [NoticeCode.EVICTED]
+            check_reply(c.estimate(2.0, poses_at(2)), 2.0, poses_at(2), 2)
+        for k in (p1, p2, p3, p4, p5):
             k.close()
+
+
+def test_server_full_when_every_connection_holds_a_session():
+    with running(max_sessions=2, max_connections=2) as s, connect(s) as a, connect(s) as b:
+        extra = raw(s)
+        assert [m.code for m in read_all(extra)] == [NoticeCode.SERVER_FULL]
+        a.estimate(1.0, poses_at(1))
+        b.estimate(1.0, poses_at(1))
 
 
 def test_shutdown_tells_clients():
     with running() as s:
-        c = connect(s, 1)
+        c = connect(s)
         c.estimate(1.0, poses_at(1))
         s.stop()
         msg = c.receive()
-        assert isinstance(msg, wire.ErrorReply) and msg.code == ErrorCode.SHUTTING_DOWN
+        assert isinstance(msg, wire.Notice) and msg.code == NoticeCode.SHUTTING_DOWN
+        assert msg.seq == 0
         c.close()
+
+
+def test_body_message_fits_the_session_only():
+    with running() as s, connect(s) as a, connect(s) as b:
+        a.estimate(1.0, poses_at(1))
+        rep = a.body(1.8, 1.85)
+        assert isinstance(rep, wire.BodyReply) and (rep.height_m, rep.arm_span_m) == (
+            pytest.approx(1.8), pytest.approx(1.85))
+        np.testing.assert_allclose(rep.rest_offsets[:, 0], 0.18, atol=1e-6)
+        # BODY starts a new stream; b's estimator is untouched
+        check_reply(a.estimate(2.0, poses_at(2)), 2.0, poses_at(2), 1)
+        assert not np.any(s.sessions[b.token].estimator.rest_offsets)
+        with pytest.raises(ServerError) as ei:
+            a.body(7.0)
+        assert ei.value.code == ErrorCode.INVALID_INPUT and "out of range" in str(ei.value)
+        with pytest.raises(ServerError) as ei:
+            a.body(float("nan"))
+        assert ei.value.code == ErrorCode.INVALID_INPUT
+        check_reply(a.estimate(3.0, poses_at(3)), 3.0, poses_at(3), 2)
+
+
+def test_shared_secret_handshake():
+    key = b"0123456789abcdef-secret"
+    with running(secret=key) as s:
+        with connect(s, secret=key) as c:
+            assert c.welcome.welcome_flags & wire.WELCOME_AUTHENTICATED
+            check_reply(c.estimate(1.0, poses_at(1)), 1.0, poses_at(1), 1)
+            token = c.token
+        with pytest.raises(ServerError) as ei:
+            connect(s, secret=b"wrong-secret-wrong-secret")
+        assert ei.value.code == ErrorCode.AUTH_FAILED
+        with pytest.raises(ConnectionError, match="requires a shared secret"):
+            connect(s)
+        # the token alone is not enough: a resume still proves the secret
+        with pytest.raises(ServerError):
+            connect(s, token=token, secret=b"guess-guess-guess-guess")
+        with connect(s, token=token, secret=key) as c2:
+            assert c2.resumed
+        sock = raw(s)  # poses or stats before the proof: refused, nothing leaks
+        sock.sendall(wire.pack_hello(1))
+        assert isinstance(read_one(sock), wire.Challenge)
+        sock.sendall(wire.pack_stats_request(0, 2))
+        msg = read_one(sock)
+        assert msg.code == ErrorCode.NO_SESSION
+        sock.close()
+    assert s.reject_codes["AUTH_FAILED"] == 2
 
 
 def test_nonloopback_host_detection():
@@ -348,7 +475,7 @@ def test_cli_server_end_to_end_and_signal_shutdown(tiny_model, sig):
     proc, port = _start_cli_server(tiny_model, "--idle-timeout", "5")
     try:
         t, poses, valid = _recording()
-        with PoseClient("127.0.0.1", port, session_id=5) as c:
+        with PoseClient("127.0.0.1", port) as c:
             replies, _ = stream(c, t, poses, valid)
         got = replies_to_arrays(replies)
         ref = PoseEstimator(tiny_model).estimate_sequence(t, poses[:, 0], poses[:, 1],
@@ -367,24 +494,32 @@ def test_cli_server_end_to_end_and_signal_shutdown(tiny_model, sig):
     assert f"frames {len(t)}, rejects 0" in out and "p99" in out
 
 
-def test_cli_refuses_bad_model_and_warns_on_nonloopback(tmp_path, tiny_model):
+def test_cli_refuses_bad_model_and_nonloopback_without_secret(tmp_path, tiny_model):
+    cli = [sys.executable, "-m", "bpg.runtime.cli", "serve"]
     bad = tmp_path / "bad.onnx"
     bad.write_bytes(b"not onnx")
-    r = subprocess.run([sys.executable, "-m", "bpg.runtime.cli", "serve", "--model", str(bad)],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run([*cli, "--model", str(bad), "--port", "0"], capture_output=True,
+                       text=True, timeout=60)
     assert r.returncode == 2 and "cannot load model" in r.stderr
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "bpg.runtime.cli", "serve", "--model", str(tiny_model),
-         "--host", "0.0.0.0", "--port", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        text=True)
+    r = subprocess.run([*cli, "--model", str(tiny_model), "--host", "0.0.0.0", "--port", "0"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "not loopback" in r.stderr and "--secret-file" in r.stderr
+    short = tmp_path / "short"
+    short.write_text("tooshort\n")
+    r = subprocess.run([*cli, "--model", str(tiny_model), "--secret-file", str(short),
+                        "--port", "0"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "at least 16 bytes" in r.stderr
+    key = tmp_path / "key"
+    key.write_text("a-long-enough-shared-secret\n")
+    proc, port = _start_cli_server(tiny_model, "--host", "0.0.0.0", "--secret-file", str(key))
     try:
-        assert "listening on" in proc.stdout.readline()
-        proc.terminate()
-        _, err = proc.communicate(timeout=10)
+        with pytest.raises(ConnectionError, match="requires a shared secret"):
+            PoseClient("127.0.0.1", port)
+        with PoseClient("127.0.0.1", port, secret=b"a-long-enough-shared-secret") as c:
+            assert c.welcome.welcome_flags & wire.WELCOME_AUTHENTICATED
     finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert "WARNING" in err and "not loopback" in err
+        proc.terminate()
+        proc.communicate(timeout=10)
 
 
 def test_client_output_equals_bpg_run(tmp_path, tiny_model):
@@ -444,23 +579,25 @@ def test_load_8_clients(tiny_model):
 
 def test_fatal_error_frees_the_session_for_an_immediate_reconnect():
     with running() as s:
-        c = connect(s, 31)
+        c = connect(s)
         c.estimate(1.0, poses_at(1))
         c.send_raw(b"JUNK" * 10)
         msg = c.receive()
         assert msg.code == ErrorCode.BAD_MAGIC
-        with connect(s, 31) as c2:  # resumes: not SESSION_BUSY, the stream continues
+        with connect(s, token=c.token) as c2:  # resumes at once, the stream continues
+            assert c2.resumed
             check_reply(c2.estimate(2.0, poses_at(2)), 2.0, poses_at(2), 2)
         c.close()
 
 
 def test_junk_from_many_connections_leaves_a_streaming_client_correct():
     rng = np.random.default_rng(7)
-    valid = wire.pack_pose_request(50, 1, 1.0, poses_at(1))
+    valid = wire.pack_pose_request(0, 1, 1.0, poses_at(1))
     junk = [bytes(rng.integers(0, 256, int(rng.integers(1, 3000)), dtype=np.uint8))
             for _ in range(6)]
     junk += [valid[:k] for k in (1, 23, 24, 123)]  # truncated frames, then EOF
-    junk += [valid + valid[:60], wire.HEADER.pack(wire.MAGIC, 1, 1, 124, 0, 1, 0) + valid[24:]]
+    junk += [wire.pack_hello(1) + valid + valid[:60],
+             wire.HEADER.pack(wire.MAGIC, 1, 1, 124, 0, 1, 0) + valid[24:]]
 
     def attack(data: bytes) -> None:
         with contextlib.suppress(OSError):
@@ -471,7 +608,7 @@ def test_junk_from_many_connections_leaves_a_streaming_client_correct():
             read_all(sock)
             sock.close()
 
-    with running(max_sessions=4) as s, connect(s, 60) as good:
+    with running(max_sessions=4) as s, connect(s) as good:
         threads = [threading.Thread(target=attack, args=(d,)) for d in junk]
         for th in threads:
             th.start()
@@ -484,29 +621,40 @@ def test_junk_from_many_connections_leaves_a_streaming_client_correct():
         assert st.total_rejects == len(junk)  # each junk connection: exactly one reject
 
 
-def test_preload_builds_estimators_up_front_and_sessions_reuse_them():
-    made = []
+def test_sessions_share_one_model_and_keep_their_own_state(tiny_model):
+    from bpg.runtime.estimator import PoseEstimator
+    from bpg.runtime.server_sessions import shared_model_factory
 
-    def factory():
-        made.append(FakeEstimator())
-        return made[-1]
+    make = shared_model_factory(tiny_model)
+    a, b = make(), make()
+    assert a._session is b._session is make.template._session  # one model per process
+    t, poses, valid = _recording(60)
+    ref = PoseEstimator(tiny_model).estimate_sequence(t, poses[:, 0], poses[:, 1], poses[:, 2],
+                                                      valid)
+    other = poses.copy()
+    other[:, 0, 0] += 0.3
+    for i in range(len(t)):  # interleaved: b's stream must not leak into a's
+        ra = a.step(t[i], poses[i, 0], poses[i, 1], poses[i, 2], valid=tuple(valid[i]))
+        b.step(t[i], other[i, 0], other[i, 1], other[i, 2])
+        np.testing.assert_allclose(ra.joints, ref.joints[i], atol=1e-5)
+    b.fit_body(1.9)  # a body fit is per estimator
+    np.testing.assert_array_equal(a.rest_offsets, make.template.rest_offsets)
+    assert not np.allclose(b.rest_offsets, a.rest_offsets)
 
-    s = srv.PoseServer(factory, "127.0.0.1", 0, max_sessions=2, idle_timeout=0.3)
-    s.preload(5)
-    assert len(made) == 2  # capped at max_sessions
-    s.start()
-    th = threading.Thread(target=s.serve_forever, daemon=True)
-    th.start()
-    try:
-        for round_ in range(3):  # sessions come and go; their estimators are recycled
-            with connect(s, 100 + round_) as a, connect(s, 200 + round_) as b:
-                a.estimate(1.0, poses_at(1))
-                check_reply(b.estimate(1.0, poses_at(1)), 1.0, poses_at(1), 1)
-            time.sleep(0.7)
-        assert len(made) == 2
-    finally:
-        s.stop()
-        th.join(5)
+
+def test_server_default_body_applies_to_every_new_session(tiny_model):
+    from bpg.runtime.server_sessions import shared_model_factory
+
+    make = shared_model_factory(tiny_model, height_m=1.5)
+    plain = shared_model_factory(tiny_model)()
+    with running(factory=make) as s, connect(s) as c:
+        c.estimate(1.0, poses_at(1))
+        est = s.sessions[c.token].estimator
+        assert not np.allclose(est.rest_offsets, plain.rest_offsets)
+        fitted = c.body(1.9)  # the session's own fit replaces the default
+        np.testing.assert_allclose(fitted.rest_offsets, est.rest_offsets, atol=1e-6)
+        rep = c.estimate(2.0, poses_at(2))
+        assert rep.flags & 1  # WARMING_UP: BODY started a new stream
 
 
 # --- several workers (--workers N, SO_REUSEPORT) -----------------------------------------------
@@ -553,7 +701,7 @@ def test_cli_workers_serve_clients_and_stop_cleanly_on_sigterm(tiny_model):
         got: dict[int, dict] = {}
 
         def client(sid: int) -> None:
-            with PoseClient("127.0.0.1", port, session_id=sid) as c:
+            with PoseClient("127.0.0.1", port) as c:
                 got[sid] = replies_to_arrays(stream(c, t, poses, valid)[0])
 
         threads = [threading.Thread(target=client, args=(sid,)) for sid in (11, 12)]
@@ -583,7 +731,7 @@ def test_cli_workers_serve_clients_and_stop_cleanly_on_sigterm(tiny_model):
 @linux_only
 def test_workers_exit_when_the_parent_is_killed(tiny_model):
     proc, _ = _start_cli_server(tiny_model, "--workers", "2", "--max-sessions", "1",
-                                "--no-preload")
+                                )
     workers = _children(proc.pid)
     assert len(workers) == 2
     proc.kill()  # no chance to forward anything: the workers see their stdin close
@@ -595,43 +743,26 @@ def test_workers_exit_when_the_parent_is_killed(tiny_model):
 
 
 @linux_only
-def test_reuse_port_servers_keep_sessions_apart():
-    """Two workers on one port: a reconnect resumes only in the worker holding the session;
-    one routed to the other worker starts a fresh session there (documented behaviour)."""
-    a = srv.PoseServer(FakeEstimator, "127.0.0.1", 0, idle_timeout=5.0, reuse_port=True)
-    port = a.start()[1]
-    b = srv.PoseServer(FakeEstimator, "127.0.0.1", port, idle_timeout=5.0, reuse_port=True)
-    b.start()
-    threads = [threading.Thread(target=s.serve_forever, daemon=True) for s in (a, b)]
-    for th in threads:
-        th.start()
+def test_workers_share_one_socket_that_no_stranger_can_bind(tiny_model):
+    proc, port = _start_cli_server(tiny_model, "--workers", "2", "--max-sessions", "2")
     try:
-        with PoseClient("127.0.0.1", port, session_id=9, timeout=5.0) as c:
-            check_reply(c.estimate(1.0, poses_at(1)), 1.0, poses_at(1), 1)
-        home = a if 9 in a.sessions else b
-        other = b if home is a else a
-        resumed = 0
-        for k in range(2, 60):  # a new source port each time: the kernel picks the worker
-            before = home.total_frames
-            with PoseClient("127.0.0.1", port, session_id=9, timeout=5.0) as c:
-                rep = c.estimate(float(k), poses_at(k))
-                st = c.stats(9)
-            if home.total_frames == before + 1:  # same worker: the stream resumed
-                resumed += 1
-                assert rep.root_trans[1] == home.sessions[9].frames == k
-                assert st.session_frames == k
-            else:  # the other worker: a fresh session of the same id, counting from 1
-                assert rep.root_trans[1] == 1 and other.sessions[9].frames == 1
-                assert (st.session_frames, st.total_frames) == (1, 1)  # STATS of that worker
-                assert home.sessions[9].conn is None  # the old state waits, detached
-                break
-        else:
-            raise AssertionError("the kernel sent every connection to one worker")
+        for opt in ("SO_REUSEPORT", "SO_REUSEADDR"):
+            stranger = socket.socket()
+            stranger.setsockopt(socket.SOL_SOCKET, getattr(socket, opt), 1)
+            with pytest.raises(OSError):
+                stranger.bind(("127.0.0.1", port))
+            stranger.close()
+        seen = set()
+        for _ in range(6):  # every connection is served by one of the workers
+            with PoseClient("127.0.0.1", port) as c:
+                c.estimate(1.0, poses_at(1))
+                seen.add(c.session_number >> 24)
+        assert seen <= {0, 1}
     finally:
-        for s in (a, b):
-            s.stop()
-        for th in threads:
-            th.join(5)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    assert "frames 6, rejects 0" in out
 
 
 def test_load_short_with_two_workers(tiny_model):
