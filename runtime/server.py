@@ -38,6 +38,7 @@ import math
 import secrets
 import selectors
 import socket
+import struct
 import sys
 import threading
 import time
@@ -428,10 +429,18 @@ class PoseServer:
             s.detached_at = time.monotonic()
             conn.session = None
 
-    def _close(self, conn: Connection) -> None:
+    def _close(self, conn: Connection, abort: bool = False) -> None:
+        """Close now; ``abort`` resets the connection (RST), dropping what the kernel still
+        holds for a client that does not read, instead of keeping it until TCP gives up."""
         fd = conn.fd
         if fd == -1:
             return
+        if abort:
+            try:
+                conn.sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER,
+                                     struct.pack("ii", 1, 0))
+            except OSError:
+                pass
         self.conns.pop(fd, None)
         self._ready.pop(fd, None)
         if conn.events:
@@ -664,11 +673,11 @@ class PoseServer:
                 continue
             if conn.closing:
                 if now > conn.close_deadline:  # its last frame could not be flushed
-                    self._close(conn)
+                    self._close(conn, abort=True)
                 continue
             if conn.blocked_since is not None and now - conn.blocked_since > self.frame_timeout:
                 self._count_notice(NoticeCode.STALLED)  # it does not read: no frame fits
-                self._close(conn)
+                self._close(conn, abort=True)
                 continue
             if conn.state != READY and now - conn.accepted > self.handshake_timeout:
                 self._notice(conn, NoticeCode.HANDSHAKE_TIMEOUT,

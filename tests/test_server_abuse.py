@@ -1,0 +1,274 @@
+"""Regression tests for the attacks 8-12 of issue 13 on `bpg serve` (loopback, bounded).
+
+Each test runs one attack of bench/server_attacks.py against a server with short timeouts
+while a well-behaved client streams at 90 Hz, and checks that every one of the good client's
+replies arrives and is exactly right, that the attack was dealt with as documented (closed
+with the right NOTICE, refused, or held to its share), and that the server keeps running.
+No test asserts a timing.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+from _server_fakes import FakeEstimator, check_reply, connect, poses_at, running
+from bpg.bench import server_attacks as atk
+from bpg.runtime import server as srv
+from bpg.runtime.client import PoseClient
+
+FAST = dict(idle_timeout=1.0, handshake_timeout=0.4, frame_timeout=0.3)
+
+
+class GoodClient(threading.Thread):
+    """Streams ``n`` frames at ``rate`` Hz lock-step and checks every reply exactly."""
+
+    def __init__(self, s: srv.PoseServer, n: int = 120, rate: float = 90.0, **kw) -> None:
+        super().__init__(daemon=True)
+        self.s, self.n, self.rate, self.kw = s, n, rate, kw
+        self.ok = 0
+        self.errors: list[str] = []
+
+    def run(self) -> None:
+        try:
+            with connect(self.s, **self.kw) as c:
+                t0 = time.perf_counter()
+                for i in range(1, self.n + 1):
+                    delay = t0 + i / self.rate - time.perf_counter()
+                    if delay > 0:
+                        time.sleep(delay)
+                    t = i / 90.0
+                    check_reply(c.estimate(t, poses_at(i)), t, poses_at(i), i)
+                    self.ok += 1
+        except Exception as e:  # noqa: BLE001 - reported by the test
+            self.errors.append(f"{type(e).__name__}: {e}")
+
+    def finish(self) -> None:
+        self.join(60)
+        assert not self.is_alive()
+        assert self.errors == [] and self.ok == self.n
+
+
+def _under_attack(attack_cls, n: int = 120, server_kw=None, client_kw=None, hold: float = 0.2,
+                  **attack_kw):
+    """(server, attack result, good client) after one attack ran beside a good stream."""
+    kw = {**FAST, **(server_kw or {})}
+    with running(**kw) as s:
+        good = GoodClient(s, n, **(client_kw or {}))
+        good.start()
+        time.sleep(0.05)  # the good client holds its session first
+        a = attack_cls(s.address[1], max_s=30.0, **attack_kw).start()
+        good.finish()
+        time.sleep(hold)  # the attack goes on a little, to see it dealt with
+        res = a.stop()
+        with connect(s, **(client_kw or {})) as probe:  # the server still serves newcomers
+            check_reply(probe.estimate(1.0, poses_at(1)), 1.0, poses_at(1), 1)
+        return s, res, good
+
+
+def test_attack8_non_readers_are_closed_when_their_replies_stall():
+    s, res, _ = _under_attack(atk.NonReader, connections=6, hold=1.0,
+                              server_kw={"max_sessions": 8, "idle_timeout": 0.6})
+    c = res["counts"]
+    assert c["got a session"] >= 6
+    # reaped (not held forever, not left "closing"): TCP stops their requests once the
+    # replies fill the buffers, so the idle, stall or frame deadline closes every one
+    n = s.notice_codes
+    assert n.get("STALLED", 0) + n.get("IDLE_TIMEOUT", 0) + n.get("FRAME_TIMEOUT", 0) >= 6
+
+
+def test_attack8_byte_tricklers_hit_the_per_frame_deadline():
+    s, res, _ = _under_attack(atk.Trickler, connections=6, interval=0.1)
+    assert res["counts"].get("FRAME_TIMEOUT", 0) >= 1
+    assert res["counts"]["closed by server"] >= 1 and s.notice_codes["FRAME_TIMEOUT"] >= 1
+
+
+def test_attack8_silent_connections_never_lock_out_a_client():
+    # every slot of the connection table taken by silent connections, refilled as they go
+    s, res, _ = _under_attack(atk.SlotHolder, connections=25,
+                              server_kw={"max_sessions": 4, "max_connections": 10})
+    c = res["counts"]
+    assert c.get("EVICTED", 0) + c.get("HANDSHAKE_TIMEOUT", 0) >= 1
+    assert s.notice_codes.get("EVICTED", 0) >= 1  # the probe got in by evicting one
+
+
+def test_attack8_session_fillers_are_kept_out_by_the_secret():
+    key = b"a-shared-secret-of-the-good-client"
+    s, res, _ = _under_attack(atk.SessionFiller, connections=8, server_kw={"secret": key},
+                              client_kw={"secret": key})
+    c = res["counts"]
+    assert "got a session" not in c and c["challenged (no secret)"] >= 8
+    assert len(s.table) <= 2  # the good client's and the probe's
+
+
+def test_attack8_session_fillers_without_a_secret_hold_only_free_sessions():
+    with running(**FAST, max_sessions=3) as s:
+        good = GoodClient(s, 60)
+        good.start()
+        time.sleep(0.05)
+        a = atk.SessionFiller(s.address[1], connections=5, max_s=30.0).start()
+        good.finish()  # the live good session is never taken from it
+        res = a.stop()
+    assert res["counts"]["got a session"] >= 2 and res["counts"].get("SESSION_LIMIT", 0) >= 1
+
+
+class TurnLog(srv.PoseServer):
+    """Records which connection each handled frame came from, turn by turn."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.turns = 0
+        self.log: list[tuple[int, int]] = []
+
+    def _turn(self):
+        self.turns += 1
+        super()._turn()
+
+    def _handle(self, conn, msg):
+        self.log.append((self.turns, id(conn)))
+        super()._handle(conn, msg)
+
+
+def test_attack9_a_flood_gets_one_frame_per_turn_and_cheap_stats():
+    s = TurnLog(FakeEstimator, "127.0.0.1", 0, **FAST)
+    s.start()
+    th = threading.Thread(target=s.serve_forever, daemon=True)
+    th.start()
+    try:
+        good = GoodClient(s, 90)
+        good.start()
+        time.sleep(0.05)
+        a = atk.Flooder(s.address[1], connections=2, max_s=30.0).start()
+        good.finish()
+        res = a.stop()
+    finally:
+        s.stop()
+        th.join(5)
+    per_turn: dict[tuple[int, int], int] = {}
+    for key in s.log:
+        per_turn[key] = per_turn.get(key, 0) + 1
+    assert max(per_turn.values()) == 1  # never two frames of one connection in one turn
+    assert res["counts"]["StatsReply"] > 100 and res["counts"]["PoseReply"] > 10
+    # STATS come from running histograms: no window of samples is sorted per request
+    assert not hasattr(s.total_latency, "samples")
+
+
+def test_running_quantiles_match_exact_percentiles():
+    from bpg.runtime.quantiles import LatencyHistogram
+
+    rng = np.random.default_rng(3)
+    x = rng.lognormal(7.0, 0.6, 20000)
+    h = LatencyHistogram()
+    for v in x:
+        h.add(float(v))
+    for q, got in zip((50, 90, 99), h.quantiles((0.5, 0.9, 0.99)), strict=True):
+        assert abs(got / np.percentile(x, q) - 1) < 0.02
+    assert h.stats().max == x.max()
+    h2 = LatencyHistogram.from_dict(h.to_dict())
+    h2.merge(h)
+    assert h2.n == 2 * len(x) and h2.quantiles((0.5,)) == h.quantiles((0.5,))
+
+
+def test_attack10_no_session_is_reachable_without_its_token():
+    with running(**FAST) as s:
+        good = GoodClient(s, 120)
+        good.start()
+        time.sleep(0.1)
+        numbers = tuple(x.number for x in s.table)
+        a = atk.Takeover(s.address[1], victim_numbers=numbers, max_s=30.0).start()
+        good.finish()  # never SESSION_MOVED, never a foreign frame in its stream
+        res = a.stop()
+    c = res["counts"]
+    assert "resumed another session" not in c and "stats leaked other session" not in c
+    assert c["new session"] >= 5 and c["v1 frame refused"] >= 2
+    tokens = [x.token for x in list(s.finished) + list(s.table)]
+    assert len(set(tokens)) == len(tokens) and all(len(t) == 16 for t in tokens)
+
+
+def test_attack11_accept_errors_pause_accepting_and_never_stop_the_server():
+    class Flaky:
+        """A listener whose accept() fails with EMFILE three times, then works."""
+
+        def __init__(self, real: socket.socket) -> None:
+            self.real, self.fails = real, 3
+
+        def accept(self):
+            if self.fails:
+                self.fails -= 1
+                raise OSError(errno.EMFILE, "Too many open files")
+            return self.real.accept()
+
+        def __getattr__(self, name):
+            return getattr(self.real, name)
+
+    logs: list[str] = []
+    real = srv.bind_listener("127.0.0.1", 0)
+    s = srv.PoseServer(FakeEstimator, listener=real, log=logs.append, **FAST)
+    s.start()
+    s._listener = Flaky(real)
+    th = threading.Thread(target=s.serve_forever, daemon=True)
+    th.start()
+    try:
+        with connect(s) as c:
+            check_reply(c.estimate(1.0, poses_at(1)), 1.0, poses_at(1), 1)
+        assert s.accept_errors == 3 and th.is_alive()
+        assert any("pausing new connections" in m for m in logs)
+    finally:
+        s.stop()
+        th.join(5)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RLIMIT_NOFILE, Linux")
+def test_attack11_descriptor_exhaustion_with_a_real_server(tiny_model):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bpg.runtime.cli", "serve", "--model", str(tiny_model),
+         "--port", "0", "--max-sessions", "30"], stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True, preexec_fn=atk.fd_limit_preexec(40),
+        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        line = proc.stdout.readline()
+        assert "listening on" in line, proc.stderr.read()
+        port = int(line.split("listening on ")[1].split()[0].rsplit(":", 1)[1])
+        hog = atk.DescriptorHog(port, connections=80, max_s=20.0).start()
+        time.sleep(1.0)
+        assert proc.poll() is None  # EMFILE did not kill it
+        hog.stop()
+        time.sleep(0.3)
+        with PoseClient("127.0.0.1", port) as c:  # and it serves again once they are gone
+            c.estimate(1.0, poses_at(1))
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert "accept() out of resources" in err and "accept errors" in out
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    pytest.importorskip("onnx")
+    from bpg.bench.tiny_model import write_tiny_model
+
+    return write_tiny_model(tmp_path_factory.mktemp("model") / "tiny.onnx")
+
+
+def test_attack12_nobody_can_bind_the_port():
+    with running(**FAST) as s:
+        good = GoodClient(s, 45)
+        good.start()
+        a = atk.PortThief(s.address[1], max_s=30.0).start()
+        good.finish()
+        res = a.stop()
+    c = res["counts"]
+    assert c["bind refused (SO_REUSEPORT)"] >= 1 and c["bind refused (SO_REUSEADDR)"] >= 1
+    assert not any(k.startswith("bound") for k in c) and "stole a connection" not in c
