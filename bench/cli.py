@@ -28,6 +28,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "fuzz": ("bpg.bench.fuzz", "random malformed inputs to step() and the file loaders"),
     "tracking-loss": ("bpg.bench.tracking_loss", "error during/after a controller loss"),
     "install-size": ("bpg.bench.install_size", "size of a runtime-only installation"),
+    "server-abuse": ("bpg.bench.server_abuse",
+                     "a 90 Hz client's rate and correctness while each attack on bpg serve runs"),
 }
 
 

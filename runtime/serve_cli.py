@@ -56,6 +56,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frame-timeout", type=float, default=2.0,
                         help="seconds for a frame to arrive whole once its first byte has, "
                              "and for unread replies to drain (default 2)")
+    parser.add_argument("--max-rate", type=float, default=240.0,
+                        help="requests per second one connection may send (bursts of 16 "
+                             "above it wait; default 240, 0 = unlimited)")
     parser.add_argument("--threads", type=int, default=1,
                         help="onnxruntime intra-op threads (default 1)")
     parser.add_argument("--convention", default="bpg", choices=wire.CONVENTIONS,
@@ -130,6 +133,8 @@ def _check_args(args: argparse.Namespace) -> str | None:
         return f"need 1 <= --workers <= {MAX_WORKERS}"
     if args.arm_span is not None and args.height is None:
         return "--arm-span needs --height"
+    if not 0 <= args.max_rate < 1e6:
+        return "need 0 <= --max-rate < 1e6 (0 = unlimited)"
     return None
 
 
@@ -188,6 +193,7 @@ def run(args: argparse.Namespace) -> int:
                         handshake_timeout=args.handshake_timeout,
                         frame_timeout=args.frame_timeout, convention=args.convention,
                         secret=secret, listener=listener,
+                        max_rate=args.max_rate or None,
                         first_session_number=((args.worker_index or 0) << 24) + 1)
     host, port = server.start()
     body = (f", body {args.height:g} m" + (f" / arm span {args.arm_span:g} m"

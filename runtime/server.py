@@ -10,7 +10,9 @@ Fairness and bounds, per connection (the numbers are module constants or options
 
 - the loop works in *turns*: each turn handles at most one complete frame of every
   connection that has one buffered, so one client's burst delays another's frame by at most
-  one frame per other connection;
+  one frame per other connection; with ``max_rate`` a connection is also held to that many
+  frames a second (bursts of ``RATE_BURST``), which bounds what one flooding client takes
+  of the core;
 - at most ``IN_LIMIT`` bytes of requests are buffered (reading stops beyond it: TCP pushes
   back on a client that pipelines deeply) and at most ``OUT_LIMIT`` bytes of replies wait
   unsent (its requests are not processed beyond it); a connection whose replies stay over the
@@ -70,6 +72,7 @@ SNDBUF = 131072  # kernel send buffer per connection
 ACCEPT_BATCH = 32  # connections accepted per readiness event
 ACCEPT_PAUSE = 0.1  # seconds without accept() after it failed for lack of resources
 CLOSING_EXTRA = 64  # closing connections allowed beyond max_connections
+RATE_BURST = 16.0  # frames a connection may send at once above its max_rate
 MIN_FRAME_INTERVAL = wire.MIN_FRAME_INTERVAL
 _RESOURCE_ERRNOS = {errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM}
 _REPLY_TYPES = {wire.PoseReply: MsgType.POSE_REPLY, wire.ErrorReply: MsgType.ERROR,
@@ -97,6 +100,8 @@ class Connection:
     blocked_since: float | None = None  # replies over OUT_LIMIT since then
     events: int = 0
     rejects: int = 0
+    credit: float = 0.0  # frames this connection may send now (token bucket, max_rate)
+    credit_t: float = 0.0
 
     @property
     def fd(self) -> int:
@@ -113,7 +118,7 @@ class PoseServer:
                  frame_timeout: float = 2.0, max_connections: int | None = None,
                  convention: str = "bpg", secret: bytes | None = None,
                  listener: socket.socket | None = None, first_session_number: int = 1,
-                 log=None) -> None:
+                 max_rate: float | None = None, log=None) -> None:
         for name, v in (("idle_timeout", idle_timeout), ("handshake_timeout", handshake_timeout),
                         ("frame_timeout", frame_timeout)):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -122,6 +127,10 @@ class PoseServer:
             raise ValueError(f"unknown convention {convention!r}; choose from {wire.CONVENTIONS}")
         if secret is not None and not secret:
             raise ValueError("secret must not be empty")
+        if max_rate is not None and not (math.isfinite(max_rate) and max_rate > 0):
+            raise ValueError(f"max_rate must be a finite number > 0 or None, got {max_rate!r}")
+        self.max_rate = max_rate  # frames per second per connection (None: unlimited)
+        self._ready_at = 0.0
         self.table = SessionTable(factory, max_sessions, first_session_number)
         self.convention = convention
         self.host, self.port = host, port
@@ -193,7 +202,9 @@ class PoseServer:
         next_check = 0.0
         try:
             while not self._stop.is_set():
-                timeout = 0.0 if self._ready else tick
+                timeout = tick
+                if self._ready:  # 0 unless every waiting connection is over its rate
+                    timeout = min(tick, max(0.0, self._ready_at - time.monotonic()))
                 for key, mask in self._sel.select(timeout=timeout):
                     if key.data == "listen":
                         self._accept_some()
@@ -281,7 +292,7 @@ class PoseServer:
     def _admit(self, sock: socket.socket, peer: Any) -> None:
         now = time.monotonic()
         peer_s = f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) else str(peer)
-        conn = Connection(sock, peer_s, now)
+        conn = Connection(sock, peer_s, now, credit=RATE_BURST, credit_t=now)
         live = [c for c in self.conns.values() if not c.closing]
         if len(live) >= self.max_connections:
             pending = [c for c in live if c.state != READY]
@@ -331,10 +342,19 @@ class PoseServer:
 
     def _turn(self) -> None:
         """One frame of every connection that has one (round robin), then flush."""
+        now = time.monotonic()
+        self._ready_at = math.inf
         for fd, conn in list(self._ready.items()):
             if conn.fd == -1 or conn.closing or conn.blocked_since is not None:
                 self._ready.pop(fd, None)
                 continue
+            if self.max_rate is not None:  # token bucket: at most max_rate frames a second
+                conn.credit = min(RATE_BURST, conn.credit + (now - conn.credit_t) * self.max_rate)
+                conn.credit_t = now
+                if conn.credit < 1.0:
+                    self._ready_at = min(self._ready_at,
+                                         now + (1.0 - conn.credit) / self.max_rate)
+                    continue
             item = conn.reader.pop()
             if item is None:
                 self._ready.pop(fd, None)
@@ -346,6 +366,8 @@ class PoseServer:
                     self._update_events(conn)
                 continue
             conn.frame_started = time.monotonic() if conn.reader.pending else None
+            conn.credit -= 1.0
+            self._ready_at = now
             try:
                 if isinstance(item, WireError):
                     self._reject(conn, item)

@@ -103,7 +103,7 @@ def _worker_command(args: argparse.Namespace, fd: int, index: int) -> list[str]:
            "--model", str(args.model), "--host", args.host, "--port", "0",
            "--max-sessions", str(args.max_sessions), "--idle-timeout", repr(args.idle_timeout),
            "--handshake-timeout", repr(args.handshake_timeout),
-           "--frame-timeout", repr(args.frame_timeout),
+           "--frame-timeout", repr(args.frame_timeout), "--max-rate", repr(args.max_rate),
            "--threads", str(args.threads), "--convention", args.convention,
            "--worker-index", str(index), "--listen-fd", str(fd)]
     if args.height is not None:

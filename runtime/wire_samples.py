@@ -18,15 +18,14 @@ root translation, as in every real reply.
 from __future__ import annotations
 
 import argparse
-import os
 import re
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from . import wire
+from .io_utils import atomic_write_text
 from .kinematics import forward_kinematics
 from .wire import ErrorCode, MsgType, NoticeCode
 
@@ -118,17 +117,6 @@ def rewrite_doc(text: str) -> str:
     return _BLOCK.sub(sub, text)
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bpg.runtime.wire_samples",
                                  description=__doc__.split("\n\n")[0])
@@ -142,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     text = args.write.read_text()
     missing = set(sample_frames()) - set(doc_samples(text))
     new = rewrite_doc(text)
-    _write_atomic(args.write, new)
+    atomic_write_text(args.write, new)
     print(f"wrote {args.write}" + (f" (no block yet for: {', '.join(sorted(missing))})"
                                   if missing else ""))
     return 0

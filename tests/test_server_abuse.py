@@ -23,6 +23,7 @@ import pytest
 from _server_fakes import FakeEstimator, check_reply, connect, poses_at, running
 from bpg.bench import server_attacks as atk
 from bpg.runtime import server as srv
+from bpg.runtime import wire
 from bpg.runtime.client import PoseClient
 
 FAST = dict(idle_timeout=1.0, handshake_timeout=0.4, frame_timeout=0.3)
@@ -272,3 +273,15 @@ def test_attack12_nobody_can_bind_the_port():
     c = res["counts"]
     assert c["bind refused (SO_REUSEPORT)"] >= 1 and c["bind refused (SO_REUSEADDR)"] >= 1
     assert not any(k.startswith("bound") for k in c) and "stole a connection" not in c
+
+
+def test_attack9_max_rate_holds_a_pipelining_client_to_its_rate():
+    rate = 50.0
+    with running(**FAST, max_rate=rate) as s, connect(s) as c:
+        t0 = time.monotonic()
+        c.send_raw(b"".join(wire.pack_stats_request(0, i) for i in range(1, 31)))
+        got = [c.receive() for _ in range(30)]  # every request is answered, in order
+        elapsed = time.monotonic() - t0
+        assert [m.seq for m in got] == list(range(1, 31))
+        # the handshake and the burst allowance, then max_rate: 30 frames need >= 0.28 s
+        assert elapsed >= (30 + 1 - srv.RATE_BURST) / rate

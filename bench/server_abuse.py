@@ -1,0 +1,398 @@
+"""`bpg bench server-abuse`: a well-behaved client at 90 Hz while each attack of issue 13 runs.
+
+    bpg bench server-abuse [--duration 8] [--workers 1,2] [--attacks all] [--model M]
+
+For each worker count and each scenario (a baseline without attack, then every attack of
+bench/server_attacks.py), starts `bpg serve` as a subprocess (the shipped model unless
+``--model``), streams a synthetic recording lock-step at 90 Hz from one good client for
+``--duration`` seconds while the attack runs, and records the good client's achieved frame
+rate, round trips and correctness (every reply checked against
+``PoseEstimator.estimate_sequence`` on the same recording, as bench/server_load.py does),
+whether a newcomer still gets served during the attack, what the attack saw, and whether
+the server was still running and exited 0 on SIGTERM. Also measures the memory of a session
+(RSS growth of the server per session, against the RSS growth per separately loaded
+estimator, which is what a session cost before sessions shared one model).
+
+Writes ``server_abuse.md`` and ``server_abuse.json`` (atomically) with the command, machine,
+date and the busiest other processes at the start (the load the numbers were taken under).
+Goal (issue 13): >= 85 Hz and 0 wrong replies under every attack, 1 and 2 workers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from bpg.runtime.client import PoseClient, ServerError
+
+from . import env
+from .server_attacks import fd_limit_preexec
+from .server_load import ATOL, REAL_MODEL, synthetic_recording
+
+GOAL_HZ = 85.0
+RATE = 90.0
+SECRET = b"bench-server-abuse-shared-secret"
+#: scenario -> (attack class or None, attack kwargs, server needs the secret, fd limit)
+SCENARIOS: dict[str, tuple[str | None, dict, bool, int | None]] = {
+    "baseline": (None, {}, False, None),
+    "non_reader": ("non_reader", {"connections": 18}, False, None),
+    "trickler": ("trickler", {"connections": 18, "interval": 4.0, "handshake": False}, False,
+                 None),
+    "slot_holder": ("slot_holder", {"connections": 40}, False, None),
+    "session_filler": ("session_filler", {"connections": 8}, False, None),
+    "session_filler_secret": ("session_filler", {"connections": 8}, True, None),
+    "flood": ("flood", {"connections": 2}, False, None),
+    "takeover": ("takeover", {}, False, None),
+    "descriptors": ("descriptors", {"connections": 200}, False, 48),
+    "port_thief": ("port_thief", {}, False, None),
+}
+DESCRIPTIONS = {
+    "baseline": "no attack",
+    "non_reader": "8: 18 connections pipelining pose requests, never reading a reply "
+                  "(reconnecting when closed)",
+    "trickler": "8: 18 connections sending one byte of a frame every 4 s, no handshake "
+                "(reconnecting when closed)",
+    "slot_holder": "8: 40 silent connections (no handshake), refilled as they are closed",
+    "session_filler": "8: 8 connections taking sessions and keeping them at 1.9 frames/s, "
+                      "no --secret",
+    "session_filler_secret": "8: the same against `--secret-file` (the attacker lacks it)",
+    "flood": "9: 2 connections pipelining STATS and pose requests as fast as answered",
+    "takeover": "10: guessed 128-bit tokens, v1 frames naming 32-bit ids, STATS",
+    "descriptors": "11: 200 held connections against a server capped at 48 descriptors "
+                   "(RLIMIT_NOFILE), so accept() fails with EMFILE",
+    "port_thief": "12: bind/listen on the server's port with SO_REUSEPORT or SO_REUSEADDR",
+}
+
+
+class _AttackProcess:
+    """One attack of bench/server_attacks.py in its own process (its own interpreter lock)."""
+
+    def __init__(self, name: str, port: int, kw: dict, max_s: float) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "bpg.bench.server_attacks", name, "--port", str(port),
+             "--max-s", str(max_s), "--kw", json.dumps(kw)], stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert self.proc.stdout is not None
+        self.proc.stdout.readline()  # "started"
+
+    def stop(self) -> dict[str, Any]:
+        try:
+            out, err = self.proc.communicate(input="", timeout=60)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            out, err = self.proc.communicate()
+        try:
+            return json.loads(out.strip().splitlines()[-1])
+        except (ValueError, IndexError):
+            return {"counts": {"attack process failed": 1, "stderr": err[-300:]}}
+
+
+def _start_server(model: Path, workers: int, secret_file: Path | None,
+                  fd_limit: int | None) -> tuple[subprocess.Popen, int]:
+    cmd = [sys.executable, "-m", "bpg.runtime.cli", "serve", "--model", str(model), "--port",
+           "0", "--max-sessions", "8", "--idle-timeout", "10", "--workers", str(workers)]
+    if secret_file is not None:
+        cmd += ["--secret-file", str(secret_file)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                            preexec_fn=fd_limit_preexec(fd_limit) if fd_limit else None)
+    line = proc.stdout.readline()
+    m = re.search(r"listening on \S+:(\d+)", line)
+    if not m:
+        proc.kill()
+        raise RuntimeError(f"bpg serve did not start: {line!r} {proc.stderr.read()[-2000:]}")
+    return proc, int(m.group(1))
+
+
+class _Good(threading.Thread):
+    def __init__(self, port: int, t: np.ndarray, poses: np.ndarray, secret: bytes | None):
+        super().__init__(daemon=True)
+        self.port, self.t, self.poses, self.secret = port, t, poses, secret
+        self.replies: list = []
+        self.rtt_us: list[float] = []
+        self.errors: list[str] = []
+        self.wall = 0.0
+
+    def run(self) -> None:
+        try:
+            with PoseClient("127.0.0.1", self.port, secret=self.secret, timeout=10.0) as c:
+                period = 1.0 / RATE
+                start = time.perf_counter()
+                for i in range(len(self.t)):
+                    due = start + i * period
+                    now = time.perf_counter()
+                    if due > now:
+                        time.sleep(due - now)
+                    t0 = time.perf_counter_ns()
+                    try:
+                        rep = c.estimate(float(self.t[i]), self.poses[i], reset=(i == 0))
+                    except ServerError as e:
+                        self.errors.append(f"frame {i}: {e}")
+                        if e.notice or e.reply.fatal:
+                            break
+                        continue
+                    self.rtt_us.append((time.perf_counter_ns() - t0) / 1000.0)
+                    ok = rep.seq == c.seq and rep.timestamp == float(self.t[i])
+                    self.replies.append(rep if ok else None)
+                self.wall = time.perf_counter() - start
+        except (OSError, ConnectionError) as e:
+            self.errors.append(f"connection: {e}")
+
+
+def _newcomer(port: int, secret: bytes | None) -> str:
+    try:
+        with PoseClient("127.0.0.1", port, secret=secret, timeout=5.0) as c:
+            c.estimate(1.0, synthetic_recording(1, RATE, 0.0)[1][0])
+        return "served"
+    except ServerError as e:
+        return f"refused: {e}"
+    except (OSError, ConnectionError) as e:
+        return f"failed: {e}"
+
+
+def _count_wrong(replies: list, ref) -> int:
+    wrong = 0
+    for i, rep in enumerate(replies):
+        if rep is None or not (
+                np.allclose(rep.joints, ref.joints[i], atol=ATOL)
+                and np.allclose(rep.local_quat, ref.local_quat[i], atol=ATOL)
+                and np.allclose(rep.root_trans, ref.root_trans[i], atol=ATOL)
+                and rep.flags == ref.flags[i]):
+            wrong += 1
+    return wrong
+
+
+def run_scenario(name: str, model: Path, workers: int, duration: float, ref_est,
+                 tmp: Path) -> dict[str, Any]:
+    attack_name, attack_kw, needs_secret, fd_limit = SCENARIOS[name]
+    secret_file = None
+    if needs_secret:
+        secret_file = tmp / "secret"
+        secret_file.write_bytes(SECRET)
+    secret = SECRET if needs_secret else None
+    n = int(round(duration * RATE))
+    t, poses = synthetic_recording(n, RATE, phase=0.3)
+    proc, port = _start_server(model, workers, secret_file, fd_limit)
+    out: dict[str, Any] = {"scenario": name, "workers": workers, "attack": DESCRIPTIONS[name]}
+    attack = None
+    try:
+        good = _Good(port, t, poses, secret)
+        good.start()
+        time.sleep(0.3)  # the good client streams first, then the attack joins
+        if attack_name is not None:
+            attack = _AttackProcess(attack_name, port, attack_kw, duration + 30.0)
+        time.sleep(min(duration / 2, 3.0))
+        out["newcomer_during_attack"] = _newcomer(port, secret)
+        good.join(duration + 60)
+        out["attack_saw"] = attack.stop()["counts"] if attack is not None else {}
+        attack = None
+        out["server_running_after"] = proc.poll() is None
+        out["newcomer_after_attack"] = _newcomer(port, secret)
+    finally:
+        if attack is not None:
+            attack.stop()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        try:
+            stdout, stderr = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            stdout, stderr = proc.communicate()
+    ref = ref_est.estimate_sequence(t, poses[:, 0], poses[:, 1], poses[:, 2])
+    rtt = np.asarray(good.rtt_us)
+    got = len(good.replies)
+    out.update({
+        "frames": n, "replies": got, "dropped": n - got,
+        "wrong": _count_wrong(good.replies, ref), "errors": good.errors[:10],
+        "achieved_hz": round(got / good.wall, 2) if good.wall > 0 else 0.0,
+        "rtt_us": {"p50": float(np.percentile(rtt, 50)) if len(rtt) else None,
+                   "p99": float(np.percentile(rtt, 99)) if len(rtt) else None,
+                   "max": float(rtt.max()) if len(rtt) else None},
+        "server_exit_code": proc.returncode,
+        "server_report_tail": stdout.strip().splitlines()[-12:],
+        "server_stderr_tail": [ln for ln in stderr.strip().splitlines() if ln][-4:],
+    })
+    out["goal_met"] = bool(out["achieved_hz"] >= GOAL_HZ and out["wrong"] == 0
+                           and out["dropped"] == 0 and out["server_running_after"]
+                           and out["server_exit_code"] == 0)
+    return out
+
+
+def _rss_kib(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+_SEPARATE = """
+import sys
+from bpg.runtime.estimator import PoseEstimator
+def rss():
+    return int(open('/proc/self/status').read().split('VmRSS:')[1].split()[0])
+keep = [PoseEstimator(sys.argv[1])]
+r1 = rss()
+keep += [PoseEstimator(sys.argv[1]) for _ in range(8)]
+print((rss() - r1) / 8)
+"""
+
+
+def measure_memory(model: Path, sessions: int = 8) -> dict[str, Any]:
+    """RSS growth per session of a running server (shared model), and per separately
+    loaded PoseEstimator (each with its own onnxruntime session), in KiB."""
+    if not Path("/proc/self/status").exists():
+        return {"note": "needs Linux /proc"}
+    proc, port = _start_server(model, 1, None, None)
+    try:
+        time.sleep(0.5)
+        before = _rss_kib(proc.pid)
+        t, poses = synthetic_recording(60, RATE, 0.0)
+        clients = [PoseClient("127.0.0.1", port) for _ in range(sessions)]
+        for c in clients:
+            for i in range(len(t)):
+                c.estimate(float(t[i]), poses[i])
+        after = _rss_kib(proc.pid)
+        for c in clients:
+            c.close()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=60)
+    r = subprocess.run([sys.executable, "-c", _SEPARATE, str(model)], capture_output=True,
+                       text=True, timeout=300)
+    separate = float(r.stdout.strip()) if r.returncode == 0 and r.stdout.strip() else None
+    return {"sessions": sessions, "server_rss_kib_before": before,
+            "server_rss_kib_after": after,
+            "per_session_kib_shared_model": round((after - before) / sessions, 1),
+            "per_estimator_kib_own_model": separate}
+
+
+def to_markdown(r: dict[str, Any]) -> str:
+    d = r["run"]
+    lines = [
+        "# `bpg serve` under attack (issue 13, attacks 8-12)", "",
+        f"- command: `{d['command']}`",
+        f"- date: {d['date']}, git {d.get('git')}",
+        f"- machine: {env.machine_line(d)}; load average before {d['loadavg_before']}",
+        f"- other processes at the start: {', '.join(d['busy_processes_before']) or 'none busy'}",
+        f"- model: `{r['model']['path']}` (sha256 {r['model']['sha256'][:16]}...)",
+        f"- good client: one session, lock-step, {RATE:g} Hz for {r['duration_s']:g} s per "
+        "scenario, every reply checked against `estimate_sequence`; `bpg serve "
+        "--max-sessions 8 --idle-timeout 10` (frame timeout 2 s, handshake timeout 5 s)",
+        f"- goal: >= {GOAL_HZ:g} Hz, 0 wrong, 0 dropped, server running and exit code 0", "",
+    ]
+    if r.get("note"):
+        lines += [r["note"], ""]
+    lines += ["| workers | scenario | good Hz | dropped | wrong | rtt p50 / p99 / max ms | "
+              "newcomer during | server ok | goal |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for s in r["scenarios"]:
+        rt = s["rtt_us"]
+        ms = ("-" if rt["p50"] is None else
+              f"{rt['p50'] / 1000:.1f} / {rt['p99'] / 1000:.1f} / {rt['max'] / 1000:.1f}")
+        newc = s.get("newcomer_during_attack", "?")
+        newc = "served" if newc == "served" else newc.split(":")[0] + (
+            " (" + newc.split("server ")[-1].split(" (")[0] + ")" if "server " in newc else "")
+        ok = s["server_running_after"] and s["server_exit_code"] == 0
+        lines.append(f"| {s['workers']} | {s['scenario']} | {s['achieved_hz']:.1f} | "
+                     f"{s['dropped']} | {s['wrong']} | {ms} | {newc} | "
+                     f"{'yes' if ok else 'NO'} | {'met' if s['goal_met'] else '**missed**'} |")
+    lines += ["", "Scenarios:", ""]
+    lines += [f"- `{k}`: {v}" for k, v in DESCRIPTIONS.items()]
+    lines += ["", "What each attack saw (counts from the attacking side):", ""]
+    for s in r["scenarios"]:
+        if s["attack_saw"]:
+            lines.append(f"- {s['workers']} worker(s), `{s['scenario']}`: "
+                         + ", ".join(f"{k} {v}" for k, v in s["attack_saw"].items()))
+    errs = [s for s in r["scenarios"] if s["errors"]]
+    if errs:
+        lines += ["", "Good-client errors:", ""]
+        lines += [f"- {s['workers']} worker(s), `{s['scenario']}`: {s['errors'][:3]}"
+                  for s in errs]
+    mem = r.get("memory")
+    if mem and "per_session_kib_shared_model" in mem:
+        lines += ["", "Memory per session (RSS growth, KiB): "
+                  f"{mem['per_session_kib_shared_model']} per session of a running server "
+                  f"({mem['sessions']} sessions, 60 frames each, one shared model), against "
+                  f"{mem['per_estimator_kib_own_model']} per separately loaded "
+                  "`PoseEstimator` (its own onnxruntime session: what every preloaded "
+                  "session cost before)."]
+    lines.append("")
+    return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--duration", type=float, default=8.0,
+                        help="seconds of good-client streaming per scenario (default 8)")
+    parser.add_argument("--workers", default="1,2", help="worker counts (default 1,2)")
+    parser.add_argument("--attacks", default="all",
+                        help=f"comma list of scenarios (default all: {', '.join(SCENARIOS)})")
+    parser.add_argument("--model", type=Path, default=None,
+                        help="ONNX model (default the shipped runtime/assets/bpg_edge.onnx)")
+    parser.add_argument("--note", default="", help="a paragraph for the results")
+    parser.add_argument("--no-memory", action="store_true", help="skip the memory measurement")
+    parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
+    parser.add_argument("--name", default="server_abuse")
+
+
+def run(args: argparse.Namespace) -> int:
+    from bpg.runtime.estimator import PoseEstimator
+    from bpg.runtime.io_utils import atomic_write_text
+
+    names = list(SCENARIOS) if args.attacks == "all" else args.attacks.split(",")
+    bad = [n for n in names if n not in SCENARIOS]
+    if bad or not 0.5 <= args.duration <= 300:
+        print(f"bpg bench server-abuse: unknown scenarios {bad} or --duration outside "
+              "[0.5, 300]", file=sys.stderr)
+        return 2
+    try:
+        workers = [int(w) for w in args.workers.split(",")]
+    except ValueError:
+        print("bpg bench server-abuse: --workers is a comma list of integers", file=sys.stderr)
+        return 2
+    model = Path(args.model) if args.model else REAL_MODEL
+    run_desc = env.describe_run()
+    result: dict[str, Any] = {
+        "run": run_desc, "duration_s": args.duration, "note": args.note,
+        "model": {"path": str(model), "sha256": hashlib.sha256(model.read_bytes()).hexdigest()},
+        "scenarios": []}
+    ref_est = PoseEstimator(model)
+    with tempfile.TemporaryDirectory() as tmp:
+        for w in workers:
+            for name in names:
+                print(f"bpg bench server-abuse: {w} worker(s), {name} ...", flush=True)
+                result["scenarios"].append(run_scenario(name, model, w, args.duration, ref_est,
+                                                        Path(tmp)))
+    if not args.no_memory:
+        result["memory"] = measure_memory(model)
+    result["loadavg_after"] = env.load_average()
+    result["all_goals_met"] = all(s["goal_met"] for s in result["scenarios"])
+    md = to_markdown(result)
+    atomic_write_text(args.out / f"{args.name}.json",
+                      json.dumps(result, indent=2, default=str) + "\n")
+    atomic_write_text(args.out / f"{args.name}.md", md)
+    print(md)
+    return 0 if result["all_goals_met"] else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bpg.bench.server_abuse", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(ap)
+    return run(ap.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
