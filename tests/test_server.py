@@ -673,3 +673,14 @@ def test_load_short_with_two_workers(tiny_model):
     assert r["server_processing_us"]["frames"] == 180  # all workers, from the report
     assert len(r["per_worker"]) == 2 and sum(w["frames"] for w in r["per_worker"]) == 180
     assert "bpg serve --workers 2" in to_markdown(r, "test")
+
+
+def test_doc_sample_error_text_is_what_the_server_sends():
+    from bpg.runtime import wire_samples
+
+    sample = wire.decode(wire_samples.sample_frames()["error"])
+    with running() as s, connect(s) as c:
+        c.estimate(1.5, poses_at(1))
+        with pytest.raises(ServerError) as ei:
+            c.estimate(1.5, poses_at(2))
+    assert ei.value.reply.reason == sample.reason and ei.value.code == sample.code
