@@ -684,3 +684,30 @@ def test_doc_sample_error_text_is_what_the_server_sends():
         with pytest.raises(ServerError) as ei:
             c.estimate(1.5, poses_at(2))
     assert ei.value.reply.reason == sample.reason and ei.value.code == sample.code
+
+
+def test_cli_body_fit_default_and_per_client(tmp_path, tiny_model):
+    from bpg.runtime.estimator import PoseEstimator
+
+    t, poses, valid = _recording(60)
+    rec = tmp_path / "rec.npz"
+    np.savez(rec, timestamps=t, head=poses[:, 0], left=poses[:, 1], right=poses[:, 2],
+             valid=valid)
+    cli = [sys.executable, "-m", "bpg.runtime.cli", "client", "--input", str(rec), "--rate",
+           "0"]
+    proc, port = _start_cli_server(tiny_model, "--height", "1.8")
+    try:
+        for extra, height, span in (([], 1.8, None),
+                                    (["--height", "1.6", "--arm-span", "1.62"], 1.6, 1.62)):
+            out = tmp_path / f"out{height}.npz"
+            r = subprocess.run([*cli, "--port", str(port), "--out", str(out), *extra],
+                               capture_output=True, text=True, timeout=120)
+            assert r.returncode == 0, r.stderr
+            est = PoseEstimator(tiny_model)
+            est.fit_body(height, span)
+            ref = est.estimate_sequence(t, poses[:, 0], poses[:, 1], poses[:, 2], valid)
+            with np.load(out) as got:
+                np.testing.assert_allclose(got["joints"], ref.joints, atol=2e-5)
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=10)
