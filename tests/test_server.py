@@ -639,8 +639,11 @@ def test_workers_exit_when_the_parent_is_killed(tiny_model):
 
 
 @linux_only
-def test_workers_share_one_socket_that_no_stranger_can_bind(tiny_model):
-    proc, port = _start_cli_server(tiny_model, "--workers", "2", "--max-sessions", "2")
+def test_workers_share_one_socket_that_no_stranger_can_bind(tiny_model, tmp_path):
+    key = tmp_path / "key"
+    key.write_bytes(b"workers-get-it-on-stdin-0123\n")
+    proc, port = _start_cli_server(tiny_model, "--workers", "2", "--max-sessions", "2",
+                                   "--secret-file", str(key))
     try:
         for opt in ("SO_REUSEPORT", "SO_REUSEADDR"):
             stranger = socket.socket()
@@ -649,8 +652,10 @@ def test_workers_share_one_socket_that_no_stranger_can_bind(tiny_model):
                 stranger.bind(("127.0.0.1", port))
             stranger.close()
         seen = set()
+        with pytest.raises(ServerError):  # each worker checks the secret
+            PoseClient("127.0.0.1", port, secret=b"not-the-secret-0123456789")
         for _ in range(6):  # every connection is served by one of the workers
-            with PoseClient("127.0.0.1", port) as c:
+            with PoseClient("127.0.0.1", port, secret=b"workers-get-it-on-stdin-0123") as c:
                 c.estimate(1.0, poses_at(1))
                 seen.add(c.session_number >> 24)
         assert seen <= {0, 1}
@@ -658,7 +663,7 @@ def test_workers_share_one_socket_that_no_stranger_can_bind(tiny_model):
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
-    assert "frames 6, rejects 0" in out
+    assert "frames 6, rejects 1" in out
 
 
 def test_load_short_with_two_workers(tiny_model):

@@ -285,3 +285,29 @@ def test_attack9_max_rate_holds_a_pipelining_client_to_its_rate():
         assert [m.seq for m in got] == list(range(1, 31))
         # the handshake and the burst allowance, then max_rate: 30 frames need >= 0.28 s
         assert elapsed >= (30 + 1 - srv.RATE_BURST) / rate
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="counts descriptors in /proc")
+def test_held_many_connections_and_connect_cycles_leak_nothing():
+    def fds() -> int:
+        return len(os.listdir("/proc/self/fd"))
+
+    with running(**FAST) as s:
+        good = GoodClient(s, 90)
+        good.start()
+        time.sleep(0.05)
+        base = fds()
+        many = [socket.create_connection(s.address, timeout=5.0) for _ in range(300)]
+        for k in many:
+            k.close()
+        for _ in range(500):  # connect / disconnect cycles, some mid-handshake
+            k = socket.create_connection(s.address, timeout=5.0)
+            if _ % 2:
+                k.sendall(wire.pack_hello(1)[:30])
+            k.close()
+        good.finish()
+        deadline = time.monotonic() + 5.0
+        while len(s.conns) > 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(s.conns) == 0  # the good client has left too
+        assert fds() <= base  # every descriptor the attack cost is back
