@@ -25,9 +25,14 @@ MIN_SECRET_BYTES = 16
 
 
 def _default_model() -> Path:
-    from .run_cli import DEFAULT_MODEL
+    """The shipped model (bpg.runtime.default_model_path() where this runtime has it)."""
+    try:
+        from . import default_model_path  # type: ignore[attr-defined]
+    except ImportError:
+        from .run_cli import DEFAULT_MODEL
 
-    return DEFAULT_MODEL
+        return DEFAULT_MODEL
+    return Path(default_model_path())
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

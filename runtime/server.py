@@ -217,14 +217,20 @@ class PoseServer:
                         conn = self.conns.get(key.fd)
                         if conn is None:
                             continue
-                        if mask & selectors.EVENT_READ:
-                            self._read(conn)
-                        if mask & selectors.EVENT_WRITE and conn.fd != -1:
-                            self._flush(conn)
+                        try:
+                            if mask & selectors.EVENT_READ:
+                                self._read(conn)
+                            if mask & selectors.EVENT_WRITE and conn.fd != -1:
+                                self._flush(conn)
+                        except Exception as e:  # noqa: BLE001 - never let one client stop us
+                            self._internal_error(conn, e)
                 self._turn()
                 now = time.monotonic()
                 if now >= next_check:
-                    self._check_deadlines(now)
+                    try:
+                        self._check_deadlines(now)
+                    except Exception as e:  # noqa: BLE001
+                        self._internal_error(None, e)
                     next_check = now + tick
                 if not self._listening and now >= self._accept_resume:
                     self._resume_accept()
@@ -374,12 +380,31 @@ class PoseServer:
                 else:
                     self._handle(conn, item)
             except Exception as e:  # noqa: BLE001 - one connection's failure, not the server's
-                self.internal_errors += 1
-                self._log(f"bpg serve: internal error on {conn.peer}, closing it: "
-                          f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=4)}")
+                self._internal_error(conn, e)
+                continue
+            try:
+                self._flush(conn)
+            except Exception as e:  # noqa: BLE001
+                self._internal_error(conn, e)
+
+    def _internal_error(self, conn: Connection | None, e: Exception) -> None:
+        """A bug or resource failure while serving ``conn``: log it, drop that connection."""
+        self.internal_errors += 1
+        where = f"on {conn.peer}, closing it" if conn is not None else "in the deadline check"
+        self._log(f"bpg serve: internal error {where}: {type(e).__name__}: {e}\n"
+                  f"{traceback.format_exc(limit=4)}")
+        if conn is None or conn.fd == -1:
+            return
+        try:
+            if not conn.closing:
                 self._send_error(conn, 0, ErrorCode.INTERNAL, f"{type(e).__name__}: {e}")
-                self._begin_close(conn)
-            self._flush(conn)
+            self._try_send(conn)
+        except Exception:  # noqa: BLE001 - closing it is all that is left
+            pass
+        try:
+            self._close(conn, abort=True)
+        except Exception:  # noqa: BLE001
+            self.conns.pop(conn.fd, None)
 
     def _on_eof(self, conn: Connection) -> None:
         err = conn.reader.eof()

@@ -24,7 +24,7 @@ from _server_fakes import FakeEstimator, check_reply, connect, poses_at, running
 from bpg.bench import server_attacks as atk
 from bpg.runtime import server as srv
 from bpg.runtime import wire
-from bpg.runtime.client import PoseClient
+from bpg.runtime.client import PoseClient, ServerError
 
 FAST = dict(idle_timeout=1.0, handshake_timeout=0.4, frame_timeout=0.3)
 
@@ -311,3 +311,24 @@ def test_held_many_connections_and_connect_cycles_leak_nothing():
             time.sleep(0.05)
         assert len(s.conns) == 0  # the good client has left too
         assert fds() <= base  # every descriptor the attack cost is back
+
+
+def test_a_bug_while_serving_one_connection_closes_only_that_one():
+    logs: list[str] = []
+    with running(log=logs.append, **FAST) as s:
+        good = GoodClient(s, 30)
+        good.start()
+        with connect(s) as bad:
+            orig = s._handle_pose
+
+            def explode(conn, req):  # a bug in the server itself, for this connection only
+                if conn.session is not None and conn.session.number == bad.session_number:
+                    raise RuntimeError("simulated bug")
+                return orig(conn, req)
+
+            s._handle_pose = explode
+            with pytest.raises(ServerError) as ei:
+                bad.estimate(1.0, poses_at(1))
+            assert "simulated bug" in str(ei.value)
+        good.finish()
+    assert s.internal_errors == 1 and any("simulated bug" in m for m in logs)
