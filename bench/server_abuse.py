@@ -55,7 +55,7 @@ SCENARIOS: dict[str, tuple[str | None, dict, bool, int | None]] = {
     "session_filler_secret": ("session_filler", {"connections": 8}, True, None),
     "flood": ("flood", {"connections": 2}, False, None),
     "takeover": ("takeover", {}, False, None),
-    "descriptors": ("descriptors", {"connections": 200}, False, 48),
+    "descriptors": ("descriptors", {"connections": 200}, False, 24),
     "port_thief": ("port_thief", {}, False, None),
 }
 DESCRIPTIONS = {
@@ -70,8 +70,8 @@ DESCRIPTIONS = {
     "session_filler_secret": "8: the same against `--secret-file` (the attacker lacks it)",
     "flood": "9: 2 connections pipelining STATS and pose requests as fast as answered",
     "takeover": "10: guessed 128-bit tokens, v1 frames naming 32-bit ids, STATS",
-    "descriptors": "11: 200 held connections against a server capped at 48 descriptors "
-                   "(RLIMIT_NOFILE), so accept() fails with EMFILE",
+    "descriptors": "11: 200 held connections against a server capped at 24 descriptors "
+                   "(RLIMIT_NOFILE; it uses 12 idle), so accept() fails with EMFILE",
     "port_thief": "12: bind/listen on the server's port with SO_REUSEPORT or SO_REUSEADDR",
 }
 
@@ -221,6 +221,9 @@ def run_scenario(name: str, model: Path, workers: int, duration: float, ref_est,
                    "p99": float(np.percentile(rtt, 99)) if len(rtt) else None,
                    "max": float(rtt.max()) if len(rtt) else None},
         "server_exit_code": proc.returncode,
+        "server_counters": [ln.strip() for ln in stdout.splitlines()
+                            if "notices" in ln or "accept errors" in ln
+                            or ("rejects" in ln and "uptime" in ln)],
         "server_report_tail": stdout.strip().splitlines()[-12:],
         "server_stderr_tail": [ln for ln in stderr.strip().splitlines() if ln][-4:],
     })
@@ -278,6 +281,12 @@ def measure_memory(model: Path, sessions: int = 8) -> dict[str, Any]:
             "per_estimator_kib_own_model": separate}
 
 
+def _short(outcome: str) -> str:
+    """'served', or 'refused (CODE)' / 'failed' for the table."""
+    m = re.search(r"server (?:error|notice) (\w+)", outcome)
+    return outcome.split(":")[0] + (f" ({m.group(1)})" if m else "")
+
+
 def to_markdown(r: dict[str, Any]) -> str:
     d = r["run"]
     lines = [
@@ -295,15 +304,14 @@ def to_markdown(r: dict[str, Any]) -> str:
     if r.get("note"):
         lines += [r["note"], ""]
     lines += ["| workers | scenario | good Hz | dropped | wrong | rtt p50 / p99 / max ms | "
-              "newcomer during | server ok | goal |",
+              "newcomer during / after | server ok | goal |",
               "|---|---|---|---|---|---|---|---|---|"]
     for s in r["scenarios"]:
         rt = s["rtt_us"]
         ms = ("-" if rt["p50"] is None else
               f"{rt['p50'] / 1000:.1f} / {rt['p99'] / 1000:.1f} / {rt['max'] / 1000:.1f}")
-        newc = s.get("newcomer_during_attack", "?")
-        newc = "served" if newc == "served" else newc.split(":")[0] + (
-            " (" + newc.split("server ")[-1].split(" (")[0] + ")" if "server " in newc else "")
+        newc = " / ".join(_short(s.get(k, "?"))
+                          for k in ("newcomer_during_attack", "newcomer_after_attack"))
         ok = s["server_running_after"] and s["server_exit_code"] == 0
         lines.append(f"| {s['workers']} | {s['scenario']} | {s['achieved_hz']:.1f} | "
                      f"{s['dropped']} | {s['wrong']} | {ms} | {newc} | "
@@ -315,6 +323,11 @@ def to_markdown(r: dict[str, Any]) -> str:
         if s["attack_saw"]:
             lines.append(f"- {s['workers']} worker(s), `{s['scenario']}`: "
                          + ", ".join(f"{k} {v}" for k, v in s["attack_saw"].items()))
+    lines += ["", "What the server counted (from its shutdown report; per worker, then total):", ""]
+    for s in r["scenarios"]:
+        if s["scenario"] != "baseline" and s.get("server_counters"):
+            lines.append(f"- {s['workers']} worker(s), `{s['scenario']}`: "
+                         + "; ".join(s["server_counters"]))
     errs = [s for s in r["scenarios"] if s["errors"]]
     if errs:
         lines += ["", "Good-client errors:", ""]

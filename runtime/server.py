@@ -23,8 +23,9 @@ Fairness and bounds, per connection (the numbers are module constants or options
   connection that cannot flush its last frame is dropped after ``frame_timeout``;
 - the connection table keeps room for clients: when it is full, the oldest connection still
   in its handshake is evicted for the new one;
-- ``accept()`` failures (EMFILE, ENFILE, ENOBUFS, ...) pause accepting for ``ACCEPT_PAUSE``
-  seconds; the loop never exits on load. An exception while handling one frame closes that
+- ``accept()`` failures: out of descriptors (EMFILE, ENFILE), the oldest connection still in
+  its handshake is closed to free one; otherwise (none such, ENOBUFS, ...) accepting pauses
+  for ``ACCEPT_PAUSE`` seconds; the loop never exits on load. An exception while handling one frame closes that
   connection only.
 
 Sessions (``server_sessions``) are named by a 128-bit token issued in WELCOME; a reconnect
@@ -265,6 +266,11 @@ class PoseServer:
             except ConnectionAbortedError:  # the peer gave up while queued
                 continue
             except OSError as e:  # EMFILE, ENFILE, ENOBUFS, ...: wait, never exit
+                if e.errno in (errno.EMFILE, errno.ENFILE) and self._evict_pending(
+                        "evicted: the server ran out of descriptors for new connections"):
+                    self._note_accept_error(e, "closed the oldest connection still in its "
+                                               "handshake to free a descriptor")
+                    continue  # a descriptor is free again: accept goes on
                 self._pause_accept(e)
                 return
             try:
@@ -276,24 +282,39 @@ class PoseServer:
                 continue
             self._admit(sock, peer)
 
-    def _pause_accept(self, e: OSError) -> None:
+    def _note_accept_error(self, e: OSError, action: str) -> None:
         self.accept_errors += 1
         now = time.monotonic()
+        if now - self._last_accept_log > 5.0:  # at most one line every 5 s
+            self._last_accept_log = now
+            kind = "out of resources" if e.errno in _RESOURCE_ERRNOS else "failed"
+            self._log(f"bpg serve: accept() {kind} ({e}); {action} ({self.accept_errors} "
+                      "such errors so far); connected clients are still served")
+
+    def _pause_accept(self, e: OSError) -> None:
         if self._listening:
             self._sel.unregister(self._listener)
             self._listening = False
-        self._accept_resume = now + ACCEPT_PAUSE
-        if now - self._last_accept_log > 5.0:
-            self._last_accept_log = now
-            kind = "out of resources" if e.errno in _RESOURCE_ERRNOS else "failed"
-            self._log(f"bpg serve: accept() {kind} ({e}); pausing new connections for "
-                      f"{ACCEPT_PAUSE:g} s ({self.accept_errors} such errors so far); "
-                      "connected clients are still served")
+        self._accept_resume = time.monotonic() + ACCEPT_PAUSE
+        self._note_accept_error(e, f"pausing new connections for {ACCEPT_PAUSE:g} s")
 
     def _resume_accept(self) -> None:
         if self._listener is not None and not self._listening:
             self._sel.register(self._listener, selectors.EVENT_READ, "listen")
             self._listening = True
+
+    def _evict_pending(self, reason: str) -> bool:
+        """Close the oldest connection still in its handshake (reset, so its descriptor is
+        free at once); False when there is none."""
+        pending = [c for c in self.conns.values() if not c.closing and c.state != READY]
+        if not pending:
+            return False
+        victim = min(pending, key=lambda c: c.accepted)
+        self._count_notice(NoticeCode.EVICTED)
+        victim.out += wire.pack_notice(0, NoticeCode.EVICTED, reason)
+        self._try_send(victim)
+        self._close(victim, abort=not victim.out)
+        return True
 
     def _admit(self, sock: socket.socket, peer: Any) -> None:
         now = time.monotonic()
@@ -301,12 +322,9 @@ class PoseServer:
         conn = Connection(sock, peer_s, now, credit=RATE_BURST, credit_t=now)
         live = [c for c in self.conns.values() if not c.closing]
         if len(live) >= self.max_connections:
-            pending = [c for c in live if c.state != READY]
-            if pending:  # make room: the oldest connection still in its handshake goes
-                victim = min(pending, key=lambda c: c.accepted)
-                self._notice(victim, NoticeCode.EVICTED,
-                             "evicted for a newer connection: the server is full of "
-                             "connections that have not finished their handshake")
+            if self._evict_pending("evicted for a newer connection: the server is full of "
+                                   "connections that have not finished their handshake"):
+                pass  # room made: the oldest connection still in its handshake went
             else:
                 full = wire.pack_notice(0, NoticeCode.SERVER_FULL,
                                         f"server has {self.max_connections} connections")
