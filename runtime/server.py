@@ -25,8 +25,8 @@ Fairness and bounds, per connection (the numbers are module constants or options
   in its handshake is evicted for the new one;
 - ``accept()`` failures: out of descriptors (EMFILE, ENFILE), the oldest connection still in
   its handshake is closed to free one; otherwise (none such, ENOBUFS, ...) accepting pauses
-  for ``ACCEPT_PAUSE`` seconds; the loop never exits on load. An exception while handling one frame closes that
-  connection only.
+  for ``ACCEPT_PAUSE`` seconds; the loop never exits on load. An exception while handling
+  one frame closes that connection only.
 
 Sessions (``server_sessions``) are named by a 128-bit token issued in WELCOME; a reconnect
 that presents it resumes the stream, and nothing else can. With a shared secret every
@@ -748,8 +748,10 @@ class PoseServer:
                 self._notice(conn, NoticeCode.HANDSHAKE_TIMEOUT,
                              f"no handshake within {self.handshake_timeout:g} s")
                 continue
-            if (conn.frame_started is not None and conn.events & selectors.EVENT_READ
+            if (conn.frame_started is not None and conn.fd not in self._ready
+                    and conn.events & selectors.EVENT_READ
                     and now - conn.frame_started > self.frame_timeout):
+                # waiting for the rest of a frame from the client (not for its turn)
                 self._notice(conn, NoticeCode.FRAME_TIMEOUT, f"a frame took more than "
                              f"{self.frame_timeout:g} s to arrive")
                 continue
