@@ -181,7 +181,7 @@ def test_invalid_input_and_timestamp_errors_keep_the_session():
 
 
 def test_tokens_resume_move_and_limit():
-    with running(max_sessions=2, idle_timeout=0.8) as s:
+    with running(max_sessions=2, idle_timeout=1.5) as s:
         a, b = connect(s), connect(s)
         for i in (1, 2, 3):
             a.estimate(float(i), poses_at(i))
@@ -204,7 +204,7 @@ def test_tokens_resume_move_and_limit():
             assert a4.resumed
             check_reply(a4.estimate(1.0, poses_at(1)), 1.0, poses_at(1), 1)
         b.close()
-        time.sleep(1.5)  # both detached sessions expire
+        time.sleep(2.0)  # both detached sessions expire
         with connect(s, token=a.token) as a5, connect(s) as c:
             assert not a5.resumed and a5.token != a.token  # unknown token: a new session
             check_reply(a5.estimate(1.0, poses_at(1)), 1.0, poses_at(1), 1)
