@@ -9,7 +9,7 @@ import socket
 import sys
 from pathlib import Path
 
-from . import wire
+from . import default_model_path, wire
 from .server import CLOSING_EXTRA, PoseServer, bind_listener, is_loopback
 from .server_sessions import shared_model_factory
 from .server_workers import (
@@ -24,21 +24,10 @@ DEFAULT_PORT = wire.DEFAULT_PORT
 MIN_SECRET_BYTES = 16
 
 
-def _default_model() -> Path:
-    """The shipped model (bpg.runtime.default_model_path() where this runtime has it)."""
-    try:
-        from . import default_model_path  # type: ignore[attr-defined]
-    except ImportError:
-        from .run_cli import DEFAULT_MODEL
-
-        return DEFAULT_MODEL
-    return Path(default_model_path())
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", type=Path, default=None,
-                        help="ONNX model (default: the shipped model, runtime/assets/"
-                             "bpg_edge.onnx inside the installed package)")
+    parser.add_argument("--model", default=str(default_model_path()),
+                        help="ONNX model (default: the shipped model, "
+                             "bpg.runtime.default_model_path())")
     parser.add_argument("--host", default="127.0.0.1",
                         help="address to bind (default loopback; any other address needs a "
                              "shared secret)")
@@ -127,6 +116,16 @@ def _raise_fd_limit(needed: int) -> None:
                   "(accept pauses) and connected clients are still served", file=sys.stderr)
 
 
+def _secret_note(args: argparse.Namespace, secret: bytes | None) -> None:
+    """One line about the secret, printed once the server can start (not before an error)."""
+    if secret is None:
+        print("bpg serve: note: no shared secret: any process on this machine can connect "
+              "(use --secret-file to require one)", file=sys.stderr, flush=True)
+    elif args.secret is not None:
+        print("bpg serve: note: --secret is visible to other local users in the process "
+              "list; --secret-file is not", file=sys.stderr, flush=True)
+
+
 def _check_args(args: argparse.Namespace) -> str | None:
     if args.max_sessions < 1 or not 0 <= args.port <= 65535:
         return "need --max-sessions >= 1 and 0 <= --port <= 65535"
@@ -144,8 +143,6 @@ def _check_args(args: argparse.Namespace) -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.model is None:
-        args.model = _default_model()
     problem = _check_args(args)
     if problem:
         return _err(problem)
@@ -164,12 +161,6 @@ def run(args: argparse.Namespace) -> int:
             return _err(f"--host {args.host} is not loopback: anyone who can reach it could "
                         "stream poses and use the server; give every client a shared secret "
                         "with --secret-file FILE (or --secret)")
-        if secret is None:
-            print("bpg serve: note: no shared secret: any process on this machine can connect "
-                  "(use --secret-file to require one)", file=sys.stderr, flush=True)
-        elif args.secret is not None:
-            print("bpg serve: note: --secret is visible to other local users in the process "
-                  "list; --secret-file is not", file=sys.stderr, flush=True)
         if args.workers > 1 and not sys.platform.startswith("linux"):
             return _err("--workers > 1 needs Linux")
     _raise_fd_limit(2 * args.max_sessions + 2 + CLOSING_EXTRA + 64)
@@ -182,6 +173,7 @@ def run(args: argparse.Namespace) -> int:
             if not Path(args.model).is_file():
                 listener.close()
                 return _err(f"cannot load model {args.model}: no such file")
+            _secret_note(args, secret)
             return run_workers(args, listener, secret)
     else:
         listener = socket.socket(fileno=args.listen_fd)
@@ -201,6 +193,8 @@ def run(args: argparse.Namespace) -> int:
                         max_rate=args.max_rate or None,
                         first_session_number=((args.worker_index or 0) << 24) + 1)
     host, port = server.start()
+    if not worker:
+        _secret_note(args, secret)
     body = (f", body {args.height:g} m" + (f" / arm span {args.arm_span:g} m"
                                            if args.arm_span else "")
             if args.height is not None else "")

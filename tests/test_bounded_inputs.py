@@ -70,10 +70,10 @@ def test_default_model_path_is_the_shipped_model():
 def test_serve_model_defaults_to_shipped():
     import argparse
 
-    from bpg.runtime import server
+    from bpg.runtime import serve_cli
 
     ap = argparse.ArgumentParser()
-    server.add_arguments(ap)
+    serve_cli.add_arguments(ap)
     assert ap.parse_args([]).model == str(default_model_path())
 
 
