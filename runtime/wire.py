@@ -55,8 +55,8 @@ AUTH_CONTEXT = b"bpg-wire-v2 auth\0"
 CONVENTIONS = ("bpg", "openxr", "unity")
 #: Frames of one session must be at least this far apart (seconds); bounds the history.
 MIN_FRAME_INTERVAL = 1e-4
-#: |timestamp| above this is refused (about 317 years: epoch seconds still fit).
-MAX_TIMESTAMP = 1e10
+#: |timestamp| above this is refused (Unix-time seconds fit), as the estimator does.
+MAX_TIMESTAMP = 1e11  # = bpg.runtime.estimator.MAX_TIMESTAMP (a test checks)
 
 #: Bits of a pose request's ``valid_mask``.
 VALID_HEAD, VALID_LEFT, VALID_RIGHT = 1, 2, 4

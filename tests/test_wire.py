@@ -270,3 +270,9 @@ def test_frame_reader_fuzz_chunking_invariant_and_bounded():
         assert got == whole
 
     check()
+
+
+def test_wire_timestamp_range_is_the_estimators():
+    from bpg.runtime import estimator
+
+    assert wire.MAX_TIMESTAMP == estimator.MAX_TIMESTAMP
