@@ -70,6 +70,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     # Internal: set by the parent of --workers N on each worker it starts.
     parser.add_argument("--worker-index", type=int, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--listen-fd", type=int, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--handoff-fds", default=None, help=argparse.SUPPRESS)
 
 
 def _err(msg: str) -> int:
@@ -147,6 +148,7 @@ def run(args: argparse.Namespace) -> int:
     if problem:
         return _err(problem)
     worker = args.worker_index is not None
+    handoff = None
     early: list[int] = []  # a worker's SIGTERM before its loop runs: stop once it does
     if worker:
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -177,6 +179,9 @@ def run(args: argparse.Namespace) -> int:
             return run_workers(args, listener, secret)
     else:
         listener = socket.socket(fileno=args.listen_fd)
+        if args.handoff_fds:  # our inbox, then every worker's inbox by index
+            fds = [int(f) for f in args.handoff_fds.split(",")]
+            handoff = (socket.socket(fileno=fds[0]), [socket.socket(fileno=f) for f in fds[1:]])
     try:  # connections arriving meanwhile wait in the listen backlog
         factory = shared_model_factory(args.model, args.threads, args.convention,
                                        args.height, args.arm_span)
@@ -190,7 +195,8 @@ def run(args: argparse.Namespace) -> int:
                         handshake_timeout=args.handshake_timeout,
                         frame_timeout=args.frame_timeout, convention=args.convention,
                         secret=secret, listener=listener,
-                        max_rate=args.max_rate or None,
+                        max_rate=args.max_rate or None, worker=args.worker_index,
+                        handoff=handoff,
                         first_session_number=((args.worker_index or 0) << 24) + 1)
     host, port = server.start()
     if not worker:

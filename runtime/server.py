@@ -35,9 +35,11 @@ connection proves it knows the secret (HMAC challenge) before it gets a session.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import hmac
 import math
+import os
 import secrets
 import selectors
 import socket
@@ -103,6 +105,7 @@ class Connection:
     rejects: int = 0
     credit: float = 0.0  # frames this connection may send now (token bucket, max_rate)
     credit_t: float = 0.0
+    handed: bool = False  # passed to us by another worker (never passed on again)
 
     @property
     def fd(self) -> int:
@@ -119,7 +122,9 @@ class PoseServer:
                  frame_timeout: float = 2.0, max_connections: int | None = None,
                  convention: str = "bpg", secret: bytes | None = None,
                  listener: socket.socket | None = None, first_session_number: int = 1,
-                 max_rate: float | None = None, log=None) -> None:
+                 max_rate: float | None = None, worker: int | None = None,
+                 handoff: tuple[socket.socket, list[socket.socket]] | None = None,
+                 log=None) -> None:
         for name, v in (("idle_timeout", idle_timeout), ("handshake_timeout", handshake_timeout),
                         ("frame_timeout", frame_timeout)):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -132,7 +137,13 @@ class PoseServer:
             raise ValueError(f"max_rate must be a finite number > 0 or None, got {max_rate!r}")
         self.max_rate = max_rate  # frames per second per connection (None: unlimited)
         self._ready_at = 0.0
-        self.table = SessionTable(factory, max_sessions, first_session_number)
+        self.table = SessionTable(factory, max_sessions, first_session_number,
+                                  worker if handoff is not None else None)
+        # --workers: our inbox of handed-over connections, and every worker's inbox (by index)
+        self.worker = worker
+        self._inbox, self._outboxes = handoff if handoff is not None else (None, [])
+        self.handoffs_sent = 0
+        self.handoffs_received = 0
         self.convention = convention
         self.host, self.port = host, port
         self.max_sessions = max_sessions
@@ -185,6 +196,11 @@ class PoseServer:
         self._listening = True
         self._wake_r.setblocking(False)
         self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
+        if self._inbox is not None:
+            self._inbox.setblocking(False)
+            for box in self._outboxes:
+                box.setblocking(False)
+            self._sel.register(self._inbox, selectors.EVENT_READ, "handoff")
         return self.address
 
     def stop(self) -> None:
@@ -209,6 +225,8 @@ class PoseServer:
                 for key, mask in self._sel.select(timeout=timeout):
                     if key.data == "listen":
                         self._accept_some()
+                    elif key.data == "handoff":
+                        self._adopt_handoffs()
                     elif key.data == "wake":
                         try:
                             self._wake_r.recv(64)
@@ -316,10 +334,58 @@ class PoseServer:
         self._close(victim, abort=not victim.out)
         return True
 
-    def _admit(self, sock: socket.socket, peer: Any) -> None:
+    def _adopt_handoffs(self) -> None:
+        """Connections another worker passed us (their HELLO names a session of ours)."""
+        assert self._inbox is not None
+        for _ in range(ACCEPT_BATCH):
+            try:
+                data, fds, _, _ = socket.recv_fds(self._inbox, IN_LIMIT + 1024, 1)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as e:
+                self._log(f"bpg serve: handoff receive failed: {e}")
+                return
+            if not fds:
+                continue
+            try:
+                sock = socket.socket(fileno=fds[0])
+                sock.setblocking(False)
+                peer = sock.getpeername()
+            except OSError:
+                for fd in fds:
+                    with contextlib.suppress(OSError):
+                        os.close(fd)
+                continue
+            self.handoffs_received += 1
+            conn = self._admit(sock, peer, handed=True)
+            if conn is not None and not conn.closing:
+                conn.reader.push(data)
+                self._ready[conn.fd] = conn
+
+    def _hand_off(self, conn: Connection, hello: wire.Hello) -> bool:
+        """Pass ``conn`` (with its HELLO and what follows it) to the worker the token names;
+        False when it cannot be (then this worker treats the token as unknown)."""
+        k = hello.token[0]
+        if conn.handed or k == self.worker or k >= len(self._outboxes):
+            return False
+        data = wire.pack_hello(hello.seq, hello.token, hello.hello_flags) + conn.reader.rest()
+        try:
+            socket.send_fds(self._outboxes[k], [data], [conn.fd])
+        except OSError:  # that worker is gone or its inbox is full
+            return False
+        self.handoffs_sent += 1
+        self.conns.pop(conn.fd, None)  # our copy of the descriptor goes; the peer's stays
+        self._ready.pop(conn.fd, None)
+        if conn.events:
+            self._sel.unregister(conn.sock)
+            conn.events = 0
+        conn.sock.close()
+        return True
+
+    def _admit(self, sock: socket.socket, peer: Any, handed: bool = False) -> Connection | None:
         now = time.monotonic()
         peer_s = f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) else str(peer)
-        conn = Connection(sock, peer_s, now, credit=RATE_BURST, credit_t=now)
+        conn = Connection(sock, peer_s, now, credit=RATE_BURST, credit_t=now, handed=handed)
         live = [c for c in self.conns.values() if not c.closing]
         if len(live) >= self.max_connections:
             if self._evict_pending("evicted for a newer connection: the server is full of "
@@ -331,7 +397,7 @@ class PoseServer:
                 self._count_notice(NoticeCode.SERVER_FULL)
                 if len(self.conns) >= self.max_connections + CLOSING_EXTRA:
                     sock.close()  # too many already closing: no courtesy frame
-                    return
+                    return None
                 conn.out += full
                 conn.closing = True
                 conn.close_deadline = now + self.frame_timeout
@@ -340,6 +406,7 @@ class PoseServer:
         self._sel.register(sock, conn.events, "conn")
         if conn.closing:
             self._flush(conn)
+        return conn
 
     # --- reading, turns, writing ----------------------------------------------------------
 
@@ -594,6 +661,9 @@ class PoseServer:
             self._reject(conn, WireError(ErrorCode.INVALID_INPUT, wire._unknown_bits(
                 "hello_flags", msg.hello_flags, wire.HELLO_FLAGS_KNOWN), **ids))
             return
+        if (msg.token != NO_TOKEN and self._outboxes and self.table.get(msg.token) is None
+                and self._hand_off(conn, msg)):
+            return  # the worker holding the session answers (and challenges) it
         if self.secret is None:
             self._welcome(conn, msg, msg.seq)
             return
@@ -782,7 +852,9 @@ class PoseServer:
         t = self.total_latency.stats()
         extra = {k: v for k, v in (("notices", self.notice_codes),
                                    ("accept errors", self.accept_errors),
-                                   ("internal errors", self.internal_errors)) if v}
+                                   ("internal errors", self.internal_errors),
+                                   ("connections handed to other workers", self.handoffs_sent),
+                                   ("from other workers", self.handoffs_received)) if v}
         lines = [
             f"bpg serve: uptime {time.monotonic() - self.started:.1f} s, "
             f"frames {self.total_frames}, rejects {self.total_rejects}"

@@ -44,10 +44,14 @@ class Estimator(Protocol):
 EstimatorFactory = Callable[[], Estimator]
 
 
-def new_token() -> bytes:
-    """A fresh 128-bit session token (never all zero, which means "no token")."""
+def new_token(worker: int | None = None) -> bytes:
+    """A fresh 128-bit session token (never all zero, which means "no token"). With several
+    workers its first byte names the worker holding the session (120 random bits remain), so
+    a resume reaching another worker can be handed to the right one."""
     while True:
         t = secrets.token_bytes(wire.TOKEN_SIZE)
+        if worker is not None:
+            t = bytes([worker]) + t[1:]
         if t != NO_TOKEN:
             return t
 
@@ -72,7 +76,8 @@ class Session:
 class SessionTable:
     """At most ``max_sessions`` sessions by token; ended ones kept briefly for the report."""
 
-    def __init__(self, factory: EstimatorFactory, max_sessions: int, first_number: int = 1):
+    def __init__(self, factory: EstimatorFactory, max_sessions: int, first_number: int = 1,
+                 worker: int | None = None):
         if max_sessions < 1:
             raise ValueError("max_sessions must be >= 1")
         self.factory = factory
@@ -80,6 +85,7 @@ class SessionTable:
         self._by_token: dict[bytes, Session] = {}
         self.finished: deque[Session] = deque(maxlen=FINISHED_KEPT)
         self._next_number = first_number
+        self.worker = worker
 
     def __len__(self) -> int:
         return len(self._by_token)
@@ -99,7 +105,7 @@ class SessionTable:
     def create(self, now: float) -> Session:
         """A new session; the caller checks the limit first. Raises what the factory raises."""
         est = self.factory()
-        s = Session(self._next_number & 0xFFFFFFFF or 1, new_token(), est, now, now)
+        s = Session(self._next_number & 0xFFFFFFFF or 1, new_token(self.worker), est, now, now)
         self._next_number += 1
         self._by_token[s.token] = s
         return s

@@ -5,7 +5,9 @@ The parent binds and listens once, then starts N workers (``python -m bpg.runtim
 ``SO_REUSEPORT``, so no other process (of any user) can bind the port and take a share of
 the connections. Whichever idle worker accepts first gets a new connection, so a busy worker
 takes fewer. Each worker is a complete single-process server (its own loop, sessions,
-limits, metrics); a session lives in the worker that created it.
+limits, metrics); a session lives in the worker that created it, and a connection resuming a
+session of another worker is passed to that worker (``handoff_pairs``: one Unix datagram
+socket per worker, file descriptors sent with SCM_RIGHTS).
 
 The parent holds no connection: it hands each worker the shared secret on its stdin (never
 on a command line, which other users can read), prints one ``listening on`` line once all of
@@ -98,7 +100,14 @@ class _Worker:
                 and not ln.startswith(WORKER_METRICS)]
 
 
-def _worker_command(args: argparse.Namespace, fd: int, index: int) -> list[str]:
+def handoff_pairs(n: int) -> list[tuple[socket.socket, socket.socket]]:
+    """One datagram socket pair per worker: worker k reads its inbox (pair k's first end);
+    every worker sends connections to worker j on pair j's second end (SCM_RIGHTS)."""
+    return [socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM) for _ in range(n)]
+
+
+def _worker_command(args: argparse.Namespace, fd: int, index: int,
+                    handoff: list[int] | None = None) -> list[str]:
     cmd = [sys.executable, "-m", f"{__package__ or 'bpg.runtime'}.cli", "serve",
            "--model", str(args.model), "--host", args.host, "--port", "0",
            "--max-sessions", str(args.max_sessions), "--idle-timeout", repr(args.idle_timeout),
@@ -106,6 +115,8 @@ def _worker_command(args: argparse.Namespace, fd: int, index: int) -> list[str]:
            "--frame-timeout", repr(args.frame_timeout), "--max-rate", repr(args.max_rate),
            "--threads", str(args.threads), "--convention", args.convention,
            "--worker-index", str(index), "--listen-fd", str(fd)]
+    if handoff:
+        cmd += ["--handoff-fds", ",".join(str(f) for f in handoff)]
     if args.height is not None:
         cmd += ["--height", repr(args.height)]
     if args.arm_span is not None:
@@ -150,13 +161,19 @@ def run_workers(args: argparse.Namespace, listener: socket.socket,
     started = time.monotonic()
     workers: list[_Worker] = []
     rc = 0
+    pairs = handoff_pairs(n)
+    outboxes = [b.fileno() for _, b in pairs]
     try:
         for k in range(n):
+            handoff = [pairs[k][0].fileno(), *outboxes]
+            for f in handoff:
+                os.set_inheritable(f, True)
             # Own session: a terminal's Ctrl-C reaches the parent only, which forwards it as
             # SIGTERM; stdin carries the secret, then its EOF tells the worker the parent left.
-            proc = subprocess.Popen(_worker_command(args, fd, k), stdin=subprocess.PIPE,
+            proc = subprocess.Popen(_worker_command(args, fd, k, handoff), stdin=subprocess.PIPE,
                                     stdout=subprocess.PIPE, text=True, start_new_session=True,
-                                    pass_fds=(fd,), env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                                    pass_fds=(fd, *handoff),
+                                    env={**os.environ, "PYTHONUNBUFFERED": "1"})
             assert proc.stdin is not None
             proc.stdin.write((secret.hex() if secret else "") + "\n")
             proc.stdin.flush()
@@ -178,6 +195,9 @@ def run_workers(args: argparse.Namespace, listener: socket.socket,
                 rc = 2
                 break
         listener.close()  # the workers hold it; once they are gone the port is free
+        for a, b in pairs:  # and their handoff sockets
+            a.close()
+            b.close()
         if rc == 0 and not stop.is_set():
             print(f"bpg serve: listening on {host}:{port} (wire v{wire.VERSION}, convention "
                   f"{args.convention}, {n} workers accepting on one socket, max sessions "
@@ -198,6 +218,9 @@ def run_workers(args: argparse.Namespace, listener: socket.socket,
                     break
     finally:
         listener.close()
+        for a, b in pairs:
+            a.close()
+            b.close()
         for w in workers:  # forward the stop (SIGTERM: each worker's clean shutdown)
             if w.proc.poll() is None:
                 w.proc.send_signal(signal.SIGTERM)

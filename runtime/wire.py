@@ -648,6 +648,10 @@ class FrameReader:
         self._pos += h.length
         return decode(frame)
 
+    def rest(self) -> bytes:
+        """The bytes held and not yet returned (to hand a connection on)."""
+        return bytes(self._buf[self._pos:])
+
     def feed(self, data: bytes) -> Iterator[Message | WireError]:
         self.push(data)
         while (item := self.pop()) is not None:

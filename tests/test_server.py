@@ -716,3 +716,29 @@ def test_cli_body_fit_default_and_per_client(tmp_path, tiny_model):
     finally:
         proc.terminate()
         proc.communicate(timeout=10)
+
+
+@linux_only
+def test_workers_resume_a_session_whichever_worker_accepts(tiny_model, tmp_path):
+    key = tmp_path / "key"
+    key.write_bytes(b"handoff-test-secret-0123456789")
+    secret = b"handoff-test-secret-0123456789"
+    proc, port = _start_cli_server(tiny_model, "--workers", "2", "--max-sessions", "2",
+                                   "--secret-file", str(key))
+    try:
+        with PoseClient("127.0.0.1", port, secret=secret) as c:
+            token, number = c.token, c.session_number
+            c.estimate(1.0, poses_at(1))
+        assert token[0] == number >> 24  # the token names the worker holding the session
+        for k in range(2, 14):  # new connections; either worker may accept each
+            with PoseClient("127.0.0.1", port, token=token, secret=secret) as c:
+                assert c.resumed and c.token == token and c.session_number == number
+                c.estimate(float(k), poses_at(k))
+                assert c.stats().session_frames == k  # one stream, never restarted
+        with pytest.raises(ServerError):  # a handed-over connection still proves the secret
+            PoseClient("127.0.0.1", port, token=token, secret=b"wrong-wrong-wrong-wrong")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    assert "frames 13, rejects" in out
