@@ -25,6 +25,7 @@ import hashlib
 import json
 import os
 import re
+import shlex
 import signal
 import subprocess
 import sys
@@ -375,7 +376,9 @@ def run(args: argparse.Namespace) -> int:
         print("bpg bench server-abuse: --workers is a comma list of integers", file=sys.stderr)
         return 2
     model = Path(args.model) if args.model else REAL_MODEL
-    run_desc = env.describe_run()
+    run_desc = env.describe_run(
+        "bpg bench server-abuse " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+        if Path(sys.argv[0]).name == "bpg" else " ".join(shlex.quote(a) for a in sys.argv))
     result: dict[str, Any] = {
         "run": run_desc, "duration_s": args.duration, "note": args.note,
         "model": {"path": str(model), "sha256": hashlib.sha256(model.read_bytes()).hexdigest()},
