@@ -377,7 +377,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     model = Path(args.model) if args.model else REAL_MODEL
     run_desc = env.describe_run(
-        "bpg bench server-abuse " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+        "bpg " + " ".join(shlex.quote(a) for a in sys.argv[1:])
         if Path(sys.argv[0]).name == "bpg" else " ".join(shlex.quote(a) for a in sys.argv))
     result: dict[str, Any] = {
         "run": run_desc, "duration_s": args.duration, "note": args.note,
