@@ -134,5 +134,6 @@ if [[ $STAGE == all || $STAGE == bench ]]; then
   $B bench tracking-loss
   $B bench install-size
   python -m bpg.bench.server_load
+  $B bench server-abuse --duration 8 --workers 1,2
   $B bench train-throughput
 fi
