@@ -4,22 +4,23 @@ A session is one estimator state (window, tracking, body fit) named by a random 
 that the server issues in WELCOME. Only a connection that presents the token can resume the
 session; a number (not secret, unique within the server) names it in logs and headers.
 
-Every session's estimator is a copy of one template :class:`PoseEstimator` that shares the
-template's onnxruntime session (the model's weights and arena), so a session costs the
-estimator's own state (tens of KiB), not a model load (about 7 MiB and 30-90 ms each for the
-shipped model). The loop is single-threaded, so the shared onnxruntime session is never run
-from two threads at once.
+Every session's estimator is a PoseEstimator built around one template's onnxruntime
+session (the model's weights and arena), so a session costs the estimator's own state (tens
+of KiB), not a model load (about 7 MiB and 30-90 ms each for the shipped model). The loop is
+single-threaded, so the shared onnxruntime session is never run from two threads at once.
 """
 
 from __future__ import annotations
 
-import copy
 import secrets
+import threading
 from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
+
+import numpy as np
 
 from . import wire
 from .quantiles import LatencyHistogram
@@ -118,25 +119,48 @@ class SessionTable:
             self.finished.append(s)
 
 
+_PATCH_LOCK = threading.Lock()
+
+
 def shared_model_factory(model: str | Path, threads: int = 1, convention: str = "bpg",
                          height_m: float | None = None,
                          arm_span_m: float | None = None) -> EstimatorFactory:
     """A factory of PoseEstimators that all share one loaded model.
 
     The template is built (and, with ``height_m``, fitted to that body) now, so a bad model
-    or body fails at startup with its typed error; each call returns a deep copy of the
-    template's state whose onnxruntime session is the template's own object.
+    or body fails at startup with its typed error. Each call builds a new PoseEstimator the
+    ordinary way, except that its model load returns the template's onnxruntime session and
+    metadata (the estimator's own buffers, bindings and state are its own), then gives it the
+    template's rest skeleton.
     """
-    from .estimator import PoseEstimator
+    from . import estimator as est_mod
 
-    template = PoseEstimator(model, threads=threads, convention=convention)
+    template = est_mod.PoseEstimator(model, threads=threads, convention=convention)
     if height_m is not None:
-        template.fit_body(height_m, arm_span_m)  # type: ignore[attr-defined]
+        template.fit_body(height_m, arm_span_m)
     template.reset()
-    shared = template._session  # the one object the copies must not duplicate
+    shared, meta = template._session, template.metadata
+    path = template.model_path
+    fitted = not np.array_equal(template.rest_offsets, np.asarray(meta.rest_offsets))
 
     def make() -> Estimator:
-        return copy.deepcopy(template, {id(shared): shared})
+        with _PATCH_LOCK:
+            original = est_mod._load_session
+            me = threading.get_ident()
+
+            def load(p, *a, **kw):  # only this call, in this thread, gets the shared model
+                if threading.get_ident() == me and Path(p) == path:
+                    return shared, meta
+                return original(p, *a, **kw)
+
+            est_mod._load_session = load
+            try:
+                est = est_mod.PoseEstimator(path, threads=threads, convention=convention)
+            finally:
+                est_mod._load_session = original
+        if fitted:
+            est.set_rest_offsets(template.rest_offsets)
+        return est
 
     make.template = template  # type: ignore[attr-defined]
     return make

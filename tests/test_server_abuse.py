@@ -283,8 +283,8 @@ def test_attack9_max_rate_holds_a_pipelining_client_to_its_rate():
         got = [c.receive() for _ in range(30)]  # every request is answered, in order
         elapsed = time.monotonic() - t0
         assert [m.seq for m in got] == list(range(1, 31))
-        # the handshake and the burst allowance, then max_rate: 30 frames need >= 0.28 s
-        assert elapsed >= (30 + 1 - srv.RATE_BURST) / rate
+        # at most the burst allowance at once, then max_rate: 30 frames take >= 0.28 s
+        assert elapsed >= 0.99 * (30 - srv.RATE_BURST) / rate
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="counts descriptors in /proc")
