@@ -27,6 +27,7 @@ variant() {  # name -> "config flags..."
     edge-hs-noaux-jh2) echo "edge $D" ;;
     edge-hs-noaux-jh2-nl-skip) echo "edge $D --set non_local=true --set frame_skip=true" ;;
     edge-hs-noaux-jh2-c36d96) echo "edge $D --set channels=36 --set node_dim=96" ;;
+    edge-h-noaux) echo "edge --set canonical_heading=true --set aux_head=false" ;;
     edge-hs-noaux-nl-skip) echo "edge $B --set non_local=true --set frame_skip=true" ;;
     edge-hs-noaux-c36d96) echo "edge $B --set channels=36 --set node_dim=96" ;;
     edge-hs-noaux-jh2-lowdrop) echo "edge $D --set dropout=0.05 --set sci_dropout=0.0" ;;
@@ -40,7 +41,7 @@ variant() {  # name -> "config flags..."
     *) return 1 ;;
   esac
 }
-ALL=(edge edge-hs edge-hs-noaux edge-hs-noaux-jh2 edge-hs-noaux-jh2-nl-skip
+ALL=(edge edge-hs edge-hs-noaux edge-h-noaux edge-hs-noaux-jh2 edge-hs-noaux-jh2-nl-skip
      edge-hs-noaux-jh2-c36d96 edge-hs-noaux-jh2-lowdrop edge-hs-noaux-nl-skip
      edge-hs-noaux-c36d96 edge-hs-noaux-bal edge-hs-noaux-aug
      edge-hs-noaux-bal-aug edge-hs-noaux-bal-cmu edge-hs-noaux-bal-aug-cmu avatarposer

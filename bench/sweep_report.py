@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from bpg.runtime.io_utils import atomic_write_text
 
-GROUPS = ("all", "dataset-1", "dataset-2", "unseen_content")
+GROUPS = ("all", "dataset-1", "dataset-2", "unseen_content", "cmu")
 METRICS = (("mpjpe", "MPJPE [cm]"), ("lower_pe", "lower PE [cm]"),
            ("mpjre_geodesic", "MPJRE [deg]"))
 _SEED = re.compile(r"^(?P<variant>.+)-s(?P<seed>\d+)$")
