@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from bpg.runtime import default_model_path
 from bpg.runtime.features import DEFAULT_WINDOW, FEATURE_DIM
-from bpg.runtime.skeleton import NUM_JOINTS, PARENTS
+from bpg.runtime.skeleton import NUM_JOINTS
 
 log = logging.getLogger("bpg.bench")
 
@@ -37,24 +37,12 @@ MODEL_NAMES = ("edge", "edge-int8", "edge-nolean", "paper", "avatarposer", "ship
 SHIPPED_FP32 = default_model_path()
 SHIPPED_INT8 = SHIPPED_FP32.with_name("bpg_edge_int8.onnx")
 
-#: An approximate SMPL-like rest skeleton (metres; child relative to parent), used as the FK
-#: skeleton of random-weight models. Values are round numbers of adult proportions.
-_REST_POSITIONS = np.array([
-    [0.00, 0.93, 0.00], [0.07, 0.85, 0.00], [-0.07, 0.85, 0.00], [0.00, 1.04, -0.01],
-    [0.09, 0.47, 0.00], [-0.09, 0.47, 0.00], [0.00, 1.17, 0.00], [0.08, 0.07, -0.02],
-    [-0.08, 0.07, -0.02], [0.00, 1.23, 0.02], [0.09, 0.02, 0.10], [-0.09, 0.02, 0.10],
-    [0.00, 1.44, 0.00], [0.07, 1.36, 0.00], [-0.07, 1.36, 0.00], [0.00, 1.58, 0.03],
-    [0.17, 1.39, -0.01], [-0.17, 1.39, -0.01], [0.43, 1.38, -0.03], [-0.43, 1.38, -0.03],
-    [0.69, 1.39, -0.02], [-0.69, 1.39, -0.02],
-])
-
-
 def default_rest_offsets() -> np.ndarray:
-    """(22, 3) offsets of :data:`_REST_POSITIONS`; offsets[0] is zero (pelvis at root)."""
-    off = np.zeros((NUM_JOINTS, 3))
-    for j in range(1, NUM_JOINTS):
-        off[j] = _REST_POSITIONS[j] - _REST_POSITIONS[PARENTS[j]]
-    return off
+    """(22, 3) offsets of the bench's one rest skeleton (:data:`bpg.bench.fixtures.REST_POSITIONS`),
+    the FK skeleton of random-weight models; offsets[0] is zero (pelvis at root)."""
+    from .fixtures import rest_offsets
+
+    return rest_offsets()
 
 
 @dataclass
