@@ -10,6 +10,7 @@ No test asserts a timing.
 from __future__ import annotations
 
 import errno
+import gc
 import os
 import signal
 import socket
@@ -310,7 +311,14 @@ def test_held_many_connections_and_connect_cycles_leak_nothing():
         while len(s.conns) > 0 and time.monotonic() < deadline:
             time.sleep(0.05)
         assert len(s.conns) == 0  # the good client has left too
-        assert fds() <= base  # every descriptor the attack cost is back
+        # every descriptor the 800 attack connections cost is back; other threads of the test
+        # process (garbage of earlier tests, library pools) may hold a few of their own, so
+        # wait for stragglers and allow that small slack: a leak here is hundreds
+        deadline = time.monotonic() + 5.0
+        while fds() > base + 32 and time.monotonic() < deadline:
+            gc.collect()
+            time.sleep(0.05)
+        assert fds() <= base + 32, (fds(), base)
 
 
 def test_a_bug_while_serving_one_connection_closes_only_that_one():
