@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 import re
 import shlex
 import signal
@@ -106,15 +105,9 @@ def _start_server(model: Path, workers: int, secret_file: Path | None,
            "0", "--max-sessions", "8", "--idle-timeout", "10", "--workers", str(workers)]
     if secret_file is not None:
         cmd += ["--secret-file", str(secret_file)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-                            preexec_fn=fd_limit_preexec(fd_limit) if fd_limit else None)
-    line = proc.stdout.readline()
-    m = re.search(r"listening on \S+:(\d+)", line)
-    if not m:
-        proc.kill()
-        raise RuntimeError(f"bpg serve did not start: {line!r} {proc.stderr.read()[-2000:]}")
-    return proc, int(m.group(1))
+    from .server_load import launch_server
+
+    return launch_server(cmd, fd_limit_preexec(fd_limit) if fd_limit else None)
 
 
 class _Good(threading.Thread):

@@ -106,8 +106,13 @@ def _start_server(model: Path, clients: int, workers: int = 1) -> tuple[subproce
            "--max-sessions", str(clients), "--idle-timeout", "30"]
     if workers != 1:
         cmd += ["--workers", str(workers)]
+    return launch_server(cmd)
+
+
+def launch_server(cmd: list[str], preexec_fn=None) -> tuple[subprocess.Popen, int]:
+    """Start a `bpg serve` command line and wait for its "listening on HOST:PORT" line."""
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=preexec_fn)
     line = proc.stdout.readline()
     m = re.search(r"listening on \S+:(\d+)", line)
     if not m:
