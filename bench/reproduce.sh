@@ -90,7 +90,8 @@ if [[ $STAGE == all || $STAGE == eval ]]; then
     --compare "BPG-edge 1M (shipped)" "AvatarPoser 1M (bf16 autocast)" \
     --compare "BPG-edge-large 1M" "AvatarPoser 1M (bf16 autocast)" \
     --compare "BPG-edge 100k" "AvatarPoser 100k" \
-    --compare "BPG-edge-large 100k" "AvatarPoser 100k" --ablation-base "BPG-edge 100k"
+    --compare "BPG-edge-large 100k" "AvatarPoser 100k" --ablation-base "BPG-edge 100k" \
+    --out bench/results/v1
 fi
 
 if [[ $STAGE == all || $STAGE == sweep ]]; then
@@ -117,6 +118,18 @@ if [[ $STAGE == all || $STAGE == sweep ]]; then
       --val-every 500 --ckpt-every 250 --val-samples 2048 $( [ -f $R/last.pt ] && echo --resume )
   fi
   $B eval $R/best.pt --split test_v2+cmu_test --data cache $T --out $R/eval-test
+  $B eval runtime/assets/bpg_edge.onnx --split test_v2+cmu_test --data cache $T \
+    --out runs/shipped-eval-v2
+  # bench/results/accuracy.md/json: every report by domain (per seed, and the 1M rows)
+  E=eval-test_v2+cmu_test/metrics.json; S=~/bpg-runs/sweep; rows=()
+  for v in edge edge-hs-noaux avatarposer-hs edge-hs-noaux-bal-cmu; do
+    for s in 0 1 2; do rows+=("$v 100k s$s=$S/$v-s$s/$E"); done
+  done
+  $B bench accuracy "shipped BPG-edge 1M (2026-12-14)=runs/shipped-eval-v2/metrics.json" \
+    "BPG-edge new recipe 1M s0=$R/eval-test/metrics.json" "${rows[@]}" \
+    --compare "edge-hs-noaux 100k s0" "avatarposer-hs 100k s0" \
+    --compare "edge-hs-noaux 100k s1" "avatarposer-hs 100k s1" \
+    --compare "edge-hs-noaux 100k s2" "avatarposer-hs 100k s2" --out bench/results
 fi
 
 if [[ $STAGE == all || $STAGE == ship ]]; then
