@@ -23,25 +23,7 @@ def forward_kinematics(
     ``offsets`` is (22, 3) or (..., 22, 3); ``root_trans`` (..., 3) is added to every joint.
     Joint 0's local rotation is the global root orientation.
     """
-    local_rot = np.asarray(local_rot)
-    if local_rot.shape[-3:] != (NUM_JOINTS, 3, 3):
-        raise ValueError(f"local_rot must be (..., 22, 3, 3), got {local_rot.shape}")
-    offsets = np.asarray(offsets, dtype=local_rot.dtype)
-    batch = local_rot.shape[:-3]
-    offsets = np.broadcast_to(offsets, batch + (NUM_JOINTS, 3))
-    g_rot = np.empty_like(local_rot)
-    pos = np.empty(batch + (NUM_JOINTS, 3), dtype=local_rot.dtype)
-    g_rot[..., 0, :, :] = local_rot[..., 0, :, :]
-    pos[..., 0, :] = offsets[..., 0, :]
-    for j in range(1, NUM_JOINTS):
-        p = PARENTS[j]
-        g_rot[..., j, :, :] = g_rot[..., p, :, :] @ local_rot[..., j, :, :]
-        pos[..., j, :] = pos[..., p, :] + np.einsum(
-            "...ij,...j->...i", g_rot[..., p, :, :], offsets[..., j, :]
-        )
-    if root_trans is not None:
-        pos = pos + np.asarray(root_trans, dtype=pos.dtype)[..., None, :]
-    return g_rot, pos
+    return forward_kinematics_joints(local_rot, offsets, range(NUM_JOINTS), root_trans)
 
 
 def ancestors_closure(joints) -> tuple[int, ...]:
@@ -62,12 +44,12 @@ def forward_kinematics_joints(
     root_trans: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`forward_kinematics` of some joints only: (global rotations (..., J, 3, 3),
-    positions (..., J, 3)) of ``joints``, in that order.
+    positions (..., J, 3)) of ``joints``, in that order. The one FK walk of the numpy
+    contract (:func:`forward_kinematics` is this with all 22 joints).
 
     Only the joints on their chains to the root are read from ``local_rot`` (..., 22, 3, 3)
     and ``offsets`` (22, 3) or (..., 22, 3), so the others may hold anything. For batches that
-    need a few joints of many frames (the training augmentations: the three sensors). Equal
-    to the full FK (tested).
+    need a few joints of many frames (the training augmentations: the three sensors).
     """
     local_rot = np.asarray(local_rot)
     if local_rot.shape[-3:] != (NUM_JOINTS, 3, 3):
