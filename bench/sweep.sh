@@ -36,8 +36,13 @@ variant() {  # name -> "config flags..."
     edge-hs-noaux-bal-aug) echo "edge $B --sampler balanced --augment $AUG" ;;
     edge-hs-noaux-bal-cmu) echo "edge $B --sampler balanced $CMU" ;;
     edge-hs-noaux-bal-aug-cmu) echo "edge $B --sampler balanced --augment $AUG $CMU" ;;
+    # ablations of issue #11 item 7 on the new base (edge-hs-noaux-bal)
+    edge-bal-no_feature_integration|edge-bal-no_spatial|edge-bal-vanilla_gcn|edge-bal-no_pyramid|\
+    edge-bal-no_temporal) echo "edge $B --sampler balanced --set ${1#edge-bal-}=true" ;;
     avatarposer) echo "avatarposer --amp bf16" ;;
     avatarposer-hs) echo "avatarposer $H --amp bf16" ;;
+    avatarposer-hs-bal) echo "avatarposer $H --amp bf16 --sampler balanced" ;;
+    avatarposer-hs-bal-cmu) echo "avatarposer $H --amp bf16 --sampler balanced $CMU" ;;
     *) return 1 ;;
   esac
 }
@@ -45,7 +50,8 @@ ALL=(edge edge-hs edge-hs-noaux edge-h-noaux edge-hs-noaux-jh2 edge-hs-noaux-jh2
      edge-hs-noaux-jh2-c36d96 edge-hs-noaux-jh2-lowdrop edge-hs-noaux-nl-skip
      edge-hs-noaux-c36d96 edge-hs-noaux-bal edge-hs-noaux-aug
      edge-hs-noaux-bal-aug edge-hs-noaux-bal-cmu edge-hs-noaux-bal-aug-cmu avatarposer
-     avatarposer-hs)
+     avatarposer-hs avatarposer-hs-bal avatarposer-hs-bal-cmu edge-bal-no_feature_integration
+     edge-bal-no_spatial edge-bal-vanilla_gcn edge-bal-no_pyramid edge-bal-no_temporal)
 [ $# -gt 0 ] && ALL=("$@")
 
 run_one() {  # out config flags...
