@@ -33,7 +33,7 @@ import json
 import sys
 from pathlib import Path
 
-from bpg.runtime.io_utils import atomic_write_text
+from bpg.runtime.io.atomic import atomic_write_text
 
 ORDER = ("trivial", "avatarposer", "paper", "edge", "edge-no_spatial", "edge-no_temporal",
          "edge-no_feature_integration", "edge-vanilla_gcn", "edge-no_bone_loss")

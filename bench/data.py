@@ -34,7 +34,7 @@ def real_test_sequences(cache: Path = DEFAULT_CACHE, limit: int | None = None,
     if stems is None or not Path(cache).is_dir():
         return []
     from bpg.models.dataset import find_motion_files  # numpy + runtime only, like this module
-    from bpg.runtime.motion import Motion
+    from bpg.runtime.io.motion import Motion
 
     try:
         files = find_motion_files(cache, stems)

@@ -344,7 +344,7 @@ def _npz_variants(good: bytes, rng: np.random.Generator) -> tuple[str, bytes]:
 
 
 def _motion_bytes() -> bytes:
-    from bpg.runtime.motion import Motion
+    from bpg.runtime.io.motion import Motion
 
     from .fixtures import rest_offsets
 
@@ -404,8 +404,8 @@ def _loader_case(target: str, case: int, seed: int, model_path: str | None, tmp:
                     "error": repr(e)[:200]}
         return {"mutation": name, "outcome": "ok (loaded, finite poses)"}
     if target == "bvh":
-        from bpg.runtime.bandai import RetargetError, load_bandai
-        from bpg.runtime.bvh import BVHError, read_bvh
+        from bpg.runtime.io.bandai import RetargetError, load_bandai
+        from bpg.runtime.io.bvh import BVHError, read_bvh
 
         raw = SAMPLE_BVH.read_bytes()
         text = gzip.decompress(raw).decode()
@@ -438,7 +438,7 @@ def _loader_case(target: str, case: int, seed: int, model_path: str | None, tmp:
         ok = all(np.isfinite(getattr(m, k)).all() for k in ("local_quat", "root_trans"))
         return {"mutation": name, "outcome": "ok" if ok else "non-finite motion"}
     if target == "npz":
-        from bpg.runtime.motion import Motion, MotionFormatError
+        from bpg.runtime.io.motion import Motion, MotionFormatError
 
         good = _motion_bytes()
         name, path = _write_mutation(path.with_suffix(".npz"), good,

@@ -7,7 +7,7 @@ QDQ copy calibrated on training windows), then:
 
 - accuracy: for every test-split sequence (up to ``--max-frames`` contiguous frames each), runs
   each variant on every causal window, poses the sequence's skeleton (head-pinned root) and
-  computes :mod:`bpg.runtime.metrics` per sequence, averaged over sequences; the cost is the
+  computes :mod:`bpg.runtime.tools.metrics` per sequence, averaged over sequences; the cost is the
   int8 minus fp32 difference;
 - speed: one onnxruntime session per variant, 1 intra-op thread, timed *interleaved* (rounds of
   ``--calls`` calls per variant, order alternating) in one process on the same inputs, so
@@ -32,10 +32,10 @@ from bpg.export.checks import check_model_file
 from bpg.export.parity import DEFAULT_CACHE, ort_rot6d, ort_session
 from bpg.runtime import default_model_path
 from bpg.runtime.features import sequence_windows
-from bpg.runtime.io_utils import atomic_write_text
-from bpg.runtime.metrics import aggregate, head_pinned, sequence_metrics
+from bpg.runtime.io.atomic import atomic_write_text
 from bpg.runtime.posegraph import session_feeds
 from bpg.runtime.rotations import sixd_to_matrix
+from bpg.runtime.tools.metrics import aggregate, head_pinned, sequence_metrics
 
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "bench" / "results"
@@ -163,8 +163,9 @@ def main(argv: list[str] | None = None) -> int:
         f"- model: `{fp32}` ({meta.config}, weights {meta.weights_sha256[:12]}, "
         f"metadata metrics {json.dumps(meta.metrics)})",
         f"- test split: {len(seqs)} sequences, {acc['fp32']['frames']} frames "
-        f"(first {args.max_frames or 'all'} frames of each); metrics from bpg.runtime.metrics, "
-        "head-pinned root, per-sequence mean then mean over sequences (cm, deg)",
+        f"(first {args.max_frames or 'all'} frames of each); "
+        "metrics from bpg.runtime.tools.metrics, head-pinned root, "
+        "per-sequence mean then mean over sequences (cm, deg)",
         *([f"- note: {args.note}"] if args.note else []),
         f"- timing: 1 intra-op thread, batch 1, interleaved {args.rounds} rounds x "
         f"{args.calls} calls per variant", "",

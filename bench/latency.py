@@ -394,7 +394,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def rerender(out: Path, workdir: str | None) -> Path:
     """Recompute the derived tables of every stored run from its raw results."""
-    from bpg.runtime.io_utils import atomic_write_text
+    from bpg.runtime.io.atomic import atomic_write_text
 
     from .report import latency_markdown
 

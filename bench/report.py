@@ -9,7 +9,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from bpg.runtime.io_utils import atomic_write_text
+from bpg.runtime.io.atomic import atomic_write_text
 
 from . import env
 

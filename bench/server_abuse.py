@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from bpg.runtime.client import PoseClient, ServerError
+from bpg.runtime.serve.client import PoseClient, ServerError
 
 from . import env
 from .server_attacks import fd_limit_preexec
@@ -101,7 +101,7 @@ class _AttackProcess:
 
 def _start_server(model: Path, workers: int, secret_file: Path | None,
                   fd_limit: int | None) -> tuple[subprocess.Popen, int]:
-    cmd = [sys.executable, "-m", "bpg.runtime.cli", "serve", "--model", str(model), "--port",
+    cmd = [sys.executable, "-m", "bpg.runtime.tools.cli", "serve", "--model", str(model), "--port",
            "0", "--max-sessions", "8", "--idle-timeout", "10", "--workers", str(workers)]
     if secret_file is not None:
         cmd += ["--secret-file", str(secret_file)]
@@ -355,7 +355,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from bpg.runtime.estimator import PoseEstimator
-    from bpg.runtime.io_utils import atomic_write_text
+    from bpg.runtime.io.atomic import atomic_write_text
 
     names = list(SCENARIOS) if args.attacks == "all" else args.attacks.split(",")
     bad = [n for n in names if n not in SCENARIOS]

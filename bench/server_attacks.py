@@ -27,7 +27,7 @@ import time
 from typing import Any
 
 import numpy as np
-from bpg.runtime import wire
+from bpg.runtime.serve import wire
 
 HOST = "127.0.0.1"  # the attacks never leave this machine
 

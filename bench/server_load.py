@@ -37,8 +37,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
-from bpg.runtime import default_model_path, wire
-from bpg.runtime.client import PoseClient, ServerError
+from bpg.runtime import default_model_path
+from bpg.runtime.serve import wire
+from bpg.runtime.serve.client import PoseClient, ServerError
 
 REPO = Path(__file__).resolve().parents[1]
 REAL_MODEL = default_model_path()
@@ -102,8 +103,8 @@ def _client(host: str, port: int, sid: int, t: np.ndarray, poses: np.ndarray, ra
 
 def _start_server(model: Path, clients: int, workers: int = 1) -> tuple[subprocess.Popen, int]:
     # Each worker may hold every session: the kernel's split of connections is not even.
-    cmd = [sys.executable, "-m", "bpg.runtime.cli", "serve", "--model", str(model), "--port", "0",
-           "--max-sessions", str(clients), "--idle-timeout", "30"]
+    cmd = [sys.executable, "-m", "bpg.runtime.tools.cli", "serve", "--model", str(model),
+           "--port", "0", "--max-sessions", str(clients), "--idle-timeout", "30"]
     if workers != 1:
         cmd += ["--workers", str(workers)]
     return launch_server(cmd)

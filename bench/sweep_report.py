@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from bpg.runtime.io_utils import atomic_write_text
+from bpg.runtime.io.atomic import atomic_write_text
 
 GROUPS = ("all", "dataset-1", "dataset-2", "unseen_content", "cmu")
 METRICS = (("mpjpe", "MPJPE [cm]"), ("lower_pe", "lower PE [cm]"),

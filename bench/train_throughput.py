@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from bpg.runtime.io_utils import atomic_write_text
+from bpg.runtime.io.atomic import atomic_write_text
 
 from . import env
 from .timing import Samples, time_block

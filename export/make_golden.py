@@ -28,7 +28,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from bpg.runtime.io_utils import atomic_write_bytes, atomic_write_text
+from bpg.runtime.io.atomic import atomic_write_bytes, atomic_write_text
 
 from .parity import DEFAULT_CACHE, cache_available, random_pose_windows, real_pose_windows
 

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 import onnx
 import torch
-from bpg.runtime.io_utils import atomic_write_bytes
+from bpg.runtime.io.atomic import atomic_write_bytes
 from bpg.runtime.metadata import ModelMetadata, licence_for
 from torch import nn
 

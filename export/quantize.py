@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 from bpg.runtime import posegraph as pg
-from bpg.runtime.io_utils import atomic_write_bytes
+from bpg.runtime.io.atomic import atomic_write_bytes
 from onnxruntime.quantization import (
     CalibrationDataReader,
     CalibrationMethod,

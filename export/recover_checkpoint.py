@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from bpg.export.onnx_export import weights_sha256
-from bpg.runtime.io_utils import atomic_write_bytes
+from bpg.runtime.io.atomic import atomic_write_bytes
 
 MAX_ASSIGNMENTS = 100_000
 REPO_ROOT = Path(__file__).resolve().parent.parent

@@ -25,8 +25,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from bpg.runtime.io_utils import atomic_write_text
-from bpg.runtime.motion import Motion
+from bpg.runtime.io.atomic import atomic_write_text
+from bpg.runtime.io.motion import Motion
 from bpg.runtime.resample import interpolate_poses, resample_times
 from bpg.runtime.rotations import axis_angle_to_matrix, matrix_to_quat
 from bpg.runtime.skeleton import NUM_JOINTS, PARENTS

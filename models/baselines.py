@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from bpg.models.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_checkpoint
-from bpg.runtime.io_utils import atomic_write_text
+from bpg.runtime.io.atomic import atomic_write_text
 from bpg.runtime.rotations import heading_angle, matrix_to_6d, sixd_to_matrix, yaw_matrix
 from bpg.runtime.skeleton import HEAD_SENSOR, NUM_JOINTS
 from torch import nn

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from bpg.models.distributed import Dist, gather
-from bpg.runtime.io_utils import atomic_write
+from bpg.runtime.io.atomic import atomic_write
 
 if TYPE_CHECKING:
     from bpg.models.train import TrainOptions

@@ -11,7 +11,7 @@ Subcommands::
 
 The Bandai cache is ``OUT/bandai/<dataset-N>/<stem>.npz`` (``Motion.save``) plus
 ``OUT/bandai/summary.json``; any other BVH folder (``--source bvh``, any rig of
-:mod:`bpg.runtime.retarget`) goes to ``OUT/<dataset>/<sub folder>_<stem>.npz`` plus
+:mod:`bpg.runtime.io.retarget`) goes to ``OUT/<dataset>/<sub folder>_<stem>.npz`` plus
 ``OUT/<dataset>/summary.json``. See docs/data.md and docs/own-mocap.md.
 """
 
@@ -26,12 +26,11 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from bpg.runtime.bandai import RetargetError, retarget, retarget_error, source_name
-from bpg.runtime.bvh import BVHError, read_bvh
-from bpg.runtime.io_utils import atomic_write_text
-from bpg.runtime.metadata import CMU_ACKNOWLEDGEMENT
-from bpg.runtime.motion import MotionFormatError
-from bpg.runtime.retarget import (
+from bpg.runtime.io.atomic import atomic_write_text
+from bpg.runtime.io.bandai import RetargetError, retarget, retarget_error, source_name
+from bpg.runtime.io.bvh import BVHError, read_bvh
+from bpg.runtime.io.motion import MotionFormatError
+from bpg.runtime.io.retarget import (
     UNITS,
     describe,
     resample_motion,
@@ -39,9 +38,10 @@ from bpg.runtime.retarget import (
     tpose_check,
     trim_bind_pose,
 )
-from bpg.runtime.retarget import (
+from bpg.runtime.io.retarget import (
     retarget_error as rig_retarget_error,
 )
+from bpg.runtime.metadata import CMU_ACKNOWLEDGEMENT
 
 from . import splits
 

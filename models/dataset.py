@@ -1,6 +1,6 @@
 """Training samples from the motion cache: causal windows exactly as the runtime builds them.
 
-Per sequence (a :class:`bpg.runtime.motion.Motion`) we precompute once:
+Per sequence (a :class:`bpg.runtime.io.motion.Motion`) we precompute once:
 
 - the sensor global rotations (T, 3, 3, 3) and positions (T, 3, 3) by FK (head, left and right
   wrist, :data:`bpg.runtime.skeleton.SENSOR_JOINTS`);
@@ -47,7 +47,7 @@ from bpg.runtime.features import (
     frame_features,
     sequence_features,
 )
-from bpg.runtime.motion import Motion
+from bpg.runtime.io.motion import Motion
 from bpg.runtime.rotations import matrix_to_6d, yaw_matrix
 from bpg.runtime.skeleton import HEAD_JOINT, NUM_JOINTS, SENSOR_JOINTS
 

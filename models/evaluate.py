@@ -4,7 +4,7 @@ For each sequence of the split, every frame t gets the network input the streami
 would build (:func:`bpg.runtime.features.sequence_windows`: the causal window ending at t,
 padded at the stream start, canonicalised). Predictions are decoded from 6D, posed by FK on the
 sequence's *own* rest offsets, and placed in the world by head pinning; the metrics of
-:mod:`bpg.runtime.metrics` are computed per sequence, then averaged over sequences.
+:mod:`bpg.runtime.tools.metrics` are computed per sequence, then averaged over sequences.
 
 Torch checkpoints run in batches; ``.onnx`` files run through onnxruntime with batch 1 per
 frame, as the runtime does. Results: ``metrics.json`` (aggregate, per sequence, and the
@@ -28,8 +28,9 @@ from pathlib import Path
 
 import numpy as np
 from bpg.runtime.features import DEFAULT_WINDOW, sequence_windows
-from bpg.runtime.io_utils import atomic_write_text
-from bpg.runtime.metrics import (
+from bpg.runtime.io.atomic import atomic_write_text
+from bpg.runtime.rotations import sixd_to_matrix
+from bpg.runtime.tools.metrics import (
     METRICS,
     aggregate,
     aggregate_frames,
@@ -37,7 +38,6 @@ from bpg.runtime.metrics import (
     head_pinned,
     sequence_metrics,
 )
-from bpg.runtime.rotations import sixd_to_matrix
 
 Predictor = Callable[[np.ndarray], np.ndarray]  # windows (N, window, 54) -> (N, 22, 6)
 

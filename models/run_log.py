@@ -9,7 +9,7 @@ import os
 import platform
 from pathlib import Path
 
-from bpg.runtime.io_utils import atomic_write_text
+from bpg.runtime.io.atomic import atomic_write_text
 
 
 class CsvLog:

@@ -41,7 +41,7 @@ from bpg.models.checkpoint import (
 )
 from bpg.models.run_log import CsvLog, machine_info
 from bpg.models.validation import VAL_SELECTS, validate, validation_plan
-from bpg.runtime.io_utils import atomic_write_text
+from bpg.runtime.io.atomic import atomic_write_text
 
 #: Defaults of the shared recipe (docs/training.md explains the choice).
 DEFAULT_LR = 1e-3

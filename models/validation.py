@@ -6,9 +6,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from bpg.runtime.metrics import head_pinned
 from bpg.runtime.rotations import sixd_to_matrix
 from bpg.runtime.skeleton import HEAD_JOINT, NUM_JOINTS
+from bpg.runtime.tools.metrics import head_pinned
 
 VAL_SELECTS = ("domains", "frames")
 

@@ -8,10 +8,10 @@ import threading
 from types import SimpleNamespace
 
 import numpy as np
-from bpg.runtime import server as srv
-from bpg.runtime import wire
-from bpg.runtime.client import PoseClient
 from bpg.runtime.resample import TimestampError
+from bpg.runtime.serve import server as srv
+from bpg.runtime.serve import wire
+from bpg.runtime.serve.client import PoseClient
 
 
 class FakeEstimator:

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from bpg.bench.fixtures import rest_offsets
-from bpg.runtime.motion import Motion
+from bpg.runtime.io.motion import Motion
 from bpg.runtime.rotations import axis_angle_to_quat
 from bpg.runtime.skeleton import NUM_JOINTS
 from torch import nn

@@ -12,7 +12,7 @@ torch = pytest.importorskip("torch")
 smplx = pytest.importorskip("smplx")
 
 from bpg.models import amass  # noqa: E402
-from bpg.runtime.motion import Motion  # noqa: E402
+from bpg.runtime.io.motion import Motion  # noqa: E402
 from bpg.runtime.rotations import axis_angle_to_matrix, quat_to_matrix  # noqa: E402
 from bpg.runtime.skeleton import PARENTS  # noqa: E402
 

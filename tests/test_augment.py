@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from bpg.models import augment as A
 from bpg.models import dataset as D
+from bpg.runtime.io.motion import Motion
 from bpg.runtime.kinematics import forward_kinematics
-from bpg.runtime.motion import Motion
 from bpg.runtime.rotations import matrix_to_6d, matrix_to_quat, sixd_to_matrix
 from bpg.runtime.skeleton import BONES, SENSOR_JOINTS
 

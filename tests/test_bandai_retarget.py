@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bpg.runtime import bandai
-from bpg.runtime.bvh import read_bvh, smpl_bvh_to_motion, write_bvh
+from bpg.runtime.io import bandai
+from bpg.runtime.io.bvh import read_bvh, smpl_bvh_to_motion, write_bvh
 from bpg.runtime.kinematics import rest_positions
 from bpg.runtime.metadata import BANDAI_ATTRIBUTION
 from bpg.runtime.rotations import geodesic_angle, heading_angle, quat_to_matrix, yaw_matrix
@@ -117,7 +117,7 @@ def test_write_bvh_of_retargeted_motion_reproduces_joints(tmp_path: Path) -> Non
 
 
 def test_wrong_skeleton_is_a_typed_error() -> None:
-    from bpg.runtime.bvh import parse_bvh
+    from bpg.runtime.io.bvh import parse_bvh
 
     text = "HIERARCHY\nROOT a\n{\n OFFSET 0 0 0\n CHANNELS 3 Zrotation Xrotation Yrotation\n"
     text += "}\nMOTION\nFrames: 1\nFrame Time: 0.1\n0 0 0\n"

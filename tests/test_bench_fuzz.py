@@ -34,7 +34,7 @@ def test_loader_fuzz(model_path, target, cases):
 
 
 def test_npz_fuzz_runs_and_counts(model_path):
-    # Motion.load's typed-error coverage is owned by runtime/motion.py; here we check the
+    # Motion.load's typed-error coverage is owned by runtime/io/motion.py; here we check the
     # harness classifies every case (crashes, if any, are counted, not raised).
     r = fuzz.fuzz_loader("npz", 20, seed=3, in_process=True)
     assert sum(r["outcomes"].values()) == 20

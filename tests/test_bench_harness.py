@@ -132,7 +132,7 @@ def test_python_m_benchmarks_are_bpg_bench_subcommands(tmp_path, capsys):
     import sys
     from pathlib import Path
 
-    from bpg.runtime.cli import main as bpg
+    from bpg.runtime.tools.cli import main as bpg
 
     sys.path.insert(0, str(Path(__file__).parent))
     from _train_synth import write_cache
@@ -165,7 +165,7 @@ def test_soak_through_bpg_bench_writes_the_reliability_record(tmp_path):
     """`bpg bench soak` on a tiny model and 200 frames: slices from bench/timing, the record
     appended to reliability.json and rendered under the common run header."""
     from bpg.bench.tiny_model import write_tiny_model
-    from bpg.runtime.cli import main as bpg
+    from bpg.runtime.tools.cli import main as bpg
 
     model = write_tiny_model(tmp_path / "tiny.onnx")
     out = tmp_path / "res"
@@ -182,7 +182,7 @@ def test_soak_through_bpg_bench_writes_the_reliability_record(tmp_path):
 
 def test_main_only_benchmarks_get_their_arguments_unparsed(capsys):
     """`bpg bench int8-report ARGS` and `step-cpu ARGS` hand ARGS to the module's own main."""
-    from bpg.runtime.cli import main as bpg
+    from bpg.runtime.tools.cli import main as bpg
 
     for name, prog in (("int8-report", "--fp32"), ("step-cpu", "--baseline-rev")):
         with pytest.raises(SystemExit) as e:

@@ -20,10 +20,11 @@ import numpy as np
 import pytest
 from bpg.runtime import body
 from bpg.runtime.estimator import PoseEstimator
+from bpg.runtime.io.motion import Motion
 from bpg.runtime.kinematics import forward_kinematics, rest_positions
-from bpg.runtime.motion import Motion
 from bpg.runtime.rotations import matrix_to_quat
-from bpg.runtime.run_cli import DEFAULT_MODEL, load_motion_bvh
+from bpg.runtime.tools import body_measure
+from bpg.runtime.tools.run_cli import DEFAULT_MODEL, load_motion_bvh
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "runtime" / "assets" / "sample_dataset-1_walk_happy_001.bvh.gz"
@@ -50,8 +51,8 @@ def walk() -> Motion:
     return load_motion_bvh(SAMPLE)
 
 
-scaled_user = body.simulated_user
-floor_error = body.floor_error
+scaled_user = body_measure.simulated_user
+floor_error = body_measure.floor_error
 
 
 def held_frame(m: Motion, seconds: float = 3.0) -> Motion:

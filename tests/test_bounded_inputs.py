@@ -17,13 +17,13 @@ from pathlib import Path
 import numpy as np
 import onnx
 import pytest
-from bpg.runtime import bvh as bvh_mod
 from bpg.runtime import default_model_path
 from bpg.runtime import estimator as est_mod
-from bpg.runtime.cli import main
 from bpg.runtime.estimator import ModelLoadError, PoseEstimator, TimestampError
+from bpg.runtime.io import bvh as bvh_mod
+from bpg.runtime.io.motion import Motion, MotionFormatError, load_npz
 from bpg.runtime.metadata import MetadataError, ModelMetadata
-from bpg.runtime.motion import Motion, MotionFormatError, load_npz
+from bpg.runtime.tools.cli import main
 from onnx import TensorProto, helper
 from tiny_onnx import REST_OFFSETS, device_poses, save_tiny_model, tiny_metadata, tiny_model
 
@@ -70,7 +70,7 @@ def test_default_model_path_is_the_shipped_model():
 def test_serve_model_defaults_to_shipped():
     import argparse
 
-    from bpg.runtime import serve_cli
+    from bpg.runtime.serve import serve_cli
 
     ap = argparse.ArgumentParser()
     serve_cli.add_arguments(ap)
@@ -122,7 +122,7 @@ def test_bad_names_rejected_before_anything(tmp_path, model, capsys, flag, name)
 
 
 def test_render_function_refuses_other_names(tmp_path):
-    from bpg.runtime.render import render
+    from bpg.runtime.tools.render import render
 
     with pytest.raises(ValueError, match="gif or .png"):
         render(tmp_path / "x.jpg", np.zeros((2, 22, 3)))
@@ -188,7 +188,7 @@ def _bad_npz_files(tmp_path: Path) -> dict[str, Path]:
 
 
 def test_bad_npz_files_typed_errors(tmp_path, monkeypatch):
-    from bpg.runtime import motion
+    from bpg.runtime.io import motion
 
     monkeypatch.setattr(motion, "MAX_NPZ_BYTES", 1 << 20)
     for name, path in _bad_npz_files(tmp_path).items():
@@ -406,7 +406,7 @@ def test_rest_offsets_argument_range(model):
 # VmHWM (peak RSS of this process image; ru_maxrss would carry the parent's over exec)
 _RSS_CHILD = r"""
 import sys
-from bpg.runtime.cli import main
+from bpg.runtime.tools.cli import main
 rc = main(["run", "--input", sys.argv[1], "--model", sys.argv[2], "--out", sys.argv[3]])
 hwm = [ln for ln in open("/proc/self/status") if ln.startswith("VmHWM")][0]
 print(rc, int(hwm.split()[1]) // 1024)
@@ -447,7 +447,7 @@ def test_rejected_inputs_peak_rss_under_200mb(tmp_path, model):
 
 def test_gif_frame_timing_and_legend(tmp_path):
     pytest.importorskip("matplotlib")
-    from bpg.runtime.render import frame_durations_ms, render
+    from bpg.runtime.tools.render import frame_durations_ms, render
     from PIL import Image
 
     d = frame_durations_ms(30, 2, 30.0)  # 15 fps

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bpg.runtime.bvh import BVHError, parse_bvh, read_bvh, smpl_bvh_to_motion, write_bvh
-from bpg.runtime.motion import Motion
+from bpg.runtime.io.bvh import BVHError, parse_bvh, read_bvh, smpl_bvh_to_motion, write_bvh
+from bpg.runtime.io.motion import Motion
 from bpg.runtime.rotations import (
     axis_angle_to_matrix,
     euler_to_matrix,

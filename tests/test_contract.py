@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from bpg.runtime import features as F
 from bpg.runtime import skeleton as S
+from bpg.runtime.io.motion import Motion, MotionFormatError
 from bpg.runtime.kinematics import forward_kinematics, offsets_from_rest_positions, rest_positions
-from bpg.runtime.motion import Motion, MotionFormatError
 from bpg.runtime.rotations import axis_angle_to_matrix, axis_angle_to_quat, matrix_to_6d
 
 

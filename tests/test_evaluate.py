@@ -56,7 +56,7 @@ def test_eval_trivial_checkpoint_writes_reports(cache, tmp_path):
 
 
 def test_eval_cli_errors_clearly(tmp_path, capsys):
-    from bpg.runtime.cli import main
+    from bpg.runtime.tools.cli import main
 
     assert main(["eval", str(tmp_path / "missing.pt")]) == 2
     assert "does not exist" in capsys.readouterr().err

@@ -89,7 +89,7 @@ def edge_export(tmp_path_factory):
     metrics = {"mpjpe_cm": 1.23, "split": "test"}
     if is_registry:
         from bpg.models.registry import model_spec
-        from bpg.runtime.cli import main
+        from bpg.runtime.tools.cli import main
 
         ckpt = {**model_spec(model), "model_state": model.state_dict(),
                 "rest_offsets": torch.as_tensor(_rest(), dtype=torch.float32), "fps": 30.0,
@@ -477,7 +477,7 @@ def test_shipped_model_parity_on_1000_test_windows(tmp_path):
 
 
 def test_cli_missing_checkpoint_fails_cleanly(tmp_path, capsys):
-    from bpg.runtime.cli import main
+    from bpg.runtime.tools.cli import main
 
     rc = main(["export", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "m.onnx")])
     assert rc == 1 and not (tmp_path / "m.onnx").exists()

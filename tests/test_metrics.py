@@ -1,13 +1,13 @@
-"""runtime/metrics.py on cases computable by hand."""
+"""runtime/tools/metrics.py on cases computable by hand."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from bpg.runtime import metrics as M
 from bpg.runtime.kinematics import forward_kinematics
 from bpg.runtime.rotations import axis_angle_to_matrix
 from bpg.runtime.skeleton import LOWER_JOINTS
+from bpg.runtime.tools import metrics as M
 
 
 def _rest(t: int = 5):

@@ -22,7 +22,7 @@ def test_only_bpg_namespace_packages():
 
 
 def test_cli_help_lists_subcommands():
-    out = subprocess.run([sys.executable, "-m", "bpg.runtime.cli", "--help"],
+    out = subprocess.run([sys.executable, "-m", "bpg.runtime.tools.cli", "--help"],
                          capture_output=True, text=True, check=True).stdout
     for cmd in ("run", "data", "train", "eval", "export", "bench", "serve", "client"):
         assert f"    {cmd}" in out

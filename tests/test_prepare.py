@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 from bpg.models import data_cli
-from bpg.runtime.cli import main as bpg_main
+from bpg.runtime.io.motion import Motion
 from bpg.runtime.metadata import BANDAI_ATTRIBUTION
-from bpg.runtime.motion import Motion
+from bpg.runtime.tools.cli import main as bpg_main
 
 _DEFAULT_SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 BANDAI = Path(os.environ.get("BPG_SHARED_DATA", _DEFAULT_SHARED)) / "bandai-namco-motion"

@@ -11,8 +11,8 @@ import pytest
 from _rig_synth import FAMILIES, generate
 from bpg.models import data_cli, splits
 from bpg.models.dataset import find_motion_files, load_split_stems
-from bpg.runtime.cli import main as bpg_main
-from bpg.runtime.motion import Motion
+from bpg.runtime.io.motion import Motion
+from bpg.runtime.tools.cli import main as bpg_main
 
 _DEFAULT_SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 CMU = Path(os.environ.get("BPG_SHARED_DATA", _DEFAULT_SHARED)) / "cmu-acrnn"

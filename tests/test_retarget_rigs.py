@@ -1,4 +1,4 @@
-"""Generic BVH retarget (bpg.runtime.retarget): every built-in rig family onto SMPL-22.
+"""Generic BVH retarget (bpg.runtime.io.retarget): every built-in rig family onto SMPL-22.
 
 Generated files (tests/_rig_synth.py) of each family carry a non-T zero pose, random known
 rotations, known bone lengths, their own axes, unit and a non-30 frame rate; the truth comes
@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from _rig_synth import FAMILIES, generate
-from bpg.runtime import bandai, retarget
-from bpg.runtime.bvh import parse_bvh, read_bvh
-from bpg.runtime.cli import main
-from bpg.runtime.motion import MotionFormatError
+from bpg.runtime.io import bandai, retarget
+from bpg.runtime.io.bvh import parse_bvh, read_bvh
+from bpg.runtime.io.motion import MotionFormatError
 from bpg.runtime.rotations import geodesic_angle
 from bpg.runtime.skeleton import JOINT_NAMES, SENSOR_JOINTS
+from bpg.runtime.tools.cli import main
 from tiny_onnx import save_tiny_model
 
 _DEFAULT_SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
@@ -278,7 +278,7 @@ def test_odd_rigs_give_typed_errors_or_finite_motion() -> None:
     import random
     import warnings
 
-    from bpg.runtime.bvh import BVHError
+    from bpg.runtime.io.bvh import BVHError
 
     rng = random.Random(15)
     texts = [generate(f(), 4, seed=i).text for i, f in enumerate(FAMILIES.values())]

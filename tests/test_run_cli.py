@@ -6,10 +6,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bpg.runtime.cli import main
-from bpg.runtime.motion import Motion
+from bpg.runtime.io.motion import Motion
 from bpg.runtime.rotations import matrix_to_quat, quat_to_matrix
 from bpg.runtime.skeleton import JOINT_NAMES, PARENTS
+from bpg.runtime.tools.cli import main
 from tiny_onnx import REST_OFFSETS, device_poses, save_tiny_model, synthetic_body
 
 SAMPLE = (Path(__file__).resolve().parents[1] / "runtime" / "assets"
@@ -55,7 +55,7 @@ def test_run_motion_npz_with_bvh_out(tmp_path, model, capsys):
     rc = main(["run", "--input", str(tmp_path / "pred.bvh"), "--model", str(model),
                "--out", str(tmp_path / "pred2.npz")])
     assert rc == 0
-    from bpg.runtime.bvh import read_bvh, smpl_bvh_to_motion
+    from bpg.runtime.io.bvh import read_bvh, smpl_bvh_to_motion
 
     back = smpl_bvh_to_motion(read_bvh(tmp_path / "pred.bvh"))
     _, pos = back.global_pose()

@@ -8,7 +8,7 @@ import sys
 import textwrap
 
 import numpy as np
-from bpg.runtime.motion import Motion
+from bpg.runtime.io.motion import Motion
 from bpg.runtime.rotations import matrix_to_quat
 from bpg.runtime.skeleton import PARENTS
 from tiny_onnx import REST_OFFSETS, device_poses, save_tiny_model, synthetic_body
@@ -73,7 +73,7 @@ def test_bpg_run_without_torch(tmp_path):
     Motion(matrix_to_quat(loc), p[:, 0], REST_OFFSETS, 30.0).save(tmp_path / "m.npz")
     code = f"""
         import sys
-        from bpg.runtime.cli import main
+        from bpg.runtime.tools.cli import main
         rc = main(["run", "--input", "m.npz", "--model", {str(model)!r}, "--out", "pred.npz",
                    "--bvh-out", "pred.bvh"])
         sys.exit(rc)
@@ -99,7 +99,7 @@ def test_missing_extras_are_one_line_exit_2(tmp_path):
             (["train", "--config", "edge"], "train")):
         proc = _run(f"""
             import sys
-            from bpg.runtime.cli import main
+            from bpg.runtime.tools.cli import main
             sys.exit(main({argv!r}))
         """, tmp_path)
         assert proc.returncode == 2, proc.stderr

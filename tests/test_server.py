@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bpg.runtime import server as srv
-from bpg.runtime import wire
-from bpg.runtime.client import PoseClient, ServerError, replies_to_arrays, stream
-from bpg.runtime.wire import ErrorCode, NoticeCode
+from bpg.runtime.serve import server as srv
+from bpg.runtime.serve import wire
+from bpg.runtime.serve.client import PoseClient, ServerError, replies_to_arrays, stream
+from bpg.runtime.serve.wire import ErrorCode, NoticeCode
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -341,8 +341,8 @@ def tiny_model(tmp_path_factory) -> Path:
 
 def _start_cli_server(model: Path, *extra: str) -> tuple[subprocess.Popen, int]:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "bpg.runtime.cli", "serve", "--model", str(model), "--port", "0",
-         *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        [sys.executable, "-m", "bpg.runtime.tools.cli", "serve", "--model", str(model),
+         "--port", "0", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"})
     line = proc.stdout.readline()
     if "listening on" not in line:
@@ -391,7 +391,7 @@ def test_cli_server_end_to_end_and_signal_shutdown(tiny_model, sig):
 
 
 def test_cli_refuses_bad_model_and_nonloopback_without_secret(tmp_path, tiny_model):
-    cli = [sys.executable, "-m", "bpg.runtime.cli", "serve"]
+    cli = [sys.executable, "-m", "bpg.runtime.tools.cli", "serve"]
     bad = tmp_path / "bad.onnx"
     bad.write_bytes(b"not onnx")
     r = subprocess.run([*cli, "--model", str(bad), "--port", "0"], capture_output=True,
@@ -423,7 +423,7 @@ def test_client_output_equals_bpg_run(tmp_path, tiny_model):
     rec = tmp_path / "rec.npz"
     np.savez(rec, timestamps=t, head=poses[:, 0], left=poses[:, 1], right=poses[:, 2],
              valid=valid)
-    cli = [sys.executable, "-m", "bpg.runtime.cli"]
+    cli = [sys.executable, "-m", "bpg.runtime.tools.cli"]
     r = subprocess.run([*cli, "run", "--input", str(rec), "--model", str(tiny_model), "--out",
                         str(tmp_path / "run.npz")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
@@ -519,7 +519,7 @@ def test_junk_from_many_connections_leaves_a_streaming_client_correct():
 
 def test_sessions_share_one_model_and_keep_their_own_state(tiny_model):
     from bpg.runtime.estimator import PoseEstimator
-    from bpg.runtime.server_sessions import shared_model_factory
+    from bpg.runtime.serve.server_sessions import shared_model_factory
 
     make = shared_model_factory(tiny_model)
     a, b = make(), make()
@@ -539,7 +539,7 @@ def test_sessions_share_one_model_and_keep_their_own_state(tiny_model):
 
 
 def test_server_default_body_applies_to_every_new_session(tiny_model):
-    from bpg.runtime.server_sessions import shared_model_factory
+    from bpg.runtime.serve.server_sessions import shared_model_factory
 
     make = shared_model_factory(tiny_model, height_m=1.5)
     plain = shared_model_factory(tiny_model)()
@@ -681,7 +681,7 @@ def test_load_short_with_two_workers(tiny_model):
 
 
 def test_doc_sample_error_text_is_what_the_server_sends():
-    from bpg.runtime import wire_samples
+    from bpg.runtime.serve import wire_samples
 
     sample = wire.decode(wire_samples.sample_frames()["error"])
     with running() as s, connect(s) as c:
@@ -698,7 +698,7 @@ def test_cli_body_fit_default_and_per_client(tmp_path, tiny_model):
     rec = tmp_path / "rec.npz"
     np.savez(rec, timestamps=t, head=poses[:, 0], left=poses[:, 1], right=poses[:, 2],
              valid=valid)
-    cli = [sys.executable, "-m", "bpg.runtime.cli", "client", "--input", str(rec), "--rate",
+    cli = [sys.executable, "-m", "bpg.runtime.tools.cli", "client", "--input", str(rec), "--rate",
            "0"]
     proc, port = _start_cli_server(tiny_model, "--height", "1.8")
     try:

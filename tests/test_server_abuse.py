@@ -23,9 +23,9 @@ import numpy as np
 import pytest
 from _server_fakes import FakeEstimator, check_reply, connect, poses_at, running
 from bpg.bench import server_attacks as atk
-from bpg.runtime import server as srv
-from bpg.runtime import wire
-from bpg.runtime.client import PoseClient, ServerError
+from bpg.runtime.serve import server as srv
+from bpg.runtime.serve import wire
+from bpg.runtime.serve.client import PoseClient, ServerError
 
 FAST = dict(idle_timeout=1.0, handshake_timeout=0.4, frame_timeout=0.3)
 
@@ -164,7 +164,7 @@ def test_attack9_a_flood_gets_one_frame_per_turn_and_cheap_stats():
 
 
 def test_running_quantiles_match_exact_percentiles():
-    from bpg.runtime.quantiles import LatencyHistogram
+    from bpg.runtime.serve.quantiles import LatencyHistogram
 
     rng = np.random.default_rng(3)
     x = rng.lognormal(7.0, 0.6, 20000)
@@ -231,7 +231,7 @@ def test_attack11_accept_errors_pause_accepting_and_never_stop_the_server():
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RLIMIT_NOFILE, Linux")
 def test_attack11_descriptor_exhaustion_with_a_real_server(tiny_model):
     proc = subprocess.Popen(
-        [sys.executable, "-m", "bpg.runtime.cli", "serve", "--model", str(tiny_model),
+        [sys.executable, "-m", "bpg.runtime.tools.cli", "serve", "--model", str(tiny_model),
          "--port", "0", "--max-sessions", "30"], stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, text=True, preexec_fn=atk.fd_limit_preexec(40),
         env={**os.environ, "PYTHONUNBUFFERED": "1"})

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 from bpg.models import splits
-from bpg.runtime.cli import main as bpg_main
+from bpg.runtime.tools.cli import main as bpg_main
 
 
 def test_split_is_a_fixed_function_of_the_name() -> None:

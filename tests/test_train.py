@@ -67,7 +67,7 @@ def test_yaw_augmentation_equals_rotating_the_motion():
     a = 0.7
     aug = ds.batch(np.array([44, 10]), yaw=np.array([a, a]))
     # rotate the raw motion: root orientation and root translation about +Y, then recompute
-    from bpg.runtime.motion import Motion
+    from bpg.runtime.io.motion import Motion
     from bpg.runtime.rotations import matrix_to_quat, quat_to_matrix
 
     y = yaw_matrix(np.array(a))

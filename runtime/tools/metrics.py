@@ -29,9 +29,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .kinematics import forward_kinematics
-from .rotations import geodesic_angle, matrix_to_axis_angle
-from .skeleton import HAND_JOINTS, JOINT_NAMES, LOWER_JOINTS, SENSOR_JOINTS, UPPER_JOINTS
+from ..kinematics import forward_kinematics
+from ..rotations import geodesic_angle, matrix_to_axis_angle
+from ..skeleton import HAND_JOINTS, JOINT_NAMES, LOWER_JOINTS, SENSOR_JOINTS, UPPER_JOINTS
 
 HEAD = SENSOR_JOINTS[0]
 M_TO_CM = 100.0

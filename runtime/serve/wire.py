@@ -2,7 +2,7 @@
 
 Version 2. The normative description (offsets, types, handshake, ordering, errors, session
 rules) is ``docs/wire-format.md``; this module is its reference implementation, and the doc's
-hex samples are generated from :mod:`bpg.runtime.wire_samples` (a test keeps them in step).
+hex samples are generated from :mod:`bpg.runtime.serve.wire_samples` (a test keeps them in step).
 
 Every frame starts with the same 24-byte header::
 

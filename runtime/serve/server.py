@@ -53,9 +53,9 @@ from typing import Any
 
 import numpy as np
 
+from ..resample import TimestampError
 from . import wire
 from .quantiles import LatencyHistogram
-from .resample import TimestampError
 from .server_sessions import (
     NO_TOKEN,
     Estimator,
@@ -795,7 +795,7 @@ class PoseServer:
     def _to_wire_vectors(self, v: np.ndarray) -> np.ndarray:
         """bpg-axes vectors (offsets) in the wire's convention."""
         if self._conv is None:
-            from .conventions import get_convention
+            from ..conventions import get_convention
 
             self._conv = get_convention(self.convention)
         return self._conv.from_bpg(None, v)[1]

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .io_utils import atomic_write_bytes
-from .skeleton import BONES
+from ..io.atomic import atomic_write_bytes
+from ..skeleton import BONES
 
 MAX_ERROR_CM = 20.0
 

@@ -5,7 +5,7 @@ Inputs (by content, not only by name):
 - ``.bvh`` / ``.bvh.gz``: any rig with a rig map (Bandai Namco, CMU Daz / MotionBuilder /
   3dsMax, Mixamo-style, or ``--rig FILE.json``; retargeted by :mod:`.retarget`, the rig
   detected by its joint names) or an SMPL-22 BVH written by ``--bvh-out``;
-- a bpg-motion ``.npz`` (:class:`bpg.runtime.motion.Motion`);
+- a bpg-motion ``.npz`` (:class:`bpg.runtime.io.motion.Motion`);
 - an ``.npz`` of device poses: ``timestamps`` (T,), ``head``/``left``/``right`` (T, 7)
   [px, py, pz, qw, qx, qy, qz] or (T, 4, 4), optional ``valid`` (T, 3), optional
   ``convention`` ("bpg", "openxr", "unity"; default bpg).
@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import default_model_path
-from .io_utils import atomic_write_bytes
-from .motion import FORMAT, Motion, MotionFormatError, load_npz
-from .rotations import matrix_to_quat
-from .skeleton import JOINT_NAMES, SENSOR_JOINTS
+from .. import default_model_path
+from ..io.atomic import atomic_write_bytes
+from ..io.motion import FORMAT, Motion, MotionFormatError, load_npz
+from ..rotations import matrix_to_quat
+from ..skeleton import JOINT_NAMES, SENSOR_JOINTS
 
 DEFAULT_MODEL = default_model_path()
 INPUT_SUFFIXES = (".bvh", ".bvh.gz", ".npz")
@@ -59,7 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="BVH rig: auto (default), a built-in name (bandai, cmu-daz, "
                              "cmu-motionbuilder, cmu-3dsmax, mixamo) or a rig map .json "
                              "(docs/own-mocap.md)")
-    from .retarget import UNITS
+    from ..io.retarget import UNITS
 
     parser.add_argument("--units", default=None, choices=sorted(UNITS),
                         help="BVH length unit (default: detected from the bone lengths)")
@@ -102,7 +102,7 @@ def check_arguments(args: argparse.Namespace) -> str | None:
     if not (isinstance(args.threads, int) and 1 <= args.threads <= 256):
         return f"--threads must be in [1, 256], got {args.threads}"
     if getattr(args, "rig", "auto") != "auto":
-        from .retarget import RigError, get_rig
+        from ..io.retarget import RigError, get_rig
 
         try:
             get_rig(args.rig)
@@ -116,13 +116,13 @@ def load_motion_bvh(path: Path, rig: str = "auto", units: str | None = None,
     """A BVH file as a Motion: SMPL-named (our writer) or any rig with a rig map
     (:mod:`.retarget`; ``rig`` = "auto", a built-in name or a map file). A line on how it
     was read (rig, units, fps) is appended to ``notes``."""
-    from .bvh import read_bvh, smpl_bvh_to_motion
+    from ..io.bvh import read_bvh, smpl_bvh_to_motion
 
     bvh = read_bvh(path)
     if rig == "auto" and all(n in bvh.names for n in JOINT_NAMES):
         return smpl_bvh_to_motion(bvh)
-    from .bandai import source_name
-    from .retarget import describe, detect_rig, get_rig, retarget_bvh, trim_bind_pose
+    from ..io.bandai import source_name
+    from ..io.retarget import describe, detect_rig, get_rig, retarget_bvh, trim_bind_pose
 
     rig_map = detect_rig(bvh) if rig == "auto" else get_rig(rig)
     if rig_map.corrections == "bandai":  # the names load_bandai gives
@@ -194,10 +194,10 @@ def write_prediction(path: Path, *, joints: np.ndarray, local_rot: np.ndarray,
 
 
 def run(args: argparse.Namespace) -> int:
-    from .body import BodyFitError
-    from .bvh import BVHError
-    from .estimator import InputError, ModelLoadError, PoseEstimator
-    from .resample import TimestampError
+    from ..body import BodyFitError
+    from ..estimator import InputError, ModelLoadError, PoseEstimator
+    from ..io.bvh import BVHError
+    from ..resample import TimestampError
 
     problem = check_arguments(args)
     if problem:
@@ -236,7 +236,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {args.out}: {len(res)} frames at {fps:.3g} fps "
           f"(model {est.metadata.config!r}, {est.fps:g} fps, window {est.window})")
     if args.bvh_out is not None:
-        from .bvh import write_bvh
+        from ..io.bvh import write_bvh
 
         pred = Motion(res.local_quat, res.root_trans, est.rest_offsets.astype(np.float32), fps,
                       source=str(args.input), name=f"pred_{args.input.name}")

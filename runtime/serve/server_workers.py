@@ -1,6 +1,6 @@
 """`bpg serve --workers N`: N worker processes accepting on one listening socket.
 
-The parent binds and listens once, then starts N workers (``python -m bpg.runtime.cli serve
+The parent binds and listens once, then starts N workers (``python -m bpg.runtime.tools.cli serve
 ... --listen-fd FD``) that inherit that one socket and all accept from it; no process sets
 ``SO_REUSEPORT``, so no other process (of any user) can bind the port and take a share of
 the connections. Whichever idle worker accepts first gets a new connection, so a busy worker
@@ -108,7 +108,7 @@ def handoff_pairs(n: int) -> list[tuple[socket.socket, socket.socket]]:
 
 def _worker_command(args: argparse.Namespace, fd: int, index: int,
                     handoff: list[int] | None = None) -> list[str]:
-    cmd = [sys.executable, "-m", f"{__package__ or 'bpg.runtime'}.cli", "serve",
+    cmd = [sys.executable, "-m", "bpg.runtime.tools.cli", "serve",
            "--model", str(args.model), "--host", args.host, "--port", "0",
            "--max-sessions", str(args.max_sessions), "--idle-timeout", repr(args.idle_timeout),
            "--handshake-timeout", repr(args.handshake_timeout),

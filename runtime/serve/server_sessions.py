@@ -133,7 +133,7 @@ def shared_model_factory(model: str | Path, threads: int = 1, convention: str = 
     metadata (the estimator's own buffers, bindings and state are its own), then gives it the
     template's rest skeleton.
     """
-    from . import estimator as est_mod
+    from .. import estimator as est_mod
 
     template = est_mod.PoseEstimator(model, threads=threads, convention=convention)
     if height_m is not None:

@@ -1,7 +1,7 @@
 """The sample frames of docs/wire-format.md, and the command that writes them into the doc.
 
-    python -m bpg.runtime.wire_samples            # print every sample
-    python -m bpg.runtime.wire_samples --write docs/wire-format.md
+    python -m bpg.runtime.serve.wire_samples            # print every sample
+    python -m bpg.runtime.serve.wire_samples --write docs/wire-format.md
 
 The doc holds each sample in a block after a ``<!-- sample:NAME -->`` marker; ``--write``
 replaces those blocks (atomically) with :func:`sample_frames`, and tests/test_wire.py fails
@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..io.atomic import atomic_write_text
+from ..kinematics import forward_kinematics
 from . import wire
-from .io_utils import atomic_write_text
-from .kinematics import forward_kinematics
 from .wire import ErrorCode, MsgType, NoticeCode
 
 #: A round-number adult rest skeleton (parent-relative offsets, metres, bpg axes), for the
@@ -118,7 +118,7 @@ def rewrite_doc(text: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m bpg.runtime.wire_samples",
+    ap = argparse.ArgumentParser(prog="python -m bpg.runtime.serve.wire_samples",
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("--write", type=Path, default=None,
                     help="rewrite the sample blocks of this doc (docs/wire-format.md)")

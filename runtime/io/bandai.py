@@ -13,7 +13,7 @@ How the retarget works (positions are reproduced exactly, rotations get a new re
   ``o'_j = C_parent @ t_b(j)`` (``t_b`` the Bandai local translation, metres). Any constant
   C reproduces every joint position exactly; C is chosen so the rest pose (all locals
   identity) is a T-pose facing +Z, Y up, left on +X, every joint frame world-aligned (the
-  convention of :mod:`bpg.runtime.motion`).
+  convention of :mod:`bpg.runtime.io.motion`).
 - spine3 is rigid on Chest (``C_spine3 = C_chest``, identity local rotation) at the midpoint
   of the Chest->Neck segment; neck and collars hang from it with offsets that reproduce their
   Bandai positions.
@@ -21,7 +21,7 @@ How the retarget works (positions are reproduced exactly, rotations get a new re
 
 ``C_j`` are hard-coded below (:data:`CORRECTION_QUAT`), derived once by
 :func:`derive_corrections` from a standing frame (see there); nothing depends on a particular
-file being present. Regenerate with ``python -m bpg.runtime.bandai FILE.bvh[.gz] [FRAME]``.
+file being present. Regenerate with ``python -m bpg.runtime.io.bandai FILE.bvh[.gz] [FRAME]``.
 """
 
 from __future__ import annotations
@@ -32,11 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..metadata import BANDAI_ATTRIBUTION
+from ..rotations import heading_angle, matrix_to_quat, quat_to_matrix, yaw_matrix
+from ..skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
 from .bvh import BVH, BVHError, read_bvh
-from .metadata import BANDAI_ATTRIBUTION
 from .motion import Motion
-from .rotations import heading_angle, matrix_to_quat, quat_to_matrix, yaw_matrix
-from .skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
 
 CM_TO_M = 0.01
 SPINE3 = JOINT_NAMES.index("spine3")
@@ -102,7 +102,7 @@ HEAD_TWIST_DEG = -8.37053954
 #: hanging, head level, symmetric feet); HEAD_TWIST_DEG = walk_head_offset(dataset-1 straight-walk
 #: files ``dataset-1_walk_*``, 28 here). Regenerate (prints this table)::
 #:
-#:     python -m bpg.runtime.bandai DATA/dataset-1/data/dataset-1_guide_normal_001.bvh.gz 80 \
+#:     python -m bpg.runtime.io.bandai DATA/dataset-1/data/dataset-1_guide_normal_001.bvh.gz 80 \
 #:         DATA/dataset-1/data/dataset-1_walk_[a-z]*.bvh.gz
 #:
 #: spine3's entry equals spine2's.
@@ -233,7 +233,7 @@ def walk_head_offset(files: list[str | os.PathLike], corr: np.ndarray) -> float:
 def corrections() -> np.ndarray:
     """The hard-coded C_j as matrices (22, 3, 3)."""
     if CORRECTION_QUAT.shape != (NUM_JOINTS, 4):
-        raise RuntimeError("bandai.CORRECTION_QUAT is not set; run python -m bpg.runtime.bandai")
+        raise RuntimeError("bandai.CORRECTION_QUAT is not set; run python -m bpg.runtime.io.bandai")
     return quat_to_matrix(CORRECTION_QUAT)
 
 
@@ -330,7 +330,7 @@ def load_bandai(path: str | os.PathLike) -> Motion:
 def _main(argv: list[str]) -> int:
     """Print CORRECTION_QUAT derived from FILE at FRAME, head twist from the WALK files."""
     if len(argv) < 2:
-        print("usage: python -m bpg.runtime.bandai REF.bvh[.gz] FRAME [WALK.bvh[.gz] ...]",
+        print("usage: python -m bpg.runtime.io.bandai REF.bvh[.gz] FRAME [WALK.bvh[.gz] ...]",
               file=sys.stderr)
         return 2
     try:

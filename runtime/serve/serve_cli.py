@@ -9,7 +9,8 @@ import socket
 import sys
 from pathlib import Path
 
-from . import default_model_path, wire
+from .. import default_model_path
+from . import wire
 from .server import CLOSING_EXTRA, PoseServer, bind_listener, is_loopback
 from .server_sessions import shared_model_factory
 from .server_workers import (

@@ -1,6 +1,6 @@
-"""Any common BVH rig -> SMPL-22 :class:`~bpg.runtime.motion.Motion`, driven by a rig map.
+"""Any common BVH rig -> SMPL-22 :class:`~bpg.runtime.io.motion.Motion`, driven by a rig map.
 
-A *rig map* (``runtime/rigs/*.json``, or a user's file; format in docs/own-mocap.md) says
+A *rig map* (``runtime/io/rigs/*.json``, or a user's file; format in docs/own-mocap.md) says
 which BVH joint is which SMPL joint, how to place the SMPL joints the rig lacks (e.g. spine3
 rigid on the chest halfway up to the neck, the toe at the foot's End Site), which joint a
 leaf bone (wrist) aims at, and which joints are dropped (fingers, eyes, twist bones). The
@@ -23,7 +23,7 @@ retarget itself is the same for every rig:
   it, :attr:`RetargetInfo.moving_unmapped` lists those that do).
 
 The Bandai Namco rig keeps its exact, separately derived corrections (:mod:`.bandai`): its
-map says ``"corrections": "bandai"`` and the retarget calls :func:`bpg.runtime.bandai.retarget`.
+map says ``"corrections": "bandai"`` and the retarget calls :func:`bpg.runtime.io.bandai.retarget`.
 """
 
 from __future__ import annotations
@@ -36,12 +36,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ..resample import interpolate_poses, resample_times
+from ..rotations import geodesic_angle, matrix_to_quat, quat_to_matrix
+from ..skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS, SENSOR_JOINTS
 from .bandai import RetargetError
 from .bvh import BVH, read_bvh
 from .motion import Motion
-from .resample import interpolate_poses, resample_times
-from .rotations import geodesic_angle, matrix_to_quat, quat_to_matrix
-from .skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS, SENSOR_JOINTS
 
 RIG_DIR = Path(__file__).resolve().parent / "rigs"
 DOCS_HINT = "docs/own-mocap.md (\"Writing a rig map\")"
@@ -219,7 +219,7 @@ class RigMap:
 
 
 def builtin_rigs() -> dict[str, RigMap]:
-    """The rig maps shipped in ``runtime/rigs/``, by name."""
+    """The rig maps shipped in ``runtime/io/rigs/``, by name."""
     rigs = {}
     for f in sorted(RIG_DIR.glob("*.json")):
         r = RigMap.load(f)
@@ -553,9 +553,9 @@ def _assemble(gs: np.ndarray, ps: np.ndarray, fps: float, name: str, source: str
 
 def _bandai(bvh: BVH, plan: _Plan, units: str | None, name: str, source: str,
             licence: str, rot: np.ndarray) -> tuple[Motion, RetargetInfo]:
-    """The Bandai rig: the exact path of :func:`bpg.runtime.bandai.retarget`."""
+    """The Bandai rig: the exact path of :func:`bpg.runtime.io.bandai.retarget`."""
+    from ..metadata import BANDAI_ATTRIBUTION
     from . import bandai
-    from .metadata import BANDAI_ATTRIBUTION
 
     if units not in (None, "cm"):
         raise RigError(f"{bvh.path}: the {plan.rig.name} rig is in centimetres (units={units!r})")
@@ -602,7 +602,7 @@ def tpose_bvh(bvh: BVH, info: RetargetInfo) -> BVH:
     parent; the root sits at its OFFSET. The pose goes through the file's own Euler channel
     orders, so retargeting it checks the whole path, channels included.
     """
-    from .rotations import matrix_to_euler
+    from ..rotations import matrix_to_euler
 
     nj = bvh.num_joints
     world = np.zeros((nj, 3, 3))

@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .io_utils import atomic_write_text
+from ..rotations import euler_to_matrix, matrix_to_euler, quat_to_matrix
+from ..skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
+from .atomic import atomic_write_text
 from .motion import Motion
-from .rotations import euler_to_matrix, matrix_to_euler, quat_to_matrix
-from .skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
 
 POSITION_CHANNELS = ("Xposition", "Yposition", "Zposition")
 ROTATION_CHANNELS = ("Xrotation", "Yrotation", "Zrotation")
@@ -474,7 +474,7 @@ def smpl_bvh_to_motion(bvh: BVH, scale: float = 0.01) -> Motion:
     rot, trans = bvh.local_transforms()
     offsets = bvh.offsets[idx] * scale
     offsets[0] = 0.0
-    from .rotations import matrix_to_quat
+    from ..rotations import matrix_to_quat
 
     return Motion(
         local_quat=matrix_to_quat(rot[:, idx]),

@@ -12,14 +12,15 @@ import sys
 
 #: name -> (module, one-line help). Training-side commands need the ``train`` extra.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "run": ("bpg.runtime.run_cli", "estimate full-body pose for a recording (the main job)"),
+    "run": ("bpg.runtime.tools.run_cli", "estimate full-body pose for a recording (the main job)"),
     "data": ("bpg.models.data_cli", "prepare datasets (Bandai Namco BVH, AMASS) into the cache"),
     "train": ("bpg.models.train", "train BPG, AvatarPoser or a baseline"),
     "eval": ("bpg.models.evaluate", "evaluate a checkpoint or ONNX model on the test split"),
     "export": ("bpg.export.onnx_export", "export a BPG checkpoint to a static-shape ONNX file"),
     "bench": ("bpg.bench.cli", "latency, memory, soak and fuzz benchmarks"),
-    "serve": ("bpg.runtime.serve_cli", "serve the runtime to companion apps over a local socket"),
-    "client": ("bpg.runtime.client", "reference client: stream a recording to `bpg serve`"),
+    "serve": ("bpg.runtime.serve.serve_cli",
+              "serve the runtime to companion apps over a local socket"),
+    "client": ("bpg.runtime.serve.client", "reference client: stream a recording to `bpg serve`"),
 }
 
 

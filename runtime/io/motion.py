@@ -29,10 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .io_utils import atomic_write_bytes
-from .kinematics import forward_kinematics
-from .rotations import quat_to_matrix
-from .skeleton import NUM_JOINTS
+from ..kinematics import forward_kinematics
+from ..rotations import quat_to_matrix
+from ..skeleton import NUM_JOINTS
+from .atomic import atomic_write_bytes
 
 FORMAT = "bpg-motion"
 FORMAT_VERSION = 1

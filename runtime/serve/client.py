@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..rotations import matrix_to_quat
 from . import wire
-from .rotations import matrix_to_quat
 from .wire import ErrorCode
 
 DEFAULT_PORT = wire.DEFAULT_PORT
@@ -211,7 +211,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from . import run_cli
+    from ..tools import run_cli
 
     try:
         dev, truth = run_cli.load_input(Path(args.input))
