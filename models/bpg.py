@@ -25,6 +25,7 @@ Design decisions and measured sizes: docs/model.md.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,6 +38,8 @@ from bpg.runtime.skeleton import LIMB_JOINTS, NUM_JOINTS, TRUNK_JOINTS, adjacenc
 # 6D of the identity rotation (first two columns of I); added to the output so that an
 # untrained network starts at the rest pose instead of a random one.
 _IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+#: values of ``BPGConfig.temporal_ablation``
+TEMPORAL_ABLATIONS = ("sci_matched", "plain")
 
 
 @dataclass
@@ -61,8 +64,8 @@ class BPGConfig:
     sci_dropout: float = 0.1    # inside SCI-Block / interaction convolutions (authors: 0.5)
     # ablation switches (paper, Ablation Study)
     no_feature_integration: bool = False  # plain per-frame MLP instead of eq. 4
-    no_temporal: bool = False             # one plain conv extractor instead of the pyramid
-    no_pyramid: bool = False              # one SCI extractor W -> T3 instead of the pyramid
+    no_temporal: bool = False             # one SCI extractor W -> T3 of the pyramid's size
+    no_pyramid: bool = False              # the same extractor at sci_hidden (fewer parameters)
     no_spatial: bool = False              # one shared pyramid for all 22 nodes, no interaction
     vanilla_gcn: bool = False             # static skeleton A_ss only, no learned edges
     no_bone_loss: bool = False            # read by models/losses.py; network unchanged
@@ -74,12 +77,25 @@ class BPGConfig:
     joint_head: bool = False         # output: one more graph layer, then a per-joint linear map
     non_local: bool = False          # the authors' non-local block after the residual blocks
     frame_skip: bool = False         # the current frame's 54 features mapped into every node
+    #: what ``no_temporal`` builds: "sci_matched" (since 2026-12-16) or "plain", the plain CNN
+    #: of the checkpoints written before the field existed (models/registry.py fills it in)
+    temporal_ablation: str = "sci_matched"
+
+    def __post_init__(self) -> None:
+        if self.temporal_ablation not in TEMPORAL_ABLATIONS:
+            raise ValueError(f"temporal_ablation={self.temporal_ablation!r}: expected one of "
+                             f"{TEMPORAL_ABLATIONS}")
+        if self.no_bone_loss and not self.aux_head:
+            raise ValueError(
+                "no_bone_loss with aux_head=false changes nothing: the bone term acts on the "
+                "auxiliary head's positions, and without the head there is no bone term, so "
+                "this network and loss are the base's (use the base run as this ablation)")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
 
-#: The paper's structure with the widths of the authors' public code (REFERENCE section 5):
+#: The paper's structure with the widths of the authors' public code (docs/model.md):
 #: 144 channels into the pyramids, SCI-Blocks on 144/288 channels with hidden expansion 4,
 #: 40 -> 16 frames, node width 192, edge MLPs on the flattened 22*192 features (4224 -> 2112),
 #: 3 graph layers. The tree depths 3/2/2 are ours (docs/model.md).
@@ -115,16 +131,17 @@ class EdgePad(nn.Module):
 
 class PairBranch(nn.Module):
     """``groups`` independent branches, each ReplicationPad -> Conv1d(k) -> LeakyReLU ->
-    Dropout -> Conv1d(3) -> Tanh (the SCI-Block branch of REFERENCE section 5).
+    Dropout -> Conv1d(3) -> Tanh (the SCI-Block branch of SCINet, as the authors' code has it).
 
     Branch g acts on channels [g*C, (g+1)*C) only: one grouped convolution computes, e.g.,
     phi(even) and psi(odd) at once, the same maths as separate stacks with fewer operators.
     """
 
-    def __init__(self, channels: int, hidden: int, kernel: int, steps: int, dropout: float,
+    def __init__(self, channels: int, hidden: float, kernel: int, steps: int, dropout: float,
                  groups: int = 2) -> None:
         super().__init__()
-        c, h = channels * groups, channels * hidden * groups
+        # hidden: expansion of each branch's hidden width (any value with an integer width)
+        c, h = channels * groups, round(channels * hidden) * groups
         pad = (kernel - 1) // 2 + 1  # two valid convs (k, then 3) shrink by k+1: keep length
         self.net = nn.Sequential(
             EdgePad(steps, pad),
@@ -270,7 +287,8 @@ class SCIExtractor(nn.Module):
 
 
 class PlainExtractor(nn.Module):
-    """Ablation ``no_temporal``: one plain temporal CNN with the pyramid's output shape."""
+    """``no_temporal`` before 2026-12-16 (``temporal_ablation="plain"``, kept so those
+    checkpoints rebuild): one plain temporal CNN with the pyramid's output shape."""
 
     def __init__(self, cfg: BPGConfig, t_out: int, paths: int) -> None:
         super().__init__()
@@ -283,6 +301,45 @@ class PlainExtractor(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, P*C, W) -> (B, P*2C, t_out)
         return self.time(self.net(x))
+
+
+def pyramid_levels(cfg: BPGConfig, node_steps: int, paths: int) -> tuple[nn.Module, ...]:
+    """The frame-level, clip-level and current-frame extractors of the Temporal Pyramid."""
+    c, h, t1, drop = cfg.channels, cfg.sci_hidden, cfg.frame_steps, cfg.sci_dropout
+    return (SCIExtractor(c, h, cfg.frame_levels, cfg.window, t1, drop, paths),
+            SCIExtractor(c, h, cfg.clip_levels, t1, t1, drop, paths),
+            SCIExtractor(2 * c, h, cfg.current_levels, t1, node_steps, drop, paths))
+
+
+def single_extractor(cfg: BPGConfig, hidden: float, node_steps: int,
+                     paths: int) -> nn.Sequential:
+    """The pyramid replaced by one temporal feature extractor (paper, Ablation Study): a 1x1
+    convolution C -> 2C and one SCI extractor (tree of ``current_levels``) from the W window
+    frames straight to T3 steps, per path."""
+    c = cfg.channels
+    return nn.Sequential(
+        nn.Conv1d(paths * c, paths * 2 * c, 1, groups=paths),
+        SCIExtractor(2 * c, hidden, cfg.current_levels, cfg.window, node_steps,
+                     cfg.sci_dropout, paths))
+
+
+def _parameter_count(build: Callable[[], nn.Module]) -> int:
+    """Parameters of a module built on the meta device: no memory, no random draws."""
+    with torch.device("meta"):
+        return sum(p.numel() for p in build().parameters())
+
+
+def matched_hidden(cfg: BPGConfig, node_steps: int, paths: int) -> float:
+    """Hidden expansion of :func:`single_extractor` whose parameter count is closest to the
+    pyramid's, so the ``no_temporal`` ablation removes the structure, not the capacity.
+
+    The count is linear in the branches' integer hidden width: two probes give the line."""
+    two_c = 2 * cfg.channels
+    target = _parameter_count(lambda: nn.ModuleList(pyramid_levels(cfg, node_steps, paths)))
+    one, two = (_parameter_count(lambda w=w: single_extractor(cfg, w / two_c, node_steps, paths))
+                for w in (1, 2))
+    width = max(1, 1 + round((target - one) / (two - one)))
+    return width / two_c
 
 
 class TemporalPyramid(nn.Module):
@@ -300,19 +357,17 @@ class TemporalPyramid(nn.Module):
     def __init__(self, cfg: BPGConfig, num_nodes: int, node_steps: int, paths: int) -> None:
         super().__init__()
         c, h, t1, p = cfg.channels, cfg.sci_hidden, cfg.frame_steps, paths
-        if cfg.no_temporal:
+        # ``plain``: the one extractor of an ablation (the name is in checkpoints' keys)
+        if cfg.no_temporal and cfg.temporal_ablation == "plain":
             self.plain = PlainExtractor(cfg, node_steps, p)
-        elif cfg.no_pyramid:  # the paper's "w/o temporal pyramid": one SCI level on 2C
-            self.plain = nn.Sequential(
-                nn.Conv1d(p * c, p * 2 * c, 1, groups=p),
-                SCIExtractor(2 * c, h, cfg.current_levels, cfg.window, node_steps,
-                             cfg.sci_dropout, p))
+        elif cfg.no_temporal:  # the paper's "no temporal property", at the pyramid's size
+            self.plain = single_extractor(cfg, matched_hidden(cfg, node_steps, p),
+                                          node_steps, p)
+        elif cfg.no_pyramid:  # the same extractor at sci_hidden: fewer parameters
+            self.plain = single_extractor(cfg, h, node_steps, p)
         else:
             self.plain = None
-            self.frame = SCIExtractor(c, h, cfg.frame_levels, cfg.window, t1, cfg.sci_dropout, p)
-            self.clip = SCIExtractor(c, h, cfg.clip_levels, t1, t1, cfg.sci_dropout, p)
-            self.current = SCIExtractor(2 * c, h, cfg.current_levels, t1, node_steps,
-                                        cfg.sci_dropout, p)
+            self.frame, self.clip, self.current = pyramid_levels(cfg, node_steps, p)
         total = 2 * c * node_steps
         self.slots, rem = divmod(total, cfg.node_dim)
         if rem or (2 * c) % self.slots or self.slots < num_nodes:

@@ -7,6 +7,7 @@ Checkpoint: ``{"model_name": str, "model_config": dict, "model_state": state_dic
 from __future__ import annotations
 
 import dataclasses
+import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -59,23 +60,58 @@ def count_parameters(model: nn.Module, trainable_only: bool = False) -> int:
     return sum(p.numel() for p in model.parameters() if p.requires_grad or not trainable_only)
 
 
+#: BPG config fields added after checkpoints were written with them absent: field -> (the
+#: stored config -> the value that checkpoint was built with). A field is only filled in when
+#: absent, so every checkpoint rebuilds the network it was trained as.
+_FIELDS_ADDED_LATER: dict[str, Callable[[dict], Any]] = {
+    # 2026-12-16: no_temporal became one SCI extractor of the pyramid's size; before, it was
+    # the plain CNN (docs/model.md, "Ablation switches")
+    "temporal_ablation": lambda cfg: "plain" if cfg.get("no_temporal") else "sci_matched",
+}
+
+
+def checkpoint_config(ckpt: dict[str, Any]) -> dict[str, Any]:
+    """The checkpoint's ``model_config`` with the fields added since it was written set to
+    what it was built with; ``build_model(ckpt["model_name"], **result)`` rebuilds it."""
+    cfg = dict(ckpt["model_config"])
+    if MODELS.get(ckpt["model_name"], (None,))[0] is BPG:
+        for key, value_of in _FIELDS_ADDED_LATER.items():
+            if key not in cfg:
+                cfg[key] = value_of(cfg)
+    return cfg
+
+
 def load_checkpoint(path: str | Path) -> tuple[nn.Module, dict[str, Any]]:
     """Rebuild a model from a checkpoint file; returned in eval mode with the dict."""
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    model = build_model(ckpt["model_name"], **ckpt["model_config"])
+    model = build_model(ckpt["model_name"], **checkpoint_config(ckpt))
     model.load_state_dict(ckpt["model_state"])
     return model.eval(), ckpt
 
 
-def parameter_table(name: str) -> dict[str, int]:
-    """Parameter count of a registry model, in total and per top-level part."""
-    model = build_model(name)
+def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
+    """"edge@channels=24,node_steps=8" -> ("edge", {"channels": 24, "node_steps": 8})."""
+    name, _, rest = spec.partition("@")
+    overrides: dict[str, Any] = {}
+    for key, _, value in (kv.partition("=") for kv in rest.split(",") if kv):
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:  # a bare word is a string: temporal_ablation=plain
+            overrides[key] = value
+    return name, overrides
+
+
+def parameter_table(spec: str) -> dict[str, int]:
+    """Parameter count of a registry model (``name[@field=value,...]``), in total and per
+    top-level part."""
+    name, overrides = parse_variant(spec)
+    model = build_model(name, **overrides)
     table = {"total": count_parameters(model)}
     table.update({part: count_parameters(m) for part, m in model.named_children()})
     return table
 
 
-if __name__ == "__main__":  # python -m bpg.models.registry [names...]: the documented counts
+if __name__ == "__main__":  # python -m bpg.models.registry [name[@field=value,...] ...]
     import sys
 
     for name in sys.argv[1:] or list(MODELS):

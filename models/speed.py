@@ -18,7 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import torch
-from bpg.models.registry import build_model, count_parameters
+from bpg.models.registry import build_model, count_parameters, parse_variant
 
 
 def interleaved_best_ms(fns: list[Callable[[], object]], rounds: int = 20,
@@ -47,13 +47,6 @@ class _Outputs(torch.nn.Module):
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
         return tuple(self.model(x).values())
-
-
-def parse_variant(spec: str) -> tuple[str, dict[str, object]]:
-    """"edge@channels=24,node_steps=8" -> ("edge", {"channels": 24, "node_steps": 8})."""
-    name, _, rest = spec.partition("@")
-    pairs = (kv.split("=", 1) for kv in rest.split(",") if kv)
-    return name, {k: json.loads(v) for k, v in pairs}
 
 
 def measure(specs: list[str]) -> list[dict[str, object]]:

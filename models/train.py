@@ -266,19 +266,24 @@ def start_or_resume(opt: TrainOptions, train_ds, training_data: str, dist, devic
     or restored from ``resume_ckpt``; returns (TrainState, RunRecord, loss function)."""
     import torch
     from bpg.models.losses import make_loss
-    from bpg.models.registry import build_model
+    from bpg.models.registry import build_model, checkpoint_config
     from bpg.models.sampling import make_sampler, parse_shares
 
-    seed_everything(opt.seed)
-    model = (build_model(opt.config, **opt.model_set) if model_factory is None
-             else model_factory(opt.config)).to(device)
-    model_config = model_config_of(model)
-    loss = loss_fn or make_loss(opt.config)
-    optimizer = torch.optim.Adam(model.parameters(), lr=opt.lr, weight_decay=opt.weight_decay)
     if resume_ckpt is not None:
         check_resume(opt, resume_ckpt, last_path)
     elif opt.resume and dist.main:
         print(f"bpg train: --resume but no {last_path}; starting a new run", file=sys.stderr)
+    seed_everything(opt.seed)
+    if model_factory is not None:
+        model = model_factory(opt.config)
+    elif resume_ckpt is not None:  # the network the run was started as (check_resume below)
+        model = build_model(opt.config, **checkpoint_config(resume_ckpt))
+    else:
+        model = build_model(opt.config, **opt.model_set)
+    model = model.to(device)
+    model_config = model_config_of(model)
+    loss = loss_fn or make_loss(opt.config)
+    optimizer = torch.optim.Adam(model.parameters(), lr=opt.lr, weight_decay=opt.weight_decay)
     if opt.samples is None:
         opt.samples = DEFAULT_SAMPLES
     total_steps = max(1, math.ceil(opt.samples / opt.batch))

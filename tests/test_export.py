@@ -500,6 +500,7 @@ def _registry_variants():
     from bpg.models.registry import MODELS
 
     out = [(n, {}) for n in MODELS if n != "paper"]
+    out += [("edge-no_temporal", {"temporal_ablation": "plain"})]  # its checkpoints before 12-16
     out += [("edge", {"canonical_heading": True, "standardize": True}),
             ("edge", {"joint_head": True, "non_local": True, "frame_skip": True,
                       "aux_head": False}),

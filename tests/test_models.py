@@ -79,12 +79,13 @@ def test_ablation_structure() -> None:
 
     m = build_model("edge-vanilla_gcn")
     assert not _has(m, bpg_mod.EdgePredictor) and _has(m, bpg_mod.ModulatedGraphConv)
-    m = build_model("edge-no_temporal")
+    for name in ("edge-no_temporal", "edge-no_pyramid"):  # one SCI extractor on the window
+        m = build_model(name)
+        extractors = [x for x in m.modules() if isinstance(x, bpg_mod.SCIExtractor)]
+        assert len(extractors) == 1 and extractors[0].time.t_in == m.config.window
+        assert not hasattr(m.pyramid, "frame") and not _has(m, bpg_mod.PlainExtractor)
+    m = build_model("edge-no_temporal", temporal_ablation="plain")  # before 2026-12-16
     assert not _has(m, bpg_mod.SCITree) and _has(m, bpg_mod.PlainExtractor)
-    m = build_model("edge-no_pyramid")  # one SCI extractor on the window, no pyramid levels
-    extractors = [x for x in m.modules() if isinstance(x, bpg_mod.SCIExtractor)]
-    assert len(extractors) == 1 and extractors[0].time.t_in == m.config.window
-    assert not hasattr(m.pyramid, "frame") and not _has(m, bpg_mod.PlainExtractor)
     m = build_model("edge-no_feature_integration")
     assert not _has(m, bpg_mod.FeatureIntegration) and _has(m, bpg_mod.PlainIntegration)
     m = build_model("edge-no_spatial")
@@ -93,6 +94,63 @@ def test_ablation_structure() -> None:
     m = build_model("edge-no_bone_loss")
     assert m.config.no_bone_loss
     assert sum(p.numel() for p in m.parameters()) == count_parameters(edge)
+
+
+NEW_BASE = {"canonical_heading": True, "standardize": True, "aux_head": False}
+
+
+@pytest.mark.parametrize("over", [NEW_BASE, {}, {**NEW_BASE, "no_spatial": True}])
+def test_no_temporal_has_the_pyramids_size(over: dict) -> None:
+    """``no_temporal`` removes the pyramid's structure, not its capacity: its one extractor
+    holds within 2 % of the pyramid's parameters; ``no_pyramid`` (same extractor at
+    ``sci_hidden``) stays well below."""
+    def pyramid_parameters(name: str) -> int:
+        return count_parameters(build_model(name, **over).pyramid)
+
+    pyramid = pyramid_parameters("edge")
+    assert abs(pyramid_parameters("edge-no_temporal") / pyramid - 1) < 0.02
+    assert pyramid_parameters("edge-no_pyramid") < 0.8 * pyramid
+
+
+def test_no_temporal_on_the_new_base_runs_and_trains() -> None:
+    torch.manual_seed(0)
+    model = build_model("edge-no_temporal", **NEW_BASE).train()
+    batch = _batch()
+    out = model(batch["x"])
+    assert set(out) == {"rot6d"} and out["rot6d"].shape == (4, 22, 6)
+    total, _ = model_loss(model, out, batch["rot6d"], batch["pos"], batch["offsets"])
+    total.backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all()
+               for p in model.pyramid.parameters())
+
+
+def test_no_bone_loss_without_the_aux_head_is_refused() -> None:
+    with pytest.raises(ValueError, match="no_bone_loss with aux_head=false"):
+        build_model("edge-no_bone_loss", aux_head=False)
+    with pytest.raises(ValueError, match="temporal_ablation"):
+        build_model("edge-no_temporal", temporal_ablation="cnn")
+
+
+def test_old_no_temporal_checkpoint_rebuilds_the_plain_extractor(tmp_path) -> None:
+    """A checkpoint written before ``temporal_ablation`` existed has no such key: it is the
+    plain CNN, and it loads and predicts as saved."""
+    torch.manual_seed(1)
+    old = build_model("edge-no_temporal", temporal_ablation="plain").eval()
+    spec = model_spec(old)
+    del spec["model_config"]["temporal_ablation"]
+    path = tmp_path / "old.pt"
+    torch.save({**spec, "model_state": old.state_dict()}, path)
+    loaded, _ = load_checkpoint(path)
+    assert _has(loaded, bpg_mod.PlainExtractor) and loaded.config.temporal_ablation == "plain"
+    x = _x(2)
+    with torch.no_grad():
+        assert torch.equal(loaded(x)["rot6d"], old(x)["rot6d"])
+    # a checkpoint of another model without the key keeps today's meaning
+    edge = build_model("edge")
+    spec = model_spec(edge)
+    del spec["model_config"]["temporal_ablation"]
+    torch.save({**spec, "model_state": edge.state_dict()}, path)
+    assert load_checkpoint(path)[0].config.temporal_ablation == "sci_matched"
 
 
 def test_eval_is_deterministic() -> None:

@@ -168,6 +168,28 @@ def test_resume_after_kill_is_exact(cache, tmp_path):
     assert steps == ref_steps
 
 
+def test_no_temporal_run_from_before_temporal_ablation_resumes_its_network(cache, tmp_path):
+    """An ``edge-no_temporal`` run started before ``temporal_ablation`` existed (its checkpoint
+    has no such key) resumes as the plain CNN it was started as, to the weights of the
+    uninterrupted run."""
+    cache_dir, lists = cache
+    kw = dict(config="edge-no_temporal", samples=16 * 4, ckpt_every=2, val_every=4)
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    T.train(_opts(cache_dir, lists, full, model_set={"temporal_ablation": "plain"}, **kw))
+    ref = C.load_checkpoint_dict(full / "last.pt")
+    T.train(_opts(cache_dir, lists, cut, model_set={"temporal_ablation": "plain"},
+                  stop_after=3, **kw))
+    old = C.load_checkpoint_dict(cut / "last.pt")  # what the code before wrote at step 2
+    del old["model_config"]["temporal_ablation"]
+    old["options"]["model_set"] = {}
+    C.save_checkpoint(cut / "last.pt", old)
+    T.train(_opts(cache_dir, lists, cut, resume=True, **kw))
+    got = C.load_checkpoint_dict(cut / "last.pt")
+    assert got["step"] == ref["step"] == 4 and got["model_config"]["temporal_ablation"] == "plain"
+    for k, v in ref["model_state"].items():
+        torch.testing.assert_close(got["model_state"][k], v, rtol=0, atol=1e-6)
+
+
 def test_resume_refuses_a_different_recipe(cache, tmp_path):
     cache_dir, lists = cache
     out = tmp_path / "r"
