@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import sys
 import time
-from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -29,6 +29,9 @@ from bpg.runtime.io.atomic import atomic_write_text
 from bpg.runtime.rotations import heading_angle, matrix_to_6d, sixd_to_matrix, yaw_matrix
 from bpg.runtime.skeleton import HEAD_SENSOR, NUM_JOINTS
 from torch import nn
+
+if TYPE_CHECKING:
+    from bpg.models.train import TrainOptions
 
 TRIVIAL = "trivial"
 _FIT_FRAMES = 200_000
@@ -110,16 +113,23 @@ def trivial_checkpoint(model: TrivialModel, ds, training_data: str, metrics: dic
     }
 
 
-def train_trivial(train_ds, val_ds, out: Path, training_data: str, val_samples: int,
-                  val_select: str, started: float, write: bool = True) -> dict:
-    """``bpg train --config trivial``: fit, validate like a trained model, write ``last.pt`` =
-    ``best.pt`` and ``summary.json`` into ``out`` (``write``: rank 0); return the summary.
+def train_trivial(opt: TrainOptions, started: float, write: bool = True) -> dict:
+    """``bpg train --config trivial``: fit on the training split, validate like a trained model,
+    write ``last.pt`` = ``best.pt`` and ``summary.json`` into the run directory (``write``:
+    rank 0); return the summary. Nothing is optimised, so there is nothing to resume.
     ``started``: ``time.time()`` when the command started (the summary's wall time)."""
+    from bpg.models.augment import check_augment
+    from bpg.models.checkpoint import resolve_recipe
+    from bpg.models.dataset import load_train_val
     from bpg.models.run_log import machine_info
     from bpg.models.validation import validate, validation_plan
 
+    resolve_recipe(opt, None)
+    check_augment(opt.augment)
+    train_ds, val_ds, training_data = load_train_val(opt.data, opt.train_split, opt.val_split,
+                                                     opt.window, verbose=write)
     model = fit_trivial(train_ds)
-    metrics = validate(model, val_ds, validation_plan(val_ds, val_samples, val_select),
+    metrics = validate(model, val_ds, validation_plan(val_ds, opt.val_samples, opt.val_select),
                        "cpu") if val_ds is not None else {}
     ckpt = trivial_checkpoint(model, train_ds, training_data, metrics)
     summary = {"config": TRIVIAL, "steps": 0, "samples_seen": 0, "metrics": metrics,
@@ -127,6 +137,7 @@ def train_trivial(train_ds, val_ds, out: Path, training_data: str, val_samples: 
                "wall_s_this_session": time.time() - started, "training_data": training_data,
                "machine": machine_info(), "command": " ".join(sys.argv)}
     if write:
+        out = opt.out_dir
         save_checkpoint(out / "last.pt", ckpt)
         save_checkpoint(out / "best.pt", ckpt)
         atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))

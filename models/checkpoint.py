@@ -16,6 +16,7 @@ from __future__ import annotations
 import io
 import os
 import random
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -278,3 +279,17 @@ def check_resume(opt: TrainOptions, ckpt: dict, path: Path) -> None:
                 f"--resume with {key}={getattr(opt, key)!r} but the run was started with "
                 f"{saved[key]!r}: an exact resume needs the same recipe"
             )
+
+
+def open_run(opt: TrainOptions, last_path: Path, verbose: bool = True) -> dict | None:
+    """The checkpoint ``--resume`` continues (None: a new run), after the checks that it may;
+    every option left unset is then filled in, from that checkpoint or the defaults."""
+    ckpt = load_checkpoint_dict(last_path) if opt.resume and last_path.is_file() else None
+    resolve_recipe(opt, ckpt.get("options", {}) if ckpt is not None else None)
+    if ckpt is not None:
+        check_resume(opt, ckpt, last_path)
+    elif opt.resume and verbose:
+        print(f"bpg train: --resume but no {last_path}; starting a new run", file=sys.stderr)
+    if opt.samples is None:
+        opt.samples = DEFAULT_SAMPLES
+    return ckpt

@@ -36,6 +36,7 @@ shard ``perm[rank::world]`` of every epoch's permutation.
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -180,6 +181,23 @@ def load_sequences(
     if not seqs:
         raise FileNotFoundError(f"no usable sequences for split {split!r} under {data_dir}")
     return seqs
+
+
+def load_train_val(data: str, train_split: str, val_split: str, window: int,
+                   verbose: bool = True) -> tuple[WindowDataset, WindowDataset | None, str]:
+    """(training windows, validation windows or None when the split has none, the training
+    data's one-line description that checkpoints and summaries carry)."""
+    train_ds = WindowDataset(load_sequences(data, train_split), window=window)
+    val_ds = None
+    try:
+        val_ds = WindowDataset(load_sequences(data, val_split), window=window)
+    except (FileNotFoundError, KeyError, ValueError) as e:
+        if verbose:
+            print(f"bpg train: no validation data ({e}); best.pt follows the last step",
+                  file=sys.stderr)
+    training_data = (f"{Path(data)} split {train_split!r}: {len(train_ds.names)} sequences, "
+                     f"{len(train_ds)} frames at {train_ds.fps:g} fps")
+    return train_ds, val_ds, training_data
 
 
 def mean_rest_offsets(seqs: Sequence[SequenceData]) -> np.ndarray:

@@ -5,11 +5,14 @@ then cosine decay of the learning rate (``--schedule cosine``, the default for s
 the paper's MultiStepLR halving every 60k steps (``--schedule multistep``), gradient-norm clip 1,
 yaw augmentation. The budget is counted in training samples seen (``--samples``).
 
-Checkpoints (``last.pt`` every ``--ckpt-every`` steps and at the end, ``best.pt`` at the best
-validation MPJPE) hold everything ``--resume`` needs to continue exactly (models/checkpoint.py);
-validation is models/validation.py, the trivial baseline's fit models/baselines.py, one process
-or several (``torchrun``: DistributedDataParallel, rank 0 writes the files)
-models/distributed.py.
+This module holds the options, the CLI and :func:`train`, the loop: a batch, a step, a log row,
+validation, checkpoints. Checkpoints (``last.pt`` every ``--ckpt-every`` steps and at the end,
+``best.pt`` at the best validation MPJPE) hold everything ``--resume`` needs to continue
+exactly; models/checkpoint.py writes and restores them and decides what a run continues
+(``open_run``: the recipe and compatibility checks). Validation and the ``best.pt`` criterion
+are models/validation.py, ``log.csv``, the progress bar and ``summary.json``
+models/run_log.py, the trivial baseline's whole path models/baselines.py, one process or
+several (``torchrun``: DistributedDataParallel, rank 0 writes the files) models/distributed.py.
 """
 
 from __future__ import annotations
@@ -32,15 +35,13 @@ from bpg.models.checkpoint import (
     NOT_RECORDED,
     RunRecord,
     TrainState,
-    check_resume,
-    load_checkpoint_dict,
-    resolve_recipe,
+    open_run,
     restore,
     seed_everything,
     write_checkpoint,
 )
-from bpg.models.run_log import CsvLog, machine_info
-from bpg.models.validation import VAL_SELECTS, validate, validation_plan
+from bpg.models.run_log import TrainingLog, run_summary
+from bpg.models.validation import VAL_SELECTS, validate_and_select, validation_plan
 from bpg.runtime.io.atomic import atomic_write_text
 
 #: Defaults of the shared recipe (docs/training.md explains the choice).
@@ -49,7 +50,6 @@ DEFAULT_BATCH = 128
 PAPER_LR = 1e-4
 PAPER_MILESTONE_STEPS = 60_000
 AMP_MODES = ("off", "bf16")
-TRIVIAL = "trivial"  # = baselines.TRIVIAL (fitted, not trained; that module needs torch)
 
 
 @dataclass
@@ -159,133 +159,48 @@ def fit_input_standardizer(model, train_ds, opt: TrainOptions, count: int = 20_0
 # --------------------------------------------------------------------------- training
 
 
-def _fmt(v: float) -> str:
-    return f"{v:.6g}"
-
-
-def log_row(state: TrainState, total, samples_per_s: float, parts: dict | None = None) -> dict:
-    """A log.csv row of the step just taken (the validation columns are added by the caller)."""
-    row = {"step": state.step, "samples": state.samples_seen, "loss": _fmt(float(total.detach()))}
-    row.update({k: _fmt(float(v.detach() if hasattr(v, "detach") else v))
-                for k, v in (parts or {}).items()})
-    row.update({"lr": _fmt(state.scheduler.get_last_lr()[0]),
-                "samples_per_s": f"{samples_per_s:.1f}"})
-    return row
-
-
-def load_data(opt: TrainOptions, verbose: bool):
-    """(training windows, validation windows or None, the training-data description)."""
-    from bpg.models.dataset import WindowDataset, load_sequences
-
-    train_ds = WindowDataset(load_sequences(opt.data, opt.train_split), window=opt.window)
-    val_ds = None
-    try:
-        val_ds = WindowDataset(load_sequences(opt.data, opt.val_split), window=opt.window)
-    except (FileNotFoundError, KeyError, ValueError) as e:
-        if verbose:
-            print(f"bpg train: no validation data ({e}); best.pt follows the last step",
-                  file=sys.stderr)
-    training_data = (
-        f"{Path(opt.data)} split {opt.train_split!r}: {len(train_ds.names)} sequences, "
-        f"{len(train_ds)} frames at {train_ds.fps:g} fps"
-    )
-    return train_ds, val_ds, training_data
-
-
-def train_step(net, params, batch: dict, loss, optimizer, scheduler, clip: float,
-               bf16: bool) -> tuple[Any, dict]:
-    """One optimisation step on a batch of tensors; (total loss, loss parts)."""
+def start_process(opt: TrainOptions):
+    """This process's (Dist, device, per-rank batch), after the option checks that need no
+    data: the AMP mode, the thread count, the batch's split over the ranks."""
     import torch
 
-    with torch.autocast(batch["x"].device.type, dtype=torch.bfloat16, enabled=bf16):
-        out = net(batch["x"])
-    if bf16:
-        out = {k: v.float() for k, v in out.items()}
-    total, parts = loss(out, batch)
-    optimizer.zero_grad(set_to_none=True)
-    total.backward()
-    if clip and clip > 0:
-        torch.nn.utils.clip_grad_norm_(params, clip)
-    optimizer.step()
-    scheduler.step()
-    return total, parts
+    if opt.amp not in AMP_MODES:
+        raise ValueError(f"--amp {opt.amp!r}: expected off or bf16")
+    if opt.threads:
+        torch.set_num_threads(int(opt.threads))
+    dist = distributed.init_distributed(distributed.device_kind(opt.device))
+    device = distributed.pick_device(opt.device, dist.local_rank)
+    if opt.batch % dist.world:
+        raise ValueError(f"--batch {opt.batch} is not divisible by the world size {dist.world}")
+    return dist, device, opt.batch // dist.world
 
 
-def validate_and_select(state: TrainState, val_ds, plan, device, dist) -> bool:
-    """Validate on rank 0 and keep the best; True (on every rank) when it improved."""
-    improved = False
-    if dist.main:
-        state.metrics = validate(state.model, val_ds, plan, device)
-        improved = state.metrics["val_mpjpe"] < state.best_val
-        if improved:
-            state.best_val = state.metrics["val_mpjpe"]
-            state.metrics["best_val_mpjpe"] = state.best_val
-    flag = distributed.broadcast(dist, [improved, state.best_val])
-    state.best_val = float(flag[1])
-    return bool(flag[0])
+def build_network(opt: TrainOptions, model_factory: ModelFactory | None,
+                  resume_ckpt: dict | None):
+    """The network to train: the factory's (tests), the one a resumed run was started as
+    (its checkpoint's config, registry.checkpoint_config), or the registry's with --set."""
+    from bpg.models.registry import build_model, checkpoint_config
 
-
-def run_summary(opt: TrainOptions, state: TrainState, dist, device, sampler_info: dict,
-                training_data: str, samples_per_s: float, wall_s: float) -> dict:
-    """``summary.json`` of a finished run (its keys are what bench/ and docs read)."""
-    import torch
-
-    return {
-        "config": opt.config,
-        "steps": state.step,
-        "samples_seen": state.samples_seen,
-        "budget_samples": opt.samples,
-        "batch": opt.batch,
-        "lr": opt.lr,
-        "schedule": opt.schedule,
-        "amp": opt.amp,
-        "train_split": opt.train_split,
-        "val_split": opt.val_split,
-        "val_select": opt.val_select,
-        "sampler": opt.sampler,
-        "sampler_info": sampler_info,
-        "augment": opt.augment,
-        "world_size": dist.world,
-        "device": str(device),
-        "threads": torch.get_num_threads(),
-        "best_val_mpjpe": state.best_val if math.isfinite(state.best_val) else None,
-        "metrics": state.metrics,
-        "train_samples_per_s_this_session": samples_per_s,
-        "wall_s_this_session": wall_s,
-        "training_data": training_data,
-        "machine": machine_info(),
-        "command": " ".join(sys.argv),
-        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-    }
+    if model_factory is not None:
+        return model_factory(opt.config)
+    if resume_ckpt is not None:
+        return build_model(opt.config, **checkpoint_config(resume_ckpt))
+    return build_model(opt.config, **opt.model_set)
 
 
 def start_or_resume(opt: TrainOptions, train_ds, training_data: str, dist, device,
                     model_factory: ModelFactory | None, loss_fn: LossFn | None,
-                    resume_ckpt: dict | None, last_path: Path):
+                    resume_ckpt: dict | None):
     """Model, optimiser, schedule and sampler, fresh (seeded, input standardisation fitted)
     or restored from ``resume_ckpt``; returns (TrainState, RunRecord, loss function)."""
     import torch
     from bpg.models.losses import make_loss
-    from bpg.models.registry import build_model, checkpoint_config
     from bpg.models.sampling import make_sampler, parse_shares
 
-    if resume_ckpt is not None:
-        check_resume(opt, resume_ckpt, last_path)
-    elif opt.resume and dist.main:
-        print(f"bpg train: --resume but no {last_path}; starting a new run", file=sys.stderr)
     seed_everything(opt.seed)
-    if model_factory is not None:
-        model = model_factory(opt.config)
-    elif resume_ckpt is not None:  # the network the run was started as (check_resume below)
-        model = build_model(opt.config, **checkpoint_config(resume_ckpt))
-    else:
-        model = build_model(opt.config, **opt.model_set)
-    model = model.to(device)
-    model_config = model_config_of(model)
+    model = build_network(opt, model_factory, resume_ckpt).to(device)
     loss = loss_fn or make_loss(opt.config)
     optimizer = torch.optim.Adam(model.parameters(), lr=opt.lr, weight_decay=opt.weight_decay)
-    if opt.samples is None:
-        opt.samples = DEFAULT_SAMPLES
     total_steps = max(1, math.ceil(opt.samples / opt.batch))
     sampler, sampler_info = make_sampler(
         opt.sampler, train_ds.names, train_ds.lengths, seed=opt.seed, rank=dist.rank,
@@ -303,7 +218,7 @@ def start_or_resume(opt: TrainOptions, train_ds, training_data: str, dist, devic
         # dropout streams differ per rank; the weights are identical (DDP broadcasts rank 0's)
         torch.manual_seed(opt.seed * 1000 + 1 + dist.rank)
     run = RunRecord(
-        model_name=opt.config, model_config=model_config, total_steps=total_steps,
+        model_name=opt.config, model_config=model_config_of(model), total_steps=total_steps,
         rest_offsets=train_ds.rest_offsets, fps=train_ds.fps, window=opt.window,
         training_data=training_data, world_size=dist.world, sampler_info=sampler_info,
         options={k: v for k, v in asdict(opt).items() if k not in NOT_RECORDED})
@@ -324,6 +239,34 @@ def next_batch(sampler, train_ds, aug_names, opt: TrainOptions, rank: int, size:
             for k, v in train_ds.batch(idx, yaw, aug).items()}
 
 
+def train_step(net, state: TrainState, batch: dict, loss, opt: TrainOptions) -> tuple[Any, dict]:
+    """One optimisation step on a batch of tensors, counted in ``state``; (total loss, loss
+    parts). A non-finite loss stops the run."""
+    import torch
+
+    bf16 = opt.amp == "bf16"
+    with torch.autocast(batch["x"].device.type, dtype=torch.bfloat16, enabled=bf16):
+        out = net(batch["x"])
+    if bf16:
+        out = {k: v.float() for k, v in out.items()}
+    total, parts = loss(out, batch)
+    state.optimizer.zero_grad(set_to_none=True)
+    total.backward()
+    if opt.clip and opt.clip > 0:
+        torch.nn.utils.clip_grad_norm_(state.model.parameters(), opt.clip)
+    state.optimizer.step()
+    state.scheduler.step()
+    state.step += 1
+    state.samples_seen += opt.batch
+    if not math.isfinite(float(total.detach())):
+        raise FloatingPointError(f"loss is {float(total)} at step {state.step}; lower --lr")
+    return total, parts
+
+
+def due(step: int, every: int, total_steps: int) -> bool:
+    return step % every == 0 or step == total_steps
+
+
 def train(
     opt: TrainOptions,
     model_factory: ModelFactory | None = None,
@@ -334,107 +277,56 @@ def train(
 
     ``return_model`` adds the trained module under ``"model"`` to the returned dict (tests).
     """
-    import torch
     from bpg.models.augment import check_augment
+    from bpg.models.baselines import TRIVIAL, train_trivial
+    from bpg.models.dataset import load_train_val
 
     t_start = time.time()
-    if opt.amp not in AMP_MODES:  # before any data is loaded
-        raise ValueError(f"--amp {opt.amp!r}: expected off or bf16")
-    if opt.threads:
-        torch.set_num_threads(int(opt.threads))
-    dist = distributed.init_distributed(distributed.device_kind(opt.device))
-    device = distributed.pick_device(opt.device, dist.local_rank)
-    out = opt.out_dir
-    last_path, best_path = out / "last.pt", out / "best.pt"
-    if opt.batch % dist.world:
-        raise ValueError(f"--batch {opt.batch} is not divisible by the world size {dist.world}")
-    local_batch = opt.batch // dist.world
-    resume_ckpt = None
-    if opt.resume and last_path.is_file() and opt.config != TRIVIAL:
-        resume_ckpt = load_checkpoint_dict(last_path)
-    resolve_recipe(opt, resume_ckpt.get("options", {}) if resume_ckpt is not None else None)
+    dist, device, local_batch = start_process(opt)
+    if opt.config == TRIVIAL:  # fitted from training statistics, not trained
+        return train_trivial(opt, started=t_start, write=dist.main)
+    last_path, best_path = opt.out_dir / "last.pt", opt.out_dir / "best.pt"
+    resume_ckpt = open_run(opt, last_path, verbose=dist.main)
     aug_names = check_augment(opt.augment)
-    train_ds, val_ds, training_data = load_data(opt, dist.main)
-    if opt.config == TRIVIAL:
-        from bpg.models.baselines import train_trivial
-
-        return train_trivial(train_ds, val_ds, out, training_data, opt.val_samples,
-                             opt.val_select, started=t_start, write=dist.main)
-
+    train_ds, val_ds, training_data = load_train_val(opt.data, opt.train_split, opt.val_split,
+                                                     opt.window, verbose=dist.main)
     state, run, loss = start_or_resume(opt, train_ds, training_data, dist, device,
-                                       model_factory, loss_fn, resume_ckpt, last_path)
-    model, total_steps = state.model, run.total_steps
-    net = distributed.wrap(model, dist, device)
-    val_plan = validation_plan(val_ds, opt.val_samples, opt.val_select) \
-        if val_ds is not None else None
-    val_cols = val_plan.columns if val_plan is not None else ["val_mpjpe"]
-    if dist.main:
-        out.mkdir(parents=True, exist_ok=True)
-    log = CsvLog(out / "log.csv", state.step if resume_ckpt is not None else None) \
-        if dist.main else None
-    samples_at_start = state.samples_seen
-    bar = None
-    if opt.progress and dist.main:
-        from tqdm import tqdm
+                                       model_factory, loss_fn, resume_ckpt)
+    net = distributed.wrap(state.model, dist, device)
+    val_plan = None if val_ds is None else validation_plan(val_ds, opt.val_samples,
+                                                           opt.val_select)
+    log = TrainingLog(opt, state, run.total_steps, val_plan.columns if val_plan else
+                      ["val_mpjpe"], resumed=resume_ckpt is not None, main=dist.main)
 
-        bar = tqdm(total=total_steps, initial=state.step, desc=f"train {opt.config}",
-                   unit="step", dynamic_ncols=True, file=sys.stderr)
-
-    # -- the loop: a batch, a step, a log row, validation, checkpoints
     net.train()
-    t_window, n_window, sps, train_wall = time.time(), 0, 0.0, 0.0
-    while state.step < total_steps:
+    while state.step < run.total_steps:
         t0 = time.time()
         batch = next_batch(state.sampler, train_ds, aug_names, opt, dist.rank, local_batch,
                            device)
-        total, parts = train_step(net, model.parameters(), batch, loss, state.optimizer,
-                                  state.scheduler, opt.clip, opt.amp == "bf16")
-        state.step += 1
-        state.samples_seen += opt.batch
-        n_window += opt.batch
-        train_wall += time.time() - t0
-        step = state.step
-        if not math.isfinite(float(total.detach())):
-            raise FloatingPointError(f"loss is {float(total)} at step {step}; lower --lr")
-        row = None
-        if step % opt.log_every == 0 or step == total_steps:
-            now = time.time()
-            sps, t_window, n_window = n_window / max(now - t_window, 1e-9), now, 0
-            row = {**log_row(state, total, sps, parts), **{c: "" for c in val_cols}}
-            if bar is not None:
-                bar.set_postfix(loss=f"{float(total.detach()):.4f}", sps=f"{sps:.0f}")
-        if val_ds is not None and (step % opt.val_every == 0 or step == total_steps):
-            improved = validate_and_select(state, val_ds, val_plan, device, dist)
-            if dist.main:
-                row = row or log_row(state, total, sps)
-                row.update({c: f"{state.metrics[c]:.4f}" for c in val_cols})
-            if improved:
+        total, parts = train_step(net, state, batch, loss, opt)
+        log.step(state, total, parts, seconds=time.time() - t0)
+        if val_plan is not None and due(state.step, opt.val_every, run.total_steps):
+            if validate_and_select(state, val_ds, val_plan, device, dist):
                 write_checkpoint(best_path, state, run, dist)
-        if row is not None and log is not None:
-            log.write(row)
-        if bar is not None:
-            bar.update(1)
-        if step % opt.ckpt_every == 0 and step < total_steps:
+            log.validated(state)
+        log.end_step()
+        if state.step % opt.ckpt_every == 0 and state.step < run.total_steps:
             write_checkpoint(last_path, state, run, dist)
-        if opt.stop_after is not None and step >= opt.stop_after:
+        if opt.stop_after is not None and state.step >= opt.stop_after:  # a "kill" (tests)
             distributed.barrier(dist)
-            if bar is not None:
-                bar.close()
-            return {"stopped_at": step}
-    if bar is not None:
-        bar.close()
+            log.close()
+            return {"stopped_at": state.step}
+    log.close()
+
     write_checkpoint(last_path, state, run, dist)
-    if val_ds is None:
+    if val_plan is None:
         write_checkpoint(best_path, state, run, dist)
     distributed.barrier(dist)
-    summary = run_summary(opt, state, dist, device, run.sampler_info, training_data,
-                          (state.samples_seen - samples_at_start) / max(train_wall, 1e-9),
+    summary = run_summary(opt, state, run, dist, device, log.session_samples_per_s(state),
                           time.time() - t_start)
     if dist.main:
-        atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
-    if return_model:
-        summary["model"] = model
-    return summary
+        atomic_write_text(opt.out_dir / "summary.json", json.dumps(summary, indent=2))
+    return {**summary, "model": state.model} if return_model else summary
 
 
 # --------------------------------------------------------------------------- CLI

@@ -4,11 +4,17 @@ the criterion ``best.pt`` follows (docs/training.md, "Outputs")."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from bpg.models import distributed
 from bpg.runtime.rotations import sixd_to_matrix
 from bpg.runtime.skeleton import HEAD_JOINT, NUM_JOINTS
 from bpg.runtime.tools.metrics import head_pinned
+
+if TYPE_CHECKING:
+    from bpg.models.checkpoint import TrainState
+    from bpg.models.distributed import Dist
 
 VAL_SELECTS = ("domains", "frames")
 
@@ -96,3 +102,19 @@ def validate(model, val_ds, plan: ValPlan | np.ndarray, device,
     out = {"val_mpjpe": criterion, "val_frames": int(len(errors_cm)), "val_select": plan.select}
     out.update({f"val_mpjpe_{d}": v for d, v in per_domain.items()})
     return out
+
+
+def validate_and_select(state: TrainState, val_ds, plan: ValPlan, device: Any,
+                        dist: Dist) -> bool:
+    """Validate on rank 0 and keep the best in ``state``; True (on every rank) when it
+    improved, i.e. when ``best.pt`` is to be written."""
+    improved = False
+    if dist.main:
+        state.metrics = validate(state.model, val_ds, plan, device)
+        improved = state.metrics["val_mpjpe"] < state.best_val
+        if improved:
+            state.best_val = state.metrics["val_mpjpe"]
+            state.metrics["best_val_mpjpe"] = state.best_val
+    flag = distributed.broadcast(dist, [improved, state.best_val])
+    state.best_val = float(flag[1])
+    return bool(flag[0])
