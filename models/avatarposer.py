@@ -2,8 +2,8 @@
 
 Linear 54 -> 256, a 3-layer Transformer encoder (8 heads, feed-forward 2048) over the 40-frame
 window, the last token, and two MLP heads: 6 values of root orientation, 126 for the other 21
-joints. About 4.12 M parameters. Same input and output convention as models/bpg.py, without the
-auxiliary position head (no ``aux_pos`` key).
+joints (its size: docs/model.md). Same input and output convention as models/bpg.py, without
+the auxiliary position head (no ``aux_pos`` key).
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ def _last_token(layer: nn.TransformerEncoderLayer, x: torch.Tensor) -> torch.Ten
     """``layer(x)[:, -1]`` computed for the last token only (post-norm layer, no mask).
 
     Only the last token's output is used, so the final layer needs its query alone; keys and
-    values still come from the whole window. Same result, about 30 % fewer FLOPs per sample.
+    values still come from the whole window. Same result, fewer FLOPs per sample (docs/model.md).
     """
     q = x[:, -1:]
     a = layer.self_attn(q, x, x, need_weights=False)[0]

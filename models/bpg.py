@@ -1,7 +1,7 @@
 """BPG: full-body pose from 3 sparse sensors, seen as completing a 22-node body graph.
 
 Yao et al., "Full-Body Motion Reconstruction with Sparse Sensing from Graph Perspective",
-AAAI 2024 (paper in ../shared/paper, Methods). The whole network is in this file, top to bottom
+AAAI 2024 (its Methods section). The whole network is in this file, top to bottom
 in the order data flows through it:
 
 1. Feature Integration     - position stream and rotation stream, dual interactive learning
@@ -106,8 +106,8 @@ PAPER = BPGConfig(
 )
 #: The deployment build: every part kept, sized for a CPU cache and few, small ops.
 EDGE = BPGConfig()
-#: The edge structure at the 3 M-parameter ceiling of the deployment build (2.78 M): twice the
-#: widths of ``EDGE``. A capacity probe for the comparison with AvatarPoser, not shipped.
+#: The edge structure with twice the widths of ``EDGE`` (same depths, same operator count):
+#: a capacity probe for the comparison with AvatarPoser, not shipped (size: docs/model.md).
 EDGE_LARGE = BPGConfig(fi_width=48, channels=64, node_dim=128, edge_proj=16, edge_hidden=256)
 
 

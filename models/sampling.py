@@ -2,8 +2,9 @@
 
 Dataset-2 holds up to ~90 takes of one content in one style ("raise-up-right-hand, active");
 dataset-1 holds 15 styles of 20 contents with about one take each. Drawn uniformly over frames,
-dataset-1 is 8 % of the samples and every dataset-2 group of near-repeats weighs by its number
-of takes. The balanced sampler weighs **groups** instead of frames:
+dataset-1 is a small share of the samples (docs/training.md has the figures) and every
+dataset-2 group of near-repeats weighs by its number of takes. The balanced sampler weighs
+**groups** instead of frames:
 
 - a group is one (dataset, content, style) of a Bandai name ``dataset-N_content_style_take``
   (:func:`bpg.models.splits.parse_name`); a sequence whose name has another form is its own

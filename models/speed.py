@@ -38,8 +38,9 @@ def interleaved_best_ms(fns: list[Callable[[], object]], rounds: int = 20,
     return best
 
 
-class _Outputs(torch.nn.Module):
-    """The dict output as a tuple, for the exporter."""
+class TupleOutputs(torch.nn.Module):
+    """A model whose dict output is returned as a tuple of its values (what torch.onnx.export
+    takes)."""
 
     def __init__(self, model: torch.nn.Module) -> None:
         super().__init__()
@@ -60,7 +61,7 @@ def measure(specs: list[str]) -> list[dict[str, object]]:
     with tempfile.TemporaryDirectory() as tmp:
         for i, spec in enumerate(specs):
             name, overrides = parse_variant(spec)
-            model = _Outputs(build_model(name, **overrides)).eval()
+            model = TupleOutputs(build_model(name, **overrides)).eval()
             path = str(Path(tmp) / f"{i}.onnx")
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")

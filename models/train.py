@@ -24,7 +24,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -52,39 +52,76 @@ PAPER_MILESTONE_STEPS = 60_000
 AMP_MODES = ("off", "bf16")
 
 
+def flag(help: str, **argparse: Any) -> dict:
+    """The metadata that makes a TrainOptions field a ``bpg train`` flag, ``--name-with-dashes``
+    (``argparse``: the add_argument keywords besides the default, which is the field's)."""
+    return {"help": help, **argparse}
+
+
 @dataclass
 class TrainOptions:
-    config: str
-    data: str = "cache"
-    out: str | None = None
-    samples: int | None = None
-    batch: int = DEFAULT_BATCH
-    lr: float = DEFAULT_LR
-    schedule: str = "cosine"
-    warmup: float = 0.02
-    clip: float = 1.0
+    """What ``bpg train`` runs; the fields with a ``flag`` are its command line, the rest are
+    for callers (tests, benchmarks). Unset (None) recipe options: checkpoint.RECIPE_DEFAULTS."""
+
+    config: str = field(metadata=flag(
+        "model name: edge, paper, avatarposer, edge-no_* ablations, trivial", required=True))
+    data: str = field(default="cache", metadata=flag(
+        "motion cache directory (default: cache)"))
+    out: str | None = field(default=None, metadata=flag(
+        "run directory (default: runs/CONFIG)"))
+    samples: int | None = field(default=None, metadata=flag(
+        f"budget in training samples seen (default {DEFAULT_SAMPLES:,})", type=int))
+    batch: int = field(default=DEFAULT_BATCH, metadata=flag(
+        "global batch size, split over ranks (default 128)", type=int))
+    lr: float = field(default=DEFAULT_LR, metadata=flag(
+        f"peak learning rate (default {DEFAULT_LR:g}; paper {PAPER_LR:g})", type=float))
+    schedule: str = field(default="cosine", metadata=flag(
+        "cosine: warm-up + cosine decay (default); multistep: paper, halve every 60k steps",
+        choices=["cosine", "multistep", "constant"]))
+    warmup: float = field(default=0.02, metadata=flag(
+        "warm-up fraction (cosine)", type=float))
+    clip: float = field(default=1.0, metadata=flag(
+        "gradient-norm clip (0: off)", type=float))
     weight_decay: float = 0.0
-    threads: int | None = None
-    resume: bool = False
-    ckpt_every: int = 500
-    seed: int = 0
+    threads: int | None = field(default=None, metadata=flag("torch CPU threads", type=int))
+    resume: bool = field(default=False, metadata=flag(
+        "continue OUT/last.pt exactly", action="store_true"))
+    ckpt_every: int = field(default=500, metadata=flag(
+        "checkpoint every N steps", type=int))
+    seed: int = field(default=0, metadata=flag(None, type=int))
     #: comma-separated augmentations (bpg.models.augment), "none"; True/False = "yaw"/"none"
-    augment: str | bool | None = None
+    augment: str | bool | None = field(default=None, metadata=flag(
+        "comma-separated augmentations (default yaw; none = off); docs/training.md lists "
+        "them with their ranges"))
     window: int = 40
-    val_every: int = 1000
-    val_samples: int = 4096
-    log_every: int = 20
-    train_split: str | None = None  # default train_v2 (checkpoint.RECIPE_DEFAULTS)
-    val_split: str | None = None  # default val_v2
-    #: best.pt follows the mean of the per-domain val MPJPEs ("domains") or the frame mean
-    val_select: str | None = None
-    sampler: str | None = None  # uniform | balanced (bpg.models.sampling)
-    group_power: float | None = None  # balanced: group mass = frames ** group_power
-    domain_shares: str | None = None  # balanced: "dataset-1=0.3" fixes domain shares
-    device: str = "auto"
-    amp: str = "off"  # "bf16": forward under torch.autocast (bfloat16 matmuls), loss in fp32
+    val_every: int = field(default=1000, metadata=flag(
+        "validate every N steps", type=int))
+    val_samples: int = field(default=4096, metadata=flag(
+        "fixed validation subsample (frames)", type=int))
+    log_every: int = field(default=20, metadata=flag("CSV row every N steps", type=int))
+    train_split: str | None = field(default=None, metadata=flag(
+        "split name (bpg.models.splits) or a .txt list of stems (default train_v2; `train` is "
+        "the version-1 list; on --resume: the run's)"))
+    val_split: str | None = field(default=None, metadata=flag(
+        "validation split name or .txt list (default val_v2; version 1: val)"))
+    val_select: str | None = field(default=None, metadata=flag(
+        "best.pt criterion: domains = mean of the per-domain val MPJPEs (default), frames = "
+        "frame mean of one subsample (version-1 runs)", choices=VAL_SELECTS))
+    sampler: str | None = field(default=None, metadata=flag(
+        "uniform: every frame once per epoch (default); balanced: weighted by content x style "
+        "group (docs/training.md)", choices=["uniform", "balanced"]))
+    group_power: float | None = field(default=None, metadata=flag(
+        "balanced: a group's mass = its frames ** POWER (default 0.5; 1 = uniform frames, "
+        "0 = every group alike)", type=float))
+    domain_shares: str | None = field(default=None, metadata=flag(
+        "balanced: fixed sample shares, e.g. dataset-1=0.3 (others share the rest)"))
+    device: str = field(default="auto", metadata=flag(
+        "auto (CUDA if available), cpu or cuda"))
+    amp: str = field(default="off", metadata=flag(
+        "bf16: forward under bfloat16 autocast (AMX/tensor-core matmuls; the loss, gradients "
+        "and weights stay fp32). Default off", choices=list(AMP_MODES)))
     stop_after: int | None = None  # stop after this step without a final checkpoint (tests)
-    progress: bool = True
+    progress: bool = True  # --no-progress
     model_set: dict = field(default_factory=dict)  # config fields replaced (--set KEY=VALUE)
     extra: dict = field(default_factory=dict)
 
@@ -333,54 +370,15 @@ def train(
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", required=True,
-                   help="model name: edge, paper, avatarposer, edge-no_* ablations, trivial")
-    p.add_argument("--data", default="cache", help="motion cache directory (default: cache)")
-    p.add_argument("--out", default=None, help="run directory (default: runs/CONFIG)")
-    p.add_argument("--samples", type=int, default=None,
-                   help=f"budget in training samples seen (default {DEFAULT_SAMPLES:,})")
-    p.add_argument("--batch", type=int, default=DEFAULT_BATCH,
-                   help="global batch size, split over ranks (default 128)")
-    p.add_argument("--lr", type=float, default=DEFAULT_LR,
-                   help=f"peak learning rate (default {DEFAULT_LR:g}; paper {PAPER_LR:g})")
-    p.add_argument("--schedule", choices=["cosine", "multistep", "constant"], default="cosine",
-                   help="cosine: warm-up + cosine decay (default); multistep: paper, halve "
-                        "every 60k steps")
-    p.add_argument("--warmup", type=float, default=0.02, help="warm-up fraction (cosine)")
-    p.add_argument("--clip", type=float, default=1.0, help="gradient-norm clip (0: off)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    p.add_argument("--resume", action="store_true", help="continue OUT/last.pt exactly")
-    p.add_argument("--ckpt-every", type=int, default=500, help="checkpoint every N steps")
-    p.add_argument("--val-every", type=int, default=1000, help="validate every N steps")
-    p.add_argument("--val-samples", type=int, default=4096,
-                   help="fixed validation subsample (frames)")
-    p.add_argument("--log-every", type=int, default=20, help="CSV row every N steps")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--train-split", default=None,
-                   help="split name (bpg.models.splits) or a .txt list of stems (default "
-                        "train_v2; `train` is the version-1 list; on --resume: the run's)")
-    p.add_argument("--val-split", default=None,
-                   help="validation split name or .txt list (default val_v2; version 1: val)")
-    p.add_argument("--val-select", choices=VAL_SELECTS, default=None,
-                   help="best.pt criterion: domains = mean of the per-domain val MPJPEs "
-                        "(default), frames = frame mean of one subsample (version-1 runs)")
-    p.add_argument("--sampler", choices=["uniform", "balanced"], default=None,
-                   help="uniform: every frame once per epoch (default); balanced: weighted "
-                        "by content x style group (docs/training.md)")
-    p.add_argument("--group-power", type=float, default=None,
-                   help="balanced: a group's mass = its frames ** POWER (default 0.5; 1 = "
-                        "uniform frames, 0 = every group alike)")
-    p.add_argument("--domain-shares", default=None,
-                   help="balanced: fixed sample shares, e.g. dataset-1=0.3 (others share "
-                        "the rest)")
-    p.add_argument("--augment", default=None,
-                   help="comma-separated augmentations (default yaw; none = off); "
-                        "docs/training.md lists them with their ranges")
+    """Every TrainOptions field with a ``flag``, then the three flags that set a field
+    indirectly (``--no-augment``, ``--no-progress``, ``--set``)."""
+    for f in fields(TrainOptions):
+        if f.metadata:
+            kw = dict(f.metadata)
+            if not kw.get("required"):
+                kw["default"] = f.default
+            p.add_argument("--" + f.name.replace("_", "-"), **kw)
     p.add_argument("--no-augment", action="store_true", help="same as --augment none")
-    p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda")
-    p.add_argument("--amp", choices=["off", "bf16"], default="off",
-                   help="bf16: forward under bfloat16 autocast (AMX/tensor-core matmuls; the "
-                        "loss, gradients and weights stay fp32). Default off")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="replace a field of the model's config (repeatable; JSON values), "
@@ -405,18 +403,11 @@ def parse_model_set(items: list[str] | None) -> dict:
 
 
 def options_from_args(args: argparse.Namespace) -> TrainOptions:
-    return TrainOptions(
-        model_set=parse_model_set(args.set),
-        config=args.config, data=args.data, out=args.out, samples=args.samples,
-        batch=args.batch, lr=args.lr, schedule=args.schedule, warmup=args.warmup,
-        clip=args.clip, threads=args.threads, resume=args.resume, ckpt_every=args.ckpt_every,
-        seed=args.seed, augment="none" if args.no_augment else args.augment,
-        val_every=args.val_every, val_select=args.val_select, sampler=args.sampler,
-        group_power=args.group_power, domain_shares=args.domain_shares,
-        val_samples=args.val_samples, log_every=args.log_every, device=args.device,
-        progress=not args.no_progress, train_split=args.train_split, val_split=args.val_split,
-        amp=args.amp,
-    )
+    values = {f.name: getattr(args, f.name) for f in fields(TrainOptions) if f.metadata}
+    if args.no_augment:
+        values["augment"] = "none"
+    return TrainOptions(**values, progress=not args.no_progress,
+                        model_set=parse_model_set(args.set))
 
 
 def run(args: argparse.Namespace) -> int:

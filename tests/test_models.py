@@ -17,6 +17,7 @@ from bpg.models.registry import (
     load_checkpoint,
     model_spec,
 )
+from bpg.models.speed import TupleOutputs
 from bpg.models.torch_geometry import matrix_to_sixd
 from bpg.runtime.skeleton import SYMMETRIC_BONES
 
@@ -266,20 +267,11 @@ def test_checkpoint_round_trip(tmp_path) -> None:
         assert torch.equal(loaded(x)["rot6d"], model(x)["rot6d"])
 
 
-class _Tuple(torch.nn.Module):
-    def __init__(self, m: torch.nn.Module) -> None:
-        super().__init__()
-        self.m = m
-
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        return tuple(self.m(x).values())
-
-
 @pytest.mark.parametrize("name", FAST_NAMES)
 def test_onnx_export_static_and_matches(name: str, tmp_path) -> None:
     onnx = pytest.importorskip("onnx")
     ort = pytest.importorskip("onnxruntime")
-    model = _Tuple(build_model(name)).eval()
+    model = TupleOutputs(build_model(name)).eval()
     x = _x(1)
     path = tmp_path / "m.onnx"
     with warnings.catch_warnings():
@@ -360,7 +352,7 @@ def test_onnx_dynamo_export_matches() -> None:
     pytest.importorskip("onnxscript")
     import tempfile
 
-    model = _Tuple(build_model("edge")).eval()
+    model = TupleOutputs(build_model("edge")).eval()
     x = _x(1)
     with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -427,6 +427,28 @@ def test_every_augmentation_trains_and_resumes_exactly(cache, tmp_path):
                 tiny_factory, tiny_loss)
 
 
+def test_command_line_is_the_options():
+    """``bpg train``'s flags are TrainOptions' fields: the defaults are the dataclass's, each
+    flag lands in its field, and only the caller-side fields have no flag."""
+    import argparse
+    from dataclasses import fields
+
+    parser = argparse.ArgumentParser()
+    T.add_arguments(parser)
+    assert T.options_from_args(parser.parse_args(["--config", "edge"])) == T.TrainOptions(
+        config="edge")
+    opt = T.options_from_args(parser.parse_args([
+        "--config", "edge", "--ckpt-every", "7", "--val-select", "frames", "--no-augment",
+        "--no-progress", "--set", "res_blocks=2", "--resume", "--group-power", "0.25"]))
+    assert (opt.ckpt_every, opt.val_select, opt.augment, opt.progress, opt.model_set,
+            opt.resume, opt.group_power) == (7, "frames", "none", False, {"res_blocks": 2},
+                                             True, 0.25)
+    assert {f.name for f in fields(T.TrainOptions) if not f.metadata} == {
+        "weight_decay", "window", "stop_after", "progress", "model_set", "extra"}
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--config", "edge", "--amp", "fp8"])
+
+
 # ----------------------------------------------------------------- checkpoint format
 
 GOLDEN_V1 = Path(__file__).parent / "golden" / "train_v1"
