@@ -33,7 +33,7 @@ CHECKPOINT_VERSION = 1
 #: Number of training samples of a run that names no budget (docs/training.md).
 DEFAULT_SAMPLES = 2_000_000
 #: Options outside the checkpoint's ``options`` record (how to run, not what is trained).
-NOT_RECORDED = ("extra", "resume", "stop_after", "progress")
+NOT_RECORDED = ("resume", "stop_after", "progress")
 #: Options an exact resume needs unchanged, compared as stored.
 FIXED_ON_RESUME = ("batch", "lr", "schedule", "seed", "warmup", "samples", "amp", "model_set")
 

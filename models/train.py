@@ -123,7 +123,6 @@ class TrainOptions:
     stop_after: int | None = None  # stop after this step without a final checkpoint (tests)
     progress: bool = True  # --no-progress
     model_set: dict = field(default_factory=dict)  # config fields replaced (--set KEY=VALUE)
-    extra: dict = field(default_factory=dict)
 
     @property
     def out_dir(self) -> Path:

@@ -444,7 +444,7 @@ def test_command_line_is_the_options():
             opt.resume, opt.group_power) == (7, "frames", "none", False, {"res_blocks": 2},
                                              True, 0.25)
     assert {f.name for f in fields(T.TrainOptions) if not f.metadata} == {
-        "weight_decay", "window", "stop_after", "progress", "model_set", "extra"}
+        "weight_decay", "window", "stop_after", "progress", "model_set"}
     with pytest.raises(SystemExit):
         parser.parse_args(["--config", "edge", "--amp", "fp8"])
 
