@@ -64,6 +64,12 @@ class Convention:
     def is_identity(self) -> bool:
         return bool(np.array_equal(self.basis, np.eye(3)))
 
+    def diagonal(self) -> np.ndarray | None:
+        """The diagonal of ``B`` if ``B`` is diagonal (every built-in convention), else None:
+        then ``B R B`` and ``p B`` are sign flips, which the per-frame runtime uses."""
+        d = np.diag(np.asarray(self.basis, dtype=np.float64)).copy()
+        return d if np.array_equal(self.basis, np.diag(d)) else None
+
 
 def get_convention(name: str | Convention) -> Convention:
     """The convention called ``name`` ("bpg", "openxr", "unity")."""

@@ -7,15 +7,13 @@ Conventions, used everywhere in bpg-edge:
 - axis-angle is a 3-vector whose norm is the angle in radians;
 - 6D is the first two *columns* of the matrix, ``(R[:, 0], R[:, 1])`` (the same numbers as the
   "first two rows" of the row-vector convention that pytorch3d/AvatarPoser use); decoding uses
-  Gram-Schmidt (REFERENCE section 2).
+  Gram-Schmidt (Zhou et al., "On the Continuity of Rotation Representations in Neural
+  Networks", CVPR 2019; the README's "Conventions").
 
 Every function keeps the input dtype (float32 or float64) and is safe near identity and pi.
 """
 
 from __future__ import annotations
-
-import math
-from collections.abc import Sequence
 
 import numpy as np
 
@@ -280,73 +278,7 @@ def matrix_to_euler(m: np.ndarray, order: str) -> np.ndarray:
     return np.rad2deg(np.stack([a, b, c], axis=-1)).astype(m.dtype)
 
 
-# ------------------------------------------------------------------ per-frame fast paths
-# Used by the streaming runtime's input side (parsing, resampling one frame of three
-# sensors), where numpy's per-call overhead dominates; everything after resampling runs in the
-# model graph. They compute the same expressions in the same order as the general functions
-# above (equal to ~1 ulp, tested) for finite input.
-
-def quat_to_matrix_1(w: float, x: float, y: float, z: float) -> list[float]:
-    """One quaternion -> its 3x3 matrix as 9 floats, row-major (as :func:`quat_to_matrix`)."""
-    n = math.sqrt(w * w + (x * x + y * y + z * z))
-    if n < 1e-12:
-        n = 1e-12
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]
-
-
-def matrix_to_quat_1(m: Sequence[float]) -> list[float]:
-    """One row-major 3x3 (9 floats) -> (w, x, y, z), w >= 0 (as :func:`matrix_to_quat`)."""
-    m00, m01, m02, m10, m11, m12, m20, m21, m22 = m
-    tr = m00 + m11 + m22
-    eps = 1e-12
-    if tr >= m00 and tr >= m11 and tr >= m22:
-        s = math.sqrt(max(1.0 + tr, 0.0)) * 2
-        d = max(s, eps)
-        q = [0.25 * s, (m21 - m12) / d, (m02 - m20) / d, (m10 - m01) / d]
-    elif m00 >= m11 and m00 >= m22:
-        s = math.sqrt(max(1.0 + m00 - m11 - m22, 0.0)) * 2
-        d = max(s, eps)
-        q = [(m21 - m12) / d, 0.25 * s, (m01 + m10) / d, (m02 + m20) / d]
-    elif m11 >= m22:
-        s = math.sqrt(max(1.0 - m00 + m11 - m22, 0.0)) * 2
-        d = max(s, eps)
-        q = [(m02 - m20) / d, (m01 + m10) / d, 0.25 * s, (m12 + m21) / d]
-    else:
-        s = math.sqrt(max(1.0 - m00 - m11 + m22, 0.0)) * 2
-        d = max(s, eps)
-        q = [(m10 - m01) / d, (m02 + m20) / d, (m12 + m21) / d, 0.25 * s]
-    w, x, y, z = q
-    n = max(math.sqrt(w * w + (x * x + y * y + z * z)), eps)
-    if w / n < 0:
-        n = -n
-    return [w / n, x / n, y / n, z / n]
-
-
-def quat_slerp_1(a: Sequence[float], b: Sequence[float], t: float) -> list[float]:
-    """One pair of unit quaternions (4 floats each), one weight (as :func:`quat_slerp`)."""
-    a0, a1, a2, a3 = a
-    b0, b1, b2, b3 = b
-    dot = a0 * b0 + (a1 * b1 + a2 * b2 + a3 * b3)
-    if dot < 0:
-        b0, b1, b2, b3 = -b0, -b1, -b2, -b3
-    if t == 0.0 or t == 1.0:  # the weights are exactly (1, 0) / (0, 1): no trigonometry
-        q0, q1, q2, q3 = (a0, a1, a2, a3) if t == 0.0 else (b0, b1, b2, b3)
-        n = math.sqrt(q0 * q0 + (q1 * q1 + q2 * q2 + q3 * q3))
-        return [q0 / n, q1 / n, q2 / n, q3 / n]
-    dot = min(abs(dot), 1.0)
-    theta = math.acos(dot)
-    sin_t = math.sin(theta)
-    if sin_t < 1e-6:
-        wa, wb = 1.0 - t, t
-    else:
-        wa, wb = math.sin((1.0 - t) * theta) / sin_t, math.sin(t * theta) / sin_t
-    q0, q1, q2, q3 = wa * a0 + wb * b0, wa * a1 + wb * b1, wa * a2 + wb * b2, wa * a3 + wb * b3
-    n = math.sqrt(q0 * q0 + (q1 * q1 + q2 * q2 + q3 * q3))
-    return [q0 / n, q1 / n, q2 / n, q3 / n]
-
+# ------------------------------------------------------------------ batched fast path
 
 def sixd_to_matrix_n(d6: np.ndarray, out: np.ndarray | None = None) -> np.ndarray | None:
     """(N, 6) finite float64 -> (N, 3, 3) as :func:`sixd_to_matrix`, or None if some pair is

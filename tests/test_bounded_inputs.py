@@ -17,8 +17,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 import pytest
-from bpg.runtime import default_model_path
-from bpg.runtime import estimator as est_mod
+from bpg.runtime import default_model_path, inference
 from bpg.runtime.estimator import ModelLoadError, PoseEstimator, TimestampError
 from bpg.runtime.io import bvh as bvh_mod
 from bpg.runtime.io.motion import Motion, MotionFormatError, load_npz
@@ -390,8 +389,8 @@ def test_loop_model_refused(tmp_path):
 def test_load_timeout_stops_a_slow_model(tmp_path, monkeypatch):
     """The byte scan bypassed: the load-time inference is stopped by its timeout."""
     p = _loop_model(tmp_path / "loop.onnx")
-    monkeypatch.setattr(est_mod, "UNBOUNDED_OPS", ())
-    monkeypatch.setattr(est_mod, "LOAD_RUN_TIMEOUT_S", 0.5)
+    monkeypatch.setattr(inference, "UNBOUNDED_OPS", ())
+    monkeypatch.setattr(inference, "LOAD_RUN_TIMEOUT_S", 0.5)
     with pytest.raises(ModelLoadError, match="did not finish"):
         PoseEstimator(p)
 

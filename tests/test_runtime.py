@@ -210,7 +210,7 @@ def test_dropped_frames_gap_flag(est):
 
 
 def test_tick_count():
-    from bpg.runtime.estimator import _ticks_before
+    from bpg.runtime.ticks import ticks_before
 
     rng = np.random.default_rng(0)
     for fps in (30.0, 60.0, 72.0):
@@ -218,7 +218,7 @@ def test_tick_count():
         t = t0 + np.concatenate([rng.uniform(0, 3, 200), np.arange(50) / fps])
         ticks = t0 + np.arange(400) / fps
         want = (ticks[None] < t[:, None]).sum(1)
-        assert np.array_equal(_ticks_before(t, t0, fps), want)
+        assert np.array_equal(ticks_before(t, t0, fps), want)
 
 
 def test_timestamp_errors(est):
@@ -327,9 +327,9 @@ def test_tracking_loss_hold_decay_recover(model_path):
     rec = (seq.flags & PoseFlags.RECOVERING) != 0
     assert rec[90:102].all() and not rec[103:].any() and not rec[:90].any()
     # internal filled sensor poses: check through the filter directly
-    from bpg.runtime.estimator import _TrackingFilter
+    from bpg.runtime.tracking import TrackingFilter
 
-    f = _TrackingFilter(e.rest_offsets, pol)
+    f = TrackingFilter(e.rest_offsets, pol)
     g, p = synthetic_body(ts)
     idx = list(SENSOR_JOINTS)
     rel = []

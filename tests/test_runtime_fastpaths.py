@@ -1,11 +1,14 @@
-"""The runtime's per-frame fast paths equal the general (batched) functions on random input."""
+"""The runtime's per-frame kernels (bpg.runtime.frame_kernels) equal their general (batched)
+functions on random input."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from bpg.runtime import frame_kernels as K
 from bpg.runtime import rotations as R
-from bpg.runtime.estimator import _parse_fast, _ticks_before, _ticks_before_1, parse_poses
+from bpg.runtime.device_input import MAX_POSITION, QUAT_TOLERANCE, parse_poses
+from bpg.runtime.ticks import ticks_before
 
 TOL = dict(rtol=1e-12, atol=1e-12)
 
@@ -22,11 +25,11 @@ def test_quaternion_conversions_one():
     rng = np.random.default_rng(0)
     m = _rotations(rng, 400)
     for mi in m:
-        np.testing.assert_allclose(R.matrix_to_quat_1(mi.ravel().tolist()), R.matrix_to_quat(mi),
+        np.testing.assert_allclose(K.matrix_to_quat_1(mi.ravel().tolist()), R.matrix_to_quat(mi),
                                    **TOL)
     q = rng.normal(size=(400, 4)) * rng.uniform(0.5, 2.0, (400, 1))
     for qi in q:
-        np.testing.assert_allclose(R.quat_to_matrix_1(*qi.tolist()),
+        np.testing.assert_allclose(K.quat_to_matrix_1(*qi.tolist()),
                                    R.quat_to_matrix(qi).ravel(), **TOL)
 
 
@@ -40,7 +43,7 @@ def test_slerp_one(t):
     b[40:60] = a[40:60] + 1e-9  # nearly equal
     b /= np.linalg.norm(b, axis=-1, keepdims=True)
     want = R.quat_slerp(a, b, np.full(len(a), t))
-    got = [R.quat_slerp_1(x.tolist(), y.tolist(), t) for x, y in zip(a, b, strict=True)]
+    got = [K.quat_slerp_1(x.tolist(), y.tolist(), t) for x, y in zip(a, b, strict=True)]
     np.testing.assert_allclose(got, want, **TOL)
 
 
@@ -65,8 +68,12 @@ def test_ticks_before_one():
     for fps in (30.0, 60.0, 29.97):
         t0 = float(rng.uniform(-5, 5))
         ts = np.concatenate([t0 + np.arange(200) / fps, t0 + rng.uniform(-1, 10, 500)])
-        assert [_ticks_before_1(float(t), t0, fps) for t in ts] == _ticks_before(ts, t0,
+        assert [K.ticks_before_1(float(t), t0, fps) for t in ts] == ticks_before(ts, t0,
                                                                                  fps).tolist()
+
+
+def _parse_fast(x):
+    return K.parse_pose_1(x, QUAT_TOLERANCE, MAX_POSITION)
 
 
 def test_parse_fast_equals_parse_poses():

@@ -134,6 +134,7 @@ def shared_model_factory(model: str | Path, threads: int = 1, convention: str = 
     template's rest skeleton.
     """
     from .. import estimator as est_mod
+    from .. import inference
 
     template = est_mod.PoseEstimator(model, threads=threads, convention=convention)
     if height_m is not None:
@@ -145,7 +146,7 @@ def shared_model_factory(model: str | Path, threads: int = 1, convention: str = 
 
     def make() -> Estimator:
         with _PATCH_LOCK:
-            original = est_mod._load_session
+            original = inference.load_session
             me = threading.get_ident()
 
             def load(p, *a, **kw):  # only this call, in this thread, gets the shared model
@@ -153,11 +154,11 @@ def shared_model_factory(model: str | Path, threads: int = 1, convention: str = 
                     return shared, meta
                 return original(p, *a, **kw)
 
-            est_mod._load_session = load
+            inference.load_session = load
             try:
                 est = est_mod.PoseEstimator(path, threads=threads, convention=convention)
             finally:
-                est_mod._load_session = original
+                inference.load_session = original
         if fitted:
             est.set_rest_offsets(template.rest_offsets)
         return est

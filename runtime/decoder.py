@@ -1,0 +1,111 @@
+"""Stage 5 of the estimator: the graph's outputs -> the frame's pose, in the app's convention.
+
+The graph already decodes the network's 6D, runs FK on the rest skeleton and pins the root
+so the predicted head joint lands on the head it was fed (docs/runtime.md, "Output"). What
+is left needs state or the app's choices: a guard that never passes a NaN on (a non-finite
+network output returns the last good pose, re-pinned to the current head, flag OUTPUT_HELD;
+before any good output the rest pose), the move from the head the network saw (at the model's
+body size, after ``fit_body``) to the measured one, and the map back to the convention.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import posegraph as pg
+from .conventions import Convention
+from .kinematics import rest_positions
+from .rotations import matrix_to_quat, quat_to_matrix
+from .skeleton import HEAD_JOINT, NUM_JOINTS
+
+
+class Decoder:
+    """Graph outputs (bpg frame) of one frame -> (local_quat (22, 4), joints (22, 3),
+    root_trans (3,), held), float32 arrays the caller owns, in ``convention``."""
+
+    def __init__(self, convention: Convention, rest_offsets: np.ndarray) -> None:
+        self.convention = convention
+        self.set_rest_offsets(rest_offsets)
+        self.reset()
+
+    @property
+    def convention(self) -> Convention:
+        return self._convention
+
+    @convention.setter
+    def convention(self, convention: Convention) -> None:
+        self._convention = convention
+        diagonal = convention.diagonal()
+        self._identity = convention.is_identity
+        # for a diagonal +-1 basis B: positions p B, local rotations B R B, i.e. a quaternion
+        # (w, v) -> (w, det(B) B v)
+        self._position_signs = diagonal
+        self._quat_signs = (None if diagonal is None
+                            else np.concatenate([[1.0], np.prod(diagonal) * diagonal]))
+
+    def set_rest_offsets(self, rest_offsets: np.ndarray) -> None:
+        """The rest skeleton of the fallback pose (before any good output)."""
+        rest = rest_positions(rest_offsets)
+        self._rest_head = rest[HEAD_JOINT]
+        self._rest_from_head = rest - self._rest_head  # the rest pose, head at the origin
+
+    def reset(self) -> None:
+        """Forget the last good output (a new stream)."""
+        # local quats, joints and root relative to the head joint, bpg frame
+        self._last_good: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def decode(self, outputs: dict[str, np.ndarray], measured_head: np.ndarray,
+               fed_head: np.ndarray | None = None):
+        """One frame's ``outputs`` (``GraphRunner.run``) -> (local_quat, joints, root_trans,
+        held) in the convention. The graph pinned the body to the head it was fed: ``fed_head``
+        (3,) when that was the measured head scaled to the model's body size, None when it was
+        ``measured_head`` (3,) itself; the result is pinned to ``measured_head``."""
+        quat, joints, root, held = self._guard(outputs, measured_head, fed_head)
+        return (*self.to_convention(quat, joints, root), held)
+
+    def _guard(self, outputs: dict[str, np.ndarray], measured_head: np.ndarray,
+               fed_head: np.ndarray | None):
+        """The bpg-frame pose of one frame, the last good one where the output is not finite."""
+        quat = outputs[pg.OUTPUT_QUAT][0]
+        joints = outputs[pg.OUTPUT_JOINTS][0]
+        root = outputs[pg.OUTPUT_ROOT][0]
+        total = (float(quat.sum()) + float(joints.sum()) + float(root.sum())
+                 + float(outputs[pg.OUTPUT_ROT6D].sum()))
+        if math.isfinite(total):
+            quat, joints, root = quat.copy(), joints.copy(), root.copy()
+            if fed_head is not None:
+                shift = (measured_head - fed_head).astype(np.float32)
+                joints += shift
+                root += shift
+            head = joints[HEAD_JOINT]
+            self._last_good = (quat, joints - head, root - head)
+            return quat, joints, root, False
+        if self._last_good is None:  # the rest pose, pinned to the head
+            quat = np.zeros((NUM_JOINTS, 4), np.float32)
+            quat[:, 0] = 1.0
+            joints_from_head, root_from_head = self._rest_from_head, -self._rest_head
+        else:
+            quat, joints_from_head, root_from_head = self._last_good
+            quat = quat.copy()
+        return (quat, (joints_from_head + measured_head).astype(np.float32),
+                (root_from_head + measured_head).astype(np.float32), True)
+
+    def to_convention(self, quat: np.ndarray, joints: np.ndarray, root: np.ndarray):
+        """bpg-frame outputs -> the convention's (float32): sign flips for a diagonal basis,
+        the general ``Convention.from_bpg`` otherwise (the same result, tested)."""
+        if self._identity:
+            return quat, joints, root
+        if self._quat_signs is not None:
+            d = self._position_signs
+            return ((quat * self._quat_signs).astype(np.float32), (joints * d).astype(np.float32),
+                    (root * d).astype(np.float32))
+        return self.to_convention_general(quat, joints, root)
+
+    def to_convention_general(self, quat: np.ndarray, joints: np.ndarray, root: np.ndarray):
+        """:meth:`to_convention` through rotation matrices, for any orthogonal basis."""
+        local, joints = self.convention.from_bpg(quat_to_matrix(quat.astype(np.float64)), joints)
+        _, root = self.convention.from_bpg(None, root)
+        return (matrix_to_quat(local).astype(np.float32), joints.astype(np.float32),
+                root.astype(np.float32))

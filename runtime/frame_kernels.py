@@ -1,0 +1,168 @@
+"""Per-frame scalar kernels of the streaming runtime: one frame, Python floats.
+
+``PoseEstimator.step`` handles one frame of three sensors, where numpy's per-call overhead
+(a few microseconds a call) costs more than the arithmetic. Each function here is the
+one-frame twin of a general, batched function and computes the same expressions in the same
+order (equal to about 1 ulp for finite input; ``tests/test_runtime_fastpaths.py`` holds each to
+its general function):
+
+====================  ==========================================================
+kernel                general function
+====================  ==========================================================
+quat_to_matrix_1      ``rotations.quat_to_matrix``
+matrix_to_quat_1      ``rotations.matrix_to_quat``
+quat_slerp_1          ``rotations.quat_slerp``
+parse_pose_1          ``device_input.parse_poses`` (the common case only)
+joint_poses_1         ``Calibration.apply(*Convention.to_bpg(...))``
+ticks_before_1        ``ticks.ticks_before``
+interpolate_poses_1   ``resample.interpolate_poses``
+====================  ==========================================================
+
+Everything after resampling (features, network, 6D decode, FK) runs in the model graph, so no
+kernel of that side remains. This module imports nothing of the runtime: the stages import it.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_right
+from collections.abc import Sequence
+
+import numpy as np
+
+
+def quat_to_matrix_1(w: float, x: float, y: float, z: float) -> list[float]:
+    """One quaternion -> its 3x3 matrix as 9 floats, row-major (as ``quat_to_matrix``)."""
+    n = math.sqrt(w * w + (x * x + y * y + z * z))
+    if n < 1e-12:
+        n = 1e-12
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]
+
+
+def matrix_to_quat_1(m: Sequence[float]) -> list[float]:
+    """One row-major 3x3 (9 floats) -> (w, x, y, z), w >= 0 (as ``matrix_to_quat``: Shepperd's
+    largest denominator, so it stays accurate near pi)."""
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = m
+    tr = m00 + m11 + m22
+    eps = 1e-12
+    if tr >= m00 and tr >= m11 and tr >= m22:
+        s = math.sqrt(max(1.0 + tr, 0.0)) * 2
+        d = max(s, eps)
+        q = [0.25 * s, (m21 - m12) / d, (m02 - m20) / d, (m10 - m01) / d]
+    elif m00 >= m11 and m00 >= m22:
+        s = math.sqrt(max(1.0 + m00 - m11 - m22, 0.0)) * 2
+        d = max(s, eps)
+        q = [(m21 - m12) / d, 0.25 * s, (m01 + m10) / d, (m02 + m20) / d]
+    elif m11 >= m22:
+        s = math.sqrt(max(1.0 - m00 + m11 - m22, 0.0)) * 2
+        d = max(s, eps)
+        q = [(m02 - m20) / d, (m01 + m10) / d, 0.25 * s, (m12 + m21) / d]
+    else:
+        s = math.sqrt(max(1.0 - m00 - m11 + m22, 0.0)) * 2
+        d = max(s, eps)
+        q = [(m10 - m01) / d, (m02 + m20) / d, (m12 + m21) / d, 0.25 * s]
+    w, x, y, z = q
+    n = max(math.sqrt(w * w + (x * x + y * y + z * z)), eps)
+    if w / n < 0:
+        n = -n
+    return [w / n, x / n, y / n, z / n]
+
+
+def quat_slerp_1(a: Sequence[float], b: Sequence[float], t: float) -> list[float]:
+    """One pair of unit quaternions (4 floats each), one weight (as ``quat_slerp``)."""
+    a0, a1, a2, a3 = a
+    b0, b1, b2, b3 = b
+    dot = a0 * b0 + (a1 * b1 + a2 * b2 + a3 * b3)
+    if dot < 0:
+        b0, b1, b2, b3 = -b0, -b1, -b2, -b3
+    if t == 0.0 or t == 1.0:  # the weights are exactly (1, 0) / (0, 1): no trigonometry
+        q0, q1, q2, q3 = (a0, a1, a2, a3) if t == 0.0 else (b0, b1, b2, b3)
+        n = math.sqrt(q0 * q0 + (q1 * q1 + q2 * q2 + q3 * q3))
+        return [q0 / n, q1 / n, q2 / n, q3 / n]
+    dot = min(abs(dot), 1.0)
+    theta = math.acos(dot)
+    sin_t = math.sin(theta)
+    if sin_t < 1e-6:
+        wa, wb = 1.0 - t, t
+    else:
+        wa, wb = math.sin((1.0 - t) * theta) / sin_t, math.sin(t * theta) / sin_t
+    q0, q1, q2, q3 = wa * a0 + wb * b0, wa * a1 + wb * b1, wa * a2 + wb * b2, wa * a3 + wb * b3
+    n = math.sqrt(q0 * q0 + (q1 * q1 + q2 * q2 + q3 * q3))
+    return [q0 / n, q1 / n, q2 / n, q3 / n]
+
+
+def parse_pose_1(x, quat_tolerance: float,
+                 max_position: float) -> tuple[list[float], list[float]] | None:
+    """The common case of ``parse_poses`` for one pose: a finite, in-range, near-unit 7-vector
+    ``[px, py, pz, qw, qx, qy, qz]`` (float ndarray or list of floats) -> (rotation as 9 floats
+    row-major, position as 3 floats). None for anything else: the general function decides
+    (and raises with its message), so this kernel never has to explain an error.
+
+    The norm test uses half of ``quat_tolerance``, so a quaternion near the limit goes to the
+    general function, which draws the line exactly."""
+    if type(x) is np.ndarray:
+        if x.shape != (7,) or x.dtype.kind != "f":
+            return None
+        v = x.tolist()
+    elif type(x) is list and len(x) == 7 and all(type(e) is float for e in x):
+        v = x
+    else:
+        return None
+    px, py, pz, w, qx, qy, qz = v
+    if not math.isfinite(px + py + pz + w + qx + qy + qz):
+        return None  # non-finite (or overflowing): a tracking loss, the general path says so
+    if abs(math.sqrt(w * w + (qx * qx + qy * qy + qz * qz)) - 1.0) > quat_tolerance * 0.5:
+        return None
+    if max(abs(px), abs(py), abs(pz)) > max_position:
+        return None
+    return quat_to_matrix_1(w, qx, qy, qz), [px, py, pz]
+
+
+def joint_poses_1(rot: np.ndarray, pos: np.ndarray,
+                  axis_signs: tuple[np.ndarray, np.ndarray] | None,
+                  offsets: tuple[np.ndarray, np.ndarray] | None):
+    """Device poses of one frame (3, 3, 3) / (3, 3) -> bpg joint poses. The convention's
+    ``B R B`` and ``p B`` are exact sign flips for a diagonal +-1 basis ``B``: ``axis_signs`` =
+    (the outer product of its diagonal (3, 3), the diagonal (3,)), None for the identity (or
+    a convention already applied). Then the device->joint offsets ``(R_off (3, 3, 3),
+    t_off (3, 3, 1))``, None for the identity calibration."""
+    if axis_signs is not None:
+        rot, pos = rot * axis_signs[0], pos * axis_signs[1]
+    if offsets is None:
+        return rot, pos
+    r_off, t_off = offsets
+    return rot @ r_off, pos + (rot @ t_off)[..., 0]
+
+
+def ticks_before_1(t: float, t0: float, fps: float) -> int:
+    """Number of model ticks ``t0 + k / fps`` strictly before ``t`` (as ``ticks_before``,
+    the same expressions: the rounding of ``(t - t0) * fps`` is corrected both ways)."""
+    k = max(math.ceil((t - t0) * fps), 0)
+    if k > 0 and t0 + (k - 1) / fps >= t:
+        k -= 1
+    return k + 1 if t0 + k / fps < t else k
+
+
+def interpolate_poses_1(times: Sequence[float], quats: Sequence[Sequence[float]],
+                        positions: Sequence[Sequence[float]],
+                        query: float) -> tuple[list[float], list[float]]:
+    """The three sensors' pose at time ``query`` from a short history (as
+    ``interpolate_poses``: lerp positions, slerp rotations, hold the end values outside it).
+
+    ``times`` increasing; ``quats[i]`` the three quaternions of frame i as 12 floats,
+    ``positions[i]`` the three positions as 9 floats. Returns (12 floats, 9 floats)."""
+    n = len(times)
+    if n == 1:
+        return quats[0], positions[0]
+    i1 = min(max(bisect_right(times, query), 1), n - 1)
+    i0 = i1 - 1
+    w = min(max((query - times[i0]) / (times[i1] - times[i0]), 0.0), 1.0)
+    qa, qb = quats[i0], quats[i1]
+    wa = 1 - w
+    pos = [a * wa + b * w for a, b in zip(positions[i0], positions[i1], strict=True)]
+    quat = (quat_slerp_1(qa[0:4], qb[0:4], w) + quat_slerp_1(qa[4:8], qb[4:8], w)
+            + quat_slerp_1(qa[8:12], qb[8:12], w))
+    return quat, pos
