@@ -92,3 +92,42 @@ def test_parse_fast_equals_parse_poses():
         b[k] = v
         assert _parse_fast(b) is None  # the general path decides
     assert _parse_fast(np.eye(4)) is None and _parse_fast((x[0, :3], x[0, 3:])) is None
+
+
+def test_interpolate_poses_one():
+    from bpg.runtime.resample import interpolate_poses
+
+    rng = np.random.default_rng(6)
+    times = np.cumsum(rng.uniform(0.005, 0.02, 7))
+    quat = R.matrix_to_quat(_rotations(rng, 21)).reshape(7, 3, 4)
+    pos = rng.normal(size=(7, 3, 3))
+    queries = np.concatenate([rng.uniform(times[0] - 0.05, times[-1] + 0.05, 200), times])
+    want_pos, want_quat = interpolate_poses(times, pos, quat, queries)
+    history = (times.tolist(), quat.reshape(7, 12).tolist(), pos.reshape(7, 9).tolist())
+    for i, tq in enumerate(queries):
+        q, p = K.interpolate_poses_1(*history, float(tq))
+        np.testing.assert_allclose(q, want_quat[i].ravel(), **TOL)
+        np.testing.assert_allclose(p, want_pos[i].ravel(), **TOL)
+    q, p = K.interpolate_poses_1(times[:1].tolist(), history[1][:1], history[2][:1], 5.0)
+    assert q == history[1][0] and p == history[2][0]  # one frame: held, as the batched one
+
+
+@pytest.mark.parametrize("name", ["bpg", "openxr", "unity"])
+def test_joint_poses_one(name):
+    from bpg.runtime.conventions import Calibration, get_convention
+
+    rng = np.random.default_rng(7)
+    conv = get_convention(name)
+    rot, pos = _rotations(rng, 3), rng.normal(size=(3, 3))
+    d = conv.diagonal()
+    signs = None if conv.is_identity else (np.multiply.outer(d, d), d)
+    for cal in (Calibration.identity(), Calibration.for_convention("openxr")):
+        r_off, t_off = cal.stacked()
+        want_rot, want_pos = cal.apply(*conv.to_bpg(rot, pos))
+        got_rot, got_pos = K.joint_poses_1(rot, pos, signs, (r_off, t_off[..., None]))
+        np.testing.assert_allclose(got_rot, want_rot, **TOL)
+        np.testing.assert_allclose(got_pos, want_pos, **TOL)
+    got_rot, got_pos = K.joint_poses_1(rot, pos, signs, None)  # identity calibration
+    want_rot, want_pos = conv.to_bpg(rot, pos)
+    np.testing.assert_allclose(got_rot, want_rot, **TOL)
+    np.testing.assert_allclose(got_pos, want_pos, **TOL)
