@@ -17,17 +17,19 @@ import numpy as np
 from . import posegraph as pg
 from .conventions import Convention
 from .kinematics import rest_positions
+from .pose_flags import PoseFlags
 from .rotations import matrix_to_quat, quat_to_matrix
 from .skeleton import HEAD_JOINT, NUM_JOINTS
 
 
 class Decoder:
     """Graph outputs (bpg frame) of one frame -> (local_quat (22, 4), joints (22, 3),
-    root_trans (3,), held), float32 arrays the caller owns, in ``convention``."""
+    root_trans (3,), flags), float32 arrays the caller owns, in ``convention``."""
 
-    def __init__(self, convention: Convention, rest_offsets: np.ndarray) -> None:
+    def __init__(self, convention: Convention, rest_offsets: np.ndarray,
+                 body_scale: float = 1.0) -> None:
         self.convention = convention
-        self.set_rest_offsets(rest_offsets)
+        self.set_rest_offsets(rest_offsets, body_scale)
         self.reset()
 
     @property
@@ -45,8 +47,11 @@ class Decoder:
         self._quat_signs = (None if diagonal is None
                             else np.concatenate([[1.0], np.prod(diagonal) * diagonal]))
 
-    def set_rest_offsets(self, rest_offsets: np.ndarray) -> None:
-        """The rest skeleton of the fallback pose (before any good output)."""
+    def set_rest_offsets(self, rest_offsets: np.ndarray, body_scale: float = 1.0) -> None:
+        """The rest skeleton of the fallback pose (before any good output), and the factor
+        the device positions were scaled by before the graph (``PoseEstimator.fit_body``)."""
+        self._body_scale = body_scale
+        self._fed_head = np.zeros(3)
         rest = rest_positions(rest_offsets)
         self._rest_head = rest[HEAD_JOINT]
         self._rest_from_head = rest - self._rest_head  # the rest pose, head at the origin
@@ -56,18 +61,18 @@ class Decoder:
         # local quats, joints and root relative to the head joint, bpg frame
         self._last_good: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
-    def decode(self, outputs: dict[str, np.ndarray], measured_head: np.ndarray,
-               fed_head: np.ndarray | None = None):
-        """One frame's ``outputs`` (``GraphRunner.run``) -> (local_quat, joints, root_trans,
-        held) in the convention. The graph pinned the body to the head it was fed: ``fed_head``
-        (3,) when that was the measured head scaled to the model's body size, None when it was
-        ``measured_head`` (3,) itself; the result is pinned to ``measured_head``."""
-        quat, joints, root, held = self._guard(outputs, measured_head, fed_head)
-        return (*self.to_convention(quat, joints, root), held)
+    def decode(self, outputs: dict[str, np.ndarray], measured_head: np.ndarray):
+        """One frame's ``outputs`` (``GraphRunner.run``) and the measured head joint position
+        (3,), bpg frame -> (local_quat, joints, root_trans, OUTPUT_HELD or no flag) in the
+        convention, pinned to ``measured_head``."""
+        quat, joints, root, held = self._guard(outputs, measured_head)
+        flags = PoseFlags.OUTPUT_HELD if held else PoseFlags.NONE
+        return (*self.to_convention(quat, joints, root), flags)
 
-    def _guard(self, outputs: dict[str, np.ndarray], measured_head: np.ndarray,
-               fed_head: np.ndarray | None):
-        """The bpg-frame pose of one frame, the last good one where the output is not finite."""
+    def _guard(self, outputs: dict[str, np.ndarray], measured_head: np.ndarray):
+        """The bpg-frame pose of one frame, the last good one where the output is not finite.
+        The graph pinned the body to the head it was fed, the measured one times the body
+        scale: the body is moved from there to the measured head."""
         quat = outputs[pg.OUTPUT_QUAT][0]
         joints = outputs[pg.OUTPUT_JOINTS][0]
         root = outputs[pg.OUTPUT_ROOT][0]
@@ -75,7 +80,8 @@ class Decoder:
                  + float(outputs[pg.OUTPUT_ROT6D].sum()))
         if math.isfinite(total):
             quat, joints, root = quat.copy(), joints.copy(), root.copy()
-            if fed_head is not None:
+            if self._body_scale != 1.0:
+                fed_head = np.multiply(measured_head, self._body_scale, out=self._fed_head)
                 shift = (measured_head - fed_head).astype(np.float32)
                 joints += shift
                 root += shift

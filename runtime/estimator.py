@@ -89,7 +89,7 @@ def _check_rest_offsets(offsets) -> np.ndarray:
     return off
 
 
-def _body_scale(offsets: np.ndarray, model_offsets) -> float:
+def _scale_to_model_body(offsets: np.ndarray, model_offsets) -> float:
     """Factor on device positions before the network: the model's rest head-to-feet over the
     skeleton's, so a fitted (taller or shorter) body is shown to the network at the size it
     was trained on; the output is FK on the fitted skeleton pinned to the *measured* head.
@@ -170,10 +170,10 @@ class PoseEstimator:
     def rest_offsets(self, value) -> None:
         off = _check_rest_offsets(value).copy()
         self._rest = off
-        self._body_scale = _body_scale(off, self.metadata.rest_offsets)
+        self._body_scale = _scale_to_model_body(off, self.metadata.rest_offsets)
         self._graph.rest_offsets[:] = off
         self._tracking.set_offsets(off)
-        self._decoder.set_rest_offsets(off)
+        self._decoder.set_rest_offsets(off, self._body_scale)
 
     def reset(self) -> None:
         """Forget the stream: the next step() starts a new one (padding, t0, tracking)."""
@@ -233,6 +233,11 @@ class PoseEstimator:
                                                 joints[1], joints[2], pose=pose,
                                                 floor_y=float(floor[1])))
 
+    def _to_model_body(self, pos: np.ndarray) -> np.ndarray:
+        """Joint positions as the network is shown them: scaled to the model's body size
+        after a body fit (docs/runtime.md, "Body fit"); the decoder moves the result back."""
+        return pos * self._body_scale if self._body_scale != 1.0 else pos
+
     # ------------------------------------------------------------------ streaming
     def step(self, timestamp: float, head, left, right, *,
              valid: Sequence[bool] = (True, True, True)) -> PoseResult:
@@ -245,14 +250,10 @@ class PoseEstimator:
         rot, pos, tracked = self._device_input.frame(head, left, right, valid)
         # ---- input accepted: from here on the state changes (nothing below raises)
         rot, pos, flags = self._tracking.apply(t, rot, pos, tracked)
-        fed_pos = pos * self._body_scale if self._body_scale != 1.0 else pos
-        flags |= self._resampler.push(t, ticks_before_t, rot, fed_pos)
-        quat, joints, root, held = self._decoder.decode(
-            self._graph.run(), pos[HEAD_SENSOR],
-            fed_pos[HEAD_SENSOR] if fed_pos is not pos else None)
-        if held:
-            flags |= PoseFlags.OUTPUT_HELD
-        return PoseResult(t, quat, joints, root, flags)
+        flags |= self._resampler.push(t, ticks_before_t, rot, self._to_model_body(pos))
+        quat, joints, root, output_flags = self._decoder.decode(self._graph.run(),
+                                                                pos[HEAD_SENSOR])
+        return PoseResult(t, quat, joints, root, flags | output_flags)
 
     # ------------------------------------------------------------------ offline
     def estimate_sequence(self, timestamps, head, left, right,
@@ -268,11 +269,10 @@ class PoseEstimator:
         num = len(t)
         rot, pos, tracked = self._device_input.sequence(num, head, left, right, valid)
         flags = TrackingFilter(self._rest, self.tracking).apply_sequence(t, rot, pos, tracked)
-        fed_pos = pos * self._body_scale if self._body_scale != 1.0 else pos
-        windows = self._resampler.sequence(t, rot, fed_pos)
+        windows = self._resampler.sequence(t, rot, self._to_model_body(pos))
         flags |= windows.flags
-        decoder = Decoder(self.convention, self._rest)
-        head_pos, fed_head = pos[:, HEAD_SENSOR], fed_pos[:, HEAD_SENSOR]
+        decoder = Decoder(self.convention, self._rest, self._body_scale)
+        head_pos = pos[:, HEAD_SENSOR]
         quat_out = np.empty((num, NUM_JOINTS, 4), np.float32)
         joints_out = np.empty((num, NUM_JOINTS, 3), np.float32)
         root_out = np.empty((num, 3), np.float32)
@@ -281,10 +281,9 @@ class PoseEstimator:
         try:
             for i in range(num):
                 windows.write(i, poses)
-                quat_out[i], joints_out[i], root_out[i], held = decoder.decode(
-                    self._graph.run(), head_pos[i], fed_head[i] if fed_pos is not pos else None)
-                if held:
-                    flags[i] |= int(PoseFlags.OUTPUT_HELD)
+                quat_out[i], joints_out[i], root_out[i], output_flags = decoder.decode(
+                    self._graph.run(), head_pos[i])
+                flags[i] |= int(output_flags)
         finally:  # the stream of step() continues as if this call had not happened
             poses[:] = stream_window
         return SequenceResult(t.copy(), quat_out, joints_out, root_out, flags.astype(np.int32))

@@ -178,11 +178,11 @@ def test_decoder_guard_holds_and_repins():
     bad[pg.OUTPUT_ROT6D][0, 3, 2] = np.nan
     q, j, r, held = dec.decode(bad, head)  # before any good output: the rest pose at the head
     rest = rest_positions(REST_OFFSETS)
-    assert held and np.allclose(q[:, 0], 1.0)
+    assert held == PoseFlags.OUTPUT_HELD and np.allclose(q[:, 0], 1.0)
     np.testing.assert_allclose(j, rest - rest[HEAD_JOINT] + head, atol=1e-6)
     good = _outputs()
     q, j, r, held = dec.decode(good, good[pg.OUTPUT_JOINTS][0, HEAD_JOINT])
-    assert not held and np.array_equal(q, good[pg.OUTPUT_QUAT][0])
+    assert held == PoseFlags.NONE and np.array_equal(q, good[pg.OUTPUT_QUAT][0])
     assert not np.shares_memory(j, good[pg.OUTPUT_JOINTS])  # the caller owns the arrays
     moved = head + 0.3
     q2, j2, r2, held = dec.decode(bad, moved)  # the last good pose, pinned to the new head
@@ -193,11 +193,11 @@ def test_decoder_guard_holds_and_repins():
 
 
 def test_decoder_moves_the_fed_head_to_the_measured_one():
-    dec = Decoder(get_convention("bpg"), REST_OFFSETS)
+    dec = Decoder(get_convention("bpg"), REST_OFFSETS, body_scale=1 / 1.2)
     out = _outputs()
     fed = out[pg.OUTPUT_JOINTS][0, HEAD_JOINT].astype(np.float64)
-    measured = fed * 1.2
-    _, j, r, _ = dec.decode(out, measured, fed)
+    measured = fed * 1.2  # the graph saw the head at measured * body_scale
+    _, j, r, _ = dec.decode(out, measured)
     np.testing.assert_allclose(j[HEAD_JOINT], measured, atol=1e-6)
     np.testing.assert_allclose(j - r, out[pg.OUTPUT_JOINTS][0] - out[pg.OUTPUT_ROOT][0],
                                atol=1e-6)
