@@ -162,7 +162,7 @@ class DeviceInput:
         return self.calibration.apply(rot, pos)
 
     def frame(self, head, left, right, valid=(True, True, True)):
-        """One frame -> joint rotations (3, 3, 3), positions (3, 3) and ``tracked`` (3,) bool.
+        """One frame -> joint rotations (3, 3, 3), positions (3, 3) and ``tracked`` (3 bools).
 
         Raises :class:`InputError` for a bad pose or ``valid``. A device marked invalid is not
         parsed at all (it may be None); it and a non-finite pose come back untracked."""
@@ -193,7 +193,7 @@ class DeviceInput:
         if self._general_convention:
             rot, pos = self.convention.to_bpg(rot, pos)
         rot, pos = joint_poses_1(rot, pos, self._axis_signs, self._offsets)
-        return rot, pos, np.array(tracked)
+        return rot, pos, tracked
 
     def sequence(self, num: int, head, left, right, valid=None):
         """``num`` frames of (num, 4, 4) or (num, 7) arrays (None for a device never marked

@@ -49,7 +49,7 @@ def test_device_input_frame_equals_sequence_and_general_maps(name):
     assert tracked[:, 1].tolist() == [i not in (3, 5) for i in range(12)]
     for i in range(12):
         fr, fp, ft = stage.frame(h[i], None if i == 3 else l[i], r[i], valid=tuple(valid[i]))
-        assert ft.tolist() == tracked[i].tolist()
+        assert ft == tracked[i].tolist()
         np.testing.assert_allclose(fr[ft], rot[i][ft], atol=1e-12)
         np.testing.assert_allclose(fp[ft], pos[i][ft], atol=1e-12)
     # the general path: parse, convention, calibration, as documented
