@@ -53,6 +53,23 @@ def check_no_loops(path: Path) -> None:
                              "unbounded; this runtime runs static loop-free graphs only")
 
 
+def session_options(threads: int = 1, spinning: bool = False):
+    """The runtime's onnxruntime options: ``threads`` intra-op threads, one inter-op thread,
+    sequential execution, every graph optimisation, no spinning between frames unless asked
+    (spinning lowers latency a little and burns a core)."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = int(threads)
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.add_session_config_entry("session.intra_op.allow_spinning",
+                                     "1" if spinning else "0")
+    options.log_severity_level = 3
+    return options
+
+
 def load_session(path: Path, threads: int, spinning: bool):
     """An onnxruntime session of the one-graph file ``path`` and its checked metadata.
 
@@ -65,55 +82,63 @@ def load_session(path: Path, threads: int, spinning: bool):
     if not path.is_file():
         raise ModelLoadError(f"{path}: no such model file")
     check_no_loops(path)
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = int(threads)
-    opts.inter_op_num_threads = 1
-    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
-    opts.log_severity_level = 3
     try:
-        sess = ort.InferenceSession(str(path), sess_options=opts,
-                                    providers=["CPUExecutionProvider"])
+        session = ort.InferenceSession(str(path), sess_options=session_options(threads, spinning),
+                                       providers=["CPUExecutionProvider"])
     except Exception as e:  # onnxruntime raises its own exception types for bad files
         raise ModelLoadError(f"{path}: not a loadable ONNX model "
                              f"({type(e).__name__}: {str(e).strip()[:300]})") from e
     try:
-        props = dict(sess.get_modelmeta().custom_metadata_map)
+        props = dict(session.get_modelmeta().custom_metadata_map)
     except UnicodeDecodeError as e:  # a corrupted file can hold metadata that is not UTF-8
         raise ModelLoadError(f"{path}: model metadata is not valid UTF-8 (corrupt file?)") from e
     try:
         meta = ModelMetadata.from_props(props)
     except MetadataError as e:
         raise ModelLoadError(f"{path}: {e}") from e
-    ins = {i.name: i for i in sess.get_inputs()}
-    outs = {o.name: o for o in sess.get_outputs()}
-    want_in = pg.graph_inputs(int(meta.window))
-    if set(ins) != set(want_in):
-        raise ModelLoadError(f"{path}: graph inputs {sorted(ins)} != {sorted(want_in)}")
+    _check_graph_io(path, session, int(meta.window))
+    _test_inference(path, session, meta)
+    return session, meta
+
+
+def _check_graph_io(path: Path, session, window: int) -> None:
+    """The graph's input and output names and static shapes are a one-graph file's."""
+    inputs = {i.name: i for i in session.get_inputs()}
+    outputs = {o.name: o for o in session.get_outputs()}
+    want_in = pg.graph_inputs(window)
+    if set(inputs) != set(want_in):
+        raise ModelLoadError(f"{path}: graph inputs {sorted(inputs)} != {sorted(want_in)}")
     want_out = pg.graph_outputs()
-    missing = sorted(set(want_out) - set(outs))
+    missing = sorted(set(want_out) - set(outputs))
     if missing:
-        raise ModelLoadError(f"{path}: graph lacks the outputs {missing} ({sorted(outs)})")
-    for name, got, want in ([(n, ins[n].shape, s) for n, s in want_in.items()]
-                            + [(n, outs[n].shape, s) for n, s in want_out.items()]):
+        raise ModelLoadError(f"{path}: graph lacks the outputs {missing} ({sorted(outputs)})")
+    for name, got, want in ([(n, inputs[n].shape, s) for n, s in want_in.items()]
+                            + [(n, outputs[n].shape, s) for n, s in want_out.items()]):
         mismatch = len(got) != len(want) or any(
             not isinstance(g, int) or g != w for g, w in zip(got, want, strict=False))
         if mismatch:
             raise ModelLoadError(f"{path}: {name!r} has shape {got}, expected {list(want)}")
-    # one inference at load: a file whose weights are corrupt but still parse fails here,
-    # with a typed error, instead of inside the first step(); it also warms the session up
-    feeds = {pg.INPUT_POSES: np.zeros(want_in[pg.INPUT_POSES], np.float32),
+
+
+def _test_inference(path: Path, session, meta: ModelMetadata) -> None:
+    """One inference at load, stopped after LOAD_RUN_TIMEOUT_S: a file whose weights are
+    corrupt but still parse fails here, with a typed error, instead of inside the first
+    step(); it also warms the session up."""
+    import onnxruntime as ort
+
+    want_out = pg.graph_outputs()
+    feeds = {pg.INPUT_POSES: np.zeros(pg.graph_inputs(int(meta.window))[pg.INPUT_POSES],
+                                      np.float32),
              pg.INPUT_REST: np.asarray(meta.rest_offsets, np.float32)}
     feeds[pg.INPUT_POSES][..., 3] = 1.0
-    ro = ort.RunOptions()
-    timer = threading.Timer(LOAD_RUN_TIMEOUT_S, lambda: setattr(ro, "terminate", True))
+    run_options = ort.RunOptions()
+    timer = threading.Timer(LOAD_RUN_TIMEOUT_S, lambda: setattr(run_options, "terminate", True))
     timer.daemon = True
     timer.start()
     try:
-        out = sess.run(list(want_out), feeds, ro)
+        out = session.run(list(want_out), feeds, run_options)
     except Exception as e:  # onnxruntime's own exception types
-        if ro.terminate:
+        if run_options.terminate:
             raise ModelLoadError(f"{path}: one inference did not finish within "
                                  f"{LOAD_RUN_TIMEOUT_S:g} s (LOAD_RUN_TIMEOUT_S); not a "
                                  "real-time model") from None
@@ -125,7 +150,6 @@ def load_session(path: Path, threads: int, spinning: bool):
         if np.shape(arr) != want_out[name]:
             raise ModelLoadError(f"{path}: output {name!r} has shape {np.shape(arr)}, "
                                  f"expected {want_out[name]}")
-    return sess, meta
 
 
 class GraphRunner:
