@@ -1,5 +1,5 @@
 """What benchmarks and tests run on when no trained model or motion data is at hand: one rest
-skeleton, synthetic tracked-motion streams, and a tiny ONNX model with the bpg interface.
+skeleton, synthetic motions and device streams, and a tiny ONNX model with the bpg interface.
 
 Needs numpy and the runtime only, never torch, so the runtime-only benchmarks can use it; the
 tiny model needs ``onnx`` and ``bpg.export`` (train/dev side), imported when it is built.
@@ -42,6 +42,11 @@ def rest_offsets() -> np.ndarray:
     off = offsets_from_rest_positions(REST_POSITIONS)
     off[0] = 0.0
     return off
+
+
+#: :func:`rest_offsets` as a read-only constant
+REST_OFFSETS = rest_offsets()
+REST_OFFSETS.flags.writeable = False
 
 
 # --------------------------------------------------------------------------- motion streams
@@ -93,10 +98,54 @@ def synthetic_sequence(num_frames: int = 3000, fps: float = 30.0, seed: int = 0)
     return tracked_motion(f"synthetic-{seed}", fps, g_rot, pos)
 
 
+def synthetic_body(timestamps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A smooth walking-ish full-body motion at the given times: world rotations (T, 22, 3, 3)
+    and positions (T, 22, 3) on :data:`REST_OFFSETS`."""
+    t = np.asarray(timestamps, dtype=np.float64)
+    aa = np.zeros((len(t), NUM_JOINTS, 3))
+    ph = 2 * np.pi * 1.1 * t
+    aa[:, 0, 1] = 0.3 * np.sin(0.5 * ph)  # turning
+    aa[:, 1, 0] = 0.5 * np.sin(ph)
+    aa[:, 2, 0] = -0.5 * np.sin(ph)
+    aa[:, 4, 0] = 0.4 * (1 + np.sin(ph + 1))
+    aa[:, 5, 0] = 0.4 * (1 - np.sin(ph + 1))
+    aa[:, 15, 0] = 0.2 * np.sin(0.7 * ph)
+    aa[:, 16, 2] = -1.1 + 0.2 * np.sin(ph)
+    aa[:, 17, 2] = 1.1 + 0.2 * np.sin(ph)
+    aa[:, 18, 1] = 0.6 + 0.3 * np.sin(ph)
+    aa[:, 19, 1] = -0.6 - 0.3 * np.sin(ph)
+    root = np.stack([0.3 * np.sin(0.3 * ph), 0.95 + 0.02 * np.sin(2 * ph), 0.8 * t], -1)
+    return forward_kinematics(axis_angle_to_matrix(aa), REST_OFFSETS, root)
+
+
+def device_poses(timestamps: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(T, 7) [p, q(w,x,y,z)] head, left, right poses of :func:`synthetic_body`."""
+    g, p = synthetic_body(timestamps)
+    return tuple(np.concatenate([p[:, j], matrix_to_quat(g[:, j])], -1) for j in SENSOR_JOINTS)
+
+
+def synthetic_recording(n: int, rate: float, phase: float) -> tuple[np.ndarray, np.ndarray]:
+    """(t (n,), poses (n, 3, 7) float32): headset and controllers of a user turning in place
+    and swinging the arms, from t = 1 s (the server benchmarks' client streams)."""
+    t = np.arange(n) / rate + 1.0
+    yaw = 0.4 * np.sin(0.5 * t + phase)
+    swing = 0.3 * np.sin(2.0 * t + phase)
+    poses = np.zeros((n, 3, 7), np.float32)
+    poses[:, 0, :3] = np.stack([0.1 * np.sin(t + phase), 1.6 + 0.02 * np.sin(3 * t),
+                                0.1 * np.cos(t + phase)], -1)
+    poses[:, 0, 3], poses[:, 0, 5] = np.cos(yaw / 2), np.sin(yaw / 2)
+    for d, side in ((1, 1.0), (2, -1.0)):
+        poses[:, d, 0] = poses[:, 0, 0] + side * 0.25
+        poses[:, d, 1] = 1.0 + 0.1 * side * swing
+        poses[:, d, 2] = poses[:, 0, 2] + 0.2 + side * swing * 0.2
+        poses[:, d, 3], poses[:, d, 4] = np.cos(swing / 2), np.sin(side * swing / 2)
+    return t, poses
+
+
 # --------------------------------------------------------------------------- tiny ONNX model
 
 
-def tiny_network(window: int = DEFAULT_WINDOW, *, seed: int = 0, scale: float = 0.002,
+def tiny_network(window: int = 8, *, seed: int = 0, scale: float = 0.02,
                  nan_above: float | None = None):
     """The network alone, ``features (1, window, 54) -> rot6d (1, 22, 6)``: a fixed random
     linear map of the window (seeded) added to the identity 6D, so the outputs are valid
@@ -150,28 +199,40 @@ def tiny_network(window: int = DEFAULT_WINDOW, *, seed: int = 0, scale: float = 
     return model
 
 
-def tiny_model(metadata: ModelMetadata, *, seed: int = 0, scale: float = 0.002,
-               nan_above: float | None = None):
+def tiny_metadata(window: int = 8, fps: float = 30.0, **kw) -> ModelMetadata:
+    """Valid metadata on :data:`REST_OFFSETS` for a tiny model."""
+    return ModelMetadata(config="tiny-test", window=window, fps=fps,
+                         rest_offsets=REST_OFFSETS.tolist(),
+                         training_data="none (random weights, tests only)", **kw)
+
+
+def tiny_model(window: int = 8, fps: float = 30.0, *, seed: int = 0, scale: float = 0.02,
+               nan_above: float | None = None, metadata: bool = True):
     """The one-graph file of :func:`tiny_network` (``bpg.export.onegraph.assemble``: device
-    window + rest skeleton in, body out) with ``metadata`` as its ``bpg.*`` properties."""
+    window + rest skeleton in, body out) with :func:`tiny_metadata` as its ``bpg.*``
+    properties (none if not ``metadata``)."""
     import onnx
     from bpg.export.onegraph import assemble
 
-    model = assemble(tiny_network(metadata.window, seed=seed, scale=scale, nan_above=nan_above),
-                     metadata)
+    model = assemble(tiny_network(window, seed=seed, scale=scale, nan_above=nan_above),
+                     tiny_metadata(window, fps))
     onnx.checker.check_model(model)
+    if not metadata:
+        del model.metadata_props[:]
     return model
 
 
-def write_tiny_model(path: str | os.PathLike, *, window: int = DEFAULT_WINDOW, fps: float = 60.0,
-                     seed: int = 0, scale: float = 0.002) -> Path:
-    """Write the tiny model, with valid metadata on :func:`rest_offsets`, to ``path``."""
+def save_tiny_model(path: str | os.PathLike, **kw) -> Path:
+    """Write :func:`tiny_model` (keyword arguments as there) to ``path``."""
     import onnx
 
-    meta = ModelMetadata(config="tiny-test", window=window, fps=fps,
-                         rest_offsets=rest_offsets().tolist(),
-                         training_data="none (random weights, tests only)")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    onnx.save(tiny_model(meta, seed=seed, scale=scale), path)
+    onnx.save(tiny_model(**kw), str(path))
     return path
+
+
+def write_tiny_model(path: str | os.PathLike) -> Path:
+    """The tiny model at the real model's window and rate (40 frames, 60 Hz) with small
+    weights: what the server and soak benchmarks run when no trained model is at hand."""
+    return save_tiny_model(path, window=DEFAULT_WINDOW, fps=60.0, scale=0.002)

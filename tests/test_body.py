@@ -129,7 +129,7 @@ def test_fit_rest_offsets_geometry():
 
 
 def _model_offsets():
-    from tiny_onnx import REST_OFFSETS
+    from bpg.bench.fixtures import REST_OFFSETS
     return REST_OFFSETS
 
 

@@ -17,6 +17,13 @@ from pathlib import Path
 import numpy as np
 import onnx
 import pytest
+from bpg.bench.fixtures import (
+    REST_OFFSETS,
+    device_poses,
+    save_tiny_model,
+    tiny_metadata,
+    tiny_model,
+)
 from bpg.runtime import default_model_path, inference
 from bpg.runtime.estimator import ModelLoadError, PoseEstimator, TimestampError
 from bpg.runtime.io import bvh as bvh_mod
@@ -24,7 +31,6 @@ from bpg.runtime.io.motion import Motion, MotionFormatError, load_npz
 from bpg.runtime.metadata import MetadataError, ModelMetadata
 from bpg.runtime.tools.cli import main
 from onnx import TensorProto, helper
-from tiny_onnx import REST_OFFSETS, device_poses, save_tiny_model, tiny_metadata, tiny_model
 
 ROOT = Path(__file__).resolve().parents[1]
 

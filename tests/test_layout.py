@@ -18,7 +18,7 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
-from tiny_onnx import device_poses, save_tiny_model
+from bpg.bench.fixtures import device_poses, save_tiny_model
 
 ROOT = Path(__file__).resolve().parents[1]
 RUNTIME = ROOT / "runtime"

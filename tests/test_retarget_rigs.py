@@ -15,13 +15,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from _rig_synth import FAMILIES, generate
+from bpg.bench.fixtures import save_tiny_model
 from bpg.runtime.io import bandai, retarget
 from bpg.runtime.io.bvh import parse_bvh, read_bvh
 from bpg.runtime.io.motion import MotionFormatError
 from bpg.runtime.rotations import geodesic_angle
 from bpg.runtime.skeleton import JOINT_NAMES, SENSOR_JOINTS
 from bpg.runtime.tools.cli import main
-from tiny_onnx import save_tiny_model
 
 _DEFAULT_SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 CMU = Path(os.environ.get("BPG_SHARED_DATA", _DEFAULT_SHARED)) / "cmu-acrnn"

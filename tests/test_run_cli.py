@@ -6,11 +6,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from bpg.bench.fixtures import REST_OFFSETS, device_poses, save_tiny_model, synthetic_body
 from bpg.runtime.io.motion import Motion
 from bpg.runtime.rotations import matrix_to_quat, quat_to_matrix
 from bpg.runtime.skeleton import JOINT_NAMES, PARENTS
 from bpg.runtime.tools.cli import main
-from tiny_onnx import REST_OFFSETS, device_poses, save_tiny_model, synthetic_body
 
 SAMPLE = (Path(__file__).resolve().parents[1] / "runtime" / "assets"
           / "sample_dataset-1_walk_happy_001.bvh.gz")

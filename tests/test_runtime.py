@@ -6,6 +6,14 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import pytest
+from bpg.bench.fixtures import (
+    device_poses,
+    save_tiny_model,
+    synthetic_body,
+    tiny_metadata,
+    tiny_model,
+    tiny_network,
+)
 from bpg.runtime.conventions import Calibration, get_convention, xyzw_to_wxyz
 from bpg.runtime.estimator import (
     InputError,
@@ -24,14 +32,6 @@ from bpg.runtime.rotations import (
     yaw_matrix,
 )
 from bpg.runtime.skeleton import SENSOR_JOINTS
-from tiny_onnx import (
-    device_poses,
-    save_tiny_model,
-    synthetic_body,
-    tiny_core,
-    tiny_metadata,
-    tiny_model,
-)
 
 FPS, WIN = 30.0, 8
 
@@ -139,7 +139,7 @@ def test_model_rate_matches_training_windows(est, model_path):
     g, p = synthetic_body(ts)
     idx = list(SENSOR_JOINTS)
     win = sequence_windows(sequence_features(g[:, idx], p[:, idx]), WIN).astype(np.float32)
-    core = tiny_core(WIN).SerializeToString()  # the network alone, on the numpy windows
+    core = tiny_network(WIN).SerializeToString()  # the network alone, on the numpy windows
     sess = ort.InferenceSession(core, providers=["CPUExecutionProvider"])
     d6 = np.stack([sess.run(None, {"features": w[None]})[0][0] for w in win])
     q = matrix_to_quat(sixd_to_matrix(d6.astype(np.float64)))

@@ -8,10 +8,10 @@ import sys
 import textwrap
 
 import numpy as np
+from bpg.bench.fixtures import REST_OFFSETS, device_poses, save_tiny_model, synthetic_body
 from bpg.runtime.io.motion import Motion
 from bpg.runtime.rotations import matrix_to_quat
 from bpg.runtime.skeleton import PARENTS
-from tiny_onnx import REST_OFFSETS, device_poses, save_tiny_model, synthetic_body
 
 #: Importing any of these raises in the child interpreter.
 BLOCKED = ("torch", "smplx", "onnx", "onnxscript", "matplotlib", "PIL", "scipy")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import onnxruntime as ort
 import pytest
+from bpg.bench.fixtures import REST_OFFSETS, device_poses, save_tiny_model, synthetic_body
 from bpg.runtime import posegraph as pg
 from bpg.runtime.conventions import Calibration, get_convention
 from bpg.runtime.decoder import Decoder
@@ -17,7 +18,6 @@ from bpg.runtime.rotations import matrix_to_quat
 from bpg.runtime.skeleton import HEAD_JOINT, SENSOR_JOINTS
 from bpg.runtime.ticks import TickResampler
 from bpg.runtime.tracking import TrackingFilter, TrackingPolicy
-from tiny_onnx import REST_OFFSETS, device_poses, save_tiny_model, synthetic_body
 
 FPS, WIN = 30.0, 8
 
