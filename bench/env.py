@@ -120,6 +120,14 @@ def other_load() -> list[str]:
     return rows[:5]
 
 
+def rss_bytes(pid: int | str = "self") -> int:
+    """Resident set size (VmRSS) of a process, bytes."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    raise RuntimeError(f"VmRSS not found in /proc/{pid}/status")
+
+
 def pin(cores: list[int] | None) -> list[int]:
     """Pin every thread of this process (and threads created later) to ``cores``.
 

@@ -1,16 +1,9 @@
 """``bpg bench fuzz``: malformed inputs to ``PoseEstimator.step`` and to the file loaders.
 
-Pass criterion: every call either returns a pose whose arrays are all finite (and whose
-quaternions are unit) or raises one of the documented, typed exceptions (all ``ValueError``
-subclasses): InputError / TimestampError (step), ModelLoadError (model files), BVHError /
-RetargetError (BVH), MotionFormatError (bpg-motion npz). Anything else, a non-finite pose, or
-a dead process (the loader fuzz runs in child processes, so a segfault in a native library is
-caught and attributed to its case) is a failure. Counts are kept per exception type.
-
-step() cases mix valid frames (so the estimator's state gets deep: tracking loss, recovery,
-gaps) with frames broken in one or more ways: NaN / inf / huge values, wrong shapes, ranks
-and dtypes, strings and None, non-unit or zero quaternions, non-rotation matrices, bad
-``valid`` masks, equal / decreasing / non-finite / non-numeric timestamps, random resets.
+Pass: every call returns finite arrays (unit quaternions) or raises one of the documented
+typed exceptions; anything else, a non-finite pose or a dead process (loader cases run in child
+processes, so a native crash is attributed to its case) is a failure. Method and the kinds of
+breakage: docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -30,26 +23,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from bpg.runtime.rotations import quat_to_matrix
 
 from . import env
+from .fixtures import rest_offsets, synthetic_sequence
+from .model_under_test import model_record, resolve_model
+from .reliability_report import write_reliability
+from .report import add_out_argument, out_path
 
 SAMPLE_BVH = Path(__file__).resolve().parent.parent / "runtime" / "assets" / (
     "sample_dataset-1_walk_happy_001.bvh.gz")
 
 
-def allowed_step_errors() -> tuple[type, ...]:
-    from bpg.runtime.estimator import InputError, TimestampError
-
-    return (InputError, TimestampError)
-
-
 # ------------------------------------------------------------------ step() case generation
-
-
-def _rotmat(q: np.ndarray) -> np.ndarray:
-    from bpg.runtime.rotations import quat_to_matrix
-
-    return quat_to_matrix(q)
 
 
 def _good_pose(rng: np.random.Generator, base: np.ndarray) -> Any:
@@ -62,7 +48,7 @@ def _good_pose(rng: np.random.Generator, base: np.ndarray) -> Any:
         return np.concatenate([p, q])
     if form == 1:
         m = np.eye(4)
-        m[:3, :3] = _rotmat(q)
+        m[:3, :3] = quat_to_matrix(q)
         m[:3, 3] = p
         return m
     if form == 2:
@@ -116,7 +102,7 @@ def _bad_pose(rng: np.random.Generator, base: np.ndarray) -> tuple[str, Any]:
         return "float32 nan tuple", (np.array([np.nan, 0, 0], np.float32), v[3:])
     if kind == 13:
         m = np.eye(4)
-        m[:3, :3] = _rotmat(v[3:]) * (1 + rng.choice([1e-4, 1e-2, 0.1]))
+        m[:3, :3] = quat_to_matrix(v[3:]) * (1 + rng.choice([1e-4, 1e-2, 0.1]))
         return "scaled rotation", m
     if kind == 14:
         return "empty", np.array([])
@@ -154,14 +140,12 @@ def _finite_result(res) -> str | None:
 def fuzz_step(model_path: str | Path, cases: int, seed: int = 0,
               stream: np.ndarray | None = None) -> dict[str, Any]:
     """Run ``cases`` step() calls (about half broken); count outcomes and failures."""
-    from bpg.runtime.estimator import PoseEstimator
-
-    from .fixtures import synthetic_sequence
+    from bpg.runtime.estimator import InputError, PoseEstimator, TimestampError
 
     rng = np.random.default_rng(seed)
     dev = stream if stream is not None else synthetic_sequence(600, seed=seed).devices
     est = PoseEstimator(model_path)
-    allowed = allowed_step_errors()
+    allowed = (InputError, TimestampError)
     outcomes: Counter[str] = Counter()
     kinds: Counter[str] = Counter()
     failures: list[dict[str, Any]] = []
@@ -346,8 +330,6 @@ def _npz_variants(good: bytes, rng: np.random.Generator) -> tuple[str, bytes]:
 def _motion_bytes() -> bytes:
     from bpg.runtime.io.motion import Motion
 
-    from .fixtures import rest_offsets
-
     rng = np.random.default_rng(0)
     q = rng.standard_normal((50, 22, 4))
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
@@ -390,8 +372,6 @@ def _loader_case(target: str, case: int, seed: int, model_path: str | None, tmp:
             est = PoseEstimator(path)
         except ModelLoadError as e:
             return {"mutation": name, "outcome": type(e).__name__}
-        from .fixtures import synthetic_sequence
-
         dev = synthetic_sequence(60).devices
         try:
             for i in range(60):
@@ -543,14 +523,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", default=None,
                         help="ONNX model (default: the shipped one, else a random-weight edge)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default="bench/results")
+    add_out_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    from .model_under_test import describe_model, resolve_model
-    from .reliability_report import write_reliability
-
-    desc = env.describe_run()
+    desc = env.describe_run(args.command_line)
     work = Path(tempfile.mkdtemp(prefix="bpg-fuzz-model-"))
     model, model_src = resolve_model(args.model, work)
     file_cases = args.file_cases or max(50, args.cases // 20)
@@ -558,11 +535,10 @@ def run(args: argparse.Namespace) -> int:
     results = [fuzz_step(model, args.cases, args.seed)]
     for target in ("onnx", "bvh", "npz"):
         results.append(fuzz_loader(target, file_cases, args.seed, str(model)))
-    rec = {**desc, "model": str(model), "model_source": model_src,
-           "model_meta": describe_model(model), "loadavg_after": env.load_average(),
+    rec = {**desc, **model_record(model, model_src), "loadavg_after": env.load_average(),
            "duration_s": time.perf_counter() - t0, "results": results,
            "totals": summarize_counts(results)}
-    md, js = write_reliability("fuzz", rec, Path(args.out))
+    md, js = write_reliability("fuzz", rec, out_path(args.out))
     print(json.dumps(rec["totals"]))
     print(f"wrote {md} and {js}")
     return 0 if rec["totals"]["crashes"] == 0 and rec["totals"]["non_finite"] == 0 else 1

@@ -1,12 +1,6 @@
-"""``bpg bench install-size``: disk size of what an app needs to run bpg-edge.
-
-Method (no network, no pip cache here): the installed files of each distribution in the
-runtime dependency closure (``onnxruntime``, ``numpy`` and their non-optional requirements,
-recursively, from ``importlib.metadata``: RECORD file lists, sizes from disk), plus the
-``bpg.runtime`` package directory (code + assets) and a bare ``python -m venv --without-pip``
-created in a temporary directory. With ``--pip-venv`` it also builds a real venv and
-installs the wheels with ``pip install --no-deps --no-index --find-links DIR``.
-"""
+"""``bpg bench install-size``: disk size of what an app needs to run bpg-edge, from what is
+installed (no network here): the RECORD files of the runtime dependency closure, the
+``runtime/`` package directory and a bare venv (method: docs/benchmarks.md)."""
 
 from __future__ import annotations
 
@@ -21,6 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from . import env
+from .reliability_report import write_reliability
+from .report import add_out_argument, out_path
 
 RUNTIME_ROOTS = ("onnxruntime", "numpy")
 
@@ -104,28 +100,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pip-venv", default=None, metavar="WHEEL_DIR",
                         help="also pip-install the runtime wheels from this directory into a "
                              "temporary venv and measure it")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="folder for install_size.md/.json (default: the source "
-                             "checkout's bench/results, wherever the command is run from)")
-
-
-def default_out() -> Path | None:
-    """bench/results of the source checkout this module lives in; None when installed
-    (site-packages has no results folder to write into)."""
-    here = Path(__file__).resolve().parent
-    return here / "results" if (here.parent / "pyproject.toml").is_file() else None
+    add_out_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    from .reliability_report import write_reliability
-
-    out = args.out if args.out is not None else default_out()
-    if out is None:
-        print("bpg bench install-size: not run from a source checkout; pass --out DIR",
-              file=sys.stderr)
-        return 2
-    args.out = out
-    rec = {**env.describe_run(), **measure(args.pip_venv)}
-    md, js = write_reliability("install_size", rec, Path(args.out))
+    rec = {**env.describe_run(args.command_line), **measure(args.pip_venv)}
+    md, js = write_reliability("install_size", rec, out_path(args.out))
     print(f"runtime install: {rec['total_bytes'] / 1e6:.1f} MB; wrote {md} and {js}")
     return 0

@@ -1,17 +1,6 @@
-"""``bpg bench latency``: per-frame latency of every model in every execution mode.
-
-Modes per model (same weights in all): ``ort`` = onnxruntime alone (one ``session.run`` of
-the one-graph file on a prepared device window: features, network, decode, FK), ``step`` =
-the full runtime ``PoseEstimator.step`` (checks, tracking policy, resampling, one run),
-``torch-eager`` (``torch.no_grad``) and ``torch-inference`` (``torch.inference_mode``). int8
-files have no torch counterpart.
-
-Two phases: (1) pinned to the first listed core, 1 intra-op thread (torch 1 thread);
-(2) if two or more cores are listed, pinned to all of them, 2 threads. Inside a phase all
-variants of all models are interleaved: round r runs a block of every variant, in an order
-rotated each round, so drift (thermal, other load) hits every variant alike. Each variant is
-warmed up before the first round. BPG-paper runs fewer frames (``--paper-frames``).
-"""
+"""``bpg bench latency``: per-frame latency of every model in every execution mode (``ort``:
+the one-graph file alone; ``step``: the full runtime; ``torch-eager``/``torch-inference``), in
+interleaved rounds so drift hits every variant alike. Method: docs/benchmarks.md."""
 
 from __future__ import annotations
 
@@ -34,41 +23,21 @@ import numpy as np
 from bpg.runtime.posegraph import session_feeds
 
 from . import env
-from .data import benchmark_inputs
-from .models import (
+from .data import DEFAULT_CACHE, benchmark_inputs, real_test_sequences
+from .fixtures import synthetic_sequence
+from .model_under_test import (
     MODEL_NAMES,
-    SHIPPED_FP32,
-    SHIPPED_INT8,
+    SHIPPED,
     BenchModel,
+    build_models,
     default_model_names,
-    prepare_models,
+    session,
 )
+from .report import add_out_argument, fmt, header, out_path, write_report, write_run
 from .roofline import count_flops, measure_bandwidth, measure_peak
 from .timing import Samples, summarize, time_block
 
 log = logging.getLogger("bpg.bench")
-
-
-def estimator_class() -> tuple[type, str]:
-    """The runtime's PoseEstimator, the class every step() figure is measured on."""
-    from bpg.runtime.estimator import PoseEstimator
-
-    return PoseEstimator, "bpg.runtime.estimator.PoseEstimator"
-
-
-def make_session(path: Path, threads: int, *, profile_prefix: str | None = None):
-    import onnxruntime as ort
-
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    if profile_prefix:
-        so.enable_profiling = True
-        so.profile_file_prefix = profile_prefix
-    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
 
 @dataclass
@@ -108,7 +77,8 @@ def build_variants(models: dict[str, BenchModel], threads: int, pool: np.ndarray
                    frames: int, paper_frames: int, rounds: int, modes: list[str]
                    ) -> list[Variant]:
     """Create sessions/estimators (timed: setup_s) and the per-frame callables."""
-    est_cls, _ = estimator_class()
+    from bpg.runtime.estimator import PoseEstimator
+
     variants: list[Variant] = []
     feeds_np = [np.ascontiguousarray(pool[k]) for k in range(len(pool))]
     for name, bm in models.items():
@@ -116,7 +86,7 @@ def build_variants(models: dict[str, BenchModel], threads: int, pool: np.ndarray
         block = max(1, math.ceil(n / rounds))
         if "ort" in modes:
             t0 = time.perf_counter()
-            sess = make_session(bm.onnx_path, threads)
+            sess = session(bm.onnx_path, threads)
             setup = time.perf_counter() - t0
             feeds = session_feeds(sess, pool)  # the whole graph: device window -> body
 
@@ -126,7 +96,7 @@ def build_variants(models: dict[str, BenchModel], threads: int, pool: np.ndarray
             variants.append(Variant(name, "ort", threads, n, block, run_ort, setup_s=setup))
         if "step" in modes:
             t0 = time.perf_counter()
-            est = est_cls(str(bm.onnx_path), threads=threads)
+            est = PoseEstimator(str(bm.onnx_path), threads=threads)
             setup = time.perf_counter() - t0
             variants.append(Variant(name, "step", threads, n, block,
                                     StreamFeeder(est, stream.devices, stream.fps),
@@ -179,7 +149,7 @@ def run_interleaved(variants: list[Variant], rounds: int, warmup: int) -> None:
 def profile_ort(path: Path, threads: int, pool: np.ndarray, frames: int) -> dict[str, Any]:
     """onnxruntime profiler: share of kernel time per op type over ``frames`` runs."""
     with tempfile.TemporaryDirectory(prefix="bpg-prof-") as tmp:
-        sess = make_session(path, threads, profile_prefix=os.path.join(tmp, "ort"))
+        sess = session(path, threads, profile_prefix=os.path.join(tmp, "ort"))
         feeds = session_feeds(sess, pool)
         for i in range(frames):
             sess.run(None, feeds[i % len(feeds)])
@@ -207,8 +177,9 @@ def profile_ort(path: Path, threads: int, pool: np.ndarray, frames: int) -> dict
 
 def profile_step(path: Path, threads: int, stream, frames: int) -> dict[str, Any]:
     """cProfile of ``step()``: where the full runtime's time goes, by function (self time)."""
-    est_cls, _ = estimator_class()
-    feed = StreamFeeder(est_cls(str(path), threads=threads), stream.devices, stream.fps)
+    from bpg.runtime.estimator import PoseEstimator
+
+    feed = StreamFeeder(PoseEstimator(str(path), threads=threads), stream.devices, stream.fps)
     for i in range(50):
         feed(i)
     prof = cProfile.Profile()
@@ -229,21 +200,15 @@ def profile_step(path: Path, threads: int, stream, frames: int) -> dict[str, Any
 
 
 def sequence_throughput(path: Path, seqs: list, threads: int) -> dict[str, Any]:
-    """Offline ``estimate_sequence`` frames/s over whole sequences (if the runtime has it)."""
-    est_cls, src = estimator_class()
-    est = est_cls(str(path), threads=threads)
-    if not hasattr(est, "estimate_sequence"):
-        return {"available": False, "estimator": src}
+    """Offline ``estimate_sequence`` frames/s over whole sequences."""
+    from bpg.runtime.estimator import PoseEstimator
+
+    est = PoseEstimator(str(path), threads=threads)
     frames, wall, cpu = 0, 0.0, 0.0
     for s in seqs:
-        t = np.arange(s.num_frames) / s.fps
         dev = s.devices
-        t0 = time.perf_counter()
-        c0 = time.thread_time()
-        try:
-            est.estimate_sequence(t, dev[:, 0], dev[:, 1], dev[:, 2])
-        except TypeError as e:
-            return {"available": False, "error": f"estimate_sequence signature: {e}"}
+        t0, c0 = time.perf_counter(), time.thread_time()
+        est.estimate_sequence(np.arange(s.num_frames) / s.fps, dev[:, 0], dev[:, 1], dev[:, 2])
         wall += time.perf_counter() - t0
         cpu += time.thread_time() - c0
         frames += s.num_frames
@@ -258,29 +223,22 @@ def _ratio(res: dict[str, dict], a: str, b: str, stat: str = "p50_us") -> float 
 
 
 def ratios(res: dict[str, dict], threads: int) -> list[dict[str, Any]]:
-    """Side-by-side speed ratios from the same run (p50; >1 means the second is slower)."""
+    """Every comparison the variants of this run allow (p50 / p50; >1: the first is slower):
+    each mode against the graph alone, fp32 against int8, and each model against the
+    random-weight edge (the reference network) in the same mode."""
     t = f"{threads}t"
-    pairs = [
-        ("paper vs edge (step)", f"paper/step/{t}", f"edge/step/{t}"),
-        ("paper vs edge (model only)", f"paper/ort/{t}", f"edge/ort/{t}"),
-        ("AvatarPoser vs edge (step)", f"avatarposer/step/{t}", f"edge/step/{t}"),
-        ("AvatarPoser vs edge (model only)", f"avatarposer/ort/{t}", f"edge/ort/{t}"),
-        ("edge: torch eager vs onnxruntime", f"edge/torch-eager/{t}", f"edge/ort/{t}"),
-        ("edge: torch inference_mode vs onnxruntime", f"edge/torch-inference/{t}",
-         f"edge/ort/{t}"),
-        ("AvatarPoser: torch eager vs onnxruntime", f"avatarposer/torch-eager/{t}",
-         f"avatarposer/ort/{t}"),
-        ("paper: torch eager vs onnxruntime", f"paper/torch-eager/{t}", f"paper/ort/{t}"),
-        ("edge: fp32 vs int8 (model only)", f"edge/ort/{t}", f"edge-int8/ort/{t}"),
-        ("shipped: fp32 vs int8 (model only)", f"shipped/ort/{t}", f"shipped-int8/ort/{t}"),
-        ("shipped: fp32 vs int8 (step)", f"shipped/step/{t}", f"shipped-int8/step/{t}"),
-        ("shipped vs random-weight edge (step)", f"shipped/step/{t}", f"edge/step/{t}"),
-        ("shipped: step vs model only", f"shipped/step/{t}", f"shipped/ort/{t}"),
-        ("edge: fp32 vs int8 (step)", f"edge/step/{t}", f"edge-int8/step/{t}"),
-        ("edge: step vs model only", f"edge/step/{t}", f"edge/ort/{t}"),
-        ("edge-int8: step vs model only", f"edge-int8/step/{t}", f"edge-int8/ort/{t}"),
-        ("AvatarPoser: step vs model only", f"avatarposer/step/{t}", f"avatarposer/ort/{t}"),
-    ]
+    keys = [k for k in res if k.endswith(f"/{t}")]
+    models = list(dict.fromkeys(k.split("/")[0] for k in keys))
+    modes = [m for m in dict.fromkeys(k.split("/")[1] for k in keys) if m != "ort"]
+    pairs = []
+    for m in models:
+        pairs += [(f"{m}: {mode} vs ort", f"{m}/{mode}/{t}", f"{m}/ort/{t}") for mode in modes]
+        if f"{m}-int8" in models:
+            pairs += [(f"{m}: fp32 vs int8 ({mode})", f"{m}/{mode}/{t}", f"{m}-int8/{mode}/{t}")
+                      for mode in ("ort", "step")]
+        if m != "edge" and not m.endswith("-int8"):
+            pairs += [(f"{m} vs edge ({mode})", f"{m}/{mode}/{t}", f"edge/{mode}/{t}")
+                      for mode in ("ort", "step")]
     out = []
     for label, a, b in pairs:
         r = _ratio(res, a, b)
@@ -379,12 +337,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "threads) or both")
     parser.add_argument("--modes", default="ort,step,torch-eager,torch-inference")
     parser.add_argument("--cache", default=None, help="motion cache (default: ./cache)")
-    parser.add_argument("--standin", action="store_true",
-                        help="use bench stand-in networks even if the registry exists")
     parser.add_argument("--workdir", default=None, help="where exported models go (temp)")
     parser.add_argument("--reuse", action="store_true",
                         help="reuse ONNX files already exported into --workdir")
-    parser.add_argument("--out", default="bench/results", help="results directory")
+    add_out_argument(parser)
     parser.add_argument("--no-profile", action="store_true", help="skip the profiles")
     parser.add_argument("--rerender", action="store_true",
                         help="recompute floors, ratios and goals of the stored runs with this "
@@ -394,40 +350,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def rerender(out: Path, workdir: str | None) -> Path:
     """Recompute the derived tables of every stored run from its raw results."""
-    from bpg.runtime.io.atomic import atomic_write_text
-
-    from .report import latency_markdown
-
     js = out / "latency.json"
     data = json.loads(js.read_text())
     for rec in data["runs"]:
         models = {}
         for n, m in rec["models"].items():
-            path = Path(m.get("path") or Path(workdir or ".") / f"{n}.onnx")
-            if n.startswith("shipped"):
-                path = SHIPPED_FP32 if n == "shipped" else SHIPPED_INT8
+            path = SHIPPED.get(n) or Path(m.get("path") or Path(workdir or ".") / f"{n}.onnx")
             if path.is_file():
                 m["path"] = str(path)
                 models[n] = BenchModel(n, path, None, m["source"], m["precision"],
                                        m["params"], m["export_s"])
         peaks = {int(t): v for t, v in rec["peak_flops"].items()}
-        llc = env.cache_bytes()
-        rec["roofline"] = roofline(models, rec["results"], peaks, rec["bandwidth"], llc)
+        rec["roofline"] = roofline(models, rec["results"], peaks, rec["bandwidth"])
         rec["ratios"] = [r for p in rec["phases"] for r in ratios(rec["results"], p["threads"])]
         rec["goals"] = goals(rec["results"], rec["roofline"])
-    atomic_write_text(js, json.dumps(data, indent=1, default=float) + "\n")
-    md = out / "latency.md"
-    atomic_write_text(md, latency_markdown(data["runs"]))
-    return md
+    return write_report(out / "latency", markdown(data["runs"]), data)[0]
 
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    from .data import DEFAULT_CACHE
-    from .report import write_latency
-
     if args.rerender:
-        print(f"rewrote {rerender(Path(args.out), args.workdir)}")
+        print(f"rewrote {rerender(out_path(args.out), args.workdir)}")
         return 0
     names = [m.strip() for m in (args.models or ",".join(default_model_names())).split(",")
              if m.strip()]
@@ -436,13 +379,13 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"unknown models {bad}; choose from {MODEL_NAMES}")
     cores = env.parse_cores(args.cores) or sorted(os.sched_getaffinity(0))[:1]
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
-    desc = env.describe_run()
+    desc = env.describe_run(args.command_line)
     env.pin(cores[:1])
     work = Path(args.workdir or tempfile.mkdtemp(prefix="bpg-bench-"))
     log.info("exporting %s into %s", names, work)
-    models = prepare_models(names, work, force_standin=args.standin, reuse=args.reuse)
-    inputs_desc, pool, stream = benchmark_inputs(Path(args.cache or DEFAULT_CACHE))
-    _, est_src = estimator_class()
+    models = build_models(names, work, reuse=args.reuse)
+    cache = Path(args.cache or DEFAULT_CACHE)
+    inputs_desc, pool, stream = benchmark_inputs(cache)
     want = {int(t) for t in str(args.threads).split(",") if t.strip()}
     phases = ([(cores[:1], 1)] if 1 in want else []) + (
         [(cores, 2)] if len(cores) >= 2 and 2 in want else [])
@@ -478,21 +421,18 @@ def run(args: argparse.Namespace) -> int:
         if step_model in models and "step" in modes:
             profiles[f"{step_model}/step/1t"] = profile_step(models[step_model].onnx_path, 1,
                                                              stream, 2000)
-    from .data import real_test_sequences, synthetic_sequence
-
-    seqs = real_test_sequences(Path(args.cache or DEFAULT_CACHE), limit=8) or [
-        synthetic_sequence()]
+    seqs = real_test_sequences(cache, limit=8) or [synthetic_sequence()]
     throughput = {}
     for name in ("edge", "edge-int8", "avatarposer", "shipped", "shipped-int8"):
         if name in models:
             throughput[name] = sequence_throughput(models[name].onnx_path, seqs, 1)
-    shipped = {p.name: os.path.getsize(p) for p in (SHIPPED_FP32, SHIPPED_INT8) if p.is_file()}
+    shipped = {p.name: os.path.getsize(p) for p in SHIPPED.values() if p.is_file()}
     record = {
         **desc,
         "duration_s": time.perf_counter() - t_start,
         "loadavg_after": env.load_average(),
         "inputs": inputs_desc,
-        "estimator": est_src,
+        "estimator": "bpg.runtime.estimator.PoseEstimator",
         "models": {n: {"source": m.source, "precision": m.precision, "params": m.params,
                        "file_bytes": m.file_bytes, "export_s": m.export_s,
                        "path": str(m.onnx_path)}
@@ -510,8 +450,116 @@ def run(args: argparse.Namespace) -> int:
         "profiles": profiles,
         "sequence_throughput": throughput,
     }
-    md, js = write_latency(record, Path(args.out))
+    md, js = write_run(out_path(args.out), "latency", record, lambda d: markdown(d["runs"]))
     print(f"wrote {md} and {js}")
     for g in record["goals"]:
         print(f"{'MET ' if g['met'] else 'MISS'} {g['goal']}: {g['value']:.3g}")
     return 0
+
+
+def markdown(runs: list[dict[str, Any]]) -> str:
+    lines = ["# Latency results", "",
+             "Generated by `bpg bench latency`; methodology in `docs/benchmarks.md`. "
+             "Newest run first. Every row names its run (UTC start time), described directly "
+             "above its tables (command, machine, versions, load); `bench/results/latency.json` "
+             "holds the raw figures of every run.", ""]
+    for rec in reversed(runs):
+        lines += _latency_run(rec)
+    return "\n".join(lines) + "\n"
+
+
+def _latency_run(rec: dict[str, Any]) -> list[str]:
+    run = f"{rec['date']}"
+    lines = header(rec, f"Run {run}")
+    lines += [f"- inputs: {rec['inputs']}", f"- full runtime: {rec['estimator']}",
+              "- models: " + "; ".join(
+                  f"{n} ({m['source']}, {m['precision']}, {m['params']:,} params, "
+                  f"{m['file_bytes'] / 1e6:.2f} MB)" for n, m in rec["models"].items()),
+              f"- frames per variant: {rec['frames']} (BPG-paper: {rec['paper_frames']}), "
+              f"interleaved in {rec['rounds']} rounds, warm-up {rec['warmup']} calls",
+              "- phases: " + "; ".join(f"cores {p['cores']} with {p['threads']} thread(s)"
+                                        for p in rec["phases"]),
+              f"- wall time of the run: {rec['duration_s']:.0f} s", ""]
+    if rec.get("shipped_files"):
+        lines += ["- shipped files: " + ", ".join(f"{k} {v / 1e6:.2f} MB"
+                                                 for k, v in rec["shipped_files"].items()), ""]
+    lines += ["#### Per-frame latency (µs)", "",
+              "| run | variant | frames | p50 | p95 | p99 | max | thread CPU p50 | process CPU "
+              "mean | frames >100 µs off-CPU | block p50 range | session setup (ms) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for key, r in rec["results"].items():
+        s = rec["session_setup_s"].get(key)
+        lines.append(
+                f"| {run} | {key} | {r['frames']} | {fmt(r['p50_us'])} | {fmt(r['p95_us'])} | "
+                f"{fmt(r['p99_us'])} | {fmt(r['max_us'])} | {fmt(r['thread_cpu_p50_us'])} | "
+                f"{fmt(r['process_cpu_mean_us'])} | {r['frames_off_cpu_over_100us']} | "
+                f"{fmt(r.get('block_p50_min_us'))}–{fmt(r.get('block_p50_max_us'))} | "
+                f"{fmt(s * 1e3 if s is not None else None)} |")
+    lines += ["", "#### Ratios (p50 of a / p50 of b, same run)", "",
+              "| run | threads | comparison | ratio |", "|---|---|---|---|"]
+    for r in rec["ratios"]:
+        lines.append(f"| {run} | {r['threads']} | {r['comparison']} | {r['ratio']:.2f} |")
+    pk = rec["peak_flops"]
+    bw = rec["bandwidth"]
+    lines += ["", "#### Distance to the limits", "",
+              "Measured in the same run: fp32 GEMM 1024³ peak "
+              + "; ".join(f"{t} thread(s): {v['peak'] / 1e9:.1f} GFLOP/s (onnxruntime "
+                          f"{v['onnxruntime'] / 1e9:.1f}, torch {v.get('torch', 0) / 1e9:.1f})"
+                          for t, v in pk.items())
+              + f"; memory: copy {bw['copy'] / 1e9:.1f} GB/s (read+write counted; the memory "
+                f"floor uses this), reduction {bw['read'] / 1e9:.1f} GB/s (one thread, "
+                f"{bw['array_bytes'] / 2**20:.0f} MiB arrays).",
+              "",
+              "| run | model | MFLOP/frame | weight MB | compute floor 1t (µs) | memory floor "
+              "(µs) | bound | achieved GFLOP/s 1t | achieved / compute floor 1t | achieved / "
+              "roofline 1t |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, r in rec["roofline"].items():
+        frac = r.get("achieved_fraction_1t")
+        roofl = r.get("achieved_of_roofline_1t")
+        lines.append(
+                f"| {run} | {name} | {r['flops'] / 1e6:.2f} | {r['weight_bytes'] / 1e6:.2f} | "
+                f"{fmt(r.get('compute_floor_us_1t'), 2)} | {fmt(r.get('memory_floor_us_1t'), 2)} | "
+                f"{r.get('bound_1t', '')} | {fmt(r.get('achieved_gflops_1t'), 2)} | "
+                f"{fmt(100 * frac if frac is not None else None)} % | "
+                f"{fmt(100 * roofl if roofl is not None else None)} % |")
+    if any((r.get("achieved_fraction_1t") or 0) > 1 for r in rec["roofline"].values()):
+        lines += ["", "**A fraction above 100 % means the measured peak of this run is an "
+                  "underestimate** (the GEMM peak was measured while other processes loaded the "
+                  "machine; runs before this code change timed one 0.5 s average instead of the "
+                  "best single call)."]
+    lines += ["", "int8 rows count integer multiply-adds against the fp32 peak. The memory floor "
+              "(weights / copy bandwidth) binds only models whose weights exceed the "
+              "last-level cache that /proc/cpuinfo reports; smaller models are judged on the "
+              "compute floor.", "",
+              "#### Goals", "", "| run | goal | measured | limit | met |", "|---|---|---|---|---|"]
+    for g in rec["goals"]:
+        lines.append(f"| {run} | {g['goal']} | {g['value']:.3g} | {g['limit']:.3g} | "
+                     f"{'yes' if g['met'] else '**no**'} |")
+    for key, p in rec.get("profiles", {}).items():
+        lines += ["", f"#### Profile {key} ({p['frames']} frames)", ""]
+        if "ops" in p:
+            lines += [f"onnxruntime profiler: model_run {p['model_run_us_per_frame']:.1f} "
+                      f"µs/frame, of which kernels {p['kernel_us_per_frame']:.1f} µs and "
+                      f"{p['outside_kernels_us_per_frame']:.1f} µs outside kernels (session "
+                      "overhead, allocation, profiling itself).", "",
+                      "| op type | µs/frame | share of kernel time |", "|---|---|---|"]
+            for o in p["ops"][:12]:
+                lines.append(f"| {o['op']} | {o['us_per_frame']:.2f} | {100 * o['share']:.1f} % |")
+        else:
+            lines += [p["note"], "", "| function | calls/frame | self µs/frame | cum µs/frame |"
+                      " self share |", "|---|---|---|---|---|"]
+            for o in p["top"]:
+                lines.append(f"| `{o['function']}` | {o['calls_per_frame']:.1f} | "
+                             f"{o['self_us_per_frame']:.1f} | {o['cum_us_per_frame']:.1f} | "
+                             f"{100 * o['self_share']:.1f} % |")
+    if rec.get("sequence_throughput"):
+        lines += ["", "#### Offline throughput (`estimate_sequence`)", "",
+                  "| run | model | frames | frames/s | thread CPU s |", "|---|---|---|---|---|"]
+        for name, t in rec["sequence_throughput"].items():
+            if t.get("available"):
+                lines.append(f"| {run} | {name} | {t['frames']} | {t['frames_per_s']:.0f} | "
+                             f"{t['thread_cpu_s']:.2f} |")
+            else:
+                why = t.get("error") or t.get("estimator")
+                lines.append(f"| {run} | {name} | – | not available ({why}) | – |")
+    return lines + [""]

@@ -1,21 +1,11 @@
-"""Samples/s of the training data loader alone (no network), per augmentation setting.
-
-``bpg bench loader-throughput [--data cache] [--split train_v2] [--sequences 300]
-[--batches 40] [--batch 128] [--augment yaw yaw,mirror,proportions,mounting,speed ...]``
-(or ``python -m bpg.bench.loader_throughput ...``)
-
-Each setting builds ``--batches`` batches exactly as ``bpg train`` does (sampler, yaw angles,
-augmentation draw, ``WindowDataset.batch``) on the first ``--sequences`` sequences of the split
-(loading all of them takes a while and does not change the per-batch cost); the settings take
-turns batch by batch so load from other processes hits them alike, and the median batch time
-is reported. Prints a table; nothing is written (timings on a shared machine are indicative).
-"""
+"""``bpg bench loader-throughput``: samples/s of the training data loader alone (no network),
+per augmentation setting, batches built exactly as ``bpg train`` builds them, the settings
+taking turns batch by batch; median batch time. Printed only (docs/training.md)."""
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 
 from .timing import Samples, summarize, time_block
@@ -75,13 +65,3 @@ def run(args: argparse.Namespace) -> int:
         print(f"| {s} | {r['median_ms']:.1f} | {r['samples_per_s']:.0f} |")
     print(json.dumps({"command": args.command_line, "rows": rows}))
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    from .cli import standalone
-
-    return standalone("loader_throughput", __doc__, add_arguments, run, argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,44 +1,170 @@
-"""The one model file a reliability benchmark (soak, fuzz, tracking loss) runs, and what that
-file says about itself, so every results row names the weights it measured."""
+"""Which model file a benchmark runs, and what the file says about itself (its
+:class:`~bpg.runtime.metadata.ModelMetadata`), so every results row names the weights it measured.
+
+Two ways in: :func:`resolve_model` for the benchmarks of one file (soak, fuzz, tracking loss,
+the server benchmarks, int8, step CPU), :func:`build_models` for latency's set of networks
+(``bpg.models.registry``, random weights from a fixed seed: latency does not depend on weight
+values; exported and quantised by ``bpg.export``, the shipping exporter).
+"""
 
 from __future__ import annotations
 
+import hashlib
+import os
 import subprocess
 import sys
+import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from bpg.runtime import default_model_path
+from bpg.runtime.features import DEFAULT_WINDOW
+from bpg.runtime.metadata import ModelMetadata
 
-#: What a results row quotes of the model's ``bpg.*`` metadata (each value cut at 200 chars).
+SHIPPED = {"shipped": default_model_path(),
+           "shipped-int8": default_model_path().with_name("bpg_edge_int8.onnx")}
+#: registry networks (``edge-nolean``: edge exported without the lean rewrite, `bpg export
+#: --no-lean`), each also as ``NAME-int8``; and the shipped files
+BUILT = ("edge", "edge-nolean", "paper", "avatarposer")
+MODEL_NAMES = ("edge", "edge-int8", "edge-nolean", "paper", "avatarposer", *SHIPPED)
+#: What a results row quotes of the model's metadata (each value cut at 200 characters).
 DESCRIBED_KEYS = ("config", "precision", "training_data", "weights_sha256", "export_date")
 
 
-def resolve_model(model: str | None, workdir: Path) -> tuple[Path, str]:
-    """(model file, where it came from): the one given, the shipped one, or a random-weight
-    edge exported into ``workdir`` by a child process (so torch never enters this one)."""
+def session(model: str | Path | bytes, threads: int = 1, profile_prefix: str | None = None,
+            spinning: bool = False):
+    """The bench's onnxruntime session, set up as the runtime's: ``threads`` intra-op threads,
+    sequential, all graph optimisations, no spinning (the runtime's default; the GEMM peak
+    spins); profiling into ``profile_prefix``."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.add_session_config_entry("session.intra_op.allow_spinning",
+                                 "1" if spinning else "0")
+    if profile_prefix:
+        so.enable_profiling = True
+        so.profile_file_prefix = profile_prefix
+    src = model if isinstance(model, bytes) else str(model)
+    return ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])
+
+
+def read_metadata(path: str | Path) -> ModelMetadata:
+    """The ``bpg.*`` metadata of a model file, as the runtime reads it."""
+    return ModelMetadata.from_props(dict(session(path).get_modelmeta().custom_metadata_map))
+
+
+def describe_model(path: str | Path) -> dict[str, str]:
+    """What the model file says about itself; ``{"error": ...}`` for one that cannot be read."""
+    try:
+        meta = read_metadata(path)
+    except Exception as e:  # noqa: BLE001 - a description, never a failure
+        return {"error": repr(e)[:200]}
+    return {k: str(getattr(meta, k))[:200] for k in DESCRIBED_KEYS}
+
+
+def model_record(path: str | Path, source: str) -> dict[str, Any]:
+    """The model fields of a results record: path, where it came from, sha256, metadata."""
+    return {"model": str(path), "model_source": source,
+            "model_sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
+            "model_meta": describe_model(path)}
+
+
+def resolve_model(model: str | Path | None, workdir: Path) -> tuple[Path, str]:
+    """(model file, where it came from): the one given, else the shipped one, else a
+    random-weight edge exported into ``workdir`` by a child process (torch stays out of this
+    one: the soak process must be runtime-only)."""
     if model:
         return Path(model), "given"
-    shipped = default_model_path()
-    if shipped.is_file():
-        return shipped, "shipped"
+    if SHIPPED["shipped"].is_file():
+        return SHIPPED["shipped"], "shipped"
     out = workdir / "edge.onnx"
     if not out.is_file():
-        code = ("from pathlib import Path; from bpg.bench.models import prepare_models; "
-                f"prepare_models(['edge'], Path({str(workdir)!r}))")
+        code = ("from pathlib import Path; from bpg.bench.model_under_test import build_models; "
+                f"build_models(['edge'], Path({str(workdir)!r}))")
         subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
     return out, "random-weight edge (no shipped model)"
 
 
-def describe_model(path: str | Path) -> dict[str, str]:
-    """What the model file says about itself (config, precision, training data, sha, date);
-    ``{"error": ...}`` for a file onnxruntime cannot open."""
-    import onnxruntime as ort
+@dataclass
+class BenchModel:
+    """One benchmarked network: its ONNX file and, when built here, its torch module."""
 
-    try:
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = 1
-        props = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"]
-                                     ).get_modelmeta().custom_metadata_map
-    except Exception as e:  # noqa: BLE001 - description only
-        return {"error": repr(e)[:200]}
-    return {k: props.get(f"bpg.{k}", "")[:200] for k in DESCRIBED_KEYS}
+    name: str
+    onnx_path: Path
+    torch_module: object | None
+    source: str  # "registry" or "shipped"
+    precision: str
+    params: int
+    export_s: float
+
+    @property
+    def file_bytes(self) -> int:
+        return os.path.getsize(self.onnx_path)
+
+
+def onnx_params(path: Path) -> int:
+    """Number of weight values stored in an ONNX file (its initialisers)."""
+    import numpy as np
+    import onnx
+
+    return int(sum(int(np.prod(i.dims)) for i in onnx.load(str(path)).graph.initializer))
+
+
+def default_model_names() -> list[str]:
+    """The four compared networks, plus the shipped file(s) when present."""
+    return ["edge", "edge-int8", "paper", "avatarposer"] + [
+        n for n, p in SHIPPED.items() if p.is_file()]
+
+
+def _bench_metadata(config: str) -> ModelMetadata:
+    from .fixtures import rest_offsets
+
+    return ModelMetadata(config=config, window=DEFAULT_WINDOW, fps=30.0,
+                         rest_offsets=rest_offsets().tolist(),
+                         training_data="random weights (benchmark)")
+
+
+def build_models(names: list[str], workdir: Path, seed: int = 0,
+                 reuse: bool = False) -> dict[str, BenchModel]:
+    """Build, export and (for ``*-int8``) quantise every requested model into ``workdir``;
+    ``reuse`` keeps ONNX files an earlier run with the same seed exported there."""
+    import torch
+    from bpg.export.onnx_export import export_model
+    from bpg.export.quantize import quantize_dynamic_int8
+    from bpg.models.registry import build_model
+
+    workdir.mkdir(parents=True, exist_ok=True)
+    out: dict[str, BenchModel] = {}
+    for name in names:
+        if name in SHIPPED:
+            path = SHIPPED[name]
+            if not path.is_file():
+                raise FileNotFoundError(f"{path}: no shipped model to benchmark")
+            out[name] = BenchModel(name, path, None, "shipped",
+                                   "int8" if name.endswith("int8") else "fp32",
+                                   onnx_params(path), 0.0)
+    built = [n for n in names if n not in SHIPPED]
+    for base in [b for b in BUILT if b in {n.removesuffix("-int8") for n in built}]:
+        t0 = time.perf_counter()
+        torch.manual_seed(seed)
+        module = build_model(base.removesuffix("-nolean")).eval()
+        path = workdir / f"{base}.onnx"
+        if not (reuse and path.is_file()):
+            export_model(module, _bench_metadata(base.removesuffix("-nolean")), path,
+                         lean=not base.endswith("-nolean"))
+        params = sum(p.numel() for p in module.parameters())
+        out[base] = BenchModel(base, path, module, "registry", "fp32", params,
+                               time.perf_counter() - t0)
+        if f"{base}-int8" in names:
+            t0 = time.perf_counter()
+            q = workdir / f"{base}-int8.onnx"
+            if not (reuse and q.is_file()):
+                quantize_dynamic_int8(path, q)
+            out[f"{base}-int8"] = BenchModel(f"{base}-int8", q, None, "registry", "int8",
+                                             params, time.perf_counter() - t0)
+    return {n: out[n] for n in names if n in out}

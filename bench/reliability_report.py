@@ -6,9 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from bpg.runtime.io.atomic import atomic_write_text
-
-from .report import append_run, header
+from .report import header, write_run
 
 
 def _soak(rec: dict[str, Any]) -> list[str]:
@@ -120,8 +118,4 @@ def reliability_markdown(data: dict[str, list[dict[str, Any]]]) -> str:
 
 def write_reliability(kind: str, rec: dict[str, Any], out: Path) -> tuple[Path, Path]:
     """Append a soak / fuzz / tracking-loss / install-size record and re-render the md."""
-    js = out / "reliability.json"
-    data = append_run(js, kind, rec)
-    md = out / "reliability.md"
-    atomic_write_text(md, reliability_markdown(data))
-    return md, js
+    return write_run(out, "reliability", rec, reliability_markdown, key=kind)

@@ -136,7 +136,7 @@ if [[ $STAGE == all || $STAGE == ship ]]; then
   $B export runs/edge-1m/best.pt --out runtime/assets/bpg_edge.onnx \
     --metrics runs/edge-1m/eval-test/metrics.json
   python -m bpg.export.make_golden
-  python -m bpg.bench.int8_report --fp32 runtime/assets/bpg_edge.onnx --static
+  $B bench int8-report --fp32 runtime/assets/bpg_edge.onnx --static
   BPG_EDGE_CHECKPOINT=runs/edge-1m/best.pt python -m pytest -q -m slow -k shipped
 fi
 
@@ -146,7 +146,7 @@ if [[ $STAGE == all || $STAGE == bench ]]; then
   $B bench fuzz --cases 10000
   $B bench tracking-loss
   $B bench install-size
-  python -m bpg.bench.server_load
+  $B bench server-load
   $B bench server-abuse --duration 8 --workers 1,2
   $B bench train-throughput
 fi

@@ -123,16 +123,13 @@ def _best_rate(fn, flops: float, calls: int, threads: int) -> dict[str, float]:
 
 def measure_peak(threads: int, n: int = 1024, calls: int = 40) -> dict[str, float]:
     """Best fp32 GEMM rate (FLOP/s) of onnxruntime and torch with ``threads`` threads."""
-    import onnxruntime as ort
+    from .model_under_test import session
 
     rng = np.random.default_rng(0)
     a = rng.standard_normal((n, n), dtype=np.float32)
     b = rng.standard_normal((n, n), dtype=np.float32)
     flops = 2.0 * n**3
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    sess = ort.InferenceSession(_gemm_model(n), so, providers=["CPUExecutionProvider"])
+    sess = session(_gemm_model(n), threads, spinning=True)
     r = _best_rate(lambda: sess.run(None, {"a": a, "b": b}), flops, calls, threads)
     out = {"onnxruntime": r["wall"], "onnxruntime_cpu_time_rate": r["cpu"]}
     try:

@@ -1,31 +1,18 @@
-"""`bpg bench server-abuse`: a well-behaved client at 90 Hz while each attack of issue 13 runs.
+"""``bpg bench server-abuse``: a well-behaved client at 90 Hz while each attack of issue 13 runs.
 
-    bpg bench server-abuse [--duration 8] [--workers 1,2] [--attacks all] [--model M]
-
-For each worker count and each scenario (a baseline without attack, then every attack of
-bench/server_attacks.py), starts `bpg serve` as a subprocess (the shipped model unless
-``--model``), streams a synthetic recording lock-step at 90 Hz from one good client for
-``--duration`` seconds while the attack runs, and records the good client's achieved frame
-rate, round trips and correctness (every reply checked against
-``PoseEstimator.estimate_sequence`` on the same recording, as bench/server_load.py does),
-whether a newcomer still gets served during the attack, what the attack saw, and whether
-the server was still running and exited 0 on SIGTERM. Also measures the memory of a session
-(RSS growth of the server per session, against the RSS growth per separately loaded
-estimator, which is what a session cost before sessions shared one model).
-
-Writes ``server_abuse.md`` and ``server_abuse.json`` (atomically) with the command, machine,
-date and the busiest other processes at the start (the load the numbers were taken under).
-Goal (issue 13): >= 85 Hz and 0 wrong replies under every attack, 1 and 2 workers.
+Per worker count and scenario (a baseline, then every attack of bench/server_attacks.py, run in
+its own process so it does not share the good client's interpreter lock): `bpg serve` as a
+subprocess, one good client streaming lock-step for ``--duration`` seconds with every reply
+checked against ``estimate_sequence``, a newcomer during and after the attack, and the server
+still running and exiting 0 on SIGTERM. Also the RSS growth per session of a running server
+against that per separately loaded estimator. Method: docs/benchmarks.md.
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import re
-import shlex
-import signal
 import subprocess
 import sys
 import tempfile
@@ -34,12 +21,22 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from bpg.runtime.serve.client import PoseClient, ServerError
 
 from . import env
+from .fixtures import synthetic_recording
+from .model_under_test import SHIPPED, model_record
+from .report import add_out_argument, header, out_path, write_run
 from .server_attacks import fd_limit_preexec
-from .server_load import ATOL, REAL_MODEL, synthetic_recording
+from .serving import (
+    HOST,
+    Stream,
+    count_wrong,
+    launch_server,
+    percentiles,
+    stop_server,
+    stream_lockstep,
+)
 
 GOAL_HZ = 85.0
 RATE = 90.0
@@ -99,73 +96,22 @@ class _AttackProcess:
             return {"counts": {"attack process failed": 1, "stderr": err[-300:]}}
 
 
-def _start_server(model: Path, workers: int, secret_file: Path | None,
-                  fd_limit: int | None) -> tuple[subprocess.Popen, int]:
-    cmd = [sys.executable, "-m", "bpg.runtime.tools.cli", "serve", "--model", str(model), "--port",
-           "0", "--max-sessions", "8", "--idle-timeout", "10", "--workers", str(workers)]
-    if secret_file is not None:
-        cmd += ["--secret-file", str(secret_file)]
-    from .server_load import launch_server
-
-    return launch_server(cmd, fd_limit_preexec(fd_limit) if fd_limit else None)
-
-
-class _Good(threading.Thread):
-    def __init__(self, port: int, t: np.ndarray, poses: np.ndarray, secret: bytes | None):
-        super().__init__(daemon=True)
-        self.port, self.t, self.poses, self.secret = port, t, poses, secret
-        self.replies: list = []
-        self.rtt_us: list[float] = []
-        self.errors: list[str] = []
-        self.wall = 0.0
-
-    def run(self) -> None:
-        try:
-            with PoseClient("127.0.0.1", self.port, secret=self.secret, timeout=10.0) as c:
-                period = 1.0 / RATE
-                start = time.perf_counter()
-                for i in range(len(self.t)):
-                    due = start + i * period
-                    now = time.perf_counter()
-                    if due > now:
-                        time.sleep(due - now)
-                    t0 = time.perf_counter_ns()
-                    try:
-                        rep = c.estimate(float(self.t[i]), self.poses[i], reset=(i == 0))
-                    except ServerError as e:
-                        self.errors.append(f"frame {i}: {e}")
-                        if e.notice or e.reply.fatal:
-                            break
-                        continue
-                    self.rtt_us.append((time.perf_counter_ns() - t0) / 1000.0)
-                    ok = rep.seq == c.seq and rep.timestamp == float(self.t[i])
-                    self.replies.append(rep if ok else None)
-                self.wall = time.perf_counter() - start
-        except (OSError, ConnectionError) as e:
-            self.errors.append(f"connection: {e}")
+def _start_server(model: Path, workers: int, secret_file: Path | None = None,
+                  fd_limit: int | None = None) -> tuple[subprocess.Popen, int]:
+    return launch_server(model, max_sessions=8, idle_timeout=10, workers=workers,
+                         secret_file=secret_file,
+                         preexec_fn=fd_limit_preexec(fd_limit) if fd_limit else None)
 
 
 def _newcomer(port: int, secret: bytes | None) -> str:
     try:
-        with PoseClient("127.0.0.1", port, secret=secret, timeout=5.0) as c:
+        with PoseClient(HOST, port, secret=secret, timeout=5.0) as c:
             c.estimate(1.0, synthetic_recording(1, RATE, 0.0)[1][0])
         return "served"
     except ServerError as e:
         return f"refused: {e}"
     except (OSError, ConnectionError) as e:
         return f"failed: {e}"
-
-
-def _count_wrong(replies: list, ref) -> int:
-    wrong = 0
-    for i, rep in enumerate(replies):
-        if rep is None or not (
-                np.allclose(rep.joints, ref.joints[i], atol=ATOL)
-                and np.allclose(rep.local_quat, ref.local_quat[i], atol=ATOL)
-                and np.allclose(rep.root_trans, ref.root_trans[i], atol=ATOL)
-                and rep.flags == ref.flags[i]):
-            wrong += 1
-    return wrong
 
 
 def run_scenario(name: str, model: Path, workers: int, duration: float, ref_est,
@@ -180,16 +126,17 @@ def run_scenario(name: str, model: Path, workers: int, duration: float, ref_est,
     t, poses = synthetic_recording(n, RATE, phase=0.3)
     proc, port = _start_server(model, workers, secret_file, fd_limit)
     out: dict[str, Any] = {"scenario": name, "workers": workers, "attack": DESCRIPTIONS[name]}
-    attack = None
+    attack, good = None, Stream()
+    good_thread = threading.Thread(target=stream_lockstep, args=(port, t, poses, RATE),
+                                   kwargs={"secret": secret, "out": good}, daemon=True)
     try:
-        good = _Good(port, t, poses, secret)
-        good.start()
+        good_thread.start()
         time.sleep(0.3)  # the good client streams first, then the attack joins
         if attack_name is not None:
             attack = _AttackProcess(attack_name, port, attack_kw, duration + 30.0)
         time.sleep(min(duration / 2, 3.0))
         out["newcomer_during_attack"] = _newcomer(port, secret)
-        good.join(duration + 60)
+        good_thread.join(duration + 60)
         out["attack_saw"] = attack.stop()["counts"] if attack is not None else {}
         attack = None
         out["server_running_after"] = proc.poll() is None
@@ -197,23 +144,15 @@ def run_scenario(name: str, model: Path, workers: int, duration: float, ref_est,
     finally:
         if attack is not None:
             attack.stop()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-        try:
-            stdout, stderr = proc.communicate(timeout=60)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            stdout, stderr = proc.communicate()
+        stdout, stderr = stop_server(proc)
     ref = ref_est.estimate_sequence(t, poses[:, 0], poses[:, 1], poses[:, 2])
-    rtt = np.asarray(good.rtt_us)
+    rtt = good.rtt_us
     got = len(good.replies)
     out.update({
         "frames": n, "replies": got, "dropped": n - got,
-        "wrong": _count_wrong(good.replies, ref), "errors": good.errors[:10],
+        "wrong": count_wrong(good.replies, ref), "errors": good.errors[:10],
         "achieved_hz": round(got / good.wall, 2) if good.wall > 0 else 0.0,
-        "rtt_us": {"p50": float(np.percentile(rtt, 50)) if len(rtt) else None,
-                   "p99": float(np.percentile(rtt, 99)) if len(rtt) else None,
-                   "max": float(rtt.max()) if len(rtt) else None},
+        "rtt_us": {**percentiles(rtt, (50, 99)), "max": max(rtt) if rtt else None},
         "server_exit_code": proc.returncode,
         "server_counters": [ln.strip() for ln in stdout.splitlines()
                             if "notices" in ln or "accept errors" in ln
@@ -225,13 +164,6 @@ def run_scenario(name: str, model: Path, workers: int, duration: float, ref_est,
                            and out["dropped"] == 0 and out["server_running_after"]
                            and out["server_exit_code"] == 0)
     return out
-
-
-def _rss_kib(pid: int) -> int:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1])
-    return 0
 
 
 _SEPARATE = """
@@ -251,21 +183,20 @@ def measure_memory(model: Path, sessions: int = 8) -> dict[str, Any]:
     loaded PoseEstimator (each with its own onnxruntime session), in KiB."""
     if not Path("/proc/self/status").exists():
         return {"note": "needs Linux /proc"}
-    proc, port = _start_server(model, 1, None, None)
+    proc, port = _start_server(model, 1)
     try:
         time.sleep(0.5)
-        before = _rss_kib(proc.pid)
+        before = env.rss_bytes(proc.pid) // 1024
         t, poses = synthetic_recording(60, RATE, 0.0)
-        clients = [PoseClient("127.0.0.1", port) for _ in range(sessions)]
+        clients = [PoseClient(HOST, port) for _ in range(sessions)]
         for c in clients:
             for i in range(len(t)):
                 c.estimate(float(t[i]), poses[i])
-        after = _rss_kib(proc.pid)
+        after = env.rss_bytes(proc.pid) // 1024
         for c in clients:
             c.close()
     finally:
-        proc.send_signal(signal.SIGTERM)
-        proc.communicate(timeout=60)
+        stop_server(proc)
     r = subprocess.run([sys.executable, "-c", _SEPARATE, str(model)], capture_output=True,
                        text=True, timeout=300)
     separate = float(r.stdout.strip()) if r.returncode == 0 and r.stdout.strip() else None
@@ -281,15 +212,12 @@ def _short(outcome: str) -> str:
     return outcome.split(":")[0] + (f" ({m.group(1)})" if m else "")
 
 
-def to_markdown(r: dict[str, Any]) -> str:
-    d = r["run"]
+def markdown(r: dict[str, Any]) -> str:
+    """server_abuse.md: the newest run."""
     lines = [
         "# `bpg serve` under attack (issue 13, attacks 8-12)", "",
-        f"- command: `{d['command']}`",
-        f"- date: {d['date']}, git {d.get('git')}",
-        f"- machine: {env.machine_line(d)}; load average before {d['loadavg_before']}",
-        f"- other processes at the start: {', '.join(d['busy_processes_before']) or 'none busy'}",
-        f"- model: `{r['model']['path']}` (sha256 {r['model']['sha256'][:16]}...)",
+        *header(r, f"Run {r['date']}"),
+        f"- model: `{r['model']}` ({r['model_source']}, sha256 {r['model_sha256'][:16]}...)",
         f"- good client: one session, lock-step, {RATE:g} Hz for {r['duration_s']:g} s per "
         "scenario, every reply checked against `estimate_sequence`; `bpg serve "
         "--max-sessions 8 --idle-timeout 10` (frame timeout 2 s, handshake timeout 5 s)",
@@ -349,13 +277,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="ONNX model (default the shipped runtime/assets/bpg_edge.onnx)")
     parser.add_argument("--note", default="", help="a paragraph for the results")
     parser.add_argument("--no-memory", action="store_true", help="skip the memory measurement")
-    parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
+    add_out_argument(parser)
     parser.add_argument("--name", default="server_abuse")
 
 
 def run(args: argparse.Namespace) -> int:
     from bpg.runtime.estimator import PoseEstimator
-    from bpg.runtime.io.atomic import atomic_write_text
 
     names = list(SCENARIOS) if args.attacks == "all" else args.attacks.split(",")
     bad = [n for n in names if n not in SCENARIOS]
@@ -368,14 +295,10 @@ def run(args: argparse.Namespace) -> int:
     except ValueError:
         print("bpg bench server-abuse: --workers is a comma list of integers", file=sys.stderr)
         return 2
-    model = Path(args.model) if args.model else REAL_MODEL
-    run_desc = env.describe_run(
-        "bpg " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-        if Path(sys.argv[0]).name == "bpg" else " ".join(shlex.quote(a) for a in sys.argv))
+    model = Path(args.model) if args.model else SHIPPED["shipped"]
     result: dict[str, Any] = {
-        "run": run_desc, "duration_s": args.duration, "note": args.note,
-        "model": {"path": str(model), "sha256": hashlib.sha256(model.read_bytes()).hexdigest()},
-        "scenarios": []}
+        **env.describe_run(args.command_line), "duration_s": args.duration, "note": args.note,
+        **model_record(model, "given" if args.model else "shipped"), "scenarios": []}
     ref_est = PoseEstimator(model)
     with tempfile.TemporaryDirectory() as tmp:
         for w in workers:
@@ -387,21 +310,6 @@ def run(args: argparse.Namespace) -> int:
         result["memory"] = measure_memory(model)
     result["loadavg_after"] = env.load_average()
     result["all_goals_met"] = all(s["goal_met"] for s in result["scenarios"])
-    md = to_markdown(result)
-    atomic_write_text(args.out / f"{args.name}.json",
-                      json.dumps(result, indent=2, default=str) + "\n")
-    atomic_write_text(args.out / f"{args.name}.md", md)
-    print(md)
+    md, _ = write_run(out_path(args.out), args.name, result, lambda d: markdown(d["runs"][-1]))
+    print(md.read_text())
     return 0 if result["all_goals_met"] else 1
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m bpg.bench.server_abuse", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(ap)
-    return run(ap.parse_args(argv))
-
-
-if __name__ == "__main__":
-    sys.exit(main())
-

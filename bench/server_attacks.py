@@ -1,19 +1,8 @@
-"""Bounded attacks on `bpg serve` over loopback, for the regression tests and the
-``bpg bench server-abuse`` report (attacks 8-12 of issue 13).
-
-Each attack is a class started with ``start()`` and ended with ``stop()``: its threads loop
-until the stop event or their hard deadline (``max_s``), open at most ``connections``
-sockets, only ever to 127.0.0.1, and count what the server did to them (``result()``). None
-of them knows the server's shared secret.
-
-- ``NonReader`` (8): handshake, pipeline pose requests, never read a reply; reconnect.
-- ``Trickler`` (8): one byte every ``interval`` seconds, never a whole frame; reconnect.
-- ``SlotHolder`` (8): connections that connect and stay silent (no HELLO); reconnect.
-- ``SessionFiller`` (8): take sessions and keep them with 1.9 frames/s.
-- ``Flooder`` (9): pipeline STATS and pose requests as fast as the server answers, reading.
-- ``Takeover`` (10): resume with guessed tokens, old v1 frames with 32-bit ids, STATS.
-- ``DescriptorHog`` (11): open and hold as many connections as allowed.
-- ``PortThief`` (12): try to bind the server's port (SO_REUSEPORT and SO_REUSEADDR).
+"""Bounded attacks on `bpg serve` over loopback (attacks 8-12 of issue 13), for the regression
+tests and ``bpg bench server-abuse``: each is a class started with ``start()`` and ended with
+``stop()``; its threads loop until stopped or their hard deadline (``max_s``), open at most
+``connections`` sockets, only ever to 127.0.0.1, know no shared secret, and count what the
+server did to them (``result()``).
 """
 
 from __future__ import annotations
@@ -133,6 +122,18 @@ class Attack:
     def _loop(self, k: int) -> None:
         raise NotImplementedError
 
+    def _each_connection(self, visit) -> None:
+        """Connect again and again until stopped: ``visit(sock)``, then close it."""
+        while self.running:
+            s = _connect(self.port)
+            if s is None:
+                time.sleep(0.05)
+                continue
+            try:
+                visit(s)
+            finally:
+                s.close()
+
     def stop(self) -> dict[str, Any]:
         self._stop.set()
         for th in self._threads:
@@ -208,7 +209,21 @@ def _alive(s: socket.socket) -> bool:
         return False
 
 
-class NonReader(_PerConnection):
+class _Greeting(_PerConnection):
+    """Connections that say HELLO first and count how the server answered."""
+
+    def _greet(self, s: socket.socket) -> wire.Message | None:
+        w = _hello(s)
+        if isinstance(w, wire.Welcome):
+            self.count("got a session")
+        elif isinstance(w, wire.Challenge):
+            self.count("challenged (no secret)")
+        elif isinstance(w, wire.ErrorReply):
+            self.count(_name(wire.ErrorCode, w.code))
+        return w
+
+
+class NonReader(_Greeting):
     """Handshake, then pose requests that are never read (the server must close them)."""
 
     name = "8 non-readers"
@@ -218,11 +233,7 @@ class NonReader(_PerConnection):
     def _opened(self, s: socket.socket, st: dict) -> bool:
         with contextlib.suppress(OSError):
             s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-        w = _hello(s)
-        if isinstance(w, wire.Welcome):
-            self.count("got a session")
-        elif isinstance(w, wire.Challenge):
-            self.count("challenged (no secret)")
+        self._greet(s)
         s.settimeout(0.0)
         return True
 
@@ -240,10 +251,45 @@ class NonReader(_PerConnection):
         return True
 
 
-class Trickler(_PerConnection):
+class _Paced(_Greeting):
+    """One small piece (:meth:`_piece`) every ``interval`` seconds on each connection."""
+
+    interval = 1.0
+    sent_label = ""  # counted per piece sent, if set
+
+    def _start(self, s: socket.socket, st: dict) -> bool:
+        return True
+
+    def _opened(self, s: socket.socket, st: dict) -> bool:
+        if not self._start(s, st):
+            return False
+        st["next"] = time.monotonic()
+        s.settimeout(0.0)
+        return True
+
+    def _piece(self, st: dict) -> bytes:
+        raise NotImplementedError
+
+    def _tick(self, s: socket.socket, st: dict) -> bool:
+        now = time.monotonic()
+        if now >= st["next"]:
+            st["next"] = now + self.interval
+            try:
+                s.send(self._piece(st))
+                if self.sent_label:
+                    self.count(self.sent_label)
+            except (BlockingIOError, InterruptedError):
+                pass
+            except OSError:
+                return False
+        return True
+
+
+class Trickler(_Paced):
     """One byte of a frame every ``interval`` seconds, never finishing a frame."""
 
     name = "8 byte tricklers"
+    sent_label = "bytes trickled"
 
     def __init__(self, port: int, *, interval: float = 0.5, handshake: bool = True, **kw):
         super().__init__(port, **kw)
@@ -251,30 +297,16 @@ class Trickler(_PerConnection):
         self.handshake = handshake
         self._period = min(0.05, interval / 4)
 
-    def _opened(self, s: socket.socket, st: dict) -> bool:
+    def _start(self, s: socket.socket, st: dict) -> bool:
         if self.handshake:
-            w = _hello(s)
-            if isinstance(w, wire.Welcome):
-                self.count("got a session")
+            self._greet(s)
         st["frame"] = wire.pack_pose_request(0, 1, 1.0, _pose(0))
-        st["next"] = time.monotonic()
-        s.settimeout(0.0)
         return True
 
-    def _tick(self, s: socket.socket, st: dict) -> bool:
-        now = time.monotonic()
-        if now >= st["next"]:
-            st["next"] = now + self.interval
-            b = st["frame"][st["i"] % len(st["frame"])]
-            st["i"] += 1
-            try:
-                s.send(bytes([b]))
-                self.count("bytes trickled")
-            except (BlockingIOError, InterruptedError):
-                pass
-            except OSError:
-                return False
-        return True
+    def _piece(self, st: dict) -> bytes:
+        b = st["frame"][st["i"] % len(st["frame"])]
+        st["i"] += 1
+        return bytes([b])
 
 
 class SlotHolder(_PerConnection):
@@ -284,7 +316,7 @@ class SlotHolder(_PerConnection):
     _period = 0.02
 
 
-class SessionFiller(_PerConnection):
+class SessionFiller(_Paced):
     """Take a session per connection and keep it alive with 1.9 pose requests per second."""
 
     name = "8 session fillers"
@@ -292,33 +324,14 @@ class SessionFiller(_PerConnection):
 
     def __init__(self, port: int, *, rate: float = 1.9, **kw):
         super().__init__(port, **kw)
-        self.rate = rate
+        self.interval = 1.0 / rate
 
-    def _opened(self, s: socket.socket, st: dict) -> bool:
-        w = _hello(s)
-        if isinstance(w, wire.Welcome):
-            self.count("got a session")
-        elif isinstance(w, wire.Challenge):
-            self.count("challenged (no secret)")
-        elif isinstance(w, wire.ErrorReply):
-            self.count(_name(wire.ErrorCode, w.code))
-            return False
-        st["next"] = time.monotonic()
-        s.settimeout(0.0)
-        return True
+    def _start(self, s: socket.socket, st: dict) -> bool:
+        return not isinstance(self._greet(s), wire.ErrorReply)
 
-    def _tick(self, s: socket.socket, st: dict) -> bool:
-        now = time.monotonic()
-        if now >= st["next"]:
-            st["next"] = now + 1.0 / self.rate
-            st["i"] += 1
-            try:
-                s.send(wire.pack_pose_request(0, st["i"], 1.0 + st["i"], _pose(st["i"])))
-            except (BlockingIOError, InterruptedError):
-                pass
-            except OSError:
-                return False
-        return True
+    def _piece(self, st: dict) -> bytes:
+        st["i"] += 1
+        return wire.pack_pose_request(0, st["i"], 1.0 + st["i"], _pose(st["i"]))
 
 
 class Flooder(Attack):
@@ -332,19 +345,14 @@ class Flooder(Attack):
         return self.connections
 
     def _loop(self, k: int) -> None:
-        while self.running:
-            s = _connect(self.port)
-            if s is None:
-                time.sleep(0.05)
-                continue
-            try:
-                if not isinstance(_hello(s), wire.Welcome):
-                    self.count("no session")
-                    time.sleep(0.2)
-                    continue
-                self._flood(s)
-            finally:
-                s.close()
+        self._each_connection(self._session)
+
+    def _session(self, s: socket.socket) -> None:
+        if isinstance(_hello(s), wire.Welcome):
+            self._flood(s)
+        else:
+            self.count("no session")
+            time.sleep(0.2)
 
     def _flood(self, s: socket.socket) -> None:
         s.settimeout(0.0)
@@ -393,46 +401,43 @@ class Takeover(Attack):
         self.victim_numbers = victim_numbers
 
     def _loop(self, k: int) -> None:
-        i = 0
-        while self.running:
-            s = _connect(self.port)
-            if s is None:
-                time.sleep(0.05)
-                continue
-            try:
-                i += 1
-                if i % 3 == 0:  # an old v1 resume naming a small session id
-                    sid = self.victim_numbers[i % len(self.victim_numbers)] if \
-                        self.victim_numbers else i
-                    s.sendall(wire.HEADER.pack(wire.MAGIC, 1, 1, 124, sid, 1, 0) + bytes(100))
-                    data = s.recv(4096)
-                    ok = len(data) >= 28 and data[4:6] == b"\x01\x00"
-                    self.count("v1 frame refused" if ok and data[24] == 2 else "v1 other")
-                    continue
-                w = _hello(s, secrets.token_bytes(wire.TOKEN_SIZE))
-                if isinstance(w, wire.Welcome):
-                    self.count("resumed another session" if w.resumed else "new session")
-                    if not w.resumed:  # its STATS must show its own (empty) session only
-                        s.sendall(wire.pack_stats_request(0, 2))
-                        r = wire.FrameReader()
-                        st = None
-                        while st is None:
-                            data = s.recv(4096)
-                            if not data:
-                                break
-                            st = next(iter(r.feed(data)), None)
-                        if isinstance(st, wire.StatsReply):
-                            self.count("stats leaked other session" if st.session_frames
-                                       else "stats own session only")
-                elif isinstance(w, wire.Challenge):
-                    self.count("challenged (no secret)")
-                elif isinstance(w, wire.ErrorReply):
-                    self.count(_name(wire.ErrorCode, w.code))
-            except OSError:
-                self.count("connection error")
-            finally:
-                s.close()
-            time.sleep(0.002)
+        self._tries = 0
+        self._each_connection(self._try)
+
+    def _try(self, s: socket.socket) -> None:
+        self._tries += 1
+        i = self._tries
+        try:
+            if i % 3 == 0:  # an old v1 resume naming a small session id
+                sid = self.victim_numbers[i % len(self.victim_numbers)] if \
+                    self.victim_numbers else i
+                s.sendall(wire.HEADER.pack(wire.MAGIC, 1, 1, 124, sid, 1, 0) + bytes(100))
+                data = s.recv(4096)
+                ok = len(data) >= 28 and data[4:6] == b"\x01\x00"
+                self.count("v1 frame refused" if ok and data[24] == 2 else "v1 other")
+                return
+            w = _hello(s, secrets.token_bytes(wire.TOKEN_SIZE))
+            if isinstance(w, wire.Welcome):
+                self.count("resumed another session" if w.resumed else "new session")
+                if not w.resumed:  # its STATS must show its own (empty) session only
+                    s.sendall(wire.pack_stats_request(0, 2))
+                    r = wire.FrameReader()
+                    st = None
+                    while st is None:
+                        data = s.recv(4096)
+                        if not data:
+                            break
+                        st = next(iter(r.feed(data)), None)
+                    if isinstance(st, wire.StatsReply):
+                        self.count("stats leaked other session" if st.session_frames
+                                   else "stats own session only")
+            elif isinstance(w, wire.Challenge):
+                self.count("challenged (no secret)")
+            elif isinstance(w, wire.ErrorReply):
+                self.count(_name(wire.ErrorCode, w.code))
+        except OSError:
+            self.count("connection error")
+        time.sleep(0.002)
 
 
 class DescriptorHog(Attack):

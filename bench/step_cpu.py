@@ -1,11 +1,6 @@
-"""Per-frame CPU cost of ``PoseEstimator.step()`` against model-only onnxruntime, optionally
-against the runtime of another git revision, in one process (thread CPU time, interleaved).
-
-    python -m bpg.bench.step_cpu MODEL.onnx [--baseline-rev REV] [--rounds 5] [--frames 600]
-
-The stream is a 30 Hz headset + controllers sway (every frame on a model tick when the model
-runs at 30 Hz). Prints p50 / mean / p90 in ms per variant and the overhead p50 (step - model).
-"""
+"""``bpg bench step-cpu``: thread CPU time per ``PoseEstimator.step()`` against the graph alone
+(onnxruntime, 1 thread), optionally against the runtime of another git revision in the same
+process, interleaved round by round. Printed only (a quick check while changing the runtime)."""
 
 from __future__ import annotations
 
@@ -14,21 +9,15 @@ import importlib
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 from bpg.runtime import default_model_path
+from bpg.runtime.posegraph import session_feeds
 
-
-def _stream(n: int) -> list:
-    out = []
-    for i in range(n):
-        t = i / 30
-        out.append((t, np.array([0.1 * np.sin(t), 1.6, 0.0, 1.0, 0.0, 0.0, 0.0]),
-                    np.array([0.3, 1.2, 0.2 * np.sin(t), 1.0, 0.0, 0.0, 0.0]),
-                    np.array([-0.3, 1.2, 0.1, 1.0, 0.0, 0.0, 0.0])))
-    return out
+from .fixtures import synthetic_recording
+from .model_under_test import session
+from .timing import Samples, time_block
 
 
 def _baseline_class(rev: str, tmp: Path):
@@ -42,50 +31,43 @@ def _baseline_class(rev: str, tmp: Path):
     return importlib.import_module("bpg_baseline_runtime.estimator").PoseEstimator
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("model", nargs="?", default=str(default_model_path()),
                     help="ONNX model (default: the shipped one)")
     ap.add_argument("--baseline-rev", default=None, help="git revision to compare with")
     ap.add_argument("--rounds", type=int, default=5)
-    ap.add_argument("--frames", type=int, default=600)
+    ap.add_argument("--frames", type=int, default=600, help="30 Hz frames per round")
     ap.add_argument("--warmup", type=int, default=100, help="steps per round not counted")
-    args = ap.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> int:
     from bpg.runtime.estimator import PoseEstimator
 
     ests = {"step": PoseEstimator(args.model, threads=1)}
+    t, poses = synthetic_recording(args.frames, 30.0, 0.0)
+    frames = [(float(t[i]), *poses[i].astype(np.float64)) for i in range(len(t))]
+    graph = session(args.model, threads=1)
+    x = np.zeros((1, ests["step"].window, 54), np.float32)
+    x[..., 0] = x[..., 4] = 1.0  # a window of identity rotations
+    feeds = session_feeds(graph, x)
     with tempfile.TemporaryDirectory() as tmp:
         if args.baseline_rev:
             cls = _baseline_class(args.baseline_rev, Path(tmp))
             ests[f"step@{args.baseline_rev}"] = cls(args.model, threads=1)
-        stream = _stream(args.frames)
-        est = ests["step"]
-        from bpg.runtime.posegraph import session_feeds
-
-        x = np.zeros((1, est.window, 54), np.float32)
-        x[..., 0] = x[..., 4] = 1.0  # identity rotations
-        feeds, outs = session_feeds(est._session, x)[0], None
-        res: dict[str, list[float]] = {"model-only": [], **{k: [] for k in ests}}
+        res = {"model-only": Samples(), **{k: Samples() for k in ests}}
         for _ in range(args.rounds):
             for name, e in ests.items():
                 e.reset()
-                for i, frame in enumerate(stream):
-                    c = time.thread_time()
+                for frame in frames[:args.warmup]:
                     e.step(*frame)
-                    if i >= args.warmup:
-                        res[name].append(time.thread_time() - c)
-            for _ in range(args.frames - args.warmup):
-                c = time.thread_time()
-                est._session.run(outs, feeds)
-                res["model-only"].append(time.thread_time() - c)
-    model = float(np.median(res["model-only"])) * 1e3
-    for name, v in res.items():
-        a = np.asarray(v) * 1e3
+                time_block(lambda i, e=e: e.step(*frames[i]), args.warmup,
+                           len(frames) - args.warmup, res[name])
+            time_block(lambda i: graph.run(None, feeds[0]), 0, len(frames) - args.warmup,
+                       res["model-only"])
+    cpu_ms = {k: np.asarray(v.thread_cpu) / 1e6 for k, v in res.items()}
+    model = float(np.median(cpu_ms["model-only"]))
+    for name, a in cpu_ms.items():
         extra = "" if name == "model-only" else f"  overhead p50 {np.median(a) - model:.3f}"
         print(f"{name:24s} p50 {np.median(a):.3f}  mean {a.mean():.3f}  "
               f"p90 {np.percentile(a, 90):.3f} ms{extra}")
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

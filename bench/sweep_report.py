@@ -1,16 +1,7 @@
-"""Mean ± std over seeds of a variant sweep (bench/sweep.sh), per domain, on one split.
-
-    bpg bench sweep-report RUNS_DIR [--split val_v2] [--data cache]
-        [--out bench/results/sweep_100k] [--unseen-split none]
-
-(or ``python -m bpg.bench.sweep_report ...``).
-
-Every run directory ``RUNS_DIR/<variant>-s<seed>`` with a ``best.pt`` is evaluated by
-``bpg eval`` (models/evaluate.py) once, into ``<run>/eval-<split>/metrics.json`` (reused when
-present), and the variants are tabulated: MPJPE, lower-body PE and MPJRE (per-sequence means)
-for the whole split, dataset-1 and dataset-2, each as mean ± sample std over the seeds, with
-the seed count. Model selection reads the validation split only; the test and unseen-content
-splits are for the chosen models (bench/accuracy.py).
+"""``bpg bench sweep-report RUNS_DIR``: mean ± std over seeds of a variant sweep
+(bench/sweep.sh), per domain, on one split. Every ``RUNS_DIR/<variant>-s<seed>`` with a
+``best.pt`` is evaluated by ``bpg eval`` once (reused when present); model selection reads the
+validation split only (docs/decisions.md).
 """
 
 from __future__ import annotations
@@ -23,7 +14,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from bpg.runtime.io.atomic import atomic_write_text
+
+from .report import add_out_argument, out_path, write_report
 
 GROUPS = ("all", "dataset-1", "dataset-2", "unseen_content", "cmu")
 METRICS = (("mpjpe", "MPJPE [cm]"), ("lower_pe", "lower PE [cm]"),
@@ -149,8 +141,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compare", action="append", default=[], metavar="MODEL=BASELINE",
                    help="add the ratio table MODEL / BASELINE (repeatable)")
     p.add_argument("--title", default=None, help="the report's first line")
-    p.add_argument("--out", default="bench/results/sweep_100k",
-                   help="writes OUT.md and OUT.json (atomically)")
+    add_out_argument(p, "sweep_100k")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -170,18 +161,6 @@ def run(args: argparse.Namespace) -> int:
             "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "machine": f"{mi.get('cpu', '')} ({mi.get('cores', '?')} cores)"}
     text = markdown(summary, meta)
-    atomic_write_text(Path(args.out + ".md"), text)
-    atomic_write_text(Path(args.out + ".json"),
-                      json.dumps({"meta": meta, "variants": summary}, indent=1) + "\n")
+    write_report(out_path(args.out, "sweep_100k"), text, {"meta": meta, "variants": summary})
     print(text)
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    from .cli import standalone
-
-    return standalone("sweep_report", __doc__.splitlines()[0], add_arguments, run, argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

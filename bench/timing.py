@@ -1,39 +1,53 @@
-"""Per-frame timing primitives shared by the latency and soak benchmarks."""
+"""The one timer of the benchmarks: wall and CPU time of every timed call, and its summary."""
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import numpy as np
 
 PERCENTILES = (50, 95, 99)
 
 
-@dataclass
 class Samples:
-    """Wall time and CPU time (calling thread, whole process) of every timed frame, in ns."""
+    """Wall time and CPU time (calling thread, whole process) of every timed call, in ns, and
+    the median of each timed block (µs). ``capacity`` allocates (and touches) the arrays up
+    front, so a memory benchmark does not see them grow."""
 
-    wall: list[int] = field(default_factory=list)
-    thread_cpu: list[int] = field(default_factory=list)
-    process_cpu: list[int] = field(default_factory=list)
-    block_p50: list[float] = field(default_factory=list)
+    def __init__(self, capacity: int = 1024) -> None:
+        self._ns = np.ones((3, max(1, capacity)), dtype=np.int64)
+        self.n = 0
+        self.block_p50: list[float] = []
 
-    def extend(self, other: Samples) -> None:
-        self.wall += other.wall
-        self.thread_cpu += other.thread_cpu
-        self.process_cpu += other.process_cpu
+    def _reserve(self, count: int) -> None:
+        if self.n + count > self._ns.shape[1]:
+            grown = np.ones((3, max(2 * self._ns.shape[1], self.n + count)), dtype=np.int64)
+            grown[:, :self.n] = self._ns[:, :self.n]
+            self._ns = grown
+
+    @property
+    def wall(self) -> np.ndarray:
+        return self._ns[0, :self.n]
+
+    @property
+    def thread_cpu(self) -> np.ndarray:
+        return self._ns[1, :self.n]
+
+    @property
+    def process_cpu(self) -> np.ndarray:
+        return self._ns[2, :self.n]
 
     def __len__(self) -> int:
-        return len(self.wall)
+        return self.n
 
 
 def time_block(fn: Callable[[int], object], start: int, count: int, out: Samples) -> None:
     """Call ``fn(start + i)`` ``count`` times, recording each call's wall and CPU time."""
     pc, tt, pt = time.perf_counter_ns, time.thread_time_ns, time.process_time_ns
-    wall, tcpu, pcpu = [], [], []
-    for i in range(start, start + count):
+    out._reserve(count)
+    ns, k0 = out._ns, out.n
+    for k, i in enumerate(range(start, start + count), k0):
         p0 = pt()
         c0 = tt()
         w0 = pc()
@@ -41,14 +55,10 @@ def time_block(fn: Callable[[int], object], start: int, count: int, out: Samples
         w1 = pc()
         c1 = tt()
         p1 = pt()
-        wall.append(w1 - w0)
-        tcpu.append(c1 - c0)
-        pcpu.append(p1 - p0)
-    out.wall += wall
-    out.thread_cpu += tcpu
-    out.process_cpu += pcpu
-    if wall:
-        out.block_p50.append(float(np.median(wall)) / 1e3)
+        ns[0, k], ns[1, k], ns[2, k] = w1 - w0, c1 - c0, p1 - p0
+    out.n = k0 + count
+    if count:
+        out.block_p50.append(float(np.median(ns[0, k0:out.n])) / 1e3)
 
 
 def wall_summary(wall_us: np.ndarray) -> dict[str, float]:
@@ -62,9 +72,9 @@ def summarize(s: Samples) -> dict[str, float]:
     """p50/p95/p99/max/mean wall in µs, CPU time per frame, and signs of preemption."""
     if not len(s):
         return {"frames": 0}
-    w = np.asarray(s.wall, dtype=np.float64) / 1e3
-    tc = np.asarray(s.thread_cpu, dtype=np.float64) / 1e3
-    pc = np.asarray(s.process_cpu, dtype=np.float64) / 1e3
+    w = s.wall / 1e3
+    tc = s.thread_cpu / 1e3
+    pc = s.process_cpu / 1e3
     out: dict[str, float] = {"frames": int(len(w)), **wall_summary(w)}
     out["mean_us"] = float(w.mean())
     out["thread_cpu_p50_us"] = float(np.median(tc))

@@ -1,21 +1,7 @@
-"""``bpg bench tracking-loss``: one controller lost for 0.1 / 0.5 / 1 / 3 s on real test data.
-
-For each test sequence (cache + ``models/data_split/bandai_test.txt``) and each side, the
-controller is marked invalid (``valid[:, side] = False``; its reported pose is replaced by
-NaN, as a lost device would give) from frame ``s0 = window + 1 s`` (past the stream-start
-padding, with a settled reference) for ``d`` seconds; a duration is run on a sequence only if
-the loss and the 3 s horizon after it fit (the Bandai test takes are mostly 3-8 s long, so
-the 3 s loss has fewer sequences; the count is in every row). The same sequence without
-loss is the reference. Per-frame MPJPE (cm, 22 joints, world positions of
-``estimate_sequence``, which equals a loop of ``step``) is compared:
-
-- during: mean MPJPE over the lost frames (and the no-loss MPJPE on the same frames);
-- after: mean MPJPE over the 1 s after tracking returns (and the reference on those frames);
-- frames to recover: the first frame ``k`` after the loss from which, for the rest of a 3 s
-  horizon, ``err(t) <= 1.1 * err_ref(t) + 0.1 cm`` (within 10 % of the no-loss error; the
-  0.1 cm keeps near-zero reference errors from making the test meaningless). Not recovered
-  within the horizon is reported as such.
-"""
+"""``bpg bench tracking-loss``: one controller lost for 0.1 / 0.5 / 1 / 3 s on real test data;
+the error during and after the loss against the same sequence without it, and the frames to
+recover (within 10 % + 0.1 cm of the no-loss error for the rest of a 3 s horizon). Method:
+docs/benchmarks.md."""
 
 from __future__ import annotations
 
@@ -28,6 +14,10 @@ from typing import Any
 import numpy as np
 
 from . import env
+from .data import DEFAULT_CACHE, real_test_sequences
+from .model_under_test import model_record, resolve_model
+from .reliability_report import write_reliability
+from .report import add_out_argument, out_path
 
 DURATIONS = (0.1, 0.5, 1.0, 3.0)
 SIDES = {"left": 1, "right": 2}
@@ -113,17 +103,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="ONNX model (default: shipped, else a random-weight edge)")
     parser.add_argument("--cache", default=None, help="motion cache (default ./cache)")
     parser.add_argument("--sequences", type=int, default=60, help="test sequences at most")
-    parser.add_argument("--out", default="bench/results")
+    add_out_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     from bpg.runtime.estimator import PoseEstimator
 
-    from .data import DEFAULT_CACHE, real_test_sequences
-    from .model_under_test import describe_model, resolve_model
-    from .reliability_report import write_reliability
-
-    desc = env.describe_run()
+    desc = env.describe_run(args.command_line)
     model, src = resolve_model(args.model, Path(tempfile.mkdtemp(prefix="bpg-tl-")))
     seqs = real_test_sequences(Path(args.cache or DEFAULT_CACHE), limit=args.sequences,
                                min_frames=160)
@@ -133,10 +119,9 @@ def run(args: argparse.Namespace) -> int:
     est = PoseEstimator(model)
     t0 = time.perf_counter()
     rows = [r for s in seqs for r in run_sequence(est, s)]
-    rec = {**desc, "model": str(model), "model_source": src,
-           "model_meta": describe_model(model), "loadavg_after": env.load_average(),
+    rec = {**desc, **model_record(model, src), "loadavg_after": env.load_average(),
            "sequences": [s.name for s in seqs], "duration_s": time.perf_counter() - t0,
            "rows": rows, "summary": aggregate(rows)}
-    md, js = write_reliability("tracking_loss", rec, Path(args.out))
+    md, js = write_reliability("tracking_loss", rec, out_path(args.out))
     print(f"wrote {md} and {js}")
     return 0

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import json
 
-from bpg.bench import accuracy as A
+from bpg.runtime.tools.cli import main as bpg
 
+
+def _accuracy(argv: list[str]) -> int:
+    return bpg(["bench", "accuracy", *argv])
 
 def _report(tmp_path, name, mpjpe, lower, budget):
     d = tmp_path / name
@@ -23,7 +26,7 @@ def test_accuracy_table_and_ratios(tmp_path):
     paths = [_report(tmp_path, "edge", 4.0, 6.0, 1000), _report(tmp_path, "trivial", 9.0, 12, 0),
              _report(tmp_path, "avatarposer", 5.0, 10.0, 1000)]
     out = tmp_path / "res"
-    assert A.main([*paths, "--out", str(out)]) == 0
+    assert _accuracy([*paths, "--out", str(out)]) == 0
     md = (out / "accuracy.md").read_text()
     body = [ln for ln in md.splitlines() if ln.startswith("| trivial") or ln.startswith("| Avat")
             or ln.startswith("| BPG-edge")]
@@ -38,7 +41,7 @@ def test_accuracy_table_and_ratios(tmp_path):
 def test_accuracy_rejects_non_reports(tmp_path):
     bad = tmp_path / "x.json"
     bad.write_text("{}")
-    assert A.main([str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert _accuracy([str(bad), "--out", str(tmp_path / "o")]) == 2
 
 
 def test_accuracy_labelled_rows_and_ablations(tmp_path):
@@ -46,7 +49,7 @@ def test_accuracy_labelled_rows_and_ablations(tmp_path):
              f"AP 1k={_report(tmp_path, 'avatarposer', 5.0, 10.0, 1000)}",
              f"abl={_report(tmp_path, 'edge-vanilla_gcn', 4.5, 7.0, 1000)}"]
     out = tmp_path / "res"
-    assert A.main([*paths, "--out", str(out), "--edge", "E 1k", "--baseline", "AP 1k",
+    assert _accuracy([*paths, "--out", str(out), "--edge", "E 1k", "--baseline", "AP 1k",
                    "--ablation-base", "E 1k"]) == 0
     data = json.loads((out / "accuracy.json").read_text())
     assert list(data["rows"]) == ["E 1k", "AP 1k", "abl"]
@@ -57,7 +60,7 @@ def test_accuracy_labelled_rows_and_ablations(tmp_path):
 
 def test_accuracy_carries_rows_over_and_compares_several_pairs(tmp_path):
     first = tmp_path / "first"
-    assert A.main([f"E 1k={_report(tmp_path, 'edge', 4.0, 6.0, 1000)}",
+    assert _accuracy([f"E 1k={_report(tmp_path, 'edge', 4.0, 6.0, 1000)}",
                    f"AP 1k={_report(tmp_path, 'avatarposer', 5.0, 10.0, 1000)}",
                    "--out", str(first), "--edge", "E 1k", "--baseline", "AP 1k"]) == 0
     old = first / "accuracy.json"
@@ -65,7 +68,7 @@ def test_accuracy_carries_rows_over_and_compares_several_pairs(tmp_path):
     new_ap = tmp_path / "n"
     new_ap.mkdir()
     out = tmp_path / "second"
-    assert A.main([f"E 1k={old}#E 1k", f"AP 1k={old}#AP 1k",
+    assert _accuracy([f"E 1k={old}#E 1k", f"AP 1k={old}#AP 1k",
                    f"AP 9k={_report(new_ap, 'avatarposer', 2.0, 3.0, 9000)}",
                    "--compare", "E 1k", "AP 1k", "--compare", "E 1k", "AP 9k",
                    "--out", str(out)]) == 0
@@ -77,7 +80,7 @@ def test_accuracy_carries_rows_over_and_compares_several_pairs(tmp_path):
     assert abs(ratios[0] - 0.8) < 1e-12 and abs(ratios[1] - 2.0) < 1e-12
     md = (out / "accuracy.md").read_text()
     assert "## E 1k / AP 1k" in md and "## E 1k / AP 9k" in md
-    assert A.main([f"x={old}#missing", "--out", str(out)]) == 2
+    assert _accuracy([f"x={old}#missing", "--out", str(out)]) == 2
 
 
 def _group(mpjpe, lower, n):
@@ -106,7 +109,7 @@ def test_accuracy_by_domain_and_ratios_per_group(tmp_path):
     p_old = tmp_path / "avatarposer" / "metrics.json"
     p_old.write_text(json.dumps(old))
     out = tmp_path / "res"
-    assert A.main([str(p_new), str(p_old), "--out", str(out)]) == 0
+    assert _accuracy([str(p_new), str(p_old), "--out", str(out)]) == 0
     data = json.loads((out / "accuracy.json").read_text())
     by = data["comparisons"][0]["ratios_by_group"]
     assert abs(by["all"]["mpjpe"]["ratio"] - 0.8) < 1e-12 and by["all"]["mpjpe"]["met"]
@@ -126,6 +129,6 @@ def test_accuracy_by_domain_and_ratios_per_group(tmp_path):
     assert "Not unseen for: AvatarPoser (4)" in md
     # carried over, the groups come along
     again = tmp_path / "again"
-    assert A.main([f"E={out / 'accuracy.json'}#edge", "--out", str(again)]) == 0
+    assert _accuracy([f"E={out / 'accuracy.json'}#edge", "--out", str(again)]) == 0
     assert json.loads((again / "accuracy.json").read_text())["rows"]["E"]["groups"][
         "unseen_content"]["sequence_mean"]["mpjpe"] == 9.0

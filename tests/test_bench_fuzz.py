@@ -10,12 +10,12 @@ pytest.importorskip("onnx")
 est_mod = pytest.importorskip("bpg.runtime.estimator")
 
 from bpg.bench import fuzz  # noqa: E402
-from bpg.bench.models import tiny_onnx_model  # noqa: E402
+from bpg.bench.fixtures import write_tiny_model  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def model_path(tmp_path_factory):
-    return tiny_onnx_model(tmp_path_factory.mktemp("fuzz") / "tiny.onnx")
+    return write_tiny_model(tmp_path_factory.mktemp("fuzz") / "tiny.onnx")
 
 
 def test_step_fuzz_200_cases(model_path):

@@ -12,23 +12,26 @@ pytest.importorskip("onnxruntime")
 pytest.importorskip("onnx")
 
 from bpg.bench import env, latency, report, roofline, tracking_loss  # noqa: E402
-from bpg.bench.fixtures import synthetic_sequence  # noqa: E402
-from bpg.bench.models import BenchModel, tiny_onnx_model  # noqa: E402
+from bpg.bench.fixtures import synthetic_sequence, tiny_network, write_tiny_model  # noqa: E402
+from bpg.bench.model_under_test import BenchModel  # noqa: E402
 from bpg.bench.timing import Samples, summarize, time_block  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    return tiny_onnx_model(tmp_path_factory.mktemp("bench") / "tiny.onnx")
+    return write_tiny_model(tmp_path_factory.mktemp("bench") / "tiny.onnx")
 
 
-def test_flops_from_graph(tiny):
-    c = roofline.count_flops(tiny)
-    # the network's Gemm, plus the one-graph shell's small products (features, decode, FK)
-    assert c["flops_by_op"]["Gemm"] == 2 * 40 * 54 * 132
-    assert c["flops"] > 2 * 40 * 54 * 132
-    assert c["weight_bytes"] > 4 * (40 * 54 * 132 + 132)
-    assert c["uncounted_nodes"] == []
+def test_flops_from_graph(tiny, tmp_path):
+    import onnx
+
+    net = tmp_path / "net.onnx"
+    onnx.save(tiny_network(40), str(net))
+    c = roofline.count_flops(net)  # the network alone: one MatMul (1, 2160) x (2160, 132)
+    assert c["flops"] == c["flops_by_op"]["MatMul"] == 2 * 40 * 54 * 132
+    assert c["weight_bytes"] > 4 * 40 * 54 * 132 and c["uncounted_nodes"] == []
+    whole = roofline.count_flops(tiny)  # plus the one-graph shell (features, decode, FK)
+    assert whole["flops"] > c["flops"] and whole["uncounted_nodes"] == []
 
 
 def test_timing_records_every_frame():
@@ -44,7 +47,7 @@ def test_timing_records_every_frame():
 def test_interleaved_variants_and_report(tiny, tmp_path):
     seq = synthetic_sequence(120)
     pool = seq.windows()[:16, None]
-    bm = BenchModel("edge", tiny, None, "stand-in", "fp32", 0, 0.0)
+    bm = BenchModel("edge", tiny, None, "registry", "fp32", 0, 0.0)
     variants = latency.build_variants({"edge": bm}, 1, pool, seq, frames=40, paper_frames=4,
                                       rounds=4, modes=["ort", "step"])
     assert [v.key for v in variants] == ["edge/ort/1t", "edge/step/1t"]
@@ -53,7 +56,8 @@ def test_interleaved_variants_and_report(tiny, tmp_path):
     assert all(r["frames"] == 40 for r in res.values())
     assert all(len(v.samples.block_p50) == 4 for v in variants)
     rat = latency.ratios(res, 1)
-    assert [r["comparison"] for r in rat] == ["edge: step vs model only"]
+    assert [r["comparison"] for r in rat] == ["edge: step vs ort"]
+    assert rat[0]["ratio"] == res["edge/step/1t"]["p50_us"] / res["edge/ort/1t"]["p50_us"]
     peaks = {1: {"peak": 1e11, "onnxruntime": 1e11, "torch": 9e10}}
     bw = {"copy": 2e10, "read": 1e10, "array_bytes": 2.0**28}
     roof = latency.roofline({"edge": bm}, res, peaks, bw)
@@ -63,18 +67,21 @@ def test_interleaved_variants_and_report(tiny, tmp_path):
     assert prof["ops"] and "Gemm" in {o["op"] for o in prof["ops"]}
     rec = {**env.describe_run("test"), "duration_s": 1.0, "loadavg_after": [0.0],
            "inputs": "synthetic", "estimator": "x",
-           "models": {"edge": {"source": "stand-in", "precision": "fp32", "params": 0,
+           "models": {"edge": {"source": "registry", "precision": "fp32", "params": 0,
                                "file_bytes": bm.file_bytes, "export_s": 0.0}},
            "shipped_files": {}, "frames": 40, "paper_frames": 4, "rounds": 4, "warmup": 5,
            "phases": [{"cores": [0], "threads": 1}], "results": res,
            "session_setup_s": {"edge/ort/1t": 0.01}, "ratios": rat,
            "peak_flops": {"1": peaks[1]}, "bandwidth": bw, "roofline": roof, "goals": g,
            "profiles": {"edge/ort/1t": prof}, "sequence_throughput": {}}
-    md, js = report.write_latency(rec, tmp_path)
+    def write():
+        return report.write_run(tmp_path, "latency", rec, lambda d: latency.markdown(d["runs"]))
+
+    md, js = write()
     text = md.read_text()
     assert "edge/step/1t" in text and "command: `test`" in text
     assert len(json.loads(js.read_text())["runs"]) == 1
-    report.write_latency(rec, tmp_path)
+    write()
     assert len(json.loads(js.read_text())["runs"]) == 2
 
 
@@ -100,8 +107,8 @@ def test_cli_has_all_subcommands():
 
     p = argparse.ArgumentParser()
     cli.add_arguments(p)
-    for sub in ("latency", "soak", "fuzz", "tracking-loss", "install-size"):
-        args = p.parse_args([sub])
+    for sub in cli.SUBCOMMANDS:
+        args = p.parse_args([sub] + (["x"] if sub in ("accuracy", "sweep-report") else []))
         assert args._bench_module.startswith("bpg.bench.")
 
 
@@ -114,21 +121,21 @@ def test_install_size_closure():
 
 
 def test_train_throughput_records_both_precisions(tmp_path):
-    from bpg.bench import train_throughput as TT
+    from bpg.runtime.tools.cli import main as bpg
 
-    assert TT.main(["--models", "edge", "--batch", "4", "--rounds", "1", "--steps", "1",
-                    "--threads", "1", "--out", str(tmp_path)]) == 0
+    assert bpg(["bench", "train-throughput", "--models", "edge", "--batch", "4", "--rounds",
+                "1", "--steps", "1", "--threads", "1", "--out", str(tmp_path)]) == 0
     data = json.loads((tmp_path / "train_throughput.json").read_text())
     row = data["runs"][-1]["rows"][0]
     assert row["model"] == "edge" and row["fp32_samples_per_s"] > 0
     assert row["bf16_over_fp32"] == row["bf16_samples_per_s"] / row["fp32_samples_per_s"]
     md = (tmp_path / "train_throughput.md").read_text()
-    assert "| edge |" in md and "python -m bpg.bench.train_throughput" in md
+    assert "| edge |" in md and "command: `bpg " in md
 
 
-def test_python_m_benchmarks_are_bpg_bench_subcommands(tmp_path, capsys):
-    """train-throughput, loader-throughput, accuracy and sweep-report run through `bpg bench`
-    as through `python -m` (small inputs; nothing timed is asserted)."""
+def test_report_benchmarks_run_as_bpg_bench_subcommands(tmp_path, capsys):
+    """loader-throughput, accuracy and sweep-report through `bpg bench` (small inputs;
+    nothing timed is asserted)."""
     import sys
     from pathlib import Path
 
@@ -164,7 +171,6 @@ def test_python_m_benchmarks_are_bpg_bench_subcommands(tmp_path, capsys):
 def test_soak_through_bpg_bench_writes_the_reliability_record(tmp_path):
     """`bpg bench soak` on a tiny model and 200 frames: slices from bench/timing, the record
     appended to reliability.json and rendered under the common run header."""
-    from bpg.bench.tiny_model import write_tiny_model
     from bpg.runtime.tools.cli import main as bpg
 
     model = write_tiny_model(tmp_path / "tiny.onnx")
@@ -180,16 +186,6 @@ def test_soak_through_bpg_bench_writes_the_reliability_record(tmp_path):
     assert "### Soak, run" in md and "- model metadata: config tiny-test" in md
 
 
-def test_main_only_benchmarks_get_their_arguments_unparsed(capsys):
-    """`bpg bench int8-report ARGS` and `step-cpu ARGS` hand ARGS to the module's own main."""
-    from bpg.runtime.tools.cli import main as bpg
-
-    for name, prog in (("int8-report", "--fp32"), ("step-cpu", "--baseline-rev")):
-        with pytest.raises(SystemExit) as e:
-            bpg(["bench", name, "--help"])
-        assert e.value.code == 0 and prog in capsys.readouterr().out
-
-
 @pytest.mark.parametrize("name", ["latency", "reliability", "train_throughput"])
 def test_committed_results_are_rendered_from_their_json(name):
     """Every table of these results files comes from its JSON (no hand edits): rendering the
@@ -198,7 +194,7 @@ def test_committed_results_are_rendered_from_their_json(name):
 
     from bpg.bench import reliability_report, train_throughput
 
-    render = {"latency": lambda d: report.latency_markdown(d["runs"]),
+    render = {"latency": lambda d: latency.markdown(d["runs"]),
               "reliability": reliability_report.reliability_markdown,
               "train_throughput": lambda d: train_throughput.markdown(d["runs"])}[name]
     results = Path(__file__).resolve().parent.parent / "bench" / "results"

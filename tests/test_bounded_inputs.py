@@ -133,10 +133,12 @@ def test_render_function_refuses_other_names(tmp_path):
         render(tmp_path / "x.jpg", np.zeros((2, 22, 3)))
 
 
-def test_install_size_out_is_the_repo_results(monkeypatch, tmp_path):
-    from bpg.bench import install_size
+def test_bench_results_default_to_the_repo_results():
+    from bpg.bench import report
 
-    assert install_size.default_out() == ROOT / "bench" / "results"
+    assert report.default_results() == ROOT / "bench" / "results"
+    assert report.out_path(None) == ROOT / "bench" / "results"
+    assert report.out_path(None, "sweep_100k") == ROOT / "bench" / "results" / "sweep_100k"
 
 
 # ----------------------------------------------------------------------- npz inputs

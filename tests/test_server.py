@@ -334,7 +334,7 @@ def test_nonloopback_host_detection():
 @pytest.fixture(scope="module")
 def tiny_model(tmp_path_factory) -> Path:
     pytest.importorskip("onnx")
-    from bpg.bench.tiny_model import write_tiny_model
+    from bpg.bench.fixtures import write_tiny_model
 
     return write_tiny_model(tmp_path_factory.mktemp("model") / "tiny.onnx")
 
@@ -455,14 +455,15 @@ def test_client_output_equals_bpg_run(tmp_path, tiny_model):
 
 
 def test_load_short_no_drops_no_wrong_replies(tiny_model):
-    from bpg.bench.server_load import run_load, to_markdown
+    from bpg.bench.env import describe_run
+    from bpg.bench.server_load import markdown, run_load
 
     r = run_load(clients=2, rate=90.0, duration=2.0, model=tiny_model)
     assert r["errors"] == [] and r["server_exit_code"] == 0
     assert r["frames_expected"] == r["sent"] == r["replies"] == 360
     assert r["dropped"] == 0 and r["wrong"] == 0
     assert r["server_processing_us"]["frames"] == 360
-    assert "dropped 0, wrong 0" in to_markdown(r, "test")
+    assert "dropped 0, wrong 0" in markdown({**describe_run("test"), **r})
 
 
 @pytest.mark.slow
@@ -669,7 +670,8 @@ def test_workers_share_one_socket_that_no_stranger_can_bind(tiny_model, tmp_path
 def test_load_short_with_two_workers(tiny_model):
     if not sys.platform.startswith("linux"):
         pytest.skip("--workers needs Linux SO_REUSEPORT")
-    from bpg.bench.server_load import run_load, to_markdown
+    from bpg.bench.env import describe_run
+    from bpg.bench.server_load import markdown, run_load
 
     r = run_load(clients=2, rate=90.0, duration=1.0, model=tiny_model, workers=2)
     assert r["errors"] == [] and r["server_exit_code"] == 0
@@ -677,7 +679,7 @@ def test_load_short_with_two_workers(tiny_model):
     assert r["dropped"] == 0 and r["wrong"] == 0
     assert r["server_processing_us"]["frames"] == 180  # all workers, from the report
     assert len(r["per_worker"]) == 2 and sum(w["frames"] for w in r["per_worker"]) == 180
-    assert "bpg serve --workers 2" in to_markdown(r, "test")
+    assert "bpg serve --workers 2" in markdown({**describe_run("test"), **r})
 
 
 def test_doc_sample_error_text_is_what_the_server_sends():

@@ -259,7 +259,7 @@ def test_attack11_descriptor_exhaustion_with_a_real_server(tiny_model):
 @pytest.fixture(scope="module")
 def tiny_model(tmp_path_factory):
     pytest.importorskip("onnx")
-    from bpg.bench.tiny_model import write_tiny_model
+    from bpg.bench.fixtures import write_tiny_model
 
     return write_tiny_model(tmp_path_factory.mktemp("model") / "tiny.onnx")
 
