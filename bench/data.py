@@ -28,9 +28,9 @@ def test_split_stems(path: Path = TEST_SPLIT) -> list[str] | None:
 
 
 def real_test_sequences(cache: Path = DEFAULT_CACHE, limit: int | None = None,
-                        min_frames: int = 200) -> list[TrackedMotion]:
+                        min_frames: int = 200, split: Path = TEST_SPLIT) -> list[TrackedMotion]:
     """Test-split sequences from the cache, or [] if the cache or the split is absent."""
-    stems = test_split_stems()
+    stems = test_split_stems(Path(split))
     if stems is None or not Path(cache).is_dir():
         return []
     from bpg.models.dataset import find_motion_files  # numpy + runtime only, like this module

@@ -88,6 +88,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--static", action="store_true", help="also evaluate static QDQ int8")
     p.add_argument("--calib", type=int, default=512, help="static calibration windows (train)")
     p.add_argument("--cache", default=str(DEFAULT_CACHE))
+    p.add_argument("--split", default="test", help="test split (name or .txt list)")
+    p.add_argument("--calib-split", default="train", help="static calibration split")
     p.add_argument("--max-sequences", type=int, default=0, help="0 = all test sequences")
     p.add_argument("--max-frames", type=int, default=300, help="frames per sequence (0 = all)")
     p.add_argument("--rounds", type=int, default=20)
@@ -110,11 +112,11 @@ def run(args: argparse.Namespace) -> int:
                               else quantize_dynamic_int8(fp32, tmp / "dynamic.onnx"))
     check_model_file(models["int8_dynamic"], precision="int8")
     if args.static:
-        train = WindowDataset(load_sequences(args.cache, "train"), window=meta.window)
+        train = WindowDataset(load_sequences(args.cache, args.calib_split), window=meta.window)
         calib = train.batch(fixed_subsample(len(train), args.calib, seed=7))["x"]
         models["int8_static_qdq"] = quantize_static_qdq(fp32, tmp / "qdq.onnx", calib)
         del train
-    seqs = load_sequences(args.cache, "test")
+    seqs = load_sequences(args.cache, args.split)
     if args.max_sequences > 0:
         seqs = seqs[: args.max_sequences]
     t0 = time.time()
@@ -135,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
         f"speed-up {speedup[best]:.2f}x")
     rec = {
         **desc, **model_record(fp32, "given"), "metadata_metrics": meta.metrics,
-        "test_split": {"sequences": len(seqs), "frames": acc["fp32"]["frames"],
+        "test_split": {"split": args.split, "sequences": len(seqs), "frames": acc["fp32"]["frames"],
                        "max_frames_per_sequence": args.max_frames},
         "accuracy": acc, "cost_vs_fp32_cm": cost, "timing": speed, "speedup": speedup,
         "timing_rounds": args.rounds, "timing_calls": args.calls, "note": args.note,

@@ -115,9 +115,9 @@ def _best_rate(fn, flops: float, calls: int, threads: int) -> dict[str, float]:
     fn()  # warm-up
     timed = Samples()
     time_block(lambda _: fn(), 0, calls, timed)
-    cpu_ns = [c for c in timed.process_cpu if c > 0]
-    best_wall = flops / (min(timed.wall) / 1e9) if timed.wall else 0.0
-    best_cpu = flops / (min(cpu_ns) / 1e9 / threads) if cpu_ns else 0.0
+    cpu_ns = timed.process_cpu[timed.process_cpu > 0]
+    best_wall = flops / (timed.wall.min() / 1e9) if len(timed) else 0.0
+    best_cpu = flops / (cpu_ns.min() / 1e9 / threads) if len(cpu_ns) else 0.0
     return {"wall": best_wall, "cpu": best_cpu}
 
 

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from . import env
-from .data import DEFAULT_CACHE, real_test_sequences
+from .data import DEFAULT_CACHE, TEST_SPLIT, real_test_sequences
 from .model_under_test import model_record, resolve_model
 from .reliability_report import write_reliability
 from .report import add_out_argument, out_path
@@ -103,6 +103,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="ONNX model (default: shipped, else a random-weight edge)")
     parser.add_argument("--cache", default=None, help="motion cache (default ./cache)")
     parser.add_argument("--sequences", type=int, default=60, help="test sequences at most")
+    parser.add_argument("--split", default=str(TEST_SPLIT), help="list of the test stems")
     add_out_argument(parser)
 
 
@@ -112,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
     desc = env.describe_run(args.command_line)
     model, src = resolve_model(args.model, Path(tempfile.mkdtemp(prefix="bpg-tl-")))
     seqs = real_test_sequences(Path(args.cache or DEFAULT_CACHE), limit=args.sequences,
-                               min_frames=160)
+                               min_frames=160, split=Path(args.split))
     if not seqs:
         print("tracking-loss: no test sequences (need cache/bandai and the test split)")
         return 2

@@ -1,0 +1,111 @@
+"""Every benchmark end to end through `bpg bench`, with tiny settings, a tiny model and a
+temporary results folder (nothing here asserts a timing; bench/results/ is never touched)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("onnxruntime")
+pytest.importorskip("onnx")
+
+from bpg.bench.fixtures import write_tiny_model  # noqa: E402
+from bpg.runtime.cli import main as bpg  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> Path:
+    return write_tiny_model(tmp_path_factory.mktemp("model") / "tiny.onnx")
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory) -> dict[str, Path]:
+    from _train_synth import write_cache
+
+    return write_cache(tmp_path_factory.mktemp("cache"), n_train=1, n_val=0, n_test=2,
+                       frames=200)
+
+
+def _runs(path: Path, key: str = "runs") -> list[dict]:
+    return json.loads(path.read_text())[key]
+
+
+def test_fuzz(tiny, tmp_path):
+    assert bpg(["bench", "fuzz", "--cases", "40", "--file-cases", "2", "--model", str(tiny),
+                "--out", str(tmp_path)]) == 0
+    rec = _runs(tmp_path / "reliability.json", "fuzz")[-1]
+    assert [r["target"] for r in rec["results"]] == ["PoseEstimator.step", "onnx", "bvh", "npz"]
+    assert rec["totals"]["cases"] == 40 + 3 * 2 and rec["model_meta"]["config"] == "tiny-test"
+    assert "### Fuzz, run" in (tmp_path / "reliability.md").read_text()
+
+
+def test_tracking_loss(tiny, cache, tmp_path):
+    assert bpg(["bench", "tracking-loss", "--model", str(tiny), "--cache",
+                str(cache["test"].parent), "--split", str(cache["test"]), "--out",
+                str(tmp_path)]) == 0
+    rec = _runs(tmp_path / "reliability.json", "tracking_loss")[-1]
+    assert len(rec["sequences"]) == 2 and rec["summary"]
+    assert {s["side"] for s in rec["summary"]} == {"left", "right"}
+    assert all(s["all_finite"] for s in rec["summary"])
+
+
+def test_install_size(tmp_path):
+    assert bpg(["bench", "install-size", "--out", str(tmp_path)]) == 0
+    rec = _runs(tmp_path / "reliability.json", "install_size")[-1]
+    assert rec["total_bytes"] > rec["deps_bytes"] > 0
+
+
+def test_step_cpu(tiny, capsys):
+    assert bpg(["bench", "step-cpu", str(tiny), "--rounds", "1", "--frames", "40",
+                "--warmup", "10"]) == 0
+    out = capsys.readouterr().out
+    assert "model-only" in out and "overhead p50" in out
+
+
+def test_int8_report(tiny, cache, tmp_path):
+    pytest.importorskip("onnxruntime.quantization")
+    assert bpg(["bench", "int8-report", "--fp32", str(tiny), "--cache",
+                str(cache["test"].parent), "--split", str(cache["test"]), "--max-frames", "50",
+                "--rounds", "1", "--calls", "3", "--out", str(tmp_path)]) == 0
+    rec = _runs(tmp_path / "int8.json")[-1]
+    assert set(rec["timing"]) == {"fp32", "int8_dynamic"}
+    assert rec["test_split"]["sequences"] == 2 and rec["decision"]
+    assert "**Decision**" in (tmp_path / "int8.md").read_text()
+
+
+def test_server_abuse_baseline(tiny, tmp_path):
+    bpg(["bench", "server-abuse", "--attacks", "baseline", "--workers", "1", "--duration",
+         "0.6", "--no-memory", "--model", str(tiny), "--out", str(tmp_path)])
+    rec = _runs(tmp_path / "server_abuse.json")[-1]
+    (s,) = rec["scenarios"]
+    assert s["scenario"] == "baseline" and s["wrong"] == 0 and s["server_exit_code"] == 0
+    assert rec["model_source"] == "given" and "| 1 | baseline |" in (
+        tmp_path / "server_abuse.md").read_text()
+
+
+def test_results_written_before_runs_were_appended_keep_their_run(tmp_path):
+    """A results file holding one run (server.json before 2026-12-16) gets a `runs` list
+    whose first entry is that run, unchanged."""
+    from bpg.bench.report import append_run
+
+    old = {"machine": {"cpu": "x"}, "wrong": 0}
+    (tmp_path / "server.json").write_text(json.dumps(old))
+    data = append_run(tmp_path / "server.json", "runs", {"wrong": 1})
+    assert data == {"runs": [old, {"wrong": 1}]}
+    assert json.loads((tmp_path / "server.json").read_text()) == data
+
+
+@pytest.mark.slow
+def test_latency_end_to_end(tmp_path):
+    pytest.importorskip("torch")
+    assert bpg(["bench", "latency", "--models", "edge,edge-int8", "--frames", "20",
+                "--warmup", "2", "--rounds", "2", "--cores", "0", "--threads", "1",
+                "--no-profile", "--out", str(tmp_path)]) == 0
+    rec = _runs(tmp_path / "latency.json")[-1]
+    assert {"edge/ort/1t", "edge/step/1t", "edge-int8/ort/1t"} <= set(rec["results"])
+    assert "edge: fp32 vs int8 (ort)" in {r["comparison"] for r in rec["ratios"]}
