@@ -13,7 +13,7 @@ pytest.importorskip("onnxruntime")
 pytest.importorskip("onnx")
 
 from bpg.bench.fixtures import write_tiny_model  # noqa: E402
-from bpg.runtime.cli import main as bpg  # noqa: E402
+from bpg.runtime.tools.cli import main as bpg  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 
