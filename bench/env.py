@@ -156,11 +156,10 @@ def parse_cores(text: str | None) -> list[int] | None:
     return [int(c) for c in text.split(",") if c.strip() != ""]
 
 
-def describe_run(command: str | None = None) -> dict[str, Any]:
-    """Everything a results row needs besides its numbers."""
+def describe_run(command: str) -> dict[str, Any]:
+    """Everything a results row needs besides its numbers (``command``: as it was typed)."""
     return {
-        "command": command if command is not None else " ".join(["bpg"] + sys.argv[1:])
-        if Path(sys.argv[0]).name == "bpg" else " ".join(sys.argv),
+        "command": command,
         "date": utc_now(),
         "git": git_commit(),
         "cpu": cpu_info(),

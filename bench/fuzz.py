@@ -444,12 +444,7 @@ def _worker(target: str, start: int, stop: int, seed: int, model_path: str | Non
         for case in range(start, stop):
             f.write(json.dumps({"start": case}) + "\n")
             f.flush()
-            try:
-                r = loader_case(target, case, seed, model_path, tmp)
-            except Exception as e:  # noqa: BLE001 - untyped exception = a finding
-                r = {"mutation": "?", "outcome": "CRASH " + type(e).__name__,
-                     "error": repr(e)[:300]}
-            r["case"] = case
+            r = {**loader_case(target, case, seed, model_path, tmp), "case": case}
             f.write(json.dumps(r) + "\n")
             f.flush()
             for p in Path(tmp).iterdir():

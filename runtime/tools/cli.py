@@ -17,7 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("bpg.models.train", "train BPG, AvatarPoser or a baseline"),
     "eval": ("bpg.models.evaluate", "evaluate a checkpoint or ONNX model on the test split"),
     "export": ("bpg.export.onnx_export", "export a BPG checkpoint to a static-shape ONNX file"),
-    "bench": ("bpg.bench.cli", "latency, memory, soak and fuzz benchmarks"),
+    "bench": ("bpg.bench.cli", "benchmarks and results reports (docs/benchmarks.md)"),
     "serve": ("bpg.runtime.serve.serve_cli",
               "serve the runtime to companion apps over a local socket"),
     "client": ("bpg.runtime.serve.client", "reference client: stream a recording to `bpg serve`"),
