@@ -204,16 +204,14 @@ def sequence_throughput(path: Path, seqs: list, threads: int) -> dict[str, Any]:
     from bpg.runtime.estimator import PoseEstimator
 
     est = PoseEstimator(str(path), threads=threads)
-    frames, wall, cpu = 0, 0.0, 0.0
-    for s in seqs:
-        dev = s.devices
-        t0, c0 = time.perf_counter(), time.thread_time()
-        est.estimate_sequence(np.arange(s.num_frames) / s.fps, dev[:, 0], dev[:, 1], dev[:, 2])
-        wall += time.perf_counter() - t0
-        cpu += time.thread_time() - c0
-        frames += s.num_frames
+    timed = Samples(len(seqs))
+    time_block(lambda k: est.estimate_sequence(
+        np.arange(seqs[k].num_frames) / seqs[k].fps, *seqs[k].devices.swapaxes(0, 1)),
+        0, len(seqs), timed)
+    frames, wall = sum(s.num_frames for s in seqs), timed.wall.sum() / 1e9
     return {"available": True, "frames": frames, "sequences": len(seqs), "seconds": wall,
-            "frames_per_s": frames / wall, "thread_cpu_s": cpu, "threads": threads}
+            "frames_per_s": frames / wall, "thread_cpu_s": timed.thread_cpu.sum() / 1e9,
+            "threads": threads}
 
 
 def _ratio(res: dict[str, dict], a: str, b: str, stat: str = "p50_us") -> float | None:

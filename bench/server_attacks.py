@@ -38,31 +38,29 @@ def _connect(port: int, timeout: float = 2.0) -> socket.socket | None:
         return None
 
 
-def _drain(sock: socket.socket, reader: wire.FrameReader, counts: dict[str, int]) -> bool:
-    """Read what is there (non-blocking); count notices and errors; False once closed."""
+def _drain(sock: socket.socket, reader: wire.FrameReader, count) -> bool:
+    """Read what is there (non-blocking); ``count`` notices and errors; False once closed."""
     try:
         while True:
             data = sock.recv(65536, socket.MSG_DONTWAIT)
             if not data:
                 return False
-            for m in reader.feed(data):
-                if isinstance(m, wire.Notice):
-                    name = _name(wire.NoticeCode, m.code)
-                    counts[name] = counts.get(name, 0) + 1
-                elif isinstance(m, wire.ErrorReply):
-                    name = _name(wire.ErrorCode, m.code)
-                    counts[name] = counts.get(name, 0) + 1
+            for name in filter(None, map(_code_name, reader.feed(data))):
+                count(name)
     except (BlockingIOError, InterruptedError):
         return True
     except OSError:
         return False
 
 
-def _name(enum_t, code: int) -> str:
+def _code_name(m: wire.Message) -> str | None:
+    """The code's name of a NOTICE or ERROR from the server; None for other messages."""
+    if not isinstance(m, (wire.Notice, wire.ErrorReply)):
+        return None
     try:
-        return enum_t(code).name
+        return (wire.NoticeCode if isinstance(m, wire.Notice) else wire.ErrorCode)(m.code).name
     except ValueError:
-        return f"code {code}"
+        return f"code {m.code}"
 
 
 def _hello(sock: socket.socket, token: bytes = bytes(16)) -> wire.Message | None:
@@ -167,12 +165,8 @@ class _PerConnection(Attack):
                     socks.append((s, wire.FrameReader(), st))
                 alive = []
                 for s, r, st in socks:
-                    counts: dict[str, int] = {}
-                    ok = self._tick(s, st) and _drain(s, r, counts) if self._reads else (
-                        self._tick(s, st) and _alive(s))
-                    for key, n in counts.items():
-                        self.count(key, n)
-                    if ok:
+                    if self._tick(s, st) and (
+                            _drain(s, r, self.count) if self._reads else _alive(s)):
                         alive.append((s, r, st))
                     else:
                         self.count("closed by server")
@@ -219,7 +213,7 @@ class _Greeting(_PerConnection):
         elif isinstance(w, wire.Challenge):
             self.count("challenged (no secret)")
         elif isinstance(w, wire.ErrorReply):
-            self.count(_name(wire.ErrorCode, w.code))
+            self.count(_code_name(w))
         return w
 
 
@@ -380,11 +374,7 @@ class Flooder(Attack):
                         self.count("closed by server")
                         return
                     for m in reader.feed(data):
-                        key = type(m).__name__
-                        if isinstance(m, (wire.ErrorReply, wire.Notice)):
-                            key = _name(wire.NoticeCode if isinstance(m, wire.Notice)
-                                        else wire.ErrorCode, m.code)
-                        self.count(key)
+                        self.count(_code_name(m) or type(m).__name__)
             except (BlockingIOError, InterruptedError):
                 time.sleep(0.0005)
             except OSError:
@@ -434,7 +424,7 @@ class Takeover(Attack):
             elif isinstance(w, wire.Challenge):
                 self.count("challenged (no secret)")
             elif isinstance(w, wire.ErrorReply):
-                self.count(_name(wire.ErrorCode, w.code))
+                self.count(_code_name(w))
         except OSError:
             self.count("connection error")
         time.sleep(0.002)
