@@ -34,18 +34,12 @@ DESCRIBED_KEYS = ("config", "precision", "training_data", "weights_sha256", "exp
 
 def session(model: str | Path | bytes, threads: int = 1, profile_prefix: str | None = None,
             spinning: bool = False):
-    """The bench's onnxruntime session, set up as the runtime's: ``threads`` intra-op threads,
-    sequential, all graph optimisations, no spinning (the runtime's default; the GEMM peak
-    spins); profiling into ``profile_prefix``."""
+    """An onnxruntime session with the runtime's options (``inference.session_options``: no
+    spinning unless asked; the GEMM peak spins), profiling into ``profile_prefix`` if given."""
     import onnxruntime as ort
+    from bpg.runtime.inference import session_options
 
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    so.add_session_config_entry("session.intra_op.allow_spinning",
-                                 "1" if spinning else "0")
+    so = session_options(threads, spinning)
     if profile_prefix:
         so.enable_profiling = True
         so.profile_file_prefix = profile_prefix
