@@ -183,13 +183,16 @@ def export_model(
 ) -> Path:
     """Export ``model`` (forward -> {"rot6d", ...}) with ``meta``; return the written path.
 
-    ``exporter``: "auto" (dynamo, falling back to TorchScript), "dynamo" or "torchscript";
-    ``lean``: rewrite the network into its lean inference form first (``export/lean.py``).
+    ``exporter``: "auto" (a BPG structure that ``export/bpg_graph.py`` knows is written op by
+    op from its weights; any other network goes through dynamo, falling back to TorchScript),
+    "dynamo" or "torchscript" (always the torch path);
+    ``lean``: the lean inference form (``export/bpg_graph.py``, else ``export/lean.py``).
     The file is checked (structure, then ``rot6d`` of onnxruntime against the training
     forward on :data:`EQUIV_WINDOWS` windows, <= :data:`EQUIV_TOL`) before it replaces
     ``out_path``; a failed check raises :class:`bpg.export.checks.ExportCheckError` and leaves
     any previous file untouched.
     """
+    from .bpg_graph import network_graph
     from .lean import lean_network
     from .onegraph import assemble, node_counts, ort_node_counts
 
@@ -204,12 +207,18 @@ def export_model(
         ref = wrapped(dummy)
     if tuple(ref.shape) != (1, 22, 6):
         raise ValueError(f"model rot6d output has shape {tuple(ref.shape)}, expected (1, 22, 6)")
-    core = lean_network(model) if lean else wrapped
+    # supported BPG structures are written op by op (export/bpg_graph.py); an explicitly
+    # named exporter, or any other network, goes through the torch lean form and torch
+    direct = network_graph(model) if lean and exporter == "auto" else None
+    core = wrapped if not lean else (None if direct is not None else lean_network(model))
     with tempfile.TemporaryDirectory(prefix="bpg-export-") as tmp:
-        raw = Path(tmp) / "raw.onnx"
-        with torch.no_grad():
-            used = _torch_export(core, dummy, raw, opset, exporter)
-        net = onnx.load(str(raw), load_external_data=True)  # inline any sidecar data
+        if direct is not None:  # written op by op from the weights (export/bpg_graph.py)
+            net, used = direct, "direct"
+        else:
+            raw = Path(tmp) / "raw.onnx"
+            with torch.no_grad():
+                used = _torch_export(core, dummy, raw, opset, exporter)
+            net = onnx.load(str(raw), load_external_data=True)  # inline any sidecar data
         for init in net.graph.initializer:
             if init.data_location == onnx.TensorProto.EXTERNAL:
                 raise RuntimeError(f"initializer {init.name!r} still external after loading")
@@ -229,6 +238,7 @@ def export_model(
         ort_counts = ort_node_counts(opt)
     log.info("exported %s with the %s exporter, opset %d%s; max |d rot6d| vs the training "
              "forward %.2g", out_path, used, opset, ", lean network" if lean else "", err)
+    log.info("network: %d nodes", sum(1 for n in proto.graph.node if n.name.startswith("net/")))
     log.info("nodes: %d in the file (%s); %d after onnxruntime's fusions (%s)",
              sum(counts.values()), _top(counts), sum(ort_counts.values()), _top(ort_counts))
     atomic_write_bytes(out_path, proto.SerializeToString())

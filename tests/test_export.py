@@ -122,14 +122,19 @@ def test_export_is_one_checked_static_file(edge_export):
     assert [(o.name, dims(o)) for o in proto.graph.output] == [
         ("local_quat", [1, 22, 4]), ("joints", [1, 22, 3]), ("root_trans", [1, 3]),
         ("rot6d", [1, 22, 6])]
-    # the lean network: 1xk convolutions only; no element-indexed gathers (replication pads),
-    # only the one gather of whole node rows back into joint order (22 indices)
+    # the lean network: 1xk convolutions only; no element-indexed gathers on activations
+    # (replication pads are constant products); the only gathers place each graph layer's
+    # predicted edge values (one row of at most 22 * 22 values) into its 22 x 44 matrix
     net = [n for n in proto.graph.node if n.name.startswith("net/")]
     inits = {i.name: i for i in proto.graph.initializer}
+    inferred = onnx.shape_inference.infer_shapes(proto)
+    shapes = {v.name: dims(v) for v in inferred.graph.value_info}
     gathers = [n for n in net if n.op_type.startswith("Gather")]
-    assert len(gathers) <= 1
+    assert all(n.op_type == "Gather" for n in gathers), [n.op_type for n in gathers]
     for n in gathers:
-        assert n.input[1] in inits and np.prod(inits[n.input[1]].dims) <= 22
+        assert n.input[1] in inits and np.prod(inits[n.input[1]].dims) == 22 * 44
+        data = shapes[n.input[0]]
+        assert len(data) == 2 and data[0] == 1 and data[1] <= 22 * 22, data
     kernels = [next(list(a.ints) for a in n.attribute if a.name == "kernel_shape")
                for n in net if n.op_type == "Conv"]
     assert kernels and all(k[0] == 1 and len(k) == 2 for k in kernels if k != [1]), kernels
@@ -545,3 +550,30 @@ def test_every_registry_config_exports(tmp_path):
                                             "fps": 30.0, "window": 40})
         path = export_model(m, meta, tmp_path / f"{i}.onnx")  # checks + 1e-5 equivalence
         assert check_model_file(path).config == name
+
+
+def test_direct_network_graph_is_exact_for_the_structures_it_knows():
+    """export/bpg_graph.py writes the edge family op by op: each such graph equals the
+    training forward (<= 1e-5 on 6D) on random windows, BatchNorm and standardisation
+    statistics randomised; every other config is left to the torch lean form (None)."""
+    import onnxruntime as ort
+    from bpg.export.bpg_graph import network_graph
+
+    x = random_windows(4, seed=13)
+    written = []
+    for name, over in _registry_variants() + [("edge", {"standardize": True})]:
+        m = _random_model(name, over)
+        g = network_graph(m)
+        if g is None:
+            continue
+        onnx.checker.check_model(g, full_check=True)
+        sess = ort.InferenceSession(g.SerializeToString(), providers=["CPUExecutionProvider"])
+        got = np.concatenate([sess.run(None, {"features": x[i:i + 1]})[0] for i in range(4)])
+        with torch.no_grad():
+            want = m(torch.from_numpy(x))["rot6d"].numpy()
+        assert np.abs(got - want).max() <= 1e-5, (name, over)
+        written.append((name, tuple(over)))
+    assert ("edge", ()) in written and ("edge-large", ()) in written
+    assert ("edge-vanilla_gcn", ()) in written and ("edge", ("standardize",)) in written
+    assert network_graph(_random_model("edge", {"canonical_heading": True})) is None
+    assert network_graph(_random_model("avatarposer", {})) is None

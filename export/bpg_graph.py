@@ -1,0 +1,350 @@
+"""The BPG network written directly as a few wide ONNX ops, from the trained weights.
+
+:func:`network_graph` emits ``features (1, W, 54) -> rot6d (1, 22, 6)`` with
+:class:`bpg.export.onnx_ops.Builder`, for the BPG structures it knows (one-level SCI trees in
+a trunk/limb pyramid, trunk guidance, graph layers with or without learned edges, the shared
+output head, optional standardisation); for anything else it returns None and the exporter
+takes the torch lean form (``export/lean.py``). Same function, other layout — every rewrite
+exact up to float rounding, and the file is checked against the training forward at export:
+
+- **even/odd layout.** An SCI-Block's input lives as ``[even; odd]`` channel blocks
+  (channels ordered (parity, path, channel), the order of the training code's grouped
+  convolutions) on a (1, channels, 1, T/2) view; one batched product with a constant 0/1
+  matrix makes it, together with its block-swapped copy ``[odd; even]`` that the crossed
+  gates multiply (``d = odd * exp(phi(even))``, ``c = even * exp(psi(odd))`` is one product
+  ``swap(x) * exp(...)``).
+- **sign folded.** ``odd' = d - P(c)``: P's last convolution is negated (tanh is odd), so the
+  block result is ``swap(z) + up`` with no subtraction.
+- **interleave, residual and time map as one product.** ``time(interleave(r) + x)`` is
+  linear in the block's tensors: they are concatenated and multiplied by the time map's rows
+  taken at the even or odd steps, summed over the blocks (one MatMul, one ReduceSum); the
+  result is already the next extractor's (1, paths, channels, T) input.
+- **pyramid mix by concatenation.** The current-frame extractor's channels are taken in the
+  order (level, channel) instead of (channel, level) (its weights permuted within each
+  group), so the frame- and clip-level outputs are one Concat.
+- **slots and guidance.** The node-slot cut is one Reshape/Transpose/Reshape straight into the
+  guidance's channel-first node layout; selecting the kept slots and the replication pad are
+  one constant product.
+- 1xk ``Conv`` for every temporal convolution (onnxruntime's blocked-layout kernels), pads as
+  constant products, BatchNorm folded, the edge MLPs and the [diag | off] split of A as in
+  ``export/lean.py`` (``LeanGraphConv`` computes those weights), 2-D Gemms that onnxruntime
+  fuses with their ReLU.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import onnx
+import torch
+from bpg.runtime.features import FEATURE_DIM, NUM_SENSORS, SENSOR_DIM
+from bpg.runtime.skeleton import LIMB_JOINTS, NUM_JOINTS, TRUNK_JOINTS
+from onnx import helper
+
+from .onnx_ops import Builder, Sym, value_info
+
+OPSET = 18
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    return t.detach().cpu().double().numpy()
+
+
+def supported(model: torch.nn.Module) -> bool:
+    """Whether :func:`network_graph` can write ``model``."""
+    from bpg.models.bpg import BPG
+
+    if not isinstance(model, BPG):
+        return False
+    c = model.config
+    frame = model.input_frame
+    pyr = model.pyramid
+    return (not (c.no_feature_integration or c.no_temporal or c.no_pyramid or c.no_spatial
+                 or c.joint_head or c.non_local or c.frame_skip)
+            and c.frame_levels == c.clip_levels == c.current_levels == 1
+            and (frame is None or frame.heading is None)
+            and c.window % 2 == 0 and c.frame_steps % 2 == 0
+            and (2 * c.channels // pyr.slots) % 2 == 0
+            and len(TRUNK_JOINTS) == len(LIMB_JOINTS))
+
+
+# ----------------------------------------------------------------------------- helpers
+
+def _pad_matrix(steps: int, pad: int, keep: int | None = None) -> np.ndarray:
+    """(steps, keep + 2 pad) 0/1: replication padding of the first ``keep`` of ``steps``."""
+    keep = steps if keep is None else keep
+    idx = np.clip(np.arange(-pad, keep + pad), 0, keep - 1)
+    p = np.zeros((steps, len(idx)))
+    p[idx, np.arange(len(idx))] = 1.0
+    return p
+
+
+def _split(b: Builder, x: Sym, sizes: list[int], axis: int) -> list[Sym]:
+    outs = [b.name("Split") for _ in sizes]
+    b.nodes.append(helper.make_node("Split", [x.name, b.ints(sizes)], outs, name=outs[0],
+                                    axis=axis))
+    res = []
+    for name, n in zip(outs, sizes, strict=True):
+        shape = list(x.shape)
+        shape[axis] = n
+        res.append(Sym(b, name, tuple(shape)))
+    return res
+
+
+def _conv(b: Builder, x: Sym, w: np.ndarray, bias: np.ndarray, groups: int) -> Sym:
+    """1xk Conv on (1, C, 1, T) (valid), weight (out, in / groups, k)."""
+    k = w.shape[-1]
+    shape = (1, w.shape[0], 1, x.shape[-1] - k + 1)
+    return b.node("Conv", [x.name, b.const(w[:, :, None, :]).name, b.const(bias).name], shape,
+                  group=groups, kernel_shape=[1, k])
+
+
+class _Branch:
+    """A ``PairBranch``'s weights with its groups reordered (``order[i]`` = old group of new
+    group i), channels inside each group permuted (``within``: new -> old) and the output of
+    the groups in ``negate`` (new numbering) negated."""
+
+    def __init__(self, branch: torch.nn.Module, order=None, within=None, negate=()) -> None:
+        pad, conv1, act, _drop, conv2, _tanh = branch.net
+        g = conv1.groups
+        order = list(range(g)) if order is None else list(order)
+        w1, b1, w2, b2 = (_np(t) for t in (conv1.weight, conv1.bias, conv2.weight, conv2.bias))
+        if within is not None:
+            w1 = w1[:, within]
+            ci = w2.shape[0] // g
+            rows = np.concatenate([gi * ci + np.asarray(within) for gi in range(g)])
+            w2, b2 = w2[rows], b2[rows]
+
+        def blocks(a: np.ndarray) -> np.ndarray:
+            n = a.shape[0] // g
+            return np.concatenate([a[o * n:(o + 1) * n] for o in order])
+
+        w1, b1, w2, b2 = blocks(w1), blocks(b1), blocks(w2), blocks(b2)
+        n2 = w2.shape[0] // g
+        for i in negate:
+            w2[i * n2:(i + 1) * n2] *= -1
+            b2[i * n2:(i + 1) * n2] *= -1
+        self.w1, self.b1, self.w2, self.b2, self.groups = w1, b1, w2, b2, g
+        self.pad = int(pad.idx.numel() - int(pad.idx.max()) - 1) // 2
+        self.slope = float(act.negative_slope)
+
+    def __call__(self, b: Builder, x: Sym, padded: Sym | None = None) -> Sym:
+        """tanh(conv2(leaky(conv1(pad(x))))) on (1, C, 1, T); ``padded`` if already made."""
+        if padded is None:
+            padded = x @ b.const(_pad_matrix(x.shape[-1], self.pad))
+        h = _conv(b, padded, self.w1, self.b1, self.groups)
+        h = b.node("LeakyRelu", [h.name], h.shape, alpha=self.slope)
+        y = _conv(b, h, self.w2, self.b2, self.groups)
+        return b.node("Tanh", [y.name], y.shape)
+
+
+def _exp(b: Builder, x: Sym) -> Sym:
+    return b.node("Exp", [x.name], x.shape)
+
+
+def _reshape(b: Builder, x: Sym, shape) -> Sym:
+    return b.ops.reshape(x, shape)
+
+
+# ------------------------------------------------------------------------ the network parts
+
+def _feature_integration(b: Builder, fi, x2d: Sym, scale: np.ndarray, shift: np.ndarray,
+                         paths: int) -> Sym:
+    """(W, 54) -> fused features (1, paths * C, 1, W) (the C channels repeated per path).
+
+    Embedding columns [f_a | f_p | f_p | f_a] in one Gemm (the sensor slices folded into its
+    rows, standardisation folded in), channel-first; z = [f_p; f_a] * exp([phi(f_a);
+    psi(f_p)]) = [p_gated; a_gated]; rho_eta with its groups swapped and rho negated gives
+    [eta(p_gated); -rho(a_gated)]; fuse(cat([f_p', f_a'])) is one 1x1 Conv on cat([z, that])."""
+    e, w = fi.e, fi.window
+    rot_cols = [s * SENSOR_DIM + j for s in range(NUM_SENSORS) for j in range(12)]
+    pos_cols = [s * SENSOR_DIM + 12 + j for s in range(NUM_SENSORS) for j in range(6)]
+    wa = np.zeros((FEATURE_DIM, e))
+    wa[rot_cols] = _np(fi.embed_rot.weight).T
+    wp = np.zeros((FEATURE_DIM, e))
+    wp[pos_cols] = _np(fi.embed_pos.weight).T
+    ba, bp = _np(fi.embed_rot.bias), _np(fi.embed_pos.bias)
+    wcat = np.concatenate([wa, wp, wp, wa], 1)           # (54, 4E) on standardised input
+    bcat = np.concatenate([ba, bp, bp, ba])
+    bcat = bcat + shift @ wcat                            # x' = x * scale + shift
+    wcat = wcat * scale[:, None]
+    emb = b.node("Gemm", [b.const(wcat.T).name, x2d.name, b.const(bcat[:, None]).name],
+                 (4 * e, w), transB=1)
+    emb = _reshape(b, emb, (1, 4 * e, 1, w))
+    xs, xsw = _split(b, emb, [2 * e, 2 * e], 1)           # [f_a; f_p], [f_p; f_a]
+    gates = _exp(b, _Branch(fi.phi_psi)(b, xs))         # [phi(f_a); psi(f_p)]
+    z = xsw * gates                                       # [p_gated; a_gated]
+    re = _Branch(fi.rho_eta, order=[1, 0], negate=[1])(b, z)  # [eta(p_g); -rho(a_g)]
+    wf = _np(fi.fuse.weight)[:, :, 0]                    # (C, 2E) on [f_p' | f_a']
+    wf_p, wf_a = wf[:, :e], wf[:, e:]
+    # f_p' = z0 + re1, f_a' = z1 + re0
+    wz = np.concatenate([wf_p, wf_a, wf_a, wf_p], 1)
+    wz = np.tile(wz, (paths, 1))
+    bf = np.tile(_np(fi.fuse.bias), paths)
+    cat = b.ops.cat([z, re], 1)
+    return _conv(b, cat, wz[:, :, None], bf, 1)
+
+
+def _split_matrix(t: int, paths: int) -> np.ndarray:
+    """(4, paths, T, T/2): blocks [even, odd, odd, even] step selections (same per path)."""
+    h = t // 2
+    s = np.zeros((2, t, h))
+    s[0, 2 * np.arange(h), np.arange(h)] = 1.0
+    s[1, 2 * np.arange(h) + 1, np.arange(h)] = 1.0
+    four = np.stack([s[0], s[1], s[1], s[0]])
+    return np.broadcast_to(four[:, None], (4, paths, t, h)).copy()
+
+
+def _sci_extractor(b: Builder, ext, y: Sym, within=None) -> Sym:
+    """One-level SCI extractor (block + residual + time map) on (1 | 4, P, C, T) ->
+    (1, P, C, T_out)."""
+    block, time = ext.tree.block, ext.time
+    p, c_all, t = y.shape[-3], y.shape[-2], y.shape[-1]
+    h = t // 2
+    parts = y @ b.const(_split_matrix(t, p))             # (4, P, C, T/2)
+    parts = _reshape(b, parts, (1, 4 * p * c_all, 1, h))
+    xs, xsw = _split(b, parts, [2 * p * c_all] * 2, 1)    # [even; odd], [odd; even]
+    g = 2 * p
+    gates = _exp(b, _Branch(block.phi_psi, within=within)(b, xs))
+    z = xsw * gates                                       # [d; c]
+    up = _Branch(block.u_p, within=within, negate=range(p, g))(b, z)  # [U(d); -P(c)]
+    v = up + xs                                           # r = swap(z) + up; r + x
+    cat = _reshape(b, b.ops.cat([z, v], 1), (4, p, c_all, h))
+    wt = _np(time.weight)                                 # (P, T, T_out)
+    even, odd = wt[:, 0::2], wt[:, 1::2]
+    wq = np.stack([odd, even, even, odd])                 # z0 = d (odd'), z1 = c (even')
+    out = cat @ b.const(wq)                               # (4, P, C, T_out)
+    out = b.node("ReduceSum", [out.name, b.ints([0])], (1,) + out.shape[1:], keepdims=1)
+    return out + b.const(_np(time.bias))                   # (P, 1, T_out)
+
+
+def _pyramid_and_guidance(b: Builder, model, fused: Sym) -> Sym:
+    """Fused features (1, P*C, 1, W) -> node features (22, D) in joint order."""
+    pyr, guide = model.pyramid, model.guide
+    p, c = pyr.paths, pyr.c
+    w = fused.shape[-1]
+    f = _reshape(b, fused, (1, p, c, w))
+    frame = _sci_extractor(b, pyr.frame, f)
+    clip = _sci_extractor(b, pyr.clip, frame)
+    mixed = b.ops.cat([frame, clip], 2)                   # channels (level, channel)
+    within = [ch * 2 + k for k in range(2) for ch in range(c)]  # new (k, c) <- old (c, k)
+    y = _sci_extractor(b, pyr.current, mixed, within=within)  # (1, P, [k, c], T3)
+    slots, steps, d = pyr.slots, pyr.steps, pyr.node_dim
+    cps = 2 * c // slots
+    y = _reshape(b, y, (p, 2, slots, cps // 2, steps))
+    y = b.node("Transpose", [y.name], (p, steps, cps // 2, 2, slots), perm=[0, 4, 3, 1, 2])
+    ncf = _reshape(b, y, (1, p * d, 1, slots))            # [trunk; limb] nodes as columns
+    n = len(TRUNK_JOINTS)
+    br = _Branch(guide.phi_psi)
+    gates = _exp(b, br(b, ncf, padded=ncf @ b.const(_pad_matrix(slots, br.pad, keep=n))))
+    sel = np.eye(slots)[:, :n]
+    t_nodes, l_nodes = _split(b, ncf @ b.const(sel), [d, d], 1)
+    g0, g1 = _split(b, gates, [d, d], 1)
+    out = l_nodes * g0 + _Branch(guide.rho)(b, t_nodes * g1)
+    nodes = _reshape(b, b.ops.cat([t_nodes, out], 3), (d, 2 * n))  # cat([trunk, limb]) order
+    order = list(TRUNK_JOINTS) + list(LIMB_JOINTS)
+    perm = np.zeros((NUM_JOINTS, 2 * n))
+    perm[np.arange(NUM_JOINTS), [order.index(j) for j in range(NUM_JOINTS)]] = 1.0
+    return b.const(perm) @ b.ops.t(nodes)
+
+
+def _edge_gather(edges: torch.nn.Module, a_ss: torch.Tensor):
+    """The second edge layers, their placement into the 22x22 graph and the [diag | off]
+    layout as a (H, n + 1) weight, its bias, the (968,) indices into the n + 1 values (the
+    last one 0, for the layout's structural zeros) and the (968,) constant A_ss part: the
+    placed values are gathered instead of multiplied by a 968-column matrix (a quarter of
+    the weights, and a product of one row is bound by their size)."""
+    from .lean import _split_map
+
+    s1, s2 = edges.skeleton, edges.latent
+    h1, h2 = s1[0].out_features, s2[0].out_features
+    n1, n2 = s1[2].out_features, s2[2].out_features
+    w2 = np.zeros((h1 + h2, n1 + n2))
+    w2[:h1, :n1] = _np(s1[2].weight).T
+    w2[h1:, n1:] = _np(s2[2].weight).T
+    b2 = np.concatenate([_np(s1[2].bias), _np(s2[2].bias)])
+    place = _np(edges.place)                              # (n, 484), 2 on the diagonal
+    split = _np(_split_map())                              # (484, 968)
+    n = n1 + n2
+    k_of = place.argmax(0)                                 # the one value at each of 484
+    w_of = place[k_of, np.arange(place.shape[1])]         # 1 or 2 (diagonal)
+    scale = np.zeros(n)
+    scale[k_of] = w_of
+    if not np.allclose(place, (np.arange(n)[:, None] == k_of[None]) * w_of[None]):
+        raise ValueError("edge placement is not one value per entry")
+    q_of = split.argmax(1)                                 # 484 -> its column of 968
+    idx = np.full(split.shape[1], n, dtype=np.int64)
+    idx[q_of] = k_of
+    const = np.zeros(split.shape[1])
+    const[q_of] = _np(a_ss).reshape(-1)
+    weight = np.concatenate([w2 * scale[None], np.zeros((h1 + h2, 1))], 1)
+    bias = np.concatenate([b2 * scale, [0.0]])
+    return weight, bias, idx, const
+
+
+def _graph_conv(b: Builder, lg, edges, a_ss: torch.Tensor, x: Sym, relu: bool) -> Sym:
+    """A ``LeanGraphConv`` (its ``edges``: the training ``EdgePredictor``) on (22, D) ->
+    (22, c)."""
+    c = lg.c
+    h = (x @ b.const(_np(lg.w))) * b.const(_np(lg.m))    # (2, 22, c)
+    h = _reshape(b, h, (2 * NUM_JOINTS, c))
+    if lg.edges is None:
+        a = b.const(_np(lg.a_cat))
+    else:
+        proj = lg.proj
+        if isinstance(proj, torch.nn.Linear):
+            z = b.node("Gemm", [x.name, b.const(_np(proj.weight)).name,
+                                b.const(_np(proj.bias)).name], (NUM_JOINTS, proj.out_features),
+                       transB=1)
+        else:
+            z = x
+        z = _reshape(b, z, (1, lg.n_in))
+        hid = lg.edges[0]
+        z = b.node("Gemm", [z.name, b.const(_np(hid.weight)).name, b.const(_np(hid.bias)).name],
+                   (1, hid.out_features), transB=1)
+        z = b.node("Relu", [z.name], z.shape)
+        weight, bias, idx, const = _edge_gather(edges, a_ss)
+        z = b.node("Gemm", [z.name, b.const(weight).name, b.const(bias).name],
+                   (1, weight.shape[1]))
+        z = b.node("Gather", [z.name, b.ints(idx)], (1, len(idx)), axis=1)
+        a = _reshape(b, z + b.const(const[None]), (NUM_JOINTS, 2 * NUM_JOINTS))
+    y = b.node("Gemm", [a.name, h.name, b.const(_np(lg.bias)).name], (NUM_JOINTS, c))
+    return b.node("Relu", [y.name], y.shape) if relu else y
+
+
+def network_graph(model: torch.nn.Module) -> onnx.ModelProto | None:
+    """``features (1, W, 54) -> rot6d (1, 22, 6)`` of ``model`` as ONNX, or None when its
+    structure is not one :func:`supported` knows."""
+    from .lean import LeanGraphLayer, LeanOutputHead
+
+    if not supported(model):
+        return None
+    model = model.eval()
+    cfg = model.config
+    w = cfg.window
+    b = Builder("n")
+    x = b.input("features", (1, w, FEATURE_DIM))
+    scale, shift = np.ones(FEATURE_DIM), np.zeros(FEATURE_DIM)
+    frame = model.input_frame
+    if frame is not None and frame.standardizer is not None:
+        scale = 1.0 / _np(frame.standardizer.std)
+        shift = -_np(frame.standardizer.mean) * scale
+    with torch.no_grad():
+        fused = _feature_integration(b, model.integrate, _reshape(b, x, (w, FEATURE_DIM)),
+                                     scale, shift, model.pyramid.paths)
+        nodes = _pyramid_and_guidance(b, model, fused)
+        a_ss = model.a_ss
+        for block in model.blocks:
+            g1, g2 = block.g1, block.g2
+            h = _graph_conv(b, LeanGraphLayer(g1, a_ss).conv, g1.edges, a_ss, nodes, True)
+            nodes = nodes + _graph_conv(b, LeanGraphLayer(g2, a_ss).conv, g2.edges, a_ss, h,
+                                        True)
+        head = model.head
+        y = _graph_conv(b, LeanOutputHead(head, a_ss).conv, head.edges, a_ss, nodes, False)
+    y = _reshape(b, y, (1, NUM_JOINTS, 6))
+    b.nodes.append(helper.make_node("Identity", [y.name], ["rot6d"], name="net/rot6d"))
+    graph = helper.make_graph(b.nodes, "bpg_network", [value_info("features", x.shape)],
+                              [value_info("rot6d", (1, NUM_JOINTS, 6))], b.inits)
+    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
+                              producer_name="bpg-edge")
+    proto.ir_version = 8
+    return proto
