@@ -341,7 +341,7 @@ def network_graph(model: torch.nn.Module) -> onnx.ModelProto | None:
         head = model.head
         y = _graph_conv(b, LeanOutputHead(head, a_ss).conv, head.edges, a_ss, nodes, False)
     y = _reshape(b, y, (1, NUM_JOINTS, 6))
-    b.nodes.append(helper.make_node("Identity", [y.name], ["rot6d"], name="net/rot6d"))
+    b.nodes[-1].output[0] = "rot6d"  # the last Reshape writes the output
     graph = helper.make_graph(b.nodes, "bpg_network", [value_info("features", x.shape)],
                               [value_info("rot6d", (1, NUM_JOINTS, 6))], b.inits)
     proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],

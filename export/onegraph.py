@@ -6,11 +6,12 @@ onnx.helper in tests) is wrapped into one ONNX graph
     poses (1, W + 2, 3, 7), rest_offsets (22, 3)
         -> local_quat (1, 22, 4), joints (1, 22, 3), root_trans (1, 3), rot6d (1, 22, 6)
 
-whose pre- and post-processing (features, canonicalisation, 6D decode, FK on the given rest
-skeleton, head-pinned root, output quaternions) are the functions of
-``bpg.runtime.posegraph`` run on graph values (``bpg.export.onnx_ops``): the same code the
-numpy reference is tested against. Standardisation and the heading frame are part of the
-network (``models/input_frame.py``), so they are inside the wrapped graph too.
+whose pre-processing (features, canonicalisation) is ``bpg.runtime.posegraph.window_features``
+run on graph values (``bpg.export.onnx_ops``), the same function the numpy reference runs, and
+whose post-processing (6D decode, FK on the given rest skeleton, head-pinned root, output
+quaternions) is ``bpg.export.graph_maths.body_outputs``, tested against the numpy reference
+``posegraph.body_outputs`` (rotations.py, kinematics.py). Standardisation and the heading
+frame are part of the network (``models/input_frame.py``), so they are inside the wrapped graph too.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from bpg.runtime import posegraph as pg
 from bpg.runtime.metadata import ModelMetadata
 from onnx import helper
 
+from .graph_maths import body_outputs
 from .onnx_ops import Builder, value_info
 
 OPSET = 18
@@ -62,6 +64,12 @@ def _rename_core(core: onnx.ModelProto, inp: str, out: str, prefix: str = "net/"
     return nodes, new_inits
 
 
+def _rename_value(nodes: list[onnx.NodeProto], old: str, new: str) -> None:
+    for n in nodes:
+        n.input[:] = [new if x == old else x for x in n.input]
+        n.output[:] = [new if x == old else x for x in n.output]
+
+
 def assemble(core: onnx.ModelProto, meta: ModelMetadata) -> onnx.ModelProto:
     """Wrap a ``features -> rot6d`` network graph into the one-graph model of ``meta``."""
     if core.functions:
@@ -81,10 +89,10 @@ def assemble(core: onnx.ModelProto, meta: ModelMetadata) -> onnx.ModelProto:
     rot6d = post.input(pg.OUTPUT_ROT6D, (1, 22, 6))
     head = post.input(pg.INPUT_POSES, ins[pg.INPUT_POSES])[:, w + 1, 0, 0:3]
     rest_p = post.input(pg.INPUT_REST, ins[pg.INPUT_REST])
-    quat, joints, root = pg.body_outputs(post.ops, rot6d, rest_p, head)
+    quat, joints, root = body_outputs(post.ops, rot6d, rest_p, head)
     for sym, name in ((quat, pg.OUTPUT_QUAT), (joints, pg.OUTPUT_JOINTS),
                       (root, pg.OUTPUT_ROOT)):
-        post.nodes.append(helper.make_node("Identity", [sym.name], [name], name=name))
+        _rename_value(post.nodes, sym.name, name)  # the producing node writes the output
     del rest
     outs = pg.graph_outputs()
     graph = helper.make_graph(

@@ -1,4 +1,5 @@
-"""An ONNX backend for the array-generic maths of ``bpg.runtime.posegraph``.
+"""An ONNX backend for the array-generic maths of ``bpg.runtime.posegraph`` and
+``bpg.export.graph_maths``.
 
 ``Sym`` values stand for tensors of a graph being built; arithmetic, comparisons, ``@`` and
 basic indexing on them append ONNX nodes (opset 18, static shapes). Running the posegraph
@@ -243,12 +244,33 @@ class _Ops:
         shape[ax] = len(idx)
         return self.b.node("Gather", [x.name, self.b.ints(idx)], tuple(shape), axis=ax)
 
-    def argmax_onehot(self, x: Sym) -> Sym:
+    def split(self, x: Sym, sizes, axis: int) -> list[Sym]:
+        ax = axis % x.ndim
+        outs = [self.b.name("Split") for _ in sizes]
+        self.b.nodes.append(helper.make_node("Split", [x.name, self.b.ints(list(sizes))], outs,
+                                             name=outs[0], axis=ax))
+        res = []
+        for name, n in zip(outs, sizes, strict=True):
+            shape = list(x.shape)
+            shape[ax] = int(n)
+            res.append(Sym(self.b, name, tuple(shape), x.dtype))
+        return res
+
+    def sum_sq_last(self, x: Sym) -> Sym:
+        return self.b.node("ReduceSumSquare", [x.name, self.b.ints([-1])],
+                           x.shape[:-1] + (1,), keepdims=1)
+
+    def first_max_mask(self, x: Sym, repeat: int) -> Sym:
         i = self.b.node("ArgMax", [x.name], x.shape[:-1] + (1,), "i", axis=-1, keepdims=1,
                         select_last_index=0)
         k = x.shape[-1]
-        eq = self.b.node("Equal", [i.name, self.b.ints(list(range(k)))], x.shape, "b")
-        return self.b.node("Cast", [eq.name], x.shape, to=onnx.TensorProto.FLOAT)
+        blocks = self.b.ints(list(np.repeat(np.arange(k), repeat)))
+        return self.b.node("Equal", [i.name, blocks], x.shape[:-1] + (k * repeat,), "b")
+
+    def quat_to_matrix(self, q: Sym) -> Sym:
+        from .graph_maths import quat_to_matrix
+
+        return quat_to_matrix(self, q)
 
     @staticmethod
     def eps(x) -> float:

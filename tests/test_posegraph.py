@@ -1,6 +1,6 @@
-"""bpg.runtime.posegraph: the one-graph model's maths, run on numpy against the numpy
-reference (features, rotations, kinematics), as an ONNX graph against the same functions on
-numpy, and against the training side's torch twins."""
+"""The one-graph model's maths: the graph forms (bpg.export.graph_maths, posegraph's window
+features) run on numpy against the numpy reference (features, rotations, kinematics), as an
+ONNX graph against that reference, and the training side's torch twins against it."""
 
 from __future__ import annotations
 
@@ -11,6 +11,8 @@ from bpg.runtime import kinematics as K
 from bpg.runtime import posegraph as G
 from bpg.runtime import rotations as R
 from bpg.runtime.posegraph import NUMPY
+
+M = pytest.importorskip("bpg.export.graph_maths")  # numpy only; the graph's form of the maths
 
 TOL = dict(rtol=0, atol=1e-12)
 
@@ -24,26 +26,32 @@ def _rotations(rng, n):
     return m  # every Shepperd branch, near pi, exact half turns
 
 
+def _degenerate_6d(rng, m):
+    d6 = R.matrix_to_6d(m) * rng.uniform(0.2, 3, (len(m), 1)) + rng.normal(size=(len(m), 6)) * 0.3
+    d6[0] = 0.0                      # degenerate: zero first column
+    d6[1, 3:] = 2 * d6[1, :3]        # degenerate: parallel columns
+    d6[2, :3] = [2.0, 0.1, 0.0]      # parallel, first column along x (the other fallback)
+    d6[2, 3:] = -d6[2, :3]
+    return d6
+
+
 def test_rotations_equal_the_numpy_reference():
     rng = np.random.default_rng(0)
     q = rng.normal(size=(400, 4))
-    np.testing.assert_allclose(G.quat_to_matrix(NUMPY, q), R.quat_to_matrix(q), **TOL)
+    np.testing.assert_allclose(M.quat_to_matrix(NUMPY, q), R.quat_to_matrix(q), **TOL)
     m = _rotations(rng, 400)
-    np.testing.assert_allclose(G.matrix_to_quat(NUMPY, m), R.matrix_to_quat(m), **TOL)
-    np.testing.assert_allclose(G.matrix_to_6d(NUMPY, m), R.matrix_to_6d(m), **TOL)
-    d6 = R.matrix_to_6d(m) * rng.uniform(0.2, 3, (400, 1)) + rng.normal(size=(400, 6)) * 0.3
-    d6[0] = 0.0                      # degenerate: zero first column
-    d6[1, 3:] = 2 * d6[1, :3]        # degenerate: parallel columns
-    np.testing.assert_allclose(G.sixd_to_matrix(NUMPY, d6), R.sixd_to_matrix(d6), **TOL)
+    np.testing.assert_allclose(M.matrix_to_quat(NUMPY, m), R.matrix_to_quat(m), **TOL)
+    d6 = _degenerate_6d(rng, m)
+    np.testing.assert_allclose(M.sixd_to_matrix(NUMPY, d6), R.sixd_to_matrix(d6), **TOL)
     a, b = rng.normal(size=(2, 50, 3))
-    np.testing.assert_allclose(G.cross(NUMPY, a, b), np.cross(a, b), **TOL)
+    np.testing.assert_allclose(M.cross(NUMPY, a, b), np.cross(a, b), **TOL)
 
 
 def test_forward_kinematics_equals_the_numpy_reference():
     rng = np.random.default_rng(1)
     local = R.quat_to_matrix(rng.normal(size=(6, 22, 4)))
     off = rng.normal(size=(22, 3)) * 0.2
-    g, p = G.forward_kinematics(NUMPY, local, off)
+    g, p = M.forward_kinematics(NUMPY, local, off)
     g_ref, p_ref = K.forward_kinematics(local, off)
     np.testing.assert_allclose(g, g_ref, **TOL)
     np.testing.assert_allclose(p, p_ref, rtol=0, atol=1e-12)
@@ -71,7 +79,9 @@ def test_body_outputs_pin_the_head():
     d6 = R.matrix_to_6d(_rotations(rng, 22))[None]
     off = rng.normal(size=(22, 3)) * 0.2
     head = np.array([[0.3, 1.7, -2.0]])
-    q, j, root = G.body_outputs(NUMPY, d6, off, head)
+    q, j, root = G.body_outputs(d6, off, head)
+    for got, want in zip(M.body_outputs(NUMPY, d6, off, head), (q, j, root), strict=True):
+        np.testing.assert_allclose(got, want, atol=1e-12)  # the graph's form, on numpy
     _, pos = K.forward_kinematics(R.sixd_to_matrix(d6), off)
     np.testing.assert_allclose(j, pos + (head - pos[:, 15])[:, None], atol=1e-12)
     np.testing.assert_allclose(j[:, 15], head, atol=1e-12)
@@ -108,25 +118,34 @@ def _run_graph(fn, *arrays):
     return sess.run(names, {f"in{i}": a.astype(np.float32) for i, a in enumerate(arrays)})
 
 
-def test_graph_equals_numpy_run_of_the_same_functions():
+def test_graph_equals_the_numpy_reference():
+    """Each graph form as a float32 ONNX graph against rotations / kinematics / posegraph."""
     rng = np.random.default_rng(4)
     m = _rotations(rng, 64)
-    d6 = R.matrix_to_6d(m) * rng.uniform(0.5, 2, (64, 1))
-    d6[0] = 0.0
-    (got,) = _run_graph(G.sixd_to_matrix, d6)
-    np.testing.assert_allclose(got, G.sixd_to_matrix(NUMPY, d6), atol=2e-6)
-    (got,) = _run_graph(G.matrix_to_quat, m)
-    want = G.matrix_to_quat(NUMPY, m)
+    d6 = _degenerate_6d(rng, m)
+    (got,) = _run_graph(M.sixd_to_matrix, d6)
+    np.testing.assert_allclose(got, R.sixd_to_matrix(d6), atol=2e-6)
+    (got,) = _run_graph(M.matrix_to_quat, m)
+    want = R.matrix_to_quat(m)
     np.testing.assert_allclose(np.abs((got * want).sum(-1)), 1.0, atol=1e-5)  # q ~ -q at w=0
+    np.testing.assert_allclose(got[np.abs(want[:, 0]) > 1e-3], want[np.abs(want[:, 0]) > 1e-3],
+                               atol=2e-6)
     q = rng.normal(size=(64, 4))
-    (got,) = _run_graph(G.quat_to_matrix, q)
-    np.testing.assert_allclose(got, G.quat_to_matrix(NUMPY, q), atol=2e-6)
+    (got,) = _run_graph(M.quat_to_matrix, q)
+    np.testing.assert_allclose(got, R.quat_to_matrix(q), atol=2e-6)
     local = R.quat_to_matrix(rng.normal(size=(1, 22, 4)))
     off = rng.normal(size=(22, 3)) * 0.2
-    g, p = _run_graph(G.forward_kinematics, local, off)
-    g_ref, p_ref = G.forward_kinematics(NUMPY, local, off)
+    g, p = _run_graph(M.forward_kinematics, local, off)
+    g_ref, p_ref = K.forward_kinematics(local, off)
     np.testing.assert_allclose(g, g_ref, atol=2e-6)
     np.testing.assert_allclose(p, p_ref, atol=2e-6)
+    d6 = R.matrix_to_6d(_rotations(rng, 22))[None] * 1.2
+    head = np.array([[0.3, 1.7, -2.0]])
+    (q, j, root), (q_ref, j_ref, root_ref) = (_run_graph(M.body_outputs, d6, off, head),
+                                              G.body_outputs(d6, off, head))
+    np.testing.assert_allclose(np.abs((q * q_ref).sum(-1)), 1.0, atol=1e-5)  # half turns
+    np.testing.assert_allclose(j, j_ref, atol=1e-5)
+    np.testing.assert_allclose(root, root_ref, atol=1e-5)
     t, w = 20, 6
     quat = R.matrix_to_quat(R.quat_to_matrix(rng.normal(size=(t, 3, 4))))
     pos = rng.normal(size=(t, 3, 3))
@@ -137,7 +156,7 @@ def test_graph_equals_numpy_run_of_the_same_functions():
 
 # ------------------------------------------------------------------ training's torch twins
 
-def test_torch_twins_equal_posegraph():
+def test_torch_twins_equal_the_numpy_reference():
     torch = pytest.importorskip("torch")
     from bpg.models import torch_geometry as TG
 
@@ -145,9 +164,9 @@ def test_torch_twins_equal_posegraph():
     d6 = R.matrix_to_6d(_rotations(rng, 22)) * 1.3
     off = rng.normal(size=(22, 3)) * 0.2
     loc_t = TG.sixd_to_matrix(torch.from_numpy(d6[None]))
-    np.testing.assert_allclose(loc_t.numpy()[0], G.sixd_to_matrix(NUMPY, d6), atol=1e-12)
+    np.testing.assert_allclose(loc_t.numpy()[0], R.sixd_to_matrix(d6), atol=1e-12)
     pos_t = TG.forward_kinematics(loc_t, torch.from_numpy(off[None]))
-    _, pos = G.forward_kinematics(NUMPY, G.sixd_to_matrix(NUMPY, d6)[None], off)
+    _, pos = K.forward_kinematics(R.sixd_to_matrix(d6)[None], off)
     np.testing.assert_allclose(pos_t.numpy(), pos - off[0], atol=1e-12)  # root-relative
 
 

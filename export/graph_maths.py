@@ -1,0 +1,243 @@
+"""The rotation and kinematics maths of a one-graph file, written for few, wide ONNX ops.
+
+The numpy reference is ``bpg.runtime.rotations`` and ``bpg.runtime.kinematics`` (the one
+implementation, which the runtime and the training use). These functions compute the same
+values in a form that becomes few graph nodes: constant products instead of element
+arithmetic, one product for a cross product, Shepperd's method without divisions, FK by
+pointer doubling. They are written against the tiny array namespace of
+``bpg.runtime.posegraph`` (``ops``), so the exporter runs them on graph values
+(``bpg.export.onnx_ops``) and the tests run them on numpy against the reference
+(``tests/test_posegraph.py``: to 1e-12 in float64, and as a float32 graph).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from bpg.runtime.skeleton import NUM_JOINTS, PARENTS, SENSOR_JOINTS
+
+HEAD_JOINT = SENSOR_JOINTS[0]
+
+
+def _roll_maps() -> tuple[np.ndarray, np.ndarray]:
+    """(3, 6) and (6, 3): ``a x b = ((a @ A) * (b @ B)) @ D`` with A = [yzx | zxy],
+    B = [zxy | yzx], D = [I; -I] (a_y b_z - a_z b_y, ...)."""
+    e = np.eye(3)
+    yzx, zxy = e[:, [1, 2, 0]], e[:, [2, 0, 1]]
+    return np.concatenate([yzx, zxy], 1), np.concatenate([zxy, yzx], 1)
+
+
+ROLL_A, ROLL_B = _roll_maps()
+ROLL_D = np.concatenate([np.eye(3), -np.eye(3)], 0)
+
+
+def cross(ops: Any, a, b):
+    """Cross product on the last axis: two constant products, one Mul, one constant sum."""
+    return ((a @ ops.const(ROLL_A, a)) * (b @ ops.const(ROLL_B, b))) @ ops.const(ROLL_D, a)
+
+
+def _cross_with(e: np.ndarray) -> np.ndarray:
+    """(3, 3): ``a @ M == cross(a, e)`` for a constant vector e."""
+    return np.stack([np.cross(row, e) for row in np.eye(3)])
+
+
+#: (3, 6): b1 @ ALT = [b1 x ex | b1 x ey] (the fallbacks of a degenerate 6D pair)
+ALT = np.concatenate([_cross_with(np.array([1.0, 0, 0])), _cross_with(np.array([0, 1.0, 0]))],
+                     1)
+
+
+def _quat_forms() -> np.ndarray:
+    """(16, 9) constant: the 9 entries of R(q), row-major, as quadratic forms of a unit q,
+    ``R = (q q^T).ravel() @ Q`` (w^2 + x^2 - y^2 - z^2 = 1 - 2 (y^2 + z^2) etc.)."""
+    quad = np.zeros((4, 4, 9))
+    w, x, y, z = range(4)
+
+    def put(k, terms):
+        for c, i, j in terms:
+            quad[i, j, k] += c
+
+    put(0, [(1, w, w), (1, x, x), (-1, y, y), (-1, z, z)])
+    put(1, [(2, x, y), (-2, w, z)])
+    put(2, [(2, x, z), (2, w, y)])
+    put(3, [(2, x, y), (2, w, z)])
+    put(4, [(1, w, w), (-1, x, x), (1, y, y), (-1, z, z)])
+    put(5, [(2, y, z), (-2, w, x)])
+    put(6, [(2, x, z), (-2, w, y)])
+    put(7, [(2, y, z), (2, w, x)])
+    put(8, [(1, w, w), (-1, x, x), (-1, y, y), (1, z, z)])
+    return quad.reshape(16, 9)
+
+
+QUAT_FORMS = _quat_forms()
+
+
+def quat_to_matrix(ops: Any, q):
+    """(..., 4) (w, x, y, z) -> (..., 3, 3) as rotations.quat_to_matrix (normalised first),
+    written as quadratic forms so a graph computes all nine entries in one product."""
+    shape = tuple(q.shape[:-1])
+    outer = (q[..., :, None] * q[..., None, :])
+    flat = ops.reshape(outer, shape + (16,))
+    r9 = (flat @ ops.const(QUAT_FORMS, q)) / ops.clamp_min(ops.sum_sq_last(q), 1e-30)
+    return ops.reshape(r9, shape + (3, 3))
+
+
+def sixd_to_rows(ops: Any, d6):
+    """(..., 6) -> (..., 9): the rows of R^T (b1, b2, b3: the columns of R) by Gram-Schmidt;
+    a degenerate pair gives a valid rotation, as rotations.sixd_to_matrix."""
+    eps = ops.eps(d6)
+    a1, a2 = ops.split(d6, [3, 3], -1)
+    ex = ops.const([1.0, 0.0, 0.0], d6)
+    n1 = ops.sqrt(ops.sum_sq_last(a1))
+    b1 = ops.where(n1 > eps, a1 / ops.clamp_min(n1, eps), ex)
+    a2 = a2 - ops.sum_last(b1 * a2) * b1
+    n2 = ops.sqrt(ops.sum_sq_last(a2))
+    alt_x, alt_y = ops.split(b1 @ ops.const(ALT, d6), [3, 3], -1)
+    alt = ops.where(ops.abs(b1[..., 0:1]) < 0.9, alt_x, alt_y)
+    alt = alt / ops.sqrt(ops.sum_sq_last(alt))
+    b2 = ops.where(n2 > eps, a2 / ops.clamp_min(n2, eps), alt)
+    return ops.cat([b1, b2, cross(ops, b1, b2)], -1)
+
+
+def sixd_to_matrix(ops: Any, d6):
+    """(..., 6) -> (..., 3, 3), as rotations.sixd_to_matrix."""
+    return ops.t(ops.reshape(sixd_to_rows(ops, d6), tuple(d6.shape[:-1]) + (3, 3)))
+
+
+def _shepperd_map() -> tuple[np.ndarray, np.ndarray]:
+    """(9, 20) and (20,): from the rows of R^T (9,) to Shepperd's four candidate quaternions
+    each scaled by its own 2 sqrt(radicand) (then they are linear in R: candidate w is
+    (1 + tr, m21 - m12, m02 - m20, m10 - m01), ...), and the four candidate keys
+    (tr, m00, m11, m22) whose first largest picks one (rotations.matrix_to_quat)."""
+    def m(i, j):  # R[i, j] is entry 3 j + i of the rows of R^T
+        v = np.zeros(9)
+        v[3 * j + i] = 1.0
+        return v
+
+    one = np.zeros(9)
+    d = [m(2, 1) - m(1, 2), m(0, 2) - m(2, 0), m(1, 0) - m(0, 1),
+         m(0, 1) + m(1, 0), m(0, 2) + m(2, 0), m(1, 2) + m(2, 1)]
+    rad = [m(0, 0) + m(1, 1) + m(2, 2), m(0, 0) - m(1, 1) - m(2, 2),
+           -m(0, 0) + m(1, 1) - m(2, 2), -m(0, 0) - m(1, 1) + m(2, 2)]
+    cands = [[rad[0], d[0], d[1], d[2]], [d[0], rad[1], d[3], d[4]],
+             [d[1], d[3], rad[2], d[5]], [d[2], d[4], d[5], rad[3]]]
+    cols, bias = [], []
+    for k, cand in enumerate(cands):
+        for c, v in enumerate(cand):
+            cols.append(v)
+            bias.append(1.0 if c == k else 0.0)  # the radicands are 1 + ...
+    keys = [rad[0], m(0, 0), m(1, 1), m(2, 2)]
+    cols += keys
+    bias += [0.0] * 4
+    del one
+    return np.stack(cols, 1), np.asarray(bias)
+
+
+SHEPPERD, SHEPPERD_BIAS = _shepperd_map()
+#: (16, 4): sums candidate k's four entries into the quaternion
+PICK_SUM = np.tile(np.eye(4), (4, 1))
+
+
+def rows_to_quat(ops: Any, rows):
+    """(..., 9) rows of R^T -> (..., 4) unit (w, x, y, z), w >= 0: Shepperd's method with the
+    first largest candidate, as rotations.matrix_to_quat, in one product and a selection."""
+    eps = ops.eps(rows)
+    cand, keys = ops.split(rows @ ops.const(SHEPPERD, rows) + ops.const(SHEPPERD_BIAS, rows),
+                           [16, 4], -1)
+    picked = ops.where(ops.first_max_mask(keys, 4), cand, 0.0) @ ops.const(PICK_SUM, rows)
+    q = picked / ops.clamp_min(ops.sqrt(ops.sum_sq_last(picked)), eps)
+    return ops.where(q[..., 0:1] < 0, -q, q)
+
+
+def matrix_to_quat(ops: Any, mat):
+    """(..., 3, 3) -> (..., 4), as rotations.matrix_to_quat."""
+    return rows_to_quat(ops, ops.reshape(ops.t(mat), tuple(mat.shape[:-2]) + (9,)))
+
+
+def _ancestors() -> np.ndarray:
+    """(22, 22) 0/1: ANC[j, a] = 1 when joint a is j or one of its ancestors."""
+    anc = np.zeros((NUM_JOINTS, NUM_JOINTS))
+    for j in range(NUM_JOINTS):
+        a = j
+        while a >= 0:
+            anc[j, a] = 1.0
+            a = PARENTS[a]
+    return anc
+
+
+ANCESTORS = _ancestors()
+
+
+def _path_len(j: int) -> int:
+    n = 1
+    while j != 0:
+        j, n = PARENTS[j], n + 1
+    return n
+
+
+def _doubling_steps() -> list[list[int]]:
+    """Ancestor indices of FK by pointer doubling over 23 slots (22 joints + an identity
+    slot 22 above the root): step k maps slot j to its 2^k-th ancestor (22 past the root)."""
+    up = [PARENTS[j] if j > 0 else NUM_JOINTS for j in range(NUM_JOINTS)] + [NUM_JOINTS]
+    depth = max(_path_len(j) for j in range(NUM_JOINTS))
+    steps = []
+    while (1 << len(steps)) < depth:
+        steps.append(up)
+        up = [up[u] for u in up]
+    return steps
+
+
+DOUBLING = _doubling_steps()
+#: the slot above each joint: its parent, the identity slot for the root
+PARENT_SLOTS = [NUM_JOINTS] + list(PARENTS[1:])
+
+
+def global_rows(ops: Any, rows):
+    """Local rotations as rows of R^T (B, 22, 3, 3) -> global rotations, same layout, with
+    an identity slot appended (B, 23, 3, 3). By pointer doubling, ``G_j <- G_a(j) G_j`` with
+    a(j) the 2^k-th ancestor (transposed: ``G_j^T <- G_j^T G_a(j)^T``): 3 batched products
+    for SMPL's depth 8."""
+    eye = ops.broadcast_to(ops.const(np.eye(3)[None, None], rows),
+                           tuple(rows.shape[:1]) + (1, 3, 3))
+    g = ops.cat([rows, eye], 1)
+    for up in DOUBLING:
+        g = g @ ops.take(g, up, 1)
+    return g
+
+
+def bones(ops: Any, g_rows, offsets):
+    """Every bone vector in the world, ``G_parent(j) @ offsets[j]`` (B, 22, 3), the root's
+    offset turned by the identity slot: joint positions are ``ANCESTORS @ bones``."""
+    g_par = ops.take(g_rows, PARENT_SLOTS, 1)                  # (B, 22, 3, 3), rows of G^T
+    return ops.reshape(offsets[:, None, :] @ g_par, tuple(g_rows.shape[:1]) + (NUM_JOINTS, 3))
+
+
+def forward_kinematics(ops: Any, local_rot, offsets):
+    """Local rotations (B, 22, 3, 3), rest offsets (22, 3) -> global rotations (B, 22, 3, 3)
+    and positions (B, 22, 3), as kinematics.forward_kinematics."""
+    g = global_rows(ops, ops.t(local_rot))
+    pos = ops.const(ANCESTORS, offsets) @ bones(ops, g, offsets)
+    return ops.t(g[:, 0:NUM_JOINTS]), pos
+
+
+def _pinned_map() -> np.ndarray:
+    """(23, 22): rows 0..21 = ANCESTORS - ANCESTORS[head] (joints relative to the head
+    joint), row 22 = -ANCESTORS[head] (the root translation before adding the head)."""
+    anc = ANCESTORS
+    return np.concatenate([anc - anc[HEAD_JOINT][None], -anc[HEAD_JOINT][None]], 0)
+
+
+PINNED = _pinned_map()
+
+
+def body_outputs(ops: Any, rot6d, offsets, head_pos):
+    """Network 6D (B, 22, 6) -> local quaternions (B, 22, 4), joint positions (B, 22, 3) with
+    the root pinned so the head joint lands on ``head_pos`` (B, 3), and the root translation
+    (B, 3), as ``posegraph.body_outputs`` on numpy. The pin is folded into the ancestor sum:
+    one constant (23, 22) product gives the joints relative to the head and the root."""
+    batch = tuple(rot6d.shape[:1])
+    rows = sixd_to_rows(ops, rot6d)                               # (B, 22, 9)
+    g = global_rows(ops, ops.reshape(rows, batch + (NUM_JOINTS, 3, 3)))
+    rel = ops.const(PINNED, rot6d) @ bones(ops, g, offsets) + head_pos[:, None, :]
+    joints, root = ops.split(rel, [NUM_JOINTS, 1], 1)
+    return rows_to_quat(ops, rows), joints, ops.reshape(root, batch + (3,))
