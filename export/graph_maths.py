@@ -70,16 +70,20 @@ def _quat_forms() -> np.ndarray:
 
 
 QUAT_FORMS = _quat_forms()
+#: (4, 16) twice: (q @ PAIR_I) * (q @ PAIR_J) = (q q^T).ravel() (no broadcasting products)
+PAIR_I = np.repeat(np.eye(4), 4, axis=1)
+PAIR_J = np.tile(np.eye(4), (1, 4))
+#: (16, 10): the nine entries of R(q) and |q|^2 from (q q^T).ravel()
+QUAT_FORMS_NORM = np.concatenate([QUAT_FORMS, np.eye(4).reshape(16, 1)], 1)
 
 
 def quat_to_matrix(ops: Any, q):
     """(..., 4) (w, x, y, z) -> (..., 3, 3) as rotations.quat_to_matrix (normalised first),
-    written as quadratic forms so a graph computes all nine entries in one product."""
+    written as quadratic forms: all nine entries and |q|^2 in one product."""
     shape = tuple(q.shape[:-1])
-    outer = (q[..., :, None] * q[..., None, :])
-    flat = ops.reshape(outer, shape + (16,))
-    r9 = (flat @ ops.const(QUAT_FORMS, q)) / ops.clamp_min(ops.sum_sq_last(q), 1e-30)
-    return ops.reshape(r9, shape + (3, 3))
+    pairs = (q @ ops.const(PAIR_I, q)) * (q @ ops.const(PAIR_J, q))
+    r9, norm2 = ops.split(pairs @ ops.const(QUAT_FORMS_NORM, q), [9, 1], -1)
+    return ops.reshape(r9 / ops.clamp_min(norm2, 1e-30), shape + (3, 3))
 
 
 def sixd_to_rows(ops: Any, d6):
