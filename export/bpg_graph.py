@@ -3,9 +3,10 @@
 :func:`network_graph` emits ``features (1, W, 54) -> rot6d (1, 22, 6)`` with
 :class:`bpg.export.onnx_ops.Builder`, for the BPG structures it knows (one-level SCI trees in
 a trunk/limb pyramid, trunk guidance, graph layers with or without learned edges, the shared
-output head, optional standardisation); for anything else it returns None and the exporter
-takes the torch lean form (``export/lean.py``). Same function, other layout — every rewrite
-exact up to float rounding, and the file is checked against the training forward at export:
+output head, optional heading frame and standardisation); for anything else it returns None
+and the exporter takes the torch lean form (``export/lean.py``). Same function, other layout:
+every rewrite exact up to float rounding, and the file is checked against the training
+forward at export.
 
 - **even/odd layout.** An SCI-Block's input lives as ``[even; odd]`` channel blocks
   (channels ordered (parity, path, channel), the order of the training code's grouped
@@ -25,6 +26,10 @@ exact up to float rounding, and the file is checked against the training forward
 - **slots and guidance.** The node-slot cut is one Reshape/Transpose/Reshape straight into the
   guidance's channel-first node layout; selecting the kept slots and the replication pad are
   one constant product.
+- **heading frame and standardisation** in the embedding: the turned window is linear in the
+  window with coefficients (1, cos, sin) of the head's yaw, so one Gemm gives the three
+  embeddings and a (1, 3) product combines them; standardisation is folded into the weights;
+  joint 0's 6D is turned back by one (6, 6) product built from the same coefficients.
 - 1xk ``Conv`` for every temporal convolution (onnxruntime's blocked-layout kernels), pads as
   constant products, BatchNorm folded, the edge MLPs and the [diag | off] split of A as in
   ``export/lean.py`` (``LeanGraphConv`` computes those weights), 2-D Gemms that onnxruntime
@@ -56,12 +61,10 @@ def supported(model: torch.nn.Module) -> bool:
     if not isinstance(model, BPG):
         return False
     c = model.config
-    frame = model.input_frame
     pyr = model.pyramid
     return (not (c.no_feature_integration or c.no_temporal or c.no_pyramid or c.no_spatial
                  or c.joint_head or c.non_local or c.frame_skip)
             and c.frame_levels == c.clip_levels == c.current_levels == 1
-            and (frame is None or frame.heading is None)
             and c.window % 2 == 0 and c.frame_steps % 2 == 0
             and (2 * c.channels // pyr.slots) % 2 == 0
             and len(TRUNK_JOINTS) == len(LIMB_JOINTS))
@@ -147,8 +150,36 @@ def _reshape(b: Builder, x: Sym, shape) -> Sym:
 
 # ------------------------------------------------------------------------ the network parts
 
+def _yaw(b: Builder, x2d: Sym) -> Sym:
+    """(1, 3) ``[1, cos, sin]`` of the head's last-frame yaw (``models.input_frame._yaw_cos_sin``:
+    the forward axis col0 x col1 of the head's 6D projected on the floor; yaw 0 when it has
+    no horizontal part)."""
+    w = x2d.shape[0]
+    last = x2d[w - 1:w, 0:6]                              # head col0, col1
+    e = np.eye(6)
+    a = e[:, [1, 2, 0, 1]]                                # c0y, c0z, c0x, c0y
+    c = e[:, [5, 4, 4, 3]]                                # c1z, c1y, c1y, c1x
+    d = np.array([[0.0, 1.0], [0.0, -1.0], [1.0, 0.0], [-1.0, 0.0]])  # -> [fz, fx]
+    f = ((last @ b.const(a)) * (last @ b.const(c))) @ b.const(d)
+    n = b.ops.sqrt(b.ops.sum_sq_last(f))
+    ok = n > 1e-6
+    cs = b.ops.where(ok, f / b.ops.where(ok, n, 1.0), b.const([[1.0, 0.0]]))
+    return b.ops.cat([b.const([[1.0]]), cs], 1)
+
+
+def _turn_back(b: Builder, y: Sym, coef: Sym) -> Sym:
+    """``HeadingFrame.to_world`` on the 6D (22, 6): joint 0's two columns turned by the yaw
+    (row vectors times T = T0 + cos Tc + sin Ts, twice on the block diagonal)."""
+    t0, tc, ts = np.diag([0.0, 1, 0]), np.diag([1.0, 0, 1]), np.zeros((3, 3))
+    ts[2, 0], ts[0, 2] = 1.0, -1.0
+    stack = np.stack([np.kron(np.eye(2), t).reshape(-1) for t in (t0, tc, ts)])  # (3, 36)
+    t6 = _reshape(b, coef @ b.const(stack), (6, 6))
+    root, rest = _split(b, y, [1, NUM_JOINTS - 1], 0)
+    return b.ops.cat([root @ t6, rest], 0)
+
+
 def _feature_integration(b: Builder, fi, x2d: Sym, scale: np.ndarray, shift: np.ndarray,
-                         paths: int) -> Sym:
+                         paths: int, coef: Sym | None = None) -> Sym:
     """(W, 54) -> fused features (1, paths * C, 1, W) (the C channels repeated per path).
 
     Embedding columns [f_a | f_p | f_p | f_a] in one Gemm (the sensor slices folded into its
@@ -167,8 +198,17 @@ def _feature_integration(b: Builder, fi, x2d: Sym, scale: np.ndarray, shift: np.
     bcat = np.concatenate([ba, bp, bp, ba])
     bcat = bcat + shift @ wcat                            # x' = x * scale + shift
     wcat = wcat * scale[:, None]
-    emb = b.node("Gemm", [b.const(wcat.T).name, x2d.name, b.const(bcat[:, None]).name],
-                 (4 * e, w), transB=1)
+    if coef is None:
+        emb = b.node("Gemm", [b.const(wcat.T).name, x2d.name, b.const(bcat[:, None]).name],
+                     (4 * e, w), transB=1)
+    else:  # heading frame: turn(x) = x A0 + cos x Ac + sin x As, all three in one Gemm
+        from .lean import _heading_maps
+
+        maps = [_np(m) @ wcat for m in _heading_maps()]
+        bias = np.concatenate([bcat, np.zeros(8 * e)])
+        three = b.node("Gemm", [b.const(np.concatenate(maps, 1).T).name, x2d.name,
+                                b.const(bias[:, None]).name], (12 * e, w), transB=1)
+        emb = coef @ _reshape(b, three, (3, 4 * e * w))
     emb = _reshape(b, emb, (1, 4 * e, 1, w))
     xs, xsw = _split(b, emb, [2 * e, 2 * e], 1)           # [f_a; f_p], [f_p; f_a]
     gates = _exp(b, _Branch(fi.phi_psi)(b, xs))         # [phi(f_a); psi(f_p)]
@@ -328,9 +368,11 @@ def network_graph(model: torch.nn.Module) -> onnx.ModelProto | None:
     if frame is not None and frame.standardizer is not None:
         scale = 1.0 / _np(frame.standardizer.std)
         shift = -_np(frame.standardizer.mean) * scale
+    x2d = _reshape(b, x, (w, FEATURE_DIM))
+    coef = _yaw(b, x2d) if frame is not None and frame.heading is not None else None
     with torch.no_grad():
-        fused = _feature_integration(b, model.integrate, _reshape(b, x, (w, FEATURE_DIM)),
-                                     scale, shift, model.pyramid.paths)
+        fused = _feature_integration(b, model.integrate, x2d, scale, shift,
+                                     model.pyramid.paths, coef)
         nodes = _pyramid_and_guidance(b, model, fused)
         a_ss = model.a_ss
         for block in model.blocks:
@@ -340,6 +382,8 @@ def network_graph(model: torch.nn.Module) -> onnx.ModelProto | None:
                                         True)
         head = model.head
         y = _graph_conv(b, LeanOutputHead(head, a_ss).conv, head.edges, a_ss, nodes, False)
+    if coef is not None:
+        y = _turn_back(b, y, coef)
     y = _reshape(b, y, (1, NUM_JOINTS, 6))
     b.nodes[-1].output[0] = "rot6d"  # the last Reshape writes the output
     graph = helper.make_graph(b.nodes, "bpg_network", [value_info("features", x.shape)],

@@ -561,7 +561,8 @@ def test_direct_network_graph_is_exact_for_the_structures_it_knows():
 
     x = random_windows(4, seed=13)
     written = []
-    for name, over in _registry_variants() + [("edge", {"standardize": True})]:
+    extra = [("edge", {"standardize": True}), ("edge", {"canonical_heading": True})]
+    for name, over in _registry_variants() + extra:
         m = _random_model(name, over)
         g = network_graph(m)
         if g is None:
@@ -575,5 +576,7 @@ def test_direct_network_graph_is_exact_for_the_structures_it_knows():
         written.append((name, tuple(over)))
     assert ("edge", ()) in written and ("edge-large", ()) in written
     assert ("edge-vanilla_gcn", ()) in written and ("edge", ("standardize",)) in written
-    assert network_graph(_random_model("edge", {"canonical_heading": True})) is None
+    assert ("edge", ("canonical_heading",)) in written
+    assert ("edge", ("canonical_heading", "standardize")) in written
+    assert network_graph(_random_model("edge", {"joint_head": True})) is None
     assert network_graph(_random_model("avatarposer", {})) is None
