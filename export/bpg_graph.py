@@ -325,10 +325,15 @@ def _graph_conv(b: Builder, lg, edges, a_ss: torch.Tensor, x: Sym, relu: bool) -
     """A ``LeanGraphConv`` (its ``edges``: the training ``EdgePredictor``) on (22, D) ->
     (22, c)."""
     c = lg.c
-    h = (x @ b.const(_np(lg.w))) * b.const(_np(lg.m))    # (2, 22, c)
+    w = _np(lg.w)                                         # (2, D, c): self, neighbour
+    m = _np(lg.m)
+    # one product: per node [W0 x | W1 x], modulated; as (44, c) its rows are (node, s)
+    h = (x @ b.const(np.concatenate([w[0], w[1]], 1))) * b.const(np.concatenate([m, m], 1))
     h = _reshape(b, h, (2 * NUM_JOINTS, c))
+    n = NUM_JOINTS
+    cols = np.array([s * n + j for j in range(n) for s in range(2)])  # (node, s) <- s*22+j
     if lg.edges is None:
-        a = b.const(_np(lg.a_cat))
+        a = b.const(_np(lg.a_cat)[:, cols])
     else:
         proj = lg.proj
         if isinstance(proj, torch.nn.Linear):
@@ -343,6 +348,8 @@ def _graph_conv(b: Builder, lg, edges, a_ss: torch.Tensor, x: Sym, relu: bool) -
                    (1, hid.out_features), transB=1)
         z = b.node("Relu", [z.name], z.shape)
         weight, bias, idx, const = _edge_gather(edges, a_ss)
+        idx = idx.reshape(n, 2 * n)[:, cols].reshape(-1)
+        const = const.reshape(n, 2 * n)[:, cols].reshape(-1)
         z = b.node("Gemm", [z.name, b.const(weight).name, b.const(bias).name],
                    (1, weight.shape[1]))
         z = b.node("Gather", [z.name, b.ints(idx)], (1, len(idx)), axis=1)
