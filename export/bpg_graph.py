@@ -81,18 +81,6 @@ def _pad_matrix(steps: int, pad: int, keep: int | None = None) -> np.ndarray:
     return p
 
 
-def _split(b: Builder, x: Sym, sizes: list[int], axis: int) -> list[Sym]:
-    outs = [b.name("Split") for _ in sizes]
-    b.nodes.append(helper.make_node("Split", [x.name, b.ints(sizes)], outs, name=outs[0],
-                                    axis=axis))
-    res = []
-    for name, n in zip(outs, sizes, strict=True):
-        shape = list(x.shape)
-        shape[axis] = n
-        res.append(Sym(b, name, tuple(shape)))
-    return res
-
-
 def _conv(b: Builder, x: Sym, w: np.ndarray, bias: np.ndarray, groups: int) -> Sym:
     """1xk Conv on (1, C, 1, T) (valid), weight (out, in / groups, k)."""
     k = w.shape[-1]
@@ -174,7 +162,7 @@ def _turn_back(b: Builder, y: Sym, coef: Sym) -> Sym:
     ts[2, 0], ts[0, 2] = 1.0, -1.0
     stack = np.stack([np.kron(np.eye(2), t).reshape(-1) for t in (t0, tc, ts)])  # (3, 36)
     t6 = _reshape(b, coef @ b.const(stack), (6, 6))
-    root, rest = _split(b, y, [1, NUM_JOINTS - 1], 0)
+    root, rest = b.ops.split(y, [1, NUM_JOINTS - 1], 0)
     return b.ops.cat([root @ t6, rest], 0)
 
 
@@ -210,7 +198,7 @@ def _feature_integration(b: Builder, fi, x2d: Sym, scale: np.ndarray, shift: np.
                                 b.const(bias[:, None]).name], (12 * e, w), transB=1)
         emb = coef @ _reshape(b, three, (3, 4 * e * w))
     emb = _reshape(b, emb, (1, 4 * e, 1, w))
-    xs, xsw = _split(b, emb, [2 * e, 2 * e], 1)           # [f_a; f_p], [f_p; f_a]
+    xs, xsw = b.ops.split(emb, [2 * e, 2 * e], 1)           # [f_a; f_p], [f_p; f_a]
     gates = _exp(b, _Branch(fi.phi_psi)(b, xs))         # [phi(f_a); psi(f_p)]
     z = xsw * gates                                       # [p_gated; a_gated]
     re = _Branch(fi.rho_eta, order=[1, 0], negate=[1])(b, z)  # [eta(p_g); -rho(a_g)]
@@ -235,14 +223,14 @@ def _split_matrix(t: int, paths: int) -> np.ndarray:
 
 
 def _sci_extractor(b: Builder, ext, y: Sym, within=None) -> Sym:
-    """One-level SCI extractor (block + residual + time map) on (1 | 4, P, C, T) ->
+    """One-level SCI extractor (block + residual + time map), (1, P, C, T) ->
     (1, P, C, T_out)."""
     block, time = ext.tree.block, ext.time
     p, c_all, t = y.shape[-3], y.shape[-2], y.shape[-1]
     h = t // 2
     parts = y @ b.const(_split_matrix(t, p))             # (4, P, C, T/2)
     parts = _reshape(b, parts, (1, 4 * p * c_all, 1, h))
-    xs, xsw = _split(b, parts, [2 * p * c_all] * 2, 1)    # [even; odd], [odd; even]
+    xs, xsw = b.ops.split(parts, [2 * p * c_all] * 2, 1)    # [even; odd], [odd; even]
     g = 2 * p
     gates = _exp(b, _Branch(block.phi_psi, within=within)(b, xs))
     z = xsw * gates                                       # [d; c]
@@ -251,7 +239,9 @@ def _sci_extractor(b: Builder, ext, y: Sym, within=None) -> Sym:
     cat = _reshape(b, b.ops.cat([z, v], 1), (4, p, c_all, h))
     wt = _np(time.weight)                                 # (P, T, T_out)
     even, odd = wt[:, 0::2], wt[:, 1::2]
-    wq = np.stack([odd, even, even, odd])                 # z0 = d (odd'), z1 = c (even')
+    # block result r = [even'; odd'] = swap(z) + up: z's first half (d) belongs to the odd
+    # steps, its second (c) to the even ones; v = up + x is already in step order
+    wq = np.stack([odd, even, even, odd])
     out = cat @ b.const(wq)                               # (4, P, C, T_out)
     out = b.node("ReduceSum", [out.name, b.ints([0])], (1,) + out.shape[1:], keepdims=1)
     return out + b.const(_np(time.bias))                   # (P, 1, T_out)
@@ -277,8 +267,8 @@ def _pyramid_and_guidance(b: Builder, model, fused: Sym) -> Sym:
     br = _Branch(guide.phi_psi)
     gates = _exp(b, br(b, ncf, padded=ncf @ b.const(_pad_matrix(slots, br.pad, keep=n))))
     sel = np.eye(slots)[:, :n]
-    t_nodes, l_nodes = _split(b, ncf @ b.const(sel), [d, d], 1)
-    g0, g1 = _split(b, gates, [d, d], 1)
+    t_nodes, l_nodes = b.ops.split(ncf @ b.const(sel), [d, d], 1)
+    g0, g1 = b.ops.split(gates, [d, d], 1)
     out = l_nodes * g0 + _Branch(guide.rho)(b, t_nodes * g1)
     nodes = _reshape(b, b.ops.cat([t_nodes, out], 3), (d, 2 * n))  # cat([trunk, limb]) order
     order = list(TRUNK_JOINTS) + list(LIMB_JOINTS)

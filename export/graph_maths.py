@@ -118,7 +118,6 @@ def _shepperd_map() -> tuple[np.ndarray, np.ndarray]:
         v[3 * j + i] = 1.0
         return v
 
-    one = np.zeros(9)
     d = [m(2, 1) - m(1, 2), m(0, 2) - m(2, 0), m(1, 0) - m(0, 1),
          m(0, 1) + m(1, 0), m(0, 2) + m(2, 0), m(1, 2) + m(2, 1)]
     rad = [m(0, 0) + m(1, 1) + m(2, 2), m(0, 0) - m(1, 1) - m(2, 2),
@@ -133,7 +132,6 @@ def _shepperd_map() -> tuple[np.ndarray, np.ndarray]:
     keys = [rad[0], m(0, 0), m(1, 1), m(2, 2)]
     cols += keys
     bias += [0.0] * 4
-    del one
     return np.stack(cols, 1), np.asarray(bias)
 
 
