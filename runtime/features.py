@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .skeleton import SENSOR_NAMES
+
 NUM_SENSORS = 3
 SENSOR_DIM = 18
 FEATURE_DIM = NUM_SENSORS * SENSOR_DIM  # 54
@@ -31,7 +33,7 @@ DEFAULT_WINDOW = 40
 #: Names of the 54 columns, for the model metadata and for people reading the code.
 FEATURE_LAYOUT: tuple[str, ...] = tuple(
     f"{s}.{part}{i}"
-    for s in ("head", "left_hand", "right_hand")
+    for s in SENSOR_NAMES
     for part, n in (("rot6d", 6), ("rotvel6d", 6), ("pos", 3), ("vel", 3))
     for i in range(n)
 )

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..rotations import matrix_to_quat
+from ..skeleton import DEVICE_NAMES
 from . import wire
 from .wire import ErrorCode
 
@@ -274,7 +275,7 @@ def device_arrays(dev: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]
     """`bpg run`'s device dict -> timestamps (T,), poses (T, 3, 7) float32, valid or None."""
     t = np.asarray(dev["timestamps"], dtype=np.float64)
     cols = []
-    for name in ("head", "left", "right"):
+    for name in DEVICE_NAMES:
         a = np.asarray(dev[name], dtype=np.float64)
         if a.shape[1:] == (4, 4):  # matrices: position and (w, x, y, z) quaternion
             a = np.concatenate([a[:, :3, 3], matrix_to_quat(a[:, :3, :3])], -1)

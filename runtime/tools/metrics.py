@@ -31,9 +31,8 @@ import numpy as np
 
 from ..kinematics import forward_kinematics
 from ..rotations import geodesic_angle, matrix_to_axis_angle
-from ..skeleton import HAND_JOINTS, JOINT_NAMES, LOWER_JOINTS, SENSOR_JOINTS, UPPER_JOINTS
+from ..skeleton import HAND_JOINTS, HEAD_JOINT, JOINT_NAMES, LOWER_JOINTS, UPPER_JOINTS
 
-HEAD = SENSOR_JOINTS[0]
 M_TO_CM = 100.0
 
 #: name -> (unit, description), in report order.
@@ -61,7 +60,7 @@ def head_pinned(
     (T, 3). Returns (positions, root translation (T, 3)).
     """
     _, pos = forward_kinematics(local_rot, offsets)
-    trans = np.asarray(head_pos, dtype=pos.dtype) - pos[..., HEAD, :]
+    trans = np.asarray(head_pos, dtype=pos.dtype) - pos[..., HEAD_JOINT, :]
     return pos + trans[..., None, :], trans
 
 

@@ -29,7 +29,7 @@ from .. import default_model_path
 from ..io.atomic import atomic_write_bytes
 from ..io.motion import FORMAT, Motion, MotionFormatError, load_npz
 from ..rotations import matrix_to_quat
-from ..skeleton import JOINT_NAMES, SENSOR_JOINTS
+from ..skeleton import DEVICE_NAMES, JOINT_NAMES, SENSOR_JOINTS
 
 DEFAULT_MODEL = default_model_path()
 INPUT_SUFFIXES = (".bvh", ".bvh.gz", ".npz")
@@ -144,7 +144,7 @@ def devices_from_motion(motion: Motion) -> dict[str, np.ndarray]:
     """Head / wrist world transforms of a full-body motion as (T, 7) device poses."""
     g, p = motion.global_pose()
     out = {"timestamps": np.arange(motion.num_frames) / float(motion.fps)}
-    for name, j in zip(("head", "left", "right"), SENSOR_JOINTS, strict=True):
+    for name, j in zip(DEVICE_NAMES, SENSOR_JOINTS, strict=True):
         out[name] = np.concatenate([p[:, j], matrix_to_quat(g[:, j])], -1)
     return out
 
@@ -166,7 +166,7 @@ def load_input(path: Path, rig: str = "auto", units: str | None = None,
     if "format" in keys and str(z["format"]) == FORMAT:
         motion = Motion.from_arrays(z, path)
         return devices_from_motion(motion), motion
-    need = {"timestamps", "head", "left", "right"}
+    need = {"timestamps", *DEVICE_NAMES}
     if not need <= keys:
         raise RunInputError(f"{path}: device-pose npz needs keys {sorted(need)}, "
                             f"has {sorted(keys)}")
