@@ -8,7 +8,7 @@ float64, so it measures what a user would see, not just raw output differences.
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +23,7 @@ from bpg.runtime.posegraph import (
     window_slots,
 )
 from bpg.runtime.rotations import axis_angle_to_quat, matrix_to_quat, sixd_to_matrix
+from bpg.runtime.tools.metrics import head_pinned
 
 #: Acceptance thresholds of an fp32 export.
 TOL_6D = 1e-4
@@ -40,9 +41,6 @@ class ParityResult:
 
     def ok(self, tol_6d: float = TOL_6D, tol_fk_mm: float = TOL_FK_MM) -> bool:
         return self.max_abs_6d <= tol_6d and self.max_fk_mm <= tol_fk_mm
-
-    def as_dict(self) -> dict:
-        return asdict(self)
 
 
 def ort_session(onnx_path: str | os.PathLike, threads: int = 1):
@@ -162,11 +160,7 @@ def real_pose_windows(
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """The device windows (N, window + 2, 3, 7) of ``n`` fixed windows of a split, and the
     dataset batch of the same frames (:func:`real_windows`)."""
-    from bpg.models.dataset import WindowDataset, fixed_subsample, load_sequences
-
-    seqs = load_sequences(cache_dir, split=split)
-    ds = WindowDataset(seqs, window=window)
-    idx = fixed_subsample(len(ds), n, seed=seed)
+    ds, idx = _fixed_windows(n, split, cache_dir, window, seed)
     starts = ds.starts[ds.seq_of_frame[idx]]
     slots = window_slots(idx, starts, window)
     quat = matrix_to_quat(ds.sensor_rot.astype(np.float64))
@@ -186,11 +180,16 @@ def real_windows(
     Returns the dataset batch (``x`` (N, window, 54), ``rot6d``, ``pos`` root-relative,
     ``offsets``, ``head_pos``). Raises FileNotFoundError if the cache or split is absent.
     """
+    ds, idx = _fixed_windows(n, split, cache_dir, window, seed)
+    return ds.batch(idx)
+
+
+def _fixed_windows(n: int, split: str, cache_dir: str | os.PathLike, window: int, seed: int):
+    """(WindowDataset of a cached split, the indices of its ``n`` fixed windows)."""
     from bpg.models.dataset import WindowDataset, fixed_subsample, load_sequences
 
-    seqs = load_sequences(cache_dir, split=split)
-    ds = WindowDataset(seqs, window=window)
-    return ds.batch(fixed_subsample(len(ds), n, seed=seed))
+    ds = WindowDataset(load_sequences(cache_dir, split=split), window=window)
+    return ds, fixed_subsample(len(ds), n, seed=seed)
 
 
 def cache_available(cache_dir: str | os.PathLike = DEFAULT_CACHE) -> bool:
@@ -203,8 +202,6 @@ def onegraph_parity(model, onnx_path, poses: np.ndarray, windows: np.ndarray) ->
     path's feature windows of the same frames: max |Δ rot6d|, and the joints in mm against
     the numpy contract (Gram-Schmidt decode + FK on the file's rest skeleton + head pin) of the
     training forward's 6D; also the file's own 6D through the numpy contract."""
-    from bpg.runtime.kinematics import forward_kinematics as fk
-
     sess = ort_session(onnx_path)
     rest = np.asarray(ModelMetadata.from_props(
         dict(sess.get_modelmeta().custom_metadata_map)).rest_offsets, dtype=np.float64)
@@ -213,8 +210,7 @@ def onegraph_parity(model, onnx_path, poses: np.ndarray, windows: np.ndarray) ->
     head = poses[:, -1, 0, :3].astype(np.float64)
 
     def body(d6):
-        pos = fk(sixd_to_matrix(d6), rest)[1]
-        return pos + (head - pos[:, 15])[:, None]
+        return head_pinned(sixd_to_matrix(d6), rest, head)[0]
 
     d_joint = np.linalg.norm(got["joints"] - body(want6), axis=-1) * 1000.0
     d_contract = np.linalg.norm(got["joints"] - body(got["rot6d"].astype(np.float64)),
