@@ -155,8 +155,6 @@ FRAME_SIZE: dict[int, int] = {
     MsgType.BODY_REPLY: HEADER_SIZE + _BODY_REPLY_BODY.size,  # 296
     MsgType.NOTICE: HEADER_SIZE + _NOTICE_BODY.size,  # 128
 }
-CLIENT_TO_SERVER = frozenset({MsgType.POSE_REQUEST, MsgType.STATS_REQUEST, MsgType.HELLO,
-                              MsgType.AUTH, MsgType.BODY})
 
 
 class WireError(ValueError):
@@ -234,9 +232,20 @@ class ErrorReply:
 
 
 @dataclass
-class StatsRequest:
+class _Addressed:
+    """The header fields every message below carries; 0 where the sender leaves them unset."""
+
     session_id: int = 0
     seq: int = 0
+
+
+def _convention_name(index: int) -> str:
+    return CONVENTIONS[index] if index < len(CONVENTIONS) else "?"
+
+
+@dataclass
+class StatsRequest(_Addressed):
+    pass
 
 
 @dataclass
@@ -250,9 +259,7 @@ class LatencyStats:
 
 
 @dataclass
-class StatsReply:
-    session_id: int = 0
-    seq: int = 0
+class StatsReply(_Addressed):
     uptime_s: float = 0.0
     active_sessions: int = 0
     max_sessions: int = 0
@@ -267,35 +274,27 @@ class StatsReply:
 
     @property
     def convention_name(self) -> str:
-        return CONVENTIONS[self.convention] if self.convention < len(CONVENTIONS) else "?"
+        return _convention_name(self.convention)
 
 
 @dataclass
-class Hello:
-    session_id: int = 0
-    seq: int = 0
+class Hello(_Addressed):
     token: bytes = bytes(TOKEN_SIZE)  # all zero: a new session
     hello_flags: int = 0
 
 
 @dataclass
-class Challenge:
-    session_id: int = 0
-    seq: int = 0
+class Challenge(_Addressed):
     nonce: bytes = bytes(NONCE_SIZE)
 
 
 @dataclass
-class Auth:
-    session_id: int = 0
-    seq: int = 0
+class Auth(_Addressed):
     mac: bytes = bytes(MAC_SIZE)
 
 
 @dataclass
-class Welcome:
-    session_id: int = 0
-    seq: int = 0
+class Welcome(_Addressed):
     token: bytes = bytes(TOKEN_SIZE)
     welcome_flags: int = 0
     convention: int = 0
@@ -308,21 +307,17 @@ class Welcome:
 
     @property
     def convention_name(self) -> str:
-        return CONVENTIONS[self.convention] if self.convention < len(CONVENTIONS) else "?"
+        return _convention_name(self.convention)
 
 
 @dataclass
-class BodyRequest:
-    session_id: int = 0
-    seq: int = 0
+class BodyRequest(_Addressed):
     height_m: float = 0.0
     arm_span_m: float = 0.0  # 0: not given (proportions from the model's skeleton)
 
 
 @dataclass
-class BodyReply:
-    session_id: int = 0
-    seq: int = 0
+class BodyReply(_Addressed):
     height_m: float = 0.0
     arm_span_m: float = 0.0
     rest_offsets: np.ndarray = field(default_factory=lambda: np.zeros((NUM_JOINTS, 3),
@@ -330,9 +325,7 @@ class BodyReply:
 
 
 @dataclass
-class Notice:
-    session_id: int = 0
-    seq: int = 0
+class Notice(_Addressed):
     code: int = 0
     reason: str = ""
 
