@@ -1,13 +1,20 @@
-"""Shared helpers of the server tests: a deterministic fake estimator and a server thread."""
+"""Shared helpers of the server tests: a deterministic fake estimator, a server thread, and
+`bpg serve` in a subprocess on the tiny model."""
 
 from __future__ import annotations
 
 import contextlib
+import os
+import signal
 import socket
+import subprocess
+import sys
 import threading
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 from bpg.runtime.resample import TimestampError
 from bpg.runtime.serve import server as srv
 from bpg.runtime.serve import wire
@@ -127,3 +134,41 @@ def check_reply(rep, t, poses, count):
     np.testing.assert_allclose(rep.local_quat, e["local_quat"], atol=1e-6)
     np.testing.assert_allclose(rep.joints, e["joints"], atol=1e-6)
     np.testing.assert_allclose(rep.root_trans, e["root_trans"].astype(np.float32), atol=1e-6)
+
+
+def write_server_model(tmp_path_factory) -> Path:
+    """The tiny model file the end-to-end server tests serve (skips without onnx)."""
+    pytest.importorskip("onnx")
+    from bpg.bench.fixtures import write_tiny_model
+
+    return write_tiny_model(tmp_path_factory.mktemp("model") / "tiny.onnx")
+
+
+@contextlib.contextmanager
+def cli_server(model: Path, *extra: str, preexec_fn=None):
+    """`bpg serve --model MODEL --port 0 EXTRA...` in a subprocess: yields (process, port);
+    on the way out a server still running is terminated (killed if it does not stop)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bpg.runtime.tools.cli", "serve", "--model", str(model),
+         "--port", "0", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=preexec_fn, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        line = proc.stdout.readline()
+        if "listening on" not in line:
+            raise AssertionError(f"server did not start: {line!r} {proc.stderr.read()!r}")
+        yield proc, int(line.split("listening on ")[1].split()[0].rsplit(":", 1)[1])
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.communicate(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.communicate()
+
+
+def stop_server(proc: subprocess.Popen, sig: int = signal.SIGTERM,
+                timeout: float = 30.0) -> tuple[str, str]:
+    """Send ``sig`` and wait for the server to exit: its (stdout, stderr)."""
+    proc.send_signal(sig)
+    return proc.communicate(timeout=timeout)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import os
 import signal
 import socket
 import struct
@@ -26,6 +25,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 from _server_fakes import (  # noqa: E402
     check_reply,
+    cli_server,
     connect,
     poses_at,
     raw,
@@ -33,6 +33,8 @@ from _server_fakes import (  # noqa: E402
     read_all,
     read_one,
     running,
+    stop_server,
+    write_server_model,
 )
 
 
@@ -333,22 +335,7 @@ def test_nonloopback_host_detection():
 
 @pytest.fixture(scope="module")
 def tiny_model(tmp_path_factory) -> Path:
-    pytest.importorskip("onnx")
-    from bpg.bench.fixtures import write_tiny_model
-
-    return write_tiny_model(tmp_path_factory.mktemp("model") / "tiny.onnx")
-
-
-def _start_cli_server(model: Path, *extra: str) -> tuple[subprocess.Popen, int]:
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "bpg.runtime.tools.cli", "serve", "--model", str(model),
-         "--port", "0", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    line = proc.stdout.readline()
-    if "listening on" not in line:
-        proc.kill()
-        raise AssertionError(f"server did not start: {line!r} {proc.stderr.read()!r}")
-    return proc, int(line.split("listening on ")[1].split()[0].rsplit(":", 1)[1])
+    return write_server_model(tmp_path_factory)
 
 
 def _recording(n: int = 90) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -368,8 +355,7 @@ def _recording(n: int = 90) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def test_cli_server_end_to_end_and_signal_shutdown(tiny_model, sig):
     from bpg.runtime.estimator import PoseEstimator
 
-    proc, port = _start_cli_server(tiny_model, "--idle-timeout", "5")
-    try:
+    with cli_server(tiny_model, "--idle-timeout", "5") as (proc, port):
         t, poses, valid = _recording()
         with PoseClient("127.0.0.1", port) as c:
             replies, _ = stream(c, t, poses, valid)
@@ -380,12 +366,7 @@ def test_cli_server_end_to_end_and_signal_shutdown(tiny_model, sig):
         np.testing.assert_allclose(got["local_rot"], ref.local_quat, atol=2e-5)
         np.testing.assert_allclose(got["root_trans"], ref.root_trans, atol=2e-5)
         np.testing.assert_array_equal(got["flags"], ref.flags)
-        proc.send_signal(sig)
-        out, err = proc.communicate(timeout=10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        out, err = stop_server(proc, sig, timeout=10)
     assert proc.returncode == 0, err
     assert f"frames {len(t)}, rejects 0" in out and "p99" in out
 
@@ -407,15 +388,11 @@ def test_cli_refuses_bad_model_and_nonloopback_without_secret(tmp_path, tiny_mod
     assert r.returncode == 2 and "at least 16 bytes" in r.stderr
     key = tmp_path / "key"
     key.write_text("a-long-enough-shared-secret\n")
-    proc, port = _start_cli_server(tiny_model, "--host", "0.0.0.0", "--secret-file", str(key))
-    try:
+    with cli_server(tiny_model, "--host", "0.0.0.0", "--secret-file", str(key)) as (_, port):
         with pytest.raises(ConnectionError, match="requires a shared secret"):
             PoseClient("127.0.0.1", port)
         with PoseClient("127.0.0.1", port, secret=b"a-long-enough-shared-secret") as c:
             assert c.welcome.welcome_flags & wire.WELCOME_AUTHENTICATED
-    finally:
-        proc.terminate()
-        proc.communicate(timeout=10)
 
 
 def test_client_output_equals_bpg_run(tmp_path, tiny_model):
@@ -427,8 +404,7 @@ def test_client_output_equals_bpg_run(tmp_path, tiny_model):
     r = subprocess.run([*cli, "run", "--input", str(rec), "--model", str(tiny_model), "--out",
                         str(tmp_path / "run.npz")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    proc, port = _start_cli_server(tiny_model)
-    try:
+    with cli_server(tiny_model) as (_, port):
         r = subprocess.run([*cli, "client", "--input", str(rec), "--port", str(port),
                             "--rate", "0", "--stats", "--out", str(tmp_path / "client.npz")],
                            capture_output=True, text=True, timeout=120)
@@ -440,9 +416,6 @@ def test_client_output_equals_bpg_run(tmp_path, tiny_model):
                              str(port), "--out", str(tmp_path / "xr_out.npz")],
                             capture_output=True, text=True, timeout=120)
         assert r2.returncode == 2 and "--convention openxr" in r2.stderr
-    finally:
-        proc.terminate()
-        proc.communicate(timeout=10)
     with np.load(tmp_path / "run.npz") as a, np.load(tmp_path / "client.npz") as b:
         assert sorted(a.files) == sorted(b.files)
         for k in a.files:
@@ -587,9 +560,8 @@ def _gone(pid: int) -> bool:
 def test_cli_workers_serve_clients_and_stop_cleanly_on_sigterm(tiny_model):
     from bpg.runtime.estimator import PoseEstimator
 
-    proc, port = _start_cli_server(tiny_model, "--workers", "2", "--max-sessions", "2",
-                                   "--idle-timeout", "5")
-    try:
+    with cli_server(tiny_model, "--workers", "2", "--max-sessions", "2",
+                    "--idle-timeout", "5") as (proc, port):
         workers = _children(proc.pid)
         assert len(workers) == 2
         t, poses, valid = _recording(12)
@@ -611,12 +583,7 @@ def test_cli_workers_serve_clients_and_stop_cleanly_on_sigterm(tiny_model):
             np.testing.assert_allclose(arrays["joints"], ref.joints, atol=2e-5)
             np.testing.assert_allclose(arrays["root_trans"], ref.root_trans, atol=2e-5)
             np.testing.assert_array_equal(arrays["flags"], ref.flags)
-        proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        out, err = stop_server(proc)
     assert proc.returncode == 0, err
     assert "--- worker 0" in out and "--- worker 1" in out and "exit code 0" in out
     total = next(ln for ln in out.splitlines() if "total of 2 workers: uptime" in ln)
@@ -627,12 +594,11 @@ def test_cli_workers_serve_clients_and_stop_cleanly_on_sigterm(tiny_model):
 
 @linux_only
 def test_workers_exit_when_the_parent_is_killed(tiny_model):
-    proc, _ = _start_cli_server(tiny_model, "--workers", "2", "--max-sessions", "1",
-                                )
-    workers = _children(proc.pid)
-    assert len(workers) == 2
-    proc.kill()  # no chance to forward anything: the workers see their stdin close
-    proc.wait()
+    with cli_server(tiny_model, "--workers", "2", "--max-sessions", "1") as (proc, _):
+        workers = _children(proc.pid)
+        assert len(workers) == 2
+        proc.kill()  # no chance to forward anything: the workers see their stdin close
+        proc.wait()
     deadline = time.monotonic() + 10
     while not all(_gone(pid) for pid in workers) and time.monotonic() < deadline:
         time.sleep(0.1)
@@ -643,9 +609,8 @@ def test_workers_exit_when_the_parent_is_killed(tiny_model):
 def test_workers_share_one_socket_that_no_stranger_can_bind(tiny_model, tmp_path):
     key = tmp_path / "key"
     key.write_bytes(b"workers-get-it-on-stdin-0123\n")
-    proc, port = _start_cli_server(tiny_model, "--workers", "2", "--max-sessions", "2",
-                                   "--secret-file", str(key))
-    try:
+    with cli_server(tiny_model, "--workers", "2", "--max-sessions", "2",
+                    "--secret-file", str(key)) as (proc, port):
         for opt in ("SO_REUSEPORT", "SO_REUSEADDR"):
             stranger = socket.socket()
             stranger.setsockopt(socket.SOL_SOCKET, getattr(socket, opt), 1)
@@ -660,9 +625,7 @@ def test_workers_share_one_socket_that_no_stranger_can_bind(tiny_model, tmp_path
                 c.estimate(1.0, poses_at(1))
                 seen.add(c.session_number >> 24)
         assert seen <= {0, 1}
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=30)
+        out, err = stop_server(proc)
     assert proc.returncode == 0, err
     assert "frames 6, rejects 1" in out
 
@@ -702,8 +665,7 @@ def test_cli_body_fit_default_and_per_client(tmp_path, tiny_model):
              valid=valid)
     cli = [sys.executable, "-m", "bpg.runtime.tools.cli", "client", "--input", str(rec), "--rate",
            "0"]
-    proc, port = _start_cli_server(tiny_model, "--height", "1.8")
-    try:
+    with cli_server(tiny_model, "--height", "1.8") as (_, port):
         for extra, height, span in (([], 1.8, None),
                                     (["--height", "1.6", "--arm-span", "1.62"], 1.6, 1.62)):
             out = tmp_path / f"out{height}.npz"
@@ -715,9 +677,6 @@ def test_cli_body_fit_default_and_per_client(tmp_path, tiny_model):
             ref = est.estimate_sequence(t, poses[:, 0], poses[:, 1], poses[:, 2], valid)
             with np.load(out) as got:
                 np.testing.assert_allclose(got["joints"], ref.joints, atol=2e-5)
-    finally:
-        proc.terminate()
-        proc.communicate(timeout=10)
 
 
 @linux_only
@@ -725,9 +684,8 @@ def test_workers_resume_a_session_whichever_worker_accepts(tiny_model, tmp_path)
     key = tmp_path / "key"
     key.write_bytes(b"handoff-test-secret-0123456789")
     secret = b"handoff-test-secret-0123456789"
-    proc, port = _start_cli_server(tiny_model, "--workers", "2", "--max-sessions", "2",
-                                   "--secret-file", str(key))
-    try:
+    with cli_server(tiny_model, "--workers", "2", "--max-sessions", "2",
+                    "--secret-file", str(key)) as (proc, port):
         with PoseClient("127.0.0.1", port, secret=secret) as c:
             token, number = c.token, c.session_number
             c.estimate(1.0, poses_at(1))
@@ -739,8 +697,6 @@ def test_workers_resume_a_session_whichever_worker_accepts(tiny_model, tmp_path)
                 assert c.stats().session_frames == k  # one stream, never restarted
         with pytest.raises(ServerError):  # a handed-over connection still proves the secret
             PoseClient("127.0.0.1", port, token=token, secret=b"wrong-wrong-wrong-wrong")
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=30)
+        out, err = stop_server(proc)
     assert proc.returncode == 0, err
     assert "frames 13, rejects" in out

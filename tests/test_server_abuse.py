@@ -12,16 +12,23 @@ from __future__ import annotations
 import errno
 import gc
 import os
-import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
 
 import numpy as np
 import pytest
-from _server_fakes import FakeEstimator, check_reply, connect, poses_at, running
+from _server_fakes import (
+    FakeEstimator,
+    check_reply,
+    cli_server,
+    connect,
+    poses_at,
+    running,
+    stop_server,
+    write_server_model,
+)
 from bpg.bench import server_attacks as atk
 from bpg.runtime.serve import server as srv
 from bpg.runtime.serve import wire
@@ -230,15 +237,8 @@ def test_attack11_accept_errors_pause_accepting_and_never_stop_the_server():
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RLIMIT_NOFILE, Linux")
 def test_attack11_descriptor_exhaustion_with_a_real_server(tiny_model):
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "bpg.runtime.tools.cli", "serve", "--model", str(tiny_model),
-         "--port", "0", "--max-sessions", "30"], stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE, text=True, preexec_fn=atk.fd_limit_preexec(40),
-        env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    try:
-        line = proc.stdout.readline()
-        assert "listening on" in line, proc.stderr.read()
-        port = int(line.split("listening on ")[1].split()[0].rsplit(":", 1)[1])
+    with cli_server(tiny_model, "--max-sessions", "30",
+                    preexec_fn=atk.fd_limit_preexec(40)) as (proc, port):
         hog = atk.DescriptorHog(port, connections=80, max_s=20.0).start()
         time.sleep(1.0)
         assert proc.poll() is None  # EMFILE did not kill it
@@ -246,22 +246,14 @@ def test_attack11_descriptor_exhaustion_with_a_real_server(tiny_model):
         time.sleep(0.3)
         with PoseClient("127.0.0.1", port) as c:  # and it serves again once they are gone
             c.estimate(1.0, poses_at(1))
-        proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        out, err = stop_server(proc)
     assert proc.returncode == 0, err
     assert "accept() out of resources" in err and "accept errors" in out
 
 
 @pytest.fixture(scope="module")
 def tiny_model(tmp_path_factory):
-    pytest.importorskip("onnx")
-    from bpg.bench.fixtures import write_tiny_model
-
-    return write_tiny_model(tmp_path_factory.mktemp("model") / "tiny.onnx")
+    return write_server_model(tmp_path_factory)
 
 
 def test_attack12_nobody_can_bind_the_port():
