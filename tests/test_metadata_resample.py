@@ -28,18 +28,12 @@ def test_metadata_rejects_mismatches():
     del bad["bpg.window"]
     with pytest.raises(MetadataError, match="bpg.window"):
         ModelMetadata.from_props(bad)
-    bad = dict(props, **{"bpg.parents": "[0]"})
-    with pytest.raises(MetadataError, match="skeleton"):
-        ModelMetadata.from_props(bad)
-    bad = dict(props, **{"bpg.schema_version": "99"})
-    with pytest.raises(MetadataError, match="schema"):
-        ModelMetadata.from_props(bad)
-    bad = dict(props, **{"bpg.rest_offsets": "[[1, 2]]"})
-    with pytest.raises(MetadataError, match="rest_offsets"):
-        ModelMetadata.from_props(bad)
-    bad = dict(props, **{"bpg.metrics": "{not json"})
-    with pytest.raises(MetadataError, match="JSON"):
-        ModelMetadata.from_props(bad)
+    for key, value, match in (("bpg.parents", "[0]", "skeleton"),
+                              ("bpg.schema_version", "99", "schema"),
+                              ("bpg.rest_offsets", "[[1, 2]]", "rest_offsets"),
+                              ("bpg.metrics", "{not json", "JSON")):
+        with pytest.raises(MetadataError, match=match):
+            ModelMetadata.from_props(dict(props, **{key: value}))
 
 
 def test_interpolate_poses_lerp_slerp_and_hold():
