@@ -273,7 +273,6 @@ def export_checkpoint(
     metrics_file: str | os.PathLike | None = None,
     int8: bool = False,
     exporter: str = "auto",
-    calib_dir: str | os.PathLike | None = None,
     lean: bool = True,
 ) -> list[Path]:
     """Checkpoint -> fp32 ONNX at ``out_path`` (+ ``<stem>.int8.onnx`` if ``int8``)."""

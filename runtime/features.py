@@ -37,9 +37,6 @@ FEATURE_LAYOUT: tuple[str, ...] = tuple(
     for part, n in (("rot6d", 6), ("rotvel6d", 6), ("pos", 3), ("vel", 3))
     for i in range(n)
 )
-#: Offsets of the position columns inside one sensor's 18 values.
-POS_SLICE = slice(12, 15)
-VEL_SLICE = slice(15, 18)
 
 
 def frame_features(
@@ -101,12 +98,3 @@ def sequence_windows(features: np.ndarray, window: int = DEFAULT_WINDOW) -> np.n
     """All causal network inputs of a sequence: (T, 54) -> (T, window, 54), canonicalised."""
     return canonicalize_window(features[window_indices(len(features), window)])
 
-
-def sensors_from_pose(
-    global_rot: np.ndarray, positions: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Sensor rotations (T, 3, 3, 3) and positions (T, 3, 3) taken from a full-body pose."""
-    from .skeleton import SENSOR_JOINTS
-
-    idx = list(SENSOR_JOINTS)
-    return global_rot[:, idx], positions[:, idx]

@@ -216,11 +216,6 @@ class ModelMetadata:
                 raise MetadataError(f"model metadata {name!r} must be 1 to 256 characters")
 
     @property
-    def input_shape(self) -> tuple[int, int, int, int]:
-        """Shape of the ``poses`` input: (1, window + 2, 3 sensors, 7)."""
-        return (1, int(self.window) + 2, len(SENSOR_NAMES), 7)
-
-    @property
     def feature_shape(self) -> tuple[int, int, int]:
         """Shape of the network's feature window inside the graph (1, window, 54)."""
         return (1, int(self.window), FEATURE_DIM)

@@ -78,12 +78,3 @@ def adjacency(self_loops: bool = True) -> np.ndarray:
     if self_loops:
         a += np.eye(NUM_JOINTS, dtype=np.float32)
     return a
-
-
-def check_skeleton(names: list[str] | tuple[str, ...],
-                   parents: list[int] | tuple[int, ...]) -> None:
-    """Raise ValueError if a skeleton description differs from the canonical SMPL-22 one."""
-    if tuple(names) != JOINT_NAMES:
-        raise ValueError(f"skeleton joint names differ from SMPL-22: {list(names)}")
-    if tuple(int(p) for p in parents) != PARENTS:
-        raise ValueError(f"skeleton parents differ from SMPL-22: {list(parents)}")

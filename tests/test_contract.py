@@ -19,8 +19,6 @@ def test_skeleton_tables():
         assert S.JOINT_NAMES[rc].startswith("right") and S.JOINT_NAMES[lc].startswith("left")
     a = S.adjacency()
     assert (a == a.T).all() and a.sum() == 22 + 2 * 21
-    with pytest.raises(ValueError):
-        S.check_skeleton(S.JOINT_NAMES, (0,) * 22)
 
 
 def _random_pose(t, rng):

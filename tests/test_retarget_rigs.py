@@ -107,8 +107,8 @@ def test_resampled_to_the_model_rate(tmp_path: Path) -> None:
     g = generate(fam, frames=40, seed=6)
     path = tmp_path / "daz.bvh"
     path.write_text(g.text)
-    full, info = retarget.load_bvh_motion(path)
-    m30, _ = retarget.load_bvh_motion(path, fps=30.0)
+    full, info = retarget.retarget_bvh(read_bvh(path))
+    m30 = retarget.resample_motion(full, 30.0)
     assert info.fps == 120.0 and full.num_frames == 41 and m30.fps == 30.0
     assert m30.num_frames == 11
     assert np.allclose(m30.root_trans, full.root_trans[::4], atol=1e-6)

@@ -14,7 +14,7 @@ from bpg.bench.fixtures import (
     tiny_model,
     tiny_network,
 )
-from bpg.runtime.conventions import Calibration, get_convention, xyzw_to_wxyz
+from bpg.runtime.conventions import Calibration, get_convention, wxyz_to_xyzw, xyzw_to_wxyz
 from bpg.runtime.estimator import (
     InputError,
     ModelLoadError,
@@ -270,6 +270,7 @@ def test_convention_semantics():
     q_unity = xyzw_to_wxyz(np.array([0.0, np.sqrt(0.5), 0.0, np.sqrt(0.5)]))
     r, _ = get_convention("unity").to_bpg(quat_to_matrix(q_unity), None)
     assert np.allclose(r @ [0, 0, 1], [-1, 0, 0])
+    assert np.array_equal(wxyz_to_xyzw(q_unity), [0.0, np.sqrt(0.5), 0.0, np.sqrt(0.5)])
 
 
 @pytest.mark.parametrize("name", ["openxr", "unity"])

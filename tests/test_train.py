@@ -118,10 +118,6 @@ def test_split_lists_and_missing_files(cache):
 # ----------------------------------------------------------------- training
 
 
-def _params(model_state: dict) -> dict[str, torch.Tensor]:
-    return {k: v.clone() for k, v in model_state.items()}
-
-
 def test_train_writes_log_checkpoints_and_summary(cache, tmp_path):
     cache_dir, lists = cache
     out = tmp_path / "run"

@@ -40,7 +40,7 @@ from ..resample import interpolate_poses, resample_times
 from ..rotations import geodesic_angle, matrix_to_quat, quat_to_matrix
 from ..skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS, SENSOR_JOINTS
 from .bandai import RetargetError
-from .bvh import BVH, read_bvh
+from .bvh import BVH
 from .motion import Motion
 
 RIG_DIR = Path(__file__).resolve().parent / "rigs"
@@ -729,19 +729,6 @@ def _bind_frames(plan: _Plan, rot: np.ndarray, max_frames: int = 5) -> int:
             break
         n = k + 1
     return n
-
-
-def load_bvh_motion(path: str | os.PathLike, rig: str | os.PathLike | RigMap = "auto",
-                    units: str | None = None, fps: float | None = None, name: str = "",
-                    source: str = "", licence: str = "") -> tuple[Motion, RetargetInfo]:
-    """Read a ``.bvh``/``.bvh.gz`` of any mapped rig as SMPL-22 (resampled to ``fps`` if
-    given; ``info.fps`` keeps the file's rate)."""
-    bvh = read_bvh(path)
-    motion, info = retarget_bvh(bvh, rig, units=units, name=name or Path(path).name,
-                                source=source or str(path), licence=licence)
-    if fps is not None:
-        motion = resample_motion(motion, fps)
-    return motion, info
 
 
 def describe(info: RetargetInfo) -> str:
