@@ -3,7 +3,8 @@
 Training data, evaluation and the streaming runtime all build the network input here.
 
 Per frame t and per sensor s in (head, left hand, right hand), 18 values, in this order
-(REFERENCE section 2; the grouping of the BPG authors' code):
+(the field's input, as AvatarPoser and AGRoL build it, in the per-sensor grouping of the BPG
+authors' code; docs/model.md):
 
     [ rot6d(R_t) (6), rot6d(R_{t-1}^T R_t) (6), p_t (3), p_t - p_{t-1} (3) ]
 

@@ -1,7 +1,8 @@
 """Pose-error metrics of the field (numpy only): the one implementation.
 
 Used by ``bpg eval`` and by ``bpg run`` to print errors against a ground-truth recording.
-Definitions (REFERENCE section 3; joint sets from :mod:`bpg.runtime.skeleton`):
+Definitions (the BPG paper, Experiment: Data Preparation and Evaluation Metrics, computed as
+the public baselines do; docs/evaluation.md; joint sets from :mod:`bpg.runtime.skeleton`):
 
 - ``mpjre_geodesic`` [deg]: mean geodesic angle of ``R_pred^T R_gt`` over the 21 non-root
   local rotations.
