@@ -1,8 +1,8 @@
 """int8 copies of an exported fp32 model, checked and carrying the fp32 file's metadata.
 
 - :func:`quantize_dynamic_int8`: onnxruntime dynamic quantisation of MatMul/Gemm weights only
-  (activations quantised at run time). Conv is left in fp32 on purpose: ConvInteger is several
-  times slower than the fp32 Conv kernel on x86 in onnxruntime.
+  (activations quantised at run time). Conv is left in fp32 on purpose: ConvInteger is slower
+  than the fp32 Conv kernel on x86 in onnxruntime.
 - :func:`quantize_static_qdq`: static QDQ quantisation calibrated on training windows (a
   :class:`WindowCalibrationReader` over windows from the cache), for comparison.
 

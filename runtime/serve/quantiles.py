@@ -1,7 +1,7 @@
 """Running latency quantiles in O(1) per sample: a log-bucketed histogram.
 
 The server answers STATS from these instead of sorting a window of samples (the v1 server ran
-``np.percentile`` over 65 536 samples per STATS request, 0.86 ms each, which a client could
+``np.percentile`` over 65 536 samples per STATS request, a sort a client could make the server
 repeat hundreds of times per read). Buckets grow by 2 % from 1 us to 100 s, so a quantile is
 reported to within 1 % (the bucket's geometric centre); the maximum is exact. Histograms of
 several workers merge exactly by adding their counts.

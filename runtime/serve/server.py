@@ -1,10 +1,10 @@
 """`bpg serve`'s event loop: the pose runtime over TCP, fair and bounded per connection.
 
 One single-threaded ``selectors`` loop serves every connection of a process (see
-``docs/wire-format.md`` for the protocol). Why not threads or asyncio: a frame costs about
-1.3 ms of one core with the shipped model, the work is a plain read-estimate-write loop, and
-one thread keeps sessions isolated by construction (no shared mutable state besides the
-counters) with a deterministic order.
+``docs/wire-format.md`` for the protocol). Why not threads or asyncio: a frame's cost is the
+estimator's compute on one core (measured in docs/benchmarks.md), the work is a plain
+read-estimate-write loop, and one thread keeps sessions isolated by construction (no shared
+mutable state besides the counters) with a deterministic order.
 
 Fairness and bounds, per connection (the numbers are module constants or options):
 

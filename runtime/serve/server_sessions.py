@@ -5,8 +5,8 @@ that the server issues in WELCOME. Only a connection that presents the token can
 session; a number (not secret, unique within the server) names it in logs and headers.
 
 Every session's estimator is a PoseEstimator built around one template's onnxruntime
-session (the model's weights and arena), so a session costs the estimator's own state (tens
-of KiB), not a model load (about 7 MiB and 30-90 ms each for the shipped model). The loop is
+session (the model's weights and arena), so a session costs the estimator's own state, not
+a model load (the weights' memory and the load time, once per session). The loop is
 single-threaded, so the shared onnxruntime session is never run from two threads at once.
 """
 
