@@ -166,8 +166,9 @@ def _bone_local_dirs(bvh: BVH, trans: np.ndarray) -> np.ndarray:
     return d
 
 
-def _swing(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The minimal rotation taking unit vector a to unit vector b."""
+def swing_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The minimal rotation taking unit vector a to unit vector b (also the rig-map
+    retarget's, :mod:`.retarget`)."""
     v = np.cross(a, b)
     c = float(np.dot(a, b))
     if c < -1.0 + 1e-9:  # opposite: rotate pi about any axis orthogonal to a
@@ -205,7 +206,7 @@ def derive_corrections(bvh: BVH, frame: int = 0, head_twist_deg: float = 0.0) ->
             continue
         w = yaw @ g[bvh.index(SMPL_TO_BANDAI[name])]
         target = np.asarray(_BONE[name][0], dtype=np.float64)
-        c[j] = _swing(w @ d[j], target) @ w
+        c[j] = swing_rotation(w @ d[j], target) @ w
     c[SPINE3] = c[_SPINE2]
     c[_HEAD] = yaw_matrix(np.deg2rad(head_twist_deg)) @ c[_HEAD]
     return c

@@ -39,7 +39,7 @@ import numpy as np
 from ..resample import interpolate_poses, resample_times
 from ..rotations import geodesic_angle, matrix_to_quat, quat_to_matrix
 from ..skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS, SENSOR_JOINTS
-from .bandai import RetargetError
+from .bandai import RetargetError, swing_rotation
 from .bvh import BVH
 from .motion import Motion
 
@@ -330,18 +330,6 @@ def detect_rig(bvh: BVH, rigs: dict[str, RigMap] | None = None) -> RigMap:
 
 # ------------------------------------------------------------------------------ geometry
 
-def _swing(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The minimal rotation taking unit vector a onto unit vector b."""
-    v = np.cross(a, b)
-    c = float(np.dot(a, b))
-    if c < -1.0 + 1e-12:
-        axis = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
-        axis /= np.linalg.norm(axis)
-        return 2.0 * np.outer(axis, axis) - np.eye(3)
-    k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    return np.eye(3) + k + k @ k / (1.0 + c)
-
-
 def zero_pose(bvh: BVH) -> np.ndarray:
     """World joint positions (J, 3) of the rig's zero pose (all rotations identity,
     translations = OFFSETs), BVH units."""
@@ -507,7 +495,7 @@ def retarget_bvh(bvh: BVH, rig: str | os.PathLike | RigMap = "auto",
             corr[j] = r0
         else:
             tgt = np.asarray(TPOSE_DIRECTION[jn], dtype=np.float64)
-            corr[j] = _swing(v / np.linalg.norm(v), tgt) @ r0
+            corr[j] = swing_rotation(v / np.linalg.norm(v), tgt) @ r0
     for j, (r, *_rest) in plan.synth.items():
         corr[j] = corr[r]
 
