@@ -71,9 +71,11 @@ def poses_at(i: int) -> np.ndarray:
 
 
 @contextlib.contextmanager
-def running(**kw):
+def running(server_class=srv.PoseServer, **kw):
+    """A server (``server_class``, fake estimators unless ``factory``) on a free port, in a
+    thread; stopped on the way out."""
     kw.setdefault("idle_timeout", 5.0)
-    s = srv.PoseServer(kw.pop("factory", FakeEstimator), "127.0.0.1", 0, **kw)
+    s = server_class(kw.pop("factory", FakeEstimator), "127.0.0.1", 0, **kw)
     s.start()
     th = threading.Thread(target=s.serve_forever, daemon=True)
     th.start()

@@ -147,20 +147,13 @@ class TurnLog(srv.PoseServer):
 
 
 def test_attack9_a_flood_gets_one_frame_per_turn_and_cheap_stats():
-    s = TurnLog(FakeEstimator, "127.0.0.1", 0, **FAST)
-    s.start()
-    th = threading.Thread(target=s.serve_forever, daemon=True)
-    th.start()
-    try:
+    with running(TurnLog, **FAST) as s:
         good = GoodClient(s, 90)
         good.start()
         time.sleep(0.05)
         a = atk.Flooder(s.address[1], connections=2, max_s=30.0).start()
         good.finish()
         res = a.stop()
-    finally:
-        s.stop()
-        th.join(5)
     per_turn: dict[tuple[int, int], int] = {}
     for key in s.log:
         per_turn[key] = per_turn.get(key, 0) + 1

@@ -239,8 +239,13 @@ class _Addressed:
     seq: int = 0
 
 
-def _convention_name(index: int) -> str:
-    return CONVENTIONS[index] if index < len(CONVENTIONS) else "?"
+class _WithConvention:
+    """``convention_name`` of a message whose ``convention`` field indexes CONVENTIONS."""
+
+    @property
+    def convention_name(self) -> str:
+        i = self.convention
+        return CONVENTIONS[i] if i < len(CONVENTIONS) else "?"
 
 
 @dataclass
@@ -259,7 +264,7 @@ class LatencyStats:
 
 
 @dataclass
-class StatsReply(_Addressed):
+class StatsReply(_Addressed, _WithConvention):
     uptime_s: float = 0.0
     active_sessions: int = 0
     max_sessions: int = 0
@@ -271,10 +276,6 @@ class StatsReply(_Addressed):
     session_latency: LatencyStats = field(default_factory=LatencyStats)
     connections: int = 0
     convention: int = 0  # index into CONVENTIONS: the frame of the poses on the wire
-
-    @property
-    def convention_name(self) -> str:
-        return _convention_name(self.convention)
 
 
 @dataclass
@@ -294,7 +295,7 @@ class Auth(_Addressed):
 
 
 @dataclass
-class Welcome(_Addressed):
+class Welcome(_Addressed, _WithConvention):
     token: bytes = bytes(TOKEN_SIZE)
     welcome_flags: int = 0
     convention: int = 0
@@ -304,10 +305,6 @@ class Welcome(_Addressed):
     @property
     def resumed(self) -> bool:
         return bool(self.welcome_flags & WELCOME_RESUMED)
-
-    @property
-    def convention_name(self) -> str:
-        return _convention_name(self.convention)
 
 
 @dataclass
