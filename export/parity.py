@@ -105,15 +105,15 @@ def compare_rot6d(a: np.ndarray, b: np.ndarray, rest_offsets: np.ndarray) -> Par
     b = np.asarray(b, dtype=np.float64)
     if a.shape != b.shape or a.ndim != 3 or a.shape[1:] != (22, 6):
         raise ValueError(f"expected two (N, 22, 6) arrays, got {a.shape} and {b.shape}")
-    d6 = np.abs(a - b)
-    dmm = np.linalg.norm(fk_positions(a, rest_offsets) - fk_positions(b, rest_offsets), axis=-1)
-    dmm *= 1000.0
+    diff_6d = np.abs(a - b)
+    diff_mm = np.linalg.norm(fk_positions(a, rest_offsets) - fk_positions(b, rest_offsets), axis=-1)
+    diff_mm *= 1000.0
     return ParityResult(
         n=int(a.shape[0]),
-        max_abs_6d=float(d6.max()),
-        mean_abs_6d=float(d6.mean()),
-        max_fk_mm=float(dmm.max()),
-        mean_fk_mm=float(dmm.mean()),
+        max_abs_6d=float(diff_6d.max()),
+        mean_abs_6d=float(diff_6d.mean()),
+        max_fk_mm=float(diff_mm.max()),
+        mean_fk_mm=float(diff_mm.mean()),
     )
 
 
@@ -132,9 +132,9 @@ def random_pose_windows(n: int, window: int = DEFAULT_WINDOW, seed: int = 0) -> 
     t = window + 1
     out = np.empty((n, window + 2, 3, 7), dtype=np.float32)
     for i in range(n):
-        aa0 = rng.normal(0, 1.0, (1, 3, 3))
-        aa = aa0 + np.cumsum(rng.normal(0, 0.03, (t, 3, 3)), axis=0)
-        quat = axis_angle_to_quat(aa)
+        start_axis_angle = rng.normal(0, 1.0, (1, 3, 3))
+        axis_angle = start_axis_angle + np.cumsum(rng.normal(0, 0.03, (t, 3, 3)), axis=0)
+        quat = axis_angle_to_quat(axis_angle)
         base = np.array([[0.0, 1.6, 0.0], [0.25, 1.1, 0.2], [-0.25, 1.1, 0.2]])
         pos = base + rng.normal(0, 0.15, (1, 3, 3)) + np.cumsum(
             rng.normal(0, 0.01, (t, 3, 3)), axis=0
@@ -206,17 +206,17 @@ def onegraph_parity(model, onnx_path, poses: np.ndarray, windows: np.ndarray) ->
     rest = np.asarray(ModelMetadata.from_props(
         dict(sess.get_modelmeta().custom_metadata_map)).rest_offsets, dtype=np.float64)
     got = ort_outputs(sess, poses, rest)
-    want6 = torch_rot6d(model, windows).astype(np.float64)
+    training_rot6d = torch_rot6d(model, windows).astype(np.float64)
     head = poses[:, -1, 0, :3].astype(np.float64)
 
     def body(d6):
         return head_pinned(sixd_to_matrix(d6), rest, head)[0]
 
-    d_joint = np.linalg.norm(got["joints"] - body(want6), axis=-1) * 1000.0
+    d_joint = np.linalg.norm(got["joints"] - body(training_rot6d), axis=-1) * 1000.0
     d_contract = np.linalg.norm(got["joints"] - body(got["rot6d"].astype(np.float64)),
                                 axis=-1) * 1000.0
     return {"n": int(len(poses)),
-            "max_abs_6d_vs_training_forward": float(np.abs(got["rot6d"] - want6).max()),
+            "max_abs_6d_vs_training_forward": float(np.abs(got["rot6d"] - training_rot6d).max()),
             "max_joint_mm_vs_training_forward": float(d_joint.max()),
             "mean_joint_mm_vs_training_forward": float(d_joint.mean()),
             "max_joint_mm_graph_vs_numpy_contract": float(d_contract.max())}

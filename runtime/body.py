@@ -194,13 +194,13 @@ def fit_from_standing(offsets: np.ndarray, head: np.ndarray, left: np.ndarray | 
     if pose not in ("sides", "tpose"):
         raise BodyFitError(f"pose must be 'sides' or 'tpose', got {pose!r}")
     off = _check_offsets(offsets)
-    hp = _positions(head, "head")
+    head_pos = _positions(head, "head")
     floor = _number(floor_y, "floor_y", -1e3, 1e3)
-    hy = hp[:, 1] - floor
-    if hy.max() - hy.min() > STANDING_HEAD_TOLERANCE:
-        raise BodyFitError(f"the head moved {100 * (hy.max() - hy.min()):.1f} cm up/down during "
-                           "the capture: stand still")
-    head_h = float(np.median(hy))
+    head_y = head_pos[:, 1] - floor
+    if head_y.max() - head_y.min() > STANDING_HEAD_TOLERANCE:
+        raise BodyFitError(f"the head moved {100 * (head_y.max() - head_y.min()):.1f} cm up/down "
+                           "during the capture: stand still")
+    head_h = float(np.median(head_y))
     lo, hi = (head_height_for(v) for v in HEIGHT_RANGE)
     if not lo <= head_h <= hi:
         raise BodyFitError(f"head joint {head_h:.2f} m above the floor is outside "
@@ -211,16 +211,16 @@ def fit_from_standing(offsets: np.ndarray, head: np.ndarray, left: np.ndarray | 
         return off
     if left is None or right is None:
         raise BodyFitError("give both wrists (left and right) or neither")
-    lp = _positions(left, "left", len(hp))
-    rp = _positions(right, "right", len(hp))
+    left_pos = _positions(left, "left", len(head_pos))
+    right_pos = _positions(right, "right", len(head_pos))
     arm = _arm_length(off)
     if pose == "tpose":
-        span = float(np.median(np.linalg.norm(lp - rp, axis=-1)))
+        span = float(np.median(np.linalg.norm(left_pos - right_pos, axis=-1)))
         k = 1.0 + (span - wrist_span(off)) / (2.0 * arm)
     else:
         rest = rest_positions(off)
         shoulder_y = head_h - (rest[HEAD_JOINT, 1] - rest[list(SHOULDERS), 1].mean())
-        drop = float(np.median(np.concatenate([lp[:, 1], rp[:, 1]])) - floor)
+        drop = float(np.median(np.concatenate([left_pos[:, 1], right_pos[:, 1]])) - floor)
         k = (shoulder_y - drop) / arm
     lo_k, hi_k = ARM_SCALE_RANGE
     if not lo_k <= k <= hi_k:

@@ -108,12 +108,12 @@ def test_resampled_to_the_model_rate(tmp_path: Path) -> None:
     path = tmp_path / "daz.bvh"
     path.write_text(g.text)
     full, info = retarget.retarget_bvh(read_bvh(path))
-    m30 = retarget.resample_motion(full, 30.0)
-    assert info.fps == 120.0 and full.num_frames == 41 and m30.fps == 30.0
-    assert m30.num_frames == 11
-    assert np.allclose(m30.root_trans, full.root_trans[::4], atol=1e-6)
-    q, q4 = m30.local_quat, full.local_quat[::4]
-    assert np.allclose(np.abs((q * q4).sum(-1)), 1.0, atol=1e-5)
+    at_30 = retarget.resample_motion(full, 30.0)
+    assert info.fps == 120.0 and full.num_frames == 41 and at_30.fps == 30.0
+    assert at_30.num_frames == 11
+    assert np.allclose(at_30.root_trans, full.root_trans[::4], atol=1e-6)
+    q, q_every_4th = at_30.local_quat, full.local_quat[::4]
+    assert np.allclose(np.abs((q * q_every_4th).sum(-1)), 1.0, atol=1e-5)
 
 
 def test_rotating_unmapped_joint_is_reported() -> None:

@@ -46,10 +46,10 @@ def est(model_path):
     return PoseEstimator(model_path)
 
 
-def _mat(p7: np.ndarray) -> np.ndarray:
-    m = np.zeros(p7.shape[:-1] + (4, 4))
-    m[..., :3, :3] = quat_to_matrix(p7[..., 3:])
-    m[..., :3, 3] = p7[..., :3]
+def _mat(pose: np.ndarray) -> np.ndarray:
+    m = np.zeros(pose.shape[:-1] + (4, 4))
+    m[..., :3, :3] = quat_to_matrix(pose[..., 3:])
+    m[..., :3, 3] = pose[..., :3]
     m[..., 3, 3] = 1.0
     return m
 

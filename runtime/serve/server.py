@@ -189,10 +189,10 @@ class PoseServer:
     def start(self) -> tuple[str, int]:
         if self._listener is None:
             self._listener = bind_listener(self.host, self.port)
-        ls = self._listener
-        ls.setblocking(False)
-        self.address = ls.getsockname()[:2]
-        self._sel.register(ls, selectors.EVENT_READ, "listen")
+        listener = self._listener
+        listener.setblocking(False)
+        self.address = listener.getsockname()[:2]
+        self._sel.register(listener, selectors.EVENT_READ, "listen")
         self._listening = True
         self._wake_r.setblocking(False)
         self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
@@ -631,20 +631,21 @@ class PoseServer:
             if self._need_session(conn, msg):
                 self._handle_body(conn, msg)
         else:
-            mt = _REPLY_TYPES[type(msg)]
+            msg_type = _REPLY_TYPES[type(msg)]
             self._reject(conn, WireError(ErrorCode.WRONG_DIRECTION,
-                                         f"{MsgType(mt).name} is a server-to-client message",
-                                         seq=msg.seq, msg_type=mt))
+                                         f"{MsgType(msg_type).name} is a server-to-client message",
+                                         seq=msg.seq, msg_type=msg_type))
 
     def _need_session(self, conn: Connection, msg: Any) -> bool:
         if conn.state == READY and conn.session is not None:
             return True
-        mt = {wire.PoseRequest: MsgType.POSE_REQUEST, wire.StatsRequest: MsgType.STATS_REQUEST,
-              wire.BodyRequest: MsgType.BODY}[type(msg)]
+        msg_type = {wire.PoseRequest: MsgType.POSE_REQUEST,
+                    wire.StatsRequest: MsgType.STATS_REQUEST,
+                    wire.BodyRequest: MsgType.BODY}[type(msg)]
         self._reject(conn, WireError(
             ErrorCode.NO_SESSION, "no session on this connection: send HELLO first"
             + (" and answer the CHALLENGE" if conn.state == AUTH else ""),
-            seq=msg.seq, msg_type=mt))
+            seq=msg.seq, msg_type=msg_type))
         return False
 
     def _handle_hello(self, conn: Connection, msg: wire.Hello) -> None:
@@ -724,7 +725,7 @@ class PoseServer:
             self.idle_timeout, self.frame_timeout))
 
     def _handle_pose(self, conn: Connection, req: wire.PoseRequest) -> None:
-        t0 = time.perf_counter_ns()
+        started_ns = time.perf_counter_ns()
         now = time.monotonic()
         s = conn.session
         assert s is not None
@@ -743,11 +744,12 @@ class PoseServer:
                 f"{MIN_FRAME_INTERVAL:g} s after the previous frame's {s.last_ts!r}", **ids))
             return
         try:
-            p = req.poses.astype(np.float64)
-            res = s.estimator.step(req.timestamp, p[0], p[1], p[2], valid=req.valid)
-            us = (time.perf_counter_ns() - t0) / 1000.0
+            poses = req.poses.astype(np.float64)
+            res = s.estimator.step(req.timestamp, poses[0], poses[1], poses[2], valid=req.valid)
+            elapsed_us = (time.perf_counter_ns() - started_ns) / 1000.0
             reply = wire.pack_pose_reply(s.number, req.seq, res.timestamp, int(res.flags),
-                                         res.local_quat, res.joints, res.root_trans, int(us))
+                                         res.local_quat, res.joints, res.root_trans,
+                                         int(elapsed_us))
         except ValueError as e:
             bad_t = isinstance(e, TimestampError)
             code = ErrorCode.BAD_TIMESTAMP if bad_t else ErrorCode.INVALID_INPUT
@@ -763,9 +765,9 @@ class PoseServer:
         s.last_ts = req.timestamp
         s.frames += 1
         s.last_frame = now
-        s.latency.add(us)
+        s.latency.add(elapsed_us)
         self.total_frames += 1
-        self.total_latency.add(us)
+        self.total_latency.add(elapsed_us)
 
     def _handle_body(self, conn: Connection, req: wire.BodyRequest) -> None:
         s = conn.session
@@ -849,7 +851,7 @@ class PoseServer:
 
     def report(self) -> str:
         """Human-readable metrics: totals, then each live and recently ended session."""
-        t = self.total_latency.stats()
+        total = self.total_latency.stats()
         extra = {k: v for k, v in (("notices", self.notice_codes),
                                    ("accept errors", self.accept_errors),
                                    ("internal errors", self.internal_errors),
@@ -859,8 +861,8 @@ class PoseServer:
             f"bpg serve: uptime {time.monotonic() - self.started:.1f} s, "
             f"frames {self.total_frames}, rejects {self.total_rejects}"
             + (f" {self.reject_codes}" if self.reject_codes else ""),
-            f"  processing latency us: p50 {t.p50:.0f}  p90 {t.p90:.0f}  p99 {t.p99:.0f}  "
-            f"max {t.max:.0f}",
+            f"  processing latency us: p50 {total.p50:.0f}  p90 {total.p90:.0f}  "
+            f"p99 {total.p99:.0f}  max {total.max:.0f}",
         ]
         if extra:
             lines.append("  " + ", ".join(f"{k} {v}" for k, v in extra.items()))
@@ -868,9 +870,9 @@ class PoseServer:
         if rows:
             lines.append("  session     frames  rejects   p50us   p99us   maxus  ended")
         for s in rows:
-            ls = s.latency.stats()
-            lines.append(f"  {s.number:<10d} {s.frames:7d} {s.rejects:8d} {ls.p50:7.0f} "
-                         f"{ls.p99:7.0f} {ls.max:7.0f}  {s.ended or 'live'}")
+            latency = s.latency.stats()
+            lines.append(f"  {s.number:<10d} {s.frames:7d} {s.rejects:8d} {latency.p50:7.0f} "
+                         f"{latency.p99:7.0f} {latency.max:7.0f}  {s.ended or 'live'}")
         return "\n".join(lines)
 
     def metrics(self) -> dict[str, Any]:
@@ -885,18 +887,18 @@ def bind_listener(host: str, port: int, backlog: int = 128) -> socket.socket:
     """A listening TCP socket that no other process can share (no SO_REUSEPORT)."""
     infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
     family, _, _, _, addr = infos[0]
-    ls = socket.socket(family, socket.SOCK_STREAM)
+    listener = socket.socket(family, socket.SOCK_STREAM)
     try:
         if sys.platform == "win32":  # there SO_REUSEADDR would let another process share it
-            ls.setsockopt(socket.SOL_SOCKET, socket.SO_EXCLUSIVEADDRUSE, 1)
+            listener.setsockopt(socket.SOL_SOCKET, socket.SO_EXCLUSIVEADDRUSE, 1)
         else:  # rebind at once after a restart (TIME_WAIT); does not allow a second listener
-            ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        ls.bind(addr)
-        ls.listen(backlog)
+            listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind(addr)
+        listener.listen(backlog)
     except OSError:
-        ls.close()
+        listener.close()
         raise
-    return ls
+    return listener
 
 
 def is_loopback(host: str) -> bool:

@@ -393,11 +393,11 @@ def pack_stats_request(session_id: int = 0, seq: int = 0) -> bytes:
 
 
 def pack_stats_reply(s: StatsReply) -> bytes:
-    t, sl = s.total_latency, s.session_latency
+    total, own = s.total_latency, s.session_latency
     return _header(MsgType.STATS_REPLY, s.session_id, s.seq) + _STATS_BODY.pack(
         s.uptime_s, s.active_sessions, s.max_sessions, s.total_frames, s.total_rejects,
-        s.session_frames, s.session_rejects, t.p50, t.p90, t.p99, t.max,
-        sl.p50, sl.p90, sl.p99, sl.max, s.connections, s.convention,
+        s.session_frames, s.session_rejects, total.p50, total.p90, total.p99, total.max,
+        own.p50, own.p90, own.p99, own.max, s.connections, s.convention,
     )
 
 
@@ -508,46 +508,47 @@ def parse_header(buf: bytes | bytearray | memoryview) -> Header:
 
 def decode(frame: bytes | bytearray | memoryview) -> Message:
     """Decode one complete frame (exactly ``length`` bytes). Raises WireError."""
-    h = parse_header(frame)
-    if len(frame) != h.length:
-        raise WireError(ErrorCode.TRUNCATED if len(frame) < h.length else ErrorCode.BAD_LENGTH,
-                        f"frame has {len(frame)} bytes, header says {h.length}",
-                        seq=h.seq, msg_type=h.msg_type)
-    t, sid, seq = h.msg_type, h.session_id, h.seq
-    if t == MsgType.POSE_REQUEST:
+    header = parse_header(frame)
+    if len(frame) != header.length:
+        raise WireError(ErrorCode.TRUNCATED if len(frame) < header.length else ErrorCode.BAD_LENGTH,
+                        f"frame has {len(frame)} bytes, header says {header.length}",
+                        seq=header.seq, msg_type=header.msg_type)
+    msg_type, sid, seq = header.msg_type, header.session_id, header.seq
+    if msg_type == MsgType.POSE_REQUEST:
         ts, mask, rflags, *vals = _REQ_BODY.unpack_from(frame, HEADER_SIZE)
         poses = np.array(vals, dtype=np.float32).reshape(NUM_DEVICES, POSE_FLOATS)
         return PoseRequest(sid, seq, ts, poses, mask, rflags)
-    if t == MsgType.POSE_REPLY:
+    if msg_type == MsgType.POSE_REPLY:
         ts, flags, us = _REPLY_HEAD.unpack_from(frame, HEADER_SIZE)
-        a = np.frombuffer(frame, dtype="<f4", count=_REPLY_FLOATS,
-                          offset=HEADER_SIZE + _REPLY_HEAD.size).astype(np.float32)
-        q = a[: NUM_JOINTS * 4].reshape(NUM_JOINTS, 4)
-        j = a[NUM_JOINTS * 4: NUM_JOINTS * 7].reshape(NUM_JOINTS, 3)
-        return PoseReply(sid, seq, ts, flags, q, j, a[NUM_JOINTS * 7:].copy(), us)
-    if t == MsgType.ERROR:
+        floats = np.frombuffer(frame, dtype="<f4", count=_REPLY_FLOATS,
+                               offset=HEADER_SIZE + _REPLY_HEAD.size).astype(np.float32)
+        local_quat = floats[: NUM_JOINTS * 4].reshape(NUM_JOINTS, 4)
+        joints = floats[NUM_JOINTS * 4: NUM_JOINTS * 7].reshape(NUM_JOINTS, 3)
+        root = floats[NUM_JOINTS * 7:].copy()
+        return PoseReply(sid, seq, ts, flags, local_quat, joints, root, us)
+    if msg_type == MsgType.ERROR:
         code, mtype, raw = _ERROR_BODY.unpack_from(frame, HEADER_SIZE)
-        return ErrorReply(sid, seq, code, _decode_reason(raw), mtype, h.version)
-    if t == MsgType.STATS_REQUEST:
+        return ErrorReply(sid, seq, code, _decode_reason(raw), mtype, header.version)
+    if msg_type == MsgType.STATS_REQUEST:
         return StatsRequest(sid, seq)
-    if t == MsgType.STATS_REPLY:
-        v = _STATS_BODY.unpack_from(frame, HEADER_SIZE)
-        return StatsReply(sid, seq, v[0], v[1], v[2], v[3], v[4], v[5], v[6],
-                          LatencyStats(*v[7:11]), LatencyStats(*v[11:15]), v[15], v[16])
-    if t == MsgType.HELLO:
+    if msg_type == MsgType.STATS_REPLY:
+        fields = _STATS_BODY.unpack_from(frame, HEADER_SIZE)
+        return StatsReply(sid, seq, *fields[:7], LatencyStats(*fields[7:11]),
+                          LatencyStats(*fields[11:15]), *fields[15:17])
+    if msg_type == MsgType.HELLO:
         flags, _, token = _HELLO_BODY.unpack_from(frame, HEADER_SIZE)
         return Hello(sid, seq, token, flags)
-    if t == MsgType.CHALLENGE:
+    if msg_type == MsgType.CHALLENGE:
         return Challenge(sid, seq, _CHALLENGE_BODY.unpack_from(frame, HEADER_SIZE)[0])
-    if t == MsgType.AUTH:
+    if msg_type == MsgType.AUTH:
         return Auth(sid, seq, _AUTH_BODY.unpack_from(frame, HEADER_SIZE)[0])
-    if t == MsgType.WELCOME:
+    if msg_type == MsgType.WELCOME:
         token, flags, conv, idle, ft = _WELCOME_BODY.unpack_from(frame, HEADER_SIZE)
         return Welcome(sid, seq, token, flags, conv, idle, ft)
-    if t == MsgType.BODY:
+    if msg_type == MsgType.BODY:
         height, span = _BODY_BODY.unpack_from(frame, HEADER_SIZE)
         return BodyRequest(sid, seq, height, span)
-    if t == MsgType.BODY_REPLY:
+    if msg_type == MsgType.BODY_REPLY:
         height, span, *off = _BODY_REPLY_BODY.unpack_from(frame, HEADER_SIZE)
         return BodyReply(sid, seq, height, span,
                          np.array(off, dtype=np.float32).reshape(NUM_JOINTS, 3))
