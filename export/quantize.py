@@ -59,17 +59,17 @@ class WindowCalibrationReader(CalibrationDataReader):
             w = pg.poses_from_feature_windows(w)
         self.windows = np.ascontiguousarray(w, dtype=np.float32)
         self.rest = np.asarray(rest_offsets, dtype=np.float32)
-        self._i = 0
+        self._next = 0
 
     def get_next(self) -> dict[str, np.ndarray] | None:
-        if self._i >= len(self.windows):
+        if self._next >= len(self.windows):
             return None
-        x = self.windows[self._i : self._i + 1]
-        self._i += 1
+        x = self.windows[self._next : self._next + 1]
+        self._next += 1
         return {pg.INPUT_POSES: x, pg.INPUT_REST: self.rest}
 
     def rewind(self) -> None:
-        self._i = 0
+        self._next = 0
 
 
 def _finish(fp32_path: Path, tmp_out: Path, out_path: Path) -> Path:

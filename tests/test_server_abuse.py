@@ -176,7 +176,7 @@ def test_running_quantiles_match_exact_percentiles():
     assert h.stats().max == x.max()
     h2 = LatencyHistogram.from_dict(h.to_dict())
     h2.merge(h)
-    assert h2.n == 2 * len(x) and h2.quantiles((0.5,)) == h.quantiles((0.5,))
+    assert h2.count == 2 * len(x) and h2.quantiles((0.5,)) == h.quantiles((0.5,))
 
 
 def test_attack10_no_session_is_reachable_without_its_token():
