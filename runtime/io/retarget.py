@@ -85,7 +85,7 @@ BONE_CHAIN: dict[str, tuple[str, ...]] = {
     **{f"{s}_knee": (f"{s}_ankle",) for s in ("left", "right")},
     **{f"{s}_ankle": (f"{s}_foot",) for s in ("left", "right")},
 }
-_J = {n: i for i, n in enumerate(JOINT_NAMES)}
+_JOINT_INDEX = {n: i for i, n in enumerate(JOINT_NAMES)}
 _AXES = {"+X": (1, 0, 0), "-X": (-1, 0, 0), "+Y": (0, 1, 0), "-Y": (0, -1, 0),
          "+Z": (0, 0, 1), "-Z": (0, 0, -1)}
 
@@ -163,18 +163,18 @@ class RigMap:
             raise bad("'joints' (SMPL joint -> BVH joint name) is required")
         joints = {}
         for k, v in raw.items():
-            if k not in _J:
+            if k not in _JOINT_INDEX:
                 raise bad(f"'joints': {k!r} is not a SMPL-22 joint ({', '.join(JOINT_NAMES)})")
             if v is not None:
                 joints[k] = names(v, f"joints.{k}")
         synth = {}
         for k, v in (d.get("synthesize") or {}).items():
-            if k not in _J or not isinstance(v, dict):
+            if k not in _JOINT_INDEX or not isinstance(v, dict):
                 raise bad(f"'synthesize': {k!r} must be a SMPL joint with an object")
             try:
                 seg = v["between"]
                 rigid = v["rigid_on"]
-                if rigid not in _J or not (isinstance(seg, list) and len(seg) == 2):
+                if rigid not in _JOINT_INDEX or not (isinstance(seg, list) and len(seg) == 2):
                     raise TypeError
                 at = float(v.get("at", 0.5))
             except (KeyError, TypeError, ValueError):
@@ -185,7 +185,7 @@ class RigMap:
         if missing:
             raise bad(f"SMPL joints neither mapped nor synthesized: {missing}")
         aim = {k: names(v, f"aim.{k}") for k, v in (d.get("aim") or {}).items()}
-        if any(k not in _J for k in aim):
+        if any(k not in _JOINT_INDEX for k in aim):
             raise bad("'aim' keys must be SMPL joints")
         corr = d.get("corrections", "zero-pose")
         if corr not in ("zero-pose", "bandai"):
@@ -280,7 +280,7 @@ def _bind(rig: RigMap, bvh: BVH) -> _Plan:
             idx.append(-1)
     synth = {}
     for name, s in rig.synthesize.items():
-        j = _J[name]
+        j = _JOINT_INDEX[name]
         if idx[j] >= 0:
             continue  # the rig has it after all (a candidate name matched)
         a = find((s.a,))
@@ -288,10 +288,10 @@ def _bind(rig: RigMap, bvh: BVH) -> _Plan:
         if a is None or (s.b is not None and b is None):
             missing.append(s.a if a is None else str(s.b))
             continue
-        if idx[_J[s.rigid_on]] < 0:
+        if idx[_JOINT_INDEX[s.rigid_on]] < 0:
             raise RigError(f"{rig.path}: synthesize.{name}.rigid_on {s.rigid_on!r} must be "
                            "a mapped joint")
-        synth[j] = (_J[s.rigid_on], a, b, s.at)
+        synth[j] = (_JOINT_INDEX[s.rigid_on], a, b, s.at)
     if missing:
         raise RigError(f"{bvh.path}: not a {rig.name} rig (no joint "
                        + ", ".join(repr(m) for m in missing) + ")")
@@ -299,7 +299,7 @@ def _bind(rig: RigMap, bvh: BVH) -> _Plan:
     for name, cands in rig.aim.items():
         found = [i for i in (find((c,)) for c in cands) if i is not None]
         if found:
-            aim[_J[name]] = found
+            aim[_JOINT_INDEX[name]] = found
     used = set(idx) | {v for s in synth.values() for v in s[1:3] if v is not None}
     used |= {i for v in aim.values() for i in v}
     dropped = [n for i, n in enumerate(bvh.names) if i not in used
@@ -356,8 +356,8 @@ def _rig_frame(plan: _Plan, bvh: BVH, z: np.ndarray) -> np.ndarray:
             raise RigError(f"{plan.rig.path}: axes up and forward must differ")
         return np.stack([np.cross(up, fwd), up, fwd])
     i = plan.idx
-    up = z[i[_J["head"]]] - z[i[_J["pelvis"]]]
-    left = z[i[_J["left_hip"]]] - z[i[_J["right_hip"]]]
+    up = z[i[_JOINT_INDEX["head"]]] - z[i[_JOINT_INDEX["pelvis"]]]
+    left = z[i[_JOINT_INDEX["left_hip"]]] - z[i[_JOINT_INDEX["right_hip"]]]
     if np.linalg.norm(up) < 1e-9 or np.linalg.norm(left) < 1e-9:
         raise RigError(f"{bvh.path}: zero pose has the head on the pelvis or the hips on "
                        "one point; give the rig map \"axes\"")
@@ -384,7 +384,7 @@ def body_size(plan: _Plan, z: np.ndarray) -> float:
     i = plan.idx
 
     def d(a: str, b: str) -> float:
-        return float(np.linalg.norm(z[i[_J[a]]] - z[i[_J[b]]]))
+        return float(np.linalg.norm(z[i[_JOINT_INDEX[a]]] - z[i[_JOINT_INDEX[b]]]))
 
     leg = 0.5 * sum(d(f"{s}_hip", f"{s}_knee") + d(f"{s}_knee", f"{s}_ankle")
                     for s in ("left", "right"))
@@ -488,7 +488,7 @@ def retarget_bvh(bvh: BVH, rig: str | os.PathLike | RigMap = "auto",
     for j, jn in enumerate(JOINT_NAMES):
         if plan.idx[j] < 0:
             continue
-        targets = [zp[_J[c]] for c in BONE_CHAIN.get(jn, ())]
+        targets = [zp[_JOINT_INDEX[c]] for c in BONE_CHAIN.get(jn, ())]
         targets += [r0 @ z[a] * u for a in plan.aim.get(j, [])]
         v = next((t - zp[j] for t in targets if np.linalg.norm(t - zp[j]) > tiny), None)
         if v is None:
@@ -645,9 +645,9 @@ def tpose_check(bvh: BVH, info: RetargetInfo) -> TPoseCheck:
     worst, wname = 0.0, ""
     for j in tinfo.mapped_joints:
         for c in BONE_CHAIN.get(JOINT_NAMES[j], ()):
-            if tinfo.bvh_index[_J[c]] < 0:
+            if tinfo.bvh_index[_JOINT_INDEX[c]] < 0:
                 continue
-            v = ref[_J[c]] - ref[j]
+            v = ref[_JOINT_INDEX[c]] - ref[j]
             if np.linalg.norm(v) < 1e-3 * tinfo.size_m:
                 continue
             tgt = np.asarray(TPOSE_DIRECTION[JOINT_NAMES[j]], float)
