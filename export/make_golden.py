@@ -28,12 +28,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from bpg.runtime import default_model_path
 from bpg.runtime.io.atomic import atomic_write_bytes, atomic_write_text
 
 from .parity import DEFAULT_CACHE, cache_available, random_pose_windows, real_pose_windows
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-SHIPPED_MODEL = REPO_ROOT / "runtime" / "assets" / "bpg_edge.onnx"
 GOLDEN_DIR = REPO_ROOT / "tests" / "golden"
 RANDOM_MODEL_NAME = "random_model.onnx"
 #: Tolerance a model file must reproduce its golden outputs to.
@@ -130,7 +130,8 @@ def export_random_model(path: Path) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--model", default=str(SHIPPED_MODEL), help="ONNX model (default: shipped)")
+    p.add_argument("--model", default=str(default_model_path()),
+                   help="ONNX model (default: shipped)")
     p.add_argument("--random", action="store_true", help="use a random-weight stand-in model")
     p.add_argument("--out", default=str(GOLDEN_DIR), help="golden directory")
     p.add_argument("--n", type=int, default=8, help="number of windows (default 8)")

@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ort = pytest.importorskip("onnxruntime")
+pytest.importorskip("onnxruntime")
+from bpg.export.parity import ort_session  # noqa: E402
 
 GOLDEN = Path(__file__).resolve().parent / "golden"
 REPO = GOLDEN.parent.parent
@@ -38,9 +39,7 @@ def _manifest() -> tuple[dict, Path]:
 def test_golden_outputs_reproduced():
     man, model = _manifest()
     inputs = {k: np.load(GOLDEN / f) for k, f in man["inputs"].items()}
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 1
-    sess = ort.InferenceSession(str(model), so, providers=["CPUExecutionProvider"])
+    sess = ort_session(model)
     names = list(man["outputs"])
     for i in range(man["num_windows"]):
         feeds = {k: (v[i:i + 1] if k == "poses" else v) for k, v in inputs.items()}

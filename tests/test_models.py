@@ -270,7 +270,9 @@ def test_checkpoint_round_trip(tmp_path) -> None:
 @pytest.mark.parametrize("name", FAST_NAMES)
 def test_onnx_export_static_and_matches(name: str, tmp_path) -> None:
     onnx = pytest.importorskip("onnx")
-    ort = pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnxruntime")
+    from bpg.export.parity import ort_session
+
     model = TupleOutputs(build_model(name)).eval()
     x = _x(1)
     path = tmp_path / "m.onnx"
@@ -290,9 +292,7 @@ def test_onnx_export_static_and_matches(name: str, tmp_path) -> None:
     for v in values:
         dims = v.type.tensor_type.shape.dim
         assert all(d.HasField("dim_value") for d in dims), v.name
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 1
-    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    sess = ort_session(path)
     got = sess.run(None, {"x": x.numpy()})
     with torch.no_grad():
         ref = model(x)
