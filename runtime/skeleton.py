@@ -24,11 +24,9 @@ PARENTS: tuple[int, ...] = (
 
 #: Tracked joints, in the order the features and the runtime use: head, left, right controller.
 SENSOR_JOINTS: tuple[int, ...] = (15, 20, 21)
-#: The trio's names in a model file (``bpg.sensors``, the ``bpg.feature_layout`` columns) ...
+#: The trio's names in a model file (``bpg.sensors``, the ``bpg.feature_layout`` columns);
+#: the devices that track them are ``device_input.DEVICE_NAMES`` (``step()``'s arguments).
 SENSOR_NAMES: tuple[str, ...] = ("head", "left_hand", "right_hand")
-#: ... and as the device arguments of ``PoseEstimator.step`` and the keys of a device-pose
-#: ``.npz`` (``bpg run``, ``bpg client``); both fixed by formats already in use.
-DEVICE_NAMES: tuple[str, ...] = ("head", "left", "right")
 #: Position of the headset in that trio (device arguments, features, ``valid`` masks) ...
 HEAD_SENSOR = 0
 #: ... and the SMPL joint it tracks (15, ``head``): the joint head pinning anchors.

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..device_input import DEVICE_NAMES
 from ..rotations import matrix_to_quat
-from ..skeleton import DEVICE_NAMES
 from . import wire
 from .wire import ErrorCode
 

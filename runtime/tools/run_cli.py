@@ -26,10 +26,11 @@ from pathlib import Path
 import numpy as np
 
 from .. import default_model_path
+from ..device_input import DEVICE_NAMES
 from ..io.atomic import atomic_write_bytes
 from ..io.motion import FORMAT, Motion, MotionFormatError, load_npz
 from ..rotations import matrix_to_quat
-from ..skeleton import DEVICE_NAMES, JOINT_NAMES, SENSOR_JOINTS
+from ..skeleton import JOINT_NAMES, SENSOR_JOINTS
 
 DEFAULT_MODEL = default_model_path()
 INPUT_SUFFIXES = (".bvh", ".bvh.gz", ".npz")
