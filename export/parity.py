@@ -158,38 +158,19 @@ def real_pose_windows(
     window: int = DEFAULT_WINDOW,
     seed: int = 0,
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """The device windows (N, window + 2, 3, 7) of ``n`` fixed windows of a split, and the
-    dataset batch of the same frames (:func:`real_windows`)."""
-    ds, idx = _fixed_windows(n, split, cache_dir, window, seed)
+    """The device windows (N, window + 2, 3, 7) of ``n`` fixed windows of a split of the motion
+    cache, and ``models.dataset``'s batch of the same frames (``x`` (N, window, 54),
+    ``rot6d``, ``pos`` root-relative, ``offsets``, ``head_pos``). Raises FileNotFoundError if
+    the cache or split is absent."""
+    from bpg.models.dataset import WindowDataset, fixed_subsample, load_sequences
+
+    ds = WindowDataset(load_sequences(cache_dir, split=split), window=window)
+    idx = fixed_subsample(len(ds), n, seed=seed)
     starts = ds.starts[ds.seq_of_frame[idx]]
     slots = window_slots(idx, starts, window)
     quat = matrix_to_quat(ds.sensor_rot.astype(np.float64))
     poses = np.concatenate([ds.sensor_pos.astype(np.float64), quat], -1)[slots]
     return poses.astype(np.float32), ds.batch(idx)
-
-
-def real_windows(
-    n: int,
-    split: str = "test",
-    cache_dir: str | os.PathLike = DEFAULT_CACHE,
-    window: int = DEFAULT_WINDOW,
-    seed: int = 0,
-) -> dict[str, np.ndarray]:
-    """``n`` fixed windows of a split from the motion cache (``models.dataset``'s batches).
-
-    Returns the dataset batch (``x`` (N, window, 54), ``rot6d``, ``pos`` root-relative,
-    ``offsets``, ``head_pos``). Raises FileNotFoundError if the cache or split is absent.
-    """
-    ds, idx = _fixed_windows(n, split, cache_dir, window, seed)
-    return ds.batch(idx)
-
-
-def _fixed_windows(n: int, split: str, cache_dir: str | os.PathLike, window: int, seed: int):
-    """(WindowDataset of a cached split, the indices of its ``n`` fixed windows)."""
-    from bpg.models.dataset import WindowDataset, fixed_subsample, load_sequences
-
-    ds = WindowDataset(load_sequences(cache_dir, split=split), window=window)
-    return ds, fixed_subsample(len(ds), n, seed=seed)
 
 
 def cache_available(cache_dir: str | os.PathLike = DEFAULT_CACHE) -> bool:

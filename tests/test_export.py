@@ -31,7 +31,6 @@ from bpg.export.parity import (  # noqa: E402
     random_pose_windows,
     random_windows,
     real_pose_windows,
-    real_windows,
     torch_rot6d,
     torch_vs_onnx,
 )
@@ -63,7 +62,7 @@ def _real_test_windows(n: int) -> np.ndarray:
     if not cache_available(CACHE):
         pytest.skip(f"no motion cache at {CACHE / 'bandai'} (run `bpg data prepare`)")
     try:
-        return real_windows(n, "test", CACHE)["x"]
+        return real_pose_windows(n, "test", CACHE)[1]["x"]
     except (FileNotFoundError, ImportError) as e:
         pytest.skip(f"test split unavailable: {e}")
 
