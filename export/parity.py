@@ -23,6 +23,7 @@ from bpg.runtime.posegraph import (
     window_slots,
 )
 from bpg.runtime.rotations import axis_angle_to_quat, matrix_to_quat, sixd_to_matrix
+from bpg.runtime.skeleton import HEAD_SENSOR
 from bpg.runtime.tools.metrics import head_pinned
 
 #: Acceptance thresholds of an fp32 export.
@@ -188,7 +189,7 @@ def onegraph_parity(model, onnx_path, poses: np.ndarray, windows: np.ndarray) ->
         dict(sess.get_modelmeta().custom_metadata_map)).rest_offsets, dtype=np.float64)
     got = ort_outputs(sess, poses, rest)
     training_rot6d = torch_rot6d(model, windows).astype(np.float64)
-    head = poses[:, -1, 0, :3].astype(np.float64)
+    head = poses[:, -1, HEAD_SENSOR, :3].astype(np.float64)
 
     def body(d6):
         return head_pinned(sixd_to_matrix(d6), rest, head)[0]

@@ -34,14 +34,13 @@ import numpy as np
 
 from ..metadata import BANDAI_ATTRIBUTION
 from ..rotations import heading_angle, matrix_to_quat, quat_to_matrix, yaw_matrix
-from ..skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
+from ..skeleton import HEAD_JOINT, JOINT_NAMES, NUM_JOINTS, PARENTS
 from .bvh import BVH, BVHError, read_bvh
 from .motion import Motion
 
 CM_TO_M = 0.01
 SPINE3 = JOINT_NAMES.index("spine3")
 _SPINE2 = JOINT_NAMES.index("spine2")
-_HEAD = JOINT_NAMES.index("head")
 
 #: SMPL joint -> Bandai joint (None: spine3, synthesised from Chest).
 SMPL_TO_BANDAI: dict[str, str | None] = {
@@ -208,7 +207,7 @@ def derive_corrections(bvh: BVH, frame: int = 0, head_twist_deg: float = 0.0) ->
         target = np.asarray(_BONE[name][0], dtype=np.float64)
         c[j] = swing_rotation(w @ d[j], target) @ w
     c[SPINE3] = c[_SPINE2]
-    c[_HEAD] = yaw_matrix(np.deg2rad(head_twist_deg)) @ c[_HEAD]
+    c[HEAD_JOINT] = yaw_matrix(np.deg2rad(head_twist_deg)) @ c[HEAD_JOINT]
     return c
 
 
@@ -224,7 +223,7 @@ def walk_head_offset(files: list[str | os.PathLike], corr: np.ndarray) -> float:
         m = retarget(read_bvh(f), corr)
         g, p = m.global_pose()
         d = p[-1, 0] - p[0, 0]
-        rel = heading_angle(g[:, _HEAD]) - np.arctan2(d[0], d[2])
+        rel = heading_angle(g[:, HEAD_JOINT]) - np.arctan2(d[0], d[2])
         offs.append(np.angle(np.exp(1j * rel).mean()))
     if not offs:
         raise ValueError("walk_head_offset: no files")

@@ -26,7 +26,7 @@ import numpy as np
 
 from ..io.atomic import atomic_write_text
 from ..kinematics import forward_kinematics
-from ..skeleton import HEAD_JOINT
+from ..skeleton import HEAD_JOINT, HEAD_SENSOR
 from . import wire
 from .wire import ErrorCode, MsgType, NoticeCode
 
@@ -58,7 +58,7 @@ def sample_reply_arrays() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     quat = np.zeros((wire.NUM_JOINTS, 4))
     quat[:, 0] = 1.0
     _, fk = forward_kinematics(np.tile(np.eye(3), (wire.NUM_JOINTS, 1, 1)), SAMPLE_REST_OFFSETS)
-    head = sample_poses()[0, :3].astype(np.float64)
+    head = sample_poses()[HEAD_SENSOR, :3].astype(np.float64)
     root = head - fk[HEAD_JOINT]
     return quat, fk + root, root
 
