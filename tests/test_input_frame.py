@@ -27,6 +27,16 @@ def _raw_window(rng: np.random.Generator, w: int = 40):
     return rot[1:], pos[1:], rot[:-1], pos[:-1]
 
 
+def _window_and_turned(rng: np.random.Generator, yaw: float = 0.7):
+    """Network inputs of a random window and of the same motion turned by ``yaw`` about +Y,
+    and that turn's matrix."""
+    rot, pos, prot, ppos = _raw_window(rng)
+    y = yaw_matrix(yaw)
+    a = canonicalize_window(frame_features(rot, pos, prot, ppos))
+    b = canonicalize_window(frame_features(y @ rot, pos @ y.T, y @ prot, ppos @ y.T))
+    return a, b, y
+
+
 def test_heading_frame_equals_numpy_on_turned_sensors() -> None:
     """to_heading(features) == features of the sensors turned by -heading(head, last frame),
     computed with the numpy contract only (frame_features, heading_angle, yaw_matrix)."""
@@ -55,10 +65,7 @@ def test_heading_models_are_exactly_yaw_equivariant(name: str, extra: dict) -> N
     positions) by the same yaw and leaves every other joint's local rotation unchanged."""
     rng = np.random.default_rng(1)
     model = build_model(name, canonical_heading=True, standardize=True, **extra).eval()
-    rot, pos, prot, ppos = _raw_window(rng)
-    y = yaw_matrix(0.7)
-    a = canonicalize_window(frame_features(rot, pos, prot, ppos))
-    b = canonicalize_window(frame_features(y @ rot, pos @ y.T, y @ prot, ppos @ y.T))
+    a, b, y = _window_and_turned(rng)
     with torch.no_grad():
         oa = model(torch.from_numpy(a[None]).float())
         ob = model(torch.from_numpy(b[None]).float())
@@ -75,10 +82,7 @@ def test_without_heading_the_model_is_not_equivariant() -> None:
     """The check above can fail: a model without the heading frame sees the turn."""
     rng = np.random.default_rng(2)
     model = build_model("edge").eval()
-    rot, pos, prot, ppos = _raw_window(rng)
-    y = yaw_matrix(0.7)
-    a = canonicalize_window(frame_features(rot, pos, prot, ppos))
-    b = canonicalize_window(frame_features(y @ rot, pos @ y.T, y @ prot, ppos @ y.T))
+    a, b, _ = _window_and_turned(rng)
     with torch.no_grad():
         ra = model(torch.from_numpy(a[None]).float())["rot6d"][0].numpy()
         rb = model(torch.from_numpy(b[None]).float())["rot6d"][0].numpy()
