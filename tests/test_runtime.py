@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import onnx
 import onnxruntime as ort
@@ -96,21 +98,24 @@ def test_load_errors(tmp_path, model_path):
     assert issubclass(ModelLoadError, ValueError)
 
 
-def test_load_metadata_mismatch(tmp_path):
+def _tiny_model_with_props(path: Path, props: dict[str, str]) -> Path:
+    """The tiny model (window WIN) saved at ``path`` with ``props`` as its metadata."""
     m = tiny_model(WIN, FPS)
-    props = tiny_metadata(WIN, FPS).to_props()
-    props["bpg.parents"] = "[" + ", ".join(["0"] * 22) + "]"
     m.ClearField("metadata_props")
     onnx.helper.set_model_props(m, props)
-    onnx.save(m, str(tmp_path / "skel.onnx"))
+    onnx.save(m, str(path))
+    return path
+
+
+def test_load_metadata_mismatch(tmp_path):
+    props = tiny_metadata(WIN, FPS).to_props()
+    props["bpg.parents"] = "[" + ", ".join(["0"] * 22) + "]"
     with pytest.raises(ModelLoadError, match="skeleton"):
-        PoseEstimator(tmp_path / "skel.onnx")
-    m = tiny_model(WIN, FPS)  # metadata says window 12, graph takes 8
-    m.ClearField("metadata_props")
-    onnx.helper.set_model_props(m, tiny_metadata(12, FPS).to_props())
-    onnx.save(m, str(tmp_path / "win.onnx"))
+        PoseEstimator(_tiny_model_with_props(tmp_path / "skel.onnx", props))
+    # metadata says window 12, graph takes 8
+    win = _tiny_model_with_props(tmp_path / "win.onnx", tiny_metadata(12, FPS).to_props())
     with pytest.raises(ModelLoadError, match="shape"):
-        PoseEstimator(tmp_path / "win.onnx")
+        PoseEstimator(win)
 
 
 # ----------------------------------------------------------------------------- streaming
@@ -526,11 +531,7 @@ def test_io_binding_and_plain_run_agree(model_path):
 
 
 def test_schema1_model_is_refused_with_a_clear_error(tmp_path):
-    m = tiny_model(WIN, FPS)
     props = tiny_metadata(WIN, FPS).to_props()
     props["bpg.schema_version"] = "1"
-    m.ClearField("metadata_props")
-    onnx.helper.set_model_props(m, props)
-    onnx.save(m, str(tmp_path / "old.onnx"))
     with pytest.raises(ModelLoadError, match="schema-1 format.*re-export"):
-        PoseEstimator(tmp_path / "old.onnx")
+        PoseEstimator(_tiny_model_with_props(tmp_path / "old.onnx", props))
