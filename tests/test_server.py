@@ -351,6 +351,12 @@ def _recording(n: int = 90) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return t, poses, valid
 
 
+def _write_recording(path: Path, t: np.ndarray, poses: np.ndarray, **extra) -> Path:
+    """A device-pose .npz as `bpg run` and `bpg client` read it (``extra``: valid, ...)."""
+    np.savez(path, timestamps=t, head=poses[:, 0], left=poses[:, 1], right=poses[:, 2], **extra)
+    return path
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_cli_server_end_to_end_and_signal_shutdown(tiny_model, sig):
     from bpg.runtime.estimator import PoseEstimator
@@ -397,9 +403,7 @@ def test_cli_refuses_bad_model_and_nonloopback_without_secret(tmp_path, tiny_mod
 
 def test_client_output_equals_bpg_run(tmp_path, tiny_model):
     t, poses, valid = _recording(120)
-    rec = tmp_path / "rec.npz"
-    np.savez(rec, timestamps=t, head=poses[:, 0], left=poses[:, 1], right=poses[:, 2],
-             valid=valid)
+    rec = _write_recording(tmp_path / "rec.npz", t, poses, valid=valid)
     cli = [sys.executable, "-m", "bpg.runtime.tools.cli"]
     r = subprocess.run([*cli, "run", "--input", str(rec), "--model", str(tiny_model), "--out",
                         str(tmp_path / "run.npz")], capture_output=True, text=True, timeout=120)
@@ -410,8 +414,7 @@ def test_client_output_equals_bpg_run(tmp_path, tiny_model):
                            capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr
         assert "round trip ms" in r.stdout and "frames 120" in r.stdout
-        np.savez(tmp_path / "xr.npz", timestamps=t, head=poses[:, 0], left=poses[:, 1],
-                 right=poses[:, 2], convention="openxr")
+        _write_recording(tmp_path / "xr.npz", t, poses, convention="openxr")
         r2 = subprocess.run([*cli, "client", "--input", str(tmp_path / "xr.npz"), "--port",
                              str(port), "--out", str(tmp_path / "xr_out.npz")],
                             capture_output=True, text=True, timeout=120)
@@ -660,9 +663,7 @@ def test_cli_body_fit_default_and_per_client(tmp_path, tiny_model):
     from bpg.runtime.estimator import PoseEstimator
 
     t, poses, valid = _recording(60)
-    rec = tmp_path / "rec.npz"
-    np.savez(rec, timestamps=t, head=poses[:, 0], left=poses[:, 1], right=poses[:, 2],
-             valid=valid)
+    rec = _write_recording(tmp_path / "rec.npz", t, poses, valid=valid)
     cli = [sys.executable, "-m", "bpg.runtime.tools.cli", "client", "--input", str(rec), "--rate",
            "0"]
     with cli_server(tiny_model, "--height", "1.8") as (_, port):
