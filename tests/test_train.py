@@ -140,6 +140,16 @@ def test_train_writes_log_checkpoints_and_summary(cache, tmp_path):
     assert not list(out.glob(".*.tmp"))
 
 
+def _assert_same_run(got: dict, ref: dict, step: int, *, atol: float, val_atol: float) -> None:
+    """A resumed run's checkpoint is the uninterrupted run's: step, weights, sampler state and
+    best validation MPJPE."""
+    assert got["step"] == ref["step"] == step
+    for k, v in ref["model_state"].items():
+        torch.testing.assert_close(got["model_state"][k], v, rtol=0, atol=atol)
+    assert got["sampler"] == ref["sampler"]
+    assert got["best_val_mpjpe"] == pytest.approx(ref["best_val_mpjpe"], abs=val_atol)
+
+
 def test_resume_after_kill_is_exact(cache, tmp_path):
     cache_dir, lists = cache
     full = tmp_path / "full"
@@ -152,12 +162,7 @@ def test_resume_after_kill_is_exact(cache, tmp_path):
                    tiny_loss) == {"stopped_at": 6}
     assert C.load_checkpoint_dict(cut / "last.pt")["step"] == 4
     T.train(_opts(cache_dir, lists, cut, resume=True), tiny_factory, tiny_loss)
-    got = C.load_checkpoint_dict(cut / "last.pt")
-    assert got["step"] == ref["step"] == 12
-    for k, v in ref["model_state"].items():
-        torch.testing.assert_close(got["model_state"][k], v, rtol=0, atol=1e-6)
-    assert got["sampler"] == ref["sampler"]
-    assert got["best_val_mpjpe"] == pytest.approx(ref["best_val_mpjpe"], abs=1e-6)
+    _assert_same_run(C.load_checkpoint_dict(cut / "last.pt"), ref, 12, atol=1e-6, val_atol=1e-6)
     # the log has no duplicated steps after the resume
     steps = [int(r.split(",")[0]) for r in (cut / "log.csv").read_text().splitlines()[1:]]
     ref_steps = [int(r.split(",")[0]) for r in (full / "log.csv").read_text().splitlines()[1:]]
@@ -465,13 +470,9 @@ def test_checkpoint_from_before_the_split_resumes_exactly(tmp_path, monkeypatch)
     old = C.load_checkpoint_dict("run/last.pt")
     assert old["step"] == 4 and old["format_version"] == C.CHECKPOINT_VERSION
     T.train(T.TrainOptions(**OPTIONS, resume=True), tiny_factory, tiny_loss)
-    got = C.load_checkpoint_dict("run/last.pt")
     ref = torch.load(GOLDEN_V1 / "final_step12.pt", weights_only=True)
-    assert got["step"] == ref["step"] == 12
-    for k, v in ref["model_state"].items():
-        torch.testing.assert_close(got["model_state"][k], v, rtol=0, atol=1e-5)
-    assert got["sampler"] == ref["sampler"]
-    assert got["best_val_mpjpe"] == pytest.approx(ref["best_val_mpjpe"], abs=1e-4)
+    got = C.load_checkpoint_dict("run/last.pt")
+    _assert_same_run(got, ref, 12, atol=1e-5, val_atol=1e-4)
     steps = [int(r.split(",")[0]) for r in Path("run/log.csv").read_text().splitlines()[1:]]
     assert steps == [s for s in ref["log_steps"] if s > 4]
     assert set(got) == set(old) and set(got["options"]) == set(old["options"])
