@@ -45,13 +45,12 @@ class ParityResult:
 
 
 def ort_session(onnx_path: str | os.PathLike, threads: int = 1):
-    """A CPU onnxruntime session with ``threads`` intra-op threads (full optimisation)."""
+    """A CPU onnxruntime session with the runtime's options (``threads`` intra-op threads)."""
     import onnxruntime as ort
+    from bpg.runtime.inference import session_options
 
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    return ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(str(onnx_path), session_options(threads),
+                                providers=["CPUExecutionProvider"])
 
 
 def as_pose_windows(windows: np.ndarray) -> np.ndarray:
