@@ -8,7 +8,7 @@ float64, so it measures what a user would see, not just raw output differences.
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +23,8 @@ from bpg.runtime.posegraph import (
     window_slots,
 )
 from bpg.runtime.rotations import axis_angle_to_quat, matrix_to_quat, sixd_to_matrix
+from bpg.runtime.skeleton import HEAD_SENSOR
+from bpg.runtime.tools.metrics import head_pinned
 
 #: Acceptance thresholds of an fp32 export.
 TOL_6D = 1e-4
@@ -41,18 +43,14 @@ class ParityResult:
     def ok(self, tol_6d: float = TOL_6D, tol_fk_mm: float = TOL_FK_MM) -> bool:
         return self.max_abs_6d <= tol_6d and self.max_fk_mm <= tol_fk_mm
 
-    def as_dict(self) -> dict:
-        return asdict(self)
-
 
 def ort_session(onnx_path: str | os.PathLike, threads: int = 1):
-    """A CPU onnxruntime session with ``threads`` intra-op threads (full optimisation)."""
+    """A CPU onnxruntime session with the runtime's options (``threads`` intra-op threads)."""
     import onnxruntime as ort
+    from bpg.runtime.inference import session_options
 
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    return ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(str(onnx_path), session_options(threads),
+                                providers=["CPUExecutionProvider"])
 
 
 def as_pose_windows(windows: np.ndarray) -> np.ndarray:
@@ -107,15 +105,15 @@ def compare_rot6d(a: np.ndarray, b: np.ndarray, rest_offsets: np.ndarray) -> Par
     b = np.asarray(b, dtype=np.float64)
     if a.shape != b.shape or a.ndim != 3 or a.shape[1:] != (22, 6):
         raise ValueError(f"expected two (N, 22, 6) arrays, got {a.shape} and {b.shape}")
-    d6 = np.abs(a - b)
-    dmm = np.linalg.norm(fk_positions(a, rest_offsets) - fk_positions(b, rest_offsets), axis=-1)
-    dmm *= 1000.0
+    diff_6d = np.abs(a - b)
+    diff_mm = np.linalg.norm(fk_positions(a, rest_offsets) - fk_positions(b, rest_offsets), axis=-1)
+    diff_mm *= 1000.0
     return ParityResult(
         n=int(a.shape[0]),
-        max_abs_6d=float(d6.max()),
-        mean_abs_6d=float(d6.mean()),
-        max_fk_mm=float(dmm.max()),
-        mean_fk_mm=float(dmm.mean()),
+        max_abs_6d=float(diff_6d.max()),
+        mean_abs_6d=float(diff_6d.mean()),
+        max_fk_mm=float(diff_mm.max()),
+        mean_fk_mm=float(diff_mm.mean()),
     )
 
 
@@ -134,9 +132,9 @@ def random_pose_windows(n: int, window: int = DEFAULT_WINDOW, seed: int = 0) -> 
     t = window + 1
     out = np.empty((n, window + 2, 3, 7), dtype=np.float32)
     for i in range(n):
-        aa0 = rng.normal(0, 1.0, (1, 3, 3))
-        aa = aa0 + np.cumsum(rng.normal(0, 0.03, (t, 3, 3)), axis=0)
-        quat = axis_angle_to_quat(aa)
+        start_axis_angle = rng.normal(0, 1.0, (1, 3, 3))
+        axis_angle = start_axis_angle + np.cumsum(rng.normal(0, 0.03, (t, 3, 3)), axis=0)
+        quat = axis_angle_to_quat(axis_angle)
         base = np.array([[0.0, 1.6, 0.0], [0.25, 1.1, 0.2], [-0.25, 1.1, 0.2]])
         pos = base + rng.normal(0, 0.15, (1, 3, 3)) + np.cumsum(
             rng.normal(0, 0.01, (t, 3, 3)), axis=0
@@ -160,37 +158,19 @@ def real_pose_windows(
     window: int = DEFAULT_WINDOW,
     seed: int = 0,
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """The device windows (N, window + 2, 3, 7) of ``n`` fixed windows of a split, and the
-    dataset batch of the same frames (:func:`real_windows`)."""
+    """The device windows (N, window + 2, 3, 7) of ``n`` fixed windows of a split of the motion
+    cache, and ``models.dataset``'s batch of the same frames (``x`` (N, window, 54),
+    ``rot6d``, ``pos`` root-relative, ``offsets``, ``head_pos``). Raises FileNotFoundError if
+    the cache or split is absent."""
     from bpg.models.dataset import WindowDataset, fixed_subsample, load_sequences
 
-    seqs = load_sequences(cache_dir, split=split)
-    ds = WindowDataset(seqs, window=window)
+    ds = WindowDataset(load_sequences(cache_dir, split=split), window=window)
     idx = fixed_subsample(len(ds), n, seed=seed)
     starts = ds.starts[ds.seq_of_frame[idx]]
     slots = window_slots(idx, starts, window)
     quat = matrix_to_quat(ds.sensor_rot.astype(np.float64))
     poses = np.concatenate([ds.sensor_pos.astype(np.float64), quat], -1)[slots]
     return poses.astype(np.float32), ds.batch(idx)
-
-
-def real_windows(
-    n: int,
-    split: str = "test",
-    cache_dir: str | os.PathLike = DEFAULT_CACHE,
-    window: int = DEFAULT_WINDOW,
-    seed: int = 0,
-) -> dict[str, np.ndarray]:
-    """``n`` fixed windows of a split from the motion cache (``models.dataset``'s batches).
-
-    Returns the dataset batch (``x`` (N, window, 54), ``rot6d``, ``pos`` root-relative,
-    ``offsets``, ``head_pos``). Raises FileNotFoundError if the cache or split is absent.
-    """
-    from bpg.models.dataset import WindowDataset, fixed_subsample, load_sequences
-
-    seqs = load_sequences(cache_dir, split=split)
-    ds = WindowDataset(seqs, window=window)
-    return ds.batch(fixed_subsample(len(ds), n, seed=seed))
 
 
 def cache_available(cache_dir: str | os.PathLike = DEFAULT_CACHE) -> bool:
@@ -203,24 +183,21 @@ def onegraph_parity(model, onnx_path, poses: np.ndarray, windows: np.ndarray) ->
     path's feature windows of the same frames: max |Δ rot6d|, and the joints in mm against
     the numpy contract (Gram-Schmidt decode + FK on the file's rest skeleton + head pin) of the
     training forward's 6D; also the file's own 6D through the numpy contract."""
-    from bpg.runtime.kinematics import forward_kinematics as fk
-
     sess = ort_session(onnx_path)
     rest = np.asarray(ModelMetadata.from_props(
         dict(sess.get_modelmeta().custom_metadata_map)).rest_offsets, dtype=np.float64)
     got = ort_outputs(sess, poses, rest)
-    want6 = torch_rot6d(model, windows).astype(np.float64)
-    head = poses[:, -1, 0, :3].astype(np.float64)
+    training_rot6d = torch_rot6d(model, windows).astype(np.float64)
+    head = poses[:, -1, HEAD_SENSOR, :3].astype(np.float64)
 
     def body(d6):
-        pos = fk(sixd_to_matrix(d6), rest)[1]
-        return pos + (head - pos[:, 15])[:, None]
+        return head_pinned(sixd_to_matrix(d6), rest, head)[0]
 
-    d_joint = np.linalg.norm(got["joints"] - body(want6), axis=-1) * 1000.0
+    d_joint = np.linalg.norm(got["joints"] - body(training_rot6d), axis=-1) * 1000.0
     d_contract = np.linalg.norm(got["joints"] - body(got["rot6d"].astype(np.float64)),
                                 axis=-1) * 1000.0
     return {"n": int(len(poses)),
-            "max_abs_6d_vs_training_forward": float(np.abs(got["rot6d"] - want6).max()),
+            "max_abs_6d_vs_training_forward": float(np.abs(got["rot6d"] - training_rot6d).max()),
             "max_joint_mm_vs_training_forward": float(d_joint.max()),
             "mean_joint_mm_vs_training_forward": float(d_joint.mean()),
             "max_joint_mm_graph_vs_numpy_contract": float(d_contract.max())}

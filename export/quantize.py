@@ -1,8 +1,8 @@
 """int8 copies of an exported fp32 model, checked and carrying the fp32 file's metadata.
 
 - :func:`quantize_dynamic_int8`: onnxruntime dynamic quantisation of MatMul/Gemm weights only
-  (activations quantised at run time). Conv is left in fp32 on purpose: ConvInteger is several
-  times slower than the fp32 Conv kernel on x86 in onnxruntime.
+  (activations quantised at run time). Conv is left in fp32 on purpose: ConvInteger is slower
+  than the fp32 Conv kernel on x86 in onnxruntime.
 - :func:`quantize_static_qdq`: static QDQ quantisation calibrated on training windows (a
   :class:`WindowCalibrationReader` over windows from the cache), for comparison.
 
@@ -59,17 +59,17 @@ class WindowCalibrationReader(CalibrationDataReader):
             w = pg.poses_from_feature_windows(w)
         self.windows = np.ascontiguousarray(w, dtype=np.float32)
         self.rest = np.asarray(rest_offsets, dtype=np.float32)
-        self._i = 0
+        self._next = 0
 
     def get_next(self) -> dict[str, np.ndarray] | None:
-        if self._i >= len(self.windows):
+        if self._next >= len(self.windows):
             return None
-        x = self.windows[self._i : self._i + 1]
-        self._i += 1
+        x = self.windows[self._next : self._next + 1]
+        self._next += 1
         return {pg.INPUT_POSES: x, pg.INPUT_REST: self.rest}
 
     def rewind(self) -> None:
-        self._i = 0
+        self._next = 0
 
 
 def _finish(fp32_path: Path, tmp_out: Path, out_path: Path) -> Path:

@@ -3,7 +3,8 @@
 Training data, evaluation and the streaming runtime all build the network input here.
 
 Per frame t and per sensor s in (head, left hand, right hand), 18 values, in this order
-(REFERENCE section 2; the grouping of the BPG authors' code):
+(the field's input, as AvatarPoser and AGRoL build it, in the per-sensor grouping of the BPG
+authors' code; docs/model.md):
 
     [ rot6d(R_t) (6), rot6d(R_{t-1}^T R_t) (6), p_t (3), p_t - p_{t-1} (3) ]
 
@@ -23,6 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .skeleton import SENSOR_NAMES
+
 NUM_SENSORS = 3
 SENSOR_DIM = 18
 FEATURE_DIM = NUM_SENSORS * SENSOR_DIM  # 54
@@ -31,13 +34,10 @@ DEFAULT_WINDOW = 40
 #: Names of the 54 columns, for the model metadata and for people reading the code.
 FEATURE_LAYOUT: tuple[str, ...] = tuple(
     f"{s}.{part}{i}"
-    for s in ("head", "left_hand", "right_hand")
+    for s in SENSOR_NAMES
     for part, n in (("rot6d", 6), ("rotvel6d", 6), ("pos", 3), ("vel", 3))
     for i in range(n)
 )
-#: Offsets of the position columns inside one sensor's 18 values.
-POS_SLICE = slice(12, 15)
-VEL_SLICE = slice(15, 18)
 
 
 def frame_features(
@@ -99,12 +99,3 @@ def sequence_windows(features: np.ndarray, window: int = DEFAULT_WINDOW) -> np.n
     """All causal network inputs of a sequence: (T, 54) -> (T, window, 54), canonicalised."""
     return canonicalize_window(features[window_indices(len(features), window)])
 
-
-def sensors_from_pose(
-    global_rot: np.ndarray, positions: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Sensor rotations (T, 3, 3, 3) and positions (T, 3, 3) taken from a full-body pose."""
-    from .skeleton import SENSOR_JOINTS
-
-    idx = list(SENSOR_JOINTS)
-    return global_rot[:, idx], positions[:, idx]

@@ -24,6 +24,8 @@ PARENTS: tuple[int, ...] = (
 
 #: Tracked joints, in the order the features and the runtime use: head, left, right controller.
 SENSOR_JOINTS: tuple[int, ...] = (15, 20, 21)
+#: The trio's names in a model file (``bpg.sensors``, the ``bpg.feature_layout`` columns);
+#: the devices that track them are ``device_input.DEVICE_NAMES`` (``step()``'s arguments).
 SENSOR_NAMES: tuple[str, ...] = ("head", "left_hand", "right_hand")
 #: Position of the headset in that trio (device arguments, features, ``valid`` masks) ...
 HEAD_SENSOR = 0
@@ -74,12 +76,3 @@ def adjacency(self_loops: bool = True) -> np.ndarray:
     if self_loops:
         a += np.eye(NUM_JOINTS, dtype=np.float32)
     return a
-
-
-def check_skeleton(names: list[str] | tuple[str, ...],
-                   parents: list[int] | tuple[int, ...]) -> None:
-    """Raise ValueError if a skeleton description differs from the canonical SMPL-22 one."""
-    if tuple(names) != JOINT_NAMES:
-        raise ValueError(f"skeleton joint names differ from SMPL-22: {list(names)}")
-    if tuple(int(p) for p in parents) != PARENTS:
-        raise ValueError(f"skeleton parents differ from SMPL-22: {list(parents)}")

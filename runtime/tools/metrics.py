@@ -1,7 +1,8 @@
 """Pose-error metrics of the field (numpy only): the one implementation.
 
 Used by ``bpg eval`` and by ``bpg run`` to print errors against a ground-truth recording.
-Definitions (REFERENCE section 3; joint sets from :mod:`bpg.runtime.skeleton`):
+Definitions (the BPG paper, Experiment: Data Preparation and Evaluation Metrics, computed as
+the public baselines do; docs/evaluation.md; joint sets from :mod:`bpg.runtime.skeleton`):
 
 - ``mpjre_geodesic`` [deg]: mean geodesic angle of ``R_pred^T R_gt`` over the 21 non-root
   local rotations.
@@ -31,9 +32,8 @@ import numpy as np
 
 from ..kinematics import forward_kinematics
 from ..rotations import geodesic_angle, matrix_to_axis_angle
-from ..skeleton import HAND_JOINTS, JOINT_NAMES, LOWER_JOINTS, SENSOR_JOINTS, UPPER_JOINTS
+from ..skeleton import HAND_JOINTS, HEAD_JOINT, JOINT_NAMES, LOWER_JOINTS, UPPER_JOINTS
 
-HEAD = SENSOR_JOINTS[0]
 M_TO_CM = 100.0
 
 #: name -> (unit, description), in report order.
@@ -61,7 +61,7 @@ def head_pinned(
     (T, 3). Returns (positions, root translation (T, 3)).
     """
     _, pos = forward_kinematics(local_rot, offsets)
-    trans = np.asarray(head_pos, dtype=pos.dtype) - pos[..., HEAD, :]
+    trans = np.asarray(head_pos, dtype=pos.dtype) - pos[..., HEAD_JOINT, :]
     return pos + trans[..., None, :], trans
 
 
