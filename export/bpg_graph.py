@@ -166,6 +166,24 @@ def _turn_back(b: Builder, y: Sym, coef: Sym) -> Sym:
     return b.ops.cat([root @ t6, rest], 0)
 
 
+def split_mean(mean: np.ndarray, scale: np.ndarray, heading: bool
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """``(x - mean) * scale`` as ``(x - pre) * scale + shift``: ``pre`` is subtracted from the
+    raw window before any product, ``shift`` folded into the embedding's bias.
+
+    Folding the whole mean into the bias cancels catastrophically in float32 for channels whose
+    mean is hundreds of standard deviations (a rotation-velocity entry near 1, the head height):
+    so every channel the heading turn leaves alone is centred first (turn(x - pre) =
+    turn(x) - pre for them), and only the turned x/z channels' means go into the bias."""
+    from .lean import _heading_maps
+
+    keep = np.ones_like(mean, dtype=bool)
+    if heading:
+        keep = np.diag(_np(_heading_maps()[1])) == 0  # Ac touches exactly the turned x/z
+    pre = np.where(keep, mean, 0.0)
+    return pre, -(mean - pre) * scale
+
+
 def _feature_integration(b: Builder, fi, x2d: Sym, scale: np.ndarray, shift: np.ndarray,
                          paths: int, coef: Sym | None = None) -> Sym:
     """(W, 54) -> fused features (1, paths * C, 1, W) (the C channels repeated per path).
@@ -362,13 +380,16 @@ def network_graph(model: torch.nn.Module) -> onnx.ModelProto | None:
     x = b.input("features", (1, w, FEATURE_DIM))
     scale, shift = np.ones(FEATURE_DIM), np.zeros(FEATURE_DIM)
     frame = model.input_frame
+    heading = frame is not None and frame.heading is not None
+    x2d = _reshape(b, x, (w, FEATURE_DIM))
+    coef = _yaw(b, x2d) if heading else None
+    centred = x2d
     if frame is not None and frame.standardizer is not None:
         scale = 1.0 / _np(frame.standardizer.std)
-        shift = -_np(frame.standardizer.mean) * scale
-    x2d = _reshape(b, x, (w, FEATURE_DIM))
-    coef = _yaw(b, x2d) if frame is not None and frame.heading is not None else None
+        pre, shift = split_mean(_np(frame.standardizer.mean), scale, heading)
+        centred = x2d - b.const(pre[None, :])
     with torch.no_grad():
-        fused = _feature_integration(b, model.integrate, x2d, scale, shift,
+        fused = _feature_integration(b, model.integrate, centred, scale, shift,
                                      model.pyramid.paths, coef)
         nodes = _pyramid_and_guidance(b, model, fused)
         a_ss = model.a_ss

@@ -213,11 +213,17 @@ class LeanInputFrame(nn.Module):
         a0, ac, a_s = _heading_maps()
         scale = torch.ones(a0.shape[0])
         shift = torch.zeros(a0.shape[0])
+        pre = torch.zeros(a0.shape[0])
         if frame.standardizer is not None:
+            from .bpg_graph import split_mean
+
             scale = 1.0 / frame.standardizer.std
-            shift = -frame.standardizer.mean * scale
+            pre_np, shift_np = split_mean(frame.standardizer.mean.double().numpy(),
+                                          scale.double().numpy(), heading=True)
+            pre, shift = torch.from_numpy(pre_np).float(), torch.from_numpy(shift_np).float()
         self.register_buffer("w", torch.cat([a0 * scale, ac * scale, a_s * scale], 1))
         self.register_buffer("b", shift.clone())
+        self.register_buffer("pre", pre)  # centred before the product (bpg_graph.split_mean)
         self.frame = frame
         self.n = a0.shape[0]
 
@@ -225,7 +231,7 @@ class LeanInputFrame(nn.Module):
         from bpg.models.input_frame import _yaw_cos_sin
 
         cos, sin = _yaw_cos_sin(x)
-        y = x @ self.w
+        y = (x - self.pre) @ self.w
         n = self.n
         out = y[..., :n] + cos[:, :, None] * y[..., n:2 * n] + sin[:, :, None] * y[..., 2 * n:]
         return out + self.b, (cos, sin)

@@ -171,6 +171,12 @@ def _torch_export(
 #: Export-time equivalence of the written file with the training forward (max |Δ 6D|).
 EQUIV_TOL = 1e-5
 EQUIV_WINDOWS = 32
+#: A model whose standardisation divides a channel near 1 by a tiny std (a rotation-velocity
+#: entry: mean 0.9998, std 0.0024) changes its own output by more than EQUIV_TOL when its
+#: features are merely computed in float32 instead of float64; the file computes them in
+#: float32, so its tolerance is this factor times that noise when the noise is the larger
+#: (docs/decisions.md, 2026-12-16). An export bug moves the 6D by orders of magnitude more.
+NOISE_FACTOR = 2.0
 
 
 def export_model(
@@ -227,17 +233,19 @@ def export_model(
             raise RuntimeError(f"exporter wrote opset {got_opset}, requested {opset}")
         proto = assemble(net, meta)
         check_model(proto, precision=meta.precision)
-        err = equivalence_error(proto, model, meta)
-        if not err <= EQUIV_TOL:
+        err, noise = equivalence_error(proto, model, meta)
+        tol = max(EQUIV_TOL, NOISE_FACTOR * noise)
+        if not err <= tol:
             raise ExportCheckError(f"exported graph differs from the training forward: max "
-                                   f"|d rot6d| {err:.3g} > {EQUIV_TOL:g} on {EQUIV_WINDOWS} "
-                                   "windows")
+                                   f"|d rot6d| {err:.3g} > {tol:.3g} on {EQUIV_WINDOWS} "
+                                   f"windows (float32 feature noise of the model {noise:.3g})")
         counts = node_counts(proto)
         opt = Path(tmp) / "check.onnx"
         opt.write_bytes(proto.SerializeToString())
         ort_counts = ort_node_counts(opt)
     log.info("exported %s with the %s exporter, opset %d%s; max |d rot6d| vs the training "
-             "forward %.2g", out_path, used, opset, ", lean network" if lean else "", err)
+             "forward %.2g (tolerance %.2g; the model's float32 feature noise %.2g)", out_path,
+             used, opset, ", lean network" if lean else "", err, tol, noise)
     log.info("network: %d nodes", sum(1 for n in proto.graph.node if n.name.startswith("net/")))
     log.info("nodes: %d in the file (%s); %d after onnxruntime's fusions (%s)",
              sum(counts.values()), _top(counts), sum(ort_counts.values()), _top(ort_counts))
@@ -250,8 +258,9 @@ def _top(counts: dict[str, int], k: int = 8) -> str:
 
 
 def equivalence_error(proto: onnx.ModelProto, model: nn.Module, meta: ModelMetadata,
-                      n: int = EQUIV_WINDOWS) -> float:
-    """max |rot6d(file) - rot6d(training forward)| on ``n`` random device windows."""
+                      n: int = EQUIV_WINDOWS) -> tuple[float, float]:
+    """(max |rot6d(file) - rot6d(training forward)|, the training forward's own change when
+    its features are computed in float32 instead of float64) on ``n`` random device windows."""
     import onnxruntime as ort
     from bpg.runtime.posegraph import NUMPY, window_features
 
@@ -263,7 +272,9 @@ def equivalence_error(proto: onnx.ModelProto, model: nn.Module, meta: ModelMetad
     got = run_onegraph(sess, poses, np.asarray(meta.rest_offsets))["rot6d"]
     feats = window_features(NUMPY, poses.astype(np.float64), meta.window)
     want = torch_rot6d(model, feats.astype(np.float32))
-    return float(np.abs(got - want).max())
+    feats32 = window_features(NUMPY, poses.astype(np.float32), meta.window)
+    noise = np.abs(torch_rot6d(model, feats32.astype(np.float32)) - want).max()
+    return float(np.abs(got - want).max()), float(noise)
 
 
 def load_metrics_file(path: str | os.PathLike) -> dict:

@@ -579,3 +579,28 @@ def test_direct_network_graph_is_exact_for_the_structures_it_knows():
     assert ("edge", ("canonical_heading", "standardize")) in written
     assert network_graph(_random_model("edge", {"joint_head": True})) is None
     assert network_graph(_random_model("avatarposer", {})) is None
+
+
+@pytest.mark.parametrize("heading", [False, True])
+def test_standardisation_of_a_channel_far_from_its_std_stays_exact(heading):
+    """A trained standardiser has channels hundreds of stds from zero (a rotation-velocity
+    entry: mean ~1, std ~0.002): folding that mean into the embedding's bias cancels in float32;
+    the writers centre those channels first (bpg_graph.split_mean), the direct graph and the
+    torch lean form alike, and stay within 1e-5 of the training forward."""
+    import onnxruntime as ort
+    from bpg.export.bpg_graph import network_graph
+    from bpg.export.lean import lean_network
+
+    m = _random_model("edge", {"standardize": True, "canonical_heading": heading})
+    x = random_windows(4, seed=21)
+    far = [6, 10, 13, 24, 28]  # untouched by the heading turn (velocity diagonals, head y)
+    with torch.no_grad():
+        m.input_frame.standardizer.mean[far] = 0.9998
+        m.input_frame.standardizer.std[far] = 2e-5  # sharper than trained stats: a clear
+        x[..., far] = 0.9998 + 4e-5 * np.tanh(x[..., far])  # failure if folded whole
+        want = m(torch.from_numpy(x))["rot6d"].numpy()
+    g = network_graph(m)
+    sess = ort.InferenceSession(g.SerializeToString(), providers=["CPUExecutionProvider"])
+    got = np.concatenate([sess.run(None, {"features": x[i:i + 1]})[0] for i in range(4)])
+    assert np.abs(got - want).max() <= 1e-5
+    lean_network(m, torch.from_numpy(x))  # raises if it differs by more than 1e-5
