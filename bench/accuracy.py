@@ -16,7 +16,7 @@ import json
 import sys
 from pathlib import Path
 
-from .report import add_out_argument, out_path, write_report
+from .report import add_options, out_path, write_report
 
 ORDER = ("trivial", "avatarposer", "paper", "edge", "edge-no_spatial", "edge-no_temporal",
          "edge-no_feature_integration", "edge-vanilla_gcn", "edge-no_bone_loss")
@@ -272,7 +272,7 @@ def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarpose
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("reports", nargs="+", help="metrics.json files written by `bpg eval`")
-    add_out_argument(p)
+    add_options(p)
     p.add_argument("--edge", default="edge", help="row key of the BPG-edge model for the ratios")
     p.add_argument("--baseline", default="avatarposer", help="row key of AvatarPoser")
     p.add_argument("--compare", nargs=2, action="append", metavar=("EDGE", "BASELINE"),

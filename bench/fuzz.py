@@ -29,7 +29,7 @@ from . import env
 from .fixtures import rest_offsets, synthetic_sequence
 from .model_under_test import model_record, resolve_model
 from .reliability_report import write_reliability
-from .report import add_out_argument, out_path
+from .report import add_options, out_path
 
 SAMPLE_BVH = Path(__file__).resolve().parent.parent / "runtime" / "assets" / (
     "sample_dataset-1_walk_happy_001.bvh.gz")
@@ -59,54 +59,53 @@ def _good_pose(rng: np.random.Generator, base: np.ndarray) -> Any:
 BAD_VALUES = (np.nan, np.inf, -np.inf, 1e30, -1e30, 1e308, 1e4, 5e-324)
 
 
+def _pick(rng: np.random.Generator, options):
+    return options[rng.integers(len(options))]
+
+
+def _with(v: np.ndarray, index, values) -> np.ndarray:
+    """A copy of ``v`` with ``v[index] = values``."""
+    out = v.copy()
+    out[index] = values
+    return out
+
+
+def _matrix(rot: np.ndarray | None = None, last_row=(0.0, 0.0, 0.0, 1.0)) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = np.eye(3) if rot is None else rot
+    m[3] = last_row
+    return m
+
+
+#: (name, broken pose from (rng, a valid 7-vector)): the ways a device pose is broken
+BAD_POSES = (
+    ("bad value", lambda rng, v: _with(v, rng.integers(7), _pick(rng, BAD_VALUES))),
+    ("all nan", lambda rng, v: np.full_like(v, np.nan)),
+    ("wrong shape",
+     lambda rng, v: rng.standard_normal(tuple(rng.integers(0, 9, rng.integers(0, 4))))),
+    ("non-unit quaternion",
+     lambda rng, v: _with(v, slice(3, None), v[3:] * _pick(rng, (0.0, 1e-9, 0.5, 1.5, 1e6)))),
+    ("wrong dtype", lambda rng, v: v.astype(
+        _pick(rng, (np.int64, np.complex128, bool, np.float16, object, "U8")))),
+    ("none/str/obj", lambda rng, v: _pick(rng, (None, "head", b"\x00", {"a": 1}, object(), 3.0))),
+    ("non-rotation matrix", lambda rng, v: _matrix(rng.standard_normal((3, 3)))),
+    ("bad last row", lambda rng, v: _matrix(last_row=rng.standard_normal(4))),
+    ("reflection matrix", lambda rng, v: _matrix(-np.eye(3))),
+    ("tuple wrong parts", lambda rng, v: (v[:2], v[3:]) if rng.random() < 0.5 else (v[:3],)),
+    ("nested list", lambda rng, v: [[float(x)] for x in v]),
+    ("far position", lambda rng, v: _with(v, slice(0, 3), rng.choice([1e3, 1e5, -1e9, 999.0], 3))),
+    ("float32 nan tuple", lambda rng, v: (np.array([np.nan, 0, 0], np.float32), v[3:])),
+    ("scaled rotation",
+     lambda rng, v: _matrix(quat_to_matrix(v[3:]) * (1 + rng.choice([1e-4, 1e-2, 0.1])))),
+    ("empty", lambda rng, v: np.array([])),
+    ("5x5 matrix", lambda rng, v: np.eye(5)),
+)
+
+
 def _bad_pose(rng: np.random.Generator, base: np.ndarray) -> tuple[str, Any]:
     """A broken pose and the name of the way it is broken."""
-    kind = int(rng.integers(16))
-    v = np.concatenate([base[:3], base[3:]])
-    if kind == 0:
-        v[rng.integers(7)] = BAD_VALUES[rng.integers(len(BAD_VALUES))]
-        return "bad value", v
-    if kind == 1:
-        v[:] = np.nan
-        return "all nan", v
-    if kind == 2:
-        return "wrong shape", rng.standard_normal(tuple(rng.integers(0, 9, rng.integers(0, 4))))
-    if kind == 3:
-        v[3:] *= [0.0, 1e-9, 0.5, 1.5, 1e6][rng.integers(5)]
-        return "non-unit quaternion", v
-    if kind == 4:
-        return "wrong dtype", v.astype([np.int64, np.complex128, bool, np.float16, object,
-                                        "U8"][rng.integers(6)])
-    if kind == 5:
-        return "none/str/obj", [None, "head", b"\x00", {"a": 1}, object(), 3.0][rng.integers(6)]
-    if kind == 6:
-        m = np.eye(4)
-        m[:3, :3] = rng.standard_normal((3, 3))
-        return "non-rotation matrix", m
-    if kind == 7:
-        m = np.eye(4)
-        m[3] = rng.standard_normal(4)
-        return "bad last row", m
-    if kind == 8:
-        m = np.eye(4)
-        m[:3, :3] = -np.eye(3)
-        return "reflection matrix", m
-    if kind == 9:
-        return "tuple wrong parts", (v[:2], v[3:]) if rng.random() < 0.5 else (v[:3],)
-    if kind == 10:
-        return "nested list", [[float(x)] for x in v]
-    if kind == 11:
-        v[:3] = rng.choice([1e3, 1e5, -1e9, 999.0], 3)
-        return "far position", v
-    if kind == 12:
-        return "float32 nan tuple", (np.array([np.nan, 0, 0], np.float32), v[3:])
-    if kind == 13:
-        m = np.eye(4)
-        m[:3, :3] = quat_to_matrix(v[3:]) * (1 + rng.choice([1e-4, 1e-2, 0.1]))
-        return "scaled rotation", m
-    if kind == 14:
-        return "empty", np.array([])
-    return "5x5 matrix", np.eye(5)
+    name, make = BAD_POSES[int(rng.integers(len(BAD_POSES)))]
+    return name, make(rng, base.copy())
 
 
 def _bad_timestamp(rng: np.random.Generator, last: float) -> tuple[str, Any]:
@@ -515,10 +514,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cases", type=int, default=10000, help="step() cases")
     parser.add_argument("--file-cases", type=int, default=None,
                         help="cases per file loader (default: cases / 20, at least 50)")
-    parser.add_argument("--model", default=None,
-                        help="ONNX model (default: the shipped one, else a random-weight edge)")
     parser.add_argument("--seed", type=int, default=0)
-    add_out_argument(parser)
+    add_options(parser, "model")
 
 
 def run(args: argparse.Namespace) -> int:

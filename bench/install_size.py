@@ -16,7 +16,7 @@ from typing import Any
 
 from . import env
 from .reliability_report import write_reliability
-from .report import add_out_argument, out_path
+from .report import add_options, out_path
 
 RUNTIME_ROOTS = ("onnxruntime", "numpy")
 
@@ -100,7 +100,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pip-venv", default=None, metavar="WHEEL_DIR",
                         help="also pip-install the runtime wheels from this directory into a "
                              "temporary venv and measure it")
-    add_out_argument(parser)
+    add_options(parser)
 
 
 def run(args: argparse.Namespace) -> int:

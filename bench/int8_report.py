@@ -20,7 +20,7 @@ from bpg.runtime.posegraph import session_feeds
 from . import env
 from .data import DEFAULT_CACHE
 from .model_under_test import model_record, session
-from .report import add_out_argument, header, out_path, write_run
+from .report import add_options, header, out_path, write_run
 from .timing import Samples, summarize, time_block
 
 MPJPE_BUDGET_CM = 0.1
@@ -87,15 +87,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--int8", default=None, help="existing int8 file (default: quantise now)")
     p.add_argument("--static", action="store_true", help="also evaluate static QDQ int8")
     p.add_argument("--calib", type=int, default=512, help="static calibration windows (train)")
-    p.add_argument("--cache", default=str(DEFAULT_CACHE))
     p.add_argument("--split", default="test", help="test split (name or .txt list)")
     p.add_argument("--calib-split", default="train", help="static calibration split")
     p.add_argument("--max-sequences", type=int, default=0, help="0 = all test sequences")
     p.add_argument("--max-frames", type=int, default=300, help="frames per sequence (0 = all)")
     p.add_argument("--rounds", type=int, default=20)
     p.add_argument("--calls", type=int, default=100)
-    add_out_argument(p)
-    p.add_argument("--note", default="", help="free text for the report (e.g. model provenance)")
+    add_options(p, "cache", "note", cache={"default": str(DEFAULT_CACHE)})
 
 
 def run(args: argparse.Namespace) -> int:

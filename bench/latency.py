@@ -33,7 +33,7 @@ from .model_under_test import (
     default_model_names,
     session,
 )
-from .report import add_out_argument, fmt, header, out_path, write_report, write_run
+from .report import add_options, fmt, header, out_path, table, write_report, write_run
 from .roofline import count_flops, measure_bandwidth, measure_peak
 from .timing import Samples, summarize, time_block
 
@@ -73,6 +73,30 @@ class StreamFeeder:
         return self.est.step(t, h, left, right)
 
 
+#: torch modes -> the grad-free context each runs in
+TORCH_MODES = {"torch-eager": "no_grad", "torch-inference": "inference_mode"}
+
+
+def _timed(make: Callable[[], Any]) -> tuple[Any, float]:
+    """``make()`` and the seconds it took (session set-up time)."""
+    t0 = time.perf_counter()
+    made = make()
+    return made, time.perf_counter() - t0
+
+
+def _torch_call(module, pool: np.ndarray, context: str) -> Callable[[int], object]:
+    import torch
+
+    tpool = [torch.from_numpy(x) for x in np.ascontiguousarray(pool)]
+    grad_free = getattr(torch, context)
+
+    def call(i: int) -> object:
+        with grad_free():
+            return module(tpool[i % len(tpool)])
+
+    return call
+
+
 def build_variants(models: dict[str, BenchModel], threads: int, pool: np.ndarray, stream,
                    frames: int, paper_frames: int, rounds: int, modes: list[str]
                    ) -> list[Variant]:
@@ -80,14 +104,11 @@ def build_variants(models: dict[str, BenchModel], threads: int, pool: np.ndarray
     from bpg.runtime.estimator import PoseEstimator
 
     variants: list[Variant] = []
-    feeds_np = [np.ascontiguousarray(pool[k]) for k in range(len(pool))]
     for name, bm in models.items():
         n = paper_frames if name == "paper" else frames
         block = max(1, math.ceil(n / rounds))
         if "ort" in modes:
-            t0 = time.perf_counter()
-            sess = session(bm.onnx_path, threads)
-            setup = time.perf_counter() - t0
+            sess, setup = _timed(lambda bm=bm: session(bm.onnx_path, threads))
             feeds = session_feeds(sess, pool)  # the whole graph: device window -> body
 
             def run_ort(i: int, sess=sess, feeds=feeds) -> object:
@@ -95,35 +116,15 @@ def build_variants(models: dict[str, BenchModel], threads: int, pool: np.ndarray
 
             variants.append(Variant(name, "ort", threads, n, block, run_ort, setup_s=setup))
         if "step" in modes:
-            t0 = time.perf_counter()
-            est = PoseEstimator(str(bm.onnx_path), threads=threads)
-            setup = time.perf_counter() - t0
-            variants.append(Variant(name, "step", threads, n, block,
-                                    StreamFeeder(est, stream.devices, stream.fps),
-                                    setup_s=setup))
-        if bm.torch_module is not None and ({"torch-eager", "torch-inference"} & set(modes)):
+            est, setup = _timed(lambda bm=bm: PoseEstimator(str(bm.onnx_path), threads=threads))
+            feed = StreamFeeder(est, stream.devices, stream.fps)
+            variants.append(Variant(name, "step", threads, n, block, feed, setup_s=setup))
+        for mode in [m for m in TORCH_MODES if m in modes and bm.torch_module is not None]:
             import torch
 
-            mod = bm.torch_module
-            tpool = [torch.from_numpy(x) for x in feeds_np]
-
-            def set_threads(k: int = threads) -> None:
-                torch.set_num_threads(k)
-
-            def eager(i: int, mod=mod, tpool=tpool) -> object:
-                with torch.no_grad():
-                    return mod(tpool[i % len(tpool)])
-
-            def inference(i: int, mod=mod, tpool=tpool) -> object:
-                with torch.inference_mode():
-                    return mod(tpool[i % len(tpool)])
-
-            if "torch-eager" in modes:
-                variants.append(Variant(name, "torch-eager", threads, n, block, eager,
-                                        set_threads))
-            if "torch-inference" in modes:
-                variants.append(Variant(name, "torch-inference", threads, n, block, inference,
-                                        set_threads))
+            call = _torch_call(bm.torch_module, pool, TORCH_MODES[mode])
+            variants.append(Variant(name, mode, threads, n, block, call,
+                                    lambda k=threads: torch.set_num_threads(k)))
     return variants
 
 
@@ -319,6 +320,10 @@ def roofline(models: dict[str, BenchModel], res: dict[str, dict], peaks: dict[in
     return out
 
 
+#: the models profiled and run offline (when in the run)
+PROFILED = ("edge", "edge-int8", "avatarposer", "shipped", "shipped-int8")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--models", default=None,
                         help=f"comma list from {', '.join(MODEL_NAMES)} (default: the first "
@@ -328,17 +333,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="timed frames per BPG-paper variant (it is ~1000x slower)")
     parser.add_argument("--warmup", type=int, default=300, help="warm-up calls per variant")
     parser.add_argument("--rounds", type=int, default=50, help="interleaving rounds per phase")
-    parser.add_argument("--cores", default="0,1",
-                        help="cores to pin to: '0' (1-thread phase only) or '0,1' (both)")
     parser.add_argument("--threads", default="1,2",
                         help="phases to run: 1 (first core, 1 thread), 2 (all --cores, 2 "
                              "threads) or both")
     parser.add_argument("--modes", default="ort,step,torch-eager,torch-inference")
-    parser.add_argument("--cache", default=None, help="motion cache (default: ./cache)")
     parser.add_argument("--workdir", default=None, help="where exported models go (temp)")
     parser.add_argument("--reuse", action="store_true",
                         help="reuse ONNX files already exported into --workdir")
-    add_out_argument(parser)
+    add_options(parser, "cache", cores={"default": "0,1", "help": "cores to pin to: '0' "
+                                        "(1-thread phase only) or '0,1' (both)"})
     parser.add_argument("--no-profile", action="store_true", help="skip the profiles")
     parser.add_argument("--rerender", action="store_true",
                         help="recompute floors, ratios and goals of the stored runs with this "
@@ -410,20 +413,15 @@ def run(args: argparse.Namespace) -> int:
     env.pin(cores[:1])
     bw = measure_bandwidth()
     roof = roofline(models, results, peaks, bw)
-    profiles: dict[str, Any] = {}
-    if not args.no_profile:
-        for name in ("edge", "edge-int8", "avatarposer", "shipped", "shipped-int8"):
-            if name in models:
-                profiles[f"{name}/ort/1t"] = profile_ort(models[name].onnx_path, 1, pool, 2000)
-        step_model = "shipped" if "shipped" in models else "edge"
-        if step_model in models and "step" in modes:
-            profiles[f"{step_model}/step/1t"] = profile_step(models[step_model].onnx_path, 1,
-                                                             stream, 2000)
+    profiled = [n for n in PROFILED if n in models]
+    profiles: dict[str, Any] = {} if args.no_profile else {
+        f"{n}/ort/1t": profile_ort(models[n].onnx_path, 1, pool, 2000) for n in profiled}
+    step_model = "shipped" if "shipped" in models else "edge"
+    if not args.no_profile and step_model in models and "step" in modes:
+        profiles[f"{step_model}/step/1t"] = profile_step(models[step_model].onnx_path, 1,
+                                                         stream, 2000)
     seqs = real_test_sequences(cache, limit=8) or [synthetic_sequence()]
-    throughput = {}
-    for name in ("edge", "edge-int8", "avatarposer", "shipped", "shipped-int8"):
-        if name in models:
-            throughput[name] = sequence_throughput(models[name].onnx_path, seqs, 1)
+    throughput = {n: sequence_throughput(models[n].onnx_path, seqs, 1) for n in profiled}
     shipped = {p.name: os.path.getsize(p) for p in SHIPPED.values() if p.is_file()}
     record = {
         **desc,
@@ -466,6 +464,10 @@ def markdown(runs: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _pct(x: float | None) -> str:
+    return f"{fmt(100 * x if x is not None else None)} %"
+
+
 def _latency_run(rec: dict[str, Any]) -> list[str]:
     run = f"{rec['date']}"
     lines = header(rec, f"Run {run}")
@@ -481,45 +483,36 @@ def _latency_run(rec: dict[str, Any]) -> list[str]:
     if rec.get("shipped_files"):
         lines += ["- shipped files: " + ", ".join(f"{k} {v / 1e6:.2f} MB"
                                                  for k, v in rec["shipped_files"].items()), ""]
-    lines += ["#### Per-frame latency (µs)", "",
-              "| run | variant | frames | p50 | p95 | p99 | max | thread CPU p50 | process CPU "
-              "mean | frames >100 µs off-CPU | block p50 range | session setup (ms) |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for key, r in rec["results"].items():
-        s = rec["session_setup_s"].get(key)
-        lines.append(
-                f"| {run} | {key} | {r['frames']} | {fmt(r['p50_us'])} | {fmt(r['p95_us'])} | "
-                f"{fmt(r['p99_us'])} | {fmt(r['max_us'])} | {fmt(r['thread_cpu_p50_us'])} | "
-                f"{fmt(r['process_cpu_mean_us'])} | {r['frames_off_cpu_over_100us']} | "
-                f"{fmt(r.get('block_p50_min_us'))}–{fmt(r.get('block_p50_max_us'))} | "
-                f"{fmt(s * 1e3 if s is not None else None)} |")
-    lines += ["", "#### Ratios (p50 of a / p50 of b, same run)", "",
-              "| run | threads | comparison | ratio |", "|---|---|---|---|"]
-    for r in rec["ratios"]:
-        lines.append(f"| {run} | {r['threads']} | {r['comparison']} | {r['ratio']:.2f} |")
-    pk = rec["peak_flops"]
+    setup = rec["session_setup_s"]
+    lines += ["#### Per-frame latency (µs)", "", *table(
+        ["run", "variant", "frames", "p50", "p95", "p99", "max", "thread CPU p50",
+         "process CPU mean", "frames >100 µs off-CPU", "block p50 range", "session setup (ms)"],
+        [[run, key, r["frames"], *(fmt(r[f"{c}_us"]) for c in ("p50", "p95", "p99", "max")),
+          fmt(r["thread_cpu_p50_us"]), fmt(r["process_cpu_mean_us"]),
+          r["frames_off_cpu_over_100us"],
+          f"{fmt(r.get('block_p50_min_us'))}–{fmt(r.get('block_p50_max_us'))}",
+          fmt(setup[key] * 1e3 if setup.get(key) is not None else None)]
+         for key, r in rec["results"].items()])]
+    lines += ["", "#### Ratios (p50 of a / p50 of b, same run)", "", *table(
+        ["run", "threads", "comparison", "ratio"],
+        [[run, r["threads"], r["comparison"], f"{r['ratio']:.2f}"] for r in rec["ratios"]])]
     bw = rec["bandwidth"]
     lines += ["", "#### Distance to the limits", "",
               "Measured in the same run: fp32 GEMM 1024³ peak "
               + "; ".join(f"{t} thread(s): {v['peak'] / 1e9:.1f} GFLOP/s (onnxruntime "
                           f"{v['onnxruntime'] / 1e9:.1f}, torch {v.get('torch', 0) / 1e9:.1f})"
-                          for t, v in pk.items())
+                          for t, v in rec["peak_flops"].items())
               + f"; memory: copy {bw['copy'] / 1e9:.1f} GB/s (read+write counted; the memory "
                 f"floor uses this), reduction {bw['read'] / 1e9:.1f} GB/s (one thread, "
-                f"{bw['array_bytes'] / 2**20:.0f} MiB arrays).",
-              "",
-              "| run | model | MFLOP/frame | weight MB | compute floor 1t (µs) | memory floor "
-              "(µs) | bound | achieved GFLOP/s 1t | achieved / compute floor 1t | achieved / "
-              "roofline 1t |", "|---|---|---|---|---|---|---|---|---|---|"]
-    for name, r in rec["roofline"].items():
-        frac = r.get("achieved_fraction_1t")
-        roofl = r.get("achieved_of_roofline_1t")
-        lines.append(
-                f"| {run} | {name} | {r['flops'] / 1e6:.2f} | {r['weight_bytes'] / 1e6:.2f} | "
-                f"{fmt(r.get('compute_floor_us_1t'), 2)} | {fmt(r.get('memory_floor_us_1t'), 2)} | "
-                f"{r.get('bound_1t', '')} | {fmt(r.get('achieved_gflops_1t'), 2)} | "
-                f"{fmt(100 * frac if frac is not None else None)} % | "
-                f"{fmt(100 * roofl if roofl is not None else None)} % |")
+                f"{bw['array_bytes'] / 2**20:.0f} MiB arrays).", "", *table(
+                    ["run", "model", "MFLOP/frame", "weight MB", "compute floor 1t (µs)",
+                     "memory floor (µs)", "bound", "achieved GFLOP/s 1t",
+                     "achieved / compute floor 1t", "achieved / roofline 1t"],
+                    [[run, name, f"{r['flops'] / 1e6:.2f}", f"{r['weight_bytes'] / 1e6:.2f}",
+                      fmt(r.get("compute_floor_us_1t"), 2), fmt(r.get("memory_floor_us_1t"), 2),
+                      r.get("bound_1t", ""), fmt(r.get("achieved_gflops_1t"), 2),
+                      _pct(r.get("achieved_fraction_1t")), _pct(r.get("achieved_of_roofline_1t"))]
+                     for name, r in rec["roofline"].items()])]
     if any((r.get("achieved_fraction_1t") or 0) > 1 for r in rec["roofline"].values()):
         lines += ["", "**A fraction above 100 % means the measured peak of this run is an "
                   "underestimate** (the GEMM peak was measured while other processes loaded the "
@@ -528,36 +521,31 @@ def _latency_run(rec: dict[str, Any]) -> list[str]:
     lines += ["", "int8 rows count integer multiply-adds against the fp32 peak. The memory floor "
               "(weights / copy bandwidth) binds only models whose weights exceed the "
               "last-level cache that /proc/cpuinfo reports; smaller models are judged on the "
-              "compute floor.", "",
-              "#### Goals", "", "| run | goal | measured | limit | met |", "|---|---|---|---|---|"]
-    for g in rec["goals"]:
-        lines.append(f"| {run} | {g['goal']} | {g['value']:.3g} | {g['limit']:.3g} | "
-                     f"{'yes' if g['met'] else '**no**'} |")
+              "compute floor.", "", "#### Goals", "", *table(
+                  ["run", "goal", "measured", "limit", "met"],
+                  [[run, g["goal"], f"{g['value']:.3g}", f"{g['limit']:.3g}",
+                    "yes" if g["met"] else "**no**"] for g in rec["goals"]])]
     for key, p in rec.get("profiles", {}).items():
         lines += ["", f"#### Profile {key} ({p['frames']} frames)", ""]
         if "ops" in p:
             lines += [f"onnxruntime profiler: model_run {p['model_run_us_per_frame']:.1f} "
                       f"µs/frame, of which kernels {p['kernel_us_per_frame']:.1f} µs and "
                       f"{p['outside_kernels_us_per_frame']:.1f} µs outside kernels (session "
-                      "overhead, allocation, profiling itself).", "",
-                      "| op type | µs/frame | share of kernel time |", "|---|---|---|"]
-            for o in p["ops"][:12]:
-                lines.append(f"| {o['op']} | {o['us_per_frame']:.2f} | {100 * o['share']:.1f} % |")
+                      "overhead, allocation, profiling itself).", "", *table(
+                          ["op type", "µs/frame", "share of kernel time"],
+                          [[o["op"], f"{o['us_per_frame']:.2f}", f"{100 * o['share']:.1f} %"]
+                           for o in p["ops"][:12]])]
         else:
-            lines += [p["note"], "", "| function | calls/frame | self µs/frame | cum µs/frame |"
-                      " self share |", "|---|---|---|---|---|"]
-            for o in p["top"]:
-                lines.append(f"| `{o['function']}` | {o['calls_per_frame']:.1f} | "
-                             f"{o['self_us_per_frame']:.1f} | {o['cum_us_per_frame']:.1f} | "
-                             f"{100 * o['self_share']:.1f} % |")
+            lines += [p["note"], "", *table(
+                ["function", "calls/frame", "self µs/frame", "cum µs/frame", "self share"],
+                [[f"`{o['function']}`", f"{o['calls_per_frame']:.1f}",
+                  f"{o['self_us_per_frame']:.1f}", f"{o['cum_us_per_frame']:.1f}",
+                  f"{100 * o['self_share']:.1f} %"] for o in p["top"]])]
     if rec.get("sequence_throughput"):
-        lines += ["", "#### Offline throughput (`estimate_sequence`)", "",
-                  "| run | model | frames | frames/s | thread CPU s |", "|---|---|---|---|---|"]
-        for name, t in rec["sequence_throughput"].items():
-            if t.get("available"):
-                lines.append(f"| {run} | {name} | {t['frames']} | {t['frames_per_s']:.0f} | "
-                             f"{t['thread_cpu_s']:.2f} |")
-            else:
-                why = t.get("error") or t.get("estimator")
-                lines.append(f"| {run} | {name} | – | not available ({why}) | – |")
+        lines += ["", "#### Offline throughput (`estimate_sequence`)", "", *table(
+            ["run", "model", "frames", "frames/s", "thread CPU s"],
+            [[run, name, t["frames"], f"{t['frames_per_s']:.0f}", f"{t['thread_cpu_s']:.2f}"]
+             if t.get("available") else
+             [run, name, "–", f"not available ({t.get('error') or t.get('estimator')})", "–"]
+             for name, t in rec["sequence_throughput"].items()])]
     return lines + [""]

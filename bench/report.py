@@ -23,11 +23,23 @@ def default_results() -> Path | None:
     return here / "results" if (here.parent / "pyproject.toml").is_file() else None
 
 
-def add_out_argument(parser, name: str = "") -> None:
-    """``--out``: the results folder (or, with ``name``, the results stem ``DIR/name``)."""
-    parser.add_argument("--out", type=Path, default=None,
-                        help="results folder (default: the source checkout's bench/results)"
-                        if not name else f"results stem (default: bench/results/{name})")
+#: The options several benchmarks share: one spelling and one help text each.
+OPTIONS: dict[str, dict[str, Any]] = {
+    "out": {"type": Path, "default": None,
+            "help": "results folder (default: the source checkout's bench/results)"},
+    "model": {"default": None, "help": "ONNX model (default: the shipped one, else a "
+              "random-weight edge exported in a child process)"},
+    "cache": {"default": None, "help": "motion cache (default: ./cache)"},
+    "cores": {"default": "0", "help": "cores to pin to"},
+    "note": {"default": "", "help": "a paragraph for the results"},
+}
+
+
+def add_options(parser, *names: str, **changed: dict[str, Any]) -> None:
+    """Add the shared options ``names`` (``--out`` always); ``changed[name]`` overrides some of
+    one option's settings."""
+    for name in (*names, "out"):
+        parser.add_argument(f"--{name}", **{**OPTIONS[name], **changed.get(name, {})})
 
 
 def out_path(out: Path | None, name: str = "") -> Path:
@@ -72,6 +84,14 @@ def write_report(stem: Path, markdown: str, data: dict[str, Any]) -> tuple[Path,
     atomic_write_text(md, markdown)
     atomic_write_text(js, json.dumps(data, indent=1, default=float) + "\n")
     return md, js
+
+
+def table(head: list[str], rows, align: str = "") -> list[str]:
+    """A Markdown table: the header, its rule (``align``: one letter per column, ``r`` for
+    right-aligned, anything else left; default all left) and one line per row of cells."""
+    rule = "|" + "".join("---:|" if a == "r" else "---|" for a in align.ljust(len(head), "l"))
+    return ["| " + " | ".join(head) + " |", rule,
+            *("| " + " | ".join(str(c) for c in row) + " |" for row in rows)]
 
 
 def fmt(x: Any, nd: int = 1) -> str:

@@ -26,7 +26,7 @@ from bpg.runtime.serve.client import PoseClient, ServerError
 from . import env
 from .fixtures import synthetic_recording
 from .model_under_test import SHIPPED, model_record
-from .report import add_out_argument, header, out_path, write_run
+from .report import add_options, header, out_path, write_run
 from .server_attacks import fd_limit_preexec
 from .serving import (
     HOST,
@@ -273,11 +273,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", default="1,2", help="worker counts (default 1,2)")
     parser.add_argument("--attacks", default="all",
                         help=f"comma list of scenarios (default all: {', '.join(SCENARIOS)})")
-    parser.add_argument("--model", type=Path, default=None,
-                        help="ONNX model (default the shipped runtime/assets/bpg_edge.onnx)")
-    parser.add_argument("--note", default="", help="a paragraph for the results")
     parser.add_argument("--no-memory", action="store_true", help="skip the memory measurement")
-    add_out_argument(parser)
+    add_options(parser, "model", "note", model={"type": Path, "help": "ONNX model (default: "
+                                                "the shipped one)"})
     parser.add_argument("--name", default="server_abuse")
 
 

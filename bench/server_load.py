@@ -22,7 +22,7 @@ from bpg.runtime.serve.client import PoseClient
 from . import env
 from .fixtures import synthetic_recording, write_tiny_model
 from .model_under_test import SHIPPED, model_record
-from .report import add_out_argument, header, out_path, write_run
+from .report import add_options, header, out_path, write_run
 from .serving import HOST, Stream, count_wrong, launch_server, percentiles, stop_server
 from .serving import stream_lockstep as lockstep
 
@@ -168,13 +168,12 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--clients", type=int, default=8)
     ap.add_argument("--rate", type=float, default=90.0)
     ap.add_argument("--duration", type=float, default=60.0)
-    ap.add_argument("--model", type=Path, default=None)
     ap.add_argument("--model-note", default="", help="what the model is, for the results")
     ap.add_argument("--workers", type=int, default=1,
                     help="`bpg serve --workers` of the server started (default 1)")
-    ap.add_argument("--note", default="", help="a paragraph for the results (e.g. other runs)")
     ap.add_argument("--no-verify", action="store_true", help="skip the estimate_sequence check")
-    add_out_argument(ap)
+    add_options(ap, "model", "note", model={"type": Path, "help": "ONNX model (default: the "
+                                           "shipped one, else the tiny test model)"})
     ap.add_argument("--name", default="server", help="results file stem (default server)")
 
 

@@ -20,7 +20,7 @@ from .data import DEFAULT_CACHE, real_test_sequences
 from .fixtures import synthetic_sequence
 from .model_under_test import model_record, resolve_model
 from .reliability_report import write_reliability
-from .report import add_out_argument, out_path
+from .report import add_options, out_path
 from .timing import Samples, time_block, wall_summary
 
 GROWTH_LIMIT_BYTES = 1 << 20
@@ -79,11 +79,8 @@ def soak(model_path: Path, frames: int, threads: int = 1, num_slices: int = 10,
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=1_000_000)
-    parser.add_argument("--model", default=None, help="ONNX model (default: shipped, else a "
-                        "random-weight edge exported in a child process)")
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--cores", default="0", help="cores to pin to")
-    add_out_argument(parser)
+    add_options(parser, "model", "cores")
 
 
 def run(args: argparse.Namespace) -> int:

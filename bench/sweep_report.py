@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .report import add_out_argument, out_path, write_report
+from .report import add_options, out_path, write_report
 
 GROUPS = ("all", "dataset-1", "dataset-2", "unseen_content", "cmu")
 METRICS = (("mpjpe", "MPJPE [cm]"), ("lower_pe", "lower PE [cm]"),
@@ -141,7 +141,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compare", action="append", default=[], metavar="MODEL=BASELINE",
                    help="add the ratio table MODEL / BASELINE (repeatable)")
     p.add_argument("--title", default=None, help="the report's first line")
-    add_out_argument(p, "sweep_100k")
+    add_options(p, out={"help": "results stem (default: bench/results/sweep_100k)"})
 
 
 def run(args: argparse.Namespace) -> int:

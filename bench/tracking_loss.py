@@ -17,7 +17,7 @@ from . import env
 from .data import DEFAULT_CACHE, TEST_SPLIT, real_test_sequences
 from .model_under_test import model_record, resolve_model
 from .reliability_report import write_reliability
-from .report import add_out_argument, out_path
+from .report import add_options, out_path
 
 DURATIONS = (0.1, 0.5, 1.0, 3.0)
 SIDES = {"left": 1, "right": 2}
@@ -99,12 +99,9 @@ def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", default=None,
-                        help="ONNX model (default: shipped, else a random-weight edge)")
-    parser.add_argument("--cache", default=None, help="motion cache (default ./cache)")
     parser.add_argument("--sequences", type=int, default=60, help="test sequences at most")
     parser.add_argument("--split", default=str(TEST_SPLIT), help="list of the test stems")
-    add_out_argument(parser)
+    add_options(parser, "model", "cache")
 
 
 def run(args: argparse.Namespace) -> int:

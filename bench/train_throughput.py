@@ -10,7 +10,7 @@ import json
 from typing import Any
 
 from . import env
-from .report import add_out_argument, header, out_path, write_run
+from .report import add_options, header, out_path, write_run
 from .timing import Samples, time_block
 
 DEFAULT_MODELS = ("avatarposer", "edge", "edge-large", "paper")
@@ -91,7 +91,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=4, help="training steps per round")
     p.add_argument("--batch", type=int, default=None,
                    help="batch size (default: 128, paper 16)")
-    add_out_argument(p)
+    add_options(p)
 
 
 def run(args: argparse.Namespace) -> int:
