@@ -1,13 +1,5 @@
-"""``bpg bench accuracy``: gather ``bpg eval`` reports (``metrics.json``) into
-``bench/results/accuracy.md`` and ``.json``: every metric, per domain (the ``groups`` of a report;
-recomputed from its per-sequence metrics for older reports), the BPG-edge / AvatarPoser ratios
-against the goals of issue 11, ablations, and each row's provenance (docs/evaluation.md).
-
-Rows given as ``LABEL=PATH`` keep the order given and are keyed by LABEL; a row measured
-earlier, whose run directory is gone, is carried over unchanged as
-``LABEL=bench/results/accuracy.json#OLD_LABEL``; otherwise rows are named by the evaluated
-model's config and listed in :data:`ORDER`.
-"""
+"""``bpg bench accuracy``: `bpg eval` reports gathered into accuracy.md/.json: every metric per
+domain, the goal ratios, ablations, provenance (row naming: docs/evaluation.md)."""
 
 from __future__ import annotations
 

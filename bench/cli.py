@@ -1,9 +1,5 @@
-"""``bpg bench``: every benchmark and results report, one subcommand each.
-
-Each module has ``add_arguments(parser)`` and ``run(args) -> int`` and imports only numpy and
-the runtime at the top (torch, onnx and ``bpg.export`` when it runs); ``run`` finds the command
-line that started it in ``args.command_line`` (results quote it).
-"""
+"""``bpg bench``: every benchmark a subcommand; each module has ``add_arguments(parser)`` and
+``run(args) -> int`` (``args.command_line``: the command as typed, quoted in the results)."""
 
 from __future__ import annotations
 

@@ -1,11 +1,5 @@
-"""Benchmark inputs, built before any timing: device streams and network windows.
-
-Real data when present: the test split (``models/data_split/bandai_test.txt``) of the motion
-cache (``cache/bandai/<dataset-N>/<stem>.npz``); the head and both wrists are taken from
-forward kinematics of each sequence (what the controllers would report). Otherwise a
-synthetic, smooth motion of bench/fixtures.py, so the harness runs anywhere; results say which
-(``inputs``).
-"""
+"""Benchmark inputs, built before any timing: test-split windows and device streams from the
+motion cache, else a synthetic motion of bench/fixtures.py (results say which)."""
 
 from __future__ import annotations
 

@@ -1,9 +1,4 @@
-"""Machine, software and run description attached to every benchmark row; CPU pinning.
-
-Every results row carries: the command line, the CPU model, core count and ISA flags (from
-``/proc/cpuinfo``), the versions of Python/numpy/onnxruntime/torch, the UTC date, the git
-commit, the load average before the run, and the CPU set the process was pinned to.
-"""
+"""What every results run records besides its numbers (machine, versions, load), and pinning."""
 
 from __future__ import annotations
 

@@ -1,9 +1,5 @@
-"""What benchmarks and tests run on when no trained model or motion data is at hand: one rest
-skeleton, synthetic motions and device streams, and a tiny ONNX model with the bpg interface.
-
-Needs numpy and the runtime only, never torch, so the runtime-only benchmarks can use it; the
-tiny model needs ``onnx`` and ``bpg.export`` (train/dev side), imported when it is built.
-"""
+"""What benchmarks and tests run on without a trained model or data: the rest skeleton, synthetic
+motions and device streams, a tiny ONNX model (numpy + runtime; onnx only to build the model)."""
 
 from __future__ import annotations
 

@@ -1,10 +1,5 @@
-"""``bpg bench fuzz``: malformed inputs to ``PoseEstimator.step`` and to the file loaders.
-
-Pass: every call returns finite arrays (unit quaternions) or raises one of the documented
-typed exceptions; anything else, a non-finite pose or a dead process (loader cases run in child
-processes, so a native crash is attributed to its case) is a failure. Method and the kinds of
-breakage: docs/benchmarks.md.
-"""
+"""``bpg bench fuzz``: malformed inputs to ``PoseEstimator.step`` and the file loaders (loader
+cases in child processes, so a native crash is attributed to its case); docs/benchmarks.md."""
 
 from __future__ import annotations
 

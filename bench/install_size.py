@@ -1,6 +1,5 @@
-"""``bpg bench install-size``: disk size of what an app needs to run bpg-edge, from what is
-installed (no network here): the RECORD files of the runtime dependency closure, the
-``runtime/`` package directory and a bare venv (method: docs/benchmarks.md)."""
+"""``bpg bench install-size``: disk size of a runtime-only installation, from what is
+installed (docs/benchmarks.md)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,5 @@
-"""``bpg bench int8-report``: the int8 decision data, accuracy cost on the test split and
-model-only speed-up against fp32 (onnxruntime, 1 thread, interleaved). The shipped default
-becomes int8 only if the MPJPE cost is <= ``MPJPE_BUDGET_CM`` and it is faster
-(docs/export.md)."""
+"""``bpg bench int8-report``: int8 against fp32, accuracy cost on the test split and model-only
+speed-up; int8 ships only within ``MPJPE_BUDGET_CM`` and faster (docs/export.md)."""
 
 from __future__ import annotations
 

@@ -1,6 +1,5 @@
-"""``bpg bench loader-throughput``: samples/s of the training data loader alone (no network),
-per augmentation setting, batches built exactly as ``bpg train`` builds them, the settings
-taking turns batch by batch; median batch time. Printed only (docs/training.md)."""
+"""``bpg bench loader-throughput``: samples/s of the training data loader per augmentation,
+batches as ``bpg train`` builds them; printed only (docs/training.md)."""
 
 from __future__ import annotations
 

@@ -1,11 +1,5 @@
-"""Which model file a benchmark runs, and what the file says about itself (its
-:class:`~bpg.runtime.metadata.ModelMetadata`), so every results row names the weights it measured.
-
-Two ways in: :func:`resolve_model` for the benchmarks of one file (soak, fuzz, tracking loss,
-the server benchmarks, int8, step CPU), :func:`build_models` for latency's set of networks
-(``bpg.models.registry``, random weights from a fixed seed: latency does not depend on weight
-values; exported and quantised by ``bpg.export``, the shipping exporter).
-"""
+"""The model a benchmark runs and what its file says about itself (``ModelMetadata``), so every
+run names the weights it measured; latency's registry networks; the bench's onnxruntime session."""
 
 from __future__ import annotations
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from .report import header, write_run
+from .report import fmt, header, table, write_run
 
 
 def _soak(rec: dict[str, Any]) -> list[str]:
@@ -26,12 +26,12 @@ def _soak(rec: dict[str, Any]) -> list[str]:
               f"{rec['growth_after_warmup_bytes'] / 1024:.0f} KiB | "
               f"{rec['growth_after_load_bytes'] / 1024:.0f} KiB | "
               f"{'yes' if rec['growth_ok'] else '**no**'} |", "",
-              "| run | slice (frames) | p50 µs | p95 µs | p99 µs | max µs | thread CPU p50 µs |",
-              "|---|---|---|---|---|---|---|"]
-    for s in rec["slices"]:
-        lines.append(f"| {run} | {s['frames'][0]:,}–{s['frames'][1]:,} | {s['p50_us']:.0f} | "
-                     f"{s['p95_us']:.0f} | {s['p99_us']:.0f} | {s['max_us']:.0f} | "
-                     f"{s['thread_cpu_p50_us']:.0f} |")
+              *table(["run", "slice (frames)", "p50 µs", "p95 µs", "p99 µs", "max µs",
+                      "thread CPU p50 µs"],
+                     [[run, f"{s['frames'][0]:,}–{s['frames'][1]:,}",
+                       *(f"{s[k]:.0f}" for k in ("p50_us", "p95_us", "p99_us", "max_us",
+                                                 "thread_cpu_p50_us"))]
+                      for s in rec["slices"]])]
     return lines + [""]
 
 
@@ -42,10 +42,10 @@ def _fuzz(rec: dict[str, Any]) -> list[str]:
     lines += [f"- model: {rec['model']} ({rec['model_source']}); wall {rec['duration_s']:.0f} s",
               f"- totals: {tot['cases']:,} cases, **{tot['crashes']} crashes** (untyped exceptions "
               f"or dead processes), **{tot['non_finite']} non-finite poses/values**", "",
-              "| run | target | cases | outcome counts | failures |", "|---|---|---|---|---|"]
-    for r in rec["results"]:
-        counts = ", ".join(f"{k}: {v}" for k, v in sorted(r["outcomes"].items()))
-        lines.append(f"| {run} | {r['target']} | {r['cases']:,} | {counts} | {r['num_failures']} |")
+              *table(["run", "target", "cases", "outcome counts", "failures"],
+                     [[run, r["target"], f"{r['cases']:,}",
+                       ", ".join(f"{k}: {v}" for k, v in sorted(r["outcomes"].items())),
+                       r["num_failures"]] for r in rec["results"]])]
     fails = [(r["target"], f) for r in rec["results"] for f in r["failures"]]
     if fails:
         lines += ["", "First failures (the full list is in reliability.json):", ""]
@@ -72,32 +72,30 @@ def _tracking(rec: dict[str, Any]) -> list[str]:
               *(["**Random-weight model: the MPJPE values only exercise the mechanism; they say "
                   "nothing about accuracy. Rerun with the trained shipped model.**", ""]
                 if "random" in (rec.get("model_meta") or {}).get("training_data", "") else []),
-              "| run | lost | side | seqs | MPJPE during (no-loss) | MPJPE 1 s after (no-loss) | "
-              "frames to recover median / max | not recovered |",
-              "|---|---|---|---|---|---|---|---|"]
-    for s in rec["summary"]:
-        med = "–" if s["recover_frames_median"] is None else f"{s['recover_frames_median']:.0f}"
-        mx = "–" if s["recover_frames_max"] is None else str(s["recover_frames_max"])
-        lines.append(f"| {run} | {s['duration_s']} s | {s['side']} | {s['sequences']} | "
-                     f"{s['mpjpe_during']:.2f} ({s['ref_during']:.2f}) | "
-                     f"{s['mpjpe_after_1s']:.2f} ({s['ref_after_1s']:.2f}) | {med} / {mx} "
-                     f"(at {s['fps']:g} fps) | {s['not_recovered']} |")
+              *table(["run", "lost", "side", "seqs", "MPJPE during (no-loss)",
+                      "MPJPE 1 s after (no-loss)", "frames to recover median / max",
+                      "not recovered"],
+                     [[run, f"{s['duration_s']} s", s["side"], s["sequences"],
+                       f"{s['mpjpe_during']:.2f} ({s['ref_during']:.2f})",
+                       f"{s['mpjpe_after_1s']:.2f} ({s['ref_after_1s']:.2f})",
+                       f"{fmt(s['recover_frames_median'], 0)} / {fmt(s['recover_frames_max'])} "
+                       f"(at {s['fps']:g} fps)", s["not_recovered"]] for s in rec["summary"]])]
     return lines + [""]
 
 
 def _install(rec: dict[str, Any]) -> list[str]:
     run = rec["date"]
     lines = header(rec, f"Install size, run {run}")
-    lines += [f"- method: {rec['method']}", "",
-              "| run | component | version | MB |", "|---|---|---|---|"]
-    for d in rec["distributions"]:
-        lines.append(f"| {run} | {d['name']} | {d['version']} | {d['bytes'] / 1e6:.1f} |")
-    lines.append(f"| {run} | bpg runtime/ (code + assets) | – | "
-                 f"{rec['bpg_runtime_dir_bytes'] / 1e6:.2f} |")
-    lines.append(f"| {run} | bare venv (--without-pip) | – | {rec['bare_venv_bytes'] / 1e6:.2f} |")
-    lines.append(f"| {run} | **total** | – | **{rec['total_bytes'] / 1e6:.1f}** |")
-    if rec.get("pip_venv_bytes"):
-        lines.append(f"| {run} | pip-installed venv | – | {rec['pip_venv_bytes'] / 1e6:.1f} |")
+    mb = {k: rec[k] / 1e6 for k in ("bpg_runtime_dir_bytes", "bare_venv_bytes", "total_bytes")}
+    lines += [f"- method: {rec['method']}", "", *table(
+        ["run", "component", "version", "MB"],
+        [*([run, d["name"], d["version"], f"{d['bytes'] / 1e6:.1f}"]
+           for d in rec["distributions"]),
+         [run, "bpg runtime/ (code + assets)", "–", f"{mb['bpg_runtime_dir_bytes']:.2f}"],
+         [run, "bare venv (--without-pip)", "–", f"{mb['bare_venv_bytes']:.2f}"],
+         [run, "**total**", "–", f"**{mb['total_bytes']:.1f}**"],
+         *([[run, "pip-installed venv", "–", f"{rec['pip_venv_bytes'] / 1e6:.1f}"]]
+           if rec.get("pip_venv_bytes") else [])])]
     return lines + [""]
 
 

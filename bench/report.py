@@ -1,8 +1,5 @@
-"""Results files, one way for every benchmark: ``<name>.json`` keeps every run (newest last),
-appended atomically by :func:`append_run`; ``<name>.md`` is rendered from it (:func:`write_run`),
-each run under the same header (:func:`header`: command, machine, versions, date, load, model).
-Reports derived from other results (accuracy, sweeps) are rewritten whole (:func:`write_report`).
-"""
+"""Results files, one way for every benchmark: ``<name>.json`` keeps every run, ``<name>.md`` is
+rendered from it under one run header; derived reports are rewritten whole."""
 
 from __future__ import annotations
 

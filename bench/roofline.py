@@ -1,11 +1,5 @@
 """Distance to the machine's limits: FLOPs and weight bytes per frame from the ONNX graph, and
-the measured fp32 GEMM peak and memory bandwidth of this machine.
-
-FLOPs count the multiply-adds of MatMul / Gemm / Conv (and their int8 forms MatMulInteger,
-DynamicQuantizeMatMul, MatMulIntegerToFloat, QLinearMatMul, ConvInteger, QLinearConv) as 2
-FLOPs each, with shapes from ONNX shape inference; element-wise ops are ignored (a few % at
-most for these networks), so the floor is a lower bound. Weight bytes = the initialisers.
-"""
+the measured GEMM peak and memory bandwidth (definitions: docs/benchmarks.md)."""
 
 from __future__ import annotations
 

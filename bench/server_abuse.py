@@ -1,12 +1,5 @@
-"""``bpg bench server-abuse``: a well-behaved client at 90 Hz while each attack of issue 13 runs.
-
-Per worker count and scenario (a baseline, then every attack of bench/server_attacks.py, run in
-its own process so it does not share the good client's interpreter lock): `bpg serve` as a
-subprocess, one good client streaming lock-step for ``--duration`` seconds with every reply
-checked against ``estimate_sequence``, a newcomer during and after the attack, and the server
-still running and exiting 0 on SIGTERM. Also the RSS growth per session of a running server
-against that per separately loaded estimator. Method: docs/benchmarks.md.
-"""
+"""``bpg bench server-abuse``: a well-behaved client at 90 Hz while each attack of issue 13 (run in
+its own process) hits `bpg serve`; method: docs/benchmarks.md."""
 
 from __future__ import annotations
 
@@ -19,7 +12,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from bpg.runtime.serve.client import PoseClient, ServerError
 
@@ -41,35 +34,41 @@ from .serving import (
 GOAL_HZ = 85.0
 RATE = 90.0
 SECRET = b"bench-server-abuse-shared-secret"
-#: scenario -> (attack class or None, attack kwargs, server needs the secret, fd limit)
-SCENARIOS: dict[str, tuple[str | None, dict, bool, int | None]] = {
-    "baseline": (None, {}, False, None),
-    "non_reader": ("non_reader", {"connections": 18}, False, None),
-    "trickler": ("trickler", {"connections": 18, "interval": 4.0, "handshake": False}, False,
-                 None),
-    "slot_holder": ("slot_holder", {"connections": 40}, False, None),
-    "session_filler": ("session_filler", {"connections": 8}, False, None),
-    "session_filler_secret": ("session_filler", {"connections": 8}, True, None),
-    "flood": ("flood", {"connections": 2}, False, None),
-    "takeover": ("takeover", {}, False, None),
-    "descriptors": ("descriptors", {"connections": 200}, False, 24),
-    "port_thief": ("port_thief", {}, False, None),
-}
-DESCRIPTIONS = {
-    "baseline": "no attack",
-    "non_reader": "8: 18 connections pipelining pose requests, never reading a reply "
-                  "(reconnecting when closed)",
-    "trickler": "8: 18 connections sending one byte of a frame every 4 s, no handshake "
-                "(reconnecting when closed)",
-    "slot_holder": "8: 40 silent connections (no handshake), refilled as they are closed",
-    "session_filler": "8: 8 connections taking sessions and keeping them at 1.9 frames/s, "
-                      "no --secret",
-    "session_filler_secret": "8: the same against `--secret-file` (the attacker lacks it)",
-    "flood": "9: 2 connections pipelining STATS and pose requests as fast as answered",
-    "takeover": "10: guessed 128-bit tokens, v1 frames naming 32-bit ids, STATS",
-    "descriptors": "11: 200 held connections against a server capped at 24 descriptors "
-                   "(RLIMIT_NOFILE; it uses 12 idle), so accept() fails with EMFILE",
-    "port_thief": "12: bind/listen on the server's port with SO_REUSEPORT or SO_REUSEADDR",
+
+
+class Scenario(NamedTuple):
+    """One row of the benchmark: the attack of bench/server_attacks.py (None: the baseline), its
+    keyword arguments, whether the server runs with ``--secret-file``, its descriptor cap."""
+
+    attack: str | None
+    kw: dict
+    description: str
+    secret: bool = False
+    fd_limit: int | None = None
+
+
+SCENARIOS = {
+    "baseline": Scenario(None, {}, "no attack"),
+    "non_reader": Scenario("non_reader", {"connections": 18}, "8: 18 connections pipelining "
+                           "pose requests, never reading a reply (reconnecting when closed)"),
+    "trickler": Scenario("trickler", {"connections": 18, "interval": 4.0, "handshake": False},
+                         "8: 18 connections sending one byte of a frame every 4 s, no handshake "
+                         "(reconnecting when closed)"),
+    "slot_holder": Scenario("slot_holder", {"connections": 40}, "8: 40 silent connections (no "
+                            "handshake), refilled as they are closed"),
+    "session_filler": Scenario("session_filler", {"connections": 8}, "8: 8 connections taking "
+                               "sessions and keeping them at 1.9 frames/s, no --secret"),
+    "session_filler_secret": Scenario("session_filler", {"connections": 8}, "8: the same "
+                                      "against `--secret-file` (the attacker lacks it)", True),
+    "flood": Scenario("flood", {"connections": 2}, "9: 2 connections pipelining STATS and pose "
+                      "requests as fast as answered"),
+    "takeover": Scenario("takeover", {}, "10: guessed 128-bit tokens, v1 frames naming 32-bit "
+                         "ids, STATS"),
+    "descriptors": Scenario("descriptors", {"connections": 200}, "11: 200 held connections "
+                            "against a server capped at 24 descriptors (RLIMIT_NOFILE; it uses "
+                            "12 idle), so accept() fails with EMFILE", fd_limit=24),
+    "port_thief": Scenario("port_thief", {}, "12: bind/listen on the server's port with "
+                           "SO_REUSEPORT or SO_REUSEADDR"),
 }
 
 
@@ -116,24 +115,24 @@ def _newcomer(port: int, secret: bytes | None) -> str:
 
 def run_scenario(name: str, model: Path, workers: int, duration: float, ref_est,
                  tmp: Path) -> dict[str, Any]:
-    attack_name, attack_kw, needs_secret, fd_limit = SCENARIOS[name]
-    secret_file = None
-    if needs_secret:
-        secret_file = tmp / "secret"
+    scenario = SCENARIOS[name]
+    secret_file = tmp / "secret" if scenario.secret else None
+    if secret_file is not None:
         secret_file.write_bytes(SECRET)
-    secret = SECRET if needs_secret else None
+    secret = SECRET if scenario.secret else None
     n = int(round(duration * RATE))
     t, poses = synthetic_recording(n, RATE, phase=0.3)
-    proc, port = _start_server(model, workers, secret_file, fd_limit)
-    out: dict[str, Any] = {"scenario": name, "workers": workers, "attack": DESCRIPTIONS[name]}
+    proc, port = _start_server(model, workers, secret_file, scenario.fd_limit)
+    out: dict[str, Any] = {"scenario": name, "workers": workers,
+                           "attack": scenario.description}
     attack, good = None, Stream()
     good_thread = threading.Thread(target=stream_lockstep, args=(port, t, poses, RATE),
                                    kwargs={"secret": secret, "out": good}, daemon=True)
     try:
         good_thread.start()
         time.sleep(0.3)  # the good client streams first, then the attack joins
-        if attack_name is not None:
-            attack = _AttackProcess(attack_name, port, attack_kw, duration + 30.0)
+        if scenario.attack is not None:
+            attack = _AttackProcess(scenario.attack, port, scenario.kw, duration + 30.0)
         time.sleep(min(duration / 2, 3.0))
         out["newcomer_during_attack"] = _newcomer(port, secret)
         good_thread.join(duration + 60)
@@ -239,7 +238,7 @@ def markdown(r: dict[str, Any]) -> str:
                      f"{s['dropped']} | {s['wrong']} | {ms} | {newc} | "
                      f"{'yes' if ok else 'NO'} | {'met' if s['goal_met'] else '**missed**'} |")
     lines += ["", "Scenarios:", ""]
-    lines += [f"- `{k}`: {v}" for k, v in DESCRIPTIONS.items()]
+    lines += [f"- `{k}`: {v.description}" for k, v in SCENARIOS.items()]
     lines += ["", "What each attack saw (counts from the attacking side):", ""]
     for s in r["scenarios"]:
         if s["attack_saw"]:

@@ -1,9 +1,6 @@
-"""Bounded attacks on `bpg serve` over loopback (attacks 8-12 of issue 13), for the regression
-tests and ``bpg bench server-abuse``: each is a class started with ``start()`` and ended with
-``stop()``; its threads loop until stopped or their hard deadline (``max_s``), open at most
-``connections`` sockets, only ever to 127.0.0.1, know no shared secret, and count what the
-server did to them (``result()``).
-"""
+"""Bounded attacks on `bpg serve` over loopback (issue 13, 8-12), for the tests and
+server-abuse: threads until ``stop()`` or ``max_s``, only to 127.0.0.1, no secret, counting
+what the server did (``result()``)."""
 
 from __future__ import annotations
 

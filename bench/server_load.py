@@ -1,10 +1,5 @@
-"""``bpg bench server-load``: N clients streaming at R Hz for D seconds against `bpg serve` on
-loopback, one lock-step client thread per session with its own synthetic recording; the round
-trip per frame, and every reply checked against ``estimate_sequence`` on the same recording
-(a reply from the wrong session or a stale window counts as wrong). With ``--workers N`` the
-server's processing figures are the total of its shutdown report (a STATS request answers for
-one worker only). Without ``--model``: the shipped model, else the tiny test model (said so).
-"""
+"""``bpg bench server-load``: N lock-step clients at R Hz against `bpg serve`, every reply
+checked against ``estimate_sequence``; docs/benchmarks.md."""
 
 from __future__ import annotations
 

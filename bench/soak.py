@@ -1,7 +1,5 @@
-"""``bpg bench soak``: stream N frames through one PoseEstimator; memory growth and latency
-drift. The process imports only the runtime (numpy + onnxruntime), so what grows is the
-runtime's; the timing arrays are allocated and touched before the first reading (method:
-docs/benchmarks.md)."""
+"""``bpg bench soak``: N frames through one runtime-only PoseEstimator; memory growth and latency
+drift (docs/benchmarks.md)."""
 
 from __future__ import annotations
 

@@ -1,8 +1,5 @@
-"""``bpg bench sweep-report RUNS_DIR``: mean ± std over seeds of a variant sweep
-(bench/sweep.sh), per domain, on one split. Every ``RUNS_DIR/<variant>-s<seed>`` with a
-``best.pt`` is evaluated by ``bpg eval`` once (reused when present); model selection reads the
-validation split only (docs/decisions.md).
-"""
+"""``bpg bench sweep-report RUNS_DIR``: mean ± std over seeds of a variant sweep per domain,
+each run's ``best.pt`` evaluated once (docs/decisions.md)."""
 
 from __future__ import annotations
 

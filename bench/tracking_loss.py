@@ -1,7 +1,5 @@
-"""``bpg bench tracking-loss``: one controller lost for 0.1 / 0.5 / 1 / 3 s on real test data;
-the error during and after the loss against the same sequence without it, and the frames to
-recover (within 10 % + 0.1 cm of the no-loss error for the rest of a 3 s horizon). Method:
-docs/benchmarks.md."""
+"""``bpg bench tracking-loss``: error during and after a lost controller against no loss, and
+frames to recover (docs/benchmarks.md)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,5 @@
-"""``bpg bench train-throughput``: training samples/s of registry models in fp32 and under
-bfloat16 autocast, the precisions taking turns round by round (best round kept). One step is
-what ``bpg train`` does per batch: forward, the model's loss in fp32, backward, clip, Adam; it
-decides where ``bpg train --amp bf16`` pays (docs/training.md)."""
+"""``bpg bench train-throughput``: training samples/s in fp32 and bf16 autocast, taking turns
+(best round); where ``bpg train --amp bf16`` pays (docs/training.md)."""
 
 from __future__ import annotations
 
