@@ -20,27 +20,22 @@ KEY_FLAGS = (
 
 def cpu_info() -> dict[str, Any]:
     """CPU model name, logical core count, ISA flags and cache sizes from /proc/cpuinfo."""
-    model, flags, cache = "unknown", [], ""
     try:
         text = Path("/proc/cpuinfo").read_text()
-        for line in text.splitlines():
-            key, _, val = line.partition(":")
-            key = key.strip()
-            if key == "model name" and model == "unknown":
-                model = val.strip()
-            elif key == "flags" and not flags:
-                flags = val.split()
-            elif key == "cache size" and not cache:
-                cache = val.strip()
     except OSError:
-        pass
+        text = ""
+    first: dict[str, str] = {}  # each key's value for the first CPU
+    for line in text.splitlines():
+        key, _, val = line.partition(":")
+        first.setdefault(key.strip(), val.strip())
+    flags = first.get("flags", "").split()
     return {
-        "model": model,
+        "model": first.get("model name", "unknown"),
         "logical_cores": os.cpu_count(),
         "cores_available": sorted(os.sched_getaffinity(0)),
         "key_flags": [f for f in KEY_FLAGS if f in flags],
         "flags": " ".join(flags),
-        "cache": cache,
+        "cache": first.get("cache size", ""),
         "machine": platform.machine(),
         "kernel": platform.release(),
     }
@@ -124,12 +119,8 @@ def rss_bytes(pid: int | str = "self") -> int:
 
 
 def pin(cores: list[int] | None) -> list[int]:
-    """Pin every thread of this process (and threads created later) to ``cores``.
-
-    Linux affinity is per thread and inherited at creation, so existing worker threads
-    (onnxruntime / OpenMP pools) are re-pinned one by one through /proc/self/task.
-    Returns the CPU set of the calling thread.
-    """
+    """Pin every thread of this process (and those created later) to ``cores``, one by one
+    (Linux affinity is per thread); returns the calling thread's CPU set."""
     if cores:
         target = set(cores)
         try:

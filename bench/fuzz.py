@@ -447,11 +447,8 @@ def _worker(target: str, start: int, stop: int, seed: int, model_path: str | Non
 
 def fuzz_loader(target: str, cases: int, seed: int = 0, model_path: str | None = None,
                 in_process: bool = False, timeout_s: float = 600) -> dict[str, Any]:
-    """Run ``cases`` corrupted files through a loader in child processes (crash-safe).
-
-    A child runs cases until it finishes or dies; a case that started but did not finish is
-    recorded as a crash and the next child resumes after it.
-    """
+    """Run ``cases`` corrupted files through a loader in child processes: a case that started
+    and did not finish is a crash, and the next child resumes after it."""
     outcomes: Counter[str] = Counter()
     mutations: Counter[str] = Counter()
     failures: list[dict[str, Any]] = []

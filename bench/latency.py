@@ -287,12 +287,8 @@ def goals(res: dict[str, dict], roof: dict[str, dict]) -> list[dict[str, Any]]:
 
 def roofline(models: dict[str, BenchModel], res: dict[str, dict], peaks: dict[int, dict],
              bw: dict[str, float], cache_bytes: int | None = None) -> dict[str, dict]:
-    """Compute and memory floors per model and the fraction of them achieved (model only).
-
-    The memory floor (weight bytes / large-array copy bandwidth) applies only to a model whose
-    weights do not fit in the last-level cache (``cache_bytes``); a cache-resident model is
-    judged on its compute floor.
-    """
+    """Compute and memory floors per model and the fraction of them achieved (model only); the
+    memory floor binds only weights larger than the last-level cache (docs/benchmarks.md)."""
     if cache_bytes is None:
         cache_bytes = env.cache_bytes()
     out = {}

@@ -99,13 +99,8 @@ def _gemm_model(n: int) -> bytes:
 
 
 def _best_rate(fn, flops: float, calls: int, threads: int) -> dict[str, float]:
-    """Best per-call rate over ``calls`` calls, by wall time and by CPU time.
-
-    Best-of-N single calls (each one whole GEMM) rather than one long average: on a shared
-    machine some calls run unpreempted, so the best call approaches the unloaded peak. The CPU-time
-    rate (flops per CPU second of the process, times the thread count) is robust to
-    preemption but not to SMT-sibling contention; both are reported, the wall rate is used.
-    """
+    """Best single-call rate by wall time (used) and by process CPU time x threads (robust to
+    preemption, not to SMT contention): on a shared machine the best call nears the peak."""
     fn()  # warm-up
     timed = Samples()
     time_block(lambda _: fn(), 0, calls, timed)

@@ -117,6 +117,19 @@ class Attack:
     def _loop(self, k: int) -> None:
         raise NotImplementedError
 
+    def greet(self, s: socket.socket, token: bytes = bytes(16),
+              welcome: str | None = "got a session") -> wire.Message | None:
+        """HELLO with ``token``; counts the server's answer (a WELCOME as ``welcome``)."""
+        w = _hello(s, token)
+        if isinstance(w, wire.Welcome):
+            if welcome:
+                self.count(welcome)
+        elif isinstance(w, wire.Challenge):
+            self.count("challenged (no secret)")
+        elif isinstance(w, wire.ErrorReply):
+            self.count(_code_name(w))
+        return w
+
     def _each_connection(self, visit) -> None:
         """Connect again and again until stopped: ``visit(sock)``, then close it."""
         while self.running:
@@ -200,21 +213,7 @@ def _alive(s: socket.socket) -> bool:
         return False
 
 
-class _Greeting(_PerConnection):
-    """Connections that say HELLO first and count how the server answered."""
-
-    def _greet(self, s: socket.socket) -> wire.Message | None:
-        w = _hello(s)
-        if isinstance(w, wire.Welcome):
-            self.count("got a session")
-        elif isinstance(w, wire.Challenge):
-            self.count("challenged (no secret)")
-        elif isinstance(w, wire.ErrorReply):
-            self.count(_code_name(w))
-        return w
-
-
-class NonReader(_Greeting):
+class NonReader(_PerConnection):
     """Handshake, then pose requests that are never read (the server must close them)."""
 
     name = "8 non-readers"
@@ -224,7 +223,7 @@ class NonReader(_Greeting):
     def _opened(self, s: socket.socket, st: dict) -> bool:
         with contextlib.suppress(OSError):
             s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-        self._greet(s)
+        self.greet(s)
         s.settimeout(0.0)
         return True
 
@@ -242,7 +241,7 @@ class NonReader(_Greeting):
         return True
 
 
-class _Paced(_Greeting):
+class _Paced(_PerConnection):
     """One small piece (:meth:`_piece`) every ``interval`` seconds on each connection."""
 
     interval = 1.0
@@ -290,7 +289,7 @@ class Trickler(_Paced):
 
     def _start(self, s: socket.socket, st: dict) -> bool:
         if self.handshake:
-            self._greet(s)
+            self.greet(s)
         st["frame"] = wire.pack_pose_request(0, 1, 1.0, _pose(0))
         return True
 
@@ -318,7 +317,7 @@ class SessionFiller(_Paced):
         self.interval = 1.0 / rate
 
     def _start(self, s: socket.socket, st: dict) -> bool:
-        return not isinstance(self._greet(s), wire.ErrorReply)
+        return not isinstance(self.greet(s), wire.ErrorReply)
 
     def _piece(self, st: dict) -> bytes:
         st["i"] += 1
@@ -403,7 +402,7 @@ class Takeover(Attack):
                 ok = len(data) >= 28 and data[4:6] == b"\x01\x00"
                 self.count("v1 frame refused" if ok and data[24] == 2 else "v1 other")
                 return
-            w = _hello(s, secrets.token_bytes(wire.TOKEN_SIZE))
+            w = self.greet(s, secrets.token_bytes(wire.TOKEN_SIZE), welcome=None)
             if isinstance(w, wire.Welcome):
                 self.count("resumed another session" if w.resumed else "new session")
                 if not w.resumed:  # its STATS must show its own (empty) session only
@@ -418,10 +417,6 @@ class Takeover(Attack):
                     if isinstance(st, wire.StatsReply):
                         self.count("stats leaked other session" if st.session_frames
                                    else "stats own session only")
-            elif isinstance(w, wire.Challenge):
-                self.count("challenged (no secret)")
-            elif isinstance(w, wire.ErrorReply):
-                self.count(_code_name(w))
         except OSError:
             self.count("connection error")
         time.sleep(0.002)
