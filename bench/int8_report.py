@@ -91,7 +91,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-frames", type=int, default=300, help="frames per sequence (0 = all)")
     p.add_argument("--rounds", type=int, default=20)
     p.add_argument("--calls", type=int, default=100)
-    add_options(p, "cache", "note", cache={"default": str(DEFAULT_CACHE)})
+    add_options(p, "note", cache={"default": str(DEFAULT_CACHE)})
 
 
 def run(args: argparse.Namespace) -> int:

@@ -33,9 +33,9 @@ OPTIONS: dict[str, dict[str, Any]] = {
 
 
 def add_options(parser, *names: str, **changed: dict[str, Any]) -> None:
-    """Add the shared options ``names`` (``--out`` always); ``changed[name]`` overrides some of
-    one option's settings."""
-    for name in (*names, "out"):
+    """Add the shared options ``names`` and ``changed`` (``--out`` always); ``changed[name]``
+    overrides some of that option's settings."""
+    for name in dict.fromkeys((*names, *changed, "out")):
         parser.add_argument(f"--{name}", **{**OPTIONS[name], **changed.get(name, {})})
 
 
