@@ -14,33 +14,25 @@ DEFAULT_CACHE = REPO_ROOT / "cache"
 TEST_SPLIT = REPO_ROOT / "models" / "data_split" / "bandai_test.txt"
 
 
-def test_split_stems(path: Path = TEST_SPLIT) -> list[str] | None:
-    if not path.is_file():
-        return None
-    return [s.strip() for s in path.read_text().splitlines()
-            if s.strip() and not s.startswith("#")]
-
-
-def real_test_sequences(cache: Path = DEFAULT_CACHE, limit: int | None = None,
+def real_test_sequences(cache: Path | str | None = None, limit: int | None = None,
                         min_frames: int = 200, split: Path = TEST_SPLIT) -> list[TrackedMotion]:
-    """Test-split sequences from the cache, or [] if the cache or the split is absent."""
-    stems = test_split_stems(Path(split))
-    if stems is None or not Path(cache).is_dir():
-        return []
-    from bpg.models.dataset import find_motion_files  # numpy + runtime only, like this module
+    """Test-split sequences from the cache (default ./cache), or [] if it or the split is absent."""
+    from bpg.models.dataset import find_motion_files, load_split_stems  # numpy + runtime only
     from bpg.runtime.io.motion import Motion
 
+    cache = Path(cache or DEFAULT_CACHE)
+    if not Path(split).is_file() or not cache.is_dir():
+        return []
     try:
-        files = find_motion_files(cache, stems)
+        files = find_motion_files(cache, load_split_stems(str(split)))
     except FileNotFoundError:
         return []
     out = []
     for f in files:
         m = Motion.load(f)
-        if m.num_frames < min_frames:
-            continue
-        g_rot, pos = m.global_pose(np.float64)
-        out.append(tracked_motion(f"{f.parent.name}/{f.stem}", float(m.fps), g_rot, pos))
+        if m.num_frames >= min_frames:
+            g_rot, pos = m.global_pose(np.float64)
+            out.append(tracked_motion(f"{f.parent.name}/{f.stem}", float(m.fps), g_rot, pos))
         if limit is not None and len(out) >= limit:
             break
     return out

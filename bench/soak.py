@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from . import env
-from .data import DEFAULT_CACHE, real_test_sequences
+from .data import real_test_sequences
 from .fixtures import synthetic_sequence
 from .model_under_test import model_record, resolve_model
 from .reliability_report import write_reliability
@@ -29,7 +29,7 @@ def soak(model_path: Path, frames: int, threads: int = 1, num_slices: int = 10,
          cache: Path | None = None) -> dict[str, Any]:
     from bpg.runtime.estimator import PoseEstimator
 
-    seqs = real_test_sequences(cache or DEFAULT_CACHE, limit=4)
+    seqs = real_test_sequences(cache, limit=4)
     stream = seqs[0] if seqs else synthetic_sequence(3000)
     devs = [tuple(np.ascontiguousarray(d[s]) for s in range(3)) for d in stream.devices]
     n, dt = len(devs), 1.0 / stream.fps

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from . import env
-from .data import DEFAULT_CACHE, TEST_SPLIT, real_test_sequences
+from .data import TEST_SPLIT, real_test_sequences
 from .model_under_test import model_record, resolve_model
 from .reliability_report import write_reliability
 from .report import add_options, out_path
@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
 
     desc = env.describe_run(args.command_line)
     model, src = resolve_model(args.model, Path(tempfile.mkdtemp(prefix="bpg-tl-")))
-    seqs = real_test_sequences(Path(args.cache or DEFAULT_CACHE), limit=args.sequences,
+    seqs = real_test_sequences(args.cache, limit=args.sequences,
                                min_frames=160, split=Path(args.split))
     if not seqs:
         print("tracking-loss: no test sequences (need cache/bandai and the test split)")
