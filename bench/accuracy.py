@@ -8,7 +8,7 @@ import json
 import sys
 from pathlib import Path
 
-from .report import add_options, out_path, write_report
+from .report import add_options, out_path, table, write_report
 
 ORDER = ("trivial", "avatarposer", "paper", "edge", "edge-no_spatial", "edge-no_temporal",
          "edge-no_feature_integration", "edge-vanilla_gcn", "edge-no_bone_loss")
@@ -115,6 +115,17 @@ def _group_names(rows: dict[str, dict], names: list[str]) -> list[str]:
     return sorted(found, key=lambda g: (order.index(g) if g in order else len(order), g))
 
 
+def _means(group: dict | None) -> list[tuple[dict, str]]:
+    """A group's per-sequence and per-frame means (empty when absent), with their tags."""
+    return [((group or {}).get(kind) or {}, tag)
+            for kind, tag in (("sequence_mean", "sequences"), ("frame_mean", "frames"))]
+
+
+def _sequence_counts(row: dict[str, dict], groups: list[str]) -> str:
+    return ", ".join(f"{g}: {row[g]['sequence_mean'].get('sequences', '?')}"
+                     for g in groups if g in row)
+
+
 def _fmt(v: float | None) -> str:
     return "–" if v is None else f"{v:.2f}"
 
@@ -129,15 +140,12 @@ def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarpose
              f"Split: {', '.join(sorted(str(s) for s in splits))}; every frame, causal windows, "
              "head-pinned root translation; averaged per sequence, then over sequences "
              "(`bpg eval`, definitions in docs/evaluation.md). MPJRE geo is the geodesic "
-             "angle; MPJRE aa the field's axis-angle component difference.", ""]
-    lines.append("| model | " + " | ".join(c for _, c in COLUMNS)
-                 + " | budget (samples) | split (sequences) |")
-    lines.append("|---|" + "---:|" * len(COLUMNS) + "---:|---|")
-    for n in names:
-        m = rows[n]["metrics"]
-        vals = " | ".join(f"{m[k]:.2f}" if k in m else "–" for k, _ in COLUMNS)
-        split = f"{Path(str(rows[n].get('split'))).name} ({m.get('sequences', '?')})"
-        lines.append(f"| {LABELS.get(n, n)} | {vals} | {_budget(rows[n])} | {split} |")
+             "angle; MPJRE aa the field's axis-angle component difference.", "", *table(
+                 ["model", *(c for _, c in COLUMNS), "budget (samples)", "split (sequences)"],
+                 [[LABELS.get(n, n), *(_fmt(rows[n]["metrics"].get(k)) for k, _ in COLUMNS),
+                   _budget(rows[n]), f"{Path(str(rows[n].get('split'))).name} "
+                   f"({rows[n]['metrics'].get('sequences', '?')})"] for n in names],
+                 "l" + "r" * (len(COLUMNS) + 1))]
     groups = _group_names(rows, names)
     lines += ["", "## By domain: MPJPE and lower-body PE [cm]", "",
               "Mean over sequences (each sequence weighs the same: the headline) and, in the "
@@ -147,16 +155,11 @@ def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarpose
               "A dash: the row's report has no such group.", ""]
     head = [f"{lab} {GROUP_LABELS.get(g, g)}" for _, lab in HEADLINE for g in groups]
     head += [f"{lab} whole split, frames" for _, lab in HEADLINE]
-    lines += ["| model | " + " | ".join(head) + " | sequences per group |",
-              "|---|" + "---:|" * len(head) + "---|"]
-    for n in names:
-        rep = rows[n]
-        vals = [_fmt(_metric(rep, g, k)) for k, _ in HEADLINE for g in groups]
-        vals += [_fmt(_metric(rep, "all", k, "frame_mean")) for k, _ in HEADLINE]
-        counts = ", ".join(
-            f"{g}: {row_groups(rep)[g]['sequence_mean'].get('sequences', '?')}"
-            for g in groups if g in row_groups(rep))
-        lines.append(f"| {LABELS.get(n, n)} | " + " | ".join(vals) + f" | {counts} |")
+    lines += table(["model", *head, "sequences per group"], [
+        [LABELS.get(n, n), *(_fmt(_metric(rows[n], g, k)) for k, _ in HEADLINE for g in groups),
+         *(_fmt(_metric(rows[n], "all", k, "frame_mean")) for k, _ in HEADLINE),
+         _sequence_counts(row_groups(rows[n]), groups)]
+        for n in names], "l" + "r" * len(head))
     saw = [f"{LABELS.get(n, n)} ({rows[n]['unseen_in_training']})" for n in names
            if rows[n].get("unseen_in_training")]
     if saw:
@@ -165,16 +168,11 @@ def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarpose
     for g in groups:
         lines += ["", f"### Every metric, {GROUP_LABELS.get(g, g)}", "",
                   "Per model: the mean over sequences, then (`frames`) the mean over frames.", "",
-                  "| model | mean | " + " | ".join(c for _, c in COLUMNS)
-                  + " | sequences | frames |",
-                  "|---|---|" + "---:|" * len(COLUMNS) + "---:|---:|"]
-        for n in names:
-            grp = row_groups(rows[n]).get(g)
-            for kind, tag in (("sequence_mean", "sequences"), ("frame_mean", "frames")):
-                m = (grp or {}).get(kind) or {}
-                lines.append(f"| {LABELS.get(n, n)} | {tag} | "
-                             + " | ".join(_fmt(m.get(k)) for k, _ in COLUMNS)
-                             + f" | {m.get('sequences', '–')} | {m.get('frames', '–')} |")
+                  *table(["model", "mean", *(c for _, c in COLUMNS), "sequences", "frames"],
+                         [[LABELS.get(n, n), tag, *(_fmt(m.get(k)) for k, _ in COLUMNS),
+                           m.get("sequences", "–"), m.get("frames", "–")]
+                          for n in names for m, tag in _means(row_groups(rows[n]).get(g))],
+                         "ll" + "r" * (len(COLUMNS) + 2))]
     comparisons = []
     for e_key, b_key in compare or [(edge, baseline)]:
         r = ratios(rows, e_key, b_key)
@@ -221,28 +219,26 @@ def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarpose
                          f"{m['lower_pe']:.2f} | {abl[n]['d_lower_pe']:+.2f} |")
     lower = [k for k in next(iter(rows.values()))["metrics"] if k.startswith("pe_")] if rows else []
     if lower:
-        lines += ["", "## Lower-body per-joint PE [cm] (paper Table 3)", "",
-                  "| model | " + " | ".join(k[3:] for k in lower) + " |",
-                  "|---|" + "---:|" * len(lower)]
-        for n in names:
-            m = rows[n]["metrics"]
-            lines.append(f"| {LABELS.get(n, n)} | "
-                         + " | ".join(f"{m[k]:.2f}" if k in m else "–" for k in lower) + " |")
-    lines += ["", "## Provenance", "",
-              "| model | training command | train wall [s] | eval command | eval wall [s] "
-              "| machine | date |",
-              "|---|---|---:|---|---:|---|---|"]
+        lines += ["", "## Lower-body per-joint PE [cm] (paper Table 3)", "", *table(
+            ["model", *(k[3:] for k in lower)],
+            [[LABELS.get(n, n), *(_fmt(rows[n]["metrics"].get(k)) for k in lower)]
+             for n in names], "l" + "r" * len(lower))]
+    lines += ["", "## Provenance", ""]
+    prov = []
     for n in names:
         rep = rows[n]
         mach = rep.get("machine", {})
         tr = _training_summary(rep)
         tw = tr.get("wall_s_this_session") or tr.get("wall_s")
-        lines.append(f"| {LABELS.get(n, n)} | `{tr.get('command', '?')}` | "
-                     f"{'?' if tw is None else f'{tw:.0f}'} | `{rep.get('command', '')}` | "
-                     f"{rep.get('wall_s', float('nan')):.0f} | {mach.get('cpu', '?')} "
-                     f"({mach.get('cores', '?')} cores) | {rep.get('date', '')} |")
+        prov.append([LABELS.get(n, n), f"`{tr.get('command', '?')}`",
+                     "?" if tw is None else f"{tw:.0f}", f"`{rep.get('command', '')}`",
+                     f"{rep.get('wall_s', float('nan')):.0f}",
+                     f"{mach.get('cpu', '?')} ({mach.get('cores', '?')} cores)",
+                     rep.get("date", "")])
         rep["_training"] = {k: tr.get(k) for k in ("command", "wall_s_this_session", "date",
                                                     "threads", "device")}
+    lines += table(["model", "training command", "train wall [s]", "eval command",
+                    "eval wall [s]", "machine", "date"], prov, "llrlrll")
     data = {
         "rows": {n: {k: rows[n].get(k) for k in ("model", "model_name", "kind", "split",
                                                   "metrics", "budget_samples", "steps", "step",

@@ -490,9 +490,9 @@ def fd_limit_preexec(n: int):
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run one attack in this process until stdin closes (or --max-s), then print its counts
-    as JSON: the bench runs attacks in their own process so they do not share the good
-    client's interpreter lock."""
+    """Run one attack in this process until stdin closes (its threads stop themselves at
+    --max-s), then print its counts as JSON: server-abuse runs each attack in its own process,
+    so that it does not share the good client's interpreter lock."""
     import argparse
     import json
     import sys
@@ -503,22 +503,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-s", type=float, default=60.0)
     ap.add_argument("--kw", default="{}", help="JSON keyword arguments of the attack class")
     args = ap.parse_args(argv)
-    kw = json.loads(args.kw)
-    a = ATTACKS[args.attack](args.port, max_s=min(args.max_s, 600.0), **kw).start()
-    done = threading.Event()
-
-    def wait_stdin() -> None:
-        try:
-            while os.read(sys.stdin.fileno(), 4096):
-                pass
-        except OSError:
-            pass
-        done.set()
-
-    threading.Thread(target=wait_stdin, daemon=True).start()
+    a = ATTACKS[args.attack](args.port, max_s=min(args.max_s, 600.0), **json.loads(args.kw))
+    a.start()
     print("started", flush=True)
-    while not done.wait(0.1) and a.running:
-        pass
+    sys.stdin.read()
     print(json.dumps(a.stop()), flush=True)
     return 0
 
