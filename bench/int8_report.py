@@ -18,7 +18,7 @@ from bpg.runtime.posegraph import session_feeds
 from . import env
 from .data import DEFAULT_CACHE
 from .model_under_test import model_record, session
-from .report import add_options, header, out_path, write_run
+from .report import add_options, header, out_path, table, write_run
 from .timing import Samples, summarize, time_block
 
 MPJPE_BUDGET_CM = 0.1
@@ -68,16 +68,12 @@ def timing(models: dict[str, Path], x: np.ndarray, rounds: int, calls: int) -> d
 
 def _fmt_table(acc: dict, speed: dict, keys: list[str]) -> list[str]:
     cols = ["mpjpe", "lower_pe", "hand_pe", "mpjre_geodesic", "jitter"]
-    lines = ["| variant | size MB | " + " | ".join(cols) + " | median µs | p90 µs | speed-up |",
-             "|---|---:|" + "---:|" * (len(cols) + 3)]
-    base = speed["fp32"]["median_us"]
-    for k in keys:
-        a = acc.get(k, {})
-        vals = " | ".join(f"{a[c]:.3f}" if c in a else "n/a" for c in cols)
-        sp = speed[k]
-        lines.append(f"| {k} | {sp['size_mb']:.2f} | {vals} | {sp['median_us']:.0f} | "
-                     f"{sp['p90_us']:.0f} | {base / sp['median_us']:.2f}x |")
-    return lines
+    return table(["variant", "size MB", *cols, "median µs", "p90 µs", "speed-up"],
+                 [[k, f"{speed[k]['size_mb']:.2f}",
+                   *(f"{acc[k][c]:.3f}" if c in acc.get(k, {}) else "n/a" for c in cols),
+                   f"{speed[k]['median_us']:.0f}", f"{speed[k]['p90_us']:.0f}",
+                   f"{speed['fp32']['median_us'] / speed[k]['median_us']:.2f}x"] for k in keys],
+                 "l" + "r" * (len(cols) + 4))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -19,7 +19,7 @@ from bpg.runtime.serve.client import PoseClient, ServerError
 from . import env
 from .fixtures import synthetic_recording
 from .model_under_test import SHIPPED, model_record
-from .report import add_options, header, out_path, write_run
+from .report import add_options, header, out_path, table, write_run
 from .server_attacks import fd_limit_preexec
 from .serving import (
     HOST,
@@ -211,6 +211,12 @@ def _short(outcome: str) -> str:
     return outcome.split(":")[0] + (f" ({m.group(1)})" if m else "")
 
 
+def _rtt_ms(rt: dict[str, float | None]) -> str:
+    if rt["p50"] is None:
+        return "-"
+    return f"{rt['p50'] / 1000:.1f} / {rt['p99'] / 1000:.1f} / {rt['max'] / 1000:.1f}"
+
+
 def markdown(r: dict[str, Any]) -> str:
     """server_abuse.md: the newest run."""
     lines = [
@@ -224,19 +230,14 @@ def markdown(r: dict[str, Any]) -> str:
     ]
     if r.get("note"):
         lines += [r["note"], ""]
-    lines += ["| workers | scenario | good Hz | dropped | wrong | rtt p50 / p99 / max ms | "
-              "newcomer during / after | server ok | goal |",
-              "|---|---|---|---|---|---|---|---|---|"]
-    for s in r["scenarios"]:
-        rt = s["rtt_us"]
-        ms = ("-" if rt["p50"] is None else
-              f"{rt['p50'] / 1000:.1f} / {rt['p99'] / 1000:.1f} / {rt['max'] / 1000:.1f}")
-        newc = " / ".join(_short(s.get(k, "?"))
-                          for k in ("newcomer_during_attack", "newcomer_after_attack"))
-        ok = s["server_running_after"] and s["server_exit_code"] == 0
-        lines.append(f"| {s['workers']} | {s['scenario']} | {s['achieved_hz']:.1f} | "
-                     f"{s['dropped']} | {s['wrong']} | {ms} | {newc} | "
-                     f"{'yes' if ok else 'NO'} | {'met' if s['goal_met'] else '**missed**'} |")
+    lines += table(["workers", "scenario", "good Hz", "dropped", "wrong",
+                    "rtt p50 / p99 / max ms", "newcomer during / after", "server ok", "goal"],
+                   [[s["workers"], s["scenario"], f"{s['achieved_hz']:.1f}", s["dropped"],
+                     s["wrong"], _rtt_ms(s["rtt_us"]),
+                     " / ".join(_short(s.get(k, "?"))
+                                for k in ("newcomer_during_attack", "newcomer_after_attack")),
+                     "yes" if s["server_running_after"] and s["server_exit_code"] == 0 else "NO",
+                     "met" if s["goal_met"] else "**missed**"] for s in r["scenarios"]])
     lines += ["", "Scenarios:", ""]
     lines += [f"- `{k}`: {v.description}" for k, v in SCENARIOS.items()]
     lines += ["", "What each attack saw (counts from the attacking side):", ""]

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .report import add_options, out_path, write_report
+from .report import add_options, out_path, table, write_report
 
 GROUPS = ("all", "dataset-1", "dataset-2", "unseen_content", "cmu")
 METRICS = (("mpjpe", "MPJPE [cm]"), ("lower_pe", "lower PE [cm]"),
@@ -102,8 +102,7 @@ def markdown(summary: dict[str, dict], meta: dict) -> str:
              f"- date (UTC): {meta['date']}; machine: {meta['machine']}", "",
              "Per-sequence means; each cell mean ± sample std over the seeds (MPJPE and "
              "lower-body PE in cm, MPJRE in degrees). Sorted by the mean of the dataset-1 and "
-             "dataset-2 MPJPE (the selection criterion of docs/decisions.md).", "",
-             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+             "dataset-2 MPJPE (the selection criterion of docs/decisions.md).", ""]
 
     def key(item):
         e = item[1]
@@ -111,20 +110,18 @@ def markdown(summary: dict[str, dict], meta: dict) -> str:
                 if g in e and "mpjpe" in e[g]]
         return float(np.mean(vals)) if vals else float("inf")
 
-    for variant, e in sorted(summary.items(), key=key):
-        cells = [variant, str(len(e["seeds"]))]
-        cells += [_pm((e.get(g) or {}).get(short)) for g in groups for short, _ in METRICS]
-        lines.append("| " + " | ".join(cells) + " |")
+    lines += table(head, [[variant, len(e["seeds"]),
+                           *(_pm((e.get(g) or {}).get(short)) for g in groups
+                             for short, _ in METRICS)]
+                          for variant, e in sorted(summary.items(), key=key)])
     for model, baseline in meta.get("compare", []):
         r = ratios(summary, model, baseline)
         if not r:
             continue
-        lines += ["", f"Ratio of seed means, `{model}` / `{baseline}`:", "",
-                  "| group | " + " | ".join(name for _, name in METRICS) + " |",
-                  "|---|" + "---|" * len(METRICS)]
-        for g, vals in r.items():
-            lines.append(f"| {g} | " + " | ".join(
-                f"{vals[short]:.2f}" if short in vals else "–" for short, _ in METRICS) + " |")
+        lines += ["", f"Ratio of seed means, `{model}` / `{baseline}`:", "", *table(
+            ["group", *(name for _, name in METRICS)],
+            [[g, *(f"{vals[short]:.2f}" if short in vals else "–" for short, _ in METRICS)]
+             for g, vals in r.items()])]
     return "\n".join(lines) + "\n"
 
 

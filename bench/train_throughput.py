@@ -8,7 +8,7 @@ import json
 from typing import Any
 
 from . import env
-from .report import add_options, header, out_path, write_run
+from .report import add_options, header, out_path, table, write_run
 from .timing import Samples, time_block
 
 DEFAULT_MODELS = ("avatarposer", "edge", "edge-large", "paper")
@@ -72,13 +72,11 @@ def markdown(runs: list[dict[str, Any]]) -> str:
              "Best round of several, the two precisions taking turns.", ""]
     for rec in reversed(runs):
         lines += header(rec, f"Run {rec['date']} ({rec['threads']} threads)")
-        lines += ["| model | parameters | batch | fp32 [samples/s] | bf16 autocast [samples/s]"
-                  " | bf16 / fp32 |", "|---|---:|---:|---:|---:|---:|"]
-        for r in rec["rows"]:
-            lines.append(f"| {r['model']} | {r['parameters']:,} | {r['batch']} | "
-                         f"{r['fp32_samples_per_s']:.1f} | {r['bf16_samples_per_s']:.1f} | "
-                         f"{r['bf16_over_fp32']:.2f} |")
-        lines.append("")
+        lines += [*table(["model", "parameters", "batch", "fp32 [samples/s]",
+                          "bf16 autocast [samples/s]", "bf16 / fp32"],
+                         [[r["model"], f"{r['parameters']:,}", r["batch"],
+                           f"{r['fp32_samples_per_s']:.1f}", f"{r['bf16_samples_per_s']:.1f}",
+                           f"{r['bf16_over_fp32']:.2f}"] for r in rec["rows"]], "lrrrrr"), ""]
     return "\n".join(lines) + "\n"
 
 
