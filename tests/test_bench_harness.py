@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -110,6 +111,12 @@ def test_cli_has_all_subcommands():
     for sub in cli.SUBCOMMANDS:
         args = p.parse_args([sub] + (["x"] if sub in ("accuracy", "sweep-report") else []))
         assert args._bench_module.startswith("bpg.bench.")
+    # the shared options (report.add_options), also where a benchmark changes their defaults
+    lat = p.parse_args(["latency", "--cores", "0", "--cache", "c", "--out", "o"])
+    assert (lat.cores, lat.cache, str(lat.out)) == ("0", "c", "o")
+    assert p.parse_args(["latency"]).cores == "0,1" and p.parse_args(["soak"]).cores == "0"
+    assert p.parse_args(["int8-report", "--cache", "c", "--note", "n"]).cache == "c"
+    assert p.parse_args(["server-abuse", "--model", "m"]).model == Path("m")
 
 
 def test_install_size_closure():
