@@ -19,7 +19,7 @@ from . import env
 from .data import DEFAULT_CACHE
 from .model_under_test import model_record, session
 from .report import add_options, header, out_path, table, write_run
-from .timing import Samples, summarize, time_block
+from .timing import Variant, run_interleaved, summarize
 
 MPJPE_BUDGET_CM = 0.1
 
@@ -46,23 +46,19 @@ def accuracy(models: dict[str, Path], seqs, window: int, max_frames: int) -> dic
 
 
 def timing(models: dict[str, Path], x: np.ndarray, rounds: int, calls: int) -> dict[str, dict]:
-    """Interleaved per-call latency (µs) of each variant, 1 thread, batch 1."""
-    sessions = {k: session(p, threads=1) for k, p in models.items()}
-    feeds = {k: session_feeds(s, x) for k, s in sessions.items()}
-    times = {k: Samples() for k in models}
-    order = list(models)
-    for k, s in sessions.items():  # warm-up
-        for i in range(20):
-            s.run(None, feeds[k][i % len(x)])
-    for r in range(rounds):
-        for k in order if r % 2 == 0 else order[::-1]:
-            time_block(lambda i, k=k: sessions[k].run(None, feeds[k][i % len(x)]), r * calls,
-                       calls, times[k])
+    """Per-call latency (µs) of each variant, 1 thread, batch 1, in interleaved rounds."""
+    variants = []
+    for k, path in models.items():
+        sess = session(path, threads=1)
+        feeds = session_feeds(sess, x)
+        variants.append(Variant(k, "ort", 1, rounds * calls, calls, lambda i, sess=sess,
+                                feeds=feeds: sess.run(None, feeds[i % len(feeds)])))
+    run_interleaved(variants, rounds, warmup=20)
     out = {}
-    for k, t in times.items():
-        s = summarize(t)
-        out[k] = {"median_us": s["p50_us"], "mean_us": s["mean_us"], "calls": s["frames"],
-                  "p90_us": float(np.percentile(np.asarray(t.wall) / 1e3, 90))}
+    for v in variants:
+        s = summarize(v.samples)
+        out[v.model] = {"median_us": s["p50_us"], "mean_us": s["mean_us"], "calls": s["frames"],
+                        "p90_us": float(np.percentile(v.samples.wall / 1e3, 90))}
     return out
 
 

@@ -15,7 +15,6 @@ import pstats
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -35,26 +34,9 @@ from .model_under_test import (
 )
 from .report import add_options, fmt, header, out_path, table, write_report, write_run
 from .roofline import count_flops, measure_bandwidth, measure_peak
-from .timing import Samples, summarize, time_block
+from .timing import Samples, Variant, run_interleaved, summarize, time_block
 
 log = logging.getLogger("bpg.bench")
-
-
-@dataclass
-class Variant:
-    model: str
-    mode: str
-    threads: int
-    frames: int
-    block: int
-    fn: Callable[[int], object]
-    before: Callable[[], None] = lambda: None
-    samples: Samples = field(default_factory=Samples)
-    setup_s: float | None = None
-
-    @property
-    def key(self) -> str:
-        return f"{self.model}/{self.mode}/{self.threads}t"
 
 
 class StreamFeeder:
@@ -126,25 +108,6 @@ def build_variants(models: dict[str, BenchModel], threads: int, pool: np.ndarray
             variants.append(Variant(name, mode, threads, n, block, call,
                                     lambda k=threads: torch.set_num_threads(k)))
     return variants
-
-
-def run_interleaved(variants: list[Variant], rounds: int, warmup: int) -> None:
-    """Warm every variant up, then ``rounds`` rounds of one block per variant (rotated)."""
-    for v in variants:
-        v.before()
-        wu = max(2, min(warmup, v.frames // 10))
-        for i in range(wu):
-            v.fn(i)
-    done = {v.key: 0 for v in variants}
-    for r in range(rounds):
-        order = variants[r % len(variants):] + variants[:r % len(variants)]
-        for v in order:
-            count = min(v.block, v.frames - done[v.key])
-            if count <= 0:
-                continue
-            v.before()
-            time_block(v.fn, done[v.key], count, v.samples)
-            done[v.key] += count
 
 
 def profile_ort(path: Path, threads: int, pool: np.ndarray, frames: int) -> dict[str, Any]:

@@ -1,9 +1,11 @@
-"""The one timer of the benchmarks: wall and CPU time of every timed call, and its summary."""
+"""The one timer of the benchmarks: wall and CPU time of every timed call, its summary, and the
+interleaved rounds that time several variants alike (docs/benchmarks.md, "Interleaving")."""
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -59,6 +61,44 @@ def time_block(fn: Callable[[int], object], start: int, count: int, out: Samples
     out.n = k0 + count
     if count:
         out.block_p50.append(float(np.median(ns[0, k0:out.n])) / 1e3)
+
+
+@dataclass
+class Variant:
+    """One timed thing of an interleaved benchmark: ``fn(i)`` for ``frames`` calls in blocks."""
+
+    model: str
+    mode: str
+    threads: int
+    frames: int
+    block: int
+    fn: Callable[[int], object]
+    before: Callable[[], None] = lambda: None
+    samples: Samples = field(default_factory=Samples)
+    setup_s: float | None = None
+
+    @property
+    def key(self) -> str:
+        return f"{self.model}/{self.mode}/{self.threads}t"
+
+
+def run_interleaved(variants: list[Variant], rounds: int, warmup: int) -> None:
+    """Warm every variant up, then ``rounds`` rounds of one block per variant (rotated)."""
+    for v in variants:
+        v.before()
+        wu = max(2, min(warmup, v.frames // 10))
+        for i in range(wu):
+            v.fn(i)
+    done = {v.key: 0 for v in variants}
+    for r in range(rounds):
+        order = variants[r % len(variants):] + variants[:r % len(variants)]
+        for v in order:
+            count = min(v.block, v.frames - done[v.key])
+            if count <= 0:
+                continue
+            v.before()
+            time_block(v.fn, done[v.key], count, v.samples)
+            done[v.key] += count
 
 
 def wall_summary(wall_us: np.ndarray) -> dict[str, float]:

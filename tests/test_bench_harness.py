@@ -15,7 +15,7 @@ pytest.importorskip("onnx")
 from bpg.bench import env, latency, report, roofline, tracking_loss  # noqa: E402
 from bpg.bench.fixtures import synthetic_sequence, tiny_network, write_tiny_model  # noqa: E402
 from bpg.bench.model_under_test import BenchModel  # noqa: E402
-from bpg.bench.timing import Samples, summarize, time_block  # noqa: E402
+from bpg.bench.timing import Samples, run_interleaved, summarize, time_block  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +52,7 @@ def test_interleaved_variants_and_report(tiny, tmp_path):
     variants = latency.build_variants({"edge": bm}, 1, pool, seq, frames=40, paper_frames=4,
                                       rounds=4, modes=["ort", "step"])
     assert [v.key for v in variants] == ["edge/ort/1t", "edge/step/1t"]
-    latency.run_interleaved(variants, rounds=4, warmup=5)
+    run_interleaved(variants, rounds=4, warmup=5)
     res = {v.key: summarize(v.samples) for v in variants}
     assert all(r["frames"] == 40 for r in res.values())
     assert all(len(v.samples.block_p50) == 4 for v in variants)
