@@ -35,15 +35,16 @@ def _connect(port: int, timeout: float = 2.0) -> socket.socket | None:
         return None
 
 
-def _drain(sock: socket.socket, reader: wire.FrameReader, count) -> bool:
-    """Read what is there (non-blocking); ``count`` notices and errors; False once closed."""
+def _drain(sock: socket.socket, reader: wire.FrameReader, count, name=None) -> bool:
+    """Read what is there (non-blocking) and ``count`` each message's ``name`` (default: the
+    code of notices and errors, other messages not counted); False once closed."""
     try:
         while True:
             data = sock.recv(65536, socket.MSG_DONTWAIT)
             if not data:
                 return False
-            for name in filter(None, map(_code_name, reader.feed(data))):
-                count(name)
+            for label in filter(None, map(name or _code_name, reader.feed(data))):
+                count(label)
     except (BlockingIOError, InterruptedError):
         return True
     except OSError:
@@ -363,18 +364,10 @@ class Flooder(Attack):
                 pass
             except OSError:
                 return
-            try:
-                while True:
-                    data = s.recv(65536)
-                    if not data:
-                        self.count("closed by server")
-                        return
-                    for m in reader.feed(data):
-                        self.count(_code_name(m) or type(m).__name__)
-            except (BlockingIOError, InterruptedError):
-                time.sleep(0.0005)
-            except OSError:
+            if not _drain(s, reader, self.count, lambda m: _code_name(m) or type(m).__name__):
+                self.count("closed by server")
                 return
+            time.sleep(0.0005)
 
 
 class Takeover(Attack):
