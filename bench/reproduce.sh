@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Reproduce every figure of bench/results/ and the shipped model, from the shared data.
 #
-#   bench/reproduce.sh [all|data|train|eval|sweep|ship|bench]   (default: all)
+#   bench/reproduce.sh [all|data|train|eval|sweep|m1|ship|bench]   (default: all)
 #
 # Run from the repository root in a venv with `pip install -e '.[train,render,dev]'`.
 # Stages are idempotent where the tools are (data prepare skips done files, train --resume
@@ -130,6 +130,29 @@ if [[ $STAGE == all || $STAGE == sweep ]]; then
     --compare "edge-hs-noaux 100k s0" "avatarposer-hs 100k s0" \
     --compare "edge-hs-noaux 100k s1" "avatarposer-hs 100k s1" \
     --compare "edge-hs-noaux 100k s2" "avatarposer-hs 100k s2" --out bench/results
+fi
+
+if [[ $STAGE == all || $STAGE == m1 ]]; then
+  # 2026-12-16, second session (issue #11 items 4, 6, 7): the two best 100k variants on
+  # validation (edge-hs-noaux-bal, edge-hs-noaux-bal-cmu) at 1M samples, seeds 0 and 1, one run
+  # at a time; the ablations of the new base at 100k, 3 seeds; AvatarPoser on the chosen recipe
+  # at 1M (resumable: ~2-3 h of one core).
+  for s in 0 1; do
+    DATA=cache RUNS=~/bpg-runs/m1 SAMPLES=1000000 SEEDS=$s JOBS=1 \
+      bench/sweep.sh edge-hs-noaux-bal-cmu edge-hs-noaux-bal
+  done
+  DATA=cache JOBS=1 bench/sweep.sh edge-bal-no_feature_integration edge-bal-no_spatial \
+    edge-bal-vanilla_gcn edge-bal-no_pyramid edge-bal-no_temporal
+  DATA=cache RUNS=~/bpg-runs/m1 SAMPLES=1000000 SEEDS=0 JOBS=1 bench/sweep.sh avatarposer-hs-bal-cmu
+  $B bench sweep-report ~/bpg-runs/m1 --data cache --split val_v2+cmu_val \
+    --out bench/results/sweep_1m --title "Validation by domain, 1M samples"
+  $B bench sweep-report ~/bpg-runs/m1 --data cache --split test_v2+cmu_test \
+    --unseen-split unseen_content --out bench/results/accuracy_1m_seeds \
+    --title "Test split by domain, 1M samples"
+  $B bench sweep-report ~/bpg-runs/sweep --data cache --split test_v2+cmu_test \
+    --unseen-split unseen_content --out bench/results/ablations_100k \
+    --variants edge-hs-noaux-bal,edge-bal-no_feature_integration,edge-bal-no_spatial,edge-bal-vanilla_gcn,edge-bal-no_pyramid,edge-bal-no_temporal \
+    --title "Ablations of the new base (edge-hs-noaux-bal), test split by domain, 100k samples"
 fi
 
 if [[ $STAGE == all || $STAGE == ship ]]; then
