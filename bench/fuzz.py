@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from bpg.runtime.device_input import DEVICE_NAMES
 from bpg.runtime.rotations import quat_to_matrix
 
 from . import env
@@ -162,7 +163,7 @@ def fuzz_step(model_path: str | Path, cases: int, seed: int = 0,
                 if what <= 2:
                     s = int(rng.integers(3))
                     name, poses[s] = _bad_pose(rng, frame[s])
-                    broken.append(f"{('head', 'left', 'right')[s]}: {name}")
+                    broken.append(f"{DEVICE_NAMES[s]}: {name}")
                 elif what == 3:
                     name, ts = _bad_timestamp(rng, t)
                     broken.append(name)
