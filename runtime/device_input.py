@@ -30,6 +30,8 @@ DEVICE_NAMES = ("head", "left", "right")
 
 _IDENTITY_ROWS = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
 _ORIGIN = [0.0, 0.0, 0.0]
+_IDENTITY_QUAT = [1.0, 0.0, 0.0, 0.0]
+_NO_SIGNS = [1.0, 1.0, 1.0, 1.0]
 
 
 class InputError(ValueError):
@@ -139,6 +141,11 @@ class DeviceInput:
         self.convention = convention
         self.calibration = calibration
         self._constants_of: tuple | None = None
+        #: the last :meth:`frame`'s joint rotations as 12 floats (three unit quaternions,
+        #: w >= 0, equal to ``matrix_to_quat`` of its rotations to about 1 ulp) where the
+        #: frame needed no matrix maths (every device a plain 7-vector, no calibration
+        #: offsets, a diagonal convention); else None
+        self.quats: list[float] | None = None
 
     def _refresh_constants(self) -> None:
         """The per-frame constants of the convention and calibration, rebuilt when either
@@ -154,6 +161,10 @@ class DeviceInput:
         r_off, t_off = cal.stacked()
         identity = bool(np.array_equal(r_off, np.tile(np.eye(3), (3, 1, 1))) and not t_off.any())
         self._offsets = None if identity else (r_off.copy(), t_off[..., None].copy())
+        # a quaternion (w, v) under the diagonal basis B: (w, det(B) B v); the joint
+        # quaternions are known without a matrix round trip only without offsets
+        self._quat_signs = (None if diagonal is None or not identity else
+                            [1.0, *(float(np.prod(diagonal)) * diagonal).tolist()])
         self._constants_of = key
 
     def to_joints(self, rot: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -173,26 +184,37 @@ class DeviceInput:
         self._refresh_constants()
         rotation_rows: list[float] = []
         positions: list[float] = []
+        quats: list[float] | None = [] if self._quat_signs is not None else None
         tracked = [False, False, False]
         for s, x in enumerate((head, left, right)):
             if not marked[s]:
                 rotation_rows += _IDENTITY_ROWS
                 positions += _ORIGIN
+                if quats is not None:
+                    quats += _IDENTITY_QUAT
                 continue
             parsed = parse_pose_1(x, QUAT_TOLERANCE, MAX_POSITION)
             if parsed is None:
                 r, p, finite = parse_poses(x, DEVICE_NAMES[s])
-                parsed = r[0].ravel().tolist(), p[0].tolist()
+                rotation_rows += r[0].ravel().tolist()
+                positions += p[0].tolist()
                 tracked[s] = bool(finite[0])
-            else:
-                tracked[s] = True
+                quats = None
+                continue
+            tracked[s] = True
             rotation_rows += parsed[0]
             positions += parsed[1]
+            if quats is not None:
+                quats = None if parsed[2] is None else quats + parsed[2]
         rot = np.array(rotation_rows).reshape(3, 3, 3)
         pos = np.array(positions).reshape(3, 3)
         if self._general_convention:
             rot, pos = self.convention.to_bpg(rot, pos)
         rot, pos = joint_poses_1(rot, pos, self._axis_signs, self._offsets)
+        signs = self._quat_signs
+        if quats is not None and signs is not None and signs != _NO_SIGNS:
+            quats = [q * signs[i & 3] for i, q in enumerate(quats)]
+        self.quats = quats
         return rot, pos, tracked
 
     def sequence(self, num: int, head, left, right, valid=None):

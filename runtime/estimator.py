@@ -250,7 +250,10 @@ class PoseEstimator:
         rot, pos, tracked = self._device_input.frame(head, left, right, valid)
         # ---- input accepted: from here on the state changes (nothing below raises)
         rot, pos, flags = self._tracking.apply(t, rot, pos, tracked)
-        flags |= self._resampler.push(t, ticks_before_t, rot, self._to_model_body(pos))
+        # the tracking filter changes a pose only with a flag set: unflagged, the device
+        # stage's quaternions are the joint rotations' (no matrix -> quaternion pass)
+        flags |= self._resampler.push(t, ticks_before_t, rot, self._to_model_body(pos),
+                                      None if flags else self._device_input.quats)
         quat, joints, root, output_flags = self._decoder.decode(self._graph.run(),
                                                                 pos[HEAD_SENSOR])
         return PoseResult(t, quat, joints, root, flags | output_flags)

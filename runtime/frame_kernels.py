@@ -9,7 +9,7 @@ its general function):
 ====================  ==========================================================
 kernel                general function
 ====================  ==========================================================
-quat_to_matrix_1      ``rotations.quat_to_matrix``
+quat_and_matrix_1     ``rotations.quat_to_matrix`` and ``matrix_to_quat`` of its result
 matrix_to_quat_1      ``rotations.matrix_to_quat``
 quat_slerp_1          ``rotations.quat_slerp``
 parse_pose_1          ``device_input.parse_poses`` (the common case only)
@@ -30,16 +30,28 @@ from collections.abc import Sequence
 
 import numpy as np
 
+#: Below this |w| of a unit quaternion the sign ``matrix_to_quat`` picks depends on rounding
+#: (q and -q are the same rotation): ``quat_and_matrix_1`` leaves the quaternion to it.
+SIGN_UNDECIDED_W = 1e-9
 
-def quat_to_matrix_1(w: float, x: float, y: float, z: float) -> list[float]:
-    """One quaternion -> its 3x3 matrix as 9 floats, row-major (as ``quat_to_matrix``)."""
+
+def quat_and_matrix_1(w: float, x: float, y: float,
+                      z: float) -> tuple[list[float] | None, list[float]]:
+    """One quaternion -> (the unit quaternion with w >= 0 as 4 floats, its matrix as 9 floats).
+
+    The matrix is ``quat_to_matrix``'s (the same expressions, row-major); the quaternion is what
+    ``matrix_to_quat`` of that matrix gives (to about 1 ulp: the same rotation, the same sign
+    rule), without the round trip through the matrix; None for |w| < SIGN_UNDECIDED_W."""
     n = math.sqrt(w * w + (x * x + y * y + z * z))
     if n < 1e-12:
         n = 1e-12
     w, x, y, z = w / n, x / n, y / n, z / n
-    return [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]
+    m = [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+         2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+         2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]
+    if w >= SIGN_UNDECIDED_W:
+        return [w, x, y, z], m
+    return ([-w, -x, -y, -z] if w <= -SIGN_UNDECIDED_W else None), m
 
 
 def matrix_to_quat_1(m: Sequence[float]) -> list[float]:
@@ -94,12 +106,13 @@ def quat_slerp_1(a: Sequence[float], b: Sequence[float], t: float) -> list[float
     return [q0 / n, q1 / n, q2 / n, q3 / n]
 
 
-def parse_pose_1(x, quat_tolerance: float,
-                 max_position: float) -> tuple[list[float], list[float]] | None:
+def parse_pose_1(x, quat_tolerance: float, max_position: float
+                 ) -> tuple[list[float], list[float], list[float]] | None:
     """The common case of ``parse_poses`` for one pose: a finite, in-range, near-unit 7-vector
     ``[px, py, pz, qw, qx, qy, qz]`` (float ndarray or list of floats) -> (rotation as 9 floats
-    row-major, position as 3 floats). None for anything else: the general function decides
-    (and raises with its message), so this kernel never has to explain an error.
+    row-major, position as 3 floats, the unit quaternion of ``quat_and_matrix_1`` or None).
+    None for anything else: the general function decides (and raises with its message), so
+    this kernel never has to explain an error.
 
     The norm test uses half of ``quat_tolerance``, so a quaternion near the limit goes to the
     general function, which draws the line exactly."""
@@ -118,7 +131,8 @@ def parse_pose_1(x, quat_tolerance: float,
         return None
     if max(abs(px), abs(py), abs(pz)) > max_position:
         return None
-    return quat_to_matrix_1(w, qx, qy, qz), [px, py, pz]
+    quat, rot = quat_and_matrix_1(w, qx, qy, qz)
+    return rot, [px, py, pz], quat
 
 
 def joint_poses_1(rot: np.ndarray, pos: np.ndarray,

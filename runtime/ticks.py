@@ -86,6 +86,8 @@ class TickResampler:
         self.window = window
         self.poses = poses
         self._tick_slots = poses[0, :window]
+        self._last_slots = poses[0, window:].reshape(-1)  # a view: slots W and W + 1, flat
+        assert np.shares_memory(self._last_slots, poses)
         self.reset()
 
     def reset(self) -> None:
@@ -123,39 +125,43 @@ class TickResampler:
                                  f"{self.t0!r} (reset() to start a new stream)")
         return t, ticks_before_1(t, self.t0, self.fps)
 
-    def push(self, t: float, ticks_before_t: int, rot: np.ndarray, pos: np.ndarray) -> PoseFlags:
+    def push(self, t: float, ticks_before_t: int, rot: np.ndarray, pos: np.ndarray,
+             quats: list[float] | None = None) -> PoseFlags:
         """Add the frame at ``t`` (checked by :meth:`check_time`, which also counted
-        ``ticks_before_t``): joint rotations (3, 3, 3) and positions (3, 3) in the bpg frame.
+        ``ticks_before_t``): joint rotations (3, 3, 3) and positions (3, 3) in the bpg frame,
+        and, where the caller has them, the rotations' unit quaternions (12 floats, w >= 0;
+        ``DeviceInput.quats``), which saves the matrix -> quaternion conversion.
         Writes the frame's window into ``poses``; returns the WARMING_UP and INPUT_GAP bits."""
-        rows = rot.ravel().tolist()
-        quats = matrix_to_quat_1(rows[0:9]) + matrix_to_quat_1(rows[9:18]) + matrix_to_quat_1(
-            rows[18:27])
+        if quats is None:
+            rows = rot.ravel().tolist()
+            quats = (matrix_to_quat_1(rows[0:9]) + matrix_to_quat_1(rows[9:18])
+                     + matrix_to_quat_1(rows[18:27]))
         positions = pos.ravel().tolist()
         flags = PoseFlags.NONE
         if self.t0 is None:
             self.t0 = t
         elif t - self.t_last > GAP_SECONDS:
-            flags |= PoseFlags.INPUT_GAP
-        self._times.append(t)
+            flags = PoseFlags.INPUT_GAP
+        times = self._times
+        times.append(t)
         self._quats.append(quats)
         self._positions.append(positions)
         if ticks_before_t > self._next_tick:
             self._write_ticks(self._next_tick, ticks_before_t)
             self._next_tick = ticks_before_t
-        w = self.window
-        current = np.array(_graph_rows(quats, positions), dtype=np.float32).reshape(3, 7)
+        before = t - 1.0 / self.fps
+        # slots W (the pose at t - 1/fps) and W + 1 (the current pose) in one write
+        self._last_slots[:] = (_graph_rows(*interpolate_poses_1(times, self._quats,
+                                                               self._positions, before))
+                               + _graph_rows(quats, positions))
         if self._tick_count == 0:
-            self._tick_slots[:] = current
-        previous = _graph_rows(*interpolate_poses_1(self._times, self._quats, self._positions,
-                                                    t - 1.0 / self.fps))
-        self.poses[0, w] = np.array(previous, dtype=np.float32).reshape(3, 7)
-        self.poses[0, w + 1] = current
-        if self._tick_count < w - 1:
+            self._tick_slots[:] = self._last_slots[21:].reshape(3, 7)
+        if self._tick_count < self.window - 1:
             flags |= PoseFlags.WARMING_UP
         # keep the last frame at or before t - 1/fps and everything after it
-        j = bisect_right(self._times, t - 1.0 / self.fps) - 1
+        j = bisect_right(times, before) - 1
         if j > 0:
-            del self._times[:j]
+            del times[:j]
             del self._quats[:j]
             del self._positions[:j]
         self.t_last = t

@@ -28,9 +28,16 @@ def test_quaternion_conversions_one():
         np.testing.assert_allclose(K.matrix_to_quat_1(mi.ravel().tolist()), R.matrix_to_quat(mi),
                                    **TOL)
     q = rng.normal(size=(400, 4)) * rng.uniform(0.5, 2.0, (400, 1))
-    for qi in q:
-        np.testing.assert_allclose(K.quat_to_matrix_1(*qi.tolist()),
-                                   R.quat_to_matrix(qi).ravel(), **TOL)
+    q[:20, 0] = 0.0  # w = 0: the sign rule's edge, left to the round trip
+    q[20:40, 0] = np.linalg.norm(q[20:40], axis=-1) * 2e-9 * np.sign(q[20:40, 1])
+    for i, qi in enumerate(q):
+        unit, matrix = K.quat_and_matrix_1(*qi.tolist())
+        np.testing.assert_allclose(matrix, R.quat_to_matrix(qi).ravel(), **TOL)
+        assert (unit is None) == (i < 20)
+        if unit is None:
+            continue
+        # the quaternion without the matrix round trip is the round trip's result
+        np.testing.assert_allclose(unit, R.matrix_to_quat(R.quat_to_matrix(qi)), **TOL)
 
 
 @pytest.mark.parametrize("t", [0.0, 1.0, 0.3, 1e-9])
@@ -81,11 +88,16 @@ def test_parse_fast_equals_parse_poses():
     q = R.matrix_to_quat(_rotations(rng, 300)) * rng.uniform(0.996, 1.004, (300, 1))
     x = np.concatenate([rng.normal(size=(300, 3)) * 2, q], -1)
     for xi in list(x) + [xi.astype(np.float32) for xi in x[:50]] + [xi.tolist() for xi in x[:50]]:
-        rot, pos = _parse_fast(xi)
+        rot, pos, quat = _parse_fast(xi)
         r, p, ok = parse_poses(xi, "head")
         assert ok[0]
         np.testing.assert_allclose(np.reshape(rot, (3, 3)), r[0], **TOL)
         np.testing.assert_allclose(pos, p[0], **TOL)
+        want = R.matrix_to_quat(r[0])
+        if quat is None:  # a half turn: the sign is left to matrix_to_quat
+            assert abs(want[0]) < 2 * K.SIGN_UNDECIDED_W
+        else:
+            np.testing.assert_allclose(quat, want, **TOL)
     bad = x[0].copy()
     for k, v in ((0, np.nan), (4, np.inf), (3, 1.5), (1, 2e3)):
         b = bad.copy()

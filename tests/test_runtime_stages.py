@@ -14,7 +14,7 @@ from bpg.runtime.inference import GraphRunner, load_session
 from bpg.runtime.kinematics import rest_positions
 from bpg.runtime.pose_flags import PoseFlags
 from bpg.runtime.resample import TimestampError
-from bpg.runtime.rotations import matrix_to_quat
+from bpg.runtime.rotations import matrix_to_quat, quat_to_matrix
 from bpg.runtime.skeleton import HEAD_JOINT, SENSOR_JOINTS
 from bpg.runtime.ticks import TickResampler
 from bpg.runtime.tracking import TrackingFilter, TrackingPolicy
@@ -61,6 +61,32 @@ def test_device_input_frame_equals_sequence_and_general_maps(name):
     np.testing.assert_allclose(pos[0, 0], want_pos, atol=1e-12)
 
 
+@pytest.mark.parametrize("name", ["bpg", "openxr", "unity"])
+def test_device_input_quaternions_are_the_joint_rotations(name):
+    """``DeviceInput.quats`` (the resampler's shortcut past matrix -> quaternion) is
+    ``matrix_to_quat`` of the frame's joint rotations, and None wherever it cannot be."""
+    conv = get_convention(name)
+    ts = np.arange(12) / 90.0
+    h, l, r = device_poses(ts)
+    h = h.copy()
+    h[::3, 3:] *= -1  # w < 0: the same rotation
+    stage = DeviceInput(conv, Calibration.identity())
+    for i in range(12):
+        rot, _, _ = stage.frame(h[i], l[i], r[i])
+        np.testing.assert_allclose(np.reshape(stage.quats, (3, 4)), matrix_to_quat(rot),
+                                   atol=1e-12)
+    m = np.eye(4)
+    m[:3, :3] = quat_to_matrix(h[0, 3:])
+    stage.frame(m, l[0], r[0])  # a matrix input: the general path
+    assert stage.quats is None
+    stage.frame(h[0], l[0], r[0])
+    assert stage.quats is not None
+    if name != "bpg":  # the default calibration has offsets
+        stage.calibration = Calibration.for_convention(conv)
+        stage.frame(h[0], l[0], r[0])
+        assert stage.quats is None
+
+
 def test_device_input_refuses_and_sees_a_new_calibration():
     stage = DeviceInput(get_convention("bpg"), Calibration.identity())
     h, l, r = (p[0] for p in device_poses(np.zeros(1)))
@@ -93,6 +119,12 @@ def test_tracking_filter_sequence_equals_frames():
     assert np.array_equal(pos_seq, np.stack([x[1] for x in frames]))
     assert all(flags[10:50] & PoseFlags.LEFT_LOST) and all(flags[60:65] & PoseFlags.HEAD_LOST)
     assert np.array_equal(pos_seq[62, 0], pos[59, 0])  # a lost head holds its last pose
+    # what step() relies on to pass the device stage's quaternions on: an unflagged frame
+    # leaves every pose as it came (and a changed pose is always flagged)
+    unflagged = flags == 0
+    assert unflagged.sum() > 30 and (~unflagged).sum() > 30
+    assert np.array_equal(rot_seq[unflagged], rot[unflagged])
+    assert np.array_equal(pos_seq[unflagged], pos[unflagged])
 
 
 # ------------------------------------------------------------------------- tick resampler
@@ -119,11 +151,15 @@ def test_resampler_stream_equals_sequence_windows():
     stage = TickResampler(FPS, WIN, poses)
     windows = stage.sequence(ts, rot, pos)
     batched = np.zeros_like(poses)
+    given = TickResampler(FPS, WIN, np.zeros_like(poses))  # the quaternions passed in
+    quats = matrix_to_quat(rot)
     for i, t in enumerate(ts):
         tc, n = stage.check_time(t)
         assert int(stage.push(tc, n, rot[i], pos[i])) == windows.flags[i]
+        assert given.push(tc, n, rot[i], pos[i], quats[i].ravel().tolist()) == windows.flags[i]
         windows.write(i, batched)
         np.testing.assert_allclose(poses, batched, atol=2e-6)
+        np.testing.assert_allclose(given.poses, poses, rtol=0, atol=1e-6)
     assert windows.flags[60] & PoseFlags.INPUT_GAP
 
 
