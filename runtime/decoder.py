@@ -43,9 +43,10 @@ class Decoder:
         self._identity = convention.is_identity
         # for a diagonal +-1 basis B: positions p B, local rotations B R B, i.e. a quaternion
         # (w, v) -> (w, det(B) B v)
-        self._position_signs = diagonal
-        self._quat_signs = (None if diagonal is None
-                            else np.concatenate([[1.0], np.prod(diagonal) * diagonal]))
+        # float32, so each flip is one exact multiply into a float32 array
+        self._position_signs = None if diagonal is None else diagonal.astype(np.float32)
+        self._quat_signs = (None if diagonal is None else np.concatenate(
+            [[1.0], np.prod(diagonal) * diagonal]).astype(np.float32))
 
     def set_rest_offsets(self, rest_offsets: np.ndarray, body_scale: float = 1.0) -> None:
         """The rest skeleton of the fallback pose (before any good output), and the factor
@@ -58,7 +59,8 @@ class Decoder:
 
     def reset(self) -> None:
         """Forget the last good output (a new stream)."""
-        # local quats, joints and root relative to the head joint, bpg frame
+        # local quats, joints and root of the last good output (bpg frame, after the move to
+        # the measured head): held again, relative to its head joint, where an output fails
         self._last_good: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def decode(self, outputs: dict[str, np.ndarray], measured_head: np.ndarray):
@@ -69,44 +71,52 @@ class Decoder:
         flags = PoseFlags.OUTPUT_HELD if held else PoseFlags.NONE
         return (*self.to_convention(quat, joints, root), flags)
 
+    @staticmethod
+    def _total(outputs: dict[str, np.ndarray]) -> float:
+        """The float32 sum of every output value: finite unless some value is NaN or inf (or
+        the values are so large that their sum overflows, ~3e38: no pose)."""
+        buffer = getattr(outputs, "buffer", None)  # GraphRunner's: one contiguous array
+        if buffer is not None:
+            return float(np.add.reduce(buffer))
+        return sum(float(outputs[n].sum()) for n in pg.OUTPUTS)
+
     def _guard(self, outputs: dict[str, np.ndarray], measured_head: np.ndarray):
         """The bpg-frame pose of one frame, the last good one where the output is not finite.
         The graph pinned the body to the head it was fed, the measured one times the body
         scale: the body is moved from there to the measured head."""
-        quat = outputs[pg.OUTPUT_QUAT][0]
-        joints = outputs[pg.OUTPUT_JOINTS][0]
-        root = outputs[pg.OUTPUT_ROOT][0]
-        total = (float(quat.sum()) + float(joints.sum()) + float(root.sum())
-                 + float(outputs[pg.OUTPUT_ROT6D].sum()))
-        if math.isfinite(total):
-            quat, joints, root = quat.copy(), joints.copy(), root.copy()
+        if math.isfinite(self._total(outputs)):
+            quat = outputs[pg.OUTPUT_QUAT][0].copy()
+            joints = outputs[pg.OUTPUT_JOINTS][0].copy()
+            root = outputs[pg.OUTPUT_ROOT][0].copy()
             if self._body_scale != 1.0:
                 fed_head = np.multiply(measured_head, self._body_scale, out=self._fed_head)
                 shift = (measured_head - fed_head).astype(np.float32)
                 joints += shift
                 root += shift
-            head = joints[HEAD_JOINT]
-            self._last_good = (quat, joints - head, root - head)
+            self._last_good = (quat, joints.copy(), root.copy())
             return quat, joints, root, False
         if self._last_good is None:  # the rest pose, pinned to the head
             quat = np.zeros((NUM_JOINTS, 4), np.float32)
             quat[:, 0] = 1.0
             joints_from_head, root_from_head = self._rest_from_head, -self._rest_head
         else:
-            quat, joints_from_head, root_from_head = self._last_good
-            quat = quat.copy()
+            quat, joints, root = self._last_good
+            head = joints[HEAD_JOINT]
+            quat, joints_from_head, root_from_head = quat.copy(), joints - head, root - head
         return (quat, (joints_from_head + measured_head).astype(np.float32),
                 (root_from_head + measured_head).astype(np.float32), True)
 
     def to_convention(self, quat: np.ndarray, joints: np.ndarray, root: np.ndarray):
         """bpg-frame outputs -> the convention's (float32): sign flips for a diagonal basis,
-        the general ``Convention.from_bpg`` otherwise (the same result, tested)."""
+        the general ``Convention.from_bpg`` otherwise (the same result, tested). ``joints``
+        and ``root`` (the decoder's own copies) are flipped in place."""
         if self._identity:
             return quat, joints, root
         if self._quat_signs is not None:
             d = self._position_signs
-            return ((quat * self._quat_signs).astype(np.float32), (joints * d).astype(np.float32),
-                    (root * d).astype(np.float32))
+            joints *= d
+            root *= d
+            return quat * self._quat_signs, joints, root
         return self.to_convention_general(quat, joints, root)
 
     def to_convention_general(self, quat: np.ndarray, joints: np.ndarray, root: np.ndarray):

@@ -152,12 +152,25 @@ def _test_inference(path: Path, session, meta: ModelMetadata) -> None:
                                  f"expected {want_out[name]}")
 
 
+class GraphOutputs(dict):
+    """The graph's output arrays by name, all views of one contiguous float32 ``buffer``
+    (so a check of every output value is one numpy call)."""
+
+    def __init__(self, shapes: dict[str, tuple[int, ...]]) -> None:
+        sizes = [int(np.prod(s)) for s in shapes.values()]
+        self.buffer = np.zeros(sum(sizes), dtype=np.float32)
+        ends = np.cumsum(sizes)
+        super().__init__((name, self.buffer[end - size:end].reshape(shape))
+                         for (name, shape), size, end in zip(shapes.items(), sizes, ends,
+                                                             strict=True))
+
+
 class GraphRunner:
     """One loaded graph and its preallocated buffers: ``poses`` (1, W + 2, 3, 7) and
     ``rest_offsets`` (22, 3) in, the outputs ``local_quat``, ``joints``, ``root_trans`` and
-    ``rot6d`` out (``posegraph.graph_inputs``/``graph_outputs``), all float32. The other
-    stages write the inputs in place; :meth:`run` returns the output arrays, which the next
-    run overwrites."""
+    ``rot6d`` out (``posegraph.graph_inputs``/``graph_outputs``; a :class:`GraphOutputs`), all
+    float32. The other stages write the inputs in place; :meth:`run` returns the output
+    arrays, which the next run overwrites (with or without the IOBinding)."""
 
     def __init__(self, session, window: int, io_binding: bool = True) -> None:
         self.session = session
@@ -165,7 +178,7 @@ class GraphRunner:
         self.rest_offsets = np.zeros((NUM_JOINTS, 3), dtype=np.float32)
         # rot6d too: the graph's decode turns a non-finite network output into some valid
         # rotation, so the decoder's guard checks the network's own output
-        self.outputs = {n: np.zeros(s, dtype=np.float32) for n, s in pg.graph_outputs().items()}
+        self.outputs = GraphOutputs(pg.graph_outputs())
         self._output_names = list(self.outputs)
         self._binding = self._bind() if io_binding else None
 
@@ -180,11 +193,13 @@ class GraphRunner:
             binding.bind_ortvalue_output(name, ort.OrtValue.ortvalue_from_numpy(arr))
         return binding
 
-    def run(self) -> dict[str, np.ndarray]:
+    def run(self) -> GraphOutputs:
         """One run of the graph on the current input buffers."""
         if self._binding is not None:
             self.session.run_with_iobinding(self._binding)
             return self.outputs
         res = self.session.run(self._output_names, {pg.INPUT_POSES: self.poses,
                                                     pg.INPUT_REST: self.rest_offsets})
-        return dict(zip(self._output_names, res, strict=True))
+        for arr, out in zip(res, self.outputs.values(), strict=True):
+            out[...] = arr
+        return self.outputs

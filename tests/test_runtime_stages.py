@@ -10,7 +10,7 @@ from bpg.runtime import posegraph as pg
 from bpg.runtime.conventions import Calibration, get_convention
 from bpg.runtime.decoder import Decoder
 from bpg.runtime.device_input import DeviceInput, InputError, parse_poses
-from bpg.runtime.inference import GraphRunner, load_session
+from bpg.runtime.inference import GraphOutputs, GraphRunner, load_session
 from bpg.runtime.kinematics import rest_positions
 from bpg.runtime.pose_flags import PoseFlags
 from bpg.runtime.resample import TimestampError
@@ -228,6 +228,29 @@ def test_decoder_guard_holds_and_repins():
     np.testing.assert_allclose(r2 - j2[HEAD_JOINT], r - j[HEAD_JOINT], atol=1e-6)
 
 
+@pytest.mark.parametrize("name", ["bpg", "openxr"])
+def test_decoder_reads_graph_outputs_as_a_plain_dict(name):
+    """GraphRunner's outputs (views of one buffer, checked by one sum) decode as the same
+    arrays in a plain dict; a NaN anywhere (rot6d included) holds the last good pose."""
+    shapes = pg.graph_outputs()
+    plain_dec, buf_dec = (Decoder(get_convention(name), REST_OFFSETS) for _ in range(2))
+    head = np.array([0.1, 1.6, -0.2])
+    for k, bad in enumerate([None, (pg.OUTPUT_ROT6D, np.nan), None, (pg.OUTPUT_QUAT, np.inf),
+                             (pg.OUTPUT_ROOT, -np.inf)]):
+        plain = _outputs(shift=0.1 * k)
+        if bad:
+            plain[bad[0]].flat[5 % plain[bad[0]].size] = bad[1]
+        buffered = GraphOutputs(shapes)
+        for n in shapes:
+            buffered[n][...] = plain[n]
+        assert np.shares_memory(buffered[pg.OUTPUT_JOINTS], buffered.buffer)
+        a, b = plain_dec.decode(plain, head + k), buf_dec.decode(buffered, head + k)
+        assert a[3] == b[3] == (PoseFlags.OUTPUT_HELD if bad else PoseFlags.NONE)
+        for x, y in zip(a[:3], b[:3], strict=True):
+            assert x.dtype == y.dtype == np.float32 and np.array_equal(x, y)
+            assert not np.shares_memory(y, buffered.buffer)
+
+
 def test_decoder_moves_the_fed_head_to_the_measured_one():
     dec = Decoder(get_convention("bpg"), REST_OFFSETS, body_scale=1 / 1.2)
     out = _outputs()
@@ -244,7 +267,7 @@ def test_decoder_convention_sign_flips_equal_the_general_map(name):
     dec = Decoder(get_convention(name), REST_OFFSETS)
     out = _outputs()
     q, j, r = (out[k][0] for k in (pg.OUTPUT_QUAT, pg.OUTPUT_JOINTS, pg.OUTPUT_ROOT))
-    fast = dec.to_convention(q, j, r)
+    fast = dec.to_convention(q, j.copy(), r.copy())  # flips its own copies in place
     general = dec.to_convention_general(q, j, r)
     np.testing.assert_allclose(np.abs((fast[0] * general[0]).sum(-1)), 1.0, atol=1e-6)
     np.testing.assert_allclose(fast[1], general[1], atol=1e-6)
