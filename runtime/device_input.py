@@ -15,8 +15,14 @@ from __future__ import annotations
 import numpy as np
 
 from .conventions import Calibration, Convention
-from .frame_kernels import joint_poses_1, parse_pose_1
-from .rotations import matrix_to_6d, orthonormality_error, quat_to_matrix, sixd_to_matrix
+from .frame_kernels import joint_poses_1, joint_quats_1, parse_pose_1
+from .rotations import (
+    matrix_to_6d,
+    matrix_to_quat,
+    orthonormality_error,
+    quat_to_matrix,
+    sixd_to_matrix,
+)
 
 #: |‖q‖ - 1| up to this is renormalised; beyond it the quaternion is rejected.
 QUAT_TOLERANCE = 1e-2
@@ -28,10 +34,12 @@ MAX_POSITION = 1e3
 #: joints they track); errors name the argument the app passed.
 DEVICE_NAMES = ("head", "left", "right")
 
+#: ``valid`` of a frame whose three devices are all tracked (``step()``'s default).
+ALL_VALID = (True, True, True)
+
 _IDENTITY_ROWS = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
 _ORIGIN = [0.0, 0.0, 0.0]
 _IDENTITY_QUAT = [1.0, 0.0, 0.0, 0.0]
-_NO_SIGNS = [1.0, 1.0, 1.0, 1.0]
 
 
 class InputError(ValueError):
@@ -142,9 +150,8 @@ class DeviceInput:
         self.calibration = calibration
         self._constants_of: tuple | None = None
         #: the last :meth:`frame`'s joint rotations as 12 floats (three unit quaternions,
-        #: w >= 0, equal to ``matrix_to_quat`` of its rotations to about 1 ulp) where the
-        #: frame needed no matrix maths (every device a plain 7-vector, no calibration
-        #: offsets, a diagonal convention); else None
+        #: w >= 0, equal to ``matrix_to_quat`` of its rotations to about 1 ulp) where every
+        #: device came as a plain 7-vector and the convention is diagonal; else None
         self.quats: list[float] | None = None
 
     def _refresh_constants(self) -> None:
@@ -161,10 +168,11 @@ class DeviceInput:
         r_off, t_off = cal.stacked()
         identity = bool(np.array_equal(r_off, np.tile(np.eye(3), (3, 1, 1))) and not t_off.any())
         self._offsets = None if identity else (r_off.copy(), t_off[..., None].copy())
-        # a quaternion (w, v) under the diagonal basis B: (w, det(B) B v); the joint
-        # quaternions are known without a matrix round trip only without offsets
-        self._quat_signs = (None if diagonal is None or not identity else
+        # a quaternion (w, v) under the diagonal basis B: (w, det(B) B v); the offsets as
+        # quaternions: the joint quaternions without a matrix round trip (joint_quats_1)
+        self._quat_signs = (None if diagonal is None or conv.is_identity else
                             [1.0, *(float(np.prod(diagonal)) * diagonal).tolist()])
+        self._offset_quats = None if identity else matrix_to_quat(r_off).ravel().tolist()
         self._constants_of = key
 
     def to_joints(self, rot: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -172,19 +180,20 @@ class DeviceInput:
         rot, pos = self.convention.to_bpg(rot, pos)
         return self.calibration.apply(rot, pos)
 
-    def frame(self, head, left, right, valid=(True, True, True)):
+    def frame(self, head, left, right, valid=ALL_VALID):
         """One frame -> joint rotations (3, 3, 3), positions (3, 3) and ``tracked`` (3 bools).
 
         Raises :class:`InputError` for a bad pose or ``valid``. A device marked invalid is not
         parsed at all (it may be None); it and a non-finite pose come back untracked."""
-        if type(valid) is tuple and len(valid) == 3 and all(type(b) is bool for b in valid):
+        if valid is ALL_VALID or (type(valid) is tuple and len(valid) == 3
+                                  and all(type(b) is bool for b in valid)):
             marked = valid
         else:
             marked = tuple(check_valid(valid, None).tolist())
         self._refresh_constants()
         rotation_rows: list[float] = []
         positions: list[float] = []
-        quats: list[float] | None = [] if self._quat_signs is not None else None
+        quats: list[float] | None = None if self._general_convention else []
         tracked = [False, False, False]
         for s, x in enumerate((head, left, right)):
             if not marked[s]:
@@ -211,10 +220,8 @@ class DeviceInput:
         if self._general_convention:
             rot, pos = self.convention.to_bpg(rot, pos)
         rot, pos = joint_poses_1(rot, pos, self._axis_signs, self._offsets)
-        signs = self._quat_signs
-        if quats is not None and signs is not None and signs != _NO_SIGNS:
-            quats = [q * signs[i & 3] for i, q in enumerate(quats)]
-        self.quats = quats
+        self.quats = (None if quats is None
+                      else joint_quats_1(quats, self._quat_signs, self._offset_quats))
         return rot, pos, tracked
 
     def sequence(self, num: int, head, left, right, valid=None):

@@ -22,7 +22,7 @@ import numpy as np
 from . import inference
 from .conventions import Calibration, Convention, get_convention
 from .decoder import Decoder
-from .device_input import DEVICE_NAMES, DeviceInput, InputError, parse_poses
+from .device_input import ALL_VALID, DEVICE_NAMES, DeviceInput, InputError, parse_poses
 from .inference import GraphRunner, ModelLoadError
 from .pose_flags import PoseFlags
 from .resample import TimestampError
@@ -240,7 +240,7 @@ class PoseEstimator:
 
     # ------------------------------------------------------------------ streaming
     def step(self, timestamp: float, head, left, right, *,
-             valid: Sequence[bool] = (True, True, True)) -> PoseResult:
+             valid: Sequence[bool] = ALL_VALID) -> PoseResult:
         """Estimate the pose at ``timestamp`` (seconds, strictly increasing) from one frame.
 
         The five stages of docs/runtime.md ("Stages"), in order. Transactional: the first two
@@ -252,11 +252,13 @@ class PoseEstimator:
         rot, pos, flags = self._tracking.apply(t, rot, pos, tracked)
         # the tracking filter changes a pose only with a flag set: unflagged, the device
         # stage's quaternions are the joint rotations' (no matrix -> quaternion pass)
-        flags |= self._resampler.push(t, ticks_before_t, rot, self._to_model_body(pos),
-                                      None if flags else self._device_input.quats)
+        window_flags = self._resampler.push(t, ticks_before_t, rot, self._to_model_body(pos),
+                                            None if flags else self._device_input.quats)
         quat, joints, root, output_flags = self._decoder.decode(self._graph.run(),
                                                                 pos[HEAD_SENSOR])
-        return PoseResult(t, quat, joints, root, flags | output_flags)
+        if window_flags or output_flags:  # (an IntFlag "|" is a Python call: only if needed)
+            flags = flags | window_flags | output_flags
+        return PoseResult(t, quat, joints, root, flags)
 
     # ------------------------------------------------------------------ offline
     def estimate_sequence(self, timestamps, head, left, right,

@@ -11,11 +11,11 @@ kernel                general function
 ====================  ==========================================================
 quat_and_matrix_1     ``rotations.quat_to_matrix`` and ``matrix_to_quat`` of its result
 matrix_to_quat_1      ``rotations.matrix_to_quat``
-quat_slerp_1          ``rotations.quat_slerp``
 parse_pose_1          ``device_input.parse_poses`` (the common case only)
 joint_poses_1         ``Calibration.apply(*Convention.to_bpg(...))``
+joint_quats_1         ``matrix_to_quat`` of ``joint_poses_1``'s rotations
 ticks_before_1        ``ticks.ticks_before``
-interpolate_poses_1   ``resample.interpolate_poses``
+interpolate_poses_1   ``resample.interpolate_poses`` (its slerp: ``rotations.quat_slerp``)
 ====================  ==========================================================
 
 Everything after resampling (features, network, 6D decode, FK) runs in the model graph, so no
@@ -83,29 +83,6 @@ def matrix_to_quat_1(m: Sequence[float]) -> list[float]:
     return [w / n, x / n, y / n, z / n]
 
 
-def quat_slerp_1(a: Sequence[float], b: Sequence[float], t: float) -> list[float]:
-    """One pair of unit quaternions (4 floats each), one weight (as ``quat_slerp``)."""
-    a0, a1, a2, a3 = a
-    b0, b1, b2, b3 = b
-    dot = a0 * b0 + (a1 * b1 + a2 * b2 + a3 * b3)
-    if dot < 0:
-        b0, b1, b2, b3 = -b0, -b1, -b2, -b3
-    if t == 0.0 or t == 1.0:  # the weights are exactly (1, 0) / (0, 1): no trigonometry
-        q0, q1, q2, q3 = (a0, a1, a2, a3) if t == 0.0 else (b0, b1, b2, b3)
-        n = math.sqrt(q0 * q0 + (q1 * q1 + q2 * q2 + q3 * q3))
-        return [q0 / n, q1 / n, q2 / n, q3 / n]
-    dot = min(abs(dot), 1.0)
-    theta = math.acos(dot)
-    sin_t = math.sin(theta)
-    if sin_t < 1e-6:
-        wa, wb = 1.0 - t, t
-    else:
-        wa, wb = math.sin((1.0 - t) * theta) / sin_t, math.sin(t * theta) / sin_t
-    q0, q1, q2, q3 = wa * a0 + wb * b0, wa * a1 + wb * b1, wa * a2 + wb * b2, wa * a3 + wb * b3
-    n = math.sqrt(q0 * q0 + (q1 * q1 + q2 * q2 + q3 * q3))
-    return [q0 / n, q1 / n, q2 / n, q3 / n]
-
-
 def parse_pose_1(x, quat_tolerance: float, max_position: float
                  ) -> tuple[list[float], list[float], list[float]] | None:
     """The common case of ``parse_poses`` for one pose: a finite, in-range, near-unit 7-vector
@@ -151,6 +128,38 @@ def joint_poses_1(rot: np.ndarray, pos: np.ndarray,
     return rot @ r_off, pos + (rot @ t_off)[..., 0]
 
 
+def joint_quats_1(quats: list[float], signs: list[float] | None,
+                  offsets: list[float] | None) -> list[float] | None:
+    """The joint quaternions of ``joint_poses_1`` straight from the device quaternions (12
+    floats, unit, w >= 0): a diagonal convention is a sign flip per component (``signs``, 4
+    floats: (w, v) -> (w, det(B) B v); None for the identity), the calibration a Hamilton
+    product by each offset's quaternion (``offsets``, 12 floats; None for the identity, as
+    ``rotations.quat_multiply``), renormalised with w >= 0. Equal to ``matrix_to_quat`` of
+    the joint rotations to about 1 ulp; None where a product's |w| < SIGN_UNDECIDED_W (the
+    sign is then the round trip's to choose)."""
+    s1, s2, s3 = (1.0, 1.0, 1.0) if signs is None else signs[1:]
+    out: list[float] = []
+    for i in (0, 4, 8):
+        aw, ax, ay, az = quats[i:i + 4]
+        if signs is not None:  # signs[0] is 1: w keeps its sign, so w >= 0 still
+            ax, ay, az = ax * s1, ay * s2, az * s3
+        if offsets is None:
+            out += [aw, ax, ay, az]
+            continue
+        bw, bx, by, bz = offsets[i:i + 4]
+        w = aw * bw - ax * bx - ay * by - az * bz
+        x = aw * bx + ax * bw + ay * bz - az * by
+        y = aw * by - ax * bz + ay * bw + az * bx
+        z = aw * bz + ax * by - ay * bx + az * bw
+        n = math.sqrt(w * w + (x * x + y * y + z * z))
+        if abs(w) < SIGN_UNDECIDED_W * n:
+            return None
+        if w < 0:
+            n = -n
+        out += [w / n, x / n, y / n, z / n]
+    return out
+
+
 def ticks_before_1(t: float, t0: float, fps: float) -> int:
     """Number of model ticks ``t0 + k / fps`` strictly before ``t`` (as ``ticks_before``,
     the same expressions: the rounding of ``(t - t0) * fps`` is corrected both ways)."""
@@ -177,6 +186,25 @@ def interpolate_poses_1(times: Sequence[float], quats: Sequence[Sequence[float]]
     qa, qb = quats[i0], quats[i1]
     wa = 1 - w
     pos = [a * wa + b * w for a, b in zip(positions[i0], positions[i1], strict=True)]
-    quat = (quat_slerp_1(qa[0:4], qb[0:4], w) + quat_slerp_1(qa[4:8], qb[4:8], w)
-            + quat_slerp_1(qa[8:12], qb[8:12], w))
+    quat: list[float] = []
+    for j in (0, 4, 8):  # quat_slerp of each sensor, written out (a call each costs more)
+        a0, a1, a2, a3 = qa[j:j + 4]
+        b0, b1, b2, b3 = qb[j:j + 4]
+        dot = a0 * b0 + (a1 * b1 + a2 * b2 + a3 * b3)
+        if dot < 0:
+            b0, b1, b2, b3 = -b0, -b1, -b2, -b3
+        if w == 0.0 or w == 1.0:  # the weights are exactly (1, 0) / (0, 1): no trigonometry
+            q0, q1, q2, q3 = (a0, a1, a2, a3) if w == 0.0 else (b0, b1, b2, b3)
+        else:
+            dot = min(abs(dot), 1.0)
+            theta = math.acos(dot)
+            sin_t = math.sin(theta)
+            if sin_t < 1e-6:
+                ka, kb = wa, w
+            else:
+                ka, kb = math.sin(wa * theta) / sin_t, math.sin(w * theta) / sin_t
+            q0, q1, q2, q3 = (ka * a0 + kb * b0, ka * a1 + kb * b1, ka * a2 + kb * b2,
+                              ka * a3 + kb * b3)
+        n = math.sqrt(q0 * q0 + (q1 * q1 + q2 * q2 + q3 * q3))
+        quat += [q0 / n, q1 / n, q2 / n, q3 / n]
     return quat, pos

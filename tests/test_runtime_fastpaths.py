@@ -49,9 +49,12 @@ def test_slerp_one(t):
     b[20:40] = -a[20:40]  # same rotation, other sign
     b[40:60] = a[40:60] + 1e-9  # nearly equal
     b /= np.linalg.norm(b, axis=-1, keepdims=True)
+    a, b = a[:198], b[:198]  # 66 frames of three sensors
     want = R.quat_slerp(a, b, np.full(len(a), t))
-    got = [K.quat_slerp_1(x.tolist(), y.tolist(), t) for x, y in zip(a, b, strict=True)]
-    np.testing.assert_allclose(got, want, **TOL)
+    # the slerp inside interpolate_poses_1: a two-frame history, queried at weight t
+    got = [K.interpolate_poses_1([0.0, 1.0], [x.tolist(), y.tolist()], [[0.0] * 9] * 2, t)[0]
+           for x, y in zip(a.reshape(-1, 12), b.reshape(-1, 12), strict=True)]
+    np.testing.assert_allclose(np.reshape(got, (-1, 4)), want, **TOL)
 
 
 def test_batched_sixd_fast_path():
@@ -143,3 +146,29 @@ def test_joint_poses_one(name):
     want_rot, want_pos = conv.to_bpg(rot, pos)
     np.testing.assert_allclose(got_rot, want_rot, **TOL)
     np.testing.assert_allclose(got_pos, want_pos, **TOL)
+
+
+@pytest.mark.parametrize("name", ["bpg", "openxr", "unity"])
+def test_joint_quats_one(name):
+    """joint_quats_1 is matrix_to_quat of the general convention + calibration map."""
+    from bpg.runtime.conventions import Calibration, get_convention
+
+    rng = np.random.default_rng(8)
+    conv = get_convention(name)
+    d = conv.diagonal()
+    signs = None if conv.is_identity else [1.0, *(np.prod(d) * d).tolist()]
+    undecided = 0
+    for cal, offset in ((Calibration.identity(), False),
+                        (Calibration.for_convention("openxr"), True)):
+        offsets = R.matrix_to_quat(cal.stacked()[0]) if offset else None
+        for _ in range(100):
+            rot = _rotations(rng, 3)
+            want = R.matrix_to_quat(cal.apply(*conv.to_bpg(rot, np.zeros((3, 3))))[0])
+            got = K.joint_quats_1(R.matrix_to_quat(rot).ravel().tolist(), signs,
+                                  None if offsets is None else offsets.ravel().tolist())
+            if got is None:  # a half turn: the sign is the round trip's
+                assert np.abs(want[:, 0]).min() < 2 * K.SIGN_UNDECIDED_W
+                undecided += 1
+                continue
+            np.testing.assert_allclose(np.reshape(got, (3, 4)), want, **TOL)
+    assert undecided < 100

@@ -62,15 +62,17 @@ def test_device_input_frame_equals_sequence_and_general_maps(name):
 
 
 @pytest.mark.parametrize("name", ["bpg", "openxr", "unity"])
-def test_device_input_quaternions_are_the_joint_rotations(name):
+@pytest.mark.parametrize("calibrated", [False, True])
+def test_device_input_quaternions_are_the_joint_rotations(name, calibrated):
     """``DeviceInput.quats`` (the resampler's shortcut past matrix -> quaternion) is
-    ``matrix_to_quat`` of the frame's joint rotations, and None wherever it cannot be."""
+    ``matrix_to_quat`` of the frame's joint rotations, and None where it cannot be."""
     conv = get_convention(name)
     ts = np.arange(12) / 90.0
     h, l, r = device_poses(ts)
     h = h.copy()
     h[::3, 3:] *= -1  # w < 0: the same rotation
-    stage = DeviceInput(conv, Calibration.identity())
+    cal = Calibration.for_convention("openxr") if calibrated else Calibration.identity()
+    stage = DeviceInput(conv, cal)
     for i in range(12):
         rot, _, _ = stage.frame(h[i], l[i], r[i])
         np.testing.assert_allclose(np.reshape(stage.quats, (3, 4)), matrix_to_quat(rot),
@@ -81,10 +83,6 @@ def test_device_input_quaternions_are_the_joint_rotations(name):
     assert stage.quats is None
     stage.frame(h[0], l[0], r[0])
     assert stage.quats is not None
-    if name != "bpg":  # the default calibration has offsets
-        stage.calibration = Calibration.for_convention(conv)
-        stage.frame(h[0], l[0], r[0])
-        assert stage.quats is None
 
 
 def test_device_input_refuses_and_sees_a_new_calibration():
