@@ -59,14 +59,14 @@ class Decoder:
 
     def reset(self) -> None:
         """Forget the last good output (a new stream)."""
-        # local quats, joints and root of the last good output (bpg frame, after the move to
-        # the measured head): held again, relative to its head joint, where an output fails
-        self._last_good: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        # the last good output's local quats, joints and root as one flat float32 copy (bpg
+        # frame, as the graph wrote it) and the shift to the measured head it was given
+        self._last_good: tuple[np.ndarray, np.ndarray | None] | None = None
 
     def decode(self, outputs: dict[str, np.ndarray], measured_head: np.ndarray):
         """One frame's ``outputs`` (``GraphRunner.run``) and the measured head joint position
         (3,), bpg frame -> (local_quat, joints, root_trans, OUTPUT_HELD or no flag) in the
-        convention, pinned to ``measured_head``."""
+        convention, pinned to ``measured_head``: new arrays the caller owns."""
         quat, joints, root, held = self._guard(outputs, measured_head)
         flags = PoseFlags.OUTPUT_HELD if held else PoseFlags.NONE
         return (*self.to_convention(quat, joints, root), flags)
@@ -83,40 +83,47 @@ class Decoder:
     def _guard(self, outputs: dict[str, np.ndarray], measured_head: np.ndarray):
         """The bpg-frame pose of one frame, the last good one where the output is not finite.
         The graph pinned the body to the head it was fed, the measured one times the body
-        scale: the body is moved from there to the measured head."""
+        scale: the body is moved from there to the measured head. The arrays may be views
+        of ``outputs``: :meth:`to_convention` makes the caller's copies."""
+        frame = getattr(outputs, "frame", None)  # GraphOutputs: the views, made once
+        quat, joints, root = frame or (outputs[pg.OUTPUT_QUAT][0], outputs[pg.OUTPUT_JOINTS][0],
+                                       outputs[pg.OUTPUT_ROOT][0])
         if math.isfinite(self._total(outputs)):
-            quat = outputs[pg.OUTPUT_QUAT][0].copy()
-            joints = outputs[pg.OUTPUT_JOINTS][0].copy()
-            root = outputs[pg.OUTPUT_ROOT][0].copy()
+            pose = getattr(outputs, "pose", None)
+            good = (pose.copy() if pose is not None
+                    else np.concatenate([quat.ravel(), joints.ravel(), root.ravel()]))
+            shift = None
             if self._body_scale != 1.0:
                 fed_head = np.multiply(measured_head, self._body_scale, out=self._fed_head)
                 shift = (measured_head - fed_head).astype(np.float32)
-                joints += shift
-                root += shift
-            self._last_good = (quat, joints.copy(), root.copy())
+                joints, root = joints + shift, root + shift
+            self._last_good = (good, shift)
             return quat, joints, root, False
         if self._last_good is None:  # the rest pose, pinned to the head
             quat = np.zeros((NUM_JOINTS, 4), np.float32)
             quat[:, 0] = 1.0
             joints_from_head, root_from_head = self._rest_from_head, -self._rest_head
         else:
-            quat, joints, root = self._last_good
+            good, shift = self._last_good
+            quat = good[:4 * NUM_JOINTS].reshape(NUM_JOINTS, 4)
+            joints = good[4 * NUM_JOINTS:7 * NUM_JOINTS].reshape(NUM_JOINTS, 3)
+            root = good[7 * NUM_JOINTS:]
+            if shift is not None:
+                joints, root = joints + shift, root + shift
             head = joints[HEAD_JOINT]
-            quat, joints_from_head, root_from_head = quat.copy(), joints - head, root - head
+            joints_from_head, root_from_head = joints - head, root - head
         return (quat, (joints_from_head + measured_head).astype(np.float32),
                 (root_from_head + measured_head).astype(np.float32), True)
 
     def to_convention(self, quat: np.ndarray, joints: np.ndarray, root: np.ndarray):
-        """bpg-frame outputs -> the convention's (float32): sign flips for a diagonal basis,
-        the general ``Convention.from_bpg`` otherwise (the same result, tested). ``joints``
-        and ``root`` (the decoder's own copies) are flipped in place."""
+        """bpg-frame outputs -> new float32 arrays in the convention: copies for bpg, sign
+        flips for a diagonal basis (one multiply each, exact), the general
+        ``Convention.from_bpg`` otherwise (the same result, tested)."""
         if self._identity:
-            return quat, joints, root
+            return quat.copy(), joints.copy(), root.copy()
         if self._quat_signs is not None:
             d = self._position_signs
-            joints *= d
-            root *= d
-            return quat * self._quat_signs, joints, root
+            return quat * self._quat_signs, joints * d, root * d
         return self.to_convention_general(quat, joints, root)
 
     def to_convention_general(self, quat: np.ndarray, joints: np.ndarray, root: np.ndarray):

@@ -154,7 +154,9 @@ def _test_inference(path: Path, session, meta: ModelMetadata) -> None:
 
 class GraphOutputs(dict):
     """The graph's output arrays by name, all views of one contiguous float32 ``buffer``
-    (so a check of every output value is one numpy call)."""
+    (so a check of every output value is one numpy call). ``pose`` views the values of the
+    outputs before ``rot6d`` (local_quat, joints, root_trans, in that order) as one flat array,
+    ``frame`` the three without their batch axis."""
 
     def __init__(self, shapes: dict[str, tuple[int, ...]]) -> None:
         sizes = [int(np.prod(s)) for s in shapes.values()]
@@ -163,6 +165,10 @@ class GraphOutputs(dict):
         super().__init__((name, self.buffer[end - size:end].reshape(shape))
                          for (name, shape), size, end in zip(shapes.items(), sizes, ends,
                                                              strict=True))
+        frame = (pg.OUTPUT_QUAT, pg.OUTPUT_JOINTS, pg.OUTPUT_ROOT)
+        assert list(self)[:3] == list(frame), "the pose outputs lead the buffer"
+        self.frame = tuple(self[name][0] for name in frame)
+        self.pose = self.buffer[:sum(sizes[:3])]
 
 
 class GraphRunner:

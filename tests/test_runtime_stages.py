@@ -265,7 +265,8 @@ def test_decoder_convention_sign_flips_equal_the_general_map(name):
     dec = Decoder(get_convention(name), REST_OFFSETS)
     out = _outputs()
     q, j, r = (out[k][0] for k in (pg.OUTPUT_QUAT, pg.OUTPUT_JOINTS, pg.OUTPUT_ROOT))
-    fast = dec.to_convention(q, j.copy(), r.copy())  # flips its own copies in place
+    fast = dec.to_convention(q, j, r)
+    assert not any(np.shares_memory(a, b) for a, b in zip(fast, (q, j, r), strict=True))
     general = dec.to_convention_general(q, j, r)
     np.testing.assert_allclose(np.abs((fast[0] * general[0]).sum(-1)), 1.0, atol=1e-6)
     np.testing.assert_allclose(fast[1], general[1], atol=1e-6)
