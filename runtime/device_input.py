@@ -168,10 +168,10 @@ class DeviceInput:
         r_off, t_off = cal.stacked()
         identity = bool(np.array_equal(r_off, np.tile(np.eye(3), (3, 1, 1))) and not t_off.any())
         self._offsets = None if identity else (r_off.copy(), t_off[..., None].copy())
-        # a quaternion (w, v) under the diagonal basis B: (w, det(B) B v); the offsets as
-        # quaternions: the joint quaternions without a matrix round trip (joint_quats_1)
-        self._quat_signs = (None if diagonal is None or conv.is_identity else
-                            [1.0, *(float(np.prod(diagonal)) * diagonal).tolist()])
+        # a diagonal basis B as sign flips in parse_pose_1: (w, v) -> (w, det(B) B v), p B
+        self._pose_signs = (None if self._axis_signs is None else
+                            (float(np.prod(diagonal)) * diagonal).tolist() + diagonal.tolist())
+        # the offsets as quaternions: joint quaternions without a matrix round trip
         self._offset_quats = None if identity else matrix_to_quat(r_off).ravel().tolist()
         self._constants_of = key
 
@@ -202,9 +202,10 @@ class DeviceInput:
                 if quats is not None:
                     quats += _IDENTITY_QUAT
                 continue
-            parsed = parse_pose_1(x, QUAT_TOLERANCE, MAX_POSITION)
+            parsed = parse_pose_1(x, QUAT_TOLERANCE, MAX_POSITION, self._pose_signs)
             if parsed is None:
                 r, p, finite = parse_poses(x, DEVICE_NAMES[s])
+                r, p = joint_poses_1(r, p, self._axis_signs, None)  # the convention only
                 rotation_rows += r[0].ravel().tolist()
                 positions += p[0].tolist()
                 tracked[s] = bool(finite[0])
@@ -219,9 +220,10 @@ class DeviceInput:
         pos = np.array(positions).reshape(3, 3)
         if self._general_convention:
             rot, pos = self.convention.to_bpg(rot, pos)
-        rot, pos = joint_poses_1(rot, pos, self._axis_signs, self._offsets)
-        self.quats = (None if quats is None
-                      else joint_quats_1(quats, self._quat_signs, self._offset_quats))
+        rot, pos = joint_poses_1(rot, pos, None, self._offsets)  # the calibration
+        if quats is not None and self._offset_quats is not None:
+            quats = joint_quats_1(quats, self._offset_quats)
+        self.quats = quats
         return rot, pos, tracked
 
     def sequence(self, num: int, head, left, right, valid=None):

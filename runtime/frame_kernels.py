@@ -83,8 +83,9 @@ def matrix_to_quat_1(m: Sequence[float]) -> list[float]:
     return [w / n, x / n, y / n, z / n]
 
 
-def parse_pose_1(x, quat_tolerance: float, max_position: float
-                 ) -> tuple[list[float], list[float], list[float]] | None:
+def parse_pose_1(x, quat_tolerance: float, max_position: float,
+                 signs: Sequence[float] | None = None
+                 ) -> tuple[list[float], list[float], list[float] | None] | None:
     """The common case of ``parse_poses`` for one pose: a finite, in-range, near-unit 7-vector
     ``[px, py, pz, qw, qx, qy, qz]`` (float ndarray or list of floats) -> (rotation as 9 floats
     row-major, position as 3 floats, the unit quaternion of ``quat_and_matrix_1`` or None).
@@ -92,7 +93,10 @@ def parse_pose_1(x, quat_tolerance: float, max_position: float
     this kernel never has to explain an error.
 
     The norm test uses half of ``quat_tolerance``, so a quaternion near the limit goes to the
-    general function, which draws the line exactly."""
+    general function, which draws the line exactly. ``signs`` (6 floats: ``det(B) diag(B)``
+    for the quaternion's vector part, then ``diag(B)`` for the position) applies a diagonal
+    convention ``B`` on the way: the rotation is then ``B R B`` and the position ``B p``, bit
+    for bit (negation commutes with every rounding), with no matrix maths."""
     if type(x) is np.ndarray:
         if x.shape != (7,) or x.dtype.kind != "f":
             return None
@@ -108,6 +112,9 @@ def parse_pose_1(x, quat_tolerance: float, max_position: float
         return None
     if max(abs(px), abs(py), abs(pz)) > max_position:
         return None
+    if signs is not None:
+        s1, s2, s3, d0, d1, d2 = signs
+        qx, qy, qz, px, py, pz = qx * s1, qy * s2, qz * s3, px * d0, py * d1, pz * d2
     quat, rot = quat_and_matrix_1(w, qx, qy, qz)
     return rot, [px, py, pz], quat
 
@@ -128,24 +135,15 @@ def joint_poses_1(rot: np.ndarray, pos: np.ndarray,
     return rot @ r_off, pos + (rot @ t_off)[..., 0]
 
 
-def joint_quats_1(quats: list[float], signs: list[float] | None,
-                  offsets: list[float] | None) -> list[float] | None:
-    """The joint quaternions of ``joint_poses_1`` straight from the device quaternions (12
-    floats, unit, w >= 0): a diagonal convention is a sign flip per component (``signs``, 4
-    floats: (w, v) -> (w, det(B) B v); None for the identity), the calibration a Hamilton
-    product by each offset's quaternion (``offsets``, 12 floats; None for the identity, as
-    ``rotations.quat_multiply``), renormalised with w >= 0. Equal to ``matrix_to_quat`` of
-    the joint rotations to about 1 ulp; None where a product's |w| < SIGN_UNDECIDED_W (the
-    sign is then the round trip's to choose)."""
-    s1, s2, s3 = (1.0, 1.0, 1.0) if signs is None else signs[1:]
+def joint_quats_1(quats: list[float], offsets: list[float]) -> list[float] | None:
+    """The joint quaternions of ``joint_poses_1``'s calibration straight from the (bpg-frame)
+    device quaternions (12 floats, unit, w >= 0): a Hamilton product by each offset's
+    quaternion (``offsets``, 12 floats; as ``rotations.quat_multiply``), renormalised with
+    w >= 0. Equal to ``matrix_to_quat`` of the joint rotations to about 1 ulp; None where a
+    product's |w| < SIGN_UNDECIDED_W (the sign is then the round trip's to choose)."""
     out: list[float] = []
     for i in (0, 4, 8):
         aw, ax, ay, az = quats[i:i + 4]
-        if signs is not None:  # signs[0] is 1: w keeps its sign, so w >= 0 still
-            ax, ay, az = ax * s1, ay * s2, az * s3
-        if offsets is None:
-            out += [aw, ax, ay, az]
-            continue
         bw, bx, by, bz = offsets[i:i + 4]
         w = aw * bw - ax * bx - ay * by - az * bz
         x = aw * bx + ax * bw + ay * bz - az * by

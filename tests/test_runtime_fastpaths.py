@@ -149,26 +149,38 @@ def test_joint_poses_one(name):
 
 
 @pytest.mark.parametrize("name", ["bpg", "openxr", "unity"])
-def test_joint_quats_one(name):
-    """joint_quats_1 is matrix_to_quat of the general convention + calibration map."""
-    from bpg.runtime.conventions import Calibration, get_convention
+def test_convention_in_the_parse_is_bit_exact(name):
+    """parse_pose_1 with a convention's signs gives exactly the sign flips of joint_poses_1."""
+    from bpg.runtime.conventions import get_convention
+
+    rng = np.random.default_rng(9)
+    d = get_convention(name).diagonal()
+    signs = (np.prod(d) * d).tolist() + d.tolist()
+    q = R.matrix_to_quat(_rotations(rng, 300)) * rng.uniform(0.996, 1.004, (300, 1))
+    for xi in np.concatenate([rng.normal(size=(300, 3)), q], -1):
+        rot, pos, _ = _parse_fast(xi)
+        want_rot, want_pos = K.joint_poses_1(np.reshape(rot, (1, 3, 3)), np.array([pos]),
+                                             (np.multiply.outer(d, d), d), None)
+        flipped_rot, flipped_pos, _ = K.parse_pose_1(xi, QUAT_TOLERANCE, MAX_POSITION, signs)
+        assert np.array_equal(np.reshape(flipped_rot, (1, 3, 3)), want_rot)
+        assert np.array_equal([flipped_pos], want_pos)
+
+
+def test_joint_quats_one():
+    """joint_quats_1 is matrix_to_quat of the calibration's rotations."""
+    from bpg.runtime.conventions import Calibration
 
     rng = np.random.default_rng(8)
-    conv = get_convention(name)
-    d = conv.diagonal()
-    signs = None if conv.is_identity else [1.0, *(np.prod(d) * d).tolist()]
+    cal = Calibration.for_convention("openxr")
+    offsets = R.matrix_to_quat(cal.stacked()[0]).ravel().tolist()
     undecided = 0
-    for cal, offset in ((Calibration.identity(), False),
-                        (Calibration.for_convention("openxr"), True)):
-        offsets = R.matrix_to_quat(cal.stacked()[0]) if offset else None
-        for _ in range(100):
-            rot = _rotations(rng, 3)
-            want = R.matrix_to_quat(cal.apply(*conv.to_bpg(rot, np.zeros((3, 3))))[0])
-            got = K.joint_quats_1(R.matrix_to_quat(rot).ravel().tolist(), signs,
-                                  None if offsets is None else offsets.ravel().tolist())
-            if got is None:  # a half turn: the sign is the round trip's
-                assert np.abs(want[:, 0]).min() < 2 * K.SIGN_UNDECIDED_W
-                undecided += 1
-                continue
-            np.testing.assert_allclose(np.reshape(got, (3, 4)), want, **TOL)
+    for _ in range(200):
+        rot = _rotations(rng, 3)
+        want = R.matrix_to_quat(cal.apply(rot, np.zeros((3, 3)))[0])
+        got = K.joint_quats_1(R.matrix_to_quat(rot).ravel().tolist(), offsets)
+        if got is None:  # a half turn: the sign is the round trip's
+            assert np.abs(want[:, 0]).min() < 2 * K.SIGN_UNDECIDED_W
+            undecided += 1
+            continue
+        np.testing.assert_allclose(np.reshape(got, (3, 4)), want, **TOL)
     assert undecided < 100
