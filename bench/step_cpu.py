@@ -1,6 +1,7 @@
 """``bpg bench step-cpu``: thread CPU time per ``PoseEstimator.step()`` against the graph alone
 (onnxruntime, 1 thread), optionally against the runtime of another git revision in the same
-process, interleaved round by round. Printed only (a quick check while changing the runtime)."""
+process, interleaved round by round; ``--stub`` times the runtime's own work alone (the graph
+replaced by its last outputs). Printed only (a quick check while changing the runtime)."""
 
 from __future__ import annotations
 
@@ -36,15 +37,30 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                     help="ONNX model (default: the shipped one)")
     ap.add_argument("--baseline-rev", default=None, help="git revision to compare with")
     ap.add_argument("--rounds", type=int, default=5)
-    ap.add_argument("--frames", type=int, default=600, help="30 Hz frames per round")
+    ap.add_argument("--frames", type=int, default=600, help="device frames per round")
+    ap.add_argument("--rate", type=float, default=30.0, help="device rate, Hz")
     ap.add_argument("--warmup", type=int, default=100, help="steps per round not counted")
+    ap.add_argument("--stub", action="store_true",
+                    help="replace the graph run by returning its last outputs: the Python side "
+                         "of step() alone, with warm caches (no model next to it)")
+
+
+class _StubGraph:
+    """An estimator's graph runner whose ``run`` returns the outputs of one real run."""
+
+    def __init__(self, graph) -> None:
+        self.poses, self.rest_offsets = graph.poses, graph.rest_offsets
+        self._outputs = graph.run()
+
+    def run(self):
+        return self._outputs
 
 
 def run(args: argparse.Namespace) -> int:
     from bpg.runtime.estimator import PoseEstimator
 
     ests = {"step": PoseEstimator(args.model, threads=1)}
-    t, poses = synthetic_recording(args.frames, 30.0, 0.0)
+    t, poses = synthetic_recording(args.frames, args.rate, 0.0)
     frames = [(float(t[i]), *poses[i].astype(np.float64)) for i in range(len(t))]
     graph = session(args.model, threads=1)
     x = np.zeros((1, ests["step"].window, 54), np.float32)
@@ -54,6 +70,9 @@ def run(args: argparse.Namespace) -> int:
         if args.baseline_rev:
             cls = _baseline_class(args.baseline_rev, Path(tmp))
             ests[f"step@{args.baseline_rev}"] = cls(args.model, threads=1)
+        if args.stub:
+            for e in ests.values():
+                e._graph = _StubGraph(e._graph)
         res = {"model-only": Samples(), **{k: Samples() for k in ests}}
         for _ in range(args.rounds):
             for name, e in ests.items():
@@ -64,10 +83,13 @@ def run(args: argparse.Namespace) -> int:
                            len(frames) - args.warmup, res[name])
             time_block(lambda i: graph.run(None, feeds[0]), 0, len(frames) - args.warmup,
                        res["model-only"])
-    cpu_ms = {k: np.asarray(v.thread_cpu) / 1e6 for k, v in res.items()}
-    model = float(np.median(cpu_ms["model-only"]))
-    for name, a in cpu_ms.items():
-        extra = "" if name == "model-only" else f"  overhead p50 {np.median(a) - model:.3f}"
-        print(f"{name:24s} p50 {np.median(a):.3f}  mean {a.mean():.3f}  "
-              f"p90 {np.percentile(a, 90):.3f} ms{extra}")
+    cpu_us = {k: np.asarray(v.thread_cpu) / 1e3 for k, v in res.items()}
+    if args.stub:
+        print("--stub: step() without the graph run (its outputs returned as they are)")
+    model = float(np.median(cpu_us["model-only"]))
+    for name, a in cpu_us.items():
+        extra = ("" if name == "model-only" or args.stub
+                 else f"  overhead p50 {np.median(a) - model:.1f}")
+        print(f"{name:24s} p50 {np.median(a):.1f}  mean {a.mean():.1f}  "
+              f"p90 {np.percentile(a, 90):.1f} µs{extra}")
     return 0

@@ -65,6 +65,10 @@ def test_step_cpu(tiny, capsys):
                 "--warmup", "10"]) == 0
     out = capsys.readouterr().out
     assert "model-only" in out and "overhead p50" in out
+    assert bpg(["bench", "step-cpu", str(tiny), "--rounds", "1", "--frames", "40",
+                "--warmup", "10", "--rate", "90", "--stub"]) == 0
+    out = capsys.readouterr().out
+    assert "--stub" in out and "overhead" not in out and "step " in out
 
 
 def test_int8_report(tiny, cache, tmp_path):
