@@ -87,7 +87,8 @@ class TickResampler:
         self.poses = poses
         self._tick_slots = poses[0, :window]
         self._last_slots = poses[0, window:].reshape(-1)  # a view: slots W and W + 1, flat
-        assert np.shares_memory(self._last_slots, poses)
+        if not np.shares_memory(self._last_slots, poses):
+            raise ValueError("poses must be a C-contiguous (1, W + 2, 3, 7) array")
         self.reset()
 
     def reset(self) -> None:
