@@ -156,7 +156,7 @@ class TickResampler:
                                                                self._positions, before))
                                + _graph_rows(quats, positions))
         if self._tick_count == 0:
-            self._tick_slots[:] = self._last_slots[21:].reshape(3, 7)
+            self._tick_slots[:] = self.poses[0, self.window + 1]  # the current pose
         if self._tick_count < self.window - 1:
             flags |= PoseFlags.WARMING_UP
         # keep the last frame at or before t - 1/fps and everything after it
