@@ -45,6 +45,7 @@ from bpg.runtime.features import FEATURE_DIM, NUM_SENSORS, SENSOR_DIM
 from bpg.runtime.skeleton import LIMB_JOINTS, NUM_JOINTS, TRUNK_JOINTS
 from onnx import helper
 
+from .lean import split_mean
 from .onnx_ops import Builder, Sym, value_info
 
 OPSET = 18
@@ -164,24 +165,6 @@ def _turn_back(b: Builder, y: Sym, coef: Sym) -> Sym:
     t6 = _reshape(b, coef @ b.const(stack), (6, 6))
     root, rest = b.ops.split(y, [1, NUM_JOINTS - 1], 0)
     return b.ops.cat([root @ t6, rest], 0)
-
-
-def split_mean(mean: np.ndarray, scale: np.ndarray, heading: bool
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """``(x - mean) * scale`` as ``(x - pre) * scale + shift``: ``pre`` is subtracted from the
-    raw window before any product, ``shift`` folded into the embedding's bias.
-
-    Folding the whole mean into the bias cancels catastrophically in float32 for channels whose
-    mean is hundreds of standard deviations (a rotation-velocity entry near 1, the head height):
-    so every channel the heading turn leaves alone is centred first (turn(x - pre) =
-    turn(x) - pre for them), and only the turned x/z channels' means go into the bias."""
-    from .lean import _heading_maps
-
-    keep = np.ones_like(mean, dtype=bool)
-    if heading:
-        keep = np.diag(_np(_heading_maps()[1])) == 0  # Ac touches exactly the turned x/z
-    pre = np.where(keep, mean, 0.0)
-    return pre, -(mean - pre) * scale
 
 
 def _feature_integration(b: Builder, fi, x2d: Sym, scale: np.ndarray, shift: np.ndarray,

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import copy
 
+import numpy as np
 import torch
 from bpg.runtime.skeleton import NUM_JOINTS
 from torch import nn
@@ -204,6 +205,22 @@ def _heading_maps() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     return a0, ac, a_s
 
 
+def split_mean(mean: np.ndarray, scale: np.ndarray, heading: bool
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """``(x - mean) * scale`` as ``(x - pre) * scale + shift``: ``pre`` is subtracted from the
+    raw window before any product, ``shift`` folded into the embedding's bias.
+
+    Folding the whole mean into the bias cancels catastrophically in float32 for channels whose
+    mean is hundreds of standard deviations (a rotation-velocity entry near 1, the head height):
+    so every channel the heading turn leaves alone is centred first (turn(x - pre) =
+    turn(x) - pre for them), and only the turned x/z channels' means go into the bias."""
+    keep = np.ones_like(mean, dtype=bool)
+    if heading:
+        keep = np.diag(_heading_maps()[1].numpy()) == 0  # Ac touches exactly the turned x/z
+    pre = np.where(keep, mean, 0.0)
+    return pre, -(mean - pre) * scale
+
+
 class LeanInputFrame(nn.Module):
     """``InputFrame`` with a heading frame: the turn (and standardisation) as one product with
     a constant (54, 162) matrix; ``finish`` is the training code's."""
@@ -215,15 +232,13 @@ class LeanInputFrame(nn.Module):
         shift = torch.zeros(a0.shape[0])
         pre = torch.zeros(a0.shape[0])
         if frame.standardizer is not None:
-            from .bpg_graph import split_mean
-
             scale = 1.0 / frame.standardizer.std
             pre_np, shift_np = split_mean(frame.standardizer.mean.double().numpy(),
                                           scale.double().numpy(), heading=True)
             pre, shift = torch.from_numpy(pre_np).float(), torch.from_numpy(shift_np).float()
         self.register_buffer("w", torch.cat([a0 * scale, ac * scale, a_s * scale], 1))
         self.register_buffer("b", shift.clone())
-        self.register_buffer("pre", pre)  # centred before the product (bpg_graph.split_mean)
+        self.register_buffer("pre", pre)  # centred before the product (split_mean)
         self.frame = frame
         self.n = a0.shape[0]
 

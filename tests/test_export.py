@@ -585,7 +585,7 @@ def test_direct_network_graph_is_exact_for_the_structures_it_knows():
 def test_standardisation_of_a_channel_far_from_its_std_stays_exact(heading):
     """A trained standardiser has channels hundreds of stds from zero (a rotation-velocity
     entry: mean ~1, std ~0.002): folding that mean into the embedding's bias cancels in float32;
-    the writers centre those channels first (bpg_graph.split_mean), the direct graph and the
+    the writers centre those channels first (lean.split_mean), the direct graph and the
     torch lean form alike, and stay within 1e-5 of the training forward."""
     import onnxruntime as ort
     from bpg.export.bpg_graph import network_graph
