@@ -36,6 +36,10 @@ variant() {  # name -> "config flags..."
     edge-hs-noaux-bal-aug) echo "edge $B --sampler balanced --augment $AUG" ;;
     edge-hs-noaux-bal-cmu) echo "edge $B --sampler balanced $CMU" ;;
     edge-hs-noaux-bal-aug-cmu) echo "edge $B --sampler balanced --augment $AUG $CMU" ;;
+    # one augmentation at a time on the 1 M candidate's recipe (issue #11 item 3: each measured)
+    edge-hs-noaux-bal-cmu-aug-mirror|edge-hs-noaux-bal-cmu-aug-proportions|\
+    edge-hs-noaux-bal-cmu-aug-mounting|edge-hs-noaux-bal-cmu-aug-speed)
+      echo "edge $B --sampler balanced --augment yaw,${1##*-aug-} $CMU" ;;
     # ablations of issue #11 item 7 on the new base (edge-hs-noaux-bal)
     edge-bal-no_feature_integration|edge-bal-no_spatial|edge-bal-vanilla_gcn|edge-bal-no_pyramid|\
     edge-bal-no_temporal) echo "edge $B --sampler balanced --set ${1#edge-bal-}=true" ;;
@@ -51,7 +55,9 @@ ALL=(edge edge-hs edge-hs-noaux edge-h-noaux edge-hs-noaux-jh2 edge-hs-noaux-jh2
      edge-hs-noaux-c36d96 edge-hs-noaux-bal edge-hs-noaux-aug
      edge-hs-noaux-bal-aug edge-hs-noaux-bal-cmu edge-hs-noaux-bal-aug-cmu avatarposer
      avatarposer-hs avatarposer-hs-bal avatarposer-hs-bal-cmu edge-bal-no_feature_integration
-     edge-bal-no_spatial edge-bal-vanilla_gcn edge-bal-no_pyramid edge-bal-no_temporal)
+     edge-bal-no_spatial edge-bal-vanilla_gcn edge-bal-no_pyramid edge-bal-no_temporal
+     edge-hs-noaux-bal-cmu-aug-mirror edge-hs-noaux-bal-cmu-aug-proportions
+     edge-hs-noaux-bal-cmu-aug-mounting edge-hs-noaux-bal-cmu-aug-speed)
 [ $# -gt 0 ] && ALL=("$@")
 
 run_one() {  # out config flags...
