@@ -32,7 +32,7 @@ from .model_under_test import (
     default_model_names,
     session,
 )
-from .report import add_options, fmt, header, out_path, table, write_report, write_run
+from .report import add_options, fmt, header, out_path, table, write_run
 from .roofline import count_flops, measure_bandwidth, measure_peak
 from .timing import Samples, Variant, run_interleaved, summarize, time_block
 
@@ -302,36 +302,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_options(parser, "cache", cores={"default": "0,1", "help": "cores to pin to: '0' "
                                         "(1-thread phase only) or '0,1' (both)"})
     parser.add_argument("--no-profile", action="store_true", help="skip the profiles")
-    parser.add_argument("--rerender", action="store_true",
-                        help="recompute floors, ratios and goals of the stored runs with this "
-                             "code (model files from each run, or --workdir) and rewrite "
-                             "latency.md; measures nothing")
-
-
-def rerender(out: Path, workdir: str | None) -> Path:
-    """Recompute the derived tables of every stored run from its raw results."""
-    js = out / "latency.json"
-    data = json.loads(js.read_text())
-    for rec in data["runs"]:
-        models = {}
-        for n, m in rec["models"].items():
-            path = SHIPPED.get(n) or Path(m.get("path") or Path(workdir or ".") / f"{n}.onnx")
-            if path.is_file():
-                m["path"] = str(path)
-                models[n] = BenchModel(n, path, None, m["source"], m["precision"],
-                                       m["params"], m["export_s"])
-        peaks = {int(t): v for t, v in rec["peak_flops"].items()}
-        rec["roofline"] = roofline(models, rec["results"], peaks, rec["bandwidth"])
-        rec["ratios"] = [r for p in rec["phases"] for r in ratios(rec["results"], p["threads"])]
-        rec["goals"] = goals(rec["results"], rec["roofline"])
-    return write_report(out / "latency", markdown(data["runs"]), data)[0]
 
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    if args.rerender:
-        print(f"rewrote {rerender(out_path(args.out), args.workdir)}")
-        return 0
     names = [m.strip() for m in (args.models or ",".join(default_model_names())).split(",")
              if m.strip()]
     bad = [m for m in names if m not in MODEL_NAMES]
