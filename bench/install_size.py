@@ -71,7 +71,7 @@ def dir_bytes(path: Path) -> int:
     return total
 
 
-def measure(pip_venv_wheels: str | None = None) -> dict[str, Any]:
+def measure() -> dict[str, Any]:
     dists = closure()
     rows = [{"name": d.metadata["Name"], "version": d.version, "bytes": dist_bytes(d)}
             for d in dists]
@@ -80,30 +80,20 @@ def measure(pip_venv_wheels: str | None = None) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="bpg-venv-") as tmp:
         subprocess.run([sys.executable, "-m", "venv", "--without-pip", tmp], check=True)
         bare = dir_bytes(Path(tmp))
-        piped = None
-        if pip_venv_wheels:
-            subprocess.run([sys.executable, "-m", "venv", tmp + "/v"], check=True)
-            pip = Path(tmp) / "v" / "bin" / "pip"
-            subprocess.run([str(pip), "install", "-q", "--no-deps", "--no-index",
-                            "--find-links", pip_venv_wheels, *RUNTIME_ROOTS], check=True)
-            piped = dir_bytes(Path(tmp) / "v")
     deps = sum(r["bytes"] for r in rows)
     code = dir_bytes(runtime_dir)
     return {"method": "importlib.metadata RECORD sizes of the runtime closure + runtime/ dir "
                       "+ bare venv", "distributions": rows, "deps_bytes": deps,
             "bpg_runtime_dir_bytes": code, "bare_venv_bytes": bare,
-            "total_bytes": deps + code + bare, "pip_venv_bytes": piped}
+            "total_bytes": deps + code + bare}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--pip-venv", default=None, metavar="WHEEL_DIR",
-                        help="also pip-install the runtime wheels from this directory into a "
-                             "temporary venv and measure it")
     add_options(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    rec = {**env.describe_run(args.command_line), **measure(args.pip_venv)}
+    rec = {**env.describe_run(args.command_line), **measure()}
     md, js = write_reliability("install_size", rec, out_path(args.out))
     print(f"runtime install: {rec['total_bytes'] / 1e6:.1f} MB; wrote {md} and {js}")
     return 0

@@ -93,9 +93,7 @@ def _install(rec: dict[str, Any]) -> list[str]:
            for d in rec["distributions"]),
          [run, "bpg runtime/ (code + assets)", "–", f"{mb['bpg_runtime_dir_bytes']:.2f}"],
          [run, "bare venv (--without-pip)", "–", f"{mb['bare_venv_bytes']:.2f}"],
-         [run, "**total**", "–", f"**{mb['total_bytes']:.1f}**"],
-         *([[run, "pip-installed venv", "–", f"{rec['pip_venv_bytes'] / 1e6:.1f}"]]
-           if rec.get("pip_venv_bytes") else [])])]
+         [run, "**total**", "–", f"**{mb['total_bytes']:.1f}**"]])]
     return lines + [""]
 
 
