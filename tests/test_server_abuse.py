@@ -1,6 +1,6 @@
 """Regression tests for the attacks 8-12 of issue 13 on `bpg serve` (loopback, bounded).
 
-Each test runs one attack of bench/server_attacks.py against a server with short timeouts
+Each test runs one attack of bench/server_abuse.py against a server with short timeouts
 while a well-behaved client streams at 90 Hz, and checks that every one of the good client's
 replies arrives and is exactly right, that the attack was dealt with as documented (closed
 with the right NOTICE, refused, or held to its share), and that the server keeps running.
@@ -29,7 +29,7 @@ from _server_fakes import (
     stop_server,
     write_server_model,
 )
-from bpg.bench import server_attacks as atk
+from bpg.bench import server_abuse as atk
 from bpg.runtime.serve import server as srv
 from bpg.runtime.serve import wire
 from bpg.runtime.serve.client import PoseClient, ServerError
