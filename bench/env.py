@@ -20,12 +20,8 @@ KEY_FLAGS = (
 
 def cpu_info() -> dict[str, Any]:
     """CPU model name, logical core count, ISA flags and cache sizes from /proc/cpuinfo."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        text = ""
     first: dict[str, str] = {}  # each key's value for the first CPU
-    for line in text.splitlines():
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
         key, _, val = line.partition(":")
         first.setdefault(key.strip(), val.strip())
     flags = first.get("flags", "").split()
@@ -122,17 +118,12 @@ def pin(cores: list[int] | None) -> list[int]:
     """Pin every thread of this process (and those created later) to ``cores``, one by one
     (Linux affinity is per thread); returns the calling thread's CPU set."""
     if cores:
-        target = set(cores)
-        try:
-            tids = [int(t) for t in os.listdir("/proc/self/task")]
-        except OSError:
-            tids = [0]
-        for tid in tids:
+        for tid in [int(t) for t in os.listdir("/proc/self/task")]:
             try:
-                os.sched_setaffinity(tid, target)
+                os.sched_setaffinity(tid, cores)
             except OSError:  # a thread that exited meanwhile
                 pass
-        os.sched_setaffinity(0, target)
+        os.sched_setaffinity(0, cores)
     return sorted(os.sched_getaffinity(0))
 
 
@@ -154,14 +145,3 @@ def describe_run(command: str) -> dict[str, Any]:
         "busy_processes_before": other_load(),
         "pinned_to": sorted(os.sched_getaffinity(0)),
     }
-
-
-def machine_line(desc: dict[str, Any]) -> str:
-    """One-line machine summary for Markdown tables."""
-    cpu = desc["cpu"]
-    return (f"{cpu['model']}, {cpu['logical_cores']} logical cores, "
-            f"flags {' '.join(cpu['key_flags'])}")
-
-
-def versions_line(desc: dict[str, Any]) -> str:
-    return ", ".join(f"{k} {v}" for k, v in desc["versions"].items())

@@ -10,8 +10,6 @@ from typing import Any
 
 from bpg.runtime.io.atomic import atomic_write_text
 
-from . import env
-
 
 def default_results() -> Path | None:
     """``bench/results`` of the source checkout this module lives in, wherever the command runs
@@ -104,7 +102,7 @@ def fmt(x: Any, nd: int = 1) -> str:
 def header(rec: dict[str, Any], title: str) -> list[str]:
     """The Markdown lines that open every run: what ran, where, when, on what load (and, for a
     run of one model file, what that file says it was trained on)."""
-    meta = rec.get("model_meta") or {}
+    meta, cpu = rec.get("model_meta") or {}, rec["cpu"]
     model = ([f"- model metadata: config {meta.get('config', '?')}, "
               f"{meta.get('precision', '?')}, trained on: {meta.get('training_data') or '?'}"]
              if meta else [])
@@ -113,9 +111,10 @@ def header(rec: dict[str, Any], title: str) -> list[str]:
         "",
         f"- command: `{rec['command']}`",
         f"- date (UTC): {rec['date']}; git {rec['git']}",
-        f"- machine: {env.machine_line(rec)}; cache {rec['cpu'].get('cache', '')}; "
-        f"kernel {rec['cpu'].get('kernel', '')}",
-        f"- versions: {env.versions_line(rec)}",
+        f"- machine: {cpu['model']}, {cpu['logical_cores']} logical cores, flags "
+        f"{' '.join(cpu['key_flags'])}; cache {cpu.get('cache', '')}; "
+        f"kernel {cpu.get('kernel', '')}",
+        f"- versions: {', '.join(f'{k} {v}' for k, v in rec['versions'].items())}",
         f"- load average before: {rec.get('loadavg_before')}, after: "
         f"{rec.get('loadavg_after')}; busy processes before: "
         f"{', '.join(rec.get('busy_processes_before') or []) or 'none'}",
