@@ -23,7 +23,7 @@ from bpg.runtime.rotations import quat_to_matrix
 
 from . import env
 from .fixtures import rest_offsets, synthetic_sequence
-from .model_under_test import model_record, resolve_model
+from .model_under_test import resolve_model
 from .reliability_report import write_reliability
 from .report import add_options, out_path
 
@@ -513,14 +513,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     desc = env.describe_run(args.command_line)
-    work = Path(tempfile.mkdtemp(prefix="bpg-fuzz-model-"))
-    model, model_src = resolve_model(args.model, work)
+    model, info = resolve_model(args.model)
     file_cases = args.file_cases or max(50, args.cases // 20)
     t0 = time.perf_counter()
     results = [fuzz_step(model, args.cases, args.seed)]
     for target in ("onnx", "bvh", "npz"):
         results.append(fuzz_loader(target, file_cases, args.seed, str(model)))
-    rec = {**desc, **model_record(model, model_src), "loadavg_after": env.load_average(),
+    rec = {**desc, **info, "loadavg_after": env.load_average(),
            "duration_s": time.perf_counter() - t0, "results": results,
            "totals": summarize_counts(results)}
     md, js = write_reliability("fuzz", rec, out_path(args.out))

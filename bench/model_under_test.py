@@ -7,6 +7,7 @@ import hashlib
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +25,7 @@ BUILT = ("edge", "edge-nolean", "paper", "avatarposer")
 MODEL_NAMES = ("edge", "edge-int8", "edge-nolean", "paper", "avatarposer", *SHIPPED)
 #: What a results row quotes of the model's metadata (each value cut at 200 characters).
 DESCRIBED_KEYS = ("config", "precision", "training_data", "weights_sha256", "export_date")
+TINY_SOURCE = "tiny test model (no shipped model)"
 
 
 def session(model: str | Path | bytes, threads: int = 1, profile_prefix: str | None = None,
@@ -62,20 +64,27 @@ def model_record(path: str | Path, source: str) -> dict[str, Any]:
             "model_meta": describe_model(path)}
 
 
-def resolve_model(model: str | Path | None, workdir: Path) -> tuple[Path, str]:
-    """(model file, where it came from): the one given, else the shipped one, else a
-    random-weight edge exported into ``workdir`` by a child process (torch stays out of this
-    one: the soak process must be runtime-only)."""
+def resolve_model(model: str | Path | None, fallback: str = "edge") -> tuple[Path, dict]:
+    """(model file, its :func:`model_record`): the one given, else the shipped one, else
+    ``fallback``: a random-weight edge exported into a temporary folder by a child process
+    (torch stays out of this one: the soak process must be runtime-only), or ``"tiny"``, the
+    tiny test model."""
     if model:
-        return Path(model), "given"
-    if SHIPPED["shipped"].is_file():
-        return SHIPPED["shipped"], "shipped"
-    out = workdir / "edge.onnx"
-    if not out.is_file():
+        path, source = Path(model), "given"
+    elif SHIPPED["shipped"].is_file():
+        path, source = SHIPPED["shipped"], "shipped"
+    elif fallback == "tiny":
+        from .fixtures import write_tiny_model
+
+        path = write_tiny_model(Path(tempfile.mkdtemp(prefix="bpg-bench-")) / "tiny.onnx")
+        source = TINY_SOURCE
+    else:
+        work = Path(tempfile.mkdtemp(prefix="bpg-bench-"))
         code = ("from pathlib import Path; from bpg.bench.model_under_test import build_models; "
-                f"build_models(['edge'], Path({str(workdir)!r}))")
+                f"build_models(['edge'], Path({str(work)!r}))")
         subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
-    return out, "random-weight edge (no shipped model)"
+        path, source = work / "edge.onnx", "random-weight edge (no shipped model)"
+    return path, model_record(path, source)
 
 
 @dataclass

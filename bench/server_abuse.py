@@ -26,7 +26,7 @@ from bpg.runtime.serve.client import PoseClient, ServerError
 
 from . import env
 from .fixtures import synthetic_recording
-from .model_under_test import SHIPPED, model_record
+from .model_under_test import resolve_model
 from .report import add_options, header, out_path, table, write_run
 from .serving import (
     HOST,
@@ -729,8 +729,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--attacks", default="all",
                         help=f"comma list of scenarios (default all: {', '.join(SCENARIOS)})")
     parser.add_argument("--no-memory", action="store_true", help="skip the memory measurement")
-    add_options(parser, "model", "note", model={"type": Path, "help": "ONNX model (default: "
-                                                "the shipped one)"})
+    add_options(parser, "model", "note", model={"type": Path})
     parser.add_argument("--name", default="server_abuse")
 
 
@@ -748,10 +747,9 @@ def run(args: argparse.Namespace) -> int:
     except ValueError:
         print("bpg bench server-abuse: --workers is a comma list of integers", file=sys.stderr)
         return 2
-    model = Path(args.model) if args.model else SHIPPED["shipped"]
-    result: dict[str, Any] = {
-        **env.describe_run(args.command_line), "duration_s": args.duration, "note": args.note,
-        **model_record(model, "given" if args.model else "shipped"), "scenarios": []}
+    model, info = resolve_model(args.model)
+    result: dict[str, Any] = {**env.describe_run(args.command_line), "duration_s": args.duration,
+                              "note": args.note, **info, "scenarios": []}
     ref_est = PoseEstimator(model)
     with tempfile.TemporaryDirectory() as tmp:
         for w in workers:

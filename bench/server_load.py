@@ -5,24 +5,21 @@ from __future__ import annotations
 
 import argparse
 import re
-import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 from bpg.runtime.serve.client import PoseClient
 
 from . import env
-from .fixtures import synthetic_recording, write_tiny_model
-from .model_under_test import SHIPPED, model_record
+from .fixtures import synthetic_recording
+from .model_under_test import TINY_SOURCE, resolve_model
 from .report import add_options, header, out_path, write_run
 from .serving import HOST, Stream, count_wrong, launch_server, percentiles, stop_server
 from .serving import stream_lockstep as lockstep
 
 MAX_CLIENTS, MAX_DURATION, MAX_RATE = 64, 600.0, 1000.0
-TINY_SOURCE = "tiny test model (no shipped model)"
 
 _TOTAL_RE = re.compile(r"total of \d+ workers: uptime [\d.]+ s, frames (\d+), rejects (\d+)"
                        r".*\n\s+processing latency us: p50 (\S+)\s+p90 (\S+)\s+p99 (\S+)"
@@ -51,44 +48,38 @@ def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
                          f"0 < duration <= {MAX_DURATION}")
     if not 1 <= workers <= 64:
         raise ValueError("need 1 <= workers <= 64")
-    with tempfile.TemporaryDirectory() as tmp:
-        source = "given"
-        if model is None:
-            model, source = SHIPPED["shipped"], "shipped"
-            if not model.is_file():
-                model, source = write_tiny_model(Path(tmp) / "tiny.onnx"), TINY_SOURCE
-        info: dict[str, Any] = model_record(model, source)
-        n = int(round(duration * rate))
-        recs = [synthetic_recording(n, rate, phase=0.7 * k) for k in range(clients)]
-        results = [Stream() for _ in range(clients)]
-        # each worker may hold every session: the kernel's split of connections is not even
-        proc, port = launch_server(Path(model), max_sessions=clients, idle_timeout=30,
-                                   workers=workers)
-        try:
-            start_at = time.perf_counter() + 0.2
-            threads = [threading.Thread(target=lockstep, args=(
-                port, recs[k][0], recs[k][1], rate, start_at + k / (rate * clients)),
-                kwargs={"out": r}) for k, r in enumerate(results)]
-            wall0 = time.perf_counter()
-            for th in threads:
-                th.start()
-            for th in threads:
-                th.join(duration + 60)
-            wall = time.perf_counter() - wall0
-            with PoseClient(HOST, port) as c:
-                stats = c.stats()
-        finally:
-            out, _ = stop_server(proc)
-        info["server_exit_code"] = proc.returncode
-        info["server_report"] = out.strip()
-        if verify:
-            from bpg.runtime.estimator import PoseEstimator
+    model, info = resolve_model(model, fallback="tiny")
+    n = int(round(duration * rate))
+    recs = [synthetic_recording(n, rate, phase=0.7 * k) for k in range(clients)]
+    results = [Stream() for _ in range(clients)]
+    # each worker may hold every session: the kernel's split of connections is not even
+    proc, port = launch_server(Path(model), max_sessions=clients, idle_timeout=30,
+                               workers=workers)
+    try:
+        start_at = time.perf_counter() + 0.2
+        threads = [threading.Thread(target=lockstep, args=(
+            port, recs[k][0], recs[k][1], rate, start_at + k / (rate * clients)),
+            kwargs={"out": r}) for k, r in enumerate(results)]
+        wall0 = time.perf_counter()
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join(duration + 60)
+        wall = time.perf_counter() - wall0
+        with PoseClient(HOST, port) as c:
+            stats = c.stats()
+    finally:
+        out, _ = stop_server(proc)
+    info["server_exit_code"] = proc.returncode
+    info["server_report"] = out.strip()
+    if verify:
+        from bpg.runtime.estimator import PoseEstimator
 
-            est = PoseEstimator(model)
-            wrong = sum(count_wrong(r.replies, est.estimate_sequence(t, *poses.swapaxes(0, 1)))
-                        for r, (t, poses) in zip(results, recs, strict=True))
-        else:
-            wrong = sum(rep is None for r in results for rep in r.replies)
+        est = PoseEstimator(model)
+        wrong = sum(count_wrong(r.replies, est.estimate_sequence(t, *poses.swapaxes(0, 1)))
+                    for r, (t, poses) in zip(results, recs, strict=True))
+    else:
+        wrong = sum(rep is None for r in results for rep in r.replies)
     rtt = np.concatenate([np.asarray(r.rtt_us) for r in results])
     got = sum(len(r.replies) for r in results)
     tl = stats.total_latency

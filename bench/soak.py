@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import gc
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -16,7 +15,7 @@ import numpy as np
 from . import env
 from .data import real_test_sequences
 from .fixtures import synthetic_sequence
-from .model_under_test import model_record, resolve_model
+from .model_under_test import resolve_model
 from .reliability_report import write_reliability
 from .report import add_options, out_path
 from .timing import Samples, time_block, wall_summary
@@ -85,9 +84,9 @@ def run(args: argparse.Namespace) -> int:
     desc = env.describe_run(args.command_line)
     env.pin(env.parse_cores(args.cores))
     desc["pinned_to"] = env.pin(None)
-    model, src = resolve_model(args.model, Path(tempfile.mkdtemp(prefix="bpg-soak-")))
+    model, info = resolve_model(args.model)
     t0 = time.perf_counter()
-    rec = {**desc, **model_record(model, src), **soak(model, args.frames, args.threads)}
+    rec = {**desc, **info, **soak(model, args.frames, args.threads)}
     rec["duration_s"] = time.perf_counter() - t0
     rec["loadavg_after"] = env.load_average()
     md, js = write_reliability("soak", rec, out_path(args.out))

@@ -4,7 +4,6 @@ frames to recover (docs/benchmarks.md)."""
 from __future__ import annotations
 
 import argparse
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -13,7 +12,7 @@ import numpy as np
 
 from . import env
 from .data import TEST_SPLIT, real_test_sequences
-from .model_under_test import model_record, resolve_model
+from .model_under_test import resolve_model
 from .reliability_report import write_reliability
 from .report import add_options, out_path
 
@@ -106,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
     from bpg.runtime.estimator import PoseEstimator
 
     desc = env.describe_run(args.command_line)
-    model, src = resolve_model(args.model, Path(tempfile.mkdtemp(prefix="bpg-tl-")))
+    model, info = resolve_model(args.model)
     seqs = real_test_sequences(args.cache, limit=args.sequences,
                                min_frames=160, split=Path(args.split))
     if not seqs:
@@ -115,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
     est = PoseEstimator(model)
     t0 = time.perf_counter()
     rows = [r for s in seqs for r in run_sequence(est, s)]
-    rec = {**desc, **model_record(model, src), "loadavg_after": env.load_average(),
+    rec = {**desc, **info, "loadavg_after": env.load_average(),
            "sequences": [s.name for s in seqs], "duration_s": time.perf_counter() - t0,
            "rows": rows, "summary": aggregate(rows)}
     md, js = write_reliability("tracking_loss", rec, out_path(args.out))
