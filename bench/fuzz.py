@@ -256,38 +256,39 @@ def _onnx_variants(model_path: Path, rng: np.random.Generator) -> tuple[str, byt
     return "node removed", m.SerializeToString()
 
 
-def _bvh_text_mutation(text: str, rng: np.random.Generator) -> tuple[str, str]:
+def _bvh_text_mutation(text: str, rng: np.random.Generator) -> tuple[str, bytes]:
     lines = text.splitlines()
     kind = int(rng.integers(6))
     if kind == 0:
         i = int(rng.integers(len(lines)))
         del lines[i:i + int(rng.integers(1, 5))]
-        return "lines deleted", "\n".join(lines)
-    if kind == 1:
+        name = "lines deleted"
+    elif kind == 1:
         i = int(rng.integers(len(lines)))
         toks = lines[i].split()
         if toks:
             toks[int(rng.integers(len(toks)))] = ["nan", "inf", "-inf", "1e999", "", "{", "}",
                                                   "JOINT", "x", "0x10", "-"][rng.integers(11)]
         lines[i] = " ".join(toks)
-        return "token replaced", "\n".join(lines)
-    if kind == 2:
+        name = "token replaced"
+    elif kind == 2:
         for i, ln in enumerate(lines):
             if ln.strip().startswith("Frames:"):
                 lines[i] = f"Frames: {[0, -1, 10**9, 'x', 3.5][rng.integers(5)]}"
-        return "frame count", "\n".join(lines)
-    if kind == 3:
+        name = "frame count"
+    elif kind == 3:
         for i, ln in enumerate(lines):
             if ln.strip().startswith("Frame Time:"):
                 lines[i] = f"Frame Time: {['0', '-0.1', 'nan', 'inf', ''][rng.integers(5)]}"
-        return "frame time", "\n".join(lines)
-    if kind == 4:
+        name = "frame time"
+    elif kind == 4:
         for i, ln in enumerate(lines):
             if "CHANNELS" in ln and rng.random() < 0.2:
                 lines[i] = ln.replace("6", str(rng.integers(0, 9)), 1)
-        return "channel count", "\n".join(lines)
-    cut = int(rng.integers(len(text)))
-    return "text truncated", text[:cut]
+        name = "channel count"
+    else:
+        return "text truncated", text[:int(rng.integers(len(text)))].encode()
+    return name, "\n".join(lines).encode()
 
 
 def _npz_variants(good: bytes, rng: np.random.Generator) -> tuple[str, bytes]:
@@ -386,19 +387,13 @@ def _loader_case(target: str, case: int, seed: int, model_path: str | None, tmp:
         text = gzip.decompress(raw).decode()
         r = rng.random()
         if r < 0.5:
-            name, t2 = _bvh_text_mutation(text, rng)
-            path = path.with_suffix(".bvh")
-            path.write_text(t2)
-        elif r < 0.85:
-            name, blob = _corrupt(raw, rng)
-            name = "gz " + name
-            path = path.with_suffix(".bvh.gz")
-            path.write_bytes(blob)
-        else:
-            name, blob = _corrupt(text.encode(), rng)
-            name = "text " + name
-            path = path.with_suffix(".bvh")
-            path.write_bytes(blob)
+            name, blob = _bvh_text_mutation(text, rng)
+        else:  # byte corruption of the gzip file or of its text
+            form, data = ("gz ", raw) if r < 0.85 else ("text ", text.encode())
+            name, blob = _corrupt(data, rng)
+            name = form + name
+        path = path.with_suffix(".bvh.gz" if name.startswith("gz ") else ".bvh")
+        path.write_bytes(blob)
         info["mutation"] = name
         try:
             bvh = read_bvh(path)
