@@ -45,17 +45,6 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                          "of step() alone, with warm caches (no model next to it)")
 
 
-class _StubGraph:
-    """An estimator's graph runner whose ``run`` returns the outputs of one real run."""
-
-    def __init__(self, graph) -> None:
-        self.poses, self.rest_offsets = graph.poses, graph.rest_offsets
-        self._outputs = graph.run()
-
-    def run(self):
-        return self._outputs
-
-
 def run(args: argparse.Namespace) -> int:
     from bpg.runtime.estimator import PoseEstimator
 
@@ -71,8 +60,9 @@ def run(args: argparse.Namespace) -> int:
             cls = _baseline_class(args.baseline_rev, Path(tmp))
             ests[f"step@{args.baseline_rev}"] = cls(args.model, threads=1)
         if args.stub:
-            for e in ests.values():
-                e._graph = _StubGraph(e._graph)
+            for e in ests.values():  # the graph runner returns the outputs of one real run
+                outputs = e._graph.run()
+                e._graph.run = lambda outputs=outputs: outputs
         res = {"model-only": Samples(), **{k: Samples() for k in ests}}
         for _ in range(args.rounds):
             for name, e in ests.items():
