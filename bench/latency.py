@@ -173,7 +173,7 @@ def sequence_throughput(path: Path, seqs: list, threads: int) -> dict[str, Any]:
         np.arange(seqs[k].num_frames) / seqs[k].fps, *seqs[k].devices.swapaxes(0, 1)),
         0, len(seqs), timed)
     frames, wall = sum(s.num_frames for s in seqs), timed.wall.sum() / 1e9
-    return {"available": True, "frames": frames, "sequences": len(seqs), "seconds": wall,
+    return {"frames": frames, "sequences": len(seqs), "seconds": wall,
             "frames_per_s": frames / wall, "thread_cpu_s": timed.thread_cpu.sum() / 1e9,
             "threads": threads}
 
@@ -478,7 +478,5 @@ def _latency_run(rec: dict[str, Any]) -> list[str]:
         lines += ["", "#### Offline throughput (`estimate_sequence`)", "", *table(
             ["run", "model", "frames", "frames/s", "thread CPU s"],
             [[run, name, t["frames"], f"{t['frames_per_s']:.0f}", f"{t['thread_cpu_s']:.2f}"]
-             if t.get("available") else
-             [run, name, "–", f"not available ({t.get('error') or t.get('estimator')})", "–"]
              for name, t in rec["sequence_throughput"].items()])]
     return lines + [""]
