@@ -17,15 +17,13 @@ def _soak(rec: dict[str, Any]) -> list[str]:
               f"pinned to {rec['pinned_to']}; "
               f"wall {rec['duration_s']:.0f} s; torch imported in the soak process: "
               f"{rec['torch_imported']}", "",
-              "| run | RSS before load | after load | after 2000-frame warm-up | after N frames | "
-              "growth after warm-up | growth after load | < 1 MB |",
-              "|---|---|---|---|---|---|---|---|",
-              f"| {run} | {rec['rss_before_load'] / 2**20:.1f} MiB | "
-              f"{rec['rss_after_load'] / 2**20:.1f} MiB | {rec['rss_after_warmup'] / 2**20:.1f} MiB"
-              f" | {rec['rss_end'] / 2**20:.1f} MiB | "
-              f"{rec['growth_after_warmup_bytes'] / 1024:.0f} KiB | "
-              f"{rec['growth_after_load_bytes'] / 1024:.0f} KiB | "
-              f"{'yes' if rec['growth_ok'] else '**no**'} |", "",
+              *table(["run", "RSS before load", "after load", "after 2000-frame warm-up",
+                      "after N frames", "growth after warm-up", "growth after load", "< 1 MB"],
+                     [[run, *(f"{rec[k] / 2**20:.1f} MiB" for k in (
+                         "rss_before_load", "rss_after_load", "rss_after_warmup", "rss_end")),
+                       *(f"{rec[k] / 1024:.0f} KiB" for k in (
+                           "growth_after_warmup_bytes", "growth_after_load_bytes")),
+                       "yes" if rec["growth_ok"] else "**no**"]]), "",
               *table(["run", "slice (frames)", "p50 µs", "p95 µs", "p99 µs", "max µs",
                       "thread CPU p50 µs"],
                      [[run, f"{s['frames'][0]:,}–{s['frames'][1]:,}",

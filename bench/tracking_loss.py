@@ -82,10 +82,8 @@ def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             rec = [r["frames_to_recover"] for r in sel if r["frames_to_recover"] is not None]
             out.append({
                 "duration_s": d, "side": side, "sequences": len(sel),
-                "mpjpe_during": float(np.mean([r["mpjpe_during"] for r in sel])),
-                "ref_during": float(np.mean([r["ref_during"] for r in sel])),
-                "mpjpe_after_1s": float(np.mean([r["mpjpe_after_1s"] for r in sel])),
-                "ref_after_1s": float(np.mean([r["ref_after_1s"] for r in sel])),
+                **{k: float(np.mean([r[k] for r in sel])) for k in (
+                    "mpjpe_during", "ref_during", "mpjpe_after_1s", "ref_after_1s")},
                 "recover_frames_median": float(np.median(rec)) if rec else None,
                 "recover_frames_max": int(max(rec)) if rec else None,
                 "not_recovered": len(sel) - len(rec),
