@@ -93,16 +93,11 @@ def other_load() -> list[str]:
                              capture_output=True, text=True, timeout=10).stdout.splitlines()
     except (OSError, subprocess.SubprocessError):
         return []
-    me = os.getpid()
     rows = []
-    for line in out[1:]:
-        parts = line.split(None, 2)
-        if len(parts) == 3 and parts[0].isdigit() and int(parts[0]) != me:
-            try:
-                if float(parts[1]) >= 5.0:
-                    rows.append(f"{parts[2]} ({parts[1]}% cpu)")
-            except ValueError:
-                continue
+    for line in out[1:]:  # pid, %cpu, command: ps prints all three for every process
+        pid, pcpu, comm = line.split(None, 2)
+        if int(pid) != os.getpid() and float(pcpu) >= 5.0:
+            rows.append(f"{comm} ({pcpu}% cpu)")
     return rows[:5]
 
 
