@@ -40,7 +40,7 @@ def parse_workers_report(report: str) -> tuple[dict | None, list[dict]]:
 
 
 def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
-             model: Path | None = None, verify: bool = True, workers: int = 1) -> dict:
+             model: Path | None = None, workers: int = 1) -> dict:
     """Run the load test; returns its results record (without the run description)."""
     if not (1 <= clients <= MAX_CLIENTS and 0 < rate <= MAX_RATE
             and 0 < duration <= MAX_DURATION):
@@ -72,21 +72,18 @@ def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
         out, _ = stop_server(proc)
     info["server_exit_code"] = proc.returncode
     info["server_report"] = out.strip()
-    if verify:
-        from bpg.runtime.estimator import PoseEstimator
+    from bpg.runtime.estimator import PoseEstimator
 
-        est = PoseEstimator(model)
-        wrong = sum(count_wrong(r.replies, est.estimate_sequence(t, *poses.swapaxes(0, 1)))
-                    for r, (t, poses) in zip(results, recs, strict=True))
-    else:
-        wrong = sum(rep is None for r in results for rep in r.replies)
+    est = PoseEstimator(model)
+    wrong = sum(count_wrong(r.replies, est.estimate_sequence(t, *poses.swapaxes(0, 1)))
+                for r, (t, poses) in zip(results, recs, strict=True))
     rtt = np.concatenate([np.asarray(r.rtt_us) for r in results])
     got = sum(len(r.replies) for r in results)
     tl = stats.total_latency
     info.update({
         "params": {"clients": clients, "rate_hz": rate, "duration_s": duration,
                    "frames_per_client": n, "transport": "TCP loopback, TCP_NODELAY",
-                   "verified_against_estimate_sequence": verify, "server_workers": workers},
+                   "verified_against_estimate_sequence": True, "server_workers": workers},
         "frames_expected": clients * n, "sent": sum(r.sent for r in results), "replies": got,
         "dropped": clients * n - got, "wrong": wrong,
         "errors": [e for r in results for e in r.errors][:20],
@@ -157,7 +154,6 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--model-note", default="", help="what the model is, for the results")
     ap.add_argument("--workers", type=int, default=1,
                     help="`bpg serve --workers` of the server started (default 1)")
-    ap.add_argument("--no-verify", action="store_true", help="skip the estimate_sequence check")
     add_options(ap, "model", "note", model={"type": Path, "help": "ONNX model (default: the "
                                            "shipped one, else the tiny test model)"})
     ap.add_argument("--name", default="server", help="results file stem (default server)")
@@ -166,8 +162,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     desc = env.describe_run(args.command_line)
     try:
-        r = run_load(args.clients, args.rate, args.duration, args.model, not args.no_verify,
-                     args.workers)
+        r = run_load(args.clients, args.rate, args.duration, args.model, args.workers)
     except ValueError as e:
         raise SystemExit(f"bpg bench server-load: {e}") from None
     rec = {**desc, **r, "model_note": args.model_note, "note": args.note,
