@@ -205,9 +205,6 @@ def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarpose
     abl = {}
     if ablation_base and ablation_base in rows:
         base = rows[ablation_base]["metrics"]
-        lines += ["", f"## Ablations against {ablation_base} (same budget and recipe)", "",
-                  "| model | MPJPE [cm] | Δ MPJPE | Lower PE [cm] | Δ Lower PE |",
-                  "|---|---:|---:|---:|---:|"]
         for n in names:
             if n == ablation_base or rows[n].get("budget_samples") != rows[ablation_base].get(
                     "budget_samples") or rows[n].get("model_name") not in ABLATIONS:
@@ -215,8 +212,10 @@ def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarpose
             m = rows[n]["metrics"]
             abl[n] = {"mpjpe": m["mpjpe"], "d_mpjpe": m["mpjpe"] - base["mpjpe"],
                       "lower_pe": m["lower_pe"], "d_lower_pe": m["lower_pe"] - base["lower_pe"]}
-            lines.append(f"| {n} | {m['mpjpe']:.2f} | {abl[n]['d_mpjpe']:+.2f} | "
-                         f"{m['lower_pe']:.2f} | {abl[n]['d_lower_pe']:+.2f} |")
+        lines += ["", f"## Ablations against {ablation_base} (same budget and recipe)", "",
+                  *table(["model", "MPJPE [cm]", "Δ MPJPE", "Lower PE [cm]", "Δ Lower PE"],
+                         [[n, f"{a['mpjpe']:.2f}", f"{a['d_mpjpe']:+.2f}", f"{a['lower_pe']:.2f}",
+                           f"{a['d_lower_pe']:+.2f}"] for n, a in abl.items()], "lrrrr")]
     lower = [k for k in next(iter(rows.values()))["metrics"] if k.startswith("pe_")] if rows else []
     if lower:
         lines += ["", "## Lower-body per-joint PE [cm] (paper Table 3)", "", *table(
