@@ -43,15 +43,11 @@ def session(model: str | Path | bytes, threads: int = 1, profile_prefix: str | N
     return ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])
 
 
-def read_metadata(path: str | Path) -> ModelMetadata:
-    """The ``bpg.*`` metadata of a model file, as the runtime reads it."""
-    return ModelMetadata.from_props(dict(session(path).get_modelmeta().custom_metadata_map))
-
-
 def describe_model(path: str | Path) -> dict[str, str]:
-    """What the model file says about itself; ``{"error": ...}`` for one that cannot be read."""
+    """What the model file's ``bpg.*`` metadata says (as the runtime reads it); ``{"error":
+    ...}`` for one that cannot be read."""
     try:
-        meta = read_metadata(path)
+        meta = ModelMetadata.from_props(dict(session(path).get_modelmeta().custom_metadata_map))
     except Exception as e:  # noqa: BLE001 - a description, never a failure
         return {"error": repr(e)[:200]}
     return {k: str(getattr(meta, k))[:200] for k in DESCRIBED_KEYS}
@@ -104,14 +100,6 @@ class BenchModel:
         return os.path.getsize(self.onnx_path)
 
 
-def onnx_params(path: Path) -> int:
-    """Number of weight values stored in an ONNX file (its initialisers)."""
-    import numpy as np
-    import onnx
-
-    return int(sum(int(np.prod(i.dims)) for i in onnx.load(str(path)).graph.initializer))
-
-
 def default_model_names() -> list[str]:
     """The four compared networks, plus the shipped file(s) when present."""
     return ["edge", "edge-int8", "paper", "avatarposer"] + [
@@ -130,6 +118,8 @@ def build_models(names: list[str], workdir: Path, seed: int = 0,
                  reuse: bool = False) -> dict[str, BenchModel]:
     """Build, export and (for ``*-int8``) quantise every requested model into ``workdir``;
     ``reuse`` keeps ONNX files an earlier run with the same seed exported there."""
+    import numpy as np
+    import onnx
     import torch
     from bpg.export.onnx_export import export_model
     from bpg.export.quantize import quantize_dynamic_int8
@@ -142,9 +132,9 @@ def build_models(names: list[str], workdir: Path, seed: int = 0,
             path = SHIPPED[name]
             if not path.is_file():
                 raise FileNotFoundError(f"{path}: no shipped model to benchmark")
+            params = sum(int(np.prod(i.dims)) for i in onnx.load(str(path)).graph.initializer)
             out[name] = BenchModel(name, path, None, "shipped",
-                                   "int8" if name.endswith("int8") else "fp32",
-                                   onnx_params(path), 0.0)
+                                   "int8" if name.endswith("int8") else "fp32", params, 0.0)
     built = [n for n in names if n not in SHIPPED]
     for base in [b for b in BUILT if b in {n.removesuffix("-int8") for n in built}]:
         t0 = time.perf_counter()
