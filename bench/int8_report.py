@@ -13,11 +13,10 @@ from typing import Any
 import numpy as np
 from bpg.runtime import default_model_path
 from bpg.runtime.features import sequence_windows
-from bpg.runtime.posegraph import session_feeds
 
 from . import env
 from .data import DEFAULT_CACHE
-from .model_under_test import model_record, session
+from .model_under_test import graph_call, model_record, session
 from .report import add_options, header, out_path, table, write_run
 from .timing import Variant, run_interleaved, summarize
 
@@ -49,10 +48,8 @@ def timing(models: dict[str, Path], x: np.ndarray, rounds: int, calls: int) -> d
     """Per-call latency (µs) of each variant, 1 thread, batch 1, in interleaved rounds."""
     variants = []
     for k, path in models.items():
-        sess = session(path, threads=1)
-        feeds = session_feeds(sess, x)
-        variants.append(Variant(k, "ort", 1, rounds * calls, calls, lambda i, sess=sess,
-                                feeds=feeds: sess.run(None, feeds[i % len(feeds)])))
+        variants.append(Variant(k, "ort", 1, rounds * calls, calls,
+                                graph_call(session(path, threads=1), x)))
     run_interleaved(variants, rounds, warmup=20)
     out = {}
     for v in variants:

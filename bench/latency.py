@@ -19,7 +19,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from bpg.runtime.posegraph import session_feeds
 
 from . import env
 from .data import DEFAULT_CACHE, benchmark_inputs, real_test_sequences
@@ -30,6 +29,7 @@ from .model_under_test import (
     BenchModel,
     build_models,
     default_model_names,
+    graph_call,
     session,
 )
 from .report import add_options, fmt, header, out_path, table, write_run
@@ -91,12 +91,8 @@ def build_variants(models: dict[str, BenchModel], threads: int, pool: np.ndarray
         block = max(1, math.ceil(n / rounds))
         if "ort" in modes:
             sess, setup = _timed(lambda bm=bm: session(bm.onnx_path, threads))
-            feeds = session_feeds(sess, pool)  # the whole graph: device window -> body
-
-            def run_ort(i: int, sess=sess, feeds=feeds) -> object:
-                return sess.run(None, feeds[i % len(feeds)])
-
-            variants.append(Variant(name, "ort", threads, n, block, run_ort, setup_s=setup))
+            variants.append(Variant(name, "ort", threads, n, block, graph_call(sess, pool),
+                                    setup_s=setup))
         if "step" in modes:
             est, setup = _timed(lambda bm=bm: PoseEstimator(str(bm.onnx_path), threads=threads))
             feed = StreamFeeder(est, stream.devices, stream.fps)
@@ -114,9 +110,9 @@ def profile_ort(path: Path, threads: int, pool: np.ndarray, frames: int) -> dict
     """onnxruntime profiler: share of kernel time per op type over ``frames`` runs."""
     with tempfile.TemporaryDirectory(prefix="bpg-prof-") as tmp:
         sess = session(path, threads, profile_prefix=os.path.join(tmp, "ort"))
-        feeds = session_feeds(sess, pool)
+        call = graph_call(sess, pool)
         for i in range(frames):
-            sess.run(None, feeds[i % len(feeds)])
+            call(i)
         prof = sess.end_profiling()
         events = json.loads(Path(prof).read_text())
     per_op: dict[str, float] = {}

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,6 +42,15 @@ def session(model: str | Path | bytes, threads: int = 1, profile_prefix: str | N
         so.profile_file_prefix = profile_prefix
     src = model if isinstance(model, bytes) else str(model)
     return ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])
+
+
+def graph_call(sess, pool) -> Callable[[int], object]:
+    """``call(i)``: one run of the one-graph session ``sess`` on window ``i`` of ``pool`` (a
+    feature-window pool made device windows by ``posegraph.session_feeds``; cycled)."""
+    from bpg.runtime.posegraph import session_feeds
+
+    feeds = session_feeds(sess, pool)
+    return lambda i: sess.run(None, feeds[i % len(feeds)])
 
 
 def describe_model(path: str | Path) -> dict[str, str]:

@@ -14,10 +14,9 @@ from pathlib import Path
 
 import numpy as np
 from bpg.runtime import default_model_path
-from bpg.runtime.posegraph import session_feeds
 
 from .fixtures import synthetic_recording
-from .model_under_test import session
+from .model_under_test import graph_call, session
 from .timing import Samples, time_block
 
 
@@ -51,10 +50,9 @@ def run(args: argparse.Namespace) -> int:
     ests = {"step": PoseEstimator(args.model, threads=1)}
     t, poses = synthetic_recording(args.frames, args.rate, 0.0)
     frames = [(float(t[i]), *poses[i].astype(np.float64)) for i in range(len(t))]
-    graph = session(args.model, threads=1)
     x = np.zeros((1, ests["step"].window, 54), np.float32)
     x[..., 0] = x[..., 4] = 1.0  # a window of identity rotations
-    feeds = session_feeds(graph, x)
+    model_only = graph_call(session(args.model, threads=1), x)
     with tempfile.TemporaryDirectory() as tmp:
         if args.baseline_rev:
             cls = _baseline_class(args.baseline_rev, Path(tmp))
@@ -71,8 +69,7 @@ def run(args: argparse.Namespace) -> int:
                     e.step(*frame)
                 time_block(lambda i, e=e: e.step(*frames[i]), args.warmup,
                            len(frames) - args.warmup, res[name])
-            time_block(lambda i: graph.run(None, feeds[0]), 0, len(frames) - args.warmup,
-                       res["model-only"])
+            time_block(model_only, 0, len(frames) - args.warmup, res["model-only"])
     cpu_us = {k: np.asarray(v.thread_cpu) / 1e3 for k, v in res.items()}
     if args.stub:
         print("--stub: step() without the graph run (its outputs returned as they are)")
