@@ -143,11 +143,9 @@ def synthetic_recording(n: int, rate: float, phase: float) -> tuple[np.ndarray, 
 
 def tiny_network(window: int = 8, *, seed: int = 0, scale: float = 0.02,
                  nan_above: float | None = None):
-    """The network alone, ``features (1, window, 54) -> rot6d (1, 22, 6)``: a fixed random
-    linear map of the window (seeded) added to the identity 6D, so the outputs are valid
-    rotations that depend on every input value (a wrong window shows in comparisons) and mean
-    nothing as poses. With ``nan_above`` the output is NaN whenever the last frame's head
-    height exceeds it (tests of non-finite model outputs)."""
+    """``features (1, window, 54) -> rot6d (1, 22, 6)``: identity 6D plus a seeded random linear
+    map of the window (valid rotations that depend on every input; a wrong window shows); with
+    ``nan_above``, NaN when the last frame's head is higher (tests of non-finite outputs)."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 

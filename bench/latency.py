@@ -1,6 +1,5 @@
-"""``bpg bench latency``: per-frame latency of every model in every execution mode (``ort``:
-the one-graph file alone; ``step``: the full runtime; ``torch-eager``/``torch-inference``), in
-interleaved rounds so drift hits every variant alike. Method: docs/benchmarks.md."""
+"""``bpg bench latency``: per-frame latency of every model in every execution mode, interleaved
+(modes, floors, ratios, goals: docs/benchmarks.md)."""
 
 from __future__ import annotations
 

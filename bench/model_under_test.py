@@ -71,10 +71,9 @@ def model_record(path: str | Path, source: str) -> dict[str, Any]:
 
 
 def resolve_model(model: str | Path | None, fallback: str = "edge") -> tuple[Path, dict]:
-    """(model file, its :func:`model_record`): the one given, else the shipped one, else
-    ``fallback``: a random-weight edge exported into a temporary folder by a child process
-    (torch stays out of this one: the soak process must be runtime-only), or ``"tiny"``, the
-    tiny test model."""
+    """(model file, its :func:`model_record`): the one given, else the shipped one, else a
+    random-weight edge exported by a child process (the soak process stays torch-free), or with
+    ``fallback="tiny"`` the tiny test model."""
     if model:
         path, source = Path(model), "given"
     elif SHIPPED["shipped"].is_file():

@@ -1,7 +1,5 @@
-"""``bpg bench server-abuse``: a well-behaved client at 90 Hz while each attack of issue 13 (8-12)
-hits `bpg serve`; the attacks (also used by tests/test_server_abuse.py) are threads that run
-until ``stop()`` or ``max_s``, only to 127.0.0.1, without the secret, counting what the server
-did, each run here in its own process. Method: docs/benchmarks.md."""
+"""``bpg bench server-abuse``: a 90 Hz client while each attack of issue 13 (8-12; also run by
+tests/test_server_abuse.py) hits `bpg serve` from its own process; docs/benchmarks.md."""
 
 from __future__ import annotations
 
@@ -102,7 +100,8 @@ def _hello(sock: socket.socket, token: bytes = bytes(16)) -> wire.Message | None
 
 
 class Attack:
-    """Threads that run ``_loop(k)`` until stopped or ``max_s`` passed."""
+    """Threads that run ``_loop(k)`` until stopped or ``max_s`` passed, only to 127.0.0.1 and
+    without the secret, counting what the server did."""
 
     name = "attack"
     threads_n = 1
@@ -767,9 +766,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def attack_child(argv: list[str] | None = None) -> int:
-    """Run one attack in this process until stdin closes (its threads stop themselves at
-    --max-s), then print its counts as JSON: server-abuse runs each attack in its own process,
-    so that it does not share the good client's interpreter lock."""
+    """One attack in this process until stdin closes (or --max-s), then its counts as JSON; a
+    process of its own, so it does not share the good client's interpreter lock."""
     ap = argparse.ArgumentParser(prog="python -m bpg.bench.server_abuse")
     ap.add_argument("attack", choices=sorted(ATTACKS))
     ap.add_argument("--port", type=int, required=True)

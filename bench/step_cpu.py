@@ -1,7 +1,5 @@
-"""``bpg bench step-cpu``: thread CPU time per ``PoseEstimator.step()`` against the graph alone
-(onnxruntime, 1 thread), optionally against the runtime of another git revision in the same
-process, interleaved round by round; ``--stub`` times the runtime's own work alone (the graph
-replaced by its last outputs). Printed only (a quick check while changing the runtime)."""
+"""``bpg bench step-cpu``: thread CPU per ``step()`` against the graph alone, optionally against
+another git revision's runtime, or (``--stub``) without the graph; printed (docs/runtime.md)."""
 
 from __future__ import annotations
 
