@@ -98,12 +98,6 @@ BAD_POSES = (
 )
 
 
-def _bad_pose(rng: np.random.Generator, base: np.ndarray) -> tuple[str, Any]:
-    """A broken pose and the name of the way it is broken."""
-    name, make = BAD_POSES[int(rng.integers(len(BAD_POSES)))]
-    return name, make(rng, base.copy())
-
-
 def _bad_timestamp(rng: np.random.Generator, last: float) -> tuple[str, Any]:
     kind = int(rng.integers(7))
     return [("equal timestamp", last), ("earlier timestamp", last - rng.uniform(1e-6, 10)),
@@ -162,7 +156,8 @@ def fuzz_step(model_path: str | Path, cases: int, seed: int = 0,
                 what = int(rng.integers(5))
                 if what <= 2:
                     s = int(rng.integers(3))
-                    name, poses[s] = _bad_pose(rng, frame[s])
+                    name, make = BAD_POSES[int(rng.integers(len(BAD_POSES)))]
+                    poses[s] = make(rng, frame[s].copy())
                     broken.append(f"{DEVICE_NAMES[s]}: {name}")
                 elif what == 3:
                     name, ts = _bad_timestamp(rng, t)
