@@ -24,8 +24,8 @@ from bpg.runtime.rotations import quat_to_matrix
 from . import env
 from .fixtures import rest_offsets, synthetic_sequence
 from .model_under_test import resolve_model
-from .reliability_report import write_reliability
-from .report import add_options, out_path
+from .reliability_report import reliability_markdown
+from .report import add_options, out_path, write_run
 
 SAMPLE_BVH = Path(__file__).resolve().parent.parent / "runtime" / "assets" / (
     "sample_dataset-1_walk_happy_001.bvh.gz")
@@ -512,7 +512,7 @@ def run(args: argparse.Namespace) -> int:
     rec = {**desc, **info, "loadavg_after": env.load_average(),
            "duration_s": time.perf_counter() - t0, "results": results,
            "totals": summarize_counts(results)}
-    md, js = write_reliability("fuzz", rec, out_path(args.out))
+    md, js = write_run(out_path(args.out), "reliability", rec, reliability_markdown, "fuzz")
     print(json.dumps(rec["totals"]))
     print(f"wrote {md} and {js}")
     return 0 if rec["totals"]["crashes"] == 0 and rec["totals"]["non_finite"] == 0 else 1

@@ -14,8 +14,8 @@ from pathlib import Path
 from typing import Any
 
 from . import env
-from .reliability_report import write_reliability
-from .report import add_options, out_path
+from .reliability_report import reliability_markdown
+from .report import add_options, out_path, write_run
 
 RUNTIME_ROOTS = ("onnxruntime", "numpy")
 
@@ -94,6 +94,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     rec = {**env.describe_run(args.command_line), **measure()}
-    md, js = write_reliability("install_size", rec, out_path(args.out))
+    md, js = write_run(out_path(args.out), "reliability", rec, reliability_markdown, "install_size")
     print(f"runtime install: {rec['total_bytes'] / 1e6:.1f} MB; wrote {md} and {js}")
     return 0

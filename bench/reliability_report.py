@@ -3,10 +3,9 @@ install-size runs, each under the common run header of bench/report.py."""
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
-from .report import fmt, header, table, write_run
+from .report import fmt, header, table
 
 
 def _soak(rec: dict[str, Any]) -> list[str]:
@@ -109,7 +108,3 @@ def reliability_markdown(data: dict[str, list[dict[str, Any]]]) -> str:
             lines += RENDER[kind](data[kind][-1])
     return "\n".join(lines) + "\n"
 
-
-def write_reliability(kind: str, rec: dict[str, Any], out: Path) -> tuple[Path, Path]:
-    """Append a soak / fuzz / tracking-loss / install-size record and re-render the md."""
-    return write_run(out, "reliability", rec, reliability_markdown, key=kind)

@@ -16,8 +16,8 @@ from . import env
 from .data import real_test_sequences
 from .fixtures import synthetic_sequence
 from .model_under_test import resolve_model
-from .reliability_report import write_reliability
-from .report import add_options, out_path
+from .reliability_report import reliability_markdown
+from .report import add_options, out_path, write_run
 from .timing import Samples, time_block, wall_summary
 
 GROWTH_LIMIT_BYTES = 1 << 20
@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
     rec = {**desc, **info, **soak(model, args.frames, args.threads)}
     rec["duration_s"] = time.perf_counter() - t0
     rec["loadavg_after"] = env.load_average()
-    md, js = write_reliability("soak", rec, out_path(args.out))
+    md, js = write_run(out_path(args.out), "reliability", rec, reliability_markdown, "soak")
     print(f"RSS growth after warm-up {rec['growth_after_warmup_bytes'] / 1024:.0f} KiB "
           f"({'ok' if rec['growth_ok'] else 'OVER 1 MB'}); wrote {md} and {js}")
     return 0 if rec["growth_ok"] else 1

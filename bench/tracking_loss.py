@@ -13,8 +13,8 @@ import numpy as np
 from . import env
 from .data import TEST_SPLIT, real_test_sequences
 from .model_under_test import resolve_model
-from .reliability_report import write_reliability
-from .report import add_options, out_path
+from .reliability_report import reliability_markdown
+from .report import add_options, out_path, write_run
 
 DURATIONS = (0.1, 0.5, 1.0, 3.0)
 SIDES = {"left": 1, "right": 2}
@@ -115,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
     rec = {**desc, **info, "loadavg_after": env.load_average(),
            "sequences": [s.name for s in seqs], "duration_s": time.perf_counter() - t0,
            "rows": rows, "summary": aggregate(rows)}
-    md, js = write_reliability("tracking_loss", rec, out_path(args.out))
+    md, js = write_run(out_path(args.out), "reliability", rec, reliability_markdown,
+                       "tracking_loss")
     print(f"wrote {md} and {js}")
     return 0
