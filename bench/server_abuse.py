@@ -729,7 +729,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"comma list of scenarios (default all: {', '.join(SCENARIOS)})")
     parser.add_argument("--no-memory", action="store_true", help="skip the memory measurement")
     add_options(parser, "model", "note", model={"type": Path})
-    parser.add_argument("--name", default="server_abuse")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -760,7 +759,7 @@ def run(args: argparse.Namespace) -> int:
         result["memory"] = measure_memory(model)
     result["loadavg_after"] = env.load_average()
     result["all_goals_met"] = all(s["goal_met"] for s in result["scenarios"])
-    md, _ = write_run(out_path(args.out), args.name, result, lambda d: markdown(d["runs"][-1]))
+    md, _ = write_run(out_path(args.out), "server_abuse", result, lambda d: markdown(d["runs"][-1]))
     print(md.read_text())
     return 0 if result["all_goals_met"] else 1
 
