@@ -169,9 +169,6 @@ class Attack:
         self._stop.set()
         for th in self._threads:
             th.join(10)
-        return self.result()
-
-    def result(self) -> dict[str, Any]:
         with self.lock:
             return {"attack": self.name, "connections": self.connections,
                     "counts": dict(sorted(self.counts.items()))}
@@ -338,16 +335,13 @@ class Flooder(Attack):
         return self.connections
 
     def _loop(self, k: int) -> None:
-        self._each_connection(self._session)
-
-    def _session(self, s: socket.socket) -> None:
-        if isinstance(_hello(s), wire.Welcome):
-            self._flood(s)
-        else:
-            self.count("no session")
-            time.sleep(0.2)
+        self._each_connection(self._flood)
 
     def _flood(self, s: socket.socket) -> None:
+        if not isinstance(_hello(s), wire.Welcome):
+            self.count("no session")
+            time.sleep(0.2)
+            return
         s.settimeout(0.0)
         reader = wire.FrameReader()
         i, pending = 0, b""
