@@ -566,10 +566,10 @@ def _newcomer(port: int, secret: bytes | None) -> str:
 def run_scenario(name: str, model: Path, workers: int, duration: float, ref_est,
                  tmp: Path) -> dict[str, Any]:
     scenario = SCENARIOS[name]
-    secret_file = tmp / "secret" if scenario.secret else None
-    if secret_file is not None:
-        secret_file.write_bytes(SECRET)
     secret = SECRET if scenario.secret else None
+    secret_file = tmp / "secret" if secret else None
+    if secret_file:
+        secret_file.write_bytes(SECRET)
     n = int(round(duration * RATE))
     t, poses = synthetic_recording(n, RATE, phase=0.3)
     proc, port = _start_server(model, workers, secret_file, scenario.fd_limit)
@@ -617,13 +617,12 @@ def run_scenario(name: str, model: Path, workers: int, duration: float, ref_est,
 
 _SEPARATE = """
 import sys
+from bpg.bench.env import rss_bytes
 from bpg.runtime.estimator import PoseEstimator
-def rss():
-    return int(open('/proc/self/status').read().split('VmRSS:')[1].split()[0])
 keep = [PoseEstimator(sys.argv[1])]
-r1 = rss()
+r1 = rss_bytes()
 keep += [PoseEstimator(sys.argv[1]) for _ in range(8)]
-print((rss() - r1) / 8)
+print((rss_bytes() - r1) / 8 / 1024)
 """
 
 
