@@ -244,11 +244,10 @@ def goals(res: dict[str, dict], roof: dict[str, dict]) -> list[dict[str, Any]]:
 
 
 def roofline(models: dict[str, BenchModel], res: dict[str, dict], peaks: dict[int, dict],
-             bw: dict[str, float], cache_bytes: int | None = None) -> dict[str, dict]:
+             bw: dict[str, float]) -> dict[str, dict]:
     """Compute and memory floors per model and the fraction of them achieved (model only); the
     memory floor binds only weights larger than the last-level cache (docs/benchmarks.md)."""
-    if cache_bytes is None:
-        cache_bytes = env.cache_bytes()
+    cache_bytes = env.cache_bytes()
     out = {}
     for name, bm in models.items():
         c = count_flops(bm.onnx_path)
