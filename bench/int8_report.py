@@ -92,18 +92,15 @@ def run(args: argparse.Namespace) -> int:
     fp32 = Path(args.fp32)
     meta = check_model_file(fp32, precision="fp32")
     tmp = Path(tempfile.mkdtemp(prefix="bpg-int8-"))
-    models = {"fp32": fp32}
-    models["int8_dynamic"] = (Path(args.int8) if args.int8
-                              else quantize_dynamic_int8(fp32, tmp / "dynamic.onnx"))
+    models = {"fp32": fp32, "int8_dynamic": Path(args.int8) if args.int8
+              else quantize_dynamic_int8(fp32, tmp / "dynamic.onnx")}
     check_model_file(models["int8_dynamic"], precision="int8")
     if args.static:
         train = WindowDataset(load_sequences(args.cache, args.calib_split), window=meta.window)
         calib = train.batch(fixed_subsample(len(train), args.calib, seed=7))["x"]
         models["int8_static_qdq"] = quantize_static_qdq(fp32, tmp / "qdq.onnx", calib)
         del train
-    seqs = load_sequences(args.cache, args.split)
-    if args.max_sequences > 0:
-        seqs = seqs[: args.max_sequences]
+    seqs = load_sequences(args.cache, args.split)[: max(args.max_sequences, 0) or None]
     t0 = time.time()
     acc = accuracy(models, seqs, meta.window, args.max_frames)
     acc_s = time.time() - t0
