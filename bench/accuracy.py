@@ -130,6 +130,15 @@ def _fmt(v: float | None) -> str:
     return "–" if v is None else f"{v:.2f}"
 
 
+def _ratio_cells(v: dict | None) -> list[str]:
+    """edge, baseline, ratio, goal and met of one ratio (dashes when it is missing)."""
+    if not v:
+        return ["–", "–", "–", "", ""]
+    return [f"{v['edge']:.3f}", f"{v['avatarposer']:.3f}", f"{v['ratio']:.3f}",
+            "–" if v["goal"] is None else f"≤ {v['goal']:.2f}",
+            "" if v["met"] is None else ("yes" if v["met"] else "no")]
+
+
 def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarposer",
           ablation_base: str | None = None,
           compare: list[tuple[str, str]] | None = None) -> tuple[str, dict]:
@@ -188,18 +197,9 @@ def build(rows: dict[str, dict], edge: str = "edge", baseline: str = "avatarpose
             lines += [f"Goals (issue 11): ratio ≤ {GOALS['mpjpe']:.2f} on "
                       f"{' and '.join(GROUP_LABELS[g] for g in GOAL_GROUPS)}; the field's "
                       f"target is {FIELD_TARGET:.2f}. Per-sequence means.", "",
-                      f"| metric | group | {e_key} | {b_key} | ratio | goal | met |",
-                      "|---|---|---:|---:|---:|---:|---|"]
-            for key in GOALS:
-                for g in groups:
-                    v = by_group[g].get(key)
-                    if not v:
-                        lines.append(f"| {key} | {GROUP_LABELS.get(g, g)} | – | – | – | | |")
-                        continue
-                    goal = f"≤ {v['goal']:.2f}" if v["goal"] is not None else "–"
-                    met = "" if v["met"] is None else ("yes" if v["met"] else "no")
-                    lines.append(f"| {key} | {GROUP_LABELS.get(g, g)} | {v['edge']:.3f} | "
-                                 f"{v['avatarposer']:.3f} | {v['ratio']:.3f} | {goal} | {met} |")
+                      *table(["metric", "group", e_key, b_key, "ratio", "goal", "met"],
+                             [[key, GROUP_LABELS.get(g, g), *_ratio_cells(by_group[g].get(key))]
+                              for key in GOALS for g in groups], "llrrrrl")]
         else:
             lines.append(f"Not available: needs both a {e_key!r} and a {b_key!r} report.")
     abl = {}
