@@ -15,7 +15,7 @@ from bpg.runtime.serve.client import PoseClient
 from . import env
 from .fixtures import synthetic_recording
 from .model_under_test import TINY_SOURCE, resolve_model
-from .report import add_options, header, out_path, write_run
+from .report import add_options, header, out_path, table, write_run
 from .serving import HOST, Stream, count_wrong, launch_server, percentiles, stop_server
 from .serving import stream_lockstep as lockstep
 
@@ -133,11 +133,11 @@ def markdown(r: dict) -> str:
         + (f" (**saturated**: {p['rate_hz']:g} Hz requested; the lock-step clients wait for "
            "the server, nothing is dropped)"
            if r["achieved_hz_per_client"] < 0.95 * p["rate_hz"] else ""), "",
-        "| microseconds | p50 | p90 | p99 | p99.9 | max |", "|---|---|---|---|---|---|",
-        f"| round trip (client) | {rt['p50']:.0f} | {rt['p90']:.0f} | {rt['p99']:.0f} | "
-        f"{rt['p99.9']:.0f} | {rt['max']:.0f} |",
-        f"| server processing | {sp['p50']:.0f} | {sp['p90']:.0f} | {sp['p99']:.0f} | - | "
-        f"{sp['max']:.0f} |", "",
+        *table(["microseconds", "p50", "p90", "p99", "p99.9", "max"],
+               [["round trip (client)", *(f"{rt[k]:.0f}" for k in ("p50", "p90", "p99", "p99.9",
+                                                                     "max"))],
+                ["server processing", *(f"{sp[k]:.0f}" for k in ("p50", "p90", "p99")), "-",
+                 f"{sp['max']:.0f}"]]), "",
         "Server processing = request decoded to estimate done (PoseEstimator.step), "
         "over all the server's frames (running histogram, within 1 %)"
         + (" of each worker, all workers together (from the shutdown report)" if many else "")
