@@ -7,6 +7,7 @@ import argparse
 import json
 import time
 
+from .report import table
 from .timing import Samples, summarize, time_block
 
 DEFAULT_SETTINGS = ("none", "yaw", "yaw,mirror", "yaw,proportions", "yaw,mounting", "yaw,speed",
@@ -59,8 +60,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"# data loader alone: {len(seqs)} sequences ({len(ds)} frames) of {args.split} "
           f"loaded in {load_s:.1f} s; batch {args.batch}, {args.batches} batches per setting, "
           "median batch time")
-    print("| --augment | ms / batch | samples/s |\n|---|---:|---:|")
-    for s, r in rows.items():
-        print(f"| {s} | {r['median_ms']:.1f} | {r['samples_per_s']:.0f} |")
+    print("\n".join(table(["--augment", "ms / batch", "samples/s"],
+                           [[s, f"{r['median_ms']:.1f}", f"{r['samples_per_s']:.0f}"]
+                            for s, r in rows.items()], "lrr")))
     print(json.dumps({"command": args.command_line, "rows": rows}))
     return 0
