@@ -47,9 +47,8 @@ def count_flops(path: str | Path) -> dict[str, Any]:
             if a is not None and b is not None:
                 m_k = a if len(a) >= 2 else (1,) + a
                 k, n = (b[-2], b[-1]) if len(b) >= 2 else (b[0], 1)
-                batch = np.prod(np.broadcast_shapes(m_k[:-2], b[:-2])) if len(b) > 2 or len(
-                    m_k) > 2 else 1
-                flops = int(2 * batch * m_k[-2] * k * n)
+                batch = int(np.prod(np.broadcast_shapes(m_k[:-2], b[:-2])))  # () -> 1
+                flops = 2 * batch * m_k[-2] * k * n
         elif op == "Gemm":
             a, b = shp.get(node.input[0]), shp.get(node.input[1])
             if a is not None and b is not None:
