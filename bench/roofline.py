@@ -97,15 +97,16 @@ def _gemm_model(n: int) -> bytes:
     return model.SerializeToString()
 
 
-def _best_rate(fn, flops: float, calls: int, threads: int) -> dict[str, float]:
-    """Best single-call rate by wall time (used) and by process CPU time x threads (robust to
-    preemption, not to SMT contention): on a shared machine the best call nears the peak."""
+def _best_rate(fn, work: float, calls: int, threads: int) -> dict[str, float]:
+    """Best single-call rate of ``work`` (FLOPs, bytes) per second by wall time (used) and by
+    process CPU time x threads (robust to preemption, not to SMT contention): on a shared
+    machine the best call nears the peak. One warm-up call first."""
     fn()  # warm-up
     timed = Samples()
     time_block(lambda _: fn(), 0, calls, timed)
     cpu_ns = timed.process_cpu[timed.process_cpu > 0]
-    best_wall = flops / (timed.wall.min() / 1e9) if len(timed) else 0.0
-    best_cpu = flops / (cpu_ns.min() / 1e9 / threads) if len(cpu_ns) else 0.0
+    best_wall = work / (timed.wall.min() / 1e9) if len(timed) else 0.0
+    best_cpu = work / (cpu_ns.min() / 1e9 / threads) if len(cpu_ns) else 0.0
     return {"wall": best_wall, "cpu": best_cpu}
 
 
@@ -140,11 +141,6 @@ def measure_bandwidth(mbytes: int = 256, repeats: int = 5) -> dict[str, float]:
     one-thread reduction rate (which may be compute-limited; for reference only)."""
     src = np.ones(mbytes * 2**20 // 8, dtype=np.float64)
     dst = np.empty_like(src)
-    np.copyto(dst, src)
-    copies, reductions = Samples(), Samples()
-    time_block(lambda _: np.copyto(dst, src), 0, repeats, copies)
-    # read-dominated: a reduction over the array
-    time_block(lambda _: float(np.add.reduce(src)), 0, repeats, reductions)
-    best_copy = 2 * src.nbytes / (min(copies.wall) / 1e9)
-    best_read = src.nbytes / (min(reductions.wall) / 1e9)
-    return {"copy": best_copy, "read": best_read, "array_bytes": float(src.nbytes)}
+    copy = _best_rate(lambda: np.copyto(dst, src), 2 * src.nbytes, repeats, 1)["wall"]
+    read = _best_rate(lambda: float(np.add.reduce(src)), src.nbytes, repeats, 1)["wall"]
+    return {"copy": copy, "read": read, "array_bytes": float(src.nbytes)}
