@@ -80,10 +80,7 @@ def utc_now() -> str:
 
 
 def load_average() -> list[float]:
-    try:
-        return [round(x, 2) for x in os.getloadavg()]
-    except OSError:
-        return []
+    return [round(x, 2) for x in os.getloadavg()]
 
 
 def other_load() -> list[str]:
@@ -123,9 +120,8 @@ def pin(cores: list[int] | None) -> list[int]:
 
 
 def parse_cores(text: str | None) -> list[int] | None:
-    if not text:
-        return None
-    return [int(c) for c in text.split(",") if c.strip() != ""]
+    """``--cores`` as a list of core numbers; None for none (no pinning)."""
+    return [int(c) for c in (text or "").split(",") if c.strip()] or None
 
 
 def describe_run(command: str) -> dict[str, Any]:
