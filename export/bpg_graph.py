@@ -190,14 +190,15 @@ def _feature_integration(b: Builder, fi, x2d: Sym, scale: np.ndarray, shift: np.
     if coef is None:
         emb = b.node("Gemm", [b.const(wcat.T).name, x2d.name, b.const(bcat[:, None]).name],
                      (4 * e, w), transB=1)
-    else:  # heading frame: turn(x) = x A0 + cos x Ac + sin x As, all three in one Gemm
+    else:  # heading frame: turn(x) W = x (A0 W + cos Ac W + sin As W): the weight is mixed
+        # from the three by the (1, 3) coefficients, then one Gemm a third of the former
+        # three-embeddings Gemm's size
         from .lean import _heading_maps
 
-        maps = [_np(m) @ wcat for m in _heading_maps()]
-        bias = np.concatenate([bcat, np.zeros(8 * e)])
-        three = b.node("Gemm", [b.const(np.concatenate(maps, 1).T).name, x2d.name,
-                                b.const(bias[:, None]).name], (12 * e, w), transB=1)
-        emb = coef @ _reshape(b, three, (3, 4 * e * w))
+        maps = np.stack([(_np(m) @ wcat).T.reshape(-1) for m in _heading_maps()])  # (3, 4E*54)
+        mixed = _reshape(b, coef @ b.const(maps), (4 * e, FEATURE_DIM))
+        emb = b.node("Gemm", [mixed.name, x2d.name, b.const(bcat[:, None]).name], (4 * e, w),
+                     transB=1)
     emb = _reshape(b, emb, (1, 4 * e, 1, w))
     xs, xsw = b.ops.split(emb, [2 * e, 2 * e], 1)           # [f_a; f_p], [f_p; f_a]
     gates = _exp(b, _Branch(fi.phi_psi)(b, xs))         # [phi(f_a); psi(f_p)]
@@ -248,8 +249,18 @@ def _sci_extractor(b: Builder, ext, y: Sym, within=None) -> Sym:
     return out + b.const(_np(time.bias))                   # (P, 1, T_out)
 
 
+def node_order(slots: int, steps: int, cps: int) -> np.ndarray:
+    """(D,) the written graph's node-feature order: entry (level, r, step) holds the training
+    network's feature (step, r, level) (D = steps * cps; ``r`` < cps / 2 the channel within a
+    slot, ``level`` frame or clip)."""
+    half = cps // 2
+    lv, r, st = np.meshgrid(np.arange(2), np.arange(half), np.arange(steps), indexing="ij")
+    return (st * (half * 2) + r * 2 + lv).reshape(-1)
+
+
 def _pyramid_and_guidance(b: Builder, model, fused: Sym) -> Sym:
-    """Fused features (1, P*C, 1, W) -> node features (22, D) in joint order."""
+    """Fused features (1, P*C, 1, W) -> node features (22, D) in joint order, the features
+    in the order :func:`node_order`."""
     pyr, guide = model.pyramid, model.guide
     p, c = pyr.paths, pyr.c
     w = fused.shape[-1]
@@ -261,16 +272,20 @@ def _pyramid_and_guidance(b: Builder, model, fused: Sym) -> Sym:
     y = _sci_extractor(b, pyr.current, mixed, within=within)  # (1, P, [k, c], T3)
     slots, steps, d = pyr.slots, pyr.steps, pyr.node_dim
     cps = 2 * c // slots
+    perm = node_order(slots, steps, cps)
+    # the slot axis moved to the end (onnxruntime's single-axis transpose; a general one of
+    # the training order (steps, r, level) cost ~14 µs): node values in the order (level, r,
+    # steps), ``perm``, which every consumer's weights take
     y = _reshape(b, y, (p, 2, slots, cps // 2, steps))
-    y = b.node("Transpose", [y.name], (p, steps, cps // 2, 2, slots), perm=[0, 4, 3, 1, 2])
+    y = b.node("Transpose", [y.name], (p, 2, cps // 2, steps, slots), perm=[0, 1, 3, 4, 2])
     ncf = _reshape(b, y, (1, p * d, 1, slots))            # [trunk; limb] nodes as columns
     n = len(TRUNK_JOINTS)
-    br = _Branch(guide.phi_psi)
+    br = _Branch(guide.phi_psi, within=perm)
     gates = _exp(b, br(b, ncf, padded=ncf @ b.const(_pad_matrix(slots, br.pad, keep=n))))
     sel = np.eye(slots)[:, :n]
     t_nodes, l_nodes = b.ops.split(ncf @ b.const(sel), [d, d], 1)
     g0, g1 = b.ops.split(gates, [d, d], 1)
-    out = l_nodes * g0 + _Branch(guide.rho)(b, t_nodes * g1)
+    out = l_nodes * g0 + _Branch(guide.rho, within=perm)(b, t_nodes * g1)
     nodes = _reshape(b, b.ops.cat([t_nodes, out], 3), (d, 2 * n))  # cat([trunk, limb]) order
     order = list(TRUNK_JOINTS) + list(LIMB_JOINTS)
     perm = np.zeros((NUM_JOINTS, 2 * n))
@@ -312,12 +327,18 @@ def _edge_gather(edges: torch.nn.Module, a_ss: torch.Tensor):
     return weight, bias, idx, const
 
 
-def _graph_conv(b: Builder, lg, edges, a_ss: torch.Tensor, x: Sym, relu: bool) -> Sym:
+def _graph_conv(b: Builder, lg, edges, a_ss: torch.Tensor, x: Sym, relu: bool,
+                perm_in=None, perm_out=None) -> Sym:
     """A ``LeanGraphConv`` (its ``edges``: the training ``EdgePredictor``) on (22, D) ->
-    (22, c)."""
+    (22, c); ``x``'s features in the order ``perm_in`` (new -> training index), the output's
+    in the order ``perm_out`` (None: the training order)."""
     c = lg.c
     w = _np(lg.w)                                         # (2, D, c): self, neighbour
     m = _np(lg.m)
+    bias_c = _np(lg.bias)
+    pin = np.arange(w.shape[1]) if perm_in is None else np.asarray(perm_in)
+    pout = np.arange(c) if perm_out is None else np.asarray(perm_out)
+    w, m, bias_c = w[:, pin][:, :, pout], m[:, pout], bias_c[pout]
     # one product: per node [W0 x | W1 x], modulated; as (44, c) its rows are (node, s)
     h = (x @ b.const(np.concatenate([w[0], w[1]], 1))) * b.const(np.concatenate([m, m], 1))
     h = _reshape(b, h, (2 * NUM_JOINTS, c))
@@ -327,15 +348,17 @@ def _graph_conv(b: Builder, lg, edges, a_ss: torch.Tensor, x: Sym, relu: bool) -
         a = b.const(_np(lg.a_cat)[:, cols])
     else:
         proj = lg.proj
+        hid_w = _np(lg.edges[0].weight)
         if isinstance(proj, torch.nn.Linear):
-            z = b.node("Gemm", [x.name, b.const(_np(proj.weight)).name,
+            z = b.node("Gemm", [x.name, b.const(_np(proj.weight)[:, pin]).name,
                                 b.const(_np(proj.bias)).name], (NUM_JOINTS, proj.out_features),
                        transB=1)
-        else:
+        else:  # the hidden layer reads the node features themselves
             z = x
+            hid_w = hid_w.reshape(len(hid_w), NUM_JOINTS, -1)[:, :, pin].reshape(len(hid_w), -1)
         z = _reshape(b, z, (1, lg.n_in))
         hid = lg.edges[0]
-        z = b.node("Gemm", [z.name, b.const(_np(hid.weight)).name, b.const(_np(hid.bias)).name],
+        z = b.node("Gemm", [z.name, b.const(hid_w).name, b.const(_np(hid.bias)).name],
                    (1, hid.out_features), transB=1)
         z = b.node("Relu", [z.name], z.shape)
         weight, bias, idx, const = _edge_gather(edges, a_ss)
@@ -345,7 +368,7 @@ def _graph_conv(b: Builder, lg, edges, a_ss: torch.Tensor, x: Sym, relu: bool) -
                    (1, weight.shape[1]))
         z = b.node("Gather", [z.name, b.ints(idx)], (1, len(idx)), axis=1)
         a = _reshape(b, z + b.const(const[None]), (NUM_JOINTS, 2 * NUM_JOINTS))
-    y = b.node("Gemm", [a.name, h.name, b.const(_np(lg.bias)).name], (NUM_JOINTS, c))
+    y = b.node("Gemm", [a.name, h.name, b.const(bias_c).name], (NUM_JOINTS, c))
     return b.node("Relu", [y.name], y.shape) if relu else y
 
 
@@ -375,14 +398,18 @@ def network_graph(model: torch.nn.Module) -> onnx.ModelProto | None:
         fused = _feature_integration(b, model.integrate, centred, scale, shift,
                                      model.pyramid.paths, coef)
         nodes = _pyramid_and_guidance(b, model, fused)
+        pyr = model.pyramid
+        perm = node_order(pyr.slots, pyr.steps, 2 * pyr.c // pyr.slots)
         a_ss = model.a_ss
         for block in model.blocks:
             g1, g2 = block.g1, block.g2
-            h = _graph_conv(b, LeanGraphLayer(g1, a_ss).conv, g1.edges, a_ss, nodes, True)
+            h = _graph_conv(b, LeanGraphLayer(g1, a_ss).conv, g1.edges, a_ss, nodes, True,
+                            perm_in=perm)
             nodes = nodes + _graph_conv(b, LeanGraphLayer(g2, a_ss).conv, g2.edges, a_ss, h,
-                                        True)
+                                        True, perm_out=perm)
         head = model.head
-        y = _graph_conv(b, LeanOutputHead(head, a_ss).conv, head.edges, a_ss, nodes, False)
+        y = _graph_conv(b, LeanOutputHead(head, a_ss).conv, head.edges, a_ss, nodes, False,
+                        perm_in=perm)
     if coef is not None:
         y = _turn_back(b, y, coef)
     y = _reshape(b, y, (1, NUM_JOINTS, 6))
