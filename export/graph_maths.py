@@ -234,12 +234,67 @@ PINNED = _pinned_map()
 
 def body_outputs(ops: Any, rot6d, offsets, head_pos):
     """Network 6D (B, 22, 6) -> local quaternions (B, 22, 4), joint positions (B, 22, 3) with
-    the root pinned so the head joint lands on ``head_pos`` (B, 3), and the root translation
-    (B, 3), as ``posegraph.body_outputs`` on numpy. The pin is folded into the ancestor sum:
-    one constant (23, 22) product gives the joints relative to the head and the root."""
+    the root pinned so the head joint lands on ``head_pos`` (B, 3) or (B, 1, 3), and the root
+    translation (B, 3), as ``posegraph.body_outputs`` on numpy. The pin is folded into the
+    ancestor sum: one constant (23, 22) product gives the joints relative to the head and the
+    root."""
     batch = tuple(rot6d.shape[:1])
     rows = sixd_to_rows(ops, rot6d)                               # (B, 22, 9)
     g = global_rows(ops, ops.reshape(rows, batch + (NUM_JOINTS, 3, 3)))
-    rel = ops.const(PINNED, rot6d) @ bones(ops, g, offsets) + head_pos[:, None, :]
+    head = head_pos if len(head_pos.shape) == 3 else head_pos[:, None, :]
+    rel = ops.const(PINNED, rot6d) @ bones(ops, g, offsets) + head
     joints, root = ops.split(rel, [NUM_JOINTS, 1], 1)
     return rows_to_quat(ops, rows), joints, ops.reshape(root, batch + (3,))
+
+
+# ------------------------------------------------------------------------- window features
+
+def _window_feature_maps() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Constants of :func:`window_features`: (16, 11) the nine entries of R(q), |q|^2 and |q|^2
+    again (so the normalised rows end in an exact 1); (2, 10, 24) per half (current,
+    previous pose) the columns whose product is ``[rot6d(R) | the 18 terms of rot6d(R^T
+    R_prev)]`` (the previous half gives 1 for the rot6d columns); (24, 12) the sum of each
+    entry's three terms, rot6d passed through."""
+    forms = np.concatenate([QUAT_FORMS_NORM, np.eye(4).reshape(16, 1)], 1)
+    pick = np.zeros((2, 10, 24))
+    for k in range(6):                                  # rot6d: R[i, j], j = k // 3, i = k % 3
+        pick[0, 3 * (k % 3) + k // 3, k] = 1.0
+        pick[1, 9, k] = 1.0
+    total = np.zeros((24, 12))
+    total[np.arange(6), np.arange(6)] = 1.0
+    for a in range(2):                                  # rows a < 2 of R^T R_prev
+        for b in range(3):
+            for k in range(3):                          # sum_k R[k, a] R_prev[k, b]
+                p = 6 + (3 * a + b) * 3 + k
+                pick[0, 3 * k + a, p] = 1.0
+                pick[1, 3 * k + b, p] = 1.0
+                total[p, 6 + 3 * a + b] = 1.0
+    return forms, pick, total
+
+
+WF_FORMS, WF_PICK, WF_TOTAL = _window_feature_maps()
+
+
+def window_features(ops: Any, poses, window: int):
+    """Device window (B, W + 2, 3, 7) -> network input (B, W, 54), as
+    ``posegraph.window_features`` (the numpy reference; ``features.frame_features``' layout):
+    each frame's current and previous pose in one (B, 2, 3 W, .) tensor (each half's rows
+    one matrix for the products), R(q) as quadratic forms, ``rot6d(R)`` and ``rot6d(R^T R_prev)`` as one product of two constant selections
+    and one constant sum (no 3x3 products, no transposes)."""
+    from bpg.runtime.posegraph import _pair_selection
+
+    w = window
+    b = tuple(poses.shape[:1])
+    flat = ops.reshape(poses, b + (w + 2, 21))
+    pairs = ops.reshape(ops.const(_pair_selection(w), poses) @ flat, b + (2, 3 * w, 7))
+    q = pairs[..., 3:7]
+    sq = (q @ ops.const(PAIR_I, q)) * (q @ ops.const(PAIR_J, q))
+    num, norm2 = ops.split(sq @ ops.const(WF_FORMS, q), [10, 1], -1)
+    rows = num / ops.clamp_min(norm2, 1e-30)               # (B, 2, 3W, 10): R row-major, 1
+    cur, prev = ops.split(rows @ ops.const(WF_PICK, q), [1, 1], 1)
+    rot = (cur * prev) @ ops.const(WF_TOTAL, q)             # (B, 1, 3W, 12)
+    head = poses[:, w + 1:w + 2, 0:1, 0:3]                  # (B, 1, 1, 3)
+    pos = pairs[..., 0:3] - head * ops.const([1.0, 0.0, 1.0], poses)
+    p_cur, p_prev = ops.split(pos, [1, 1], 1)
+    per_sensor = ops.cat([rot, p_cur, p_cur - p_prev], -1)  # (B, 1, 3W, 18)
+    return ops.reshape(per_sensor, b + (w, 54))

@@ -68,6 +68,12 @@ def test_window_features_equal_the_training_windows():
     slots = G.window_slots(np.arange(t), np.zeros(t, np.int64), w)
     poses = np.concatenate([pos, quat], -1)[slots]
     np.testing.assert_allclose(G.window_features(NUMPY, poses, w), ref, rtol=0, atol=1e-12)
+    # the graph's form of it, on numpy (non-unit quaternions too: both normalise)
+    np.testing.assert_allclose(M.window_features(NUMPY, poses, w), ref, rtol=0, atol=1e-12)
+    scaled = poses.copy()
+    scaled[..., 3:] *= rng.uniform(0.5, 2.0, scaled.shape[:-1] + (1,))
+    np.testing.assert_allclose(M.window_features(NUMPY, scaled, w),
+                               G.window_features(NUMPY, scaled, w), rtol=0, atol=1e-12)
     assert G.sequence_pose_windows(quat, pos, w).shape == (t, w + 2, 3, 7)
     back = G.poses_from_feature_windows(ref)
     np.testing.assert_allclose(G.window_features(NUMPY, back.astype(np.float64), w), ref,
@@ -152,6 +158,10 @@ def test_graph_equals_the_numpy_reference():
     poses = G.sequence_pose_windows(quat, pos, w)[-1:].astype(np.float64)
     (got,) = _run_graph(lambda ops, x: G.window_features(ops, x, w), poses)
     np.testing.assert_allclose(got, G.window_features(NUMPY, poses, w), atol=2e-6)
+    (got,) = _run_graph(lambda ops, x: M.window_features(ops, x, w), poses)  # the file's form
+    np.testing.assert_allclose(got, G.window_features(NUMPY, poses, w), atol=2e-6)
+    _, j, _ = _run_graph(M.body_outputs, d6, off, head[:, None])
+    np.testing.assert_allclose(j, j_ref, atol=1e-5)  # the head as (B, 1, 3)
 
 
 # ------------------------------------------------------------------ training's torch twins
