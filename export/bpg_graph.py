@@ -18,7 +18,7 @@ forward at export.
   block result is ``swap(z) + up`` with no subtraction.
 - **interleave, residual and time map as one product.** ``time(interleave(r) + x)`` is
   linear in the block's tensors: they are concatenated and multiplied by the time map's rows
-  taken at the even or odd steps, summed over the blocks (one MatMul, one ReduceSum); the
+  taken at the even or odd steps, summed over the blocks (one MatMul, one product with ones); the
   result is already the next extractor's (1, paths, channels, T) input.
 - **pyramid mix by concatenation.** The current-frame extractor's channels are taken in the
   order (level, channel) instead of (channel, level) (its weights permuted within each
@@ -214,14 +214,13 @@ def _feature_integration(b: Builder, fi, x2d: Sym, scale: np.ndarray, shift: np.
     return _conv(b, cat, wz[:, :, None], bf, 1)
 
 
-def _split_matrix(t: int, paths: int) -> np.ndarray:
-    """(4, paths, T, T/2): blocks [even, odd, odd, even] step selections (same per path)."""
+def _split_columns(t: int) -> np.ndarray:
+    """(T, 4 T/2): the step selections [even | odd | odd | even] side by side."""
     h = t // 2
     s = np.zeros((2, t, h))
     s[0, 2 * np.arange(h), np.arange(h)] = 1.0
     s[1, 2 * np.arange(h) + 1, np.arange(h)] = 1.0
-    four = np.stack([s[0], s[1], s[1], s[0]])
-    return np.broadcast_to(four[:, None], (4, paths, t, h)).copy()
+    return np.concatenate([s[0], s[1], s[1], s[0]], 1)
 
 
 def _sci_extractor(b: Builder, ext, y: Sym, within=None) -> Sym:
@@ -230,7 +229,11 @@ def _sci_extractor(b: Builder, ext, y: Sym, within=None) -> Sym:
     block, time = ext.tree.block, ext.time
     p, c_all, t = y.shape[-3], y.shape[-2], y.shape[-1]
     h = t // 2
-    parts = y @ b.const(_split_matrix(t, p))             # (4, P, C, T/2)
+    # the four step selections side by side: one 2-D product (a batch of 4 P small ones
+    # before), the blocks moved to the front by a single-axis transpose
+    wide = _reshape(b, y, (p * c_all, t)) @ b.const(_split_columns(t))
+    wide = _reshape(b, wide, (p * c_all, 4, h))
+    parts = b.node("Transpose", [wide.name], (4, p * c_all, h), perm=[1, 0, 2])
     parts = _reshape(b, parts, (1, 4 * p * c_all, 1, h))
     xs, xsw = b.ops.split(parts, [2 * p * c_all] * 2, 1)    # [even; odd], [odd; even]
     g = 2 * p
@@ -245,7 +248,10 @@ def _sci_extractor(b: Builder, ext, y: Sym, within=None) -> Sym:
     # steps, its second (c) to the even ones; v = up + x is already in step order
     wq = np.stack([odd, even, even, odd])
     out = cat @ b.const(wq)                               # (4, P, C, T_out)
-    out = b.node("ReduceSum", [out.name, b.ints([0])], (1,) + out.shape[1:], keepdims=1)
+    # the sum over the four blocks as a product with ones (onnxruntime's ReduceSum over the
+    # leading axis is several times slower than this one-row product)
+    flat = _reshape(b, out, (4, int(np.prod(out.shape[1:]))))
+    out = _reshape(b, b.const(np.ones((1, 4))) @ flat, (1,) + out.shape[1:])
     return out + b.const(_np(time.bias))                   # (P, 1, T_out)
 
 
@@ -364,8 +370,16 @@ def _graph_conv(b: Builder, lg, edges, a_ss: torch.Tensor, x: Sym, relu: bool,
         weight, bias, idx, const = _edge_gather(edges, a_ss)
         idx = idx.reshape(n, 2 * n)[:, cols].reshape(-1)
         const = const.reshape(n, 2 * n)[:, cols].reshape(-1)
-        z = b.node("Gemm", [z.name, b.const(weight).name, b.const(bias).name],
-                   (1, weight.shape[1]))
+        # the two second layers as their own Gemms (the combined weight is block-diagonal:
+        # half of it zeros, and a one-row product costs what its weights' bytes cost), their
+        # values and a zero (the layout's structural zeros) in one row
+        h1, n1 = edges.skeleton[0].out_features, edges.skeleton[2].out_features
+        zs, zl = b.ops.split(z, [h1, z.shape[1] - h1], 1)
+        ys = b.node("Gemm", [zs.name, b.const(weight[:h1, :n1]).name, b.const(bias[:n1]).name],
+                    (1, n1))
+        yl = b.node("Gemm", [zl.name, b.const(weight[h1:, n1:-1]).name,
+                             b.const(bias[n1:-1]).name], (1, weight.shape[1] - 1 - n1))
+        z = b.ops.cat([ys, yl, b.const(np.zeros((1, 1)))], 1)
         z = b.node("Gather", [z.name, b.ints(idx)], (1, len(idx)), axis=1)
         a = _reshape(b, z + b.const(const[None]), (NUM_JOINTS, 2 * NUM_JOINTS))
     y = b.node("Gemm", [a.name, h.name, b.const(bias_c).name], (NUM_JOINTS, c))

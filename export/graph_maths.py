@@ -194,6 +194,43 @@ DOUBLING = _doubling_steps()
 PARENT_SLOTS = [NUM_JOINTS] + list(PARENTS[1:])
 
 
+def _product_maps() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(9, 27) twice and (27, 9): for 3x3 matrices flattened row-major,
+    ``(a @ PA) * (b @ PB) @ S`` is ``a @ b`` (term (i, k, m) = a[i, m] b[m, k])."""
+    pa, pb, sm = np.zeros((9, 27)), np.zeros((9, 27)), np.zeros((27, 9))
+    for i in range(3):
+        for k in range(3):
+            for m in range(3):
+                t = (3 * i + k) * 3 + m
+                pa[3 * i + m, t] = pb[3 * m + k, t] = sm[t, 3 * i + k] = 1.0
+    return pa, pb, sm
+
+
+PROD_A, PROD_B, PROD_SUM = _product_maps()
+#: (3, 9) and (9, 3): ``((v @ SPREAD) * m) @ GATHER_ROWS`` is ``v @ m`` for a flat 3x3 m
+SPREAD = np.repeat(np.eye(3), 3, axis=1)
+GATHER_ROWS = np.tile(np.eye(3), (3, 1))
+
+
+def global_rows_flat(ops: Any, rows):
+    """:func:`global_rows` on flattened matrices: (B, 22, 9) -> (B, 23, 9), each 3x3 product
+    as two constant selections, one Mul and one constant sum (2-D products, where a batch of
+    23 3x3 products is 23 small GEMM calls)."""
+    eye = ops.broadcast_to(ops.const(np.eye(3).reshape(1, 1, 9), rows),
+                           tuple(rows.shape[:1]) + (1, 9))
+    g = ops.cat([rows, eye], 1)
+    for up in DOUBLING:
+        g = ((g @ ops.const(PROD_A, rows)) * (ops.take(g, up, 1) @ ops.const(PROD_B, rows))
+             ) @ ops.const(PROD_SUM, rows)
+    return g
+
+
+def bones_flat(ops: Any, g_rows, offsets):
+    """:func:`bones` on flattened global rotations (B, 23, 9) -> (B, 22, 3)."""
+    g_par = ops.take(g_rows, PARENT_SLOTS, 1)                  # (B, 22, 9), rows of G^T
+    return ((offsets @ ops.const(SPREAD, offsets)) * g_par) @ ops.const(GATHER_ROWS, offsets)
+
+
 def global_rows(ops: Any, rows):
     """Local rotations as rows of R^T (B, 22, 3, 3) -> global rotations, same layout, with
     an identity slot appended (B, 23, 3, 3). By pointer doubling, ``G_j <- G_a(j) G_j`` with
@@ -240,9 +277,9 @@ def body_outputs(ops: Any, rot6d, offsets, head_pos):
     root."""
     batch = tuple(rot6d.shape[:1])
     rows = sixd_to_rows(ops, rot6d)                               # (B, 22, 9)
-    g = global_rows(ops, ops.reshape(rows, batch + (NUM_JOINTS, 3, 3)))
+    bone = bones_flat(ops, global_rows_flat(ops, rows), offsets)
     head = head_pos if len(head_pos.shape) == 3 else head_pos[:, None, :]
-    rel = ops.const(PINNED, rot6d) @ bones(ops, g, offsets) + head
+    rel = ops.const(PINNED, rot6d) @ bone + head
     joints, root = ops.split(rel, [NUM_JOINTS, 1], 1)
     return rows_to_quat(ops, rows), joints, ops.reshape(root, batch + (3,))
 
@@ -279,8 +316,9 @@ def window_features(ops: Any, poses, window: int):
     """Device window (B, W + 2, 3, 7) -> network input (B, W, 54), as
     ``posegraph.window_features`` (the numpy reference; ``features.frame_features``' layout):
     each frame's current and previous pose in one (B, 2, 3 W, .) tensor (each half's rows
-    one matrix for the products), R(q) as quadratic forms, ``rot6d(R)`` and ``rot6d(R^T R_prev)`` as one product of two constant selections
-    and one constant sum (no 3x3 products, no transposes)."""
+    one matrix for the products), R(q) as quadratic forms, ``rot6d(R)`` and
+    ``rot6d(R^T R_prev)`` as one product of two constant selections and one constant sum
+    (no 3x3 products, no transposes)."""
     from bpg.runtime.posegraph import _pair_selection
 
     w = window

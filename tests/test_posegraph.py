@@ -55,6 +55,15 @@ def test_forward_kinematics_equals_the_numpy_reference():
     g_ref, p_ref = K.forward_kinematics(local, off)
     np.testing.assert_allclose(g, g_ref, **TOL)
     np.testing.assert_allclose(p, p_ref, rtol=0, atol=1e-12)
+    # the file's flat form: 3x3 products as constant selections, bones from flat rotations
+    rows = np.swapaxes(local, -1, -2).reshape(6, 22, 9)
+    flat = M.global_rows_flat(NUMPY, rows)
+    np.testing.assert_allclose(flat, M.global_rows(NUMPY, rows.reshape(6, 22, 3, 3)).reshape(
+        6, 23, 9), **TOL)
+    np.testing.assert_allclose(M.ANCESTORS @ M.bones_flat(NUMPY, flat, off), p_ref, **TOL)
+    a, b = rng.normal(size=(2, 5, 3, 3))
+    np.testing.assert_allclose(((a.reshape(5, 9) @ M.PROD_A) * (b.reshape(5, 9) @ M.PROD_B))
+                               @ M.PROD_SUM, (a @ b).reshape(5, 9), **TOL)
 
 
 def test_window_features_equal_the_training_windows():
