@@ -315,24 +315,28 @@ WF_FORMS, WF_PICK, WF_TOTAL = _window_feature_maps()
 def window_features(ops: Any, poses, window: int):
     """Device window (B, W + 2, 3, 7) -> network input (B, W, 54), as
     ``posegraph.window_features`` (the numpy reference; ``features.frame_features``' layout):
-    each frame's current and previous pose in one (B, 2, 3 W, .) tensor (each half's rows
-    one matrix for the products), R(q) as quadratic forms, ``rot6d(R)`` and
+    the head shift on the window itself (one small product and one subtraction), each
+    frame's current and previous pose gathered as whole rows into one (B, 2, 3 W, .) tensor
+    (each half's rows one matrix for the products), R(q) as quadratic forms, ``rot6d(R)`` and
     ``rot6d(R^T R_prev)`` as one product of two constant selections and one constant sum
     (no 3x3 products, no transposes)."""
     from bpg.runtime.posegraph import _pair_selection
 
     w = window
     b = tuple(poses.shape[:1])
+    head = poses[:, w + 1:w + 2, 0:1, 0:3]                  # (B, 1, 1, 3)
+    # canonicalised (x, z of the head subtracted from every position: zeros for the
+    # quaternions), then each feature frame's pose and previous pose as whole rows
+    poses = poses - head @ ops.const(np.eye(3, 7) * [1.0, 0, 1, 0, 0, 0, 0], poses)
     flat = ops.reshape(poses, b + (w + 2, 21))
-    pairs = ops.reshape(ops.const(_pair_selection(w), poses) @ flat, b + (2, 3 * w, 7))
+    pairs = ops.reshape(ops.take(flat, list(_pair_selection(w).argmax(1)), 1),
+                        b + (2, 3 * w, 7))
     q = pairs[..., 3:7]
     sq = (q @ ops.const(PAIR_I, q)) * (q @ ops.const(PAIR_J, q))
     num, norm2 = ops.split(sq @ ops.const(WF_FORMS, q), [10, 1], -1)
     rows = num / ops.clamp_min(norm2, 1e-30)               # (B, 2, 3W, 10): R row-major, 1
     cur, prev = ops.split(rows @ ops.const(WF_PICK, q), [1, 1], 1)
     rot = (cur * prev) @ ops.const(WF_TOTAL, q)             # (B, 1, 3W, 12)
-    head = poses[:, w + 1:w + 2, 0:1, 0:3]                  # (B, 1, 1, 3)
-    pos = pairs[..., 0:3] - head * ops.const([1.0, 0.0, 1.0], poses)
-    p_cur, p_prev = ops.split(pos, [1, 1], 1)
+    p_cur, p_prev = ops.split(pairs[..., 0:3], [1, 1], 1)
     per_sensor = ops.cat([rot, p_cur, p_cur - p_prev], -1)  # (B, 1, 3W, 18)
     return ops.reshape(per_sensor, b + (w, 54))
