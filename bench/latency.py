@@ -28,6 +28,7 @@ from .model_under_test import (
     BenchModel,
     build_models,
     default_model_names,
+    file_models,
     graph_call,
     session,
 )
@@ -196,6 +197,9 @@ def ratios(res: dict[str, dict], threads: int) -> list[dict[str, Any]]:
         if m != "edge" and not m.endswith("-int8"):
             pairs += [(f"{m} vs edge ({mode})", f"{m}/{mode}/{t}", f"edge/{mode}/{t}")
                       for mode in ("ort", "step")]
+        if m not in MODEL_NAMES:  # a --file model: how it compares with AvatarPoser
+            pairs += [(f"avatarposer vs {m} ({mode})", f"avatarposer/{mode}/{t}",
+                       f"{m}/{mode}/{t}") for mode in ("ort", "step")]
     out = []
     for label, a, b in pairs:
         r = _ratio(res, a, b)
@@ -290,6 +294,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="phases to run: 1 (first core, 1 thread), 2 (all --cores, 2 "
                              "threads) or both")
     parser.add_argument("--modes", default="ort,step,torch-eager,torch-inference")
+    parser.add_argument("--file", action="append", default=[], metavar="NAME=PATH",
+                        help="also time this ONNX file as NAME (repeatable); ratios: "
+                             "NAME vs edge, avatarposer vs NAME")
     parser.add_argument("--workdir", default=None, help="where exported models go (temp)")
     parser.add_argument("--reuse", action="store_true",
                         help="reuse ONNX files already exported into --workdir")
@@ -311,7 +318,7 @@ def run(args: argparse.Namespace) -> int:
     env.pin(cores[:1])
     work = Path(args.workdir or tempfile.mkdtemp(prefix="bpg-bench-"))
     log.info("exporting %s into %s", names, work)
-    models = build_models(names, work, reuse=args.reuse)
+    models = {**build_models(names, work, reuse=args.reuse), **file_models(args.file)}
     cache = Path(args.cache or DEFAULT_CACHE)
     inputs_desc, pool, stream = benchmark_inputs(cache)
     want = {int(t) for t in str(args.threads).split(",") if t.strip()}

@@ -123,6 +123,27 @@ def _bench_metadata(config: str) -> ModelMetadata:
                          training_data="random weights (benchmark)")
 
 
+def file_models(specs: list[str]) -> dict[str, BenchModel]:
+    """``NAME=PATH`` model files to time beside the built ones (e.g. a candidate before it
+    ships, or the same weights from two writers), source "file"."""
+    import numpy as np
+    import onnx
+
+    out: dict[str, BenchModel] = {}
+    for spec in specs:
+        name, sep, path = spec.partition("=")
+        if not sep or not name or not path:
+            raise SystemExit(f"--file {spec!r}: expected NAME=PATH")
+        if name in MODEL_NAMES or name in out or "/" in name:
+            raise SystemExit(f"--file {spec!r}: name {name!r} is taken or has a '/'")
+        p = Path(path).expanduser()
+        if not p.is_file():
+            raise SystemExit(f"--file {spec!r}: no such file {p}")
+        params = sum(int(np.prod(i.dims)) for i in onnx.load(str(p)).graph.initializer)
+        out[name] = BenchModel(name, p, None, "file", "fp32", params, 0.0)
+    return out
+
+
 def build_models(names: list[str], workdir: Path, seed: int = 0,
                  reuse: bool = False) -> dict[str, BenchModel]:
     """Build, export and (for ``*-int8``) quantise every requested model into ``workdir``;

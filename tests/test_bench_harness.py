@@ -207,3 +207,20 @@ def test_committed_results_are_rendered_from_their_json(name):
     results = Path(__file__).resolve().parent.parent / "bench" / "results"
     data = json.loads((results / f"{name}.json").read_text(encoding="utf-8"))
     assert render(data) == (results / f"{name}.md").read_text(encoding="utf-8")
+
+
+def test_file_models_and_their_ratios(tiny):
+    from bpg.bench.model_under_test import file_models
+
+    m = file_models([f"cand={tiny}"])
+    assert m["cand"].onnx_path == Path(tiny) and m["cand"].source == "file"
+    assert m["cand"].params > 0
+    for bad in ["cand", f"edge={tiny}", "x=/no/such.onnx", f"a/b={tiny}"]:
+        with pytest.raises(SystemExit):
+            file_models([bad])
+    with pytest.raises(SystemExit):
+        file_models([f"c={tiny}", f"c={tiny}"])
+    res = {k: {"p50_us": v} for k, v in
+           {"cand/step/1t": 500.0, "avatarposer/step/1t": 2000.0, "edge/step/1t": 400.0}.items()}
+    got = {r["comparison"]: r["ratio"] for r in latency.ratios(res, 1)}
+    assert got["avatarposer vs cand (step)"] == 4.0 and got["cand vs edge (step)"] == 1.25
