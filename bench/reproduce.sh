@@ -148,10 +148,12 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
   # the candidate trained longer (issue #11 item 6: >= 4M samples; ~2 h of one core, resumable)
   DATA=cache RUNS=~/bpg-runs/m4 SAMPLES=4000000 SEEDS=0 JOBS=1 bench/sweep.sh edge-hs-noaux-bal-cmu
   $B bench sweep-report ~/bpg-runs/m1 --data cache --split val_v2+cmu_val \
-    --out bench/results/sweep_1m --title "Validation by domain, 1M samples"
+    --out bench/results/sweep_1m --title "Validation by domain, 1M samples (selection only)" \
+    --compare edge-hs-noaux-bal-cmu=avatarposer-hs-bal-cmu
   $B bench sweep-report ~/bpg-runs/m1 --data cache --split test_v2+cmu_test \
     --unseen-split unseen_content --out bench/results/accuracy_1m_seeds \
-    --title "Test split by domain, 1M samples"
+    --title "Test split by domain, 1M samples" \
+    --compare edge-hs-noaux-bal-cmu=avatarposer-hs-bal-cmu
   $B bench sweep-report ~/bpg-runs/sweep --data cache --split test_v2+cmu_test \
     --unseen-split unseen_content --out bench/results/ablations_100k \
     --variants edge-hs-noaux-bal,edge-bal-no_feature_integration,edge-bal-no_spatial,edge-bal-vanilla_gcn,edge-bal-no_pyramid,edge-bal-no_temporal \
