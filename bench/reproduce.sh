@@ -154,6 +154,18 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
     --unseen-split unseen_content --out bench/results/accuracy_1m_seeds \
     --title "Test split by domain, 1M samples" \
     --compare edge-hs-noaux-bal-cmu=avatarposer-hs-bal-cmu
+  # one augmentation at a time on the candidate's recipe (issue #11 item 3), 100k, 3 seeds
+  DATA=cache JOBS=1 bench/sweep.sh edge-hs-noaux-bal-cmu-aug-mirror \
+    edge-hs-noaux-bal-cmu-aug-proportions edge-hs-noaux-bal-cmu-aug-mounting \
+    edge-hs-noaux-bal-cmu-aug-speed
+  $B bench sweep-report ~/bpg-runs/sweep --data cache --split val_v2+cmu_val \
+    --variants edge-hs-noaux-bal-cmu,edge-hs-noaux-bal-cmu-aug-mirror,edge-hs-noaux-bal-cmu-aug-proportions,edge-hs-noaux-bal-cmu-aug-mounting,edge-hs-noaux-bal-cmu-aug-speed \
+    --out bench/results/augment_100k \
+    --title "One augmentation at a time on the 1M candidate recipe, validation by domain, 100k samples (selection only)"
+  $B bench sweep-report ~/bpg-runs/sweep --data cache --split test_v2+cmu_test \
+    --unseen-split unseen_content --variants edge-hs-noaux-bal-cmu,edge-hs-noaux-bal-cmu-aug-mirror,edge-hs-noaux-bal-cmu-aug-proportions,edge-hs-noaux-bal-cmu-aug-mounting,edge-hs-noaux-bal-cmu-aug-speed \
+    --out bench/results/augment_100k_test \
+    --title "One augmentation at a time on the 1M candidate recipe, test split by domain, 100k samples"
   $B bench sweep-report ~/bpg-runs/sweep --data cache --split test_v2+cmu_test \
     --unseen-split unseen_content --out bench/results/ablations_100k \
     --variants edge-hs-noaux-bal,edge-bal-no_feature_integration,edge-bal-no_spatial,edge-bal-vanilla_gcn,edge-bal-no_pyramid,edge-bal-no_temporal \
