@@ -213,9 +213,11 @@ GATHER_ROWS = np.tile(np.eye(3), (3, 1))
 
 
 def global_rows_flat(ops: Any, rows):
-    """:func:`global_rows` on flattened matrices: (B, 22, 9) -> (B, 23, 9), each 3x3 product
-    as two constant selections, one Mul and one constant sum (2-D products, where a batch of
-    23 3x3 products is 23 small GEMM calls)."""
+    """Local rotations as flattened rows of R^T (B, 22, 9) -> global rotations, same layout,
+    with an identity slot appended (B, 23, 9). By pointer doubling, ``G_j <- G_a(j) G_j`` with
+    a(j) the 2^k-th ancestor (transposed: ``G_j^T <- G_j^T G_a(j)^T``; 3 rounds for SMPL's
+    depth 8), each 3x3 product as two constant selections, one Mul and one constant sum
+    (2-D products, where a batch of 23 3x3 products is 23 small GEMM calls)."""
     eye = ops.broadcast_to(ops.const(np.eye(3).reshape(1, 1, 9), rows),
                            tuple(rows.shape[:1]) + (1, 9))
     g = ops.cat([rows, eye], 1)
@@ -226,37 +228,20 @@ def global_rows_flat(ops: Any, rows):
 
 
 def bones_flat(ops: Any, g_rows, offsets):
-    """:func:`bones` on flattened global rotations (B, 23, 9) -> (B, 22, 3)."""
+    """Every bone vector in the world, ``G_parent(j) @ offsets[j]`` (B, 22, 3), from flattened
+    global rotations (B, 23, 9), the root's offset turned by the identity slot: joint
+    positions are ``ANCESTORS @ bones``."""
     g_par = ops.take(g_rows, PARENT_SLOTS, 1)                  # (B, 22, 9), rows of G^T
     return ((offsets @ ops.const(SPREAD, offsets)) * g_par) @ ops.const(GATHER_ROWS, offsets)
-
-
-def global_rows(ops: Any, rows):
-    """Local rotations as rows of R^T (B, 22, 3, 3) -> global rotations, same layout, with
-    an identity slot appended (B, 23, 3, 3). By pointer doubling, ``G_j <- G_a(j) G_j`` with
-    a(j) the 2^k-th ancestor (transposed: ``G_j^T <- G_j^T G_a(j)^T``): 3 batched products
-    for SMPL's depth 8."""
-    eye = ops.broadcast_to(ops.const(np.eye(3)[None, None], rows),
-                           tuple(rows.shape[:1]) + (1, 3, 3))
-    g = ops.cat([rows, eye], 1)
-    for up in DOUBLING:
-        g = g @ ops.take(g, up, 1)
-    return g
-
-
-def bones(ops: Any, g_rows, offsets):
-    """Every bone vector in the world, ``G_parent(j) @ offsets[j]`` (B, 22, 3), the root's
-    offset turned by the identity slot: joint positions are ``ANCESTORS @ bones``."""
-    g_par = ops.take(g_rows, PARENT_SLOTS, 1)                  # (B, 22, 3, 3), rows of G^T
-    return ops.reshape(offsets[:, None, :] @ g_par, tuple(g_rows.shape[:1]) + (NUM_JOINTS, 3))
 
 
 def forward_kinematics(ops: Any, local_rot, offsets):
     """Local rotations (B, 22, 3, 3), rest offsets (22, 3) -> global rotations (B, 22, 3, 3)
     and positions (B, 22, 3), as kinematics.forward_kinematics."""
-    g = global_rows(ops, ops.t(local_rot))
-    pos = ops.const(ANCESTORS, offsets) @ bones(ops, g, offsets)
-    return ops.t(g[:, 0:NUM_JOINTS]), pos
+    batch = tuple(local_rot.shape[:1])
+    g = global_rows_flat(ops, ops.reshape(ops.t(local_rot), batch + (NUM_JOINTS, 9)))
+    pos = ops.const(ANCESTORS, offsets) @ bones_flat(ops, g, offsets)
+    return ops.t(ops.reshape(g[:, 0:NUM_JOINTS], batch + (NUM_JOINTS, 3, 3))), pos
 
 
 def _pinned_map() -> np.ndarray:
@@ -287,8 +272,8 @@ def body_outputs(ops: Any, rot6d, offsets, head_pos):
 # ------------------------------------------------------------------------- window features
 
 def _window_feature_maps() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Constants of :func:`window_features`: (16, 11) the nine entries of R(q), |q|^2 and |q|^2
-    again (so the normalised rows end in an exact 1); (2, 10, 24) per half (current,
+    """Constants of :func:`rotation_pair_features`: (16, 11) the nine entries of R(q),
+    |q|^2 and |q|^2 again (so the normalised rows end in an exact 1); (2, 10, 24) per half (current,
     previous pose) the columns whose product is ``[rot6d(R) | the 18 terms of rot6d(R^T
     R_prev)]`` (the previous half gives 1 for the rot6d columns); (24, 12) the sum of each
     entry's three terms, rot6d passed through."""
@@ -312,31 +297,13 @@ def _window_feature_maps() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 WF_FORMS, WF_PICK, WF_TOTAL = _window_feature_maps()
 
 
-def window_features(ops: Any, poses, window: int):
-    """Device window (B, W + 2, 3, 7) -> network input (B, W, 54), as
-    ``posegraph.window_features`` (the numpy reference; ``features.frame_features``' layout):
-    the head shift on the window itself (one small product and one subtraction), each
-    frame's current and previous pose gathered as whole rows into one (B, 2, 3 W, .) tensor
-    (each half's rows one matrix for the products), R(q) as quadratic forms, ``rot6d(R)`` and
-    ``rot6d(R^T R_prev)`` as one product of two constant selections and one constant sum
-    (no 3x3 products, no transposes)."""
-    from bpg.runtime.posegraph import _pair_selection
-
-    w = window
-    b = tuple(poses.shape[:1])
-    head = poses[:, w + 1:w + 2, 0:1, 0:3]                  # (B, 1, 1, 3)
-    # canonicalised (x, z of the head subtracted from every position: zeros for the
-    # quaternions), then each feature frame's pose and previous pose as whole rows
-    poses = poses - head @ ops.const(np.eye(3, 7) * [1.0, 0, 1, 0, 0, 0, 0], poses)
-    flat = ops.reshape(poses, b + (w + 2, 21))
-    pairs = ops.reshape(ops.take(flat, list(_pair_selection(w).argmax(1)), 1),
-                        b + (2, 3 * w, 7))
-    q = pairs[..., 3:7]
+def rotation_pair_features(ops: Any, q):
+    """(B, 2, N, 4) current and previous quaternions -> (B, 1, N, 12)
+    ``[rot6d(R) | rot6d(R_prev^T R)]``, as ``posegraph.rotation_pair_features``
+    on numpy: R(q) as quadratic forms (normalised), then both 6D parts as one product of two
+    constant selections and one constant sum (no 3x3 products, no transposes)."""
     sq = (q @ ops.const(PAIR_I, q)) * (q @ ops.const(PAIR_J, q))
     num, norm2 = ops.split(sq @ ops.const(WF_FORMS, q), [10, 1], -1)
-    rows = num / ops.clamp_min(norm2, 1e-30)               # (B, 2, 3W, 10): R row-major, 1
+    rows = num / ops.clamp_min(norm2, 1e-30)               # (B, 2, N, 10): R row-major, 1
     cur, prev = ops.split(rows @ ops.const(WF_PICK, q), [1, 1], 1)
-    rot = (cur * prev) @ ops.const(WF_TOTAL, q)             # (B, 1, 3W, 12)
-    p_cur, p_prev = ops.split(pairs[..., 0:3], [1, 1], 1)
-    per_sensor = ops.cat([rot, p_cur, p_cur - p_prev], -1)  # (B, 1, 3W, 18)
-    return ops.reshape(per_sensor, b + (w, 54))
+    return (cur * prev) @ ops.const(WF_TOTAL, q)             # (B, 1, N, 12)

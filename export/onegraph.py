@@ -6,9 +6,9 @@ onnx.helper in tests) is wrapped into one ONNX graph
     poses (1, W + 2, 3, 7), rest_offsets (22, 3)
         -> local_quat (1, 22, 4), joints (1, 22, 3), root_trans (1, 3), rot6d (1, 22, 6)
 
-whose pre-processing (features, canonicalisation) is ``bpg.export.graph_maths.window_features``
-run on graph values (``bpg.export.onnx_ops``), tested against the numpy reference
-``posegraph.window_features`` (which the training data's features are), and whose
+whose pre-processing (features, canonicalisation) is ``bpg.runtime.posegraph.window_features``
+run on graph values (``bpg.export.onnx_ops``), the same function the numpy reference runs
+(its rotation part in the graph's form, ``graph_maths.rotation_pair_features``), and whose
 post-processing (6D decode, FK on the given rest skeleton, head-pinned root, output
 quaternions) is ``bpg.export.graph_maths.body_outputs``, tested against the numpy reference
 ``posegraph.body_outputs`` (rotations.py, kinematics.py). Standardisation and the heading
@@ -25,7 +25,7 @@ from bpg.runtime import posegraph as pg
 from bpg.runtime.metadata import ModelMetadata
 from onnx import helper
 
-from .graph_maths import body_outputs, window_features
+from .graph_maths import body_outputs
 from .onnx_ops import Builder, value_info
 
 OPSET = 18
@@ -83,7 +83,7 @@ def assemble(core: onnx.ModelProto, meta: ModelMetadata) -> onnx.ModelProto:
     b = Builder("pre")
     poses = b.input(pg.INPUT_POSES, ins[pg.INPUT_POSES])
     rest = b.input(pg.INPUT_REST, ins[pg.INPUT_REST])
-    feats = window_features(b.ops, poses, w)
+    feats = pg.window_features(b.ops, poses, w)
     # the current head position as window_features slices it (the same node and constants:
     # onnxruntime's common-subexpression elimination keeps one), shaped (1, 1, 3) for the pin
     head = b.ops.reshape(poses[:, w + 1:w + 2, 0:1, 0:3], (1, 1, 3))

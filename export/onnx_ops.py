@@ -272,6 +272,11 @@ class _Ops:
 
         return quat_to_matrix(self, q)
 
+    def rotation_pair_features(self, q: Sym) -> Sym:
+        from .graph_maths import rotation_pair_features
+
+        return rotation_pair_features(self, q)
+
     @staticmethod
     def eps(x) -> float:
         return 1e-6  # float32 graphs

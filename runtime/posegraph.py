@@ -98,6 +98,14 @@ class _NumpyOps:
     def eps(x) -> float:
         return 1e-6 if x.dtype == np.float32 else 1e-12
 
+    @staticmethod
+    def rotation_pair_features(q):
+        """(B, 2, N, 4) current and previous quaternions -> (B, 1, N, 12)
+        ``[rot6d(R) | rot6d(R_prev^T R)]`` by the one conversion (the graph's own form:
+        ``bpg.export.graph_maths.rotation_pair_features``)."""
+        rot = rotations.quat_to_matrix(q)
+        return rotation_features(_NumpyOps, rot[:, 0:1], rot[:, 1:2])
+
     # the conversions themselves: the numpy reference (one implementation)
     quat_to_matrix = staticmethod(rotations.quat_to_matrix)
 
@@ -107,43 +115,50 @@ NUMPY = _NumpyOps()
 
 # ------------------------------------------------------------------------------- features
 
-def frame_features(ops: Any, rot, pos, prev_rot, prev_pos):
-    """Per frame and sensor ``[rot6d(R), rot6d(R_prev^T R), p, p - p_prev]``: rot (..., 3, 3, 3),
-    pos (..., 3, 3) -> (..., 54), the layout of :func:`bpg.runtime.features.frame_features`."""
+def rotation_features(ops: Any, rot, prev_rot):
+    """``[rot6d(R), rot6d(R_prev^T R)]``: (..., 3, 3) twice -> (..., 12)."""
     rot_t = ops.t(rot)
     lead = tuple(rot.shape[:-2])
     sixd = ops.reshape(rot_t[..., 0:2, :], lead + (6,))
     # rot6d(R_prev^T R) = the first two rows of its transpose R^T R_prev
     vel6d = ops.reshape((rot_t @ prev_rot)[..., 0:2, :], lead + (6,))
-    per_sensor = ops.cat([sixd, vel6d, pos, pos - prev_pos], -1)  # (..., 3, 18)
+    return ops.cat([sixd, vel6d], -1)
+
+
+def frame_features(ops: Any, rot, pos, prev_rot, prev_pos):
+    """Per frame and sensor ``[rot6d(R), rot6d(R_prev^T R), p, p - p_prev]``: rot (..., 3, 3, 3),
+    pos (..., 3, 3) -> (..., 54), the layout of :func:`bpg.runtime.features.frame_features`."""
+    per_sensor = ops.cat([rotation_features(ops, rot, prev_rot), pos, pos - prev_pos], -1)
     return ops.reshape(per_sensor, tuple(per_sensor.shape[:-2]) + (FEATURE_DIM,))
 
 
-def _pair_selection(window: int) -> np.ndarray:
-    """(2W, W + 2) 0/1: rows 0..W-1 pick each feature frame's pose, rows W..2W-1 its
-    previous pose, from the window's slots (layout in the module docstring)."""
+def _pair_slots(window: int) -> list[int]:
+    """2W window slots: each feature frame's pose (W), then its previous pose (W) (layout in
+    the module docstring)."""
     w = window
-    sel = np.zeros((2 * w, w + 2))
-    cur = list(range(1, w)) + [w + 1]
-    prev = list(range(0, w - 1)) + [w]
-    sel[np.arange(w), cur] = 1.0
-    sel[w + np.arange(w), prev] = 1.0
-    return sel
+    return list(range(1, w)) + [w + 1] + list(range(0, w - 1)) + [w]
+
+
+#: (3, 7): the head's (x, z) spread over a pose row's position (zeros for the quaternion)
+_HEAD_XZ = np.eye(3, 7) * [1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
 
 
 def window_features(ops: Any, poses, window: int):
     """Device window (B, W + 2, 3, 7) -> network input (B, W, 54), canonicalised (the last
     frame's horizontal head position subtracted from every position, as
-    :func:`bpg.runtime.features.canonicalize_window`)."""
+    :func:`bpg.runtime.features.canonicalize_window`). Written once for numpy and the graph:
+    each frame's pose and previous pose gathered as whole rows into one (B, 2, 3W, 7)
+    tensor, the rotation part by ``ops.rotation_pair_features``."""
     w = window
     b = tuple(poses.shape[:1])
-    flat = ops.reshape(poses, b + (w + 2, 21))
-    pairs = ops.reshape(ops.const(_pair_selection(w), poses) @ flat, b + (2 * w, 3, 7))
-    rot = ops.quat_to_matrix(pairs[..., 3:7])                  # current and previous at once
     head = poses[:, w + 1:w + 2, 0:1, 0:3]                     # current head position
-    shift = head * ops.const([1.0, 0.0, 1.0], poses)           # its x and z only
-    pos = pairs[..., 0:3] - shift
-    return frame_features(ops, rot[:, 0:w], pos[:, 0:w], rot[:, w:2 * w], pos[:, w:2 * w])
+    poses = poses - head @ ops.const(_HEAD_XZ, poses)          # its x and z only
+    flat = ops.reshape(poses, b + (w + 2, 21))
+    pairs = ops.reshape(ops.take(flat, _pair_slots(w), 1), b + (2, 3 * w, 7))
+    rot = ops.rotation_pair_features(pairs[..., 3:7])          # (B, 1, 3W, 12)
+    p_cur, p_prev = ops.split(pairs[..., 0:3], [1, 1], 1)
+    per_sensor = ops.cat([rot, p_cur, p_cur - p_prev], -1)     # (B, 1, 3W, 18)
+    return ops.reshape(per_sensor, b + (w, FEATURE_DIM))
 
 
 # ------------------------------------------------------------------------------- the body

@@ -58,8 +58,9 @@ def test_forward_kinematics_equals_the_numpy_reference():
     # the file's flat form: 3x3 products as constant selections, bones from flat rotations
     rows = np.swapaxes(local, -1, -2).reshape(6, 22, 9)
     flat = M.global_rows_flat(NUMPY, rows)
-    np.testing.assert_allclose(flat, M.global_rows(NUMPY, rows.reshape(6, 22, 3, 3)).reshape(
-        6, 23, 9), **TOL)
+    np.testing.assert_allclose(flat[:, :22], np.swapaxes(g_ref, -1, -2).reshape(6, 22, 9),
+                               **TOL)
+    np.testing.assert_allclose(flat[:, 22], np.tile(np.eye(3).ravel(), (6, 1)), **TOL)
     np.testing.assert_allclose(M.ANCESTORS @ M.bones_flat(NUMPY, flat, off), p_ref, **TOL)
     a, b = rng.normal(size=(2, 5, 3, 3))
     np.testing.assert_allclose(((a.reshape(5, 9) @ M.PROD_A) * (b.reshape(5, 9) @ M.PROD_B))
@@ -77,12 +78,14 @@ def test_window_features_equal_the_training_windows():
     slots = G.window_slots(np.arange(t), np.zeros(t, np.int64), w)
     poses = np.concatenate([pos, quat], -1)[slots]
     np.testing.assert_allclose(G.window_features(NUMPY, poses, w), ref, rtol=0, atol=1e-12)
-    # the graph's form of it, on numpy (non-unit quaternions too: both normalise)
-    np.testing.assert_allclose(M.window_features(NUMPY, poses, w), ref, rtol=0, atol=1e-12)
+    # non-unit quaternions: normalised first
     scaled = poses.copy()
     scaled[..., 3:] *= rng.uniform(0.5, 2.0, scaled.shape[:-1] + (1,))
-    np.testing.assert_allclose(M.window_features(NUMPY, scaled, w),
-                               G.window_features(NUMPY, scaled, w), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(G.window_features(NUMPY, scaled, w), ref, rtol=0, atol=1e-12)
+    # the graph's rotation part, on numpy (non-unit quaternions too: both normalise)
+    q = scaled[:, :2, :, 3:]  # (B, 2, N, 4): two slots as "current" and "previous"
+    np.testing.assert_allclose(M.rotation_pair_features(NUMPY, q),
+                               NUMPY.rotation_pair_features(q), rtol=0, atol=1e-12)
     assert G.sequence_pose_windows(quat, pos, w).shape == (t, w + 2, 3, 7)
     back = G.poses_from_feature_windows(ref)
     np.testing.assert_allclose(G.window_features(NUMPY, back.astype(np.float64), w), ref,
@@ -166,8 +169,6 @@ def test_graph_equals_the_numpy_reference():
     pos = rng.normal(size=(t, 3, 3))
     poses = G.sequence_pose_windows(quat, pos, w)[-1:].astype(np.float64)
     (got,) = _run_graph(lambda ops, x: G.window_features(ops, x, w), poses)
-    np.testing.assert_allclose(got, G.window_features(NUMPY, poses, w), atol=2e-6)
-    (got,) = _run_graph(lambda ops, x: M.window_features(ops, x, w), poses)  # the file's form
     np.testing.assert_allclose(got, G.window_features(NUMPY, poses, w), atol=2e-6)
     _, j, _ = _run_graph(M.body_outputs, d6, off, head[:, None])
     np.testing.assert_allclose(j, j_ref, atol=1e-5)  # the head as (B, 1, 3)
