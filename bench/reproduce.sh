@@ -147,6 +147,11 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
   DATA=cache RUNS=~/bpg-runs/m1 SAMPLES=1000000 SEEDS=1 JOBS=1 bench/sweep.sh avatarposer-hs-bal-cmu
   # the candidate trained longer (issue #11 item 6: >= 4M samples; ~2 h of one core, resumable)
   DATA=cache RUNS=~/bpg-runs/m4 SAMPLES=4000000 SEEDS=0 JOBS=1 bench/sweep.sh edge-hs-noaux-bal-cmu
+  $B bench sweep-report ~/bpg-runs/m4 --data cache --split val_v2+cmu_val \
+    --out bench/results/sweep_4m --title "Validation by domain, the candidate at 4M samples (one seed)"
+  $B bench sweep-report ~/bpg-runs/m4 --data cache --split test_v2+cmu_test \
+    --unseen-split unseen_content --out bench/results/accuracy_4m \
+    --title "Test split by domain, the candidate at 4M samples (one seed)"
   $B bench sweep-report ~/bpg-runs/m1 --data cache --split val_v2+cmu_val \
     --out bench/results/sweep_1m --title "Validation by domain, 1M samples (selection only)" \
     --compare edge-hs-noaux-bal-cmu=avatarposer-hs-bal-cmu
