@@ -24,6 +24,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
                          "training samples/s of registry models, fp32 and bf16 autocast"),
     "loader-throughput": ("bpg.bench.loader_throughput",
                           "samples/s of the training data loader per augmentation setting"),
+    "conv-forms": ("bpg.bench.conv_forms",
+                   "the network's temporal convolution branches in each ONNX form, timed alone"),
     "accuracy": ("bpg.bench.accuracy", "gather `bpg eval` reports into accuracy.md/.json"),
     "sweep-report": ("bpg.bench.sweep_report", "mean ± std over seeds of a variant sweep"),
 }
