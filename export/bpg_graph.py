@@ -223,15 +223,21 @@ def _split_columns(t: int) -> np.ndarray:
     return np.concatenate([s[0], s[1], s[1], s[0]], 1)
 
 
-def _sci_extractor(b: Builder, ext, y: Sym, within=None) -> Sym:
-    """One-level SCI extractor (block + residual + time map), (1, P, C, T) ->
-    (1, P, C, T_out)."""
+def _sci_extractor(b: Builder, ext, y: Sym, within=None, split_in: bool = False,
+                   split_out: bool = False) -> Sym:
+    """One-level SCI extractor (block + residual + time map), (..., P, C, T) -> (P, C, T_out).
+
+    ``split_in``: ``y`` is (P, C, 2 T) with the steps already as the four selections
+    [even | odd | odd | even] side by side (``_split_columns``); ``split_out``: the output
+    the same way, (P, C, 2 T_out) (the selections folded into the time map's weights, so the
+    next extractor needs no product of its own)."""
     block, time = ext.tree.block, ext.time
-    p, c_all, t = y.shape[-3], y.shape[-2], y.shape[-1]
+    p, c_all = y.shape[-3], y.shape[-2]
+    t = y.shape[-1] // 2 if split_in else y.shape[-1]
     h = t // 2
-    # the four step selections side by side: one 2-D product (a batch of 4 P small ones
-    # before), the blocks moved to the front by a single-axis transpose
-    wide = _reshape(b, y, (p * c_all, t)) @ b.const(_split_columns(t))
+    # the four step selections side by side (one 2-D product, unless the producer wrote them),
+    # the blocks moved to the front by a single-axis transpose
+    wide = y if split_in else _reshape(b, y, (p * c_all, t)) @ b.const(_split_columns(t))
     wide = _reshape(b, wide, (p * c_all, 4, h))
     parts = b.node("Transpose", [wide.name], (4, p * c_all, h), perm=[1, 0, 2])
     parts = _reshape(b, parts, (1, 4 * p * c_all, 1, h))
@@ -242,17 +248,21 @@ def _sci_extractor(b: Builder, ext, y: Sym, within=None) -> Sym:
     up = _Branch(block.u_p, within=within, negate=range(p, g))(b, z)  # [U(d); -P(c)]
     v = up + xs                                           # r = swap(z) + up; r + x
     cat = _reshape(b, b.ops.cat([z, v], 1), (4, p, c_all, h))
+    # the four blocks next to the steps (a single-axis transpose), then one product per path
+    # over (block, step) (a batch of 4 P small products and a sum over the blocks before)
+    cat = b.node("Transpose", [cat.name], (p, c_all, 4, h), perm=[1, 2, 0, 3])
+    cat = _reshape(b, cat, (p, c_all, 4 * h))
     wt = _np(time.weight)                                 # (P, T, T_out)
+    bias = _np(time.bias)                                 # (P, 1, T_out)
+    if split_out:
+        sel = _split_columns(wt.shape[-1])
+        wt, bias = wt @ sel, bias @ sel
     even, odd = wt[:, 0::2], wt[:, 1::2]
     # block result r = [even'; odd'] = swap(z) + up: z's first half (d) belongs to the odd
     # steps, its second (c) to the even ones; v = up + x is already in step order
-    wq = np.stack([odd, even, even, odd])
-    out = cat @ b.const(wq)                               # (4, P, C, T_out)
-    # the sum over the four blocks as a product with ones (onnxruntime's ReduceSum over the
-    # leading axis is several times slower than this one-row product)
-    flat = _reshape(b, out, (4, int(np.prod(out.shape[1:]))))
-    out = _reshape(b, b.const(np.ones((1, 4))) @ flat, (1,) + out.shape[1:])
-    return out + b.const(_np(time.bias))                   # (P, 1, T_out)
+    wq = np.concatenate([odd, even, even, odd], 1)        # (P, 4 h, T_out)
+    out = cat @ b.const(wq)                               # (P, C, T_out)
+    return out + b.const(bias)
 
 
 def node_order(slots: int, steps: int, cps: int) -> np.ndarray:
@@ -271,11 +281,12 @@ def _pyramid_and_guidance(b: Builder, model, fused: Sym) -> Sym:
     p, c = pyr.paths, pyr.c
     w = fused.shape[-1]
     f = _reshape(b, fused, (1, p, c, w))
-    frame = _sci_extractor(b, pyr.frame, f)
-    clip = _sci_extractor(b, pyr.clip, frame)
-    mixed = b.ops.cat([frame, clip], 2)                   # channels (level, channel)
+    # the frame and clip levels write their steps as the next block's four selections
+    frame = _sci_extractor(b, pyr.frame, f, split_out=True)
+    clip = _sci_extractor(b, pyr.clip, frame, split_in=True, split_out=True)
+    mixed = b.ops.cat([frame, clip], -2)                  # channels (level, channel)
     within = [ch * 2 + k for k in range(2) for ch in range(c)]  # new (k, c) <- old (c, k)
-    y = _sci_extractor(b, pyr.current, mixed, within=within)  # (1, P, [k, c], T3)
+    y = _sci_extractor(b, pyr.current, mixed, within=within, split_in=True)  # (P, [k, c], T3)
     slots, steps, d = pyr.slots, pyr.steps, pyr.node_dim
     cps = 2 * c // slots
     perm = node_order(slots, steps, cps)
