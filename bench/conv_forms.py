@@ -275,7 +275,7 @@ def run(args: argparse.Namespace) -> int:
     rec["l2_probe"] = {"convs": n, "weights_kb_each": 320, "us_per_conv_shared": shared,
                        "us_per_conv_distinct": distinct, "single_conv_us": us[("chain", 1, False)],
                        "us_per_mb_beyond_l2": (distinct - shared) / 0.32768}
-    rec["weight_probe"] = {"file": str(path), "weight_mb": before / 1e6,
+    rec["weight_probe"] = {"file": _shown(path), "weight_mb": before / 1e6,
                            "distinct_weight_mb_shared": after / 1e6,
                            "us_as_written": us[("file", "as written")],
                            "us_shared_weights": us[("file", "shared weights")]}
@@ -285,6 +285,16 @@ def run(args: argparse.Namespace) -> int:
     print(render({"runs": [rec]}))
     print(f"wrote {md} and {js}")
     return 0
+
+
+def _shown(path) -> str:
+    """``path`` relative to the checkout when it is inside it (results name repo files so)."""
+    from pathlib import Path
+
+    from .env import REPO_ROOT
+
+    p = Path(path).resolve()
+    return str(p.relative_to(REPO_ROOT)) if p.is_relative_to(REPO_ROOT) else str(p)
 
 
 def _plausible_poses(window: int, rng) -> np.ndarray:
