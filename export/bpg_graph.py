@@ -17,9 +17,11 @@ forward at export.
 - **sign folded.** ``odd' = d - P(c)``: P's last convolution is negated (tanh is odd), so the
   block result is ``swap(z) + up`` with no subtraction.
 - **interleave, residual and time map as one product.** ``time(interleave(r) + x)`` is
-  linear in the block's tensors: they are concatenated and multiplied by the time map's rows
-  taken at the even or odd steps, summed over the blocks (one MatMul, one product with ones); the
-  result is already the next extractor's (1, paths, channels, T) input.
+  linear in the block's tensors: they are concatenated, their four blocks moved next to the
+  steps (a single-axis transpose) and multiplied, per path, by the time map's rows taken at
+  the even or odd steps (one product over (block, step)). The frame and clip levels fold
+  the next block's even/odd selections into their time map's columns, so their output is
+  already the next extractor's [even | odd | odd | even] input.
 - **pyramid mix by concatenation.** The current-frame extractor's channels are taken in the
   order (level, channel) instead of (channel, level) (its weights permuted within each
   group), so the frame- and clip-level outputs are one Concat.
