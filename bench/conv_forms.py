@@ -165,6 +165,39 @@ def shared_weights(model, min_bytes: int = 16384):
     return before, after
 
 
+def prefix(model, tensor: str) -> tuple[bytes, int]:
+    """The part of the ONNX ``model`` that computes ``tensor``, as its only output, and its
+    node count: the cost of the graph up to that point."""
+    from onnx import TensorProto, helper
+
+    producer = {o: n for n in model.graph.node for o in n.output}
+    keep, todo = set(), [tensor]
+    while todo:
+        n = producer.get(todo.pop())
+        if n is not None and id(n) not in keep:
+            keep.add(id(n))
+            todo.extend(n.input)
+    nodes = [n for n in model.graph.node if id(n) in keep]
+    used = {i for n in nodes for i in n.input}
+    graph = helper.make_graph(nodes, "prefix", [i for i in model.graph.input if i.name in used],
+                              [helper.make_tensor_value_info(tensor, TensorProto.FLOAT, None)],
+                              [t for t in model.graph.initializer if t.name in used])
+    out = helper.make_model(graph, opset_imports=model.opset_import)
+    out.ir_version = model.ir_version
+    return out.SerializeToString(), len(nodes)
+
+
+def default_cuts(model) -> list[tuple[str, str]]:
+    """(name, tensor) of a one-graph file's parts: the end of the pre-processing (the
+    network's input) and of the network (``rot6d``); the rest is decode, FK, quaternions."""
+    from bpg.runtime import posegraph as pg
+
+    pre_out = {o for n in model.graph.node if n.name.startswith("pre/") for o in n.output}
+    feats = next(i for n in model.graph.node if n.name.startswith("net/") for i in n.input
+                 if i in pre_out)
+    return [("pre-processing", feats), ("network", pg.OUTPUT_ROT6D)]
+
+
 def _session(data: bytes):
     import onnxruntime as ort
     from bpg.runtime.inference import session_options
@@ -223,7 +256,11 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--calls", type=int, default=300, help="runs per variant and round")
     ap.add_argument("--chain", type=int, default=12, help="convolutions in the L2 probe")
     ap.add_argument("--file", default=None,
-                    help="one-graph file for the weight-traffic probe (default: the shipped one)")
+                    help="one-graph file for the weight-traffic probe and the segment timings "
+                         "(default: the shipped one)")
+    ap.add_argument("--cut", action="append", default=[], metavar="NAME=TENSOR",
+                    help="also time the file up to TENSOR (repeatable, in graph order; "
+                         "default cuts: the end of the pre-processing and of the network)")
     add_options(ap, "cores", "note")
 
 
@@ -259,6 +296,16 @@ def run(args: argparse.Namespace) -> int:
     feed = {pg.INPUT_POSES: _plausible_poses(int(meta.window), rng),
             pg.INPUT_REST: np.asarray(meta.rest_offsets, np.float32)}
     sessions[("file", "as written")] = (_session(proto.SerializeToString()), feed)
+    cuts = default_cuts(proto)
+    for text in args.cut:
+        name, _, tensor = text.partition("=")
+        cuts.insert(len(cuts) - 1, (name, tensor))
+    nodes = {}
+    for name, tensor in cuts:
+        data, nodes[name] = prefix(proto, tensor)
+        s = _session(data)
+        names = {i.name for i in s.get_inputs()}
+        sessions[("cut", name)] = (s, {k: v for k, v in feed.items() if k in names})
     before, after = shared_weights(proto)
     sessions[("file", "shared weights")] = (_session(proto.SerializeToString()), feed)
     n = int(args.chain)
@@ -279,6 +326,11 @@ def run(args: argparse.Namespace) -> int:
                            "distinct_weight_mb_shared": after / 1e6,
                            "us_as_written": us[("file", "as written")],
                            "us_shared_weights": us[("file", "shared weights")]}
+    whole = us[("file", "as written")]
+    rec["segments"] = [{"cut": name, "tensor": tensor, "nodes": nodes[name],
+                        "us": us[("cut", name)]} for name, tensor in cuts]
+    rec["segments"].append({"cut": "whole file", "tensor": None, "nodes": len(proto.graph.node),
+                            "us": whole})
     rec["settings"] = {"rounds": args.rounds, "calls": args.calls}
     rec["note"] = args.note
     md, js = write_run(out_path(args.out), "conv_forms", rec, render)
@@ -345,4 +397,14 @@ def render(data: dict[str, Any]) -> str:
                       f"(same nodes, shapes and FLOPs, {fmt(q['distinct_weight_mb_shared'], 2)} "
                       f"MB of distinct weights; its outputs are wrong, timing only) "
                       f"{fmt(q['us_shared_weights'])} µs.", ""]
+        seg = rec.get("segments")
+        if seg:
+            lines += ["The same file timed up to each cut (the graph part that computes that "
+                      "tensor, run alone; the run call's cost is in every row):", ""]
+            body, prev = [], 0.0
+            for x in seg:
+                body.append([x["cut"], f"`{x['tensor']}`" if x["tensor"] else "–", x["nodes"],
+                             fmt(x["us"]), fmt(x["us"] - prev)])
+                prev = x["us"]
+            lines += table(["up to", "tensor", "nodes", "µs", "+ µs"], body, "llrrr") + [""]
     return "\n".join(lines) + "\n"
