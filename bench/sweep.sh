@@ -35,6 +35,10 @@ variant() {  # name -> "config flags..."
     edge-hs-noaux-aug) echo "edge $B --augment $AUG" ;;
     edge-hs-noaux-bal-aug) echo "edge $B --sampler balanced --augment $AUG" ;;
     edge-hs-noaux-bal-cmu) echo "edge $B --sampler balanced $CMU" ;;
+    # the candidate's recipe at C = 24: 12 node slots, 11 kept (issue #11 item 4, no wasted
+    # slots), 0.58 M parameters; the current-frame level's weights 0.56x (issue #12: weight
+    # traffic beyond L2 is a large part of the frame)
+    edge-hs-noaux-bal-cmu-c24) echo "edge $B --set channels=24 --sampler balanced $CMU" ;;
     edge-hs-noaux-bal-aug-cmu) echo "edge $B --sampler balanced --augment $AUG $CMU" ;;
     # one augmentation at a time on the 1 M candidate's recipe (issue #11 item 3: each measured)
     edge-hs-noaux-bal-cmu-aug-mirror|edge-hs-noaux-bal-cmu-aug-proportions|\
@@ -57,7 +61,8 @@ ALL=(edge edge-hs edge-hs-noaux edge-h-noaux edge-hs-noaux-jh2 edge-hs-noaux-jh2
      avatarposer-hs avatarposer-hs-bal avatarposer-hs-bal-cmu edge-bal-no_feature_integration
      edge-bal-no_spatial edge-bal-vanilla_gcn edge-bal-no_pyramid edge-bal-no_temporal
      edge-hs-noaux-bal-cmu-aug-mirror edge-hs-noaux-bal-cmu-aug-proportions
-     edge-hs-noaux-bal-cmu-aug-mounting edge-hs-noaux-bal-cmu-aug-speed)
+     edge-hs-noaux-bal-cmu-aug-mounting edge-hs-noaux-bal-cmu-aug-speed
+     edge-hs-noaux-bal-cmu-c24)
 [ $# -gt 0 ] && ALL=("$@")
 
 run_one() {  # out config flags...
