@@ -39,6 +39,9 @@ variant() {  # name -> "config flags..."
     # slots), 0.58 M parameters; the current-frame level's weights 0.56x (issue #12: weight
     # traffic beyond L2 is a large part of the frame)
     edge-hs-noaux-bal-cmu-c24) echo "edge $B --set channels=24 --sampler balanced $CMU" ;;
+    # ... with the hold augmentation (the body stops mid-motion: docs/training.md)
+    edge-hs-noaux-bal-cmu-c24-hold)
+      echo "edge $B --set channels=24 --sampler balanced --augment yaw,hold $CMU" ;;
     edge-hs-noaux-bal-aug-cmu) echo "edge $B --sampler balanced --augment $AUG $CMU" ;;
     # one augmentation at a time on the 1 M candidate's recipe (issue #11 item 3: each measured)
     edge-hs-noaux-bal-cmu-aug-mirror|edge-hs-noaux-bal-cmu-aug-proportions|\
@@ -62,7 +65,7 @@ ALL=(edge edge-hs edge-hs-noaux edge-h-noaux edge-hs-noaux-jh2 edge-hs-noaux-jh2
      edge-bal-no_spatial edge-bal-vanilla_gcn edge-bal-no_pyramid edge-bal-no_temporal
      edge-hs-noaux-bal-cmu-aug-mirror edge-hs-noaux-bal-cmu-aug-proportions
      edge-hs-noaux-bal-cmu-aug-mounting edge-hs-noaux-bal-cmu-aug-speed
-     edge-hs-noaux-bal-cmu-c24)
+     edge-hs-noaux-bal-cmu-c24 edge-hs-noaux-bal-cmu-c24-hold)
 [ $# -gt 0 ] && ALL=("$@")
 
 run_one() {  # out config flags...

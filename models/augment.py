@@ -27,6 +27,11 @@ Per sample (a window and its target frame), ranges in :data:`RANGES` (docs/train
   angle uniform in [0, 5] deg about a random axis and a translation uniform in +-3 cm per axis,
   both in the joint's frame (``R -> R Rm``, ``p -> p + R tm``), plus per-frame tracking noise
   (Gaussian, 2 mm per axis, 0.5 deg per rotation axis). The targets are the true joints.
+- ``hold``: with probability 0.1 the body stops at the target frame: the last ``h`` of the
+  W + 1 positions (h uniform in 2..W+1; W+1: the whole window and its previous frame) are the
+  target frame, the ones before lead up to it as recorded. Inputs are then still (zero
+  velocity) while the pose is whatever the motion was doing, e.g. mid-stride: what the runtime
+  feeds when a user stops, and what its tracking-loss policy feeds when it holds a pose.
 - ``yaw``: with the others, the rotation about +Y is applied to the root orientation and root
   translation before FK (same angles as the yaw-only path).
 
@@ -56,9 +61,9 @@ from bpg.runtime.rotations import (
 from bpg.runtime.skeleton import MIRROR_JOINTS, MIRROR_REFLECTION, SENSOR_JOINTS
 
 #: Known augmentations in canonical order.
-AUGMENTATIONS: tuple[str, ...] = ("yaw", "mirror", "proportions", "mounting", "speed")
+AUGMENTATIONS: tuple[str, ...] = ("yaw", "mirror", "proportions", "mounting", "speed", "hold")
 #: The ones that need the motion (FK) path.
-MOTION_AUGMENTATIONS: tuple[str, ...] = ("mirror", "proportions", "mounting", "speed")
+MOTION_AUGMENTATIONS: tuple[str, ...] = ("mirror", "proportions", "mounting", "speed", "hold")
 
 #: Bones (by child joint) each proportion factor scales.
 TRUNK_BONES: tuple[int, ...] = (1, 2, 3, 6, 9, 12, 13, 14, 15, 16, 17)
@@ -77,6 +82,7 @@ class Ranges:
     mount_rot_deg: float = 5.0  # angle uniform in [0, this] about a random axis
     noise_pos_m: float = 0.002  # Gaussian sigma per axis, per frame
     noise_rot_deg: float = 0.5  # Gaussian sigma per rotation-vector axis, per frame
+    hold_probability: float = 0.1  # a sample's body stops at its target frame
 
 
 RANGES = Ranges()
@@ -116,6 +122,7 @@ class Draw:
     mount_pos: np.ndarray | None  # (B, 3, 3) per sensor, metres, joint frame
     noise_rot: np.ndarray | None  # (B, window + 1, 3, 3) rotation vectors per time step
     noise_pos: np.ndarray | None  # (B, window + 1, 3, 3)
+    hold: np.ndarray | None = None  # (B,) int: window positions that repeat the target frame
 
     @classmethod
     def identity(cls, n: int) -> Draw:
@@ -140,6 +147,8 @@ def draw(names: tuple[str, ...] | str, seed: int, epoch: int, position: int, ran
     mount_pos = rng.uniform(-ranges.mount_pos_m, ranges.mount_pos_m, size=(n, 3, 3))
     noise_rot = rng.normal(0.0, np.radians(ranges.noise_rot_deg), size=(n, window + 1, 3, 3))
     noise_pos = rng.normal(0.0, ranges.noise_pos_m, size=(n, window + 1, 3, 3))
+    # drawn last, so adding it left every earlier stream's values as they were
+    hold = np.where(rng.random(n) < ranges.hold_probability, rng.integers(2, window + 2, n), 0)
     d = Draw.identity(n)
     if "speed" in on:
         d.speed = speed
@@ -151,6 +160,8 @@ def draw(names: tuple[str, ...] | str, seed: int, epoch: int, position: int, ran
         d.mount_rot = axis_angle_to_matrix(axis * angle)
         d.mount_pos = mount_pos
         d.noise_rot, d.noise_pos = noise_rot, noise_pos
+    if "hold" in on:
+        d.hold = hold
     return d
 
 
@@ -190,6 +201,8 @@ def motion_window(ds, idx: np.ndarray, yaw: np.ndarray | None, d: Draw) -> dict[
     s = np.asarray(d.speed, dtype=np.float64)
     k_max = np.floor(t0 / s + 1e-9)  # the earliest stream frame t0 - K s >= 0
     k = np.arange(w, -1, -1, dtype=np.float64)[None, :]  # positions 0..W <-> k = W..0
+    if d.hold is not None:  # the last ``hold`` positions are the target frame (k = 0)
+        k = np.maximum(k - np.asarray(d.hold, dtype=np.float64)[:, None] + 1, 0.0)
     k_eff = np.minimum(k, k_max[:, None])
     times = np.maximum(t0[:, None] - k_eff * s[:, None], 0.0)
     f = np.floor(times + 1e-9)

@@ -52,8 +52,8 @@ def _fk_of_targets(b):
                               b["offsets"].astype(np.float64))
 
 
-@pytest.mark.parametrize("names", ["mirror", "proportions", "speed",
-                                   "yaw,mirror,proportions,speed"])
+@pytest.mark.parametrize("names", ["mirror", "proportions", "speed", "hold",
+                                   "yaw,mirror,proportions,speed,hold"])
 def test_sensors_agree_with_the_targets(ds, names):
     """The last window frame's sensor features are the targets' FK at head and wrists."""
     idx = _idx(ds)
@@ -144,6 +144,34 @@ def test_speed_two_equals_every_second_frame(motions, ds):
     early = ds.batch(np.array([ds.starts[2] + 3]), None, d)["x"][0]
     np.testing.assert_array_equal(early[0], early[-4 + 1 - 1])  # frames before t=0.5 pad
     assert np.abs(early[-1] - early[-2]).max() > 0
+
+
+def test_hold_repeats_the_target_frame_at_the_window_end(ds):
+    """A hold of h: the window's last h positions are the target frame (zero velocity there),
+    the ones before are the recording up to it; the targets are the target frame's."""
+    idx = _idx(ds)
+    plain = ds.batch(idx)
+    for h in (2, 7, ds.window + 1):
+        d = A.Draw.identity(len(idx))
+        d.hold = np.full(len(idx), h)
+        got = ds.batch(idx, None, d)
+        for k in ("rot6d", "pos", "offsets"):
+            np.testing.assert_allclose(got[k], plain[k], atol=2e-5, err_msg=k)
+        x = got["x"]  # features of positions 1..W: the last h - 1 are still
+        np.testing.assert_allclose(x[:, -(h - 1):], np.broadcast_to(
+            x[:, -1:], x[:, -(h - 1):].shape), atol=2e-5)
+        last = x[:, -1].reshape(len(idx), 3, 18)  # still: identity rotation velocity (6D)
+        np.testing.assert_allclose(last[:, :, 6:12], np.broadcast_to(
+            [1.0, 0, 0, 0, 1, 0], last[:, :, 6:12].shape), atol=2e-5)
+        np.testing.assert_allclose(last[:, :, 15:18], 0.0, atol=2e-5)  # no linear velocity
+        if h <= ds.window:  # before the hold: the recording's frames up to the target
+            mw, ref = A.motion_window(ds, idx, None, d), A.motion_window(
+                ds, idx, None, A.Draw.identity(len(idx)))
+            np.testing.assert_allclose(mw["sensor_pos"][:, : -(h - 1)],
+                                       ref["sensor_pos"][:, h - 1:], atol=2e-5)
+    d = A.draw("hold", 5, 0, 0, 0, 4000, ds.window)
+    held = d.hold[d.hold > 0]
+    assert 0.07 < len(held) / 4000 < 0.13 and held.min() >= 2 and held.max() <= ds.window + 1
 
 
 def test_proportions_scale_the_bones_as_drawn(ds):
