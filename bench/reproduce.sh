@@ -152,13 +152,25 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
   $B bench sweep-report ~/bpg-runs/m4 --data cache --split test_v2+cmu_test \
     --unseen-split unseen_content --out bench/results/accuracy_4m \
     --title "Test split by domain, the candidate at 4M samples (one seed)"
-  $B bench sweep-report ~/bpg-runs/m1 --data cache --split val_v2+cmu_val \
+  # the candidate's recipe at C = 24 (fourth session; shipped: seed 1) and with the hold
+  # augmentation (seed 0)
+  for s in 0 1; do
+    DATA=cache RUNS=~/bpg-runs/m1 SAMPLES=1000000 SEEDS=$s JOBS=1 \
+      bench/sweep.sh edge-hs-noaux-bal-cmu-c24
+  done
+  DATA=cache RUNS=~/bpg-runs/m1 SAMPLES=1000000 SEEDS=0 JOBS=1 \
+    bench/sweep.sh edge-hs-noaux-bal-cmu-c24-hold
+  V=edge-hs-noaux-bal-cmu,edge-hs-noaux-bal-cmu-c24,edge-hs-noaux-bal,avatarposer-hs-bal-cmu
+  $B bench sweep-report ~/bpg-runs/m1 --data cache --split val_v2+cmu_val --variants $V \
     --out bench/results/sweep_1m --title "Validation by domain, 1M samples (selection only)" \
-    --compare edge-hs-noaux-bal-cmu=avatarposer-hs-bal-cmu
-  $B bench sweep-report ~/bpg-runs/m1 --data cache --split test_v2+cmu_test \
+    --compare edge-hs-noaux-bal-cmu=avatarposer-hs-bal-cmu \
+    --compare edge-hs-noaux-bal-cmu-c24=avatarposer-hs-bal-cmu \
+    --compare edge-hs-noaux-bal-cmu-c24=edge-hs-noaux-bal-cmu
+  $B bench sweep-report ~/bpg-runs/m1 --data cache --split test_v2+cmu_test --variants $V \
     --unseen-split unseen_content --out bench/results/accuracy_1m_seeds \
     --title "Test split by domain, 1M samples" \
-    --compare edge-hs-noaux-bal-cmu=avatarposer-hs-bal-cmu
+    --compare edge-hs-noaux-bal-cmu=avatarposer-hs-bal-cmu \
+    --compare edge-hs-noaux-bal-cmu-c24=avatarposer-hs-bal-cmu
   # one augmentation at a time on the candidate's recipe (issue #11 item 3), 100k, 3 seeds
   DATA=cache JOBS=1 bench/sweep.sh edge-hs-noaux-bal-cmu-aug-mirror \
     edge-hs-noaux-bal-cmu-aug-proportions edge-hs-noaux-bal-cmu-aug-mounting \
@@ -178,11 +190,15 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
 fi
 
 if [[ $STAGE == all || $STAGE == ship ]]; then
-  $B export runs/edge-1m/best.pt --out runtime/assets/bpg_edge.onnx \
-    --metrics runs/edge-1m/eval-test/metrics.json
-  python -m bpg.export.make_golden
-  $B bench int8-report --fp32 runtime/assets/bpg_edge.onnx --static
-  BPG_EDGE_CHECKPOINT=runs/edge-1m/best.pt python -m pytest -q -m slow -k shipped
+  # since 2026-12-16 (fourth session): the C = 24 Bandai + CMU run of stage m1, seed 1
+  # (docs/decisions.md: the only model meeting the latency gate and the body-fit test)
+  R=~/bpg-runs/m1/edge-hs-noaux-bal-cmu-c24-s1
+  $B export $R/best.pt --out runtime/assets/bpg_edge.onnx \
+    --metrics $R/eval-test_v2+cmu_test/metrics.json
+  python -m bpg.export.recover_checkpoint runtime/assets/bpg_edge.onnx --store-weights $R/best.pt
+  python -m bpg.export.make_golden --cache cache
+  python -m bpg.export.parity runtime/assets/bpg_edge.onnx $R/best.pt --cache cache --n 1000
+  BPG_EDGE_CHECKPOINT=$R/best.pt BPG_CACHE=cache python -m pytest -q -m slow -k shipped
 fi
 
 if [[ $STAGE == all || $STAGE == bench ]]; then

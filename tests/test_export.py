@@ -433,8 +433,9 @@ def test_precision_mismatch_fails():
 
 # ----------------------------------------------------------------------------- shipped model
 
-#: training steps of the shipped model (1,000,064 samples at batch 128; bench/results/accuracy.json)
-SHIPPED_STEPS = 7813
+#: training steps of the shipped model (its best validation checkpoint, step 7300 of 7813 at
+#: batch 128: ~/bpg-runs/m1/edge-hs-noaux-bal-cmu-c24-s1/best.pt; docs/decisions.md)
+SHIPPED_STEPS = 7300
 
 
 def test_shipped_weights_recover_bit_exactly(tmp_path):
