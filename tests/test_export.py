@@ -605,3 +605,38 @@ def test_standardisation_of_a_channel_far_from_its_std_stays_exact(heading):
     got = np.concatenate([sess.run(None, {"features": x[i:i + 1]})[0] for i in range(4)])
     assert np.abs(got - want).max() <= 1e-5
     lean_network(m, torch.from_numpy(x))  # raises if it differs by more than 1e-5
+
+
+def test_stored_weights_recover_a_one_graph_file(tmp_path, monkeypatch):
+    """A one-graph file without a schema-1 original comes back from its stored torch weights,
+    checked against its hash; a checkpoint it was not exported from is refused."""
+    import torch
+    from bpg.export import recover_checkpoint as rc
+    from bpg.models.registry import build_model, load_checkpoint, model_spec
+
+    def tiny_bpg(seed: int):
+        torch.manual_seed(seed)
+        return build_model("edge", fi_width=8, channels=8, node_dim=16, edge_proj=4,
+                           edge_hidden=16).eval()
+
+    model = tiny_bpg(0)
+    ckpt = tmp_path / "tiny.pt"
+    torch.save({**model_spec(model), "model_state": model.state_dict()}, ckpt)
+    path = export_model(model, _meta(config="edge", weights_sha256=weights_sha256(
+        model.state_dict())), tmp_path / "tiny_bpg.onnx")
+    monkeypatch.setattr(rc, "WEIGHTS_DIR", tmp_path / "assets")
+    with pytest.raises(rc.RecoveryError, match="no schema-1 file"):
+        rc.recover(path, 0)
+    steps = int(next(v for k, v in model.state_dict().items()
+                     if k.endswith("num_batches_tracked")))
+    stored = rc.store_weights(ckpt, path)
+    assert stored.parent == tmp_path / "assets"
+    assert rc.main([str(path), "--out", str(tmp_path / "rec.pt"), "--steps", str(steps)]) == 0
+    rebuilt, _ = load_checkpoint(tmp_path / "rec.pt")
+    assert weights_sha256(rebuilt.state_dict()) == check_model_file(path).weights_sha256
+    with pytest.raises(rc.RecoveryError, match="does not reproduce"):
+        rc.recover(path, steps + 1)
+    other = tiny_bpg(1)
+    torch.save({**model_spec(other), "model_state": other.state_dict()}, ckpt)
+    with pytest.raises(rc.RecoveryError, match="not the checkpoint"):
+        rc.store_weights(ckpt, path)
