@@ -9,6 +9,7 @@
 # "0 1 2"), SAMPLES (default 100000), TRAIN_SPLIT / VAL_SPLIT (default train_v2 / val_v2),
 # JOBS (parallel runs, default 2), EXTRA (more bpg train flags for every run).
 set -euo pipefail
+{  # the whole script is read before it runs: editing it mid-sweep cannot change a running sweep
 export DATA="${DATA:-cache}" RUNS="${RUNS:-$HOME/bpg-runs/sweep}" SAMPLES="${SAMPLES:-100000}"
 export TRAIN_SPLIT="${TRAIN_SPLIT:-train_v2}" VAL_SPLIT="${VAL_SPLIT:-val_v2}" EXTRA="${EXTRA:-}"
 SEEDS="${SEEDS:-0 1 2}"
@@ -85,4 +86,6 @@ export -f run_one
 for name in "${ALL[@]}"; do
   spec=$(variant "$name") || { echo "unknown variant $name" >&2; exit 2; }
   for s in $SEEDS; do echo "$RUNS/$name-s$s $spec --seed $s"; done
-done | xargs -P "$JOBS" -L 1 bash -c 'run_one "$@"' _
+done | xargs -r -P "$JOBS" -L 1 bash -c 'run_one "$@"' _
+exit
+}
