@@ -160,12 +160,14 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
   done
   DATA=cache RUNS=~/bpg-runs/m1 SAMPLES=1000000 SEEDS=0 JOBS=1 \
     bench/sweep.sh edge-hs-noaux-bal-cmu-c24-hold
-  V=edge-hs-noaux-bal-cmu,edge-hs-noaux-bal-cmu-c24,edge-hs-noaux-bal,avatarposer-hs-bal-cmu
+  V=edge-hs-noaux-bal-cmu,edge-hs-noaux-bal-cmu-c24,edge-hs-noaux-bal-cmu-c24-hold
+  V=$V,edge-hs-noaux-bal,avatarposer-hs-bal-cmu
   $B bench sweep-report ~/bpg-runs/m1 --data cache --split val_v2+cmu_val --variants $V \
     --out bench/results/sweep_1m --title "Validation by domain, 1M samples (selection only)" \
     --compare edge-hs-noaux-bal-cmu=avatarposer-hs-bal-cmu \
     --compare edge-hs-noaux-bal-cmu-c24=avatarposer-hs-bal-cmu \
-    --compare edge-hs-noaux-bal-cmu-c24=edge-hs-noaux-bal-cmu
+    --compare edge-hs-noaux-bal-cmu-c24=edge-hs-noaux-bal-cmu \
+    --compare edge-hs-noaux-bal-cmu-c24-hold=edge-hs-noaux-bal-cmu-c24
   $B bench sweep-report ~/bpg-runs/m1 --data cache --split test_v2+cmu_test --variants $V \
     --unseen-split unseen_content --out bench/results/accuracy_1m_seeds \
     --title "Test split by domain, 1M samples" \
