@@ -489,7 +489,13 @@ def test_junk_from_many_connections_leaves_a_streaming_client_correct():
             check_reply(good.estimate(i / 90, poses_at(i)), i / 90, poses_at(i), i)
         for th in threads:
             th.join(10)
+        # a junk client may see the server's close before the server's loop has counted the
+        # reject (seen under load): wait for the count, then ask for exactly one each
+        deadline = time.monotonic() + 5.0
         st = good.stats()
+        while st.total_rejects < len(junk) and time.monotonic() < deadline:
+            time.sleep(0.02)
+            st = good.stats()
         assert st.session_frames == 60 and st.session_rejects == 0
         assert st.total_rejects == len(junk)  # each junk connection: exactly one reject
 
