@@ -197,7 +197,6 @@ if [[ $STAGE == all || $STAGE == ship ]]; then
   R=~/bpg-runs/m1/edge-hs-noaux-bal-cmu-c24-s1
   $B export $R/best.pt --out runtime/assets/bpg_edge.onnx \
     --metrics $R/eval-test_v2+cmu_test/metrics.json
-  python -m bpg.export.recover_checkpoint runtime/assets/bpg_edge.onnx --store-weights $R/best.pt
   python -m bpg.export.make_golden --cache cache
   python -m bpg.export.parity runtime/assets/bpg_edge.onnx $R/best.pt --cache cache --n 1000
   BPG_EDGE_CHECKPOINT=$R/best.pt BPG_CACHE=cache python -m pytest -q -m slow -k shipped

@@ -16,10 +16,7 @@ error.
 A one-graph file (schema 2, ``bpg.export.onegraph``) holds the weights rewritten into the
 lean inference form (``export/lean.py``), which is not inverted here: for it the schema-1 file
 with the same ``bpg.weights_sha256`` is taken from git history (:data:`LEGACY_FILES`) and
-recovered instead, or, for a model shipped after the one-graph format (no schema-1 file
-exists), its torch weights stored in ``export/assets/weights-<sha256[:16]>.pt``
-(``model_name``, ``model_config``, ``model_state`` without ``num_batches_tracked``; written by
-``--store-weights``), checked against the file's hash like every recovery.
+recovered instead.
 
 The checkpoint holds the weights and the model's metadata (window, fps, rest offsets, training
 data, metrics), not the optimiser state: enough for ``bpg export``, ``bpg eval`` and the
@@ -42,8 +39,6 @@ from bpg.runtime.io.atomic import atomic_write_bytes
 
 MAX_ASSIGNMENTS = 100_000
 REPO_ROOT = Path(__file__).resolve().parent.parent
-#: torch weights of shipped one-graph files that have no schema-1 original (module docstring)
-WEIGHTS_DIR = REPO_ROOT / "export" / "assets"
 #: Schema-1 files in git history, by bpg.weights_sha256: (commit, path).
 LEGACY_FILES = {
     "1303b640dfd367ef0dda60ddd91b9d88a955d49cd28bb2b9d73568812d1cd3be":
@@ -79,7 +74,7 @@ def _candidates(shape: tuple[int, ...], unnamed: dict[str, np.ndarray]) -> list[
 
 def recover(path: Path, steps: int) -> dict:
     """The checkpoint dict (registry format) whose weights the ONNX file was exported from."""
-    from bpg.models.registry import build_model
+    from bpg.models.registry import build_model, model_spec
 
     inits, props = _read(path)
     if "bpg.config" not in props or "bpg.weights_sha256" not in props:
@@ -87,9 +82,6 @@ def recover(path: Path, steps: int) -> dict:
     if props.get("bpg.schema_version") != "1":
         import tempfile
 
-        stored = stored_weights_path(props["bpg.weights_sha256"])
-        if props["bpg.weights_sha256"] not in LEGACY_FILES and stored.is_file():
-            return _from_stored(stored, props, steps, path)
         with tempfile.TemporaryDirectory(prefix="bpg-recover-") as tmp:
             legacy = legacy_file(props["bpg.weights_sha256"], Path(tmp) / "legacy.onnx")
             return recover(legacy, steps)
@@ -120,64 +112,20 @@ def recover(path: Path, steps: int) -> dict:
             trial[k] = torch.from_numpy(options[k][i]).to(state[k].dtype)
         ordered = {k: trial[k] for k in state}
         if weights_sha256(ordered) == target:
-            return _checkpoint(model, ordered, props, steps, path.name)
+            model.load_state_dict(ordered)
+            return {
+                **model_spec(model),
+                "model_state": ordered,
+                "window": int(props.get("bpg.window", 40)),
+                "fps": float(props.get("bpg.fps", 30.0)),
+                "rest_offsets": torch.tensor(json.loads(props["bpg.rest_offsets"])),
+                "training_data": props.get("bpg.training_data", ""),
+                "metrics": json.loads(props.get("bpg.metrics", "{}")),
+                "step": steps,
+                "recovered_from": f"{path.name} (bpg.weights_sha256 {target})",
+            }
     raise RecoveryError(f"{path}: no assignment of the unnamed initializers reproduces "
                         f"bpg.weights_sha256 (is --steps {steps} the training step count?)")
-
-
-def _checkpoint(model, state: dict, props: dict[str, str], steps: int, source: str) -> dict:
-    """The registry-format checkpoint dict of recovered weights and the file's metadata."""
-    from bpg.models.registry import model_spec
-
-    model.load_state_dict(state)
-    return {
-        **model_spec(model),
-        "model_state": state,
-        "window": int(props.get("bpg.window", 40)),
-        "fps": float(props.get("bpg.fps", 30.0)),
-        "rest_offsets": torch.tensor(json.loads(props["bpg.rest_offsets"])),
-        "training_data": props.get("bpg.training_data", ""),
-        "metrics": json.loads(props.get("bpg.metrics", "{}")),
-        "step": steps,
-        "recovered_from": f"{source} (bpg.weights_sha256 {props['bpg.weights_sha256']})",
-    }
-
-
-def stored_weights_path(weights_sha: str) -> Path:
-    return WEIGHTS_DIR / f"weights-{weights_sha[:16]}.pt"
-
-
-def _from_stored(stored: Path, props: dict[str, str], steps: int, path: Path) -> dict:
-    """A one-graph file's weights from its stored torch weights, the step count filled in."""
-    from bpg.models.registry import build_model, checkpoint_config
-
-    d = torch.load(stored, map_location="cpu", weights_only=True)
-    model = build_model(d["model_name"], **checkpoint_config(d)).eval()
-    state = {k: (torch.tensor(steps, dtype=v.dtype) if k.endswith("num_batches_tracked")
-                 else d["model_state"][k]) for k, v in model.state_dict().items()}
-    if weights_sha256(state) != props["bpg.weights_sha256"]:
-        raise RecoveryError(f"{path}: {stored.name} with --steps {steps} does not reproduce "
-                            f"bpg.weights_sha256 (is --steps the training step count?)")
-    return _checkpoint(model, state, props, steps, f"{path.name} via {stored.name}")
-
-
-def store_weights(checkpoint: Path, model_file: Path) -> Path:
-    """Write the stored weights of ``model_file`` from the checkpoint it was exported from
-    (refused unless the checkpoint's weights hash to the file's bpg.weights_sha256)."""
-    from bpg.models.registry import load_checkpoint
-
-    _, props = _read(model_file)
-    model, ckpt = load_checkpoint(checkpoint)
-    state = model.state_dict()
-    if weights_sha256(state) != props.get("bpg.weights_sha256"):
-        raise RecoveryError(f"{checkpoint} is not the checkpoint {model_file} was exported from")
-    keep = {k: v for k, v in state.items() if not k.endswith("num_batches_tracked")}
-    out = stored_weights_path(props["bpg.weights_sha256"])
-    buf = io.BytesIO()
-    torch.save({"model_name": ckpt["model_name"], "model_config": ckpt["model_config"],
-                "model_state": keep}, buf)
-    atomic_write_bytes(out, buf.getvalue())
-    return out
 
 
 def legacy_file(weights_sha: str, out: Path) -> Path:
@@ -204,20 +152,12 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bpg.export.recover_checkpoint",
                                 description=__doc__.splitlines()[0])
     p.add_argument("model", type=Path, help="an ONNX file written by `bpg export`")
-    p.add_argument("--out", type=Path, help="checkpoint to write (.pt)")
-    p.add_argument("--steps", type=int,
+    p.add_argument("--out", type=Path, required=True, help="checkpoint to write (.pt)")
+    p.add_argument("--steps", type=int, required=True,
                    help="training steps of the exported checkpoint (BatchNorm's "
                         "num_batches_tracked; part of the weights hash)")
-    p.add_argument("--store-weights", type=Path, metavar="CKPT",
-                   help="instead: store the torch weights of MODEL from CKPT, the checkpoint "
-                        "it was exported from, under export/assets/ (for shipping)")
     args = p.parse_args(argv)
-    if args.store_weights is None and (args.out is None or args.steps is None):
-        p.error("--out and --steps are required (or --store-weights CKPT)")
     try:
-        if args.store_weights is not None:
-            print(f"wrote {store_weights(args.store_weights, args.model)}")
-            return 0
         ckpt = recover(args.model, args.steps)
     except (RecoveryError, OSError, KeyError, ValueError) as e:
         print(f"recover_checkpoint: {e}", file=sys.stderr)

@@ -433,40 +433,48 @@ def test_precision_mismatch_fails():
 
 # ----------------------------------------------------------------------------- shipped model
 
-#: training steps of the shipped model (its best validation checkpoint, step 7300 of 7813 at
-#: batch 128: ~/bpg-runs/m1/edge-hs-noaux-bal-cmu-c24-s1/best.pt; docs/decisions.md)
-SHIPPED_STEPS = 7300
+#: The model shipped until 2026-12-16 as the last commit that ships it holds it (a one-graph
+#: file whose schema-1 original is in git history, export/recover_checkpoint.LEGACY_FILES),
+#: and its training steps (1,000,064 samples at batch 128).
+FORMER_SHIPPED = ("f2920af0b65f64538fe1c8c564eaabba99185884", "runtime/assets/bpg_edge.onnx")
+FORMER_SHIPPED_STEPS = 7813
 
 
-def test_shipped_weights_recover_bit_exactly(tmp_path):
-    """The shipped ONNX file gives back the exact weights it was exported from (its
-    bpg.weights_sha256), and a wrong step count is refused rather than guessed."""
-    if not SHIPPED.is_file():
-        pytest.skip(f"no shipped model at {SHIPPED}")
+def test_one_graph_weights_recover_bit_exactly(tmp_path):
+    """A one-graph file gives back the exact weights it was exported from (its
+    bpg.weights_sha256, through its schema-1 original in git history), and a wrong step count
+    is refused rather than guessed; a file without a known original is refused too (the
+    shipped one since 2026-12-16: its checkpoint is the run's, docs/export.md)."""
+    import subprocess
+
     from bpg.export.recover_checkpoint import RecoveryError, main, recover
     from bpg.models.registry import load_checkpoint
 
+    rev, rel = FORMER_SHIPPED
+    former = tmp_path / "former.onnx"
+    former.write_bytes(subprocess.run(["git", "show", f"{rev}:{rel}"], cwd=REPO, check=True,
+                                      capture_output=True).stdout)
     out = tmp_path / "edge.pt"
-    assert main([str(SHIPPED), "--out", str(out), "--steps", str(SHIPPED_STEPS)]) == 0
+    assert main([str(former), "--out", str(out), "--steps", str(FORMER_SHIPPED_STEPS)]) == 0
     model, ckpt = load_checkpoint(out)
-    meta = check_model_file(SHIPPED)
+    meta = check_model_file(former)
     assert weights_sha256(model.state_dict()) == meta.weights_sha256
     np.testing.assert_allclose(ckpt["rest_offsets"].numpy(), meta.rest_offsets, atol=0)
     with pytest.raises(RecoveryError, match="steps"):
-        recover(SHIPPED, SHIPPED_STEPS + 1)
+        recover(former, FORMER_SHIPPED_STEPS + 1)
+    if SHIPPED.is_file():
+        with pytest.raises(RecoveryError, match="no schema-1 file"):
+            recover(SHIPPED, 7300)
 
 
 @pytest.mark.slow
-def test_shipped_model_parity_on_1000_test_windows(tmp_path):
+def test_shipped_model_parity_on_1000_test_windows():
     if not SHIPPED.is_file():
         pytest.skip(f"no shipped model at {SHIPPED}")
     ckpt_path = Path(os.environ.get("BPG_EDGE_CHECKPOINT", SHIPPED.with_suffix(".pt")))
-    if not ckpt_path.is_file():  # the exported weights themselves, recovered bit for bit
-        from bpg.export.recover_checkpoint import main as recover_main
-
-        ckpt_path = tmp_path / "recovered.pt"
-        assert recover_main([str(SHIPPED), "--out", str(ckpt_path),
-                             "--steps", str(SHIPPED_STEPS)]) == 0
+    if not ckpt_path.is_file():
+        pytest.skip("the shipped one-graph file's weights cannot be recovered from it: set "
+                    "BPG_EDGE_CHECKPOINT to the checkpoint it was exported from (docs/export.md)")
     from bpg.models.registry import load_checkpoint
 
     meta = check_model_file(SHIPPED)
@@ -606,37 +614,3 @@ def test_standardisation_of_a_channel_far_from_its_std_stays_exact(heading):
     assert np.abs(got - want).max() <= 1e-5
     lean_network(m, torch.from_numpy(x))  # raises if it differs by more than 1e-5
 
-
-def test_stored_weights_recover_a_one_graph_file(tmp_path, monkeypatch):
-    """A one-graph file without a schema-1 original comes back from its stored torch weights,
-    checked against its hash; a checkpoint it was not exported from is refused."""
-    import torch
-    from bpg.export import recover_checkpoint as rc
-    from bpg.models.registry import build_model, load_checkpoint, model_spec
-
-    def tiny_bpg(seed: int):
-        torch.manual_seed(seed)
-        return build_model("edge", fi_width=8, channels=8, node_dim=16, edge_proj=4,
-                           edge_hidden=16).eval()
-
-    model = tiny_bpg(0)
-    ckpt = tmp_path / "tiny.pt"
-    torch.save({**model_spec(model), "model_state": model.state_dict()}, ckpt)
-    path = export_model(model, _meta(config="edge", weights_sha256=weights_sha256(
-        model.state_dict())), tmp_path / "tiny_bpg.onnx")
-    monkeypatch.setattr(rc, "WEIGHTS_DIR", tmp_path / "assets")
-    with pytest.raises(rc.RecoveryError, match="no schema-1 file"):
-        rc.recover(path, 0)
-    steps = int(next(v for k, v in model.state_dict().items()
-                     if k.endswith("num_batches_tracked")))
-    stored = rc.store_weights(ckpt, path)
-    assert stored.parent == tmp_path / "assets"
-    assert rc.main([str(path), "--out", str(tmp_path / "rec.pt"), "--steps", str(steps)]) == 0
-    rebuilt, _ = load_checkpoint(tmp_path / "rec.pt")
-    assert weights_sha256(rebuilt.state_dict()) == check_model_file(path).weights_sha256
-    with pytest.raises(rc.RecoveryError, match="does not reproduce"):
-        rc.recover(path, steps + 1)
-    other = tiny_bpg(1)
-    torch.save({**model_spec(other), "model_state": other.state_dict()}, ckpt)
-    with pytest.raises(rc.RecoveryError, match="not the checkpoint"):
-        rc.store_weights(ckpt, path)
