@@ -36,7 +36,6 @@ STANDING_REAL = [BANDAI / "dataset-2" / "data" / f"dataset-2_{n}.bvh.gz" for n i
 #: a stylised one (a stooped old man waving): the model itself misplaces its feet
 STANDING = BANDAI / "dataset-1" / "data" / "dataset-1_bye_old_001.bvh.gz"
 HEIGHTS = (1.50, 1.70, 1.90)
-FEET = [10, 11]
 
 
 @pytest.fixture(scope="module")
@@ -53,16 +52,7 @@ def walk() -> Motion:
 
 scaled_user = body_measure.simulated_user
 floor_error = body_measure.floor_error
-
-
-def held_frame(m: Motion, seconds: float = 3.0) -> Motion:
-    """'Standing' generated from the walk: its double-support frame (both feet lowest)
-    held still."""
-    _, p = m.global_pose()
-    i = int(np.argmin(p[:, FEET, 1].max(1)))
-    n = int(seconds * m.fps)
-    return Motion(np.repeat(m.local_quat[i:i + 1], n, 0), np.repeat(m.root_trans[i:i + 1], n, 0),
-                  m.offsets, m.fps)
+held_frame = body_measure.held_frame
 
 
 def _check_feet(est, motion, height, what):

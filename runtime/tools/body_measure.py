@@ -40,6 +40,22 @@ def simulated_user(motion, height_m: float):
                   name=f"{motion.name} at {height_m:g} m")
 
 
+def held_frame(motion, seconds: float = 3.0):
+    """'Standing' generated from a walk: its double-support frame (both feet lowest) held
+    still for ``seconds`` (the body-fit test's held-still case)."""
+    from ..io.motion import Motion
+
+    _, p = motion.global_pose()
+    i = int(np.argmin(p[:, FEET, 1].max(1)))
+    n = int(seconds * motion.fps)
+    return Motion(np.repeat(motion.local_quat[i:i + 1], n, 0),
+                  np.repeat(motion.root_trans[i:i + 1], n, 0), motion.offsets, motion.fps)
+
+
+#: SMPL left/right foot (the toe bases): the floor measure's joints
+FEET = [10, 11]
+
+
 def floor_error(est, user) -> np.ndarray:
     """Per frame: lowest predicted foot joint (SMPL 10, 11, the toe bases) minus the user's
     own, metres, for ``est`` (a PoseEstimator) fed the user's head and wrist joints."""
@@ -48,8 +64,7 @@ def floor_error(est, user) -> np.ndarray:
     dev = devices_from_motion(user)
     res = est.estimate_sequence(dev["timestamps"], dev["head"], dev["left"], dev["right"])
     _, gt = user.global_pose()
-    feet = [10, 11]
-    return res.joints[:, feet, 1].min(1) - gt[:, feet, 1].min(1)
+    return res.joints[:, FEET, 1].min(1) - gt[:, FEET, 1].min(1)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -65,6 +80,9 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("--heights", type=float, nargs="+", default=[1.5, 1.7, 1.9])
     f.add_argument("--model", type=Path, default=None, help="default: the shipped model")
     f.add_argument("--no-fit", action="store_true", help="keep the model's skeleton")
+    f.add_argument("--hold-still", type=float, default=None, metavar="SECONDS",
+                   help="instead of each motion: its double-support frame held still this "
+                        "long (the body-fit test's held-still case)")
     args = ap.parse_args(argv)
     if args.cmd == "ratio":
         pats = args.pattern or ["*_bye_*.npz", "*_byebye_*.npz", "*_guide_*.npz"]
@@ -82,6 +100,8 @@ def main(argv: list[str] | None = None) -> int:
         _, motion = load_input(path)
         if motion is None:
             raise SystemExit(f"{path}: not a full-body motion")
+        if args.hold_still is not None:
+            motion = held_frame(motion, args.hold_still)
         for h in args.heights:
             if args.no_fit:
                 est.set_rest_offsets(est.metadata.rest_offsets)
