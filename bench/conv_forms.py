@@ -26,12 +26,13 @@ Methodology and the 2026-12-16 figures: docs/decisions.md (2026-12-16, fourth se
 from __future__ import annotations
 
 import argparse
-import time
 from typing import Any
 
 import numpy as np
 
+from .model_under_test import session
 from .report import add_options, fmt, header, out_path, table, write_run
+from .timing import Variant, run_interleaved
 
 #: largest accepted |difference| of a form's output from the training branch's forward
 FORM_TOL = 1e-5
@@ -198,24 +199,17 @@ def default_cuts(model) -> list[tuple[str, str]]:
     return [("pre-processing", feats), ("network", pg.OUTPUT_ROT6D)]
 
 
-def _session(data: bytes):
-    import onnxruntime as ort
-    from bpg.runtime.inference import session_options
-
-    return ort.InferenceSession(data, session_options(1), providers=["CPUExecutionProvider"])
-
-
 def form_outputs(branch, steps: int, x: np.ndarray) -> dict[str, np.ndarray]:
     """Every form's output on ``x`` (1, G*C, T), in the training layout (1, G*C, T)."""
     g = int(branch.net[1].groups)
     c = x.shape[1] // g
     tm = np.ascontiguousarray(x.reshape(g, c, steps).transpose(0, 2, 1))
     out = {
-        "conv": _session(conv_form(branch, steps)).run(None, {"x": x[:, :, None]})[0][:, :, 0],
-        "dense": _session(conv_form(branch, steps, dense=True)).run(
+        "conv": session(conv_form(branch, steps)).run(None, {"x": x[:, :, None]})[0][:, :, 0],
+        "dense": session(conv_form(branch, steps, dense=True)).run(
             None, {"x": x[:, :, None]})[0][:, :, 0],
     }
-    y = _session(time_major_form(branch, steps)).run(None, {"x": tm})[0]
+    y = session(time_major_form(branch, steps)).run(None, {"x": tm})[0]
     out["time-major"] = y.transpose(0, 2, 1).reshape(1, g * c, steps)
     return out
 
@@ -236,19 +230,15 @@ def check_forms(branch, steps: int, seed: int = 0) -> dict[str, float]:
     return errs
 
 
-def _time(sessions: dict[str, tuple[Any, dict]], rounds: int, calls: int) -> dict[str, float]:
-    """Median over interleaved rounds of the mean µs per run."""
-    res: dict[str, list[float]] = {k: [] for k in sessions}
-    for s, feed in sessions.values():
-        for _ in range(calls):
-            s.run(None, feed)
-    for _ in range(rounds):
-        for k, (s, feed) in sessions.items():
-            t0 = time.perf_counter()
-            for _ in range(calls):
-                s.run(None, feed)
-            res[k].append((time.perf_counter() - t0) / calls * 1e6)
-    return {k: float(np.median(v)) for k, v in res.items()}
+def _time(sessions: dict[Any, tuple[Any, dict]], rounds: int, calls: int) -> dict[Any, float]:
+    """Median over interleaved rounds (the benchmarks' one timer, bench/timing.py) of the mean
+    µs per run in each round's block of ``calls`` runs."""
+    variants = {k: Variant(str(k), "run", 1, rounds * calls, calls,
+                           lambda i, s=s, feed=feed: s.run(None, feed))
+                for k, (s, feed) in sessions.items()}
+    run_interleaved(list(variants.values()), rounds, warmup=calls)
+    return {k: float(np.median(v.samples.wall.reshape(rounds, calls).mean(1)) / 1e3)
+            for k, v in variants.items()}
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
@@ -286,16 +276,16 @@ def run(args: argparse.Namespace) -> int:
         c = int(branch.net[1].in_channels)
         x = rng.standard_normal((1, c, 1, steps)).astype(np.float32)
         tm = rng.standard_normal((g, steps, c // g)).astype(np.float32)
-        sessions[(name, "conv")] = (_session(conv_form(branch, steps)), {"x": x})
-        sessions[(name, "dense")] = (_session(conv_form(branch, steps, dense=True)), {"x": x})
-        sessions[(name, "time-major")] = (_session(time_major_form(branch, steps)), {"x": tm})
+        sessions[(name, "conv")] = (session(conv_form(branch, steps)), {"x": x})
+        sessions[(name, "dense")] = (session(conv_form(branch, steps, dense=True)), {"x": x})
+        sessions[(name, "time-major")] = (session(time_major_form(branch, steps)), {"x": tm})
         rows.append((name, errs))
     path = args.file or str(default_model_path())
     proto = onnx.load(path)
     meta = ModelMetadata.from_props({p.key: p.value for p in proto.metadata_props})
     feed = {pg.INPUT_POSES: _plausible_poses(int(meta.window), rng),
             pg.INPUT_REST: np.asarray(meta.rest_offsets, np.float32)}
-    sessions[("file", "as written")] = (_session(proto.SerializeToString()), feed)
+    sessions[("file", "as written")] = (session(proto.SerializeToString()), feed)
     cuts = default_cuts(proto)
     for text in args.cut:
         name, _, tensor = text.partition("=")
@@ -303,16 +293,16 @@ def run(args: argparse.Namespace) -> int:
     nodes = {}
     for name, tensor in cuts:
         data, nodes[name] = prefix(proto, tensor)
-        s = _session(data)
+        s = session(data)
         names = {i.name for i in s.get_inputs()}
         sessions[("cut", name)] = (s, {k: v for k, v in feed.items() if k in names})
     before, after = shared_weights(proto)
-    sessions[("file", "shared weights")] = (_session(proto.SerializeToString()), feed)
+    sessions[("file", "shared weights")] = (session(proto.SerializeToString()), feed)
     n = int(args.chain)
     xc = rng.standard_normal((1, 256, 1, 14)).astype(np.float32)
     for k in (1, n):
         for distinct in (False, True):
-            sessions[("chain", k, distinct)] = (_session(l2_chain(k, distinct)), {"x": xc})
+            sessions[("chain", k, distinct)] = (session(l2_chain(k, distinct)), {"x": xc})
     us = _time(sessions, args.rounds, args.calls)
     rec["loadavg_after"] = load_average()
     rec["branches"] = [{"branch": name, "max_abs_error": errs,
