@@ -276,9 +276,9 @@ def node_order(slots: int, steps: int, cps: int) -> np.ndarray:
     return (st * (half * 2) + r * 2 + lv).reshape(-1)
 
 
-def _pyramid_and_guidance(b: Builder, model, fused: Sym) -> Sym:
+def _pyramid_and_guidance(b: Builder, model, fused: Sym) -> tuple[Sym, np.ndarray]:
     """Fused features (1, P*C, 1, W) -> node features (22, D) in joint order, the features
-    in the order :func:`node_order`."""
+    in the order :func:`node_order`, and that order (for the graph layers' weights)."""
     pyr, guide = model.pyramid, model.guide
     p, c = pyr.paths, pyr.c
     w = fused.shape[-1]
@@ -307,9 +307,9 @@ def _pyramid_and_guidance(b: Builder, model, fused: Sym) -> Sym:
     out = l_nodes * g0 + _Branch(guide.rho, within=perm)(b, t_nodes * g1)
     nodes = _reshape(b, b.ops.cat([t_nodes, out], 3), (d, 2 * n))  # cat([trunk, limb]) order
     order = list(TRUNK_JOINTS) + list(LIMB_JOINTS)
-    perm = np.zeros((NUM_JOINTS, 2 * n))
-    perm[np.arange(NUM_JOINTS), [order.index(j) for j in range(NUM_JOINTS)]] = 1.0
-    return b.const(perm) @ b.ops.t(nodes)
+    to_joints = np.zeros((NUM_JOINTS, 2 * n))
+    to_joints[np.arange(NUM_JOINTS), [order.index(j) for j in range(NUM_JOINTS)]] = 1.0
+    return b.const(to_joints) @ b.ops.t(nodes), perm
 
 
 def _edge_gather(edges: torch.nn.Module, a_ss: torch.Tensor):
@@ -424,9 +424,7 @@ def network_graph(model: torch.nn.Module) -> onnx.ModelProto | None:
     with torch.no_grad():
         fused = _feature_integration(b, model.integrate, centred, scale, shift,
                                      model.pyramid.paths, coef)
-        nodes = _pyramid_and_guidance(b, model, fused)
-        pyr = model.pyramid
-        perm = node_order(pyr.slots, pyr.steps, 2 * pyr.c // pyr.slots)
+        nodes, perm = _pyramid_and_guidance(b, model, fused)
         a_ss = model.a_ss
         for block in model.blocks:
             g1, g2 = block.g1, block.g2
