@@ -290,7 +290,8 @@ class _Rot6d(nn.Module):
 def lean_network(model: nn.Module, windows: torch.Tensor | None = None,
                  tol: float = LEAN_TOL) -> nn.Module:
     """``features -> rot6d`` module of ``model`` in its lean form, checked on ``windows``
-    (default: 32 random plausible windows) against the training forward."""
+    (default: 32 windows of real motion, ``parity.sample_clip_windows``) against the training
+    forward."""
     from bpg.models.bpg import BPG
 
     model = model.eval()
@@ -300,11 +301,11 @@ def lean_network(model: nn.Module, windows: torch.Tensor | None = None,
         _rewrite(lean, a_ss)
     out = _Rot6d(lean).eval()
     if windows is None:
-        from .parity import random_windows
+        from .parity import sample_clip_windows
 
         window = int(getattr(getattr(model, "config", None), "window", 0)
                      or getattr(model, "window", 40))
-        windows = torch.from_numpy(random_windows(32, window, seed=11))
+        windows = torch.from_numpy(sample_clip_windows(32, window, seed=11))
     with torch.no_grad():
         want = _Rot6d(model)(windows)
         got = out(windows)

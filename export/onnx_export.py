@@ -168,15 +168,12 @@ def _torch_export(
     return "torchscript"
 
 
-#: Export-time equivalence of the written file with the training forward (max |Δ 6D|).
+#: Export-time equivalence of the written file with the training forward (max |Δ 6D|), on
+#: EQUIV_WINDOWS windows of real motion (``parity.sample_clip_pose_windows``): random windows
+#: lie outside the data a model was trained on, where a longer-trained model amplifies float32
+#: rounding past any fixed tolerance (docs/decisions.md, 2026-12-16, fifth session).
 EQUIV_TOL = 1e-5
 EQUIV_WINDOWS = 32
-#: A model whose standardisation divides a channel near 1 by a tiny std (a rotation-velocity
-#: entry: mean 0.9998, std 0.0024) changes its own output by more than EQUIV_TOL when its
-#: features are merely computed in float32 instead of float64; the file computes them in
-#: float32, so its tolerance is this factor times that noise when the noise is the larger
-#: (docs/decisions.md, 2026-12-16). An export bug moves the 6D by orders of magnitude more.
-NOISE_FACTOR = 2.0
 
 
 def export_model(
@@ -194,13 +191,14 @@ def export_model(
     "dynamo" or "torchscript" (always the torch path);
     ``lean``: the lean inference form (``export/bpg_graph.py``, else ``export/lean.py``).
     The file is checked (structure, then ``rot6d`` of onnxruntime against the training
-    forward on :data:`EQUIV_WINDOWS` windows, <= :data:`EQUIV_TOL`) before it replaces
-    ``out_path``; a failed check raises :class:`bpg.export.checks.ExportCheckError` and leaves
-    any previous file untouched.
+    forward on :data:`EQUIV_WINDOWS` windows of real motion, <= :data:`EQUIV_TOL`) before it
+    replaces ``out_path``; a failed check raises :class:`bpg.export.checks.ExportCheckError`
+    and leaves any previous file untouched.
     """
     from .bpg_graph import network_graph
     from .lean import lean_network
     from .onegraph import assemble, node_counts, ort_node_counts
+    from .parity import sample_clip_windows
 
     if exporter not in ("auto", "dynamo", "torchscript"):
         raise ValueError(f"unknown exporter {exporter!r}")
@@ -216,7 +214,8 @@ def export_model(
     # supported BPG structures are written op by op (export/bpg_graph.py); an explicitly
     # named exporter, or any other network, goes through the torch lean form and torch
     direct = network_graph(model) if lean and exporter == "auto" else None
-    core = wrapped if not lean else (None if direct is not None else lean_network(model))
+    core = wrapped if not lean else (None if direct is not None else lean_network(
+        model, torch.from_numpy(sample_clip_windows(EQUIV_WINDOWS, meta.window, meta.fps))))
     with tempfile.TemporaryDirectory(prefix="bpg-export-") as tmp:
         if direct is not None:  # written op by op from the weights (export/bpg_graph.py)
             net, used = direct, "direct"
@@ -234,18 +233,18 @@ def export_model(
         proto = assemble(net, meta)
         check_model(proto, precision=meta.precision)
         err, noise = equivalence_error(proto, model, meta)
-        tol = max(EQUIV_TOL, NOISE_FACTOR * noise)
-        if not err <= tol:
+        if not err <= EQUIV_TOL:
             raise ExportCheckError(f"exported graph differs from the training forward: max "
-                                   f"|d rot6d| {err:.3g} > {tol:.3g} on {EQUIV_WINDOWS} "
-                                   f"windows (float32 feature noise of the model {noise:.3g})")
+                                   f"|d rot6d| {err:.3g} > {EQUIV_TOL:g} on {EQUIV_WINDOWS} "
+                                   f"windows of real motion (the training forward's own "
+                                   f"change with float32 features: {noise:.3g})")
         counts = node_counts(proto)
         opt = Path(tmp) / "check.onnx"
         opt.write_bytes(proto.SerializeToString())
         ort_counts = ort_node_counts(opt)
     log.info("exported %s with the %s exporter, opset %d%s; max |d rot6d| vs the training "
              "forward %.2g (tolerance %.2g; the model's float32 feature noise %.2g)", out_path,
-             used, opset, ", lean network" if lean else "", err, tol, noise)
+             used, opset, ", lean network" if lean else "", err, EQUIV_TOL, noise)
     log.info("network: %d nodes", sum(1 for n in proto.graph.node if n.name.startswith("net/")))
     log.info("nodes: %d in the file (%s); %d after onnxruntime's fusions (%s)",
              sum(counts.values()), _top(counts), sum(ort_counts.values()), _top(ort_counts))
@@ -260,14 +259,15 @@ def _top(counts: dict[str, int], k: int = 8) -> str:
 def equivalence_error(proto: onnx.ModelProto, model: nn.Module, meta: ModelMetadata,
                       n: int = EQUIV_WINDOWS) -> tuple[float, float]:
     """(max |rot6d(file) - rot6d(training forward)|, the training forward's own change when
-    its features are computed in float32 instead of float64) on ``n`` random device windows."""
+    its features are computed in float32 instead of float64) on ``n`` device windows of real
+    motion turned to random headings (``parity.sample_clip_pose_windows``)."""
     import onnxruntime as ort
     from bpg.runtime.posegraph import NUMPY, window_features
 
     from .onegraph import run_onegraph
-    from .parity import random_pose_windows, torch_rot6d
+    from .parity import sample_clip_pose_windows, torch_rot6d
 
-    poses = random_pose_windows(n, meta.window, seed=7)
+    poses = sample_clip_pose_windows(n, meta.window, meta.fps, seed=7)
     sess = ort.InferenceSession(proto.SerializeToString(), providers=["CPUExecutionProvider"])
     got = run_onegraph(sess, poses, np.asarray(meta.rest_offsets))["rot6d"]
     feats = window_features(NUMPY, poses.astype(np.float64), meta.window)

@@ -7,12 +7,14 @@ float64, so it measures what a user would see, not just raw output differences.
 
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from bpg.runtime import posegraph as pg
+from bpg.runtime.device_input import DEVICE_NAMES
 from bpg.runtime.features import DEFAULT_WINDOW
 from bpg.runtime.kinematics import forward_kinematics
 from bpg.runtime.metadata import ModelMetadata
@@ -22,7 +24,13 @@ from bpg.runtime.posegraph import (
     window_features,
     window_slots,
 )
-from bpg.runtime.rotations import axis_angle_to_quat, matrix_to_quat, sixd_to_matrix
+from bpg.runtime.rotations import (
+    axis_angle_to_quat,
+    matrix_to_quat,
+    quat_multiply,
+    sixd_to_matrix,
+    yaw_matrix,
+)
 from bpg.runtime.skeleton import HEAD_SENSOR
 from bpg.runtime.tools.metrics import head_pinned
 
@@ -142,6 +150,53 @@ def random_pose_windows(n: int, window: int = DEFAULT_WINDOW, seed: int = 0) -> 
         pos[..., [0, 2]] += rng.uniform(-2, 2, (1, 1, 2))
         out[i] = sequence_pose_windows(quat, pos, window)[-1]
     return out
+
+
+#: Real motion for checks that need in-domain input: the sample clip the package ships.
+SAMPLE_CLIP = (Path(__file__).resolve().parent.parent / "runtime" / "assets"
+               / "sample_dataset-1_walk_happy_001.bvh.gz")
+
+
+@functools.lru_cache(maxsize=4)
+def _sample_clip_stream(fps: float) -> tuple[np.ndarray, np.ndarray]:
+    """(quat (T, 3, 4), pos (T, 3, 3)) of the sample clip's devices at ``fps``."""
+    from bpg.runtime.resample import interpolate_poses, resample_times
+    from bpg.runtime.tools.run_cli import devices_from_motion, load_motion_bvh
+
+    dev = devices_from_motion(load_motion_bvh(SAMPLE_CLIP))
+    t = dev.pop("timestamps")
+    stacked = np.stack([dev[name] for name in DEVICE_NAMES], 1).astype(np.float64)
+    pos, quat = interpolate_poses(t, stacked[..., :3], stacked[..., 3:],
+                                  resample_times(t[0], t[-1], fps))
+    return quat, pos
+
+
+def sample_clip_pose_windows(n: int, window: int, fps: float, seed: int = 7) -> np.ndarray:
+    """``n`` device windows (N, window + 2, 3, 7) float32 of real motion: evenly spaced full
+    windows of :data:`SAMPLE_CLIP` at ``fps``, each turned about +Y by a random yaw and shifted
+    on the floor (every heading and place, still motion a body makes: the export check's
+    input, docs/export.md)."""
+    quat, pos = _sample_clip_stream(float(fps))
+    wins = sequence_pose_windows(quat, pos, window).astype(np.float64)
+    if len(wins) <= window:
+        raise ValueError(f"sample clip has {len(wins)} frames at {fps:g} fps, fewer than a "
+                         f"window of {window} + 1")
+    out = wins[np.linspace(window, len(wins) - 1, n).astype(np.int64)]
+    rng = np.random.default_rng(seed)
+    yaw = rng.uniform(-np.pi, np.pi, n)
+    shift = np.stack([rng.uniform(-2, 2, n), np.zeros(n), rng.uniform(-2, 2, n)], -1)
+    turn = yaw_matrix(yaw)[:, None, None]                                 # (N, 1, 1, 3, 3)
+    out[..., :3] = (turn @ out[..., :3, None])[..., 0] + shift[:, None, None]
+    turn_q = np.stack([np.cos(yaw / 2), 0 * yaw, np.sin(yaw / 2), 0 * yaw], -1)[:, None, None]
+    out[..., 3:] = quat_multiply(np.broadcast_to(turn_q, out[..., 3:].shape), out[..., 3:])
+    return out.astype(np.float32)
+
+
+def sample_clip_windows(n: int, window: int, fps: float = 30.0, seed: int = 7) -> np.ndarray:
+    """The network inputs (N, window, 54) float32 of :func:`sample_clip_pose_windows` (30 fps:
+    the rate of the motion the models are trained on), by the runtime's feature code."""
+    poses = sample_clip_pose_windows(n, window, fps, seed).astype(np.float64)
+    return window_features(NUMPY, poses, window).astype(np.float32)
 
 
 def random_windows(n: int, window: int = DEFAULT_WINDOW, seed: int = 0) -> np.ndarray:

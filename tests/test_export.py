@@ -235,6 +235,55 @@ def test_failed_check_leaves_previous_file(tiny_export, tmp_path, monkeypatch):
     assert out.read_bytes() == b"previous" and sorted(os.listdir(tmp_path)) == ["m.onnx"]
 
 
+def test_equivalence_check_refuses_a_slightly_wrong_graph(tmp_path, monkeypatch):
+    """The export check compares the written graph with the training forward on real motion:
+    one network weight off by 0.1 % is refused (and nothing is written), the exact graph
+    passes."""
+    import bpg.export.bpg_graph as bg
+
+    model, is_registry = _edge_model()
+    if not is_registry:
+        pytest.skip("needs the registry's edge model (export/bpg_graph.py writes it)")
+    meta = _meta(config="edge")
+    export_model(model, meta, tmp_path / "exact.onnx")
+    exact = bg.network_graph
+
+    def off_by_a_little(m):
+        graph = exact(m)
+        big = max(graph.graph.initializer, key=lambda t: int(np.prod(t.dims)))
+        big.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(big) * 1.001, big.name))
+        return graph
+
+    monkeypatch.setattr(bg, "network_graph", off_by_a_little)
+    with pytest.raises(ExportCheckError, match="differs from the training forward"):
+        export_model(model, meta, tmp_path / "wrong.onnx")
+    assert not (tmp_path / "wrong.onnx").exists()
+
+
+def test_sample_clip_windows_are_the_clip_turned_rigidly():
+    """The check's windows: unit quaternions, every heading, and each window a rigid yaw
+    turn + floor shift of the clip (heights and the hands' place in the head's frame kept)."""
+    from bpg.export.parity import _sample_clip_stream, sample_clip_pose_windows
+    from bpg.runtime.posegraph import sequence_pose_windows
+    from bpg.runtime.rotations import heading_angle, quat_to_matrix
+
+    got = sample_clip_pose_windows(8, 40, 30.0).astype(np.float64)
+    quat, pos = _sample_clip_stream(30.0)
+    wins = sequence_pose_windows(quat, pos, 40).astype(np.float64)
+    plain = wins[np.linspace(40, len(wins) - 1, 8).astype(np.int64)]
+    assert np.abs(np.linalg.norm(got[..., 3:], axis=-1) - 1).max() < 1e-6
+    np.testing.assert_allclose(got[..., 1], plain[..., 1], atol=1e-5)  # heights
+
+    def hands_in_head(w):
+        head_r = quat_to_matrix(w[..., 0:1, 3:])
+        return (np.swapaxes(head_r, -1, -2) @ (w[..., 1:, :3] - w[..., 0:1, :3])[..., None])
+
+    np.testing.assert_allclose(hands_in_head(got), hands_in_head(plain), atol=1e-5)
+    turns = heading_angle(quat_to_matrix(got[:, -1, 0, 3:])) - heading_angle(
+        quat_to_matrix(plain[:, -1, 0, 3:]))
+    assert np.ptp(np.mod(turns, 2 * np.pi)) > 2.0  # not one heading
+
+
 def test_export_rejects_wrong_output_shape(tmp_path):
     class Bad(torch.nn.Module):
         def forward(self, x):
