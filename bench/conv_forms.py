@@ -1,35 +1,17 @@
-"""``bpg bench conv-forms``: the temporal convolution branches of the edge network in the
-forms an ONNX writer can give them, timed alone in onnxruntime (1 thread), and what weights
-that do not stay in the L2 cache cost.
-
-Why: the one-graph file's profile is led by its 1xk ``Conv`` nodes, and the open question
-was whether writing them time-major as dense products (an im2col by a row ``Gather``, one
-batched ``MatMul`` over the groups) or with dense weights (one ``Conv`` of the groups'
-block-diagonal weight) beats the grouped 1xk ``Conv`` that ``export/bpg_graph.py`` writes.
-Each branch (``models.bpg.PairBranch``: pad -> conv(k) -> LeakyReLU -> conv(3) -> tanh) is
-built in every form from the same weights (a random-weight ``edge`` network), each checked
-against the training module's own forward before it is timed:
-
-- ``conv``: the writer's form (``bpg_graph._Branch``: padding as a constant product, grouped
-  1xk ``Conv``, which onnxruntime runs in its blocked NCHWc layout);
-- ``time-major``: input (groups, T, C); padding and the k shifted copies as one row
-  ``Gather`` (im2col), one batched ``MatMul`` per convolution (groups as the batch), bias
-  ``Add``, the activation;
-- ``dense``: the ``conv`` form with one ``Conv`` of the block-diagonal weight (groups = 1).
-
-The L2 probe chains n copies of the current-frame extractor's first convolution (256
-channels, 4 groups, 1x5, 320 kB of weights) with one shared or n distinct weights: the
-difference per copy is what a convolution pays when its weights come from beyond L2.
-Methodology and the 2026-12-16 figures: docs/decisions.md (2026-12-16, fourth session).
-"""
+"""``bpg bench conv-forms``: are the one-graph writer's temporal convolutions in their fastest
+ONNX form, and what do weights beyond the L2 cache cost (forms, probes: docs/benchmarks.md;
+the 2026-12-16 figures and the decision: docs/decisions.md)."""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .env import REPO_ROOT, describe_run, load_average, parse_cores, pin
+from .fixtures import device_poses
 from .model_under_test import session
 from .report import add_options, fmt, header, out_path, table, write_run
 from .timing import Variant, run_interleaved
@@ -51,16 +33,12 @@ def branches(model) -> dict[str, Any]:
     }
 
 
-def _proto(b, x, y):
-    from bpg.export.onnx_ops import value_info
-    from onnx import helper
+def _proto(b, x, y) -> bytes:
+    from .fixtures import onnx_model
 
     b.nodes[-1].output[0] = "y"
-    graph = helper.make_graph(b.nodes, "branch", [value_info(x.name, x.shape)],
-                              [value_info("y", y.shape)], b.inits)
-    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
-    proto.ir_version = 8
-    return proto.SerializeToString()
+    return onnx_model("branch", b.nodes, {x.name: x.shape}, {"y": y.shape},
+                      b.inits).SerializeToString()
 
 
 def conv_form(branch, steps: int, dense: bool = False) -> bytes:
@@ -119,7 +97,9 @@ def time_major_form(branch, steps: int) -> bytes:
 def l2_chain(n: int, distinct: bool, seed: int = 0) -> bytes:
     """n chained 1x5 Convs (256 channels, 4 groups, zero pads keep 14 steps), one shared or
     n distinct weights."""
-    from onnx import TensorProto, helper, numpy_helper
+    from onnx import helper, numpy_helper
+
+    from .fixtures import onnx_model
 
     rng = np.random.default_rng(seed)
     nodes, inits, x = [], [], "x"
@@ -131,12 +111,8 @@ def l2_chain(n: int, distinct: bool, seed: int = 0) -> bytes:
         nodes.append(helper.make_node("Conv", [x, name], [f"y{i}"], group=4,
                                       kernel_shape=[1, 5], pads=[0, 2, 0, 2]))
         x = f"y{i}"
-    graph = helper.make_graph(
-        nodes, "chain", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 256, 1, 14])],
-        [helper.make_tensor_value_info(x, TensorProto.FLOAT, [1, 256, 1, 14])], inits)
-    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
-    proto.ir_version = 8
-    return proto.SerializeToString()
+    shape = [1, 256, 1, 14]
+    return onnx_model("chain", nodes, {"x": shape}, {x: shape}, inits).SerializeToString()
 
 
 def shared_weights(model, min_bytes: int = 16384):
@@ -262,8 +238,6 @@ def run(args: argparse.Namespace) -> int:
     from bpg.runtime import posegraph as pg
     from bpg.runtime.metadata import ModelMetadata
 
-    from .env import describe_run, load_average, parse_cores, pin
-
     torch.manual_seed(0)
     model = BPG(EDGE).eval()
     rec = describe_run(args.command_line)
@@ -283,7 +257,8 @@ def run(args: argparse.Namespace) -> int:
     path = args.file or str(default_model_path())
     proto = onnx.load(path)
     meta = ModelMetadata.from_props({p.key: p.value for p in proto.metadata_props})
-    feed = {pg.INPUT_POSES: _plausible_poses(int(meta.window), rng),
+    t = np.arange(int(meta.window) + 2) / float(meta.fps)  # a device window of a walk
+    feed = {pg.INPUT_POSES: np.stack(device_poses(t), 1)[None].astype(np.float32),
             pg.INPUT_REST: np.asarray(meta.rest_offsets, np.float32)}
     sessions[("file", "as written")] = (session(proto.SerializeToString()), feed)
     cuts = default_cuts(proto)
@@ -331,22 +306,8 @@ def run(args: argparse.Namespace) -> int:
 
 def _shown(path) -> str:
     """``path`` relative to the checkout when it is inside it (results name repo files so)."""
-    from pathlib import Path
-
-    from .env import REPO_ROOT
-
     p = Path(path).resolve()
     return str(p.relative_to(REPO_ROOT)) if p.is_relative_to(REPO_ROOT) else str(p)
-
-
-def _plausible_poses(window: int, rng) -> np.ndarray:
-    """(1, W + 2, 3, 7) device window: sensors at head/hand heights, unit quaternions."""
-    poses = np.zeros((1, window + 2, 3, 7), np.float32)
-    poses[..., :3] = np.array([[0.0, 1.6, 0.0], [-0.3, 1.0, 0.2], [0.3, 1.0, 0.2]], np.float32)
-    poses[..., :3] += 0.01 * rng.standard_normal(poses[..., :3].shape).astype(np.float32)
-    q = rng.standard_normal((1, window + 2, 3, 4)) * 0.1 + np.array([1.0, 0, 0, 0])
-    poses[..., 3:] = (q / np.linalg.norm(q, axis=-1, keepdims=True)).astype(np.float32)
-    return poses
 
 
 def render(data: dict[str, Any]) -> str:

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .env import REPO_ROOT
 from .fixtures import TrackedMotion, synthetic_sequence, tracked_motion
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CACHE = REPO_ROOT / "cache"
 TEST_SPLIT = REPO_ROOT / "models" / "data_split" / "bandai_test.txt"
 

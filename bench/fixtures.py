@@ -147,7 +147,7 @@ def tiny_network(window: int = 8, *, seed: int = 0, scale: float = 0.02,
     map of the window (valid rotations that depend on every input; a wrong window shows); with
     ``nan_above``, NaN when the last frame's head is higher (tests of non-finite outputs)."""
     import onnx
-    from onnx import TensorProto, helper, numpy_helper
+    from onnx import helper, numpy_helper
 
     rng = np.random.default_rng(seed)
     w = (rng.standard_normal((window * FEATURE_DIM, NUM_JOINTS * 6)) * scale).astype(np.float32)
@@ -181,15 +181,24 @@ def tiny_network(window: int = 8, *, seed: int = 0, scale: float = 0.02,
             helper.make_node("Mul", ["sq", "zero"], ["z"]),
             helper.make_node("Add", ["r0", "z"], ["rot6d"]),
         ]
+    model = onnx_model("tiny_bpg", nodes, {"features": [1, window, FEATURE_DIM]},
+                       {"rot6d": [1, NUM_JOINTS, 6]}, inits)
+    onnx.checker.check_model(model)
+    return model
+
+
+def onnx_model(name: str, nodes: list, inputs: dict, outputs: dict, inits: list):
+    """An opset-18 ModelProto of ``nodes`` with float tensors ``inputs`` and ``outputs`` (name ->
+    shape): the small graphs the benchmarks and tests write by hand."""
+    from onnx import TensorProto, helper
+
     graph = helper.make_graph(
-        nodes, "tiny_bpg",
-        [helper.make_tensor_value_info("features", TensorProto.FLOAT, [1, window, FEATURE_DIM])],
-        [helper.make_tensor_value_info("rot6d", TensorProto.FLOAT, [1, NUM_JOINTS, 6])],
-        inits,
-    )
+        nodes, name, [helper.make_tensor_value_info(k, TensorProto.FLOAT, v)
+                      for k, v in inputs.items()],
+        [helper.make_tensor_value_info(k, TensorProto.FLOAT, v) for k, v in outputs.items()],
+        inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
     model.ir_version = 8
-    onnx.checker.check_model(model)
     return model
 
 

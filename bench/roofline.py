@@ -85,16 +85,12 @@ def _itemsize(onnx_type: int) -> int:
 
 
 def _gemm_model(n: int) -> bytes:
-    from onnx import TensorProto, helper
+    from onnx import helper
 
-    a = helper.make_tensor_value_info("a", TensorProto.FLOAT, [n, n])
-    b = helper.make_tensor_value_info("b", TensorProto.FLOAT, [n, n])
-    c = helper.make_tensor_value_info("c", TensorProto.FLOAT, [n, n])
-    graph = helper.make_graph([helper.make_node("MatMul", ["a", "b"], ["c"])], "gemm", [a, b],
-                              [c])
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
-    model.ir_version = 9
-    return model.SerializeToString()
+    from .fixtures import onnx_model
+
+    return onnx_model("gemm", [helper.make_node("MatMul", ["a", "b"], ["c"])],
+                      {"a": [n, n], "b": [n, n]}, {"c": [n, n]}, []).SerializeToString()
 
 
 def _best_rate(fn, work: float, calls: int, threads: int) -> dict[str, float]:
