@@ -18,7 +18,7 @@ from . import env
 from .data import DEFAULT_CACHE
 from .model_under_test import graph_call, model_record, session
 from .report import add_options, header, out_path, table, write_run
-from .timing import Variant, run_interleaved, summarize
+from .timing import Variant, percentiles, run_interleaved, summarize
 
 MPJPE_BUDGET_CM = 0.1
 
@@ -55,7 +55,7 @@ def timing(models: dict[str, Path], x: np.ndarray, rounds: int, calls: int) -> d
     for v in variants:
         s = summarize(v.samples)
         out[v.model] = {"median_us": s["p50_us"], "mean_us": s["mean_us"], "calls": s["frames"],
-                        "p90_us": float(np.percentile(v.samples.wall / 1e3, 90))}
+                        "p90_us": percentiles(v.samples.wall / 1e3, (90,))["p90"]}
     return out
 
 

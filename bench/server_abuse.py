@@ -31,10 +31,10 @@ from .serving import (
     Stream,
     count_wrong,
     launch_server,
-    percentiles,
     stop_server,
     stream_lockstep,
 )
+from .timing import percentiles
 
 # --------------------------------------------------------------------------- the attacks
 

@@ -16,8 +16,9 @@ from . import env
 from .fixtures import synthetic_recording
 from .model_under_test import TINY_SOURCE, resolve_model
 from .report import add_options, header, out_path, table, write_run
-from .serving import HOST, Stream, count_wrong, launch_server, percentiles, stop_server
+from .serving import HOST, Stream, count_wrong, launch_server, stop_server
 from .serving import stream_lockstep as lockstep
+from .timing import percentiles
 
 MAX_CLIENTS, MAX_DURATION, MAX_RATE = 64, 600.0, 1000.0
 

@@ -108,9 +108,3 @@ def count_wrong(replies: list, ref) -> int:
         and np.allclose(rep.local_quat, ref.local_quat[i], atol=ATOL)
         and np.allclose(rep.root_trans, ref.root_trans[i], atol=ATOL)
         and rep.flags == ref.flags[i]) for i, rep in enumerate(replies))
-
-
-def percentiles(values, qs=(50, 90, 99)) -> dict[str, float | None]:
-    """{"p50": ..., ...} of ``values`` (None for none)."""
-    a = np.asarray(values, dtype=np.float64)
-    return {f"p{q:g}": float(np.percentile(a, q)) if len(a) else None for q in qs}

@@ -67,9 +67,7 @@ def soak(model_path: Path, frames: int, threads: int = 1, num_slices: int = 10,
         "growth_after_warmup_bytes": growth, "growth_after_load_bytes": rss_end - rss_load,
         "growth_ok": bool(growth < GROWTH_LIMIT_BYTES),
         "rss_trace": rss_trace, "slices": slices,
-        "overall": {"p50_us": float(np.percentile(wall, 50) / 1e3),
-                    "p99_us": float(np.percentile(wall, 99) / 1e3),
-                    "max_us": float(wall.max() / 1e3)},
+        "overall": {k: v for k, v in wall_summary(wall / 1e3).items() if k != "p95_us"},
         "torch_imported": "torch" in sys.modules,
     }
 

@@ -101,9 +101,15 @@ def run_interleaved(variants: list[Variant], rounds: int, warmup: int) -> None:
             done[v.key] += count
 
 
+def percentiles(values, qs=(50, 90, 99)) -> dict[str, float | None]:
+    """{"p50": ..., ...} of ``values`` (None for none): the one percentile summary."""
+    a = np.asarray(values, dtype=np.float64)
+    return {f"p{q:g}": float(np.percentile(a, q)) if len(a) else None for q in qs}
+
+
 def wall_summary(wall_us: np.ndarray) -> dict[str, float]:
     """p50 / p95 / p99 / max of per-call wall times given in µs."""
-    out = {f"p{p}_us": float(np.percentile(wall_us, p)) for p in PERCENTILES}
+    out = {f"{k}_us": v for k, v in percentiles(wall_us, PERCENTILES).items()}
     out["max_us"] = float(wall_us.max())
     return out
 
