@@ -32,16 +32,10 @@ REST_POSITIONS = np.array([
 ])
 
 
-def rest_offsets() -> np.ndarray:
-    """(22, 3) parent-relative offsets of :data:`REST_POSITIONS`; offsets[0] is zero (the
-    pelvis at the root translation)."""
-    off = offsets_from_rest_positions(REST_POSITIONS)
-    off[0] = 0.0
-    return off
-
-
-#: :func:`rest_offsets` as a read-only constant
-REST_OFFSETS = rest_offsets()
+#: (22, 3) parent-relative offsets of :data:`REST_POSITIONS` (read-only); offsets[0] is zero
+#: (the pelvis at the root translation)
+REST_OFFSETS = offsets_from_rest_positions(REST_POSITIONS)
+REST_OFFSETS[0] = 0.0
 REST_OFFSETS.flags.writeable = False
 
 
@@ -79,21 +73,6 @@ def tracked_motion(name: str, fps: float, g_rot: np.ndarray, pos: np.ndarray) ->
                          s_rot.astype(np.float64), s_pos.astype(np.float64))
 
 
-def synthetic_sequence(num_frames: int = 3000, fps: float = 30.0, seed: int = 0) -> TrackedMotion:
-    """A smooth pseudo-motion: every joint swings on its own sinusoids; the root walks."""
-    rng = np.random.default_rng(seed)
-    t = np.arange(num_frames) / fps
-    amp = rng.uniform(0.05, 0.4, size=(NUM_JOINTS, 3))
-    freq = rng.uniform(0.2, 1.5, size=(NUM_JOINTS, 3))
-    phase = rng.uniform(0, 2 * np.pi, size=(NUM_JOINTS, 3))
-    aa = amp * np.sin(2 * np.pi * freq * t[:, None, None] + phase)
-    aa[:, 0, 1] = 0.3 * t  # slow turn of the whole body
-    local = axis_angle_to_matrix(aa)
-    root = np.stack([0.5 * np.sin(0.2 * t), 0.93 + 0.02 * np.sin(3 * t), 0.3 * t], -1)
-    g_rot, pos = forward_kinematics(local, rest_offsets(), root)
-    return tracked_motion(f"synthetic-{seed}", fps, g_rot, pos)
-
-
 def synthetic_body(timestamps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A smooth walking-ish full-body motion at the given times: world rotations (T, 22, 3, 3)
     and positions (T, 22, 3) on :data:`REST_OFFSETS`."""
@@ -120,22 +99,18 @@ def device_poses(timestamps: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
     return tuple(np.concatenate([p[:, j], matrix_to_quat(g[:, j])], -1) for j in SENSOR_JOINTS)
 
 
+def synthetic_sequence(num_frames: int = 3000, fps: float = 30.0, seed: int = 0) -> TrackedMotion:
+    """:func:`synthetic_body` from t = ``seed`` s as a tracked motion (joints and devices): the
+    benchmarks' motion where no test split is at hand."""
+    t = np.arange(num_frames) / fps + seed
+    return tracked_motion(f"synthetic-{seed}", fps, *synthetic_body(t))
+
+
 def synthetic_recording(n: int, rate: float, phase: float) -> tuple[np.ndarray, np.ndarray]:
-    """(t (n,), poses (n, 3, 7) float32): headset and controllers of a user turning in place
-    and swinging the arms, from t = 1 s (the server benchmarks' client streams)."""
+    """(t (n,), poses (n, 3, 7) float32) from t = 1 s: the devices of :func:`synthetic_body`
+    ``phase`` s later (the server benchmarks' client streams, one phase per client)."""
     t = np.arange(n) / rate + 1.0
-    yaw = 0.4 * np.sin(0.5 * t + phase)
-    swing = 0.3 * np.sin(2.0 * t + phase)
-    poses = np.zeros((n, 3, 7), np.float32)
-    poses[:, 0, :3] = np.stack([0.1 * np.sin(t + phase), 1.6 + 0.02 * np.sin(3 * t),
-                                0.1 * np.cos(t + phase)], -1)
-    poses[:, 0, 3], poses[:, 0, 5] = np.cos(yaw / 2), np.sin(yaw / 2)
-    for d, side in ((1, 1.0), (2, -1.0)):
-        poses[:, d, 0] = poses[:, 0, 0] + side * 0.25
-        poses[:, d, 1] = 1.0 + 0.1 * side * swing
-        poses[:, d, 2] = poses[:, 0, 2] + 0.2 + side * swing * 0.2
-        poses[:, d, 3], poses[:, d, 4] = np.cos(swing / 2), np.sin(side * swing / 2)
-    return t, poses
+    return t, np.stack(device_poses(t + phase), 1).astype(np.float32)
 
 
 # --------------------------------------------------------------------------- tiny ONNX model

@@ -22,7 +22,7 @@ from bpg.runtime.device_input import DEVICE_NAMES
 from bpg.runtime.rotations import quat_to_matrix
 
 from . import env
-from .fixtures import rest_offsets, synthetic_sequence
+from .fixtures import REST_OFFSETS, synthetic_sequence
 from .model_under_test import resolve_model
 from .reliability_report import reliability_markdown
 from .report import add_options, out_path, write_run
@@ -324,7 +324,7 @@ def _motion_bytes() -> bytes:
     rng = np.random.default_rng(0)
     q = rng.standard_normal((50, 22, 4))
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    return Motion(q, rng.standard_normal((50, 3)), rest_offsets(), 30.0,
+    return Motion(q, rng.standard_normal((50, 3)), REST_OFFSETS.copy(), 30.0,
                   name="fuzz").to_bytes()
 
 

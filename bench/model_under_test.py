@@ -116,10 +116,10 @@ def default_model_names() -> list[str]:
 
 
 def _bench_metadata(config: str) -> ModelMetadata:
-    from .fixtures import rest_offsets
+    from .fixtures import REST_OFFSETS
 
     return ModelMetadata(config=config, window=DEFAULT_WINDOW, fps=30.0,
-                         rest_offsets=rest_offsets().tolist(),
+                         rest_offsets=REST_OFFSETS.tolist(),
                          training_data="random weights (benchmark)")
 
 

@@ -6,14 +6,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from bpg.bench.fixtures import rest_offsets
+from bpg.bench.fixtures import REST_OFFSETS
 from bpg.runtime.io.motion import Motion
 from bpg.runtime.rotations import axis_angle_to_quat
 from bpg.runtime.skeleton import NUM_JOINTS
 from torch import nn
-
-#: the rest skeleton of bench/fixtures.py (each synthetic motion scales it by 0.9-1.1)
-REST_OFFSETS = rest_offsets()
 
 
 def synthetic_motion(frames: int, seed: int, fps: float = 30.0, name: str = "") -> Motion:
@@ -27,7 +24,7 @@ def synthetic_motion(frames: int, seed: int, fps: float = 30.0, name: str = "") 
     turn = rng.uniform(-1, 1) * t[:, 0] + rng.uniform(-3, 3)
     aa[:, 0] = np.array([0.0, 1.0, 0.0]) * turn + aa[:, 0] * 0.2
     trans = np.cumsum(rng.normal(0, 0.01, size=(frames, 3)), 0) + [0, 0.95, 0]
-    offsets = REST_OFFSETS * rng.uniform(0.9, 1.1)
+    offsets = REST_OFFSETS * rng.uniform(0.9, 1.1)  # the fixtures' rest skeleton, scaled
     return Motion(local_quat=axis_angle_to_quat(aa), root_trans=trans, offsets=offsets, fps=fps,
                   source="synthetic", licence="test data", name=name)
 
