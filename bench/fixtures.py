@@ -177,11 +177,16 @@ def onnx_model(name: str, nodes: list, inputs: dict, outputs: dict, inits: list)
     return model
 
 
+def bench_metadata(config: str, window: int, fps: float, training_data: str,
+                   **kw) -> ModelMetadata:
+    """Valid metadata on :data:`REST_OFFSETS`: what a random-weight model file carries."""
+    return ModelMetadata(config=config, window=window, fps=fps,
+                         rest_offsets=REST_OFFSETS.tolist(), training_data=training_data, **kw)
+
+
 def tiny_metadata(window: int = 8, fps: float = 30.0, **kw) -> ModelMetadata:
-    """Valid metadata on :data:`REST_OFFSETS` for a tiny model."""
-    return ModelMetadata(config="tiny-test", window=window, fps=fps,
-                         rest_offsets=REST_OFFSETS.tolist(),
-                         training_data="none (random weights, tests only)", **kw)
+    """:func:`bench_metadata` of a tiny model."""
+    return bench_metadata("tiny-test", window, fps, "none (random weights, tests only)", **kw)
 
 
 def tiny_model(window: int = 8, fps: float = 30.0, *, seed: int = 0, scale: float = 0.02,

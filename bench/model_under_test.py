@@ -99,7 +99,7 @@ class BenchModel:
     name: str
     onnx_path: Path
     torch_module: object | None
-    source: str  # "registry" or "shipped"
+    source: str  # "registry", "shipped" or "file"
     precision: str
     params: int
     export_s: float
@@ -115,20 +115,18 @@ def default_model_names() -> list[str]:
         n for n, p in SHIPPED.items() if p.is_file()]
 
 
-def _bench_metadata(config: str) -> ModelMetadata:
-    from .fixtures import REST_OFFSETS
+def _file_model(name: str, path: Path, source: str, precision: str = "fp32") -> BenchModel:
+    """A benchmarked ONNX file not built here (no torch module; parameters: its weights)."""
+    import numpy as np
+    import onnx
 
-    return ModelMetadata(config=config, window=DEFAULT_WINDOW, fps=30.0,
-                         rest_offsets=REST_OFFSETS.tolist(),
-                         training_data="random weights (benchmark)")
+    params = sum(int(np.prod(i.dims)) for i in onnx.load(str(path)).graph.initializer)
+    return BenchModel(name, path, None, source, precision, params, 0.0)
 
 
 def file_models(specs: list[str]) -> dict[str, BenchModel]:
     """``NAME=PATH`` model files to time beside the built ones (e.g. a candidate before it
     ships, or the same weights from two writers), source "file"."""
-    import numpy as np
-    import onnx
-
     out: dict[str, BenchModel] = {}
     for spec in specs:
         name, sep, path = spec.partition("=")
@@ -139,8 +137,7 @@ def file_models(specs: list[str]) -> dict[str, BenchModel]:
         p = Path(path).expanduser()
         if not p.is_file():
             raise SystemExit(f"--file {spec!r}: no such file {p}")
-        params = sum(int(np.prod(i.dims)) for i in onnx.load(str(p)).graph.initializer)
-        out[name] = BenchModel(name, p, None, "file", "fp32", params, 0.0)
+        out[name] = _file_model(name, p, "file")
     return out
 
 
@@ -148,12 +145,12 @@ def build_models(names: list[str], workdir: Path, seed: int = 0,
                  reuse: bool = False) -> dict[str, BenchModel]:
     """Build, export and (for ``*-int8``) quantise every requested model into ``workdir``;
     ``reuse`` keeps ONNX files an earlier run with the same seed exported there."""
-    import numpy as np
-    import onnx
     import torch
     from bpg.export.onnx_export import export_model
     from bpg.export.quantize import quantize_dynamic_int8
     from bpg.models.registry import build_model
+
+    from .fixtures import bench_metadata
 
     workdir.mkdir(parents=True, exist_ok=True)
     out: dict[str, BenchModel] = {}
@@ -162,9 +159,8 @@ def build_models(names: list[str], workdir: Path, seed: int = 0,
             path = SHIPPED[name]
             if not path.is_file():
                 raise FileNotFoundError(f"{path}: no shipped model to benchmark")
-            params = sum(int(np.prod(i.dims)) for i in onnx.load(str(path)).graph.initializer)
-            out[name] = BenchModel(name, path, None, "shipped",
-                                   "int8" if name.endswith("int8") else "fp32", params, 0.0)
+            out[name] = _file_model(name, path, "shipped",
+                                    "int8" if name.endswith("int8") else "fp32")
     built = [n for n in names if n not in SHIPPED]
     for base in [b for b in BUILT if b in {n.removesuffix("-int8") for n in built}]:
         t0 = time.perf_counter()
@@ -172,8 +168,9 @@ def build_models(names: list[str], workdir: Path, seed: int = 0,
         module = build_model(base.removesuffix("-nolean")).eval()
         path = workdir / f"{base}.onnx"
         if not (reuse and path.is_file()):
-            export_model(module, _bench_metadata(base.removesuffix("-nolean")), path,
-                         lean=not base.endswith("-nolean"))
+            meta = bench_metadata(base.removesuffix("-nolean"), DEFAULT_WINDOW, 30.0,
+                                  "random weights (benchmark)")
+            export_model(module, meta, path, lean=not base.endswith("-nolean"))
         params = sum(p.numel() for p in module.parameters())
         out[base] = BenchModel(base, path, module, "registry", "fp32", params,
                                time.perf_counter() - t0)
