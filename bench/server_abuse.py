@@ -82,21 +82,27 @@ def _code_name(m: wire.Message) -> str | None:
         return f"code {m.code}"
 
 
+def _ask(sock: socket.socket, request: bytes) -> wire.Message | None:
+    """Send ``request`` and return the server's first message (None: closed, or not in 2 s);
+    socket errors are raised."""
+    sock.sendall(request)
+    reader = wire.FrameReader()
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline:
+        data = sock.recv(4096)
+        if not data:
+            return None
+        for m in reader.feed(data):
+            return m
+    return None
+
+
 def _hello(sock: socket.socket, token: bytes = bytes(16)) -> wire.Message | None:
     """Send HELLO, return the server's answer (WELCOME, CHALLENGE or an error) or None."""
     try:
-        sock.sendall(wire.pack_hello(1, token))
-        reader = wire.FrameReader()
-        deadline = time.monotonic() + 2.0
-        while time.monotonic() < deadline:
-            data = sock.recv(4096)
-            if not data:
-                return None
-            for m in reader.feed(data):
-                return m
+        return _ask(sock, wire.pack_hello(1, token))
     except OSError:
         return None
-    return None
 
 
 class Attack:
@@ -395,14 +401,7 @@ class Takeover(Attack):
             if isinstance(w, wire.Welcome):
                 self.count("resumed another session" if w.resumed else "new session")
                 if not w.resumed:  # its STATS must show its own (empty) session only
-                    s.sendall(wire.pack_stats_request(0, 2))
-                    r = wire.FrameReader()
-                    st = None
-                    while st is None:
-                        data = s.recv(4096)
-                        if not data:
-                            break
-                        st = next(iter(r.feed(data)), None)
+                    st = _ask(s, wire.pack_stats_request(0, 2))
                     if isinstance(st, wire.StatsReply):
                         self.count("stats leaked other session" if st.session_frames
                                    else "stats own session only")
@@ -526,10 +525,10 @@ class _AttackProcess:
     """One attack in its own process (its own interpreter lock): :func:`attack_child`."""
 
     def __init__(self, name: str, port: int, kw: dict, max_s: float) -> None:
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "bpg.bench.server_abuse", name, "--port", str(port),
-             "--max-s", str(max_s), "--kw", json.dumps(kw)], stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        code = ("import sys; from bpg.bench.server_abuse import attack_child; "
+                f"sys.exit(attack_child({name!r}, {port}, {kw!r}, {max_s!r}))")
+        self.proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         assert self.proc.stdout is not None
         self.proc.stdout.readline()  # "started"
 
@@ -594,12 +593,11 @@ def run_scenario(name: str, model: Path, workers: int, duration: float, ref_est,
         if attack is not None:
             attack.stop()
         stdout, stderr = stop_server(proc)
-    ref = ref_est.estimate_sequence(t, poses[:, 0], poses[:, 1], poses[:, 2])
     rtt = good.rtt_us
     got = len(good.replies)
     out.update({
         "frames": n, "replies": got, "dropped": n - got,
-        "wrong": count_wrong(good.replies, ref), "errors": good.errors[:10],
+        "wrong": count_wrong(good.replies, ref_est, t, poses), "errors": good.errors[:10],
         "achieved_hz": round(got / good.wall, 2) if good.wall > 0 else 0.0,
         "rtt_us": {**percentiles(rtt, (50, 99)), "max": max(rtt) if rtt else None},
         "server_exit_code": proc.returncode,
@@ -757,22 +755,13 @@ def run(args: argparse.Namespace) -> int:
     return 0 if result["all_goals_met"] else 1
 
 
-def attack_child(argv: list[str] | None = None) -> int:
-    """One attack in this process until stdin closes (or --max-s), then its counts as JSON; a
-    process of its own, so it does not share the good client's interpreter lock."""
-    ap = argparse.ArgumentParser(prog="python -m bpg.bench.server_abuse")
-    ap.add_argument("attack", choices=sorted(ATTACKS))
-    ap.add_argument("--port", type=int, required=True)
-    ap.add_argument("--max-s", type=float, default=60.0)
-    ap.add_argument("--kw", default="{}", help="JSON keyword arguments of the attack class")
-    args = ap.parse_args(argv)
-    a = ATTACKS[args.attack](args.port, max_s=min(args.max_s, 600.0), **json.loads(args.kw))
+def attack_child(name: str, port: int, kw: dict, max_s: float) -> int:
+    """The attack process: ``name`` runs until stdin closes (or ``max_s``, at most 600 s), then
+    its counts as JSON; a process of its own, so it does not share the good client's
+    interpreter lock."""
+    a = ATTACKS[name](port, max_s=min(max_s, 600.0), **kw)
     a.start()
     print("started", flush=True)
     sys.stdin.read()
     print(json.dumps(a.stop()), flush=True)
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(attack_child())

@@ -76,7 +76,7 @@ def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
     from bpg.runtime.estimator import PoseEstimator
 
     est = PoseEstimator(model)
-    wrong = sum(count_wrong(r.replies, est.estimate_sequence(t, *poses.swapaxes(0, 1)))
+    wrong = sum(count_wrong(r.replies, est, t, poses)
                 for r, (t, poses) in zip(results, recs, strict=True))
     rtt = np.concatenate([np.asarray(r.rtt_us) for r in results])
     got = sum(len(r.replies) for r in results)

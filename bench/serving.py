@@ -101,8 +101,10 @@ def stream_lockstep(port: int, t: np.ndarray, poses: np.ndarray, rate: float,
     return out
 
 
-def count_wrong(replies: list, ref) -> int:
-    """Replies that differ from ``ref`` (an ``estimate_sequence`` result) or were wrong."""
+def count_wrong(replies: list, est, t: np.ndarray, poses: np.ndarray) -> int:
+    """Replies to the recording (``t``, ``poses`` (n, 3, 7)) that were wrong or differ from the
+    estimator ``est``'s ``estimate_sequence`` of it."""
+    ref = est.estimate_sequence(t, *poses.swapaxes(0, 1))
     return sum(rep is None or not (
         np.allclose(rep.joints, ref.joints[i], atol=ATOL)
         and np.allclose(rep.local_quat, ref.local_quat[i], atol=ATOL)
