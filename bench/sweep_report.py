@@ -7,11 +7,11 @@ import argparse
 import json
 import re
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
+from . import env
 from .report import add_options, out_path, table, write_report
 
 GROUPS = ("all", "dataset-1", "dataset-2", "unseen_content", "cmu")
@@ -143,17 +143,13 @@ def run(args: argparse.Namespace) -> int:
     if not runs.is_dir():
         print(f"sweep_report: {runs} is not a directory", file=sys.stderr)
         return 2
-    from bpg.models.run_log import machine_info
-
     variants = args.variants.split(",") if args.variants else None
     compare = [tuple(c.split("=", 1)) for c in args.compare if "=" in c]
     summary = summarise(collect(runs, args.split, args.data, args.unseen_split, variants))
-    mi = machine_info()
-    meta = {"command": args.command_line,
-            "runs_dir": str(runs), "split": args.split, "compare": compare,
-            "title": args.title,
-            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "machine": f"{mi.get('cpu', '')} ({mi.get('cores', '?')} cores)"}
+    cpu = env.cpu_info()
+    meta = {"command": args.command_line, "runs_dir": str(runs), "split": args.split,
+            "compare": compare, "title": args.title, "date": env.utc_now(),
+            "machine": f"{cpu['model']} ({cpu['logical_cores']} cores)"}
     text = markdown(summary, meta)
     write_report(out_path(args.out, "sweep_100k"), text, {"meta": meta, "variants": summary})
     print(text)
