@@ -24,6 +24,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
                          "training samples/s of registry models, fp32 and bf16 autocast"),
     "loader-throughput": ("bpg.bench.loader_throughput",
                           "samples/s of the training data loader per augmentation setting"),
+    "model-speed": ("bpg.bench.model_speed",
+                    "batch-1, one-thread forward ms of registry models, torch and onnxruntime"),
     "conv-forms": ("bpg.bench.conv_forms",
                    "the network's temporal convolution branches in each ONNX form, timed alone"),
     "accuracy": ("bpg.bench.accuracy", "gather `bpg eval` reports into accuracy.md/.json"),

@@ -101,6 +101,18 @@ def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
     return name, overrides
 
 
+class TupleOutputs(nn.Module):
+    """A model whose dict output is returned as a tuple of its values (what torch.onnx.export
+    takes)."""
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return tuple(self.model(x).values())
+
+
 def parameter_table(spec: str) -> dict[str, int]:
     """Parameter count of a registry model (``name[@field=value,...]``), in total and per
     top-level part."""

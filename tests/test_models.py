@@ -12,12 +12,12 @@ from bpg.models import bpg as bpg_mod
 from bpg.models.losses import LossWeights, bone_symmetry_loss, bpg_loss, make_loss, model_loss
 from bpg.models.registry import (
     MODELS,
+    TupleOutputs,
     build_model,
     count_parameters,
     load_checkpoint,
     model_spec,
 )
-from bpg.models.speed import TupleOutputs
 from bpg.models.torch_geometry import matrix_to_sixd
 from bpg.runtime.skeleton import SYMMETRIC_BONES
 
