@@ -12,7 +12,7 @@ import numpy as np
 
 from .env import REPO_ROOT, describe_run, load_average, parse_cores, pin
 from .fixtures import device_poses
-from .model_under_test import session
+from .model_under_test import resolve_model, session
 from .report import add_options, fmt, header, out_path, table, write_run
 from .timing import Variant, run_interleaved
 
@@ -234,7 +234,6 @@ def run(args: argparse.Namespace) -> int:
     import onnx
     import torch
     from bpg.models.bpg import BPG, EDGE
-    from bpg.runtime import default_model_path
     from bpg.runtime import posegraph as pg
     from bpg.runtime.metadata import ModelMetadata
 
@@ -254,7 +253,7 @@ def run(args: argparse.Namespace) -> int:
         sessions[(name, "dense")] = (session(conv_form(branch, steps, dense=True)), {"x": x})
         sessions[(name, "time-major")] = (session(time_major_form(branch, steps)), {"x": tm})
         rows.append((name, errs))
-    path = args.file or str(default_model_path())
+    path, _ = resolve_model(args.file)
     proto = onnx.load(path)
     meta = ModelMetadata.from_props({p.key: p.value for p in proto.metadata_props})
     t = np.arange(int(meta.window) + 2) / float(meta.fps)  # a device window of a walk

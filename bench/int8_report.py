@@ -11,12 +11,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from bpg.runtime import default_model_path
 from bpg.runtime.features import sequence_windows
 
 from . import env
 from .data import DEFAULT_CACHE
-from .model_under_test import graph_call, model_record, session
+from .model_under_test import graph_call, resolve_model, session
 from .report import add_options, header, out_path, table, write_run
 from .timing import Variant, percentiles, run_interleaved, summarize
 
@@ -70,7 +69,7 @@ def _fmt_table(acc: dict, speed: dict, keys: list[str]) -> list[str]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--fp32", default=str(default_model_path()))
+    p.add_argument("--fp32", default=None)
     p.add_argument("--int8", default=None, help="existing int8 file (default: quantise now)")
     p.add_argument("--static", action="store_true", help="also evaluate static QDQ int8")
     p.add_argument("--calib", type=int, default=512, help="static calibration windows (train)")
@@ -89,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     from bpg.models.dataset import WindowDataset, fixed_subsample, load_sequences
 
     desc = env.describe_run(args.command_line)
-    fp32 = Path(args.fp32)
+    fp32, info = resolve_model(args.fp32)
     meta = check_model_file(fp32, precision="fp32")
     tmp = Path(tempfile.mkdtemp(prefix="bpg-int8-"))
     models = {"fp32": fp32, "int8_dynamic": Path(args.int8) if args.int8
@@ -118,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         f": {best} MPJPE cost {cost[best]['mpjpe']:+.3f} cm (budget {MPJPE_BUDGET_CM} cm), "
         f"speed-up {speedup[best]:.2f}x")
     rec = {
-        **desc, **model_record(fp32, "given"), "metadata_metrics": meta.metrics,
+        **desc, **info, "metadata_metrics": meta.metrics,
         "test_split": {"split": args.split, "sequences": len(seqs), "frames": acc["fp32"]["frames"],
                        "max_frames_per_sequence": args.max_frames},
         "accuracy": acc, "cost_vs_fp32_cm": cost, "timing": speed, "speedup": speedup,

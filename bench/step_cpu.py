@@ -11,10 +11,9 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from bpg.runtime import default_model_path
 
 from .fixtures import synthetic_recording
-from .model_under_test import graph_call, session
+from .model_under_test import graph_call, resolve_model, session
 from .timing import Samples, time_block
 
 
@@ -30,8 +29,8 @@ def _baseline_class(rev: str, tmp: Path):
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
-    ap.add_argument("model", nargs="?", default=str(default_model_path()),
-                    help="ONNX model (default: the shipped one)")
+    ap.add_argument("model", nargs="?", default=None,
+                    help="ONNX model (default: the shipped one, else a random-weight edge)")
     ap.add_argument("--baseline-rev", default=None, help="git revision to compare with")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--frames", type=int, default=600, help="device frames per round")
@@ -45,16 +44,17 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from bpg.runtime.estimator import PoseEstimator
 
-    ests = {"step": PoseEstimator(args.model, threads=1)}
+    model, _ = resolve_model(args.model)
+    ests = {"step": PoseEstimator(model, threads=1)}
     t, poses = synthetic_recording(args.frames, args.rate, 0.0)
     frames = [(float(t[i]), *poses[i].astype(np.float64)) for i in range(len(t))]
     x = np.zeros((1, ests["step"].window, 54), np.float32)
     x[..., 0] = x[..., 4] = 1.0  # a window of identity rotations
-    model_only = graph_call(session(args.model, threads=1), x)
+    model_only = graph_call(session(model, threads=1), x)
     with tempfile.TemporaryDirectory() as tmp:
         if args.baseline_rev:
             cls = _baseline_class(args.baseline_rev, Path(tmp))
-            ests[f"step@{args.baseline_rev}"] = cls(args.model, threads=1)
+            ests[f"step@{args.baseline_rev}"] = cls(model, threads=1)
         if args.stub:
             for e in ests.values():  # the graph runner returns the outputs of one real run
                 outputs = e._graph.run()
