@@ -546,8 +546,10 @@ class _AttackProcess:
 
 def _start_server(model: Path, workers: int, secret_file: Path | None = None,
                   fd_limit: int | None = None) -> tuple[subprocess.Popen, int]:
-    return launch_server(model, max_sessions=8, idle_timeout=10, workers=workers,
-                         secret_file=secret_file,
+    options = ["--max-sessions", "8", "--idle-timeout", "10", "--workers", str(workers)]
+    if secret_file is not None:
+        options += ["--secret-file", str(secret_file)]
+    return launch_server(model, *options,
                          preexec_fn=fd_limit_preexec(fd_limit) if fd_limit else None)
 
 

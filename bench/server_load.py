@@ -54,8 +54,8 @@ def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
     recs = [synthetic_recording(n, rate, phase=0.7 * k) for k in range(clients)]
     results = [Stream() for _ in range(clients)]
     # each worker may hold every session: the kernel's split of connections is not even
-    proc, port = launch_server(Path(model), max_sessions=clients, idle_timeout=30,
-                               workers=workers)
+    proc, port = launch_server(Path(model), "--max-sessions", str(clients), "--idle-timeout",
+                               "30", "--workers", str(workers))
     try:
         start_at = time.perf_counter() + 0.2
         threads = [threading.Thread(target=lockstep, args=(

@@ -20,15 +20,11 @@ HOST = "127.0.0.1"
 ATOL = 2e-5  # a reply equals estimate_sequence to float32 rounding
 
 
-def launch_server(model: Path, *, max_sessions: int, idle_timeout: float, workers: int = 1,
-                  secret_file: Path | None = None, preexec_fn=None
-                  ) -> tuple[subprocess.Popen, int]:
-    """Start `bpg serve` on a free loopback port; wait for its "listening on HOST:PORT"."""
-    cmd = [sys.executable, "-m", "bpg.runtime.tools.cli", "serve", "--model", str(model), "--port",
-           "0", "--max-sessions", str(max_sessions), "--idle-timeout", str(idle_timeout),
-           "--workers", str(workers)]
-    if secret_file is not None:
-        cmd += ["--secret-file", str(secret_file)]
+def launch_server(model: Path, *options: str, preexec_fn=None) -> tuple[subprocess.Popen, int]:
+    """Start `bpg serve --model MODEL --port 0 OPTIONS...` (a free loopback port) and wait for
+    its "listening on HOST:PORT": the benchmarks' and the server tests' one way."""
+    cmd = [sys.executable, "-m", "bpg.runtime.tools.cli", "serve", "--model", str(model),
+           "--port", "0", *options]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=preexec_fn)
     line = proc.stdout.readline()

@@ -4,17 +4,16 @@
 from __future__ import annotations
 
 import contextlib
-import os
 import signal
 import socket
 import subprocess
-import sys
 import threading
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from bpg.bench import serving
 from bpg.runtime.resample import TimestampError
 from bpg.runtime.serve import server as srv
 from bpg.runtime.serve import wire
@@ -148,25 +147,13 @@ def write_server_model(tmp_path_factory) -> Path:
 
 @contextlib.contextmanager
 def cli_server(model: Path, *extra: str, preexec_fn=None):
-    """`bpg serve --model MODEL --port 0 EXTRA...` in a subprocess: yields (process, port);
-    on the way out a server still running is terminated (killed if it does not stop)."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "bpg.runtime.tools.cli", "serve", "--model", str(model),
-         "--port", "0", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        preexec_fn=preexec_fn, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    """`bpg serve --model MODEL --port 0 EXTRA...` in a subprocess (bench/serving.py's
+    launch_server): yields (process, port); a server still running is stopped on the way out."""
+    proc, port = serving.launch_server(model, *extra, preexec_fn=preexec_fn)
     try:
-        line = proc.stdout.readline()
-        if "listening on" not in line:
-            raise AssertionError(f"server did not start: {line!r} {proc.stderr.read()!r}")
-        yield proc, int(line.split("listening on ")[1].split()[0].rsplit(":", 1)[1])
+        yield proc, port
     finally:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.communicate(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.communicate()
+        serving.stop_server(proc)
 
 
 def stop_server(proc: subprocess.Popen, sig: int = signal.SIGTERM,
