@@ -16,8 +16,9 @@ from . import env
 from .fixtures import synthetic_recording
 from .model_under_test import TINY_SOURCE, resolve_model
 from .report import add_options, header, out_path, table, write_run
-from .serving import HOST, Stream, count_wrong, launch_server, percentiles, stop_server
+from .serving import HOST, Stream, count_wrong, launch_server, stop_server
 from .serving import stream_lockstep as lockstep
+from .timing import percentiles
 
 MAX_CLIENTS, MAX_DURATION, MAX_RATE = 64, 600.0, 1000.0
 
@@ -53,8 +54,8 @@ def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
     recs = [synthetic_recording(n, rate, phase=0.7 * k) for k in range(clients)]
     results = [Stream() for _ in range(clients)]
     # each worker may hold every session: the kernel's split of connections is not even
-    proc, port = launch_server(Path(model), max_sessions=clients, idle_timeout=30,
-                               workers=workers)
+    proc, port = launch_server(Path(model), "--max-sessions", str(clients), "--idle-timeout",
+                               "30", "--workers", str(workers))
     try:
         start_at = time.perf_counter() + 0.2
         threads = [threading.Thread(target=lockstep, args=(
@@ -75,7 +76,7 @@ def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
     from bpg.runtime.estimator import PoseEstimator
 
     est = PoseEstimator(model)
-    wrong = sum(count_wrong(r.replies, est.estimate_sequence(t, *poses.swapaxes(0, 1)))
+    wrong = sum(count_wrong(r.replies, est, t, poses)
                 for r, (t, poses) in zip(results, recs, strict=True))
     rtt = np.concatenate([np.asarray(r.rtt_us) for r in results])
     got = sum(len(r.replies) for r in results)

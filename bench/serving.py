@@ -20,15 +20,11 @@ HOST = "127.0.0.1"
 ATOL = 2e-5  # a reply equals estimate_sequence to float32 rounding
 
 
-def launch_server(model: Path, *, max_sessions: int, idle_timeout: float, workers: int = 1,
-                  secret_file: Path | None = None, preexec_fn=None
-                  ) -> tuple[subprocess.Popen, int]:
-    """Start `bpg serve` on a free loopback port; wait for its "listening on HOST:PORT"."""
-    cmd = [sys.executable, "-m", "bpg.runtime.tools.cli", "serve", "--model", str(model), "--port",
-           "0", "--max-sessions", str(max_sessions), "--idle-timeout", str(idle_timeout),
-           "--workers", str(workers)]
-    if secret_file is not None:
-        cmd += ["--secret-file", str(secret_file)]
+def launch_server(model: Path, *options: str, preexec_fn=None) -> tuple[subprocess.Popen, int]:
+    """Start `bpg serve --model MODEL --port 0 OPTIONS...` (a free loopback port) and wait for
+    its "listening on HOST:PORT": the benchmarks' and the server tests' one way."""
+    cmd = [sys.executable, "-m", "bpg.runtime.tools.cli", "serve", "--model", str(model),
+           "--port", "0", *options]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=preexec_fn)
     line = proc.stdout.readline()
@@ -101,16 +97,12 @@ def stream_lockstep(port: int, t: np.ndarray, poses: np.ndarray, rate: float,
     return out
 
 
-def count_wrong(replies: list, ref) -> int:
-    """Replies that differ from ``ref`` (an ``estimate_sequence`` result) or were wrong."""
+def count_wrong(replies: list, est, t: np.ndarray, poses: np.ndarray) -> int:
+    """Replies to the recording (``t``, ``poses`` (n, 3, 7)) that were wrong or differ from the
+    estimator ``est``'s ``estimate_sequence`` of it."""
+    ref = est.estimate_sequence(t, *poses.swapaxes(0, 1))
     return sum(rep is None or not (
         np.allclose(rep.joints, ref.joints[i], atol=ATOL)
         and np.allclose(rep.local_quat, ref.local_quat[i], atol=ATOL)
         and np.allclose(rep.root_trans, ref.root_trans[i], atol=ATOL)
         and rep.flags == ref.flags[i]) for i, rep in enumerate(replies))
-
-
-def percentiles(values, qs=(50, 90, 99)) -> dict[str, float | None]:
-    """{"p50": ..., ...} of ``values`` (None for none)."""
-    a = np.asarray(values, dtype=np.float64)
-    return {f"p{q:g}": float(np.percentile(a, q)) if len(a) else None for q in qs}
