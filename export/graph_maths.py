@@ -86,20 +86,27 @@ def quat_to_matrix(ops: Any, q):
     return ops.reshape(r9 / ops.clamp_min(norm2, 1e-30), shape + (3, 3))
 
 
+#: (3, 7): b1 @ ALT_X = [b1 x ex | b1 x ey | b1_x] (the fallbacks of a degenerate 6D pair and
+#: the coordinate that picks one, in one product)
+ALT_X = np.concatenate([ALT, np.eye(3)[:, 0:1]], 1)
+#: (3, 3) of ones: ``(a * b) @ DOT_SPREAD`` is the dot product a . b in every column
+DOT_SPREAD = np.ones((3, 3))
+
+
 def sixd_to_rows(ops: Any, d6):
     """(..., 6) -> (..., 9): the rows of R^T (b1, b2, b3: the columns of R) by Gram-Schmidt;
-    a degenerate pair gives a valid rotation, as rotations.sixd_to_matrix."""
+    a degenerate pair gives a valid rotation, as rotations.sixd_to_matrix. Each normalisation
+    is one ``ops.normalize`` (a single LpNormalization in the graph; its result is only used
+    where the norm exceeds eps, so it equals the reference's ``x / max(|x|, eps)``), each norm
+    test compares the squared norm with eps^2, the dot product is a constant product."""
     eps = ops.eps(d6)
     a1, a2 = ops.split(d6, [3, 3], -1)
-    ex = ops.const([1.0, 0.0, 0.0], d6)
-    n1 = ops.sqrt(ops.sum_sq_last(a1))
-    b1 = ops.where(n1 > eps, a1 / ops.clamp_min(n1, eps), ex)
-    a2 = a2 - ops.sum_last(b1 * a2) * b1
-    n2 = ops.sqrt(ops.sum_sq_last(a2))
-    alt_x, alt_y = ops.split(b1 @ ops.const(ALT, d6), [3, 3], -1)
-    alt = ops.where(ops.abs(b1[..., 0:1]) < 0.9, alt_x, alt_y)
-    alt = alt / ops.sqrt(ops.sum_sq_last(alt))
-    b2 = ops.where(n2 > eps, a2 / ops.clamp_min(n2, eps), alt)
+    b1 = ops.where(ops.sum_sq_last(a1) > eps * eps, ops.normalize(a1),
+                   ops.const([1.0, 0.0, 0.0], d6))
+    a2 = a2 - ((b1 * a2) @ ops.const(DOT_SPREAD, d6)) * b1
+    alt_x, alt_y, b1_x = ops.split(b1 @ ops.const(ALT_X, d6), [3, 3, 1], -1)
+    alt = ops.normalize(ops.where(ops.abs(b1_x) < 0.9, alt_x, alt_y))
+    b2 = ops.where(ops.sum_sq_last(a2) > eps * eps, ops.normalize(a2), alt)
     return ops.cat([b1, b2, cross(ops, b1, b2)], -1)
 
 
@@ -136,18 +143,23 @@ def _shepperd_map() -> tuple[np.ndarray, np.ndarray]:
 
 
 SHEPPERD, SHEPPERD_BIAS = _shepperd_map()
+#: (9, 16) and (16,): the candidates alone; (9, 4): the keys alone (two products: cheaper in
+#: onnxruntime than one product and a Split)
+SHEPPERD_CAND, SHEPPERD_CAND_BIAS = SHEPPERD[:, :16], SHEPPERD_BIAS[:16]
+SHEPPERD_KEYS = SHEPPERD[:, 16:]
 #: (16, 4): sums candidate k's four entries into the quaternion
 PICK_SUM = np.tile(np.eye(4), (4, 1))
 
 
 def rows_to_quat(ops: Any, rows):
     """(..., 9) rows of R^T -> (..., 4) unit (w, x, y, z), w >= 0: Shepperd's method with the
-    first largest candidate, as rotations.matrix_to_quat, in one product and a selection."""
-    eps = ops.eps(rows)
-    cand, keys = ops.split(rows @ ops.const(SHEPPERD, rows) + ops.const(SHEPPERD_BIAS, rows),
-                           [16, 4], -1)
+    first largest candidate, as rotations.matrix_to_quat, in two products, a selection and
+    one normalisation (the picked candidate has norm 4 |q_k| >= 2 for a rotation, so
+    ``ops.normalize`` equals the reference's division by ``max(|q|, eps)``)."""
+    cand = rows @ ops.const(SHEPPERD_CAND, rows) + ops.const(SHEPPERD_CAND_BIAS, rows)
+    keys = rows @ ops.const(SHEPPERD_KEYS, rows)
     picked = ops.where(ops.first_max_mask(keys, 4), cand, 0.0) @ ops.const(PICK_SUM, rows)
-    q = picked / ops.clamp_min(ops.sqrt(ops.sum_sq_last(picked)), eps)
+    q = ops.normalize(picked)
     return ops.where(q[..., 0:1] < 0, -q, q)
 
 
@@ -212,35 +224,57 @@ SPREAD = np.repeat(np.eye(3), 3, axis=1)
 GATHER_ROWS = np.tile(np.eye(3), (3, 1))
 
 
-def global_rows_flat(ops: Any, rows):
-    """Local rotations as flattened rows of R^T (B, 22, 9) -> global rotations, same layout,
-    with an identity slot appended (B, 23, 9). By pointer doubling, ``G_j <- G_a(j) G_j`` with
-    a(j) the 2^k-th ancestor (transposed: ``G_j^T <- G_j^T G_a(j)^T``; 3 rounds for SMPL's
-    depth 8), each 3x3 product as two constant selections, one Mul and one constant sum
-    (2-D products, where a batch of 23 3x3 products is 23 small GEMM calls)."""
+#: (27, 27) twice: the next round's selections of the product terms (each round's constant
+#: sum folded into them), and (27, 3): the terms of a global rotation times a spread offset
+#: summed into the bone vector; (3, 27): an offset spread over the terms
+TERMS_A, TERMS_B = PROD_SUM @ PROD_A, PROD_SUM @ PROD_B
+TERMS_BONE = PROD_SUM @ GATHER_ROWS
+SPREAD_TERMS = SPREAD @ PROD_SUM.T
+
+
+def global_terms(ops: Any, rows):
+    """Local rotations as flattened rows of R^T (B, 22, 9) -> the 27 product terms of each
+    global rotation (B, 23, 27), an identity slot appended; ``@ PROD_SUM`` gives the global
+    rotations' rows. By pointer doubling, ``G_j <- G_a(j) G_j`` with a(j) the 2^k-th ancestor
+    (transposed: ``G_j^T <- G_j^T G_a(j)^T``; 3 rounds for SMPL's depth 8), each 3x3 product
+    as two constant selections and one Mul (2-D products, where a batch of 23 3x3 products is
+    23 small GEMM calls); the sum of each round's terms is folded into the next round's
+    selections (TERMS_A, TERMS_B), so a round is two products, a Gather and a Mul."""
     eye = ops.broadcast_to(ops.const(np.eye(3).reshape(1, 1, 9), rows),
                            tuple(rows.shape[:1]) + (1, 9))
     g = ops.cat([rows, eye], 1)
+    sel_a, sel_b = ops.const(PROD_A, rows), ops.const(PROD_B, rows)
+    terms = None
     for up in DOUBLING:
-        g = ((g @ ops.const(PROD_A, rows)) * (ops.take(g, up, 1) @ ops.const(PROD_B, rows))
-             ) @ ops.const(PROD_SUM, rows)
-    return g
+        terms = (g @ sel_a) * (ops.take(g, up, 1) @ sel_b)
+        g, sel_a, sel_b = terms, ops.const(TERMS_A, rows), ops.const(TERMS_B, rows)
+    return terms
 
 
-def bones_flat(ops: Any, g_rows, offsets):
-    """Every bone vector in the world, ``G_parent(j) @ offsets[j]`` (B, 22, 3), from flattened
-    global rotations (B, 23, 9), the root's offset turned by the identity slot: joint
-    positions are ``ANCESTORS @ bones``."""
-    g_par = ops.take(g_rows, PARENT_SLOTS, 1)                  # (B, 22, 9), rows of G^T
-    return ((offsets @ ops.const(SPREAD, offsets)) * g_par) @ ops.const(GATHER_ROWS, offsets)
+def global_rows_flat(ops: Any, rows):
+    """Local rotations as flattened rows of R^T (B, 22, 9) -> global rotations, same layout,
+    with an identity slot appended (B, 23, 9) (:func:`global_terms` summed)."""
+    return global_terms(ops, rows) @ ops.const(PROD_SUM, rows)
+
+
+def bones_from_terms(ops: Any, terms, offsets):
+    """Every bone vector in the world, ``G_parent(j) @ offsets[j]`` (B, 22, 3), from the
+    product terms of the global rotations (B, 23, 27) (:func:`global_terms`), the root's
+    offset turned by the identity slot: joint positions are ``ANCESTORS @ bones``. Each
+    offset is spread over the terms of its entry (``x_e * sum(t) = sum(x_e * t)``), so the
+    terms are summed once, together with the matrix-vector product."""
+    t_par = ops.take(terms, PARENT_SLOTS, 1)                   # (B, 22, 27)
+    return ((offsets @ ops.const(SPREAD_TERMS, offsets)) * t_par) @ ops.const(TERMS_BONE,
+                                                                              offsets)
 
 
 def forward_kinematics(ops: Any, local_rot, offsets):
     """Local rotations (B, 22, 3, 3), rest offsets (22, 3) -> global rotations (B, 22, 3, 3)
     and positions (B, 22, 3), as kinematics.forward_kinematics."""
     batch = tuple(local_rot.shape[:1])
-    g = global_rows_flat(ops, ops.reshape(ops.t(local_rot), batch + (NUM_JOINTS, 9)))
-    pos = ops.const(ANCESTORS, offsets) @ bones_flat(ops, g, offsets)
+    terms = global_terms(ops, ops.reshape(ops.t(local_rot), batch + (NUM_JOINTS, 9)))
+    g = terms @ ops.const(PROD_SUM, local_rot)
+    pos = ops.const(ANCESTORS, offsets) @ bones_from_terms(ops, terms, offsets)
     return ops.t(ops.reshape(g[:, 0:NUM_JOINTS], batch + (NUM_JOINTS, 3, 3))), pos
 
 
@@ -262,7 +296,7 @@ def body_outputs(ops: Any, rot6d, offsets, head_pos):
     root."""
     batch = tuple(rot6d.shape[:1])
     rows = sixd_to_rows(ops, rot6d)                               # (B, 22, 9)
-    bone = bones_flat(ops, global_rows_flat(ops, rows), offsets)
+    bone = bones_from_terms(ops, global_terms(ops, rows), offsets)
     head = head_pos if len(head_pos.shape) == 3 else head_pos[:, None, :]
     rel = ops.const(PINNED, rot6d) @ bone + head
     joints, root = ops.split(rel, [NUM_JOINTS, 1], 1)

@@ -260,6 +260,10 @@ class _Ops:
         return self.b.node("ReduceSumSquare", [x.name, self.b.ints([-1])],
                            x.shape[:-1] + (1,), keepdims=1)
 
+    def normalize(self, x: Sym) -> Sym:
+        """Unit vectors on the last axis: one LpNormalization (``x / |x|``)."""
+        return self.b.node("LpNormalization", [x.name], x.shape, axis=-1, p=2)
+
     def first_max_mask(self, x: Sym, repeat: int) -> Sym:
         i = self.b.node("ArgMax", [x.name], x.shape[:-1] + (1,), "i", axis=-1, keepdims=1,
                         select_last_index=0)

@@ -88,6 +88,13 @@ class _NumpyOps:
         return np.sum(x * x, axis=-1, keepdims=True)
 
     @staticmethod
+    def normalize(x):
+        """Unit vectors on the last axis, ``x / max(|x|, eps)`` (the graph's LpNormalization
+        is ``x / |x|``: the same wherever the graph maths uses it, where |x| > eps)."""
+        n = np.sqrt(np.sum(x * x, axis=-1, keepdims=True))
+        return x / np.maximum(n, _NumpyOps.eps(x))
+
+    @staticmethod
     def first_max_mask(x, repeat: int):
         """(..., k) -> (..., k * repeat) bool: block i true where entry i is the first
         largest."""

@@ -61,7 +61,9 @@ def test_forward_kinematics_equals_the_numpy_reference():
     np.testing.assert_allclose(flat[:, :22], np.swapaxes(g_ref, -1, -2).reshape(6, 22, 9),
                                **TOL)
     np.testing.assert_allclose(flat[:, 22], np.tile(np.eye(3).ravel(), (6, 1)), **TOL)
-    np.testing.assert_allclose(M.ANCESTORS @ M.bones_flat(NUMPY, flat, off), p_ref, **TOL)
+    terms = M.global_terms(NUMPY, rows)
+    np.testing.assert_allclose(terms @ M.PROD_SUM, flat, **TOL)
+    np.testing.assert_allclose(M.ANCESTORS @ M.bones_from_terms(NUMPY, terms, off), p_ref, **TOL)
     a, b = rng.normal(size=(2, 5, 3, 3))
     np.testing.assert_allclose(((a.reshape(5, 9) @ M.PROD_A) * (b.reshape(5, 9) @ M.PROD_B))
                                @ M.PROD_SUM, (a @ b).reshape(5, 9), **TOL)
