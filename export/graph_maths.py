@@ -93,12 +93,12 @@ ALT_X = np.concatenate([ALT, np.eye(3)[:, 0:1]], 1)
 DOT_SPREAD = np.ones((3, 3))
 
 
-def sixd_to_rows(ops: Any, d6):
-    """(..., 6) -> (..., 9): the rows of R^T (b1, b2, b3: the columns of R) by Gram-Schmidt;
-    a degenerate pair gives a valid rotation, as rotations.sixd_to_matrix. Each normalisation
-    is one ``ops.normalize`` (a single LpNormalization in the graph; its result is only used
-    where the norm exceeds eps, so it equals the reference's ``x / max(|x|, eps)``), each norm
-    test compares the squared norm with eps^2, the dot product is a constant product."""
+def _gram_schmidt(ops: Any, d6):
+    """(..., 6) -> b1, b2 (..., 3): the first two columns of R by Gram-Schmidt, with the
+    fallbacks of rotations.sixd_to_matrix for a degenerate pair. Each normalisation is one
+    ``ops.normalize`` (a single LpNormalization in the graph; its result is only used where
+    the norm exceeds eps, so it equals the reference's ``x / max(|x|, eps)``), each norm test
+    compares the squared norm with eps^2, the dot product is a constant product."""
     eps = ops.eps(d6)
     a1, a2 = ops.split(d6, [3, 3], -1)
     b1 = ops.where(ops.sum_sq_last(a1) > eps * eps, ops.normalize(a1),
@@ -107,7 +107,43 @@ def sixd_to_rows(ops: Any, d6):
     alt_x, alt_y, b1_x = ops.split(b1 @ ops.const(ALT_X, d6), [3, 3, 1], -1)
     alt = ops.normalize(ops.where(ops.abs(b1_x) < 0.9, alt_x, alt_y))
     b2 = ops.where(ops.sum_sq_last(a2) > eps * eps, ops.normalize(a2), alt)
+    return b1, b2
+
+
+def sixd_to_rows(ops: Any, d6):
+    """(..., 6) -> (..., 9): the rows of R^T (b1, b2, b3: the columns of R) by Gram-Schmidt;
+    a degenerate pair gives a valid rotation, as rotations.sixd_to_matrix."""
+    b1, b2 = _gram_schmidt(ops, d6)
     return ops.cat([b1, b2, cross(ops, b1, b2)], -1)
+
+
+def _frame_lift() -> np.ndarray:
+    """(13, 10): a frame ``[b1 | b2 | the six terms of b1 x b2 | 1]`` -> ``[rows of R^T | 1]``
+    (b3 = the terms @ ROLL_D)."""
+    lift = np.zeros((13, 10))
+    lift[0:6, 0:6] = np.eye(6)
+    lift[6:12, 6:9] = ROLL_D
+    lift[12, 9] = 1.0
+    return lift
+
+
+FRAME_LIFT = _frame_lift()
+#: the identity rotation as a frame
+FRAME_IDENTITY = np.concatenate([[1.0, 0, 0, 0, 1, 0],
+                                 (np.array([1.0, 0, 0]) @ ROLL_A) * (np.array([0, 1.0, 0])
+                                                                     @ ROLL_B), [1.0]])
+
+
+def sixd_to_frame(ops: Any, d6):
+    """(B, N, 6) -> (B, N, 13): ``[b1 | b2 | (b1 @ ROLL_A) * (b2 @ ROLL_B) | 1]``, the rotation
+    in a form whose every consumer is one product: the rows of R^T are ``frame @
+    FRAME_LIFT[:, :9]`` (the cross product's constant sum and the constant column that
+    carries biases are folded into the consumers' constants)."""
+    b1, b2 = _gram_schmidt(ops, d6)
+    ones = ops.const(np.ones((1,) + tuple(d6.shape[1:-1]) + (1,)), d6)
+    ones = ops.broadcast_to(ones, tuple(d6.shape[:-1]) + (1,))
+    return ops.cat([b1, b2, (b1 @ ops.const(ROLL_A, d6)) * (b2 @ ops.const(ROLL_B, d6)), ones],
+                   -1)
 
 
 def sixd_to_matrix(ops: Any, d6):
@@ -143,24 +179,36 @@ def _shepperd_map() -> tuple[np.ndarray, np.ndarray]:
 
 
 SHEPPERD, SHEPPERD_BIAS = _shepperd_map()
-#: (9, 16) and (16,): the candidates alone; (9, 4): the keys alone (two products: cheaper in
-#: onnxruntime than one product and a Split)
-SHEPPERD_CAND, SHEPPERD_CAND_BIAS = SHEPPERD[:, :16], SHEPPERD_BIAS[:16]
-SHEPPERD_KEYS = SHEPPERD[:, 16:]
+#: (10, 16): from ``[rows of R^T | 1]`` to the candidates (the bias as the last row); (10, 4):
+#: to the keys (two products: cheaper in onnxruntime than one product and a Split)
+SHEPPERD_CAND = np.concatenate([SHEPPERD[:, :16], SHEPPERD_BIAS[None, :16]], 0)
+SHEPPERD_KEYS = np.concatenate([SHEPPERD[:, 16:], np.zeros((1, 4))], 0)
 #: (16, 4): sums candidate k's four entries into the quaternion
 PICK_SUM = np.tile(np.eye(4), (4, 1))
+#: (10, 10): ``[rows | 1]`` from ``[rows | 0]`` plus the constant 1 (rows_to_quat's lift)
+ROWS_LIFT = np.eye(10)
+
+
+def _shepperd(ops: Any, x, lift: np.ndarray):
+    """Shepperd's method on a rotation ``x`` whose ``x @ lift`` is ``[rows of R^T | 1]``."""
+    cand = x @ ops.const(lift @ SHEPPERD_CAND, x)
+    keys = x @ ops.const(lift @ SHEPPERD_KEYS, x)
+    picked = (cand * ops.as_float(ops.first_max_mask(keys, 4), x)) @ ops.const(PICK_SUM, x)
+    # w >= 0: the sign factor sign(sign(w) + 1/2) is -1 for w < 0 and 1 for w >= 0 (-0.0
+    # included), as the reference's flip where w < 0
+    flip = ops.sign(ops.sign(picked[..., 0:1]) + 0.5)
+    return ops.normalize(picked) * flip
 
 
 def rows_to_quat(ops: Any, rows):
     """(..., 9) rows of R^T -> (..., 4) unit (w, x, y, z), w >= 0: Shepperd's method with the
-    first largest candidate, as rotations.matrix_to_quat, in two products, a selection and
-    one normalisation (the picked candidate has norm 4 |q_k| >= 2 for a rotation, so
-    ``ops.normalize`` equals the reference's division by ``max(|q|, eps)``)."""
-    cand = rows @ ops.const(SHEPPERD_CAND, rows) + ops.const(SHEPPERD_CAND_BIAS, rows)
-    keys = rows @ ops.const(SHEPPERD_KEYS, rows)
-    picked = ops.where(ops.first_max_mask(keys, 4), cand, 0.0) @ ops.const(PICK_SUM, rows)
-    q = ops.normalize(picked)
-    return ops.where(q[..., 0:1] < 0, -q, q)
+    first largest candidate, as rotations.matrix_to_quat, in two products, a selection (a
+    product with the 0/1 mask), one normalisation (the picked candidate has norm
+    4 |q_k| >= 2 for a rotation, so ``ops.normalize`` equals the reference's division by
+    ``max(|q|, eps)``) and a sign factor."""
+    ones = ops.broadcast_to(ops.const(np.ones((1,) * len(rows.shape)), rows),
+                            tuple(rows.shape[:-1]) + (1,))
+    return _shepperd(ops, ops.cat([rows, ones], -1), ROWS_LIFT)
 
 
 def matrix_to_quat(ops: Any, mat):
@@ -232,18 +280,23 @@ TERMS_BONE = PROD_SUM @ GATHER_ROWS
 SPREAD_TERMS = SPREAD @ PROD_SUM.T
 
 
-def global_terms(ops: Any, rows):
-    """Local rotations as flattened rows of R^T (B, 22, 9) -> the 27 product terms of each
+def global_terms(ops: Any, rows, lift: np.ndarray | None = None,
+                 identity: np.ndarray | None = None):
+    """Local rotations as flattened rows of R^T (B, 22, 9) (or in a layout ``x`` whose
+    ``x @ lift`` are the rows, ``identity`` the identity in it: a frame of
+    :func:`sixd_to_frame`) -> the 27 product terms of each
     global rotation (B, 23, 27), an identity slot appended; ``@ PROD_SUM`` gives the global
     rotations' rows. By pointer doubling, ``G_j <- G_a(j) G_j`` with a(j) the 2^k-th ancestor
     (transposed: ``G_j^T <- G_j^T G_a(j)^T``; 3 rounds for SMPL's depth 8), each 3x3 product
     as two constant selections and one Mul (2-D products, where a batch of 23 3x3 products is
     23 small GEMM calls); the sum of each round's terms is folded into the next round's
     selections (TERMS_A, TERMS_B), so a round is two products, a Gather and a Mul."""
-    eye = ops.broadcast_to(ops.const(np.eye(3).reshape(1, 1, 9), rows),
-                           tuple(rows.shape[:1]) + (1, 9))
+    lift = np.eye(9) if lift is None else lift
+    identity = np.eye(3).ravel() if identity is None else identity
+    eye = ops.broadcast_to(ops.const(identity.reshape(1, 1, -1), rows),
+                           tuple(rows.shape[:1]) + (1, len(identity)))
     g = ops.cat([rows, eye], 1)
-    sel_a, sel_b = ops.const(PROD_A, rows), ops.const(PROD_B, rows)
+    sel_a, sel_b = ops.const(lift @ PROD_A, rows), ops.const(lift @ PROD_B, rows)
     terms = None
     for up in DOUBLING:
         terms = (g @ sel_a) * (ops.take(g, up, 1) @ sel_b)
@@ -295,12 +348,13 @@ def body_outputs(ops: Any, rot6d, offsets, head_pos):
     ancestor sum: one constant (23, 22) product gives the joints relative to the head and the
     root."""
     batch = tuple(rot6d.shape[:1])
-    rows = sixd_to_rows(ops, rot6d)                               # (B, 22, 9)
-    bone = bones_from_terms(ops, global_terms(ops, rows), offsets)
+    frame = sixd_to_frame(ops, rot6d)                             # (B, 22, 13)
+    bone = bones_from_terms(ops, global_terms(ops, frame, FRAME_LIFT[:, :9], FRAME_IDENTITY),
+                            offsets)
     head = head_pos if len(head_pos.shape) == 3 else head_pos[:, None, :]
     rel = ops.const(PINNED, rot6d) @ bone + head
     joints, root = ops.split(rel, [NUM_JOINTS, 1], 1)
-    return rows_to_quat(ops, rows), joints, ops.reshape(root, batch + (3,))
+    return _shepperd(ops, frame, FRAME_LIFT), joints, ops.reshape(root, batch + (3,))
 
 
 # ------------------------------------------------------------------------- window features

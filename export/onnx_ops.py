@@ -260,6 +260,13 @@ class _Ops:
         return self.b.node("ReduceSumSquare", [x.name, self.b.ints([-1])],
                            x.shape[:-1] + (1,), keepdims=1)
 
+    def sign(self, x: Sym) -> Sym:
+        return self.b.node("Sign", [x.name], x.shape)
+
+    def as_float(self, mask: Sym, like: Sym) -> Sym:
+        """A boolean mask as float 0/1 (a Cast: a Mul with it is cheaper than a Where)."""
+        return self.b.node("Cast", [mask.name], mask.shape, to=TensorProto.FLOAT)
+
     def normalize(self, x: Sym) -> Sym:
         """Unit vectors on the last axis: one LpNormalization (``x / |x|``)."""
         return self.b.node("LpNormalization", [x.name], x.shape, axis=-1, p=2)

@@ -87,6 +87,13 @@ class _NumpyOps:
     def sum_sq_last(x):
         return np.sum(x * x, axis=-1, keepdims=True)
 
+    sign = staticmethod(np.sign)
+
+    @staticmethod
+    def as_float(mask, like):
+        """A boolean mask as 0/1 numbers of ``like``'s dtype."""
+        return mask.astype(like.dtype)
+
     @staticmethod
     def normalize(x):
         """Unit vectors on the last axis, ``x / max(|x|, eps)`` (the graph's LpNormalization
