@@ -359,13 +359,11 @@ def body_outputs(ops: Any, rot6d, offsets, head_pos):
 
 # ------------------------------------------------------------------------- window features
 
-def _window_feature_maps() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Constants of :func:`rotation_pair_features`: (16, 11) the nine entries of R(q),
-    |q|^2 and |q|^2 again (so the normalised rows end in an exact 1); (2, 10, 24) per half (current,
-    previous pose) the columns whose product is ``[rot6d(R) | the 18 terms of rot6d(R^T
-    R_prev)]`` (the previous half gives 1 for the rot6d columns); (24, 12) the sum of each
-    entry's three terms, rot6d passed through."""
-    forms = np.concatenate([QUAT_FORMS_NORM, np.eye(4).reshape(16, 1)], 1)
+def _window_feature_maps() -> tuple[np.ndarray, np.ndarray]:
+    """Constants of :func:`rotation_pair_features`: (2, 10, 24) per half (current, previous
+    pose) the columns of the nine entries of R and |q|^2 whose product is ``[rot6d(R) | the
+    18 terms of rot6d(R^T R_prev)]`` (the previous half's |q|^2 multiplies the rot6d
+    columns); (24, 12) the sum of each entry's three terms, rot6d passed through."""
     pick = np.zeros((2, 10, 24))
     for k in range(6):                                  # rot6d: R[i, j], j = k // 3, i = k % 3
         pick[0, 3 * (k % 3) + k // 3, k] = 1.0
@@ -379,19 +377,23 @@ def _window_feature_maps() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
                 pick[0, 3 * k + a, p] = 1.0
                 pick[1, 3 * k + b, p] = 1.0
                 total[p, 6 + 3 * a + b] = 1.0
-    return forms, pick, total
+    return pick, total
 
 
-WF_FORMS, WF_PICK, WF_TOTAL = _window_feature_maps()
+WF_PICK, WF_TOTAL = _window_feature_maps()
+#: (2, 16, 24): the quadratic forms of R(q) and |q|^2 folded into each half's selection
+WF_FORMS_PICK = QUAT_FORMS_NORM @ WF_PICK
+
 
 
 def rotation_pair_features(ops: Any, q):
     """(B, 2, N, 4) current and previous quaternions -> (B, 1, N, 12)
     ``[rot6d(R) | rot6d(R_prev^T R)]``, as ``posegraph.rotation_pair_features``
-    on numpy: R(q) as quadratic forms (normalised), then both 6D parts as one product of two
-    constant selections and one constant sum (no 3x3 products, no transposes)."""
-    sq = (q @ ops.const(PAIR_I, q)) * (q @ ops.const(PAIR_J, q))
-    num, norm2 = ops.split(sq @ ops.const(WF_FORMS, q), [10, 1], -1)
-    rows = num / ops.clamp_min(norm2, 1e-30)               # (B, 2, N, 10): R row-major, 1
-    cur, prev = ops.split(rows @ ops.const(WF_PICK, q), [1, 1], 1)
+    on numpy: the quaternion normalised (one LpNormalization, as the reference normalises
+    first), the pairs of its components, then both 6D parts as one product of two constant
+    selections (the quadratic forms of R(q) and |q|^2 (= 1 to rounding) folded in) and one
+    constant sum (no 3x3 products, no transposes)."""
+    q = ops.normalize(q)
+    pairs = (q @ ops.const(PAIR_I, q)) * (q @ ops.const(PAIR_J, q))   # (B, 2, N, 16)
+    cur, prev = ops.split(pairs @ ops.const(WF_FORMS_PICK, q), [1, 1], 1)
     return (cur * prev) @ ops.const(WF_TOTAL, q)             # (B, 1, N, 12)

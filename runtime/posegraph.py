@@ -153,25 +153,26 @@ def _pair_slots(window: int) -> list[int]:
     return list(range(1, w)) + [w + 1] + list(range(0, w - 1)) + [w]
 
 
-#: (3, 7): the head's (x, z) spread over a pose row's position (zeros for the quaternion)
-_HEAD_XZ = np.eye(3, 7) * [1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
+#: (3, 3): the head's (x, z) of a position (y zeroed)
+_HEAD_XZ = np.diag([1.0, 0.0, 1.0])
 
 
 def window_features(ops: Any, poses, window: int):
     """Device window (B, W + 2, 3, 7) -> network input (B, W, 54), canonicalised (the last
-    frame's horizontal head position subtracted from every position, as
-    :func:`bpg.runtime.features.canonicalize_window`). Written once for numpy and the graph:
-    each frame's pose and previous pose gathered as whole rows into one (B, 2, 3W, 7)
-    tensor, the rotation part by ``ops.rotation_pair_features``."""
+    frame's horizontal head position subtracted from every position feature, after the
+    velocities, as :func:`bpg.runtime.features.canonicalize_window` does to the training
+    windows). Written once for numpy and the graph: each frame's pose and previous pose
+    gathered as whole rows into one (B, 2, 3W, 7) tensor, the rotation part by
+    ``ops.rotation_pair_features``, the head's x/z (one (3, 3) product) subtracted from the
+    positions alone."""
     w = window
     b = tuple(poses.shape[:1])
-    head = poses[:, w + 1:w + 2, 0:1, 0:3]                     # current head position
-    poses = poses - head @ ops.const(_HEAD_XZ, poses)          # its x and z only
+    head_xz = poses[:, w + 1:w + 2, 0:1, 0:3] @ ops.const(_HEAD_XZ, poses)  # (B, 1, 1, 3)
     flat = ops.reshape(poses, b + (w + 2, 21))
     pairs = ops.reshape(ops.take(flat, _pair_slots(w), 1), b + (2, 3 * w, 7))
     rot = ops.rotation_pair_features(pairs[..., 3:7])          # (B, 1, 3W, 12)
     p_cur, p_prev = ops.split(pairs[..., 0:3], [1, 1], 1)
-    per_sensor = ops.cat([rot, p_cur, p_cur - p_prev], -1)     # (B, 1, 3W, 18)
+    per_sensor = ops.cat([rot, p_cur - head_xz, p_cur - p_prev], -1)  # (B, 1, 3W, 18)
     return ops.reshape(per_sensor, b + (w, FEATURE_DIM))
 
 
