@@ -134,16 +134,39 @@ FRAME_IDENTITY = np.concatenate([[1.0, 0, 0, 0, 1, 0],
                                                                      @ ROLL_B), [1.0]])
 
 
-def sixd_to_frame(ops: Any, d6):
-    """(B, N, 6) -> (B, N, 13): ``[b1 | b2 | (b1 @ ROLL_A) * (b2 @ ROLL_B) | 1]``, the rotation
-    in a form whose every consumer is one product: the rows of R^T are ``frame @
-    FRAME_LIFT[:, :9]`` (the cross product's constant sum and the constant column that
-    carries biases are folded into the consumers' constants)."""
-    b1, b2 = _gram_schmidt(ops, d6)
+#: (6, 2): the squared norms of the two halves of ``[a1 | a2] * [a1 | a2]``
+HALF_NORMS = np.kron(np.eye(2), np.ones((3, 1)))
+#: The fast decode is taken where every squared norm exceeds this many eps^2: a margin
+#: over the fallbacks' own test, so the two tests' roundings cannot disagree
+FAST_MARGIN = 4.0
+
+
+def _frame(ops: Any, d6, b1, b2):
     ones = ops.const(np.ones((1,) + tuple(d6.shape[1:-1]) + (1,)), d6)
     ones = ops.broadcast_to(ones, tuple(d6.shape[:-1]) + (1,))
     return ops.cat([b1, b2, (b1 @ ops.const(ROLL_A, d6)) * (b2 @ ops.const(ROLL_B, d6)), ones],
                    -1)
+
+
+def sixd_to_frame(ops: Any, d6):
+    """(B, N, 6) -> (B, N, 13): ``[b1 | b2 | (b1 @ ROLL_A) * (b2 @ ROLL_B) | 1]``, the rotation
+    in a form whose every consumer is one product: the rows of R^T are ``frame @
+    FRAME_LIFT[:, :9]`` (the cross product's constant sum and the constant column that
+    carries biases are folded into the consumers' constants).
+
+    Gram-Schmidt without its fallbacks (no selections) unless some pair of the batch is
+    degenerate (or not finite): then, through ``ops.cond`` (one If node in the graph), the
+    decode with the fallbacks of rotations.sixd_to_matrix. Where no pair is degenerate the
+    two are the same numbers (each fallback selection picks the normalised vector)."""
+    eps = ops.eps(d6)
+    a1, a2 = ops.split(d6, [3, 3], -1)
+    b1 = ops.normalize(a1)
+    a2 = a2 - ((b1 * a2) @ ops.const(DOT_SPREAD, d6)) * b1
+    halves = ops.cat([a1, a2], -1)
+    norms = (halves * halves) @ ops.const(HALF_NORMS, d6)         # (B, N, 2) squared
+    degenerate = ops.any_false(norms > FAST_MARGIN * eps * eps)    # NaN compares false
+    return ops.cond(degenerate, lambda o: _frame(o, d6, *_gram_schmidt(o, d6)),
+                    _frame(ops, d6, b1, ops.normalize(a2)))
 
 
 def sixd_to_matrix(ops: Any, d6):

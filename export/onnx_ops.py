@@ -27,7 +27,18 @@ class Builder:
         self._ids = itertools.count()
         self.prefix = prefix
         self._consts: dict[tuple, str] = {}
+        #: name -> (static shape, dtype) of every value a node of this builder writes
+        self.shapes: dict[str, tuple[tuple[int, ...], str]] = {}
         self.ops = _Ops(self)
+
+    def branch(self) -> Builder:
+        """A builder for a subgraph (an If branch): its own node list, this builder's names
+        and constants (the constants stay initialisers of the main graph)."""
+        sub = Builder.__new__(Builder)
+        sub.nodes, sub.inits, sub._ids, sub.prefix = [], self.inits, self._ids, self.prefix
+        sub._consts, sub.shapes = self._consts, self.shapes
+        sub.ops = _Ops(sub)
+        return sub
 
     def name(self, hint: str) -> str:
         return f"{self.prefix}/{hint}_{next(self._ids)}"
@@ -36,6 +47,7 @@ class Builder:
              **attrs: Any) -> Sym:
         out = self.name(op)
         self.nodes.append(helper.make_node(op, inputs, [out], name=out, **attrs))
+        self.shapes[out] = (tuple(int(d) for d in shape), dtype)
         return Sym(self, out, tuple(int(d) for d in shape), dtype)
 
     def const(self, value, dtype=np.float32) -> Sym:
@@ -254,11 +266,39 @@ class _Ops:
             shape = list(x.shape)
             shape[ax] = int(n)
             res.append(Sym(self.b, name, tuple(shape), x.dtype))
+            self.b.shapes[name] = (tuple(shape), x.dtype)
         return res
 
     def sum_sq_last(self, x: Sym) -> Sym:
         return self.b.node("ReduceSumSquare", [x.name, self.b.ints([-1])],
                            x.shape[:-1] + (1,), keepdims=1)
+
+    def any_false(self, mask: Sym) -> Sym:
+        """One bool: some entry of ``mask`` is false (the mask's 0/1 minimum below 1/2)."""
+        low = self.b.node("ReduceMin", [self.as_float(mask, mask).name], (), keepdims=0)
+        return low < 0.5
+
+    def cond(self, pred: Sym, then_fn, else_value: Sym) -> Sym:
+        """An If node: ``then_fn(ops)`` built as its then-branch (nodes reading this graph's
+        values and constants by name), ``else_value`` passed through by the else-branch."""
+        sub = self.b.branch()
+        then_out = then_fn(sub.ops)
+        if tuple(then_out.shape) != tuple(else_value.shape):
+            raise ValueError(f"cond branches differ in shape: {then_out.shape} vs "
+                             f"{else_value.shape}")
+        else_out = self.b.name("Identity")
+        # every value of the branch with its static shape: onnx's shape inference does not
+        # see the constant inputs (split sizes, shapes) the branch reads from this graph
+        inner = [value_info(o, *self.b.shapes[o]) for n in sub.nodes for o in n.output
+                 if o != then_out.name]
+        then_graph = helper.make_graph(sub.nodes, self.b.name("then"), [],
+                                       [value_info(then_out.name, then_out.shape)],
+                                       value_info=inner)
+        else_graph = helper.make_graph(
+            [helper.make_node("Identity", [else_value.name], [else_out], name=else_out)],
+            self.b.name("else"), [], [value_info(else_out, else_value.shape)])
+        return self.b.node("If", [pred.name], else_value.shape, then_branch=then_graph,
+                           else_branch=else_graph)
 
     def sign(self, x: Sym) -> Sym:
         return self.b.node("Sign", [x.name], x.shape)
@@ -293,5 +333,8 @@ class _Ops:
         return 1e-6  # float32 graphs
 
 
-def value_info(name: str, shape: tuple[int, ...]) -> onnx.ValueInfoProto:
-    return helper.make_tensor_value_info(name, TensorProto.FLOAT, list(shape))
+_ELEM = {"f": TensorProto.FLOAT, "b": TensorProto.BOOL, "i": TensorProto.INT64}
+
+
+def value_info(name: str, shape: tuple[int, ...], dtype: str = "f") -> onnx.ValueInfoProto:
+    return helper.make_tensor_value_info(name, _ELEM[dtype], list(shape))

@@ -44,8 +44,17 @@ def shell_nodes(path: str | os.PathLike) -> list[str]:
     """Names of the one-graph file's pre- and post-processing nodes (features, decode, FK):
     never quantised, only the network is."""
     model = onnx.load(str(path), load_external_data=False)
-    return [n.name for n in model.graph.node if n.name.split("/")[0] in ("pre", "post")
+    return [n.name for n in _all_nodes(model.graph) if n.name.split("/")[0] in ("pre", "post")
             or n.name in pg.OUTPUTS]
+
+
+def _all_nodes(graph: onnx.GraphProto):
+    """The graph's nodes and those of its subgraphs (the decode's If branches)."""
+    for n in graph.node:
+        yield n
+        for a in n.attribute:
+            if a.type == onnx.AttributeProto.GRAPH:
+                yield from _all_nodes(a.g)
 
 
 class WindowCalibrationReader(CalibrationDataReader):

@@ -90,6 +90,15 @@ class _NumpyOps:
     sign = staticmethod(np.sign)
 
     @staticmethod
+    def any_false(mask) -> bool:
+        return not bool(np.all(mask))
+
+    @staticmethod
+    def cond(pred: bool, then_fn, else_value):
+        """``then_fn(ops)`` where ``pred``, else ``else_value`` (the graph's If)."""
+        return then_fn(NUMPY) if pred else else_value
+
+    @staticmethod
     def as_float(mask, like):
         """A boolean mask as 0/1 numbers of ``like``'s dtype."""
         return mask.astype(like.dtype)

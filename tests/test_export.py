@@ -361,9 +361,16 @@ def _good_model(
                 d.dim_value = v
     if out_name != "rot6d":
         model.graph.output[3].name = out_name
-        for n in model.graph.node:
-            n.input[:] = [out_name if i == "rot6d" else i for i in n.input]
-            n.output[:] = [out_name if o == "rot6d" else o for o in n.output]
+
+        def rename(graph):  # the If branches of the decode read rot6d too
+            for n in graph.node:
+                n.input[:] = [out_name if i == "rot6d" else i for i in n.input]
+                n.output[:] = [out_name if o == "rot6d" else o for o in n.output]
+                for a in n.attribute:
+                    if a.type == onnx.AttributeProto.GRAPH:
+                        rename(a.g)
+
+        rename(model.graph)
     return model
 
 

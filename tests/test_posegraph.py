@@ -107,6 +107,10 @@ def test_body_outputs_pin_the_head():
     np.testing.assert_allclose(j[:, 15], head, atol=1e-12)
     np.testing.assert_allclose(root, head - pos[:, 15], atol=1e-12)
     np.testing.assert_allclose(q, R.matrix_to_quat(R.sixd_to_matrix(d6)), atol=1e-12)
+    d6 = _degenerate_6d(rng, _rotations(rng, 22))[None]  # the fallbacks' branch, on numpy
+    for got, want in zip(M.body_outputs(NUMPY, d6, off, head), G.body_outputs(d6, off, head),
+                         strict=True):
+        np.testing.assert_allclose(got, want, atol=1e-12)
 
 
 # ------------------------------------------------------------------ as an ONNX graph
@@ -174,6 +178,15 @@ def test_graph_equals_the_numpy_reference():
     np.testing.assert_allclose(got, G.window_features(NUMPY, poses, w), atol=2e-6)
     _, j, _ = _run_graph(M.body_outputs, d6, off, head[:, None])
     np.testing.assert_allclose(j, j_ref, atol=1e-5)  # the head as (B, 1, 3)
+    # degenerate pairs (zero, parallel, NaN): the If's branch with the decode's fallbacks
+    d6 = _degenerate_6d(rng, _rotations(rng, 22))[None]
+    d6[0, 3] = np.nan
+    (q, j, root), (q_ref, j_ref, root_ref) = (_run_graph(M.body_outputs, d6, off, head),
+                                              G.body_outputs(d6, off, head))
+    assert np.isfinite(q).all() and np.isfinite(j).all()
+    np.testing.assert_allclose(np.abs((q * q_ref).sum(-1)), 1.0, atol=1e-5)
+    np.testing.assert_allclose(j, j_ref, atol=1e-5)
+    np.testing.assert_allclose(root, root_ref, atol=1e-5)
 
 
 # ------------------------------------------------------------------ training's torch twins
