@@ -86,6 +86,7 @@ class TickResampler:
         self.window = window
         self.poses = poses
         self._tick_slots = poses[0, :window]
+        self._tick_rows = self._tick_slots.reshape(window, 21)  # a view: one row per tick
         self._last_slots = poses[0, window:].reshape(-1)  # a view: slots W and W + 1, flat
         if not np.shares_memory(self._last_slots, poses):
             raise ValueError("poses must be a C-contiguous (1, W + 2, 3, 7) array")
@@ -127,17 +128,20 @@ class TickResampler:
         return t, ticks_before_1(t, self.t0, self.fps)
 
     def push(self, t: float, ticks_before_t: int, rot: np.ndarray, pos: np.ndarray,
-             quats: list[float] | None = None) -> PoseFlags:
+             quats: list[float] | None = None,
+             positions: list[float] | None = None) -> PoseFlags:
         """Add the frame at ``t`` (checked by :meth:`check_time`, which also counted
         ``ticks_before_t``): joint rotations (3, 3, 3) and positions (3, 3) in the bpg frame,
         and, where the caller has them, the rotations' unit quaternions (12 floats, w >= 0;
-        ``DeviceInput.quats``), which saves the matrix -> quaternion conversion.
+        ``DeviceInput.quats``), which saves the matrix -> quaternion conversion, and
+        ``pos`` as 9 floats (``DeviceInput.positions``) where the caller has them.
         Writes the frame's window into ``poses``; returns the WARMING_UP and INPUT_GAP bits."""
         if quats is None:
             rows = rot.ravel().tolist()
             quats = (matrix_to_quat_1(rows[0:9]) + matrix_to_quat_1(rows[9:18])
                      + matrix_to_quat_1(rows[18:27]))
-        positions = pos.ravel().tolist()
+        if positions is None:
+            positions = pos.ravel().tolist()
         flags = PoseFlags.NONE
         if self.t0 is None:
             self.t0 = t
@@ -174,12 +178,13 @@ class TickResampler:
         w = self.window
         ks = range(max(first, end - w), end)
         m = len(ks)
-        slots = self._tick_slots
+        slots = self._tick_rows
         if m < w:
-            slots[:w - m] = slots[m:].copy()
-        rows = [_graph_rows(*interpolate_poses_1(self._times, self._quats, self._positions,
-                                                 self.t0 + k / self.fps)) for k in ks]
-        slots[w - m:] = np.array(rows, dtype=np.float32).reshape(m, 3, 7)
+            slots[:w - m] = slots[m:]  # numpy copies an overlapping source first
+        slots[w - m:] = [_graph_rows(*interpolate_poses_1(self._times, self._quats,
+                                                          self._positions,
+                                                          self.t0 + k / self.fps))
+                         for k in ks]
         self._tick_count += end - first
         c = self._tick_count
         if c < w:  # stream start: slots before the first tick repeat it
