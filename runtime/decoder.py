@@ -73,11 +73,13 @@ class Decoder:
 
     @staticmethod
     def _total(outputs: dict[str, np.ndarray]) -> float:
-        """The float32 sum of every output value: finite unless some value is NaN or inf (or
-        the values are so large that their sum overflows, ~3e38: no pose)."""
-        buffer = getattr(outputs, "buffer", None)  # GraphRunner's: one contiguous array
-        if buffer is not None:
-            return float(np.add.reduce(buffer))
+        """The sum of every output value: finite unless some value is NaN or inf (or the
+        values are so large that their float64 sum overflows, ~1.8e308: no pose). On
+        GraphRunner's outputs a ``sum`` over the memoryview of their one buffer (a third of
+        the cost of numpy's reduction right after a graph run)."""
+        memory = getattr(outputs, "memory", None)
+        if memory is not None:
+            return sum(memory)
         return sum(float(outputs[n].sum()) for n in pg.OUTPUTS)
 
     def _guard(self, outputs: dict[str, np.ndarray], measured_head: np.ndarray):

@@ -154,7 +154,9 @@ def _test_inference(path: Path, session, meta: ModelMetadata) -> None:
 
 class GraphOutputs(dict):
     """The graph's output arrays by name, all views of one contiguous float32 ``buffer``
-    (so a check of every output value is one numpy call). ``pose`` views the values of the
+    (so a check of every output value is one call: ``memory``, a memoryview of it, whose
+    ``sum`` needs no numpy machinery, which a graph run leaves cold). ``pose`` views the
+    values of the
     outputs before ``rot6d`` (local_quat, joints, root_trans, in that order) as one flat array,
     ``frame`` the three without their batch axis."""
 
@@ -169,6 +171,7 @@ class GraphOutputs(dict):
         assert list(self)[:3] == list(frame), "the pose outputs lead the buffer"
         self.frame = tuple(self[name][0] for name in frame)
         self.pose = self.buffer[:sum(sizes[:3])]
+        self.memory = memoryview(self.buffer)
 
 
 class GraphRunner:
