@@ -53,8 +53,13 @@ def run(args: argparse.Namespace) -> int:
     model_only = graph_call(session(model, threads=1), x)
     with tempfile.TemporaryDirectory() as tmp:
         if args.baseline_rev:
+            # two estimators a side, created step, base, base, step: in one process the
+            # first-created reads ~10 us slower, so each side's samples pool both positions
             cls = _baseline_class(args.baseline_rev, Path(tmp))
-            ests[f"step@{args.baseline_rev}"] = cls(model, threads=1)
+            base = f"step@{args.baseline_rev}"
+            ests[base] = cls(model, threads=1)
+            ests[base + "#2"] = cls(model, threads=1)
+            ests["step#2"] = PoseEstimator(model, threads=1)
         if args.stub:
             for e in ests.values():  # the graph runner returns the outputs of one real run
                 outputs = e._graph.run()
@@ -68,7 +73,11 @@ def run(args: argparse.Namespace) -> int:
                 time_block(lambda i, e=e: e.step(*frames[i]), args.warmup,
                            len(frames) - args.warmup, res[name])
             time_block(model_only, 0, len(frames) - args.warmup, res["model-only"])
-    cpu_us = {k: np.asarray(v.thread_cpu) / 1e3 for k, v in res.items()}
+    cpu_us: dict[str, np.ndarray] = {}
+    for k, v in res.items():  # the two estimators of a side as one
+        side = k.removesuffix("#2")
+        cpu_us[side] = np.concatenate([cpu_us.get(side, np.zeros(0)),
+                                       np.asarray(v.thread_cpu) / 1e3])
     if args.stub:
         print("--stub: step() without the graph run (its outputs returned as they are)")
     model = float(np.median(cpu_us["model-only"]))

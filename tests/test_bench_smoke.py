@@ -4,6 +4,7 @@ temporary results folder (nothing here asserts a timing; bench/results/ is never
 from __future__ import annotations
 
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -14,6 +15,8 @@ pytest.importorskip("onnx")
 
 from bpg.bench.fixtures import write_tiny_model  # noqa: E402
 from bpg.runtime.tools.cli import main as bpg  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
 
 sys.path.insert(0, str(Path(__file__).parent))
 
@@ -69,6 +72,17 @@ def test_step_cpu(tiny, capsys):
                 "--warmup", "10", "--rate", "90", "--stub"]) == 0
     out = capsys.readouterr().out
     assert "--stub" in out and "overhead" not in out and "step " in out
+
+
+def test_step_cpu_against_a_revision_pools_both_orders(tiny, capsys):
+    if subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"],
+                      capture_output=True).returncode:
+        pytest.skip("not a git checkout")
+    assert bpg(["bench", "step-cpu", str(tiny), "--baseline-rev", "HEAD", "--rounds", "1",
+                "--frames", "30", "--warmup", "10"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    names = [ln.split()[0] for ln in lines if " p50 " in ln]
+    assert names == ["model-only", "step", "step@HEAD"]  # two estimators a side, one line
 
 
 def test_int8_report(tiny, cache, tmp_path):
