@@ -26,6 +26,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
                           "samples/s of the training data loader per augmentation setting"),
     "model-speed": ("bpg.bench.model_speed",
                     "batch-1, one-thread forward ms of registry models, torch and onnxruntime"),
+    "graph-parts": ("bpg.bench.graph_parts",
+                    "a one-graph file's pre-processing, network and post-processing, each timed"),
     "conv-forms": ("bpg.bench.conv_forms",
                    "the network's temporal convolution branches in each ONNX form, timed alone"),
     "accuracy": ("bpg.bench.accuracy", "gather `bpg eval` reports into accuracy.md/.json"),

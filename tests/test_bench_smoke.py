@@ -85,6 +85,16 @@ def test_step_cpu_against_a_revision_pools_both_orders(tiny, capsys):
     assert names == ["model-only", "step", "step@HEAD"]  # two estimators a side, one line
 
 
+def test_graph_parts(tiny, capsys):
+    """The three parts of a one-graph file and the file, each a graph of its own, run on the
+    values the parts before it make (the post-processing's If branch cut whole)."""
+    assert bpg(["bench", "graph-parts", str(tiny), str(tiny), "--rounds", "1",
+                "--calls", "3"]) == 0
+    rows = [ln.split() for ln in capsys.readouterr().out.splitlines()[1:]]
+    assert [r[1] for r in rows] == ["whole", "pre", "net", "post"] * 2
+    assert all(float(r[-1]) > 0 for r in rows)
+
+
 def test_int8_report(tiny, cache, tmp_path):
     pytest.importorskip("onnxruntime.quantization")
     assert bpg(["bench", "int8-report", "--fp32", str(tiny), "--cache",
