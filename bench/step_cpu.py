@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         if args.baseline_rev:
             # two estimators a side, created step, base, base, step: in one process the
-            # first-created reads ~10 us slower, so each side's samples pool both positions
+            # first-created can read slower, so each side's samples pool both positions
             cls = _baseline_class(args.baseline_rev, Path(tmp))
             base = f"step@{args.baseline_rev}"
             ests[base] = cls(model, threads=1)
