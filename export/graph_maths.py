@@ -86,21 +86,87 @@ def quat_to_matrix(ops: Any, q):
     return ops.reshape(r9 / ops.clamp_min(norm2, 1e-30), shape + (3, 3))
 
 
+#: (3, 7): b1 @ ALT_X = [b1 x ex | b1 x ey | b1_x] (the fallbacks of a degenerate 6D pair and
+#: the coordinate that picks one, in one product)
+ALT_X = np.concatenate([ALT, np.eye(3)[:, 0:1]], 1)
+#: (3, 3) of ones: ``(a * b) @ DOT_SPREAD`` is the dot product a . b in every column
+DOT_SPREAD = np.ones((3, 3))
+
+
+def _gram_schmidt(ops: Any, d6):
+    """(..., 6) -> b1, b2 (..., 3): the first two columns of R by Gram-Schmidt, with the
+    fallbacks of rotations.sixd_to_matrix for a degenerate pair. Each normalisation is one
+    ``ops.normalize`` (a single LpNormalization in the graph; its result is only used where
+    the norm exceeds eps, so it equals the reference's ``x / max(|x|, eps)``), each norm test
+    compares the squared norm with eps^2, the dot product is a constant product."""
+    eps = ops.eps(d6)
+    a1, a2 = ops.split(d6, [3, 3], -1)
+    b1 = ops.where(ops.sum_sq_last(a1) > eps * eps, ops.normalize(a1),
+                   ops.const([1.0, 0.0, 0.0], d6))
+    a2 = a2 - ((b1 * a2) @ ops.const(DOT_SPREAD, d6)) * b1
+    alt_x, alt_y, b1_x = ops.split(b1 @ ops.const(ALT_X, d6), [3, 3, 1], -1)
+    alt = ops.normalize(ops.where(ops.abs(b1_x) < 0.9, alt_x, alt_y))
+    b2 = ops.where(ops.sum_sq_last(a2) > eps * eps, ops.normalize(a2), alt)
+    return b1, b2
+
+
 def sixd_to_rows(ops: Any, d6):
     """(..., 6) -> (..., 9): the rows of R^T (b1, b2, b3: the columns of R) by Gram-Schmidt;
     a degenerate pair gives a valid rotation, as rotations.sixd_to_matrix."""
+    b1, b2 = _gram_schmidt(ops, d6)
+    return ops.cat([b1, b2, cross(ops, b1, b2)], -1)
+
+
+def _frame_lift() -> np.ndarray:
+    """(13, 10): a frame ``[b1 | b2 | the six terms of b1 x b2 | 1]`` -> ``[rows of R^T | 1]``
+    (b3 = the terms @ ROLL_D)."""
+    lift = np.zeros((13, 10))
+    lift[0:6, 0:6] = np.eye(6)
+    lift[6:12, 6:9] = ROLL_D
+    lift[12, 9] = 1.0
+    return lift
+
+
+FRAME_LIFT = _frame_lift()
+#: the identity rotation as a frame
+FRAME_IDENTITY = np.concatenate([[1.0, 0, 0, 0, 1, 0],
+                                 (np.array([1.0, 0, 0]) @ ROLL_A) * (np.array([0, 1.0, 0])
+                                                                     @ ROLL_B), [1.0]])
+
+
+#: (6, 2): the squared norms of the two halves of ``[a1 | a2] * [a1 | a2]``
+HALF_NORMS = np.kron(np.eye(2), np.ones((3, 1)))
+#: The fast decode is taken where every squared norm exceeds this many eps^2: a margin
+#: over the fallbacks' own test, so the two tests' roundings cannot disagree
+FAST_MARGIN = 4.0
+
+
+def _frame(ops: Any, d6, b1, b2):
+    ones = ops.const(np.ones((1,) + tuple(d6.shape[1:-1]) + (1,)), d6)
+    ones = ops.broadcast_to(ones, tuple(d6.shape[:-1]) + (1,))
+    return ops.cat([b1, b2, (b1 @ ops.const(ROLL_A, d6)) * (b2 @ ops.const(ROLL_B, d6)), ones],
+                   -1)
+
+
+def sixd_to_frame(ops: Any, d6):
+    """(B, N, 6) -> (B, N, 13): ``[b1 | b2 | (b1 @ ROLL_A) * (b2 @ ROLL_B) | 1]``, the rotation
+    in a form whose every consumer is one product: the rows of R^T are ``frame @
+    FRAME_LIFT[:, :9]`` (the cross product's constant sum and the constant column that
+    carries biases are folded into the consumers' constants).
+
+    Gram-Schmidt without its fallbacks (no selections) unless some pair of the batch is
+    degenerate (or not finite): then, through ``ops.cond`` (one If node in the graph), the
+    decode with the fallbacks of rotations.sixd_to_matrix. Where no pair is degenerate the
+    two are the same numbers (each fallback selection picks the normalised vector)."""
     eps = ops.eps(d6)
     a1, a2 = ops.split(d6, [3, 3], -1)
-    ex = ops.const([1.0, 0.0, 0.0], d6)
-    n1 = ops.sqrt(ops.sum_sq_last(a1))
-    b1 = ops.where(n1 > eps, a1 / ops.clamp_min(n1, eps), ex)
-    a2 = a2 - ops.sum_last(b1 * a2) * b1
-    n2 = ops.sqrt(ops.sum_sq_last(a2))
-    alt_x, alt_y = ops.split(b1 @ ops.const(ALT, d6), [3, 3], -1)
-    alt = ops.where(ops.abs(b1[..., 0:1]) < 0.9, alt_x, alt_y)
-    alt = alt / ops.sqrt(ops.sum_sq_last(alt))
-    b2 = ops.where(n2 > eps, a2 / ops.clamp_min(n2, eps), alt)
-    return ops.cat([b1, b2, cross(ops, b1, b2)], -1)
+    b1 = ops.normalize(a1)
+    a2 = a2 - ((b1 * a2) @ ops.const(DOT_SPREAD, d6)) * b1
+    halves = ops.cat([a1, a2], -1)
+    norms = (halves * halves) @ ops.const(HALF_NORMS, d6)         # (B, N, 2) squared
+    degenerate = ops.any_false(norms > FAST_MARGIN * eps * eps)    # NaN compares false
+    return ops.cond(degenerate, lambda o: _frame(o, d6, *_gram_schmidt(o, d6)),
+                    _frame(ops, d6, b1, ops.normalize(a2)))
 
 
 def sixd_to_matrix(ops: Any, d6):
@@ -136,19 +202,36 @@ def _shepperd_map() -> tuple[np.ndarray, np.ndarray]:
 
 
 SHEPPERD, SHEPPERD_BIAS = _shepperd_map()
+#: (10, 16): from ``[rows of R^T | 1]`` to the candidates (the bias as the last row); (10, 4):
+#: to the keys (two products: cheaper in onnxruntime than one product and a Split)
+SHEPPERD_CAND = np.concatenate([SHEPPERD[:, :16], SHEPPERD_BIAS[None, :16]], 0)
+SHEPPERD_KEYS = np.concatenate([SHEPPERD[:, 16:], np.zeros((1, 4))], 0)
 #: (16, 4): sums candidate k's four entries into the quaternion
 PICK_SUM = np.tile(np.eye(4), (4, 1))
+#: (10, 10): ``[rows | 1]`` from ``[rows | 0]`` plus the constant 1 (rows_to_quat's lift)
+ROWS_LIFT = np.eye(10)
+
+
+def _shepperd(ops: Any, x, lift: np.ndarray):
+    """Shepperd's method on a rotation ``x`` whose ``x @ lift`` is ``[rows of R^T | 1]``."""
+    cand = x @ ops.const(lift @ SHEPPERD_CAND, x)
+    keys = x @ ops.const(lift @ SHEPPERD_KEYS, x)
+    picked = (cand * ops.as_float(ops.first_max_mask(keys, 4), x)) @ ops.const(PICK_SUM, x)
+    # w >= 0: the sign factor sign(sign(w) + 1/2) is -1 for w < 0 and 1 for w >= 0 (-0.0
+    # included), as the reference's flip where w < 0
+    flip = ops.sign(ops.sign(picked[..., 0:1]) + 0.5)
+    return ops.normalize(picked) * flip
 
 
 def rows_to_quat(ops: Any, rows):
     """(..., 9) rows of R^T -> (..., 4) unit (w, x, y, z), w >= 0: Shepperd's method with the
-    first largest candidate, as rotations.matrix_to_quat, in one product and a selection."""
-    eps = ops.eps(rows)
-    cand, keys = ops.split(rows @ ops.const(SHEPPERD, rows) + ops.const(SHEPPERD_BIAS, rows),
-                           [16, 4], -1)
-    picked = ops.where(ops.first_max_mask(keys, 4), cand, 0.0) @ ops.const(PICK_SUM, rows)
-    q = picked / ops.clamp_min(ops.sqrt(ops.sum_sq_last(picked)), eps)
-    return ops.where(q[..., 0:1] < 0, -q, q)
+    first largest candidate, as rotations.matrix_to_quat, in two products, a selection (a
+    product with the 0/1 mask), one normalisation (the picked candidate has norm
+    4 |q_k| >= 2 for a rotation, so ``ops.normalize`` equals the reference's division by
+    ``max(|q|, eps)``) and a sign factor."""
+    ones = ops.broadcast_to(ops.const(np.ones((1,) * len(rows.shape)), rows),
+                            tuple(rows.shape[:-1]) + (1,))
+    return _shepperd(ops, ops.cat([rows, ones], -1), ROWS_LIFT)
 
 
 def matrix_to_quat(ops: Any, mat):
@@ -212,35 +295,62 @@ SPREAD = np.repeat(np.eye(3), 3, axis=1)
 GATHER_ROWS = np.tile(np.eye(3), (3, 1))
 
 
+#: (27, 27) twice: the next round's selections of the product terms (each round's constant
+#: sum folded into them), and (27, 3): the terms of a global rotation times a spread offset
+#: summed into the bone vector; (3, 27): an offset spread over the terms
+TERMS_A, TERMS_B = PROD_SUM @ PROD_A, PROD_SUM @ PROD_B
+TERMS_BONE = PROD_SUM @ GATHER_ROWS
+SPREAD_TERMS = SPREAD @ PROD_SUM.T
+
+
+def global_terms(ops: Any, rows, lift: np.ndarray | None = None,
+                 identity: np.ndarray | None = None):
+    """Local rotations as flattened rows of R^T (B, 22, 9) (or in a layout ``x`` whose
+    ``x @ lift`` are the rows, ``identity`` the identity in it: a frame of
+    :func:`sixd_to_frame`) -> the 27 product terms of each
+    global rotation (B, 23, 27), an identity slot appended; ``@ PROD_SUM`` gives the global
+    rotations' rows. By pointer doubling, ``G_j <- G_a(j) G_j`` with a(j) the 2^k-th ancestor
+    (transposed: ``G_j^T <- G_j^T G_a(j)^T``; 3 rounds for SMPL's depth 8), each 3x3 product
+    as two constant selections and one Mul (2-D products, where a batch of 23 3x3 products is
+    23 small GEMM calls); the sum of each round's terms is folded into the next round's
+    selections (TERMS_A, TERMS_B), so a round is two products, a Gather and a Mul."""
+    lift = np.eye(9) if lift is None else lift
+    identity = np.eye(3).ravel() if identity is None else identity
+    eye = ops.broadcast_to(ops.const(identity.reshape(1, 1, -1), rows),
+                           tuple(rows.shape[:1]) + (1, len(identity)))
+    g = ops.cat([rows, eye], 1)
+    sel_a, sel_b = ops.const(lift @ PROD_A, rows), ops.const(lift @ PROD_B, rows)
+    terms = None
+    for up in DOUBLING:
+        terms = (g @ sel_a) * (ops.take(g, up, 1) @ sel_b)
+        g, sel_a, sel_b = terms, ops.const(TERMS_A, rows), ops.const(TERMS_B, rows)
+    return terms
+
+
 def global_rows_flat(ops: Any, rows):
     """Local rotations as flattened rows of R^T (B, 22, 9) -> global rotations, same layout,
-    with an identity slot appended (B, 23, 9). By pointer doubling, ``G_j <- G_a(j) G_j`` with
-    a(j) the 2^k-th ancestor (transposed: ``G_j^T <- G_j^T G_a(j)^T``; 3 rounds for SMPL's
-    depth 8), each 3x3 product as two constant selections, one Mul and one constant sum
-    (2-D products, where a batch of 23 3x3 products is 23 small GEMM calls)."""
-    eye = ops.broadcast_to(ops.const(np.eye(3).reshape(1, 1, 9), rows),
-                           tuple(rows.shape[:1]) + (1, 9))
-    g = ops.cat([rows, eye], 1)
-    for up in DOUBLING:
-        g = ((g @ ops.const(PROD_A, rows)) * (ops.take(g, up, 1) @ ops.const(PROD_B, rows))
-             ) @ ops.const(PROD_SUM, rows)
-    return g
+    with an identity slot appended (B, 23, 9) (:func:`global_terms` summed)."""
+    return global_terms(ops, rows) @ ops.const(PROD_SUM, rows)
 
 
-def bones_flat(ops: Any, g_rows, offsets):
-    """Every bone vector in the world, ``G_parent(j) @ offsets[j]`` (B, 22, 3), from flattened
-    global rotations (B, 23, 9), the root's offset turned by the identity slot: joint
-    positions are ``ANCESTORS @ bones``."""
-    g_par = ops.take(g_rows, PARENT_SLOTS, 1)                  # (B, 22, 9), rows of G^T
-    return ((offsets @ ops.const(SPREAD, offsets)) * g_par) @ ops.const(GATHER_ROWS, offsets)
+def bones_from_terms(ops: Any, terms, offsets):
+    """Every bone vector in the world, ``G_parent(j) @ offsets[j]`` (B, 22, 3), from the
+    product terms of the global rotations (B, 23, 27) (:func:`global_terms`), the root's
+    offset turned by the identity slot: joint positions are ``ANCESTORS @ bones``. Each
+    offset is spread over the terms of its entry (``x_e * sum(t) = sum(x_e * t)``), so the
+    terms are summed once, together with the matrix-vector product."""
+    t_par = ops.take(terms, PARENT_SLOTS, 1)                   # (B, 22, 27)
+    return ((offsets @ ops.const(SPREAD_TERMS, offsets)) * t_par) @ ops.const(TERMS_BONE,
+                                                                              offsets)
 
 
 def forward_kinematics(ops: Any, local_rot, offsets):
     """Local rotations (B, 22, 3, 3), rest offsets (22, 3) -> global rotations (B, 22, 3, 3)
     and positions (B, 22, 3), as kinematics.forward_kinematics."""
     batch = tuple(local_rot.shape[:1])
-    g = global_rows_flat(ops, ops.reshape(ops.t(local_rot), batch + (NUM_JOINTS, 9)))
-    pos = ops.const(ANCESTORS, offsets) @ bones_flat(ops, g, offsets)
+    terms = global_terms(ops, ops.reshape(ops.t(local_rot), batch + (NUM_JOINTS, 9)))
+    g = terms @ ops.const(PROD_SUM, local_rot)
+    pos = ops.const(ANCESTORS, offsets) @ bones_from_terms(ops, terms, offsets)
     return ops.t(ops.reshape(g[:, 0:NUM_JOINTS], batch + (NUM_JOINTS, 3, 3))), pos
 
 
@@ -261,49 +371,58 @@ def body_outputs(ops: Any, rot6d, offsets, head_pos):
     ancestor sum: one constant (23, 22) product gives the joints relative to the head and the
     root."""
     batch = tuple(rot6d.shape[:1])
-    rows = sixd_to_rows(ops, rot6d)                               # (B, 22, 9)
-    bone = bones_flat(ops, global_rows_flat(ops, rows), offsets)
+    frame = sixd_to_frame(ops, rot6d)                             # (B, 22, 13)
+    bone = bones_from_terms(ops, global_terms(ops, frame, FRAME_LIFT[:, :9], FRAME_IDENTITY),
+                            offsets)
     head = head_pos if len(head_pos.shape) == 3 else head_pos[:, None, :]
     rel = ops.const(PINNED, rot6d) @ bone + head
     joints, root = ops.split(rel, [NUM_JOINTS, 1], 1)
-    return rows_to_quat(ops, rows), joints, ops.reshape(root, batch + (3,))
+    return _shepperd(ops, frame, FRAME_LIFT), joints, ops.reshape(root, batch + (3,))
 
 
 # ------------------------------------------------------------------------- window features
 
 def _window_feature_maps() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Constants of :func:`rotation_pair_features`: (16, 11) the nine entries of R(q),
-    |q|^2 and |q|^2 again (so the normalised rows end in an exact 1); (2, 10, 24) per half (current,
-    previous pose) the columns whose product is ``[rot6d(R) | the 18 terms of rot6d(R^T
-    R_prev)]`` (the previous half gives 1 for the rot6d columns); (24, 12) the sum of each
-    entry's three terms, rot6d passed through."""
-    forms = np.concatenate([QUAT_FORMS_NORM, np.eye(4).reshape(16, 1)], 1)
-    pick = np.zeros((2, 10, 24))
+    """Constants of :func:`rotation_pair_features`, for unnormalised quaternions: (2, 16, 25)
+    per half (current, previous pose) the columns of the 16 pairs of q's components whose
+    product is ``[rot6d(F) |q_prev|^2 | the 18 terms of rot6d(F^T F_prev) | |q|^2
+    |q_prev|^2]`` with ``F = |q|^2 R(q)`` (the quadratic forms of R and |q|^2 folded into the
+    selections); (25, 12) the sum of each feature's terms (rot6d passed through) and (25, 1)
+    the common denominator ``|q|^2 |q_prev|^2``."""
+    pick = np.zeros((2, 10, 25))                        # from [F row-major | |q|^2]
     for k in range(6):                                  # rot6d: R[i, j], j = k // 3, i = k % 3
         pick[0, 3 * (k % 3) + k // 3, k] = 1.0
         pick[1, 9, k] = 1.0
-    total = np.zeros((24, 12))
-    total[np.arange(6), np.arange(6)] = 1.0
+    num = np.zeros((25, 12))
+    num[np.arange(6), np.arange(6)] = 1.0
     for a in range(2):                                  # rows a < 2 of R^T R_prev
         for b in range(3):
             for k in range(3):                          # sum_k R[k, a] R_prev[k, b]
                 p = 6 + (3 * a + b) * 3 + k
                 pick[0, 3 * k + a, p] = 1.0
                 pick[1, 3 * k + b, p] = 1.0
-                total[p, 6 + 3 * a + b] = 1.0
-    return forms, pick, total
+                num[p, 6 + 3 * a + b] = 1.0
+    pick[:, 9, 24] = 1.0
+    den = np.zeros((25, 1))
+    den[24, 0] = 1.0
+    return QUAT_FORMS_NORM @ pick, num, den
 
 
-WF_FORMS, WF_PICK, WF_TOTAL = _window_feature_maps()
+WF_PICK, WF_NUM, WF_DEN = _window_feature_maps()
 
 
 def rotation_pair_features(ops: Any, q):
     """(B, 2, N, 4) current and previous quaternions -> (B, 1, N, 12)
     ``[rot6d(R) | rot6d(R_prev^T R)]``, as ``posegraph.rotation_pair_features``
-    on numpy: R(q) as quadratic forms (normalised), then both 6D parts as one product of two
-    constant selections and one constant sum (no 3x3 products, no transposes)."""
-    sq = (q @ ops.const(PAIR_I, q)) * (q @ ops.const(PAIR_J, q))
-    num, norm2 = ops.split(sq @ ops.const(WF_FORMS, q), [10, 1], -1)
-    rows = num / ops.clamp_min(norm2, 1e-30)               # (B, 2, N, 10): R row-major, 1
-    cur, prev = ops.split(rows @ ops.const(WF_PICK, q), [1, 1], 1)
-    return (cur * prev) @ ops.const(WF_TOTAL, q)             # (B, 1, N, 12)
+    on numpy: the pairs of the quaternion's components, then every feature times the common
+    denominator |q|^2 |q_prev|^2 (and that denominator) as one product of two constant
+    selections (the quadratic forms of R(q) folded in) and constant sums, and one division:
+    no 3x3 products, no transposes, the normalisation on the 12 features rather than on each
+    half's ten entries (as precise as dividing the entries: the float32 features are within
+    1.8e-7 / 2.4e-7 of the float64 reference on real windows)."""
+    pairs = (q @ ops.const(PAIR_I, q)) * (q @ ops.const(PAIR_J, q))   # (B, 2, N, 16)
+    cur, prev = ops.split(pairs @ ops.const(WF_PICK, q), [1, 1], 1)
+    terms = cur * prev
+    num = terms @ ops.const(WF_NUM, q)
+    den = terms @ ops.const(WF_DEN, q)                      # two products: cheaper than a Split
+    return num / ops.clamp_min(den, 1e-30)                 # (B, 1, N, 12)
