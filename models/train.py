@@ -86,6 +86,10 @@ class TrainOptions:
     threads: int | None = field(default=None, metadata=flag("torch CPU threads", type=int))
     resume: bool = field(default=False, metadata=flag(
         "continue OUT/last.pt exactly", action="store_true"))
+    #: a fine-tune: weights (and input standardisation) from this checkpoint, of the same
+    #: config; a fresh optimiser, schedule and sampler over --samples
+    init: str | None = field(default=None, metadata=flag(
+        "start from this checkpoint's weights (same config; fresh optimiser and schedule)"))
     ckpt_every: int = field(default=500, metadata=flag(
         "checkpoint every N steps", type=int))
     seed: int = field(default=0, metadata=flag(None, type=int))
@@ -221,7 +225,25 @@ def build_network(opt: TrainOptions, model_factory: ModelFactory | None,
         return model_factory(opt.config)
     if resume_ckpt is not None:
         return build_model(opt.config, **checkpoint_config(resume_ckpt))
+    if opt.init:
+        return init_network(opt)
     return build_model(opt.config, **opt.model_set)
+
+
+def init_network(opt: TrainOptions):
+    """The network of the checkpoint ``opt.init`` with its weights, for a fine-tune: the same
+    registry config (``--set`` must not change it), standardisation statistics included."""
+    from bpg.models.registry import build_model, load_checkpoint
+
+    model, ckpt = load_checkpoint(opt.init)
+    if ckpt.get("model_name") != opt.config:
+        raise ValueError(f"--init {opt.init}: a {ckpt.get('model_name')!r} checkpoint, the run "
+                         f"trains {opt.config!r}")
+    wanted = build_model(opt.config, **opt.model_set)
+    if model_config_of(wanted) != model_config_of(model):
+        raise ValueError(f"--init {opt.init}: its network config differs from this run's "
+                         "(--set must give the checkpoint's config)")
+    return model.train()
 
 
 def start_or_resume(opt: TrainOptions, train_ds, training_data: str, dist, device,
@@ -250,7 +272,8 @@ def start_or_resume(opt: TrainOptions, train_ds, training_data: str, dist, devic
     if resume_ckpt is not None:
         restore(state, resume_ckpt, dist)
     else:
-        fit_input_standardizer(model, train_ds, opt)
+        if not opt.init:  # a fine-tune keeps the statistics it was trained with
+            fit_input_standardizer(model, train_ds, opt)
         # dropout streams differ per rank; the weights are identical (DDP broadcasts rank 0's)
         torch.manual_seed(opt.seed * 1000 + 1 + dist.rank)
     run = RunRecord(

@@ -486,3 +486,30 @@ def test_a_new_run_writes_the_pre_split_checkpoint_layout(tmp_path, monkeypatch)
         "world_size", "device", "threads", "best_val_mpjpe", "metrics",
         "train_samples_per_s_this_session", "wall_s_this_session", "training_data", "machine",
         "command", "date"}
+
+
+def test_init_starts_a_fine_tune_from_a_checkpoint_of_the_same_config(cache, tmp_path):
+    """--init: the checkpoint's weights and standardisation statistics, a fresh schedule over
+    --samples, the init path recorded; a checkpoint of another config is refused."""
+    cache_dir, lists = cache
+    recipe = {"canonical_heading": True, "standardize": True, "aux_head": False,
+              "channels": 24}
+    T.train(_opts(cache_dir, lists, tmp_path / "a", config="edge", model_set=recipe,
+                  samples=16 * 3, val_every=3))
+    source = C.load_checkpoint_dict(tmp_path / "a" / "best.pt")
+    T.train(_opts(cache_dir, lists, tmp_path / "b", config="edge", model_set=recipe,
+                  samples=16 * 2, val_every=2, lr=0.0, init=str(tmp_path / "a" / "best.pt")))
+    tuned = C.load_checkpoint_dict(tmp_path / "b" / "last.pt")
+    assert tuned["step"] == 2 and tuned["options"]["init"] == str(tmp_path / "a" / "best.pt")
+    moving = ("running_mean", "running_var", "num_batches_tracked")  # BatchNorm in train mode
+    kept = [n for n in source["model_state"] if not n.endswith(moving)]
+    assert any("standardizer" in n for n in kept)
+    for name in kept:  # lr 0: no weight moved, the standardisation not refitted
+        assert torch.equal(tuned["model_state"][name], source["model_state"][name]), name
+    with pytest.raises(ValueError, match="config differs"):
+        T.train(_opts(cache_dir, lists, tmp_path / "c", config="edge",
+                      model_set={**recipe, "res_blocks": 2}, samples=16,
+                      init=str(tmp_path / "a" / "best.pt")))
+    with pytest.raises(ValueError, match="a 'edge' checkpoint"):
+        T.train(_opts(cache_dir, lists, tmp_path / "d", config="avatarposer", samples=16,
+                      init=str(tmp_path / "a" / "best.pt")))
