@@ -280,7 +280,8 @@ def start_or_resume(opt: TrainOptions, train_ds, training_data: str, dist, devic
         model_name=opt.config, model_config=model_config_of(model), total_steps=total_steps,
         rest_offsets=train_ds.rest_offsets, fps=train_ds.fps, window=opt.window,
         training_data=training_data, world_size=dist.world, sampler_info=sampler_info,
-        options={k: v for k, v in asdict(opt).items() if k not in NOT_RECORDED})
+        options={k: v for k, v in asdict(opt).items()  # init only where given (the v1 layout)
+                 if k not in NOT_RECORDED and not (k == "init" and v is None)})
     return state, run, loss
 
 
