@@ -187,7 +187,7 @@ def sample_clip_pose_windows(n: int, window: int, fps: float, seed: int = 7) -> 
     shift = np.stack([rng.uniform(-2, 2, n), np.zeros(n), rng.uniform(-2, 2, n)], -1)
     turn = yaw_matrix(yaw)[:, None, None]                                 # (N, 1, 1, 3, 3)
     out[..., :3] = (turn @ out[..., :3, None])[..., 0] + shift[:, None, None]
-    turn_q = np.stack([np.cos(yaw / 2), 0 * yaw, np.sin(yaw / 2), 0 * yaw], -1)[:, None, None]
+    turn_q = axis_angle_to_quat(yaw[:, None] * np.array([0.0, 1.0, 0.0]))[:, None, None]
     out[..., 3:] = quat_multiply(np.broadcast_to(turn_q, out[..., 3:].shape), out[..., 3:])
     return out.astype(np.float32)
 

@@ -153,9 +153,6 @@ class DeviceInput:
         #: w >= 0, equal to ``matrix_to_quat`` of its rotations to about 1 ulp) where every
         #: device came as a plain 7-vector and the convention is diagonal; else None
         self.quats: list[float] | None = None
-        #: the last :meth:`frame`'s joint positions as 9 floats (its ``pos``, row-major)
-        #: where the convention is diagonal and the calibration has no offsets; else None
-        self.positions: list[float] | None = None
 
     def _refresh_constants(self) -> None:
         """The per-frame constants of the convention and calibration, rebuilt when either
@@ -227,8 +224,6 @@ class DeviceInput:
         if quats is not None and self._offset_quats is not None:
             quats = joint_quats_1(quats, self._offset_quats)
         self.quats = quats
-        self.positions = (positions if self._offsets is None and not self._general_convention
-                          else None)
         return rot, pos, tracked
 
     def sequence(self, num: int, head, left, right, valid=None):

@@ -251,13 +251,9 @@ class PoseEstimator:
         # ---- input accepted: from here on the state changes (nothing below raises)
         rot, pos, flags = self._tracking.apply(t, rot, pos, tracked)
         # the tracking filter changes a pose only with a flag set: unflagged, the device
-        # stage's quaternions (and, at the model's body size, positions) are the joint
-        # poses' as floats (no matrix -> quaternion pass, no array -> list)
-        unscaled = self._body_scale == 1.0
-        window_flags = self._resampler.push(
-            t, ticks_before_t, rot, self._to_model_body(pos),
-            None if flags else self._device_input.quats,
-            None if flags or not unscaled else self._device_input.positions)
+        # stage's quaternions are the joint rotations' (no matrix -> quaternion pass)
+        window_flags = self._resampler.push(t, ticks_before_t, rot, self._to_model_body(pos),
+                                            None if flags else self._device_input.quats)
         quat, joints, root, output_flags = self._decoder.decode(self._graph.run(),
                                                                 pos[HEAD_SENSOR])
         if window_flags or output_flags:  # (an IntFlag "|" is a Python call: only if needed)

@@ -128,20 +128,17 @@ class TickResampler:
         return t, ticks_before_1(t, self.t0, self.fps)
 
     def push(self, t: float, ticks_before_t: int, rot: np.ndarray, pos: np.ndarray,
-             quats: list[float] | None = None,
-             positions: list[float] | None = None) -> PoseFlags:
+             quats: list[float] | None = None) -> PoseFlags:
         """Add the frame at ``t`` (checked by :meth:`check_time`, which also counted
         ``ticks_before_t``): joint rotations (3, 3, 3) and positions (3, 3) in the bpg frame,
         and, where the caller has them, the rotations' unit quaternions (12 floats, w >= 0;
-        ``DeviceInput.quats``), which saves the matrix -> quaternion conversion, and
-        ``pos`` as 9 floats (``DeviceInput.positions``) where the caller has them.
+        ``DeviceInput.quats``), which saves the matrix -> quaternion conversion.
         Writes the frame's window into ``poses``; returns the WARMING_UP and INPUT_GAP bits."""
         if quats is None:
             rows = rot.ravel().tolist()
             quats = (matrix_to_quat_1(rows[0:9]) + matrix_to_quat_1(rows[9:18])
                      + matrix_to_quat_1(rows[18:27]))
-        if positions is None:
-            positions = pos.ravel().tolist()
+        positions = pos.ravel().tolist()
         flags = PoseFlags.NONE
         if self.t0 is None:
             self.t0 = t
