@@ -43,6 +43,9 @@ variant() {  # name -> "config flags..."
     # ... with the hold augmentation (the body stops mid-motion: docs/training.md)
     edge-hs-noaux-bal-cmu-c24-hold)
       echo "edge $B --set channels=24 --sampler balanced --augment yaw,hold $CMU" ;;
+    # ... with the still augmentation (a user standing still in any pose: docs/training.md)
+    edge-hs-noaux-bal-cmu-c24-still)
+      echo "edge $B --set channels=24 --sampler balanced --augment yaw,still $CMU" ;;
     edge-hs-noaux-bal-aug-cmu) echo "edge $B --sampler balanced --augment $AUG $CMU" ;;
     # one augmentation at a time on the 1 M candidate's recipe (issue #11 item 3: each measured)
     edge-hs-noaux-bal-cmu-aug-mirror|edge-hs-noaux-bal-cmu-aug-proportions|\
@@ -66,7 +69,8 @@ ALL=(edge edge-hs edge-hs-noaux edge-h-noaux edge-hs-noaux-jh2 edge-hs-noaux-jh2
      edge-bal-no_spatial edge-bal-vanilla_gcn edge-bal-no_pyramid edge-bal-no_temporal
      edge-hs-noaux-bal-cmu-aug-mirror edge-hs-noaux-bal-cmu-aug-proportions
      edge-hs-noaux-bal-cmu-aug-mounting edge-hs-noaux-bal-cmu-aug-speed
-     edge-hs-noaux-bal-cmu-c24 edge-hs-noaux-bal-cmu-c24-hold)
+     edge-hs-noaux-bal-cmu-c24 edge-hs-noaux-bal-cmu-c24-hold
+     edge-hs-noaux-bal-cmu-c24-still)
 [ $# -gt 0 ] && ALL=("$@")
 
 run_one() {  # out config flags...

@@ -32,6 +32,10 @@ Per sample (a window and its target frame), ranges in :data:`RANGES` (docs/train
   target frame, the ones before lead up to it as recorded. Inputs are then still (zero
   velocity) while the pose is whatever the motion was doing, e.g. mid-stride: what the runtime
   feeds when a user stops, and what its tracking-loss policy feeds when it holds a pose.
+- ``still``: with probability 0.05 the whole window (and its previous frame) is the target
+  frame: a user standing still in whatever pose the motion was in, e.g. a stride's double
+  support with the head lower than when standing upright (the body-fit test's held-still
+  case). With ``hold`` on too, a still sample replaces that sample's hold.
 - ``yaw``: with the others, the rotation about +Y is applied to the root orientation and root
   translation before FK (same angles as the yaw-only path).
 
@@ -61,9 +65,11 @@ from bpg.runtime.rotations import (
 from bpg.runtime.skeleton import MIRROR_JOINTS, MIRROR_REFLECTION, SENSOR_JOINTS
 
 #: Known augmentations in canonical order.
-AUGMENTATIONS: tuple[str, ...] = ("yaw", "mirror", "proportions", "mounting", "speed", "hold")
+AUGMENTATIONS: tuple[str, ...] = ("yaw", "mirror", "proportions", "mounting", "speed", "hold",
+                                   "still")
 #: The ones that need the motion (FK) path.
-MOTION_AUGMENTATIONS: tuple[str, ...] = ("mirror", "proportions", "mounting", "speed", "hold")
+MOTION_AUGMENTATIONS: tuple[str, ...] = ("mirror", "proportions", "mounting", "speed", "hold",
+                                         "still")
 
 #: Bones (by child joint) each proportion factor scales.
 TRUNK_BONES: tuple[int, ...] = (1, 2, 3, 6, 9, 12, 13, 14, 15, 16, 17)
@@ -83,6 +89,7 @@ class Ranges:
     noise_pos_m: float = 0.002  # Gaussian sigma per axis, per frame
     noise_rot_deg: float = 0.5  # Gaussian sigma per rotation-vector axis, per frame
     hold_probability: float = 0.1  # a sample's body stops at its target frame
+    still_probability: float = 0.05  # a sample's whole window is its target frame
 
 
 RANGES = Ranges()
@@ -149,6 +156,7 @@ def draw(names: tuple[str, ...] | str, seed: int, epoch: int, position: int, ran
     noise_pos = rng.normal(0.0, ranges.noise_pos_m, size=(n, window + 1, 3, 3))
     # drawn last, so adding it left every earlier stream's values as they were
     hold = np.where(rng.random(n) < ranges.hold_probability, rng.integers(2, window + 2, n), 0)
+    still = rng.random(n) < ranges.still_probability  # after hold, for the same reason
     d = Draw.identity(n)
     if "speed" in on:
         d.speed = speed
@@ -162,6 +170,8 @@ def draw(names: tuple[str, ...] | str, seed: int, epoch: int, position: int, ran
         d.noise_rot, d.noise_pos = noise_rot, noise_pos
     if "hold" in on:
         d.hold = hold
+    if "still" in on:  # a still sample is a hold of the whole window and its previous frame
+        d.hold = np.where(still, window + 1, hold if d.hold is not None else 0)
     return d
 
 

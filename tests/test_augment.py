@@ -52,8 +52,8 @@ def _fk_of_targets(b):
                               b["offsets"].astype(np.float64))
 
 
-@pytest.mark.parametrize("names", ["mirror", "proportions", "speed", "hold",
-                                   "yaw,mirror,proportions,speed,hold"])
+@pytest.mark.parametrize("names", ["mirror", "proportions", "speed", "hold", "still",
+                                   "yaw,mirror,proportions,speed,hold,still"])
 def test_sensors_agree_with_the_targets(ds, names):
     """The last window frame's sensor features are the targets' FK at head and wrists."""
     idx = _idx(ds)
@@ -172,6 +172,24 @@ def test_hold_repeats_the_target_frame_at_the_window_end(ds):
     d = A.draw("hold", 5, 0, 0, 0, 4000, ds.window)
     held = d.hold[d.hold > 0]
     assert 0.07 < len(held) / 4000 < 0.13 and held.min() >= 2 and held.max() <= ds.window + 1
+
+
+def test_still_holds_the_whole_window_and_keeps_the_other_draws(ds):
+    """``still``: a whole-window hold (W + 1) for ~5 % of the samples, nothing for the rest;
+    with ``hold`` on too, the samples that are not still keep their hold draw unchanged."""
+    d = A.draw("still", 5, 0, 0, 0, 4000, ds.window)
+    assert set(np.unique(d.hold)) == {0, ds.window + 1}
+    assert 0.035 < (d.hold > 0).mean() < 0.065
+    both = A.draw("hold,still", 5, 0, 0, 0, 4000, ds.window)
+    hold = A.draw("hold", 5, 0, 0, 0, 4000, ds.window).hold
+    still = d.hold > 0
+    np.testing.assert_array_equal(both.hold[~still], hold[~still])
+    assert (both.hold[still] == ds.window + 1).all()
+    idx = _idx(ds)
+    d = A.draw("still", 5, 0, 0, 0, len(idx), ds.window)
+    d.hold[:] = ds.window + 1
+    x = ds.batch(idx, None, d)["x"]  # every window position the target frame
+    np.testing.assert_allclose(x, np.broadcast_to(x[:, -1:], x.shape), atol=2e-5)
 
 
 def test_proportions_scale_the_bones_as_drawn(ds):
