@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{np.percentile(np.abs(d), 95):.2f} |")
     for h, v in per_h.items():
         print(f"height {h:.2f} m: mean abs over {len(v)} clips {np.mean(v):.2f} cm, "
-              f"worst clip {max(v):.2f} cm")
+              f"median clip {np.median(v):.2f} cm, worst clip {max(v):.2f} cm")
     return 0
 
 
