@@ -40,6 +40,11 @@ variant() {  # name -> "config flags..."
     # slots), 0.58 M parameters; the current-frame level's weights 0.56x (issue #12: weight
     # traffic beyond L2 is a large part of the frame)
     edge-hs-noaux-bal-cmu-c24) echo "edge $B --set channels=24 --sampler balanced $CMU" ;;
+    # the peak learning rate of the shared recipe (1e-3) halved and doubled (issue #11 item 4)
+    edge-hs-noaux-bal-cmu-c24-lr5e-4)
+      echo "edge $B --set channels=24 --sampler balanced $CMU --lr 5e-4" ;;
+    edge-hs-noaux-bal-cmu-c24-lr2e-3)
+      echo "edge $B --set channels=24 --sampler balanced $CMU --lr 2e-3" ;;
     # ... with the hold augmentation (the body stops mid-motion: docs/training.md)
     edge-hs-noaux-bal-cmu-c24-hold)
       echo "edge $B --set channels=24 --sampler balanced --augment yaw,hold $CMU" ;;
@@ -70,7 +75,8 @@ ALL=(edge edge-hs edge-hs-noaux edge-h-noaux edge-hs-noaux-jh2 edge-hs-noaux-jh2
      edge-hs-noaux-bal-cmu-aug-mirror edge-hs-noaux-bal-cmu-aug-proportions
      edge-hs-noaux-bal-cmu-aug-mounting edge-hs-noaux-bal-cmu-aug-speed
      edge-hs-noaux-bal-cmu-c24 edge-hs-noaux-bal-cmu-c24-hold
-     edge-hs-noaux-bal-cmu-c24-still)
+     edge-hs-noaux-bal-cmu-c24-still edge-hs-noaux-bal-cmu-c24-lr5e-4
+     edge-hs-noaux-bal-cmu-c24-lr2e-3)
 [ $# -gt 0 ] && ALL=("$@")
 
 run_one() {  # out config flags...
