@@ -147,11 +147,15 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
   DATA=cache RUNS=~/bpg-runs/m1 SAMPLES=1000000 SEEDS=1 JOBS=1 bench/sweep.sh avatarposer-hs-bal-cmu
   # the candidate trained longer (issue #11 item 6: >= 4M samples; ~2 h of one core, resumable)
   DATA=cache RUNS=~/bpg-runs/m4 SAMPLES=4000000 SEEDS=0 JOBS=1 bench/sweep.sh edge-hs-noaux-bal-cmu
+  # ... and the C = 24 structure (seed 0: the shipped model since 2026-12-17)
+  DATA=cache RUNS=~/bpg-runs/m4 SAMPLES=4000000 SEEDS="0 1" JOBS=1 \
+    bench/sweep.sh edge-hs-noaux-bal-cmu-c24
   $B bench sweep-report ~/bpg-runs/m4 --data cache --split val_v2+cmu_val \
-    --out bench/results/sweep_4m --title "Validation by domain, the candidate at 4M samples (one seed)"
+    --out bench/results/sweep_4m --title "Validation by domain, 4M samples (selection only)" \
+    --compare edge-hs-noaux-bal-cmu-c24=edge-hs-noaux-bal-cmu
   $B bench sweep-report ~/bpg-runs/m4 --data cache --split test_v2+cmu_test \
     --unseen-split unseen_content --out bench/results/accuracy_4m \
-    --title "Test split by domain, the candidate at 4M samples (one seed)"
+    --title "Test split by domain, the candidate at 4M samples"
   # the candidate's recipe at C = 24 (fourth session; shipped: seed 1) and with the hold
   # augmentation (seed 0)
   for s in 0 1; do
@@ -192,14 +196,18 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
 fi
 
 if [[ $STAGE == all || $STAGE == ship ]]; then
-  # since 2026-12-16 (fourth session): the C = 24 Bandai + CMU run of stage m1, seed 1
-  # (docs/decisions.md: the only model meeting the latency gate and the body-fit test)
-  R=~/bpg-runs/m1/edge-hs-noaux-bal-cmu-c24-s1
+  # since 2026-12-17 (sixth session): the 4 M C = 24 Bandai + CMU run of stage m1, seed 0
+  # (docs/decisions.md: best validation among the models meeting the latency gate and the
+  # held-still condition)
+  R=~/bpg-runs/m4/edge-hs-noaux-bal-cmu-c24-s0
   $B export $R/best.pt --out runtime/assets/bpg_edge.onnx \
     --metrics $R/eval-test_v2+cmu_test/metrics.json
   python -m bpg.export.make_golden --cache cache
   python -m bpg.export.parity runtime/assets/bpg_edge.onnx $R/best.pt --cache cache --n 1000
   BPG_EDGE_CHECKPOINT=$R/best.pt BPG_CACHE=cache python -m pytest -q -m slow -k shipped
+  # held-still feet on the validation clips (the shipping condition) and the test clips
+  bench/held_still.sh runtime/assets/bpg_edge.onnx cache val
+  bench/held_still.sh runtime/assets/bpg_edge.onnx cache test
 fi
 
 if [[ $STAGE == all || $STAGE == bench ]]; then

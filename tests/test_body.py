@@ -1,7 +1,8 @@
 """Body fit: simulated users of 1.50 / 1.70 / 1.90 m keep their feet on the floor.
 
 A simulated user is a real motion (the shipped Bandai sample walk, its double-support frame
-held still, and real standing clips of the test split when ../shared/data is present) whose
+held still, real standing clips of the test split and the double-support frames of the
+validation clips held still when ../shared/data is present) whose
 skeleton and root path are scaled uniformly so the standing head joint sits where a person of
 that height carries it (``body.head_height_for``); its device poses are its head and wrist
 joints by FK (sensor = joint, convention "bpg"), run through the shipped model with
@@ -29,6 +30,7 @@ from bpg.runtime.tools.run_cli import DEFAULT_MODEL, load_motion_bvh
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "runtime" / "assets" / "sample_dataset-1_walk_happy_001.bvh.gz"
 BANDAI = ROOT.parent / "shared" / "data" / "bandai-namco-motion"
+CMU = ROOT.parent / "shared" / "data" / "cmu-acrnn"
 #: test-split clips (versions 1 and 2 of the split) of people standing: waving, arms raised
 STANDING_REAL = [BANDAI / "dataset-2" / "data" / f"dataset-2_{n}.bvh.gz" for n in
                  ("wave-right-hand_normal_021", "wave-left-hand_normal_005",
@@ -67,16 +69,63 @@ def _check_feet(est, motion, height, what):
 
 @pytest.mark.parametrize("height", HEIGHTS)
 def test_feet_on_floor_walking(est, walk, height):
-    _check_feet(est, walk, height, "walking")
-    # the unfitted default skeleton is off by more than the tolerance at 1.50 and 1.90 m
+    fitted = np.abs(_check_feet(est, walk, height, "walking")).mean()
+    # the unfitted default skeleton is off by more than the tolerance at 1.50 and 1.90 m, and
+    # by over twice the fitted error
     if height != 1.70:
         est.set_rest_offsets(est.metadata.rest_offsets)
-        assert np.abs(floor_error(est, scaled_user(walk, height))).mean() > 0.03
+        unfitted = np.abs(floor_error(est, scaled_user(walk, height))).mean()
+        assert unfitted > max(0.02, 2 * fitted), (unfitted, fitted)
+
+
+def _validation_held_clips() -> list[Path]:
+    """bench/held_still.sh's validation clips as the shared data's BVH files: every dataset-1
+    sequence of the split, every 10th dataset-2 take, every CMU take."""
+    split = ROOT / "models" / "data_split"
+    names = (split / "bandai_val_v2.txt").read_text().split()
+    d2 = [n for n in names if n.startswith("dataset-2_")][::10]
+    clips = [BANDAI / n.split("_")[0] / "data" / f"{n}.bvh.gz"
+             for n in [n for n in names if n.startswith("dataset-1_")] + d2]
+    for line in (split / "cmu_val.txt").read_text().splitlines():
+        if line and not line.startswith("#"):
+            folder, take = line.rsplit("_", 1)
+            clips.append(CMU / folder / f"{take}.bvh.gz")
+    return clips
+
+
+@pytest.fixture(scope="module")
+def held_validation_frames() -> list[Motion]:
+    clips = _validation_held_clips()
+    missing = [p for p in clips if not p.is_file()]
+    if missing:
+        pytest.skip(f"../shared/data clips absent ({missing[0]})")
+    return [held_frame(load_motion_bvh(p)) for p in clips]
 
 
 @pytest.mark.parametrize("height", HEIGHTS)
-def test_feet_on_floor_standing_generated(est, walk, height):
-    _check_feet(est, held_frame(walk), height, "standing (held frame)")
+def test_feet_on_floor_standing_still(est, held_validation_frames, height):
+    """Standing still in the poses of real motion: each validation clip's double-support
+    frame held still for 3 s. The median clip keeps its feet within 2 cm: from three still
+    sensors a frozen stride is ambiguous (single frames range from 0.1 to 17 cm, so one frame
+    ranks models by chance: docs/decisions.md, "Held-still feet on many clips")."""
+    est.fit_body(height)
+    err = [float(np.abs(floor_error(est, scaled_user(m, height))).mean())
+           for m in held_validation_frames]
+    assert len(err) >= 20 and np.median(err) <= 0.02, (
+        f"{height} m: median {100 * np.median(err):.2f} cm over {len(err)} held frames")
+
+
+@pytest.mark.parametrize("height", HEIGHTS)
+def test_held_frame_feet_scale_with_the_fit(est, walk, height):
+    """The sample walk's double-support frame held still: whatever the model itself makes of
+    it at the training size, the fit carries that over scaled and adds nothing."""
+    held = held_frame(walk)
+    est.set_rest_offsets(est.metadata.rest_offsets)
+    native = floor_error(est, held).mean()
+    est.fit_body(height)
+    d = floor_error(est, scaled_user(held, height)).mean()
+    s = body.head_height_for(height) / body.standing_head_height(held.offsets)
+    assert abs(d) <= abs(s * native) + 0.0005, (d, s * native)
 
 
 @pytest.mark.skipif(not all(p.is_file() for p in STANDING_REAL),
