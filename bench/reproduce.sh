@@ -189,6 +189,15 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
     --unseen-split unseen_content --variants edge-hs-noaux-bal-cmu,edge-hs-noaux-bal-cmu-aug-mirror,edge-hs-noaux-bal-cmu-aug-proportions,edge-hs-noaux-bal-cmu-aug-mounting,edge-hs-noaux-bal-cmu-aug-speed \
     --out bench/results/augment_100k_test \
     --title "One augmentation at a time on the 1M candidate recipe, test split by domain, 100k samples"
+  # the peak learning rate of the C = 24 recipe (issue #11 item 4; sixth session), 100k, 3 seeds
+  DATA=cache JOBS=1 bench/sweep.sh edge-hs-noaux-bal-cmu-c24 edge-hs-noaux-bal-cmu-c24-lr5e-4 \
+    edge-hs-noaux-bal-cmu-c24-lr2e-3
+  $B bench sweep-report ~/bpg-runs/sweep --data cache --split val_v2+cmu_val \
+    --variants edge-hs-noaux-bal-cmu-c24,edge-hs-noaux-bal-cmu-c24-lr5e-4,edge-hs-noaux-bal-cmu-c24-lr2e-3 \
+    --out bench/results/lr_100k \
+    --title "Peak learning rate of the C = 24 recipe, validation by domain, 100k samples (selection only)" \
+    --compare edge-hs-noaux-bal-cmu-c24-lr2e-3=edge-hs-noaux-bal-cmu-c24 \
+    --compare edge-hs-noaux-bal-cmu-c24-lr5e-4=edge-hs-noaux-bal-cmu-c24
   $B bench sweep-report ~/bpg-runs/sweep --data cache --split test_v2+cmu_test \
     --unseen-split unseen_content --out bench/results/ablations_100k \
     --variants edge-hs-noaux-bal,edge-bal-no_feature_integration,edge-bal-no_spatial,edge-bal-vanilla_gcn,edge-bal-no_pyramid,edge-bal-no_temporal \
