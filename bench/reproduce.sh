@@ -147,6 +147,15 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
   DATA=cache RUNS=~/bpg-runs/m1 SAMPLES=1000000 SEEDS=1 JOBS=1 bench/sweep.sh avatarposer-hs-bal-cmu
   # the candidate trained longer (issue #11 item 6: >= 4M samples; ~2 h of one core, resumable)
   DATA=cache RUNS=~/bpg-runs/m4 SAMPLES=4000000 SEEDS=0 JOBS=1 bench/sweep.sh edge-hs-noaux-bal-cmu
+  # the C = 24 recipe with the still augmentation at 2M samples (sixth session, one seed)
+  DATA=cache RUNS=~/bpg-runs/m2 SAMPLES=2000000 SEEDS=0 JOBS=1 \
+    bench/sweep.sh edge-hs-noaux-bal-cmu-c24-still
+  $B bench sweep-report ~/bpg-runs/m2 --data cache --split val_v2+cmu_val \
+    --out bench/results/sweep_2m \
+    --title "Validation by domain, 2M samples: the C = 24 recipe with the still augmentation (selection only)"
+  $B bench sweep-report ~/bpg-runs/m2 --data cache --split test_v2+cmu_test \
+    --unseen-split unseen_content --out bench/results/accuracy_2m \
+    --title "Test split by domain, 2M samples: the C = 24 recipe with the still augmentation"
   # ... and the C = 24 structure (seed 0: the shipped model since 2026-12-17)
   DATA=cache RUNS=~/bpg-runs/m4 SAMPLES=4000000 SEEDS="0 1" JOBS=1 \
     bench/sweep.sh edge-hs-noaux-bal-cmu-c24
