@@ -115,17 +115,23 @@ def test_feet_on_floor_standing_still(est, held_validation_frames, height):
         f"{height} m: median {100 * np.median(err):.2f} cm over {len(err)} held frames")
 
 
+def _fitted_and_scaled_native(est, motion, height) -> tuple[float, float]:
+    """(mean feet error of ``motion`` as a ``height`` user after the fit, the model's own mean
+    error at the training size times the fit's scale ``s``)."""
+    est.set_rest_offsets(est.metadata.rest_offsets)
+    native = floor_error(est, motion).mean()
+    est.fit_body(height)
+    d = floor_error(est, scaled_user(motion, height)).mean()
+    s = body.head_height_for(height) / body.standing_head_height(motion.offsets)
+    return float(d), float(s * native)
+
+
 @pytest.mark.parametrize("height", HEIGHTS)
 def test_held_frame_feet_scale_with_the_fit(est, walk, height):
     """The sample walk's double-support frame held still: whatever the model itself makes of
     it at the training size, the fit carries that over scaled and adds nothing."""
-    held = held_frame(walk)
-    est.set_rest_offsets(est.metadata.rest_offsets)
-    native = floor_error(est, held).mean()
-    est.fit_body(height)
-    d = floor_error(est, scaled_user(held, height)).mean()
-    s = body.head_height_for(height) / body.standing_head_height(held.offsets)
-    assert abs(d) <= abs(s * native) + 0.0005, (d, s * native)
+    d, scaled_native = _fitted_and_scaled_native(est, held_frame(walk), height)
+    assert abs(d) <= abs(scaled_native) + 0.0005, (d, scaled_native)
 
 
 @pytest.mark.skipif(not all(p.is_file() for p in STANDING_REAL),
@@ -140,15 +146,10 @@ def test_feet_on_floor_standing_real(est, height):
 @pytest.mark.parametrize("height", HEIGHTS)
 def test_feet_standing_real_scale_with_the_fit(est, height):
     """On a real stylised standing clip the model itself misplaces the feet at the training
-    size (bye_old_001: 4.4 cm below the floor, the pose error of a stooped style); the fit
-    must carry that error over scaled, not add to it."""
-    m = load_motion_bvh(STANDING)
-    est.set_rest_offsets(est.metadata.rest_offsets)
-    native = floor_error(est, m).mean()
-    est.fit_body(height)
-    d = floor_error(est, scaled_user(m, height)).mean()
-    s = body.head_height_for(height) / body.standing_head_height(m.offsets)
-    assert abs(d - s * native) <= 0.005, (d, s * native)
+    size (bye_old_001: several cm below the floor, the pose error of a stooped style); the
+    fit must carry that error over scaled, not add to it."""
+    d, scaled_native = _fitted_and_scaled_native(est, load_motion_bvh(STANDING), height)
+    assert abs(d - scaled_native) <= 0.005, (d, scaled_native)
 
 
 def test_fit_rest_offsets_geometry():
