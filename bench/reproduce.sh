@@ -147,6 +147,15 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
   DATA=cache RUNS=~/bpg-runs/m1 SAMPLES=1000000 SEEDS=1 JOBS=1 bench/sweep.sh avatarposer-hs-bal-cmu
   # the candidate trained longer (issue #11 item 6: >= 4M samples; ~2 h of one core, resumable)
   DATA=cache RUNS=~/bpg-runs/m4 SAMPLES=4000000 SEEDS=0 JOBS=1 bench/sweep.sh edge-hs-noaux-bal-cmu
+  # the peak learning rate 2e-3 confirmed at 1M samples, 2 seeds (sixth session)
+  for s in 0 1; do
+    DATA=cache RUNS=~/bpg-runs/m1 SAMPLES=1000000 SEEDS=$s JOBS=1 \
+      bench/sweep.sh edge-hs-noaux-bal-cmu-c24-lr2e-3
+  done
+  $B bench sweep-report ~/bpg-runs/m1 --data cache --split val_v2+cmu_val \
+    --variants edge-hs-noaux-bal-cmu-c24,edge-hs-noaux-bal-cmu-c24-lr2e-3 --out bench/results/lr_1m \
+    --title "Peak learning rate 2e-3 against the recipe's 1e-3, C = 24, validation by domain, 1M samples (selection only)" \
+    --compare edge-hs-noaux-bal-cmu-c24-lr2e-3=edge-hs-noaux-bal-cmu-c24
   # the C = 24 recipe with the still augmentation at 2M samples (sixth session, one seed)
   DATA=cache RUNS=~/bpg-runs/m2 SAMPLES=2000000 SEEDS=0 JOBS=1 \
     bench/sweep.sh edge-hs-noaux-bal-cmu-c24-still

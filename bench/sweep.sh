@@ -63,6 +63,8 @@ variant() {  # name -> "config flags..."
     avatarposer-hs) echo "avatarposer $H --amp bf16" ;;
     avatarposer-hs-bal) echo "avatarposer $H --amp bf16 --sampler balanced" ;;
     avatarposer-hs-bal-cmu) echo "avatarposer $H --amp bf16 --sampler balanced $CMU" ;;
+    avatarposer-hs-bal-cmu-lr2e-3)
+      echo "avatarposer $H --amp bf16 --sampler balanced $CMU --lr 2e-3" ;;
     *) return 1 ;;
   esac
 }
@@ -76,7 +78,7 @@ ALL=(edge edge-hs edge-hs-noaux edge-h-noaux edge-hs-noaux-jh2 edge-hs-noaux-jh2
      edge-hs-noaux-bal-cmu-aug-mounting edge-hs-noaux-bal-cmu-aug-speed
      edge-hs-noaux-bal-cmu-c24 edge-hs-noaux-bal-cmu-c24-hold
      edge-hs-noaux-bal-cmu-c24-still edge-hs-noaux-bal-cmu-c24-lr5e-4
-     edge-hs-noaux-bal-cmu-c24-lr2e-3)
+     edge-hs-noaux-bal-cmu-c24-lr2e-3 avatarposer-hs-bal-cmu-lr2e-3)
 [ $# -gt 0 ] && ALL=("$@")
 
 run_one() {  # out config flags...
