@@ -233,8 +233,8 @@ if [[ $STAGE == all || $STAGE == ship ]]; then
   python -m bpg.export.parity runtime/assets/bpg_edge.onnx $R/best.pt --cache cache --n 1000
   BPG_EDGE_CHECKPOINT=$R/best.pt BPG_CACHE=cache python -m pytest -q -m slow -k shipped
   # held-still feet on the validation clips (the shipping condition) and the test clips
-  bench/held_still.sh runtime/assets/bpg_edge.onnx cache val
-  bench/held_still.sh runtime/assets/bpg_edge.onnx cache test
+  $B bench held-still runtime/assets/bpg_edge.onnx --cache cache
+  $B bench held-still runtime/assets/bpg_edge.onnx --cache cache --split test
 fi
 
 if [[ $STAGE == all || $STAGE == bench ]]; then

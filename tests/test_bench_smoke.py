@@ -3,6 +3,7 @@ temporary results folder (nothing here asserts a timing; bench/results/ is never
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -137,3 +138,25 @@ def test_latency_end_to_end(tmp_path):
     rec = _runs(tmp_path / "latency.json")[-1]
     assert {"edge/ort/1t", "edge/step/1t", "edge-int8/ort/1t"} <= set(rec["results"])
     assert "edge: fp32 vs int8 (ort)" in {r["comparison"] for r in rec["ratios"]}
+
+
+def test_held_still_clips_follow_the_committed_split(tmp_path):
+    """`bpg bench held-still`: every dataset-1 sequence, every 10th dataset-2 take and every CMU
+    take of the split, as cache paths; a cache without them is refused before any model runs."""
+    from bpg.bench import held_still
+    from bpg.models.splits import load_split
+
+    val = held_still.clip_names("val")
+    names = load_split("val_v2")
+    assert [n for s, n in val if n.startswith("dataset-1_")] == [
+        n for n in names if n.startswith("dataset-1_")]
+    d2 = [n for n in names if n.startswith("dataset-2_")]
+    assert [n for s, n in val if n.startswith("dataset-2_")] == d2[::10]
+    assert [n for s, n in val if s == "cmu"] == load_split("cmu_val")
+    files = held_still.cache_files(tmp_path, "test")
+    assert files[0].parent == tmp_path / "bandai" / "dataset-1"
+    assert files[-1].parent == tmp_path / "cmu"
+    args = argparse.Namespace(model=tmp_path / "m.onnx", cache=tmp_path, split="val",
+                              heights=[1.7])
+    with pytest.raises(SystemExit, match="not in the cache"):
+        held_still.run(args)

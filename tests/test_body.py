@@ -79,18 +79,12 @@ def test_feet_on_floor_walking(est, walk, height):
 
 
 def _validation_held_clips() -> list[Path]:
-    """bench/held_still.sh's validation clips as the shared data's BVH files: every dataset-1
-    sequence of the split, every 10th dataset-2 take, every CMU take."""
-    split = ROOT / "models" / "data_split"
-    names = (split / "bandai_val_v2.txt").read_text().split()
-    d2 = [n for n in names if n.startswith("dataset-2_")][::10]
-    clips = [BANDAI / n.split("_")[0] / "data" / f"{n}.bvh.gz"
-             for n in [n for n in names if n.startswith("dataset-1_")] + d2]
-    for line in (split / "cmu_val.txt").read_text().splitlines():
-        if line and not line.startswith("#"):
-            folder, take = line.rsplit("_", 1)
-            clips.append(CMU / folder / f"{take}.bvh.gz")
-    return clips
+    """``bpg bench held-still``'s validation clips as the shared data's BVH files."""
+    from bpg.bench.held_still import clip_names
+
+    return [BANDAI / n.split("_")[0] / "data" / f"{n}.bvh.gz" if src == "bandai"
+            else CMU / n.rsplit("_", 1)[0] / f"{n.rsplit('_', 1)[1]}.bvh.gz"
+            for src, n in clip_names("val")]
 
 
 @pytest.fixture(scope="module")
