@@ -109,7 +109,8 @@ def test_cli_has_all_subcommands():
     p = argparse.ArgumentParser()
     cli.add_arguments(p)
     for sub in cli.SUBCOMMANDS:
-        args = p.parse_args([sub] + (["x"] if sub in ("accuracy", "sweep-report") else []))
+        args = p.parse_args([sub] + (["x"] if sub in ("accuracy", "sweep-report", "held-still")
+                                     else []))
         assert args._bench_module.startswith("bpg.bench.")
     # the shared options (report.add_options), also where a benchmark changes their defaults
     lat = p.parse_args(["latency", "--cores", "0", "--cache", "c", "--out", "o"])
