@@ -28,9 +28,20 @@ def clip_names(split: str = "val") -> list[tuple[str, str]]:
 
 
 def cache_files(cache: Path, split: str) -> list[Path]:
-    """The clips' motion files in a prepared cache (``bpg data prepare``)."""
-    return [cache / "bandai" / n.split("_")[0] / f"{n}.npz" if src == "bandai"
-            else cache / "cmu" / f"{n}.npz" for src, n in clip_names(split)]
+    """The clips' motion files in a prepared cache (``bpg data prepare``), in clip order;
+    SystemExit naming the first missing one."""
+    from bpg.models.dataset import find_motion_files
+
+    names = [n for _, n in clip_names(split)]
+    try:
+        files = find_motion_files(cache, names)
+    except FileNotFoundError:
+        files = []
+    missing = [n for n in names if n not in {f.stem for f in files}]
+    if missing:
+        raise SystemExit(f"{cache}: clip {missing[0]} not in the cache ({len(missing)} of "
+                         f"{len(names)} clips missing; run `bpg data prepare`)")
+    return files
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -46,10 +57,6 @@ def run(args: argparse.Namespace) -> int:
     from bpg.runtime.tools import body_measure
 
     files = cache_files(args.cache, args.split)
-    missing = [p for p in files if not p.is_file()]
-    if missing:
-        raise SystemExit(f"{missing[0]}: not in the cache ({len(missing)} of {len(files)} "
-                         "clips missing; run `bpg data prepare`)")
     return body_measure.main(["floor", *map(str, files), "--hold-still", "3",
                               "--model", str(args.model),
                               "--heights", *map(str, args.heights)])

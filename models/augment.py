@@ -171,7 +171,7 @@ def draw(names: tuple[str, ...] | str, seed: int, epoch: int, position: int, ran
     if "hold" in on:
         d.hold = hold
     if "still" in on:  # a still sample is a hold of the whole window and its previous frame
-        d.hold = np.where(still, window + 1, hold if d.hold is not None else 0)
+        d.hold = np.where(still, window + 1, d.hold if d.hold is not None else 0)
     return d
 
 

@@ -153,9 +153,16 @@ def test_held_still_clips_follow_the_committed_split(tmp_path):
     d2 = [n for n in names if n.startswith("dataset-2_")]
     assert [n for s, n in val if n.startswith("dataset-2_")] == d2[::10]
     assert [n for s, n in val if s == "cmu"] == load_split("cmu_val")
-    files = held_still.cache_files(tmp_path, "test")
-    assert files[0].parent == tmp_path / "bandai" / "dataset-1"
-    assert files[-1].parent == tmp_path / "cmu"
+    cache = tmp_path / "cache"  # the layout `bpg data prepare` writes (names only matter)
+    for src, n in held_still.clip_names("test"):
+        f = (cache / "bandai" / n.split("_")[0] if src == "bandai" else cache / "cmu") / f"{n}.npz"
+        f.parent.mkdir(parents=True, exist_ok=True)
+        f.touch()
+    (cache / "cmu" / "summary.json").write_text('{"source": "bvh"}')
+    files = held_still.cache_files(cache, "test")
+    assert [f.stem for f in files] == [n for _, n in held_still.clip_names("test")]
+    assert files[0].parent == cache / "bandai" / "dataset-1"
+    assert files[-1].parent == cache / "cmu"
     args = argparse.Namespace(model=tmp_path / "m.onnx", cache=tmp_path, split="val",
                               heights=[1.7])
     with pytest.raises(SystemExit, match="not in the cache"):
