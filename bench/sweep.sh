@@ -51,6 +51,13 @@ variant() {  # name -> "config flags..."
     # ... with the still augmentation (a user standing still in any pose: docs/training.md)
     edge-hs-noaux-bal-cmu-c24-still)
       echo "edge $B --set channels=24 --sampler balanced --augment yaw,still $CMU" ;;
+    # the position loss in the head frame (the joint the metrics pin), weighted up, both
+    edge-hs-noaux-bal-cmu-c24-posh)
+      echo "edge $B --set channels=24 --sampler balanced $CMU --pos-frame head" ;;
+    edge-hs-noaux-bal-cmu-c24-pw3)
+      echo "edge $B --set channels=24 --sampler balanced $CMU --pos-weight 3" ;;
+    edge-hs-noaux-bal-cmu-c24-posh-pw3)
+      echo "edge $B --set channels=24 --sampler balanced $CMU --pos-frame head --pos-weight 3" ;;
     edge-hs-noaux-bal-aug-cmu) echo "edge $B --sampler balanced --augment $AUG $CMU" ;;
     # one augmentation at a time on the 1 M candidate's recipe (issue #11 item 3: each measured)
     edge-hs-noaux-bal-cmu-aug-mirror|edge-hs-noaux-bal-cmu-aug-proportions|\
@@ -65,6 +72,8 @@ variant() {  # name -> "config flags..."
     avatarposer-hs-bal-cmu) echo "avatarposer $H --amp bf16 --sampler balanced $CMU" ;;
     avatarposer-hs-bal-cmu-lr2e-3)
       echo "avatarposer $H --amp bf16 --sampler balanced $CMU --lr 2e-3" ;;
+    avatarposer-hs-bal-cmu-posh)
+      echo "avatarposer $H --amp bf16 --sampler balanced $CMU --pos-frame head" ;;
     *) return 1 ;;
   esac
 }
@@ -78,7 +87,9 @@ ALL=(edge edge-hs edge-hs-noaux edge-h-noaux edge-hs-noaux-jh2 edge-hs-noaux-jh2
      edge-hs-noaux-bal-cmu-aug-mounting edge-hs-noaux-bal-cmu-aug-speed
      edge-hs-noaux-bal-cmu-c24 edge-hs-noaux-bal-cmu-c24-hold
      edge-hs-noaux-bal-cmu-c24-still edge-hs-noaux-bal-cmu-c24-lr5e-4
-     edge-hs-noaux-bal-cmu-c24-lr2e-3 avatarposer-hs-bal-cmu-lr2e-3)
+     edge-hs-noaux-bal-cmu-c24-lr2e-3 avatarposer-hs-bal-cmu-lr2e-3
+     edge-hs-noaux-bal-cmu-c24-posh edge-hs-noaux-bal-cmu-c24-pw3
+     edge-hs-noaux-bal-cmu-c24-posh-pw3 avatarposer-hs-bal-cmu-posh)
 [ $# -gt 0 ] && ALL=("$@")
 
 run_one() {  # out config flags...

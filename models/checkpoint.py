@@ -48,6 +48,8 @@ RECIPE_DEFAULTS: dict[str, tuple[Any, Any]] = {
     "group_power": (0.5, 0.5),
     "domain_shares": ("", ""),
     "augment": ("yaw", "yaw"),
+    "pos_frame": ("root", "root"),
+    "pos_weight": (1.0, 1.0),
 }
 
 
@@ -223,7 +225,7 @@ def _normalise_recipe(key: str, value: Any) -> Any:
         from bpg.models.splits import canonical_split
 
         return canonical_split(value)
-    if key == "group_power" and value is not None:
+    if key in ("group_power", "pos_weight") and value is not None:
         return float(value)
     if key == "domain_shares":
         from bpg.models.sampling import parse_shares
@@ -260,6 +262,10 @@ def resolve_recipe(opt: TrainOptions, saved: dict | None) -> None:
         raise ValueError(f"--val-select {opt.val_select!r}: expected one of {VAL_SELECTS}")
     if opt.sampler not in SAMPLERS:
         raise ValueError(f"--sampler {opt.sampler!r}: expected one of {SAMPLERS}")
+    from bpg.models.losses import POS_FRAMES
+
+    if opt.pos_frame not in POS_FRAMES:
+        raise ValueError(f"--pos-frame {opt.pos_frame!r}: expected one of {sorted(POS_FRAMES)}")
     if opt.domain_shares and opt.sampler != "balanced":
         raise ValueError("--domain-shares needs --sampler balanced")
     parse_shares(opt.domain_shares)

@@ -7,7 +7,9 @@ Parts and weights (``LossWeights``; every weight is documented in docs/model.md)
                  and AvatarPoser; docs/model.md).
 - ``pos``  1.0   L1 on joint positions from torch FK of the (Gram-Schmidt decoded) predicted
                  rotations on the sample's own rest offsets vs the target positions, both
-                 root-relative (pelvis at the origin), in metres.
+                 root-relative (pelvis at the origin), in metres; ``pos_frame="head"``:
+                 head-relative instead (the joint the metrics pin, docs/evaluation.md), so
+                 an error along the pelvis-to-head chain costs what it costs in MPJPE.
 - ``bone`` 1.0   bone symmetry on the auxiliary head's positions: mean over SYMMETRIC_BONES of
                  | ||p_i - p_j|| (right) - ||p_k - p_l|| (left) |. With |.| (the paper's
                  signed sum is unbounded below) and on positions the network predicts directly
@@ -28,7 +30,10 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 from bpg.models.torch_geometry import forward_kinematics, sixd_to_matrix
-from bpg.runtime.skeleton import SYMMETRIC_BONES
+from bpg.runtime.skeleton import HEAD_JOINT, SYMMETRIC_BONES
+
+#: ``pos_frame`` -> the joint whose position is subtracted before the position L1
+POS_FRAMES = {"root": 0, "head": HEAD_JOINT}
 
 _RIGHT = [bone[0] for bone in SYMMETRIC_BONES]
 _LEFT = [bone[1] for bone in SYMMETRIC_BONES]
@@ -66,21 +71,27 @@ def bpg_loss(
     offsets: torch.Tensor,
     weights: LossWeights | None = None,
     no_bone_loss: bool = False,
+    pos_frame: str = "root",
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Total loss and its unweighted parts.
 
     output: the model's dict (``rot6d`` (B, 22, 6), optional ``aux_pos`` (B, 22, 3));
     target_rot6d (B, 22, 6) local 6D (joint 0 global root); target_pos (B, 22, 3) joint
     positions in any frame that differs from the body frame by a translation (made
-    root-relative here); offsets (B or 1, 22, 3) the sample's rest skeleton.
+    root-relative here); offsets (B or 1, 22, 3) the sample's rest skeleton; pos_frame (a
+    POS_FRAMES key) the joint both position sets are made relative to for ``pos``.
     """
+    if pos_frame not in POS_FRAMES:
+        raise ValueError(f"pos_frame {pos_frame!r}: expected one of {sorted(POS_FRAMES)}")
     w = weights or LossWeights()
     pred = output["rot6d"]
     target = target_pos - target_pos[:, :1]
+    pred_pos = forward_kinematics(sixd_to_matrix(pred), offsets)
+    j = POS_FRAMES[pos_frame]
     parts = {
         "rot": (pred - target_rot6d).abs().mean(),
         "root": (pred[:, 0] - target_rot6d[:, 0]).abs().mean(),
-        "pos": (forward_kinematics(sixd_to_matrix(pred), offsets) - target).abs().mean(),
+        "pos": ((pred_pos - pred_pos[:, j:j + 1]) - (target - target[:, j:j + 1])).abs().mean(),
     }
     total = w.rot * parts["rot"] + w.root * parts["root"] + w.pos * parts["pos"]
     aux = output.get("aux_pos")
@@ -107,7 +118,7 @@ def model_loss(
 
 
 def make_loss(
-    name: str, weights: LossWeights | None = None
+    name: str, weights: LossWeights | None = None, pos_frame: str = "root"
 ) -> Callable[[dict[str, torch.Tensor], dict[str, torch.Tensor]], tuple[torch.Tensor, dict]]:
     """``loss(output, batch) -> (total, parts)`` for the registry model ``name``.
 
@@ -119,6 +130,6 @@ def make_loss(
     def loss(output: dict[str, torch.Tensor],
              batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict]:
         return bpg_loss(output, batch["rot6d"], batch["pos"], batch["offsets"], weights,
-                        no_bone_loss=no_bone)
+                        no_bone_loss=no_bone, pos_frame=pos_frame)
 
     return loss

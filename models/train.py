@@ -119,6 +119,11 @@ class TrainOptions:
         "0 = every group alike)", type=float))
     domain_shares: str | None = field(default=None, metadata=flag(
         "balanced: fixed sample shares, e.g. dataset-1=0.3 (others share the rest)"))
+    pos_frame: str | None = field(default=None, metadata=flag(
+        "origin of the position loss: root (pelvis, default) or head (the joint the metrics "
+        "pin; docs/training.md)", choices=["root", "head"]))
+    pos_weight: float | None = field(default=None, metadata=flag(
+        "weight of the position loss (default 1.0)", type=float))
     device: str = field(default="auto", metadata=flag(
         "auto (CUDA if available), cpu or cuda"))
     amp: str = field(default="off", metadata=flag(
@@ -252,12 +257,13 @@ def start_or_resume(opt: TrainOptions, train_ds, training_data: str, dist, devic
     """Model, optimiser, schedule and sampler, fresh (seeded, input standardisation fitted)
     or restored from ``resume_ckpt``; returns (TrainState, RunRecord, loss function)."""
     import torch
-    from bpg.models.losses import make_loss
+    from bpg.models.losses import LossWeights, make_loss
     from bpg.models.sampling import make_sampler, parse_shares
 
     seed_everything(opt.seed)
     model = build_network(opt, model_factory, resume_ckpt).to(device)
-    loss = loss_fn or make_loss(opt.config)
+    loss = loss_fn or make_loss(opt.config, LossWeights(pos=float(opt.pos_weight)),
+                                pos_frame=opt.pos_frame)
     optimizer = torch.optim.Adam(model.parameters(), lr=opt.lr, weight_decay=opt.weight_decay)
     total_steps = max(1, math.ceil(opt.samples / opt.batch))
     sampler, sampler_info = make_sampler(

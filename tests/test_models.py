@@ -365,3 +365,31 @@ def test_onnx_dynamo_export_matches() -> None:
         ref = model(x)
     for g, r in zip(got, ref, strict=True):
         assert np.abs(g - r.numpy()).max() < 1e-4
+
+
+def test_head_frame_position_loss_counts_the_pelvis_to_head_chain() -> None:
+    """A spine error moves the legs relative to the head (what head-pinned MPJPE sees) but
+    not relative to the pelvis: only the head-frame position loss counts it on the legs."""
+    from bpg.models.losses import POS_FRAMES
+    from bpg.models.torch_geometry import forward_kinematics, sixd_to_matrix
+    from bpg.runtime.skeleton import HEAD_JOINT
+
+    b = _batch()
+    target = forward_kinematics(sixd_to_matrix(b["rot6d"]), b["offsets"]) + 0.7
+    pred = b["rot6d"].clone()
+    pred[:, 3] = torch.tensor([0.9, 0.3, 0.0, -0.3, 0.9, 0.1])  # spine1 bent
+    out = {"rot6d": pred}
+    _, root = bpg_loss(out, b["rot6d"], target, b["offsets"])
+    _, root_explicit = bpg_loss(out, b["rot6d"], target, b["offsets"], pos_frame="root")
+    _, head = bpg_loss(out, b["rot6d"], target, b["offsets"], pos_frame="head")
+    assert torch.equal(root["pos"], root_explicit["pos"])
+    p = forward_kinematics(sixd_to_matrix(pred), b["offsets"])
+    h = HEAD_JOINT
+    by_hand = ((p - p[:, h:h + 1]) - (target - target[:, h:h + 1])).abs().mean()
+    assert torch.isclose(head["pos"], by_hand)
+    legs = [1, 2, 4, 5, 7, 8, 10, 11]  # below the spine: the pelvis-frame error there is zero
+    assert (p - p[:, :1] - (target - target[:, :1]))[:, legs].abs().max() < 1e-5
+    assert ((p - p[:, h:h + 1]) - (target - target[:, h:h + 1]))[:, legs].abs().max() > 1e-2
+    assert set(POS_FRAMES) == {"root", "head"}
+    with pytest.raises(ValueError, match="pos_frame"):
+        bpg_loss(out, b["rot6d"], target, b["offsets"], pos_frame="hips")

@@ -376,6 +376,12 @@ def test_recipe_defaults_and_checkpoints_from_before_v2():
     opt = T.TrainOptions(config="x", augment=False)
     C.resolve_recipe(opt, {**old, "augment": False})
     assert opt.augment == "none"
+    assert (opt.pos_frame, opt.pos_weight) == ("root", 1.0)  # runs from before the option
+    opt = T.TrainOptions(config="x", pos_frame="head")
+    with pytest.raises(ValueError, match="pos_frame"):
+        C.resolve_recipe(opt, {**old, "pos_frame": "root"})
+    with pytest.raises(ValueError, match="pos-frame"):
+        C.resolve_recipe(T.TrainOptions(config="x", pos_frame="hips"), None)
     with pytest.raises(ValueError, match="domain-shares"):
         C.resolve_recipe(T.TrainOptions(config="x", domain_shares="dataset-1=0.3"), None)
     with pytest.raises(ValueError, match="augment"):
