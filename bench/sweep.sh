@@ -56,8 +56,8 @@ variant() {  # name -> "config flags..."
       echo "edge $B --set channels=24 --sampler balanced $CMU --pos-frame head" ;;
     edge-hs-noaux-bal-cmu-c24-pw3)
       echo "edge $B --set channels=24 --sampler balanced $CMU --pos-weight 3" ;;
-    edge-hs-noaux-bal-cmu-c24-posh-pw3)
-      echo "edge $B --set channels=24 --sampler balanced $CMU --pos-frame head --pos-weight 3" ;;
+    edge-hs-noaux-bal-cmu-c24-posh-pw3|edge-hs-noaux-bal-cmu-c24-posh-pw10)
+      echo "edge $B --set channels=24 --sampler balanced $CMU --pos-frame head --pos-weight ${1##*-pw}" ;;
     edge-hs-noaux-bal-aug-cmu) echo "edge $B --sampler balanced --augment $AUG $CMU" ;;
     # one augmentation at a time on the 1 M candidate's recipe (issue #11 item 3: each measured)
     edge-hs-noaux-bal-cmu-aug-mirror|edge-hs-noaux-bal-cmu-aug-proportions|\
@@ -74,6 +74,8 @@ variant() {  # name -> "config flags..."
       echo "avatarposer $H --amp bf16 --sampler balanced $CMU --lr 2e-3" ;;
     avatarposer-hs-bal-cmu-posh)
       echo "avatarposer $H --amp bf16 --sampler balanced $CMU --pos-frame head" ;;
+    avatarposer-hs-bal-cmu-posh-pw3)
+      echo "avatarposer $H --amp bf16 --sampler balanced $CMU --pos-frame head --pos-weight 3" ;;
     *) return 1 ;;
   esac
 }
@@ -89,7 +91,8 @@ ALL=(edge edge-hs edge-hs-noaux edge-h-noaux edge-hs-noaux-jh2 edge-hs-noaux-jh2
      edge-hs-noaux-bal-cmu-c24-still edge-hs-noaux-bal-cmu-c24-lr5e-4
      edge-hs-noaux-bal-cmu-c24-lr2e-3 avatarposer-hs-bal-cmu-lr2e-3
      edge-hs-noaux-bal-cmu-c24-posh edge-hs-noaux-bal-cmu-c24-pw3
-     edge-hs-noaux-bal-cmu-c24-posh-pw3 avatarposer-hs-bal-cmu-posh)
+     edge-hs-noaux-bal-cmu-c24-posh-pw3 edge-hs-noaux-bal-cmu-c24-posh-pw10
+     avatarposer-hs-bal-cmu-posh avatarposer-hs-bal-cmu-posh-pw3)
 [ $# -gt 0 ] && ALL=("$@")
 
 run_one() {  # out config flags...
