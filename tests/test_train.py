@@ -469,6 +469,9 @@ OPTIONS = dict(config="tiny", data="cache", out="run", samples=16 * 12, batch=16
                train_split="cache/train.txt", val_split="cache/val.txt", progress=False)
 
 
+ADDED_OPTIONS = {"pos_frame": "root", "pos_weight": 1.0}
+
+
 def test_a_new_run_writes_the_pre_split_checkpoint_layout(tmp_path, monkeypatch):
     """The same tiny run, killed after step 6, writes the checkpoint layout the pre-split code
     wrote (same keys in the same order, same options, RNG streams and fixed fields), and
@@ -479,7 +482,10 @@ def test_a_new_run_writes_the_pre_split_checkpoint_layout(tmp_path, monkeypatch)
     T.train(T.TrainOptions(**OPTIONS, stop_after=6), tiny_factory, tiny_loss)
     new = C.load_checkpoint_dict("run/last.pt")
     assert list(new) == SCHEMA_V1["keys"]
-    assert json.loads(json.dumps(new["options"])) == SCHEMA_V1["options"]
+    options = json.loads(json.dumps(new["options"]))
+    # options added since (2026-12-17: the position loss), at the values the old code had
+    assert {k: options.pop(k) for k in ADDED_OPTIONS} == ADDED_OPTIONS
+    assert options == SCHEMA_V1["options"]
     assert list(new["rng"]) == SCHEMA_V1["rng_keys"] and len(new["rng"]["per_rank"]) == 1
     for k, v in SCHEMA_V1["fields"].items():
         assert json.loads(json.dumps(new[k])) == v, k
