@@ -15,6 +15,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -26,27 +27,23 @@ from . import env
 from .fixtures import synthetic_recording
 from .model_under_test import resolve_model
 from .report import add_options, header, out_path, table, write_run
-from .serving import (
-    HOST,
-    Stream,
-    count_wrong,
-    launch_server,
-    stop_server,
-    stream_lockstep,
-)
-from .timing import percentiles
+from .serving import HOST, launch_server, lockstep_clients, stop_server
 
 # --------------------------------------------------------------------------- the attacks
 
 
 def _pose(i: int) -> np.ndarray:
+    """Valid device poses (head, left, right; identity rotations), the head moving with ``i``."""
     p = np.zeros((3, 7), np.float32)
+    p[:, :3] = ((0.001 * (i % 100), 1.6, 0.0), (0.25, 1.0, 0.2), (-0.25, 1.0, 0.2))
     p[:, 3] = 1.0
-    p[0, :3] = (0.0, 1.6, 0.0)
-    p[1, :3] = (0.25, 1.0, 0.2)
-    p[2, :3] = (-0.25, 1.0, 0.2)
-    p[0, 0] = 0.001 * (i % 100)
     return p
+
+
+def _requests(first: int, count: int, rate: float) -> bytes:
+    """``count`` pipelined pose requests from sequence number ``first``, ``rate`` Hz apart."""
+    return b"".join(wire.pack_pose_request(0, i, 1.0 + i / rate, _pose(i))
+                    for i in range(first, first + count))
 
 
 def _connect(port: int, timeout: float = 2.0) -> socket.socket | None:
@@ -97,14 +94,6 @@ def _ask(sock: socket.socket, request: bytes) -> wire.Message | None:
     return None
 
 
-def _hello(sock: socket.socket, token: bytes = bytes(16)) -> wire.Message | None:
-    """Send HELLO, return the server's answer (WELCOME, CHALLENGE or an error) or None."""
-    try:
-        return _ask(sock, wire.pack_hello(1, token))
-    except OSError:
-        return None
-
-
 class Attack:
     """Threads that run ``_loop(k)`` until stopped or ``max_s`` passed, only to 127.0.0.1 and
     without the secret, counting what the server did."""
@@ -148,8 +137,12 @@ class Attack:
 
     def greet(self, s: socket.socket, token: bytes = bytes(16),
               welcome: str | None = "got a session") -> wire.Message | None:
-        """HELLO with ``token``; counts the server's answer (a WELCOME as ``welcome``)."""
-        w = _hello(s, token)
+        """HELLO with ``token``: the server's answer (None: closed, not in 2 s, a socket
+        error), counted (a WELCOME as ``welcome``)."""
+        try:
+            w = _ask(s, wire.pack_hello(1, token))
+        except OSError:
+            w = None
         if isinstance(w, wire.Welcome):
             if welcome:
                 self.count(welcome)
@@ -265,8 +258,7 @@ class NonReader(_PerConnection):
         return True
 
     def _tick(self, s: socket.socket, st: dict) -> bool:
-        frames = b"".join(wire.pack_pose_request(0, st["i"] + j, 1.0 + (st["i"] + j) / 90.0,
-                                                 _pose(st["i"] + j)) for j in range(8))
+        frames = _requests(st["i"], 8, 90.0)
         st["i"] += 8
         try:
             s.send(frames)
@@ -315,10 +307,7 @@ class SessionFiller(_PerConnection):
 
     name = "8 session fillers"
     _period = 0.02
-
-    def __init__(self, port: int, *, rate: float = 1.9, **kw):
-        super().__init__(port, **kw)
-        self.interval = 1.0 / rate
+    interval = 1.0 / 1.9
 
     def _opened(self, s: socket.socket, st: dict) -> bool:
         got = not isinstance(self.greet(s), wire.ErrorReply)
@@ -327,7 +316,7 @@ class SessionFiller(_PerConnection):
 
     def _piece(self, st: dict) -> bytes:
         st["i"] += 1
-        return wire.pack_pose_request(0, st["i"], 1.0 + st["i"], _pose(st["i"]))
+        return _requests(st["i"], 1, 1.0)
 
 
 class Flooder(Attack):
@@ -344,7 +333,7 @@ class Flooder(Attack):
         self._each_connection(self._flood)
 
     def _flood(self, s: socket.socket) -> None:
-        if not isinstance(_hello(s), wire.Welcome):
+        if not isinstance(self.greet(s, welcome=None), wire.Welcome):
             self.count("no session")
             time.sleep(0.2)
             return
@@ -354,10 +343,8 @@ class Flooder(Attack):
         burst = b"".join(wire.pack_stats_request(0, j) for j in range(64))
         while self.running:
             if not pending:
-                poses = b"".join(wire.pack_pose_request(0, i + j, 1.0 + (i + j) / 1000.0,
-                                                        _pose(i + j)) for j in range(16))
+                pending = burst + _requests(i, 16, 1000.0)
                 i += 16
-                pending = burst + poses
             try:
                 n = s.send(pending)
                 pending = pending[n:]
@@ -390,8 +377,8 @@ class Takeover(Attack):
         i = self._tries
         try:
             if i % 3 == 0:  # an old v1 resume naming a small session id
-                sid = self.victim_numbers[i % len(self.victim_numbers)] if \
-                    self.victim_numbers else i
+                numbers = self.victim_numbers or (i,)
+                sid = numbers[i % len(numbers)]
                 s.sendall(wire.HEADER.pack(wire.MAGIC, 1, 1, 124, sid, 1, 0) + bytes(100))
                 data = s.recv(4096)
                 ok = len(data) >= 28 and data[4:6] == b"\x01\x00"
@@ -443,8 +430,7 @@ class PortThief(Attack):
             for opt in ("SO_REUSEPORT", "SO_REUSEADDR"):
                 s = socket.socket()
                 try:
-                    if hasattr(socket, opt):
-                        s.setsockopt(socket.SOL_SOCKET, getattr(socket, opt), 1)
+                    s.setsockopt(socket.SOL_SOCKET, getattr(socket, opt), 1)
                     s.bind((HOST, self.port))
                     s.listen(8)
                     s.settimeout(0.2)
@@ -521,36 +507,35 @@ SCENARIOS = {
 }
 
 
-class _AttackProcess:
-    """One attack in its own process (its own interpreter lock): :func:`attack_child`."""
+SERVER_OPTIONS = ["--max-sessions", "8", "--idle-timeout", "10"]
 
-    def __init__(self, name: str, port: int, kw: dict, max_s: float) -> None:
-        code = ("import sys; from bpg.bench.server_abuse import attack_child; "
-                f"sys.exit(attack_child({name!r}, {port}, {kw!r}, {max_s!r}))")
-        self.proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        assert self.proc.stdout is not None
-        self.proc.stdout.readline()  # "started"
 
-    def stop(self) -> dict[str, Any]:
+@contextlib.contextmanager
+def _attack_process(name: str | None, port: int, kw: dict, max_s: float) -> Iterator[dict]:
+    """Attack ``name`` of :data:`ATTACKS` in its own process (its own interpreter lock:
+    :func:`attack_child`) for the with block; the dict yielded gets its counts when it has
+    stopped (none for no attack)."""
+    counts: dict[str, Any] = {}
+    if name is None:
+        yield counts
+        return
+    code = ("import sys; from bpg.bench.server_abuse import attack_child; "
+            f"sys.exit(attack_child({name!r}, {port}, {kw!r}, {max_s!r}))")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc.stdout.readline()  # "started"
+    try:
+        yield counts
+    finally:
         try:
-            out, err = self.proc.communicate(input="", timeout=60)
+            out, err = proc.communicate(input="", timeout=60)
         except subprocess.TimeoutExpired:
-            self.proc.kill()
-            out, err = self.proc.communicate()
+            proc.kill()
+            out, err = proc.communicate()
         try:
-            return json.loads(out.strip().splitlines()[-1])
+            counts.update(json.loads(out.strip().splitlines()[-1])["counts"])
         except (ValueError, IndexError):
-            return {"counts": {"attack process failed": 1, "stderr": err[-300:]}}
-
-
-def _start_server(model: Path, workers: int, secret_file: Path | None = None,
-                  fd_limit: int | None = None) -> tuple[subprocess.Popen, int]:
-    options = ["--max-sessions", "8", "--idle-timeout", "10", "--workers", str(workers)]
-    if secret_file is not None:
-        options += ["--secret-file", str(secret_file)]
-    return launch_server(model, *options,
-                         preexec_fn=fd_limit_preexec(fd_limit) if fd_limit else None)
+            counts.update({"attack process failed": 1, "stderr": err[-300:]})
 
 
 def _newcomer(port: int, secret: bytes | None) -> str:
@@ -568,46 +553,36 @@ def run_scenario(name: str, model: Path, workers: int, duration: float, ref_est,
                  tmp: Path) -> dict[str, Any]:
     scenario = SCENARIOS[name]
     secret = SECRET if scenario.secret else None
-    secret_file = tmp / "secret" if secret else None
-    if secret_file:
-        secret_file.write_bytes(SECRET)
-    n = int(round(duration * RATE))
-    t, poses = synthetic_recording(n, RATE, phase=0.3)
-    proc, port = _start_server(model, workers, secret_file, scenario.fd_limit)
+    options = [*SERVER_OPTIONS, "--workers", str(workers)]
+    if secret:
+        (tmp / "secret").write_bytes(SECRET)
+        options += ["--secret-file", str(tmp / "secret")]
+    cap = fd_limit_preexec(scenario.fd_limit) if scenario.fd_limit else None
+    recording = synthetic_recording(int(round(duration * RATE)), RATE, phase=0.3)
     out: dict[str, Any] = {"scenario": name, "workers": workers,
                            "attack": scenario.description}
-    attack, good = None, Stream()
-    good_thread = threading.Thread(target=stream_lockstep, args=(port, t, poses, RATE),
-                                   kwargs={"secret": secret, "out": good}, daemon=True)
-    try:
-        good_thread.start()
-        time.sleep(0.3)  # the good client streams first, then the attack joins
-        if scenario.attack is not None:
-            attack = _AttackProcess(scenario.attack, port, scenario.kw, duration + 30.0)
-        time.sleep(min(duration / 2, 3.0))
-        out["newcomer_during_attack"] = _newcomer(port, secret)
-        good_thread.join(duration + 60)
-        out["attack_saw"] = attack.stop()["counts"] if attack is not None else {}
-        attack = None
-        out["server_running_after"] = proc.poll() is None
-        out["newcomer_after_attack"] = _newcomer(port, secret)
-    finally:
-        if attack is not None:
-            attack.stop()
-        stdout, stderr = stop_server(proc)
-    rtt = good.rtt_us
-    got = len(good.replies)
+    with lockstep_clients(model, options, [recording], RATE, secret, cap) as run:
+        time.sleep(0.5)  # the good client streams 0.3 s first, then the attack joins
+        with _attack_process(scenario.attack, run.port, scenario.kw, duration + 30.0) as saw:
+            time.sleep(min(duration / 2, 3.0))
+            out["newcomer_during_attack"] = _newcomer(run.port, secret)
+            run.join(duration + 60)
+        out["attack_saw"] = saw
+        out["server_running_after"] = run.proc.poll() is None
+        out["newcomer_after_attack"] = _newcomer(run.port, secret)
+    good = run.streams[0]
+    n, got = len(good.t), len(good.replies)
     out.update({
-        "frames": n, "replies": got, "dropped": n - got,
-        "wrong": count_wrong(good.replies, ref_est, t, poses), "errors": good.errors[:10],
+        "frames": n, "replies": got, "dropped": n - got, "wrong": run.wrong(ref_est),
+        "errors": good.errors[:10],
         "achieved_hz": round(got / good.wall, 2) if good.wall > 0 else 0.0,
-        "rtt_us": {**percentiles(rtt, (50, 99)), "max": max(rtt) if rtt else None},
-        "server_exit_code": proc.returncode,
-        "server_counters": [ln.strip() for ln in stdout.splitlines()
+        "rtt_us": run.rtt_summary((50, 99)),
+        "server_exit_code": run.proc.returncode,
+        "server_counters": [ln.strip() for ln in run.stdout.splitlines()
                             if "notices" in ln or "accept errors" in ln
                             or ("rejects" in ln and "uptime" in ln)],
-        "server_report_tail": stdout.strip().splitlines()[-12:],
-        "server_stderr_tail": [ln for ln in stderr.strip().splitlines() if ln][-4:],
+        "server_report_tail": run.stdout.strip().splitlines()[-12:],
+        "server_stderr_tail": [ln for ln in run.stderr.strip().splitlines() if ln][-4:],
     })
     out["goal_met"] = bool(out["achieved_hz"] >= GOAL_HZ and out["wrong"] == 0
                            and out["dropped"] == 0 and out["server_running_after"]
@@ -629,7 +604,7 @@ print((rss_bytes() - r1) / 8 / 1024)
 def measure_memory(model: Path, sessions: int = 8) -> dict[str, Any]:
     """RSS growth per session of a running server (shared model), and per separately
     loaded PoseEstimator (each with its own onnxruntime session), in KiB."""
-    proc, port = _start_server(model, 1)
+    proc, port = launch_server(model, *SERVER_OPTIONS, "--workers", "1")
     try:
         time.sleep(0.5)
         before = env.rss_bytes(proc.pid) // 1024
@@ -664,6 +639,12 @@ def _rtt_ms(rt: dict[str, float | None]) -> str:
     return f"{rt['p50'] / 1000:.1f} / {rt['p99'] / 1000:.1f} / {rt['max'] / 1000:.1f}"
 
 
+def _per_scenario(scenarios: list[dict[str, Any]], key: str, fmt: Callable) -> list[str]:
+    """A bullet "N worker(s), `scenario`: ``fmt(its key)``" for each scenario with ``key``."""
+    return [f"- {s['workers']} worker(s), `{s['scenario']}`: {fmt(s[key])}"
+            for s in scenarios if s.get(key)]
+
+
 def markdown(r: dict[str, Any]) -> str:
     """server_abuse.md: the newest run."""
     lines = [
@@ -671,8 +652,8 @@ def markdown(r: dict[str, Any]) -> str:
         *header(r, f"Run {r['date']}"),
         f"- model: `{r['model']}` ({r['model_source']}, sha256 {r['model_sha256'][:16]}...)",
         f"- good client: one session, lock-step, {RATE:g} Hz for {r['duration_s']:g} s per "
-        "scenario, every reply checked against `estimate_sequence`; `bpg serve "
-        "--max-sessions 8 --idle-timeout 10` (frame timeout 2 s, handshake timeout 5 s)",
+        f"scenario, every reply checked against `estimate_sequence`; `bpg serve "
+        f"{' '.join(SERVER_OPTIONS)}` (frame timeout 2 s, handshake timeout 5 s)",
         f"- goal: >= {GOAL_HZ:g} Hz, 0 wrong, 0 dropped, server running and exit code 0", "",
     ]
     if r.get("note"):
@@ -687,21 +668,15 @@ def markdown(r: dict[str, Any]) -> str:
                      "met" if s["goal_met"] else "**missed**"] for s in r["scenarios"]])
     lines += ["", "Scenarios:", ""]
     lines += [f"- `{k}`: {v.description}" for k, v in SCENARIOS.items()]
+    attacked = [s for s in r["scenarios"] if s["scenario"] != "baseline"]
     lines += ["", "What each attack saw (counts from the attacking side):", ""]
-    for s in r["scenarios"]:
-        if s["attack_saw"]:
-            lines.append(f"- {s['workers']} worker(s), `{s['scenario']}`: "
-                         + ", ".join(f"{k} {v}" for k, v in s["attack_saw"].items()))
+    lines += _per_scenario(r["scenarios"], "attack_saw",
+                           lambda saw: ", ".join(f"{k} {v}" for k, v in saw.items()))
     lines += ["", "What the server counted (from its shutdown report; per worker, then total):", ""]
-    for s in r["scenarios"]:
-        if s["scenario"] != "baseline" and s.get("server_counters"):
-            lines.append(f"- {s['workers']} worker(s), `{s['scenario']}`: "
-                         + "; ".join(s["server_counters"]))
-    errs = [s for s in r["scenarios"] if s["errors"]]
-    if errs:
-        lines += ["", "Good-client errors:", ""]
-        lines += [f"- {s['workers']} worker(s), `{s['scenario']}`: {s['errors'][:3]}"
-                  for s in errs]
+    lines += _per_scenario(attacked, "server_counters", "; ".join)
+    errors = _per_scenario(r["scenarios"], "errors", lambda errs: errs[:3])
+    if errors:
+        lines += ["", "Good-client errors:", "", *errors]
     mem = r.get("memory")
     if mem and "per_session_kib_shared_model" in mem:
         lines += ["", "Memory per session (RSS growth, KiB): "

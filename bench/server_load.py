@@ -5,19 +5,15 @@ from __future__ import annotations
 
 import argparse
 import re
-import threading
-import time
 from pathlib import Path
 
-import numpy as np
 from bpg.runtime.serve.client import PoseClient
 
 from . import env
 from .fixtures import synthetic_recording
 from .model_under_test import TINY_SOURCE, resolve_model
 from .report import add_options, header, out_path, table, write_run
-from .serving import HOST, Stream, count_wrong, launch_server, stop_server
-from .serving import stream_lockstep as lockstep
+from .serving import HOST, lockstep_clients
 from .timing import percentiles
 
 MAX_CLIENTS, MAX_DURATION, MAX_RATE = 64, 600.0, 1000.0
@@ -51,49 +47,32 @@ def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
         raise ValueError("need 1 <= workers <= 64")
     model, info = resolve_model(model, fallback="tiny")
     n = int(round(duration * rate))
-    recs = [synthetic_recording(n, rate, phase=0.7 * k) for k in range(clients)]
-    results = [Stream() for _ in range(clients)]
+    recordings = [synthetic_recording(n, rate, phase=0.7 * k) for k in range(clients)]
     # each worker may hold every session: the kernel's split of connections is not even
-    proc, port = launch_server(Path(model), "--max-sessions", str(clients), "--idle-timeout",
-                               "30", "--workers", str(workers))
-    try:
-        start_at = time.perf_counter() + 0.2
-        threads = [threading.Thread(target=lockstep, args=(
-            port, recs[k][0], recs[k][1], rate, start_at + k / (rate * clients)),
-            kwargs={"out": r}) for k, r in enumerate(results)]
-        wall0 = time.perf_counter()
-        for th in threads:
-            th.start()
-        for th in threads:
-            th.join(duration + 60)
-        wall = time.perf_counter() - wall0
-        with PoseClient(HOST, port) as c:
+    options = ["--max-sessions", str(clients), "--idle-timeout", "30", "--workers", str(workers)]
+    with lockstep_clients(Path(model), options, recordings, rate) as run:
+        run.join(duration + 60)
+        with PoseClient(HOST, run.port) as c:
             stats = c.stats()
-    finally:
-        out, _ = stop_server(proc)
-    info["server_exit_code"] = proc.returncode
-    info["server_report"] = out.strip()
+    info["server_exit_code"] = run.proc.returncode
+    info["server_report"] = run.stdout.strip()
     from bpg.runtime.estimator import PoseEstimator
 
-    est = PoseEstimator(model)
-    wrong = sum(count_wrong(r.replies, est, t, poses)
-                for r, (t, poses) in zip(results, recs, strict=True))
-    rtt = np.concatenate([np.asarray(r.rtt_us) for r in results])
-    got = sum(len(r.replies) for r in results)
+    streams = run.streams
+    got = sum(len(s.replies) for s in streams)
     tl = stats.total_latency
     info.update({
         "params": {"clients": clients, "rate_hz": rate, "duration_s": duration,
                    "frames_per_client": n, "transport": "TCP loopback, TCP_NODELAY",
                    "verified_against_estimate_sequence": True, "server_workers": workers},
-        "frames_expected": clients * n, "sent": sum(r.sent for r in results), "replies": got,
-        "dropped": clients * n - got, "wrong": wrong,
-        "errors": [e for r in results for e in r.errors][:20],
-        "late_ticks": sum(r.late for r in results), "wall_s": round(wall, 2),
-        "achieved_hz_per_client": round(got / clients / wall, 2) if wall > 0 else None,
-        "rtt_us": {**percentiles(rtt, (50, 90, 99, 99.9)),
-                   "max": float(rtt.max()) if len(rtt) else None},
-        "rtt_us_per_client": [{"client": k, **percentiles(r.rtt_us, (50, 99))}
-                              for k, r in enumerate(results)],
+        "frames_expected": clients * n, "sent": sum(s.sent for s in streams), "replies": got,
+        "dropped": clients * n - got, "wrong": run.wrong(PoseEstimator(model)),
+        "errors": [e for s in streams for e in s.errors][:20],
+        "late_ticks": sum(s.late for s in streams), "wall_s": round(run.wall, 2),
+        "achieved_hz_per_client": round(got / clients / run.wall, 2) if run.wall > 0 else None,
+        "rtt_us": run.rtt_summary((50, 90, 99, 99.9)),
+        "rtt_us_per_client": [{"client": k, **percentiles(s.rtt_us, (50, 99))}
+                              for k, s in enumerate(streams)],
         "server_processing_us": {"p50": tl.p50, "p90": tl.p90, "p99": tl.p99, "max": tl.max,
                                  "frames": stats.total_frames, "rejects": stats.total_rejects},
     })

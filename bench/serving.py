@@ -1,20 +1,25 @@
-"""What the server benchmarks share: start and stop `bpg serve` as its own process, stream a
-recording lock-step from one client, and check every reply against ``estimate_sequence``."""
+"""What the server benchmarks share: start and stop `bpg serve` as its own process, stream
+recordings lock-step from client threads, and check every reply against ``estimate_sequence``."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from bpg.runtime.serve import wire
 from bpg.runtime.serve.client import PoseClient, ServerError
+
+from .timing import percentiles
 
 HOST = "127.0.0.1"
 ATOL = 2e-5  # a reply equals estimate_sequence to float32 rounding
@@ -48,9 +53,12 @@ def stop_server(proc: subprocess.Popen) -> tuple[str, str]:
 
 @dataclass
 class Stream:
-    """What one lock-step client saw: a reply per frame (None when its sequence number,
-    session or timestamp was wrong), round trips, ticks sent late, errors."""
+    """One lock-step client's recording (``t``, ``poses`` (n, 3, 7)) and what it saw: a reply
+    per frame (None when its sequence number, session or timestamp was wrong), round trips,
+    ticks sent late, errors."""
 
+    t: np.ndarray
+    poses: np.ndarray
     replies: list = field(default_factory=list)
     rtt_us: list = field(default_factory=list)
     late: int = 0  # ticks sent more than one period late
@@ -61,48 +69,95 @@ class Stream:
     def sent(self) -> int:
         return len(self.rtt_us)
 
+    def run(self, port: int, rate: float, start_at: float, secret: bytes | None) -> None:
+        """Send frame i at ``start_at + i / rate`` and wait for its reply before the next."""
+        t, poses = self.t, self.poses
+        try:
+            with PoseClient(HOST, port, secret=secret, timeout=10.0) as c:
+                period = 1.0 / rate
+                for i in range(len(t)):
+                    due = start_at + i * period
+                    now = time.perf_counter()
+                    if due > now:
+                        time.sleep(due - now)
+                    elif now - due > period:
+                        self.late += 1
+                    t0 = time.perf_counter_ns()
+                    seq = c.send_pose(float(t[i]), poses[i], reset=(i == 0))
+                    msg = c.receive()
+                    self.rtt_us.append((time.perf_counter_ns() - t0) / 1000.0)
+                    if isinstance(msg, (wire.ErrorReply, wire.Notice)):
+                        err = ServerError(msg)
+                        self.errors.append(f"frame {i}: {err}")
+                        if err.notice or err.reply.fatal:
+                            break
+                        continue
+                    ok = (isinstance(msg, wire.PoseReply) and msg.seq == seq
+                          and msg.session_id == c.session_number
+                          and msg.timestamp == float(t[i]))
+                    self.replies.append(msg if ok else None)
+                self.wall = time.perf_counter() - start_at
+        except (OSError, ConnectionError) as e:
+            self.errors.append(f"connection: {e}")
 
-def stream_lockstep(port: int, t: np.ndarray, poses: np.ndarray, rate: float,
-                    start_at: float | None = None, secret: bytes | None = None,
-                    out: Stream | None = None) -> Stream:
-    """Send frame i at ``start_at + i / rate`` and wait for its reply before the next."""
-    out = out if out is not None else Stream()
+    def wrong(self, est) -> int:
+        """Replies that were wrong or differ from the estimator ``est``'s
+        ``estimate_sequence`` of the recording."""
+        ref = est.estimate_sequence(self.t, *self.poses.swapaxes(0, 1))
+        return sum(rep is None or not (
+            np.allclose(rep.joints, ref.joints[i], atol=ATOL)
+            and np.allclose(rep.local_quat, ref.local_quat[i], atol=ATOL)
+            and np.allclose(rep.root_trans, ref.root_trans[i], atol=ATOL)
+            and rep.flags == ref.flags[i]) for i, rep in enumerate(self.replies))
+
+
+@dataclass
+class ServedClients:
+    """A `bpg serve` process and the lock-step clients streaming to it; ``stdout``/``stderr``
+    are the server's once it has stopped."""
+
+    proc: subprocess.Popen
+    port: int
+    streams: list[Stream]
+    threads: list[threading.Thread]
+    started: float = 0.0
+    wall: float = 0.0
+    stdout: str = ""
+    stderr: str = ""
+
+    def join(self, timeout: float) -> None:
+        """Wait for every client to finish; ``wall``: seconds since they were started."""
+        for th in self.threads:
+            th.join(timeout)
+        self.wall = time.perf_counter() - self.started
+
+    def rtt_summary(self, qs: tuple[float, ...]) -> dict[str, float | None]:
+        """Percentiles ``qs`` and the maximum of every client's round trips (µs)."""
+        rtt = np.concatenate([np.asarray(s.rtt_us, dtype=np.float64) for s in self.streams])
+        return {**percentiles(rtt, qs), "max": float(rtt.max()) if len(rtt) else None}
+
+    def wrong(self, est) -> int:
+        return sum(s.wrong(est) for s in self.streams)
+
+
+@contextlib.contextmanager
+def lockstep_clients(model: Path, options: list[str], recordings: list, rate: float,
+                     secret: bytes | None = None, preexec_fn=None) -> Iterator[ServedClients]:
+    """`bpg serve --model MODEL OPTIONS...` with one lock-step client thread per recording
+    (``(t, poses)``) at ``rate`` Hz: the first sends 0.2 s from now, the others one after
+    another within one period, so that their frames interleave. The server is stopped on the
+    way out."""
+    proc, port = launch_server(model, *options, preexec_fn=preexec_fn)
+    streams = [Stream(t, poses) for t, poses in recordings]
+    start_at = time.perf_counter() + 0.2
+    spacing = 1.0 / (rate * len(streams))
+    threads = [threading.Thread(target=s.run, args=(port, rate, start_at + k * spacing, secret),
+                                daemon=True) for k, s in enumerate(streams)]
+    run = ServedClients(proc, port, streams, threads)
     try:
-        with PoseClient(HOST, port, secret=secret, timeout=10.0) as c:
-            period = 1.0 / rate
-            start = time.perf_counter() if start_at is None else start_at
-            for i in range(len(t)):
-                due = start + i * period
-                now = time.perf_counter()
-                if due > now:
-                    time.sleep(due - now)
-                elif now - due > period:
-                    out.late += 1
-                t0 = time.perf_counter_ns()
-                seq = c.send_pose(float(t[i]), poses[i], reset=(i == 0))
-                msg = c.receive()
-                out.rtt_us.append((time.perf_counter_ns() - t0) / 1000.0)
-                if isinstance(msg, (wire.ErrorReply, wire.Notice)):
-                    err = ServerError(msg)
-                    out.errors.append(f"frame {i}: {err}")
-                    if err.notice or err.reply.fatal:
-                        break
-                    continue
-                ok = (isinstance(msg, wire.PoseReply) and msg.seq == seq
-                      and msg.session_id == c.session_number and msg.timestamp == float(t[i]))
-                out.replies.append(msg if ok else None)
-            out.wall = time.perf_counter() - start
-    except (OSError, ConnectionError) as e:
-        out.errors.append(f"connection: {e}")
-    return out
-
-
-def count_wrong(replies: list, est, t: np.ndarray, poses: np.ndarray) -> int:
-    """Replies to the recording (``t``, ``poses`` (n, 3, 7)) that were wrong or differ from the
-    estimator ``est``'s ``estimate_sequence`` of it."""
-    ref = est.estimate_sequence(t, *poses.swapaxes(0, 1))
-    return sum(rep is None or not (
-        np.allclose(rep.joints, ref.joints[i], atol=ATOL)
-        and np.allclose(rep.local_quat, ref.local_quat[i], atol=ATOL)
-        and np.allclose(rep.root_trans, ref.root_trans[i], atol=ATOL)
-        and rep.flags == ref.flags[i]) for i, rep in enumerate(replies))
+        run.started = time.perf_counter()
+        for th in threads:
+            th.start()
+        yield run
+    finally:
+        run.stdout, run.stderr = stop_server(proc)
