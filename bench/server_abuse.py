@@ -98,7 +98,6 @@ class Attack:
     """Threads that run ``_loop(k)`` until stopped or ``max_s`` passed, only to 127.0.0.1 and
     without the secret, counting what the server did."""
 
-    name = "attack"
     threads_n = 1
 
     def __init__(self, port: int, *, connections: int = 1, max_s: float = 60.0) -> None:
@@ -120,8 +119,7 @@ class Attack:
 
     def start(self) -> Attack:
         for k in range(self.threads_n):
-            th = threading.Thread(target=self._safe_loop, args=(k,), daemon=True,
-                                  name=f"{self.name}-{k}")
+            th = threading.Thread(target=self._safe_loop, args=(k,), daemon=True)
             th.start()
             self._threads.append(th)
         return self
@@ -164,18 +162,26 @@ class Attack:
             finally:
                 s.close()
 
-    def stop(self) -> dict[str, Any]:
+    def stop(self) -> dict[str, int]:
+        """Stop the threads: what the attack counted, by name."""
         self._stop.set()
         for th in self._threads:
             th.join(10)
         with self.lock:
-            return {"attack": self.name, "connections": self.connections,
-                    "counts": dict(sorted(self.counts.items()))}
+            return dict(sorted(self.counts.items()))
 
 
 class _PerConnection(Attack):
-    """One thread looping over ``connections`` sockets, reconnecting those closed; once
-    ``_opened``, each gets ``_piece(st)`` every ``interval`` seconds."""
+    """One thread keeping ``connections`` sockets open, reconnecting those the server closed:
+    each is set up by ``_opened`` (False: drop it), made non-blocking and sent ``_piece(st)``
+    every ``interval`` seconds; what the server sends is read and counted, or with ``reads``
+    False only the socket's TCP state is watched."""
+
+    reads = True
+    period = 0.01  # seconds between two passes over the sockets
+    interval: float | None = None  # seconds between two pieces (None: nothing sent)
+    sent_label = ""  # counted per piece sent, if set
+    piece_count = 1  # what one piece adds to the sent_label count
 
     def _loop(self, k: int) -> None:
         socks: list[tuple[socket.socket, wire.FrameReader, dict]] = []
@@ -192,25 +198,21 @@ class _PerConnection(Attack):
                     if not self._opened(s, st):
                         s.close()
                         continue
+                    s.settimeout(0.0)
                     socks.append((s, wire.FrameReader(), st))
                 alive = []
                 for s, r, st in socks:
                     if self._tick(s, st) and (
-                            _drain(s, r, self.count) if self._reads else _alive(s)):
+                            _drain(s, r, self.count) if self.reads else _alive(s)):
                         alive.append((s, r, st))
                     else:
                         self.count("closed by server")
                         s.close()
                 socks = alive
-                time.sleep(self._period)
+                time.sleep(self.period)
         finally:
             for s, _, _ in socks:
                 s.close()
-
-    _reads = True
-    _period = 0.01
-    interval: float | None = None  # seconds between two pieces (None: nothing sent)
-    sent_label = ""  # counted per piece sent, if set
 
     def _opened(self, s: socket.socket, st: dict) -> bool:
         return True
@@ -219,6 +221,7 @@ class _PerConnection(Attack):
         raise NotImplementedError
 
     def _tick(self, s: socket.socket, st: dict) -> bool:
+        """Send the next piece if it is due; False once the socket failed."""
         now = time.monotonic()
         if self.interval is None or now < st["next"]:
             return True
@@ -226,9 +229,9 @@ class _PerConnection(Attack):
         try:
             s.send(self._piece(st))
             if self.sent_label:
-                self.count(self.sent_label)
+                self.count(self.sent_label, self.piece_count)
         except (BlockingIOError, InterruptedError):
-            pass
+            self.count("send blocked")
         except OSError:
             return False
         return True
@@ -244,75 +247,64 @@ def _alive(s: socket.socket) -> bool:
 
 
 class NonReader(_PerConnection):
-    """Handshake, then pose requests that are never read (the server must close them)."""
+    """Attack 8: handshake, then pose requests that are never read (the server must close
+    them)."""
 
-    name = "8 non-readers"
-    _reads = False
-    _period = 0.005
+    reads = False
+    period = 0.005
+    interval = 0.0  # every pass
+    sent_label = "requests sent"
+    piece_count = 8
 
     def _opened(self, s: socket.socket, st: dict) -> bool:
         with contextlib.suppress(OSError):
             s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
         self.greet(s)
-        s.settimeout(0.0)
         return True
 
-    def _tick(self, s: socket.socket, st: dict) -> bool:
-        frames = _requests(st["i"], 8, 90.0)
+    def _piece(self, st: dict) -> bytes:
         st["i"] += 8
-        try:
-            s.send(frames)
-            self.count("requests sent", 8)
-        except (BlockingIOError, InterruptedError):
-            self.count("send blocked")
-        except OSError:
-            return False
-        return True
+        return _requests(st["i"] - 8, 8, 90.0)
 
 
 class Trickler(_PerConnection):
-    """One byte of a frame every ``interval`` seconds, never finishing a frame."""
+    """Attack 8: one byte of a frame every ``interval`` seconds, never finishing a frame."""
 
-    name = "8 byte tricklers"
     sent_label = "bytes trickled"
+    frame = wire.pack_pose_request(0, 1, 1.0, _pose(0))
 
     def __init__(self, port: int, *, interval: float = 0.5, handshake: bool = True, **kw):
         super().__init__(port, **kw)
         self.interval = interval
         self.handshake = handshake
-        self._period = min(0.05, interval / 4)
+        self.period = min(0.05, interval / 4)
 
     def _opened(self, s: socket.socket, st: dict) -> bool:
         if self.handshake:
             self.greet(s)
-        st["frame"] = wire.pack_pose_request(0, 1, 1.0, _pose(0))
-        s.settimeout(0.0)
         return True
 
     def _piece(self, st: dict) -> bytes:
-        b = st["frame"][st["i"] % len(st["frame"])]
+        b = self.frame[st["i"] % len(self.frame)]
         st["i"] += 1
         return bytes([b])
 
 
 class SlotHolder(_PerConnection):
-    """Connect and stay silent: no HELLO, no byte."""
+    """Attack 8: connect and stay silent: no HELLO, no byte."""
 
-    name = "8 silent slot holders"
-    _period = 0.02
+    period = 0.02
 
 
 class SessionFiller(_PerConnection):
-    """Take a session per connection and keep it alive with 1.9 pose requests per second."""
+    """Attack 8: take a session per connection and keep it alive with 1.9 pose requests per
+    second."""
 
-    name = "8 session fillers"
-    _period = 0.02
+    period = 0.02
     interval = 1.0 / 1.9
 
     def _opened(self, s: socket.socket, st: dict) -> bool:
-        got = not isinstance(self.greet(s), wire.ErrorReply)
-        s.settimeout(0.0)
-        return got
+        return not isinstance(self.greet(s), wire.ErrorReply)
 
     def _piece(self, st: dict) -> bytes:
         st["i"] += 1
@@ -320,10 +312,8 @@ class SessionFiller(_PerConnection):
 
 
 class Flooder(Attack):
-    """Pipeline as many STATS and pose requests as the server takes, reading the replies
-    (so it is a heavy but legal client), on each of ``connections`` sessions."""
-
-    name = "9 request flood"
+    """Attack 9: pipeline as many STATS and pose requests as the server takes, reading the
+    replies (so it is a heavy but legal client), on each of ``connections`` sessions."""
 
     @property
     def threads_n(self) -> int:  # type: ignore[override]
@@ -360,9 +350,8 @@ class Flooder(Attack):
 
 
 class Takeover(Attack):
-    """Try to reach other sessions: guessed tokens, v1 frames naming 32-bit ids, STATS."""
-
-    name = "10 session takeover"
+    """Attack 10: try to reach other sessions: guessed tokens, v1 frames naming 32-bit ids,
+    STATS."""
 
     def __init__(self, port: int, *, victim_numbers: tuple[int, ...] = (), **kw):
         super().__init__(port, **kw)
@@ -398,9 +387,7 @@ class Takeover(Attack):
 
 
 class DescriptorHog(Attack):
-    """Open up to ``connections`` sockets and hold them until stopped."""
-
-    name = "11 descriptor exhaustion"
+    """Attack 11: open up to ``connections`` sockets and hold them until stopped."""
 
     def _loop(self, k: int) -> None:
         held: list[socket.socket] = []
@@ -421,9 +408,7 @@ class DescriptorHog(Attack):
 
 
 class PortThief(Attack):
-    """Try to bind and listen on the server's port, as a same-user process could."""
-
-    name = "12 port thief"
+    """Attack 12: try to bind and listen on the server's port, as a same-user process could."""
 
     def _loop(self, k: int) -> None:
         while self.running:
@@ -533,7 +518,7 @@ def _attack_process(name: str | None, port: int, kw: dict, max_s: float) -> Iter
             proc.kill()
             out, err = proc.communicate()
         try:
-            counts.update(json.loads(out.strip().splitlines()[-1])["counts"])
+            counts.update(json.loads(out.strip().splitlines()[-1]))
         except (ValueError, IndexError):
             counts.update({"attack process failed": 1, "stderr": err[-300:]})
 

@@ -68,7 +68,7 @@ class GoodClient(threading.Thread):
 
 def _under_attack(attack_cls, n: int = 120, server_kw=None, client_kw=None, hold: float = 0.2,
                   **attack_kw):
-    """(server, attack result, good client) after one attack ran beside a good stream."""
+    """(server, the attack's counts, good client) after one attack ran beside a good stream."""
     kw = {**FAST, **(server_kw or {})}
     with running(**kw) as s:
         good = GoodClient(s, n, **(client_kw or {}))
@@ -77,16 +77,15 @@ def _under_attack(attack_cls, n: int = 120, server_kw=None, client_kw=None, hold
         a = attack_cls(s.address[1], max_s=30.0, **attack_kw).start()
         good.finish()
         time.sleep(hold)  # the attack goes on a little, to see it dealt with
-        res = a.stop()
+        counts = a.stop()
         with connect(s, **(client_kw or {})) as probe:  # the server still serves newcomers
             check_reply(probe.estimate(1.0, poses_at(1)), 1.0, poses_at(1), 1)
-        return s, res, good
+        return s, counts, good
 
 
 def test_attack8_non_readers_are_closed_when_their_replies_stall():
-    s, res, _ = _under_attack(atk.NonReader, connections=6, hold=1.0,
-                              server_kw={"max_sessions": 8, "idle_timeout": 0.6})
-    c = res["counts"]
+    s, c, _ = _under_attack(atk.NonReader, connections=6, hold=1.0,
+                            server_kw={"max_sessions": 8, "idle_timeout": 0.6})
     assert c["got a session"] >= 6
     # reaped (not held forever, not left "closing"): TCP stops their requests once the
     # replies fill the buffers, so the idle, stall or frame deadline closes every one
@@ -95,25 +94,23 @@ def test_attack8_non_readers_are_closed_when_their_replies_stall():
 
 
 def test_attack8_byte_tricklers_hit_the_per_frame_deadline():
-    s, res, _ = _under_attack(atk.Trickler, connections=6, interval=0.1)
-    assert res["counts"].get("FRAME_TIMEOUT", 0) >= 1
-    assert res["counts"]["closed by server"] >= 1 and s.notice_codes["FRAME_TIMEOUT"] >= 1
+    s, c, _ = _under_attack(atk.Trickler, connections=6, interval=0.1)
+    assert c.get("FRAME_TIMEOUT", 0) >= 1
+    assert c["closed by server"] >= 1 and s.notice_codes["FRAME_TIMEOUT"] >= 1
 
 
 def test_attack8_silent_connections_never_lock_out_a_client():
     # every slot of the connection table taken by silent connections, refilled as they go
-    s, res, _ = _under_attack(atk.SlotHolder, connections=25,
-                              server_kw={"max_sessions": 4, "max_connections": 10})
-    c = res["counts"]
+    s, c, _ = _under_attack(atk.SlotHolder, connections=25,
+                            server_kw={"max_sessions": 4, "max_connections": 10})
     assert c.get("EVICTED", 0) + c.get("HANDSHAKE_TIMEOUT", 0) >= 1
     assert s.notice_codes.get("EVICTED", 0) >= 1  # the probe got in by evicting one
 
 
 def test_attack8_session_fillers_are_kept_out_by_the_secret():
     key = b"a-shared-secret-of-the-good-client"
-    s, res, _ = _under_attack(atk.SessionFiller, connections=8, server_kw={"secret": key},
-                              client_kw={"secret": key})
-    c = res["counts"]
+    s, c, _ = _under_attack(atk.SessionFiller, connections=8, server_kw={"secret": key},
+                            client_kw={"secret": key})
     assert "got a session" not in c and c["challenged (no secret)"] >= 8
     assert len(s.table) <= 2  # the good client's and the probe's
 
@@ -125,8 +122,8 @@ def test_attack8_session_fillers_without_a_secret_hold_only_free_sessions():
         time.sleep(0.05)
         a = atk.SessionFiller(s.address[1], connections=5, max_s=30.0).start()
         good.finish()  # the live good session is never taken from it
-        res = a.stop()
-    assert res["counts"]["got a session"] >= 2 and res["counts"].get("SESSION_LIMIT", 0) >= 1
+        c = a.stop()
+    assert c["got a session"] >= 2 and c.get("SESSION_LIMIT", 0) >= 1
 
 
 class TurnLog(srv.PoseServer):
@@ -153,12 +150,12 @@ def test_attack9_a_flood_gets_one_frame_per_turn_and_cheap_stats():
         time.sleep(0.05)
         a = atk.Flooder(s.address[1], connections=2, max_s=30.0).start()
         good.finish()
-        res = a.stop()
+        c = a.stop()
     per_turn: dict[tuple[int, int], int] = {}
     for key in s.log:
         per_turn[key] = per_turn.get(key, 0) + 1
     assert max(per_turn.values()) == 1  # never two frames of one connection in one turn
-    assert res["counts"]["StatsReply"] > 20 and res["counts"]["PoseReply"] > 5  # it flooded
+    assert c["StatsReply"] > 20 and c["PoseReply"] > 5  # it flooded
     # STATS come from running histograms: no window of samples is sorted per request
     assert not hasattr(s.total_latency, "samples")
 
@@ -187,8 +184,7 @@ def test_attack10_no_session_is_reachable_without_its_token():
         numbers = tuple(x.number for x in s.table)
         a = atk.Takeover(s.address[1], victim_numbers=numbers, max_s=30.0).start()
         good.finish()  # never SESSION_MOVED, never a foreign frame in its stream
-        res = a.stop()
-    c = res["counts"]
+        c = a.stop()
     assert "resumed another session" not in c and "stats leaked other session" not in c
     assert c["new session"] >= 5 and c["v1 frame refused"] >= 2
     tokens = [x.token for x in list(s.finished) + list(s.table)]
@@ -255,8 +251,7 @@ def test_attack12_nobody_can_bind_the_port():
         good.start()
         a = atk.PortThief(s.address[1], max_s=30.0).start()
         good.finish()
-        res = a.stop()
-    c = res["counts"]
+        c = a.stop()
     assert c["bind refused (SO_REUSEPORT)"] >= 1 and c["bind refused (SO_REUSEADDR)"] >= 1
     assert not any(k.startswith("bound") for k in c) and "stole a connection" not in c
 
