@@ -27,7 +27,7 @@ from . import env
 from .fixtures import synthetic_recording
 from .model_under_test import resolve_model
 from .report import add_options, header, out_path, table, write_run
-from .serving import HOST, launch_server, lockstep_clients, stop_server
+from .serving import HOST, LockstepClients, launch_server, stop_server
 
 # --------------------------------------------------------------------------- the attacks
 
@@ -546,7 +546,7 @@ def run_scenario(name: str, model: Path, workers: int, duration: float, ref_est,
     recording = synthetic_recording(int(round(duration * RATE)), RATE, phase=0.3)
     out: dict[str, Any] = {"scenario": name, "workers": workers,
                            "attack": scenario.description}
-    with lockstep_clients(model, options, [recording], RATE, secret, cap) as run:
+    with LockstepClients(model, options, [recording], RATE, secret, cap) as run:
         time.sleep(0.5)  # the good client streams 0.3 s first, then the attack joins
         with _attack_process(scenario.attack, run.port, scenario.kw, duration + 30.0) as saw:
             time.sleep(min(duration / 2, 3.0))
@@ -558,7 +558,7 @@ def run_scenario(name: str, model: Path, workers: int, duration: float, ref_est,
     good = run.streams[0]
     n, got = len(good.t), len(good.replies)
     out.update({
-        "frames": n, "replies": got, "dropped": n - got, "wrong": run.wrong(ref_est),
+        "frames": n, "replies": got, "dropped": n - got, "wrong": good.wrong(ref_est),
         "errors": good.errors[:10],
         "achieved_hz": round(got / good.wall, 2) if good.wall > 0 else 0.0,
         "rtt_us": run.rtt_summary((50, 99)),

@@ -13,7 +13,7 @@ from . import env
 from .fixtures import synthetic_recording
 from .model_under_test import TINY_SOURCE, resolve_model
 from .report import add_options, header, out_path, table, write_run
-from .serving import HOST, lockstep_clients
+from .serving import HOST, LockstepClients
 from .timing import percentiles
 
 MAX_CLIENTS, MAX_DURATION, MAX_RATE = 64, 600.0, 1000.0
@@ -50,7 +50,7 @@ def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
     recordings = [synthetic_recording(n, rate, phase=0.7 * k) for k in range(clients)]
     # each worker may hold every session: the kernel's split of connections is not even
     options = ["--max-sessions", str(clients), "--idle-timeout", "30", "--workers", str(workers)]
-    with lockstep_clients(Path(model), options, recordings, rate) as run:
+    with LockstepClients(Path(model), options, recordings, rate) as run:
         run.join(duration + 60)
         with PoseClient(HOST, run.port) as c:
             stats = c.stats()
@@ -58,7 +58,7 @@ def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
     info["server_report"] = run.stdout.strip()
     from bpg.runtime.estimator import PoseEstimator
 
-    streams = run.streams
+    est, streams = PoseEstimator(model), run.streams
     got = sum(len(s.replies) for s in streams)
     tl = stats.total_latency
     info.update({
@@ -66,7 +66,7 @@ def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
                    "frames_per_client": n, "transport": "TCP loopback, TCP_NODELAY",
                    "verified_against_estimate_sequence": True, "server_workers": workers},
         "frames_expected": clients * n, "sent": sum(s.sent for s in streams), "replies": got,
-        "dropped": clients * n - got, "wrong": run.wrong(PoseEstimator(model)),
+        "dropped": clients * n - got, "wrong": sum(s.wrong(est) for s in streams),
         "errors": [e for s in streams for e in s.errors][:20],
         "late_ticks": sum(s.late for s in streams), "wall_s": round(run.wall, 2),
         "achieved_hz_per_client": round(got / clients / run.wall, 2) if run.wall > 0 else None,

@@ -3,7 +3,6 @@ recordings lock-step from client threads, and check every reply against ``estima
 
 from __future__ import annotations
 
-import contextlib
 import os
 import re
 import signal
@@ -11,7 +10,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -111,19 +109,32 @@ class Stream:
             and rep.flags == ref.flags[i]) for i, rep in enumerate(self.replies))
 
 
-@dataclass
-class ServedClients:
-    """A `bpg serve` process and the lock-step clients streaming to it; ``stdout``/``stderr``
-    are the server's once it has stopped."""
+class LockstepClients:
+    """`bpg serve --model MODEL OPTIONS...` with one lock-step client thread per recording
+    (``(t, poses)``) at ``rate`` Hz, started at once: the first sends 0.2 s from now, the
+    others one after another within one period, so that their frames interleave. As a context
+    manager it stops the server on the way out (its output then in ``stdout``/``stderr``)."""
 
-    proc: subprocess.Popen
-    port: int
-    streams: list[Stream]
-    threads: list[threading.Thread]
-    started: float = 0.0
-    wall: float = 0.0
-    stdout: str = ""
-    stderr: str = ""
+    def __init__(self, model: Path, options: list[str], recordings: list, rate: float,
+                 secret: bytes | None = None, preexec_fn=None) -> None:
+        self.proc, self.port = launch_server(model, *options, preexec_fn=preexec_fn)
+        self.streams = [Stream(t, poses) for t, poses in recordings]
+        start_at = time.perf_counter() + 0.2
+        spacing = 1.0 / (rate * len(self.streams))
+        self.threads = [threading.Thread(target=s.run, daemon=True,
+                                         args=(self.port, rate, start_at + k * spacing, secret))
+                        for k, s in enumerate(self.streams)]
+        self.started = time.perf_counter()
+        for th in self.threads:
+            th.start()
+        self.wall = 0.0
+        self.stdout = self.stderr = ""
+
+    def __enter__(self) -> LockstepClients:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stdout, self.stderr = stop_server(self.proc)
 
     def join(self, timeout: float) -> None:
         """Wait for every client to finish; ``wall``: seconds since they were started."""
@@ -135,29 +146,3 @@ class ServedClients:
         """Percentiles ``qs`` and the maximum of every client's round trips (µs)."""
         rtt = np.concatenate([np.asarray(s.rtt_us, dtype=np.float64) for s in self.streams])
         return {**percentiles(rtt, qs), "max": float(rtt.max()) if len(rtt) else None}
-
-    def wrong(self, est) -> int:
-        return sum(s.wrong(est) for s in self.streams)
-
-
-@contextlib.contextmanager
-def lockstep_clients(model: Path, options: list[str], recordings: list, rate: float,
-                     secret: bytes | None = None, preexec_fn=None) -> Iterator[ServedClients]:
-    """`bpg serve --model MODEL OPTIONS...` with one lock-step client thread per recording
-    (``(t, poses)``) at ``rate`` Hz: the first sends 0.2 s from now, the others one after
-    another within one period, so that their frames interleave. The server is stopped on the
-    way out."""
-    proc, port = launch_server(model, *options, preexec_fn=preexec_fn)
-    streams = [Stream(t, poses) for t, poses in recordings]
-    start_at = time.perf_counter() + 0.2
-    spacing = 1.0 / (rate * len(streams))
-    threads = [threading.Thread(target=s.run, args=(port, rate, start_at + k * spacing, secret),
-                                daemon=True) for k, s in enumerate(streams)]
-    run = ServedClients(proc, port, streams, threads)
-    try:
-        run.started = time.perf_counter()
-        for th in threads:
-            th.start()
-        yield run
-    finally:
-        run.stdout, run.stderr = stop_server(proc)
