@@ -43,10 +43,7 @@ def _good_pose(rng: np.random.Generator, base: np.ndarray) -> Any:
     if form == 0:
         return np.concatenate([p, q])
     if form == 1:
-        m = np.eye(4)
-        m[:3, :3] = quat_to_matrix(q)
-        m[:3, 3] = p
-        return m
+        return _matrix(quat_to_matrix(q), position=p)
     if form == 2:
         return (p, q)
     return np.concatenate([p, q]).astype(np.float32).tolist()
@@ -66,9 +63,12 @@ def _with(v: np.ndarray, index, values) -> np.ndarray:
     return out
 
 
-def _matrix(rot: np.ndarray | None = None, last_row=(0.0, 0.0, 0.0, 1.0)) -> np.ndarray:
+def _matrix(rot: np.ndarray | None = None, last_row=(0.0, 0.0, 0.0, 1.0),
+            position=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """A 4x4 pose matrix (identity rotation by default)."""
     m = np.eye(4)
     m[:3, :3] = np.eye(3) if rot is None else rot
+    m[:3, 3] = position
     m[3] = last_row
     return m
 
@@ -126,26 +126,23 @@ def _finite_result(res) -> str | None:
     return None
 
 
-def fuzz_step(model_path: str | Path, cases: int, seed: int = 0,
-              stream: np.ndarray | None = None) -> dict[str, Any]:
+def fuzz_step(model_path: str | Path, cases: int, seed: int = 0) -> dict[str, Any]:
     """Run ``cases`` step() calls (about half broken); count outcomes and failures."""
     from bpg.runtime.estimator import InputError, PoseEstimator, TimestampError
 
     rng = np.random.default_rng(seed)
-    dev = stream if stream is not None else synthetic_sequence(600, seed=seed).devices
+    dev = synthetic_sequence(600, seed=seed).devices
     est = PoseEstimator(model_path)
-    allowed = (InputError, TimestampError)
     outcomes: Counter[str] = Counter()
     kinds: Counter[str] = Counter()
     failures: list[dict[str, Any]] = []
-    t, k = 0.0, 0
+    t = 0.0
     for case in range(cases):
         if rng.random() < 0.01:
             est.reset()
             t = float(rng.uniform(-1e3, 1e3))
             kinds["reset"] += 1
-        frame = dev[k % len(dev)]
-        k += 1
+        frame = dev[case % len(dev)]
         t_next = t + float(rng.choice([1 / 90, 1 / 72, 1 / 30, 0.5, 1e-6]))
         poses = [_good_pose(rng, frame[s]) for s in range(3)]
         ts: Any = t_next
@@ -170,7 +167,7 @@ def fuzz_step(model_path: str | Path, cases: int, seed: int = 0,
         try:
             kw = {} if valid is None and rng.random() < 0.5 else {"valid": valid}
             res = est.step(ts, *poses, **kw)
-        except allowed as e:
+        except (InputError, TimestampError) as e:
             outcomes[type(e).__name__] += 1
             continue
         except Exception as e:  # noqa: BLE001 - anything else is what we are looking for
@@ -251,6 +248,11 @@ def _onnx_variants(model_path: Path, rng: np.random.Generator) -> tuple[str, byt
     return "node removed", m.SerializeToString()
 
 
+#: (mutation, BVH header line, values put in): the frame count and frame time edits
+HEADER_EDITS = (("frame count", "Frames:", [0, -1, 10**9, "x", 3.5]),
+                ("frame time", "Frame Time:", ["0", "-0.1", "nan", "inf", ""]))
+
+
 def _bvh_text_mutation(text: str, rng: np.random.Generator) -> tuple[str, bytes]:
     lines = text.splitlines()
     kind = int(rng.integers(6))
@@ -266,16 +268,11 @@ def _bvh_text_mutation(text: str, rng: np.random.Generator) -> tuple[str, bytes]
                                                   "JOINT", "x", "0x10", "-"][rng.integers(11)]
         lines[i] = " ".join(toks)
         name = "token replaced"
-    elif kind == 2:
+    elif kind in (2, 3):
+        name, key, values = HEADER_EDITS[kind - 2]
         for i, ln in enumerate(lines):
-            if ln.strip().startswith("Frames:"):
-                lines[i] = f"Frames: {[0, -1, 10**9, 'x', 3.5][rng.integers(5)]}"
-        name = "frame count"
-    elif kind == 3:
-        for i, ln in enumerate(lines):
-            if ln.strip().startswith("Frame Time:"):
-                lines[i] = f"Frame Time: {['0', '-0.1', 'nan', 'inf', ''][rng.integers(5)]}"
-        name = "frame time"
+            if ln.strip().startswith(key):
+                lines[i] = f"{key} {values[rng.integers(5)]}"
     elif kind == 4:
         for i, ln in enumerate(lines):
             if "CHANNELS" in ln and rng.random() < 0.2:
@@ -328,98 +325,107 @@ def _motion_bytes() -> bytes:
                   name="fuzz").to_bytes()
 
 
-def _write_mutation(path: Path, good: bytes, structured, p_structured: float,
-                    rng: np.random.Generator, info: dict[str, str]) -> tuple[str, Path]:
-    """Write to ``path`` a structured variant (``structured()``, with probability
-    ``p_structured``) or a byte-level corruption of ``good``; records and returns its name."""
-    name, blob = structured() if rng.random() < p_structured else _corrupt(good, rng)
-    info["mutation"] = name
-    path.write_bytes(blob)
-    return name, path
+def _onnx_file(rng: np.random.Generator, model_path: str) -> tuple[str, bytes, str]:
+    """A broken copy of the model: (mutation, its bytes, file suffix)."""
+    name, blob = (_onnx_variants(Path(model_path), rng) if rng.random() < 0.3
+                  else _corrupt(Path(model_path).read_bytes(), rng))
+    return name, blob, ".onnx"
+
+
+def _bvh_file(rng: np.random.Generator, model_path: str) -> tuple[str, bytes, str]:
+    """A broken copy of the sample BVH: edited text, or the gzip file or its text corrupted."""
+    raw = SAMPLE_BVH.read_bytes()
+    text = gzip.decompress(raw).decode()
+    r = rng.random()
+    if r < 0.5:
+        name, blob = _bvh_text_mutation(text, rng)
+    else:
+        form, data = ("gz ", raw) if r < 0.85 else ("text ", text.encode())
+        name, blob = _corrupt(data, rng)
+        name = form + name
+    return name, blob, ".bvh.gz" if name.startswith("gz ") else ".bvh"
+
+
+def _npz_file(rng: np.random.Generator, model_path: str) -> tuple[str, bytes, str]:
+    """A broken bpg-motion file: edited arrays or corrupted bytes."""
+    good = _motion_bytes()
+    name, blob = _npz_variants(good, rng) if rng.random() < 0.5 else _corrupt(good, rng)
+    return name, blob, ".npz"
+
+
+def _load_onnx(path: Path) -> dict[str, str]:
+    """``PoseEstimator(path)``, then 60 frames whose poses must be finite."""
+    from bpg.runtime.estimator import ModelLoadError, PoseEstimator
+
+    try:
+        est = PoseEstimator(path)
+    except ModelLoadError as e:
+        return {"outcome": type(e).__name__}
+    dev = synthetic_sequence(60).devices
+    try:
+        for i in range(60):
+            bad = _finite_result(est.step(i / 30, *dev[i]))
+            if bad:
+                return {"outcome": "non-finite pose", "error": bad}
+    except ValueError as e:
+        return {"outcome": "CRASH step after load " + type(e).__name__, "error": repr(e)[:200]}
+    return {"outcome": "ok (loaded, finite poses)"}
+
+
+def _load_bvh(path: Path) -> dict[str, str]:
+    """``read_bvh`` (finite values or a BVHError), then ``load_bandai`` on what it read."""
+    from bpg.runtime.io.bandai import RetargetError, load_bandai
+    from bpg.runtime.io.bvh import BVHError, read_bvh
+
+    try:
+        bvh = read_bvh(path)
+    except BVHError as e:
+        return {"outcome": type(e).__name__}
+    if not np.isfinite(bvh.frames).all() or not np.isfinite(bvh.offsets).all():
+        return {"outcome": "non-finite values accepted by read_bvh"}
+    try:
+        m = load_bandai(path)
+    except (BVHError, RetargetError) as e:
+        return {"outcome": "read ok, " + type(e).__name__}
+    ok = all(np.isfinite(getattr(m, k)).all() for k in ("local_quat", "root_trans"))
+    return {"outcome": "ok" if ok else "non-finite motion"}
+
+
+def _load_npz(path: Path) -> dict[str, str]:
+    from bpg.runtime.io.motion import Motion, MotionFormatError
+
+    try:
+        m = Motion.load(path)
+    except MotionFormatError as e:
+        return {"outcome": type(e).__name__}
+    ok = all(np.isfinite(getattr(m, k)).all() for k in ("local_quat", "root_trans", "offsets"))
+    return {"outcome": "ok" if ok else "non-finite motion"}
+
+
+#: target -> (broken file from (rng, model path), what its loader made of it)
+LOADERS = {"onnx": (_onnx_file, _load_onnx), "bvh": (_bvh_file, _load_bvh),
+           "npz": (_npz_file, _load_npz)}
 
 
 def loader_case(target: str, case: int, seed: int, model_path: str | None, tmp: str
                 ) -> dict[str, Any]:
-    """One corrupted file through one loader; returns outcome + mutation name."""
-    info: dict[str, str] = {"mutation": "?"}
-    try:
-        return _loader_case(target, case, seed, model_path, tmp, info)
-    except Exception as e:  # noqa: BLE001 - an untyped exception is a finding
-        return {"mutation": info["mutation"], "outcome": "CRASH " + type(e).__name__,
-                "error": repr(e)[:300]}
-
-
-def _loader_case(target: str, case: int, seed: int, model_path: str | None, tmp: str,
-                 info: dict[str, str]) -> dict[str, Any]:
-    rng = np.random.default_rng([seed, case])
-    path = Path(tmp) / f"case{case}"
-    if target == "onnx":
-        from bpg.runtime.estimator import ModelLoadError, PoseEstimator
-
-        name, path = _write_mutation(path.with_suffix(".onnx"), Path(model_path).read_bytes(),
-                                     lambda: _onnx_variants(Path(model_path), rng), 0.3, rng,
-                                     info)
-        try:
-            est = PoseEstimator(path)
-        except ModelLoadError as e:
-            return {"mutation": name, "outcome": type(e).__name__}
-        dev = synthetic_sequence(60).devices
-        try:
-            for i in range(60):
-                res = est.step(i / 30, dev[i, 0], dev[i, 1], dev[i, 2])
-                bad = _finite_result(res)
-                if bad:
-                    return {"mutation": name, "outcome": "non-finite pose", "error": bad}
-        except ValueError as e:
-            return {"mutation": name, "outcome": "CRASH step after load " + type(e).__name__,
-                    "error": repr(e)[:200]}
-        return {"mutation": name, "outcome": "ok (loaded, finite poses)"}
-    if target == "bvh":
-        from bpg.runtime.io.bandai import RetargetError, load_bandai
-        from bpg.runtime.io.bvh import BVHError, read_bvh
-
-        raw = SAMPLE_BVH.read_bytes()
-        text = gzip.decompress(raw).decode()
-        r = rng.random()
-        if r < 0.5:
-            name, blob = _bvh_text_mutation(text, rng)
-        else:  # byte corruption of the gzip file or of its text
-            form, data = ("gz ", raw) if r < 0.85 else ("text ", text.encode())
-            name, blob = _corrupt(data, rng)
-            name = form + name
-        path = path.with_suffix(".bvh.gz" if name.startswith("gz ") else ".bvh")
-        path.write_bytes(blob)
-        info["mutation"] = name
-        try:
-            bvh = read_bvh(path)
-        except BVHError as e:
-            return {"mutation": name, "outcome": type(e).__name__}
-        if not np.isfinite(bvh.frames).all() or not np.isfinite(bvh.offsets).all():
-            return {"mutation": name, "outcome": "non-finite values accepted by read_bvh"}
-        try:
-            m = load_bandai(path)
-        except (BVHError, RetargetError) as e:
-            return {"mutation": name, "outcome": "read ok, " + type(e).__name__}
-        ok = all(np.isfinite(getattr(m, k)).all() for k in ("local_quat", "root_trans"))
-        return {"mutation": name, "outcome": "ok" if ok else "non-finite motion"}
-    if target == "npz":
-        from bpg.runtime.io.motion import Motion, MotionFormatError
-
-        good = _motion_bytes()
-        name, path = _write_mutation(path.with_suffix(".npz"), good,
-                                     lambda: _npz_variants(good, rng), 0.5, rng, info)
-        try:
-            m = Motion.load(path)
-        except MotionFormatError as e:
-            return {"mutation": name, "outcome": type(e).__name__}
-        ok = all(np.isfinite(getattr(m, k)).all() for k in ("local_quat", "root_trans",
-                                                            "offsets"))
-        return {"mutation": name, "outcome": "ok" if ok else "non-finite motion"}
+    """One broken file through one loader: its mutation and the outcome."""
     if target == "_selftest":  # case 1 kills its process: tests the crash bookkeeping
         if case == 1:
             os.abort()
         return {"mutation": "none", "outcome": "ok"}
-    raise ValueError(f"unknown loader target {target!r}")
+    if target not in LOADERS:
+        raise ValueError(f"unknown loader target {target!r}")
+    make_file, load = LOADERS[target]
+    name = "?"
+    try:
+        name, blob, suffix = make_file(np.random.default_rng([seed, case]), model_path)
+        path = Path(tmp) / f"case{case}{suffix}"
+        path.write_bytes(blob)
+        return {"mutation": name, **load(path)}
+    except Exception as e:  # noqa: BLE001 - an untyped exception is a finding
+        return {"mutation": name, "outcome": "CRASH " + type(e).__name__,
+                "error": repr(e)[:300]}
 
 
 def _worker(target: str, start: int, stop: int, seed: int, model_path: str | None,
@@ -437,9 +443,9 @@ def _worker(target: str, start: int, stop: int, seed: int, model_path: str | Non
 
 
 def fuzz_loader(target: str, cases: int, seed: int = 0, model_path: str | None = None,
-                in_process: bool = False, timeout_s: float = 600) -> dict[str, Any]:
-    """Run ``cases`` corrupted files through a loader in child processes: a case that started
-    and did not finish is a crash, and the next child resumes after it."""
+                in_process: bool = False) -> dict[str, Any]:
+    """Run ``cases`` broken files through a loader in child processes: a case that started and
+    did not finish is a crash, and the next child resumes after it."""
     outcomes: Counter[str] = Counter()
     mutations: Counter[str] = Counter()
     failures: list[dict[str, Any]] = []
@@ -452,33 +458,27 @@ def fuzz_loader(target: str, cases: int, seed: int = 0, model_path: str | None =
                 _worker(target, done, cases, seed, model_path, str(log))
                 rc = 0
             else:
-                cmd = [sys.executable, "-c",
-                       "from bpg.bench.fuzz import _worker; "
-                       f"_worker({target!r}, {done}, {cases}, {seed}, {model_path!r}, "
-                       f"{str(log)!r})"]
+                cmd = [sys.executable, "-c", "from bpg.bench.fuzz import _worker; _worker("
+                       f"{target!r}, {done}, {cases}, {seed}, {model_path!r}, {str(log)!r})"]
                 try:
-                    rc = subprocess.run(cmd, timeout=timeout_s, capture_output=True).returncode
+                    rc = subprocess.run(cmd, timeout=600, capture_output=True).returncode
                 except subprocess.TimeoutExpired:
                     rc = -999
-            last_started = None
-            next_case = done
-            for line in log.read_text().splitlines():
-                r = json.loads(line)
+            records = [json.loads(line) for line in log.read_text().splitlines()]
+            for r in records:
                 if "start" in r:
-                    last_started = r["start"]
                     continue
-                last_started = None
-                next_case = r["case"] + 1
+                done = r["case"] + 1
                 outcomes[r["outcome"]] += 1
                 mutations[r["mutation"]] += 1
                 if r["outcome"].startswith(("CRASH", "non-finite")):
                     failures.append(r)
-            if last_started is not None or (rc != 0 and next_case < cases):
-                bad = last_started if last_started is not None else next_case
+            # the case after the last finished one started and never finished, or the child
+            # died between two cases
+            if (records and "start" in records[-1]) or (rc != 0 and done < cases):
                 outcomes[f"CRASH process died (rc {rc})"] += 1
-                failures.append({"case": bad, "outcome": "CRASH", "error": f"child rc {rc}"})
-                next_case = bad + 1
-            done = next_case
+                failures.append({"case": done, "outcome": "CRASH", "error": f"child rc {rc}"})
+                done += 1
     return {"target": target, "cases": cases, "seed": seed, "outcomes": dict(outcomes),
             "mutations": dict(mutations), "failures": failures[:20],
             "num_failures": len(failures)}
