@@ -143,9 +143,8 @@ def fuzz_step(model_path: str | Path, cases: int, seed: int = 0) -> dict[str, An
             t = float(rng.uniform(-1e3, 1e3))
             kinds["reset"] += 1
         frame = dev[case % len(dev)]
-        t_next = t + float(rng.choice([1 / 90, 1 / 72, 1 / 30, 0.5, 1e-6]))
+        ts: Any = t + float(rng.choice([1 / 90, 1 / 72, 1 / 30, 0.5, 1e-6]))
         poses = [_good_pose(rng, frame[s]) for s in range(3)]
-        ts: Any = t_next
         valid: Any = (True, True, True)
         broken = []
         if rng.random() < 0.5:
@@ -155,15 +154,13 @@ def fuzz_step(model_path: str | Path, cases: int, seed: int = 0) -> dict[str, An
                     s = int(rng.integers(3))
                     name, make = BAD_POSES[int(rng.integers(len(BAD_POSES)))]
                     poses[s] = make(rng, frame[s].copy())
-                    broken.append(f"{DEVICE_NAMES[s]}: {name}")
+                    name = f"{DEVICE_NAMES[s]}: {name}"
                 elif what == 3:
                     name, ts = _bad_timestamp(rng, t)
-                    broken.append(name)
                 else:
                     name, valid = _bad_valid(rng)
-                    broken.append(name)
-        for b in broken:
-            kinds[b] += 1
+                broken.append(name)
+        kinds.update(broken)
         try:
             kw = {} if valid is None and rng.random() < 0.5 else {"valid": valid}
             res = est.step(ts, *poses, **kw)
