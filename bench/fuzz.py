@@ -34,19 +34,20 @@ SAMPLE_BVH = Path(__file__).resolve().parent.parent / "runtime" / "assets" / (
 # ------------------------------------------------------------------ step() case generation
 
 
+#: the accepted forms of a device pose, from its position and unit quaternion
+POSE_FORMS = (
+    lambda p, q: np.concatenate([p, q]),  # 7-vector
+    lambda p, q: _matrix(quat_to_matrix(q), position=p),  # 4x4 matrix
+    lambda p, q: (p, q),  # (position, quaternion)
+    lambda p, q: np.concatenate([p, q]).astype(np.float32).tolist(),  # list of floats
+)
+
+
 def _good_pose(rng: np.random.Generator, base: np.ndarray) -> Any:
     """A valid pose near ``base`` (7-vector), in a random one of the accepted forms."""
     p = base[:3] + rng.normal(0, 0.01, 3)
     q = base[3:] + rng.normal(0, 0.01, 4)
-    q = q / np.linalg.norm(q)
-    form = rng.integers(4)
-    if form == 0:
-        return np.concatenate([p, q])
-    if form == 1:
-        return _matrix(quat_to_matrix(q), position=p)
-    if form == 2:
-        return (p, q)
-    return np.concatenate([p, q]).astype(np.float32).tolist()
+    return _pick(rng, POSE_FORMS)(p, q / np.linalg.norm(q))
 
 
 BAD_VALUES = (np.nan, np.inf, -np.inf, 1e30, -1e30, 1e308, 1e4, 5e-324)
