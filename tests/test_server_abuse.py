@@ -30,6 +30,7 @@ from _server_fakes import (
     write_server_model,
 )
 from bpg.bench import server_abuse as atk
+from bpg.bench import serving
 from bpg.runtime.serve import server as srv
 from bpg.runtime.serve import wire
 from bpg.runtime.serve.client import PoseClient, ServerError
@@ -38,32 +39,24 @@ FAST = dict(idle_timeout=1.0, handshake_timeout=0.4, frame_timeout=0.3)
 
 
 class GoodClient(threading.Thread):
-    """Streams ``n`` frames at ``rate`` Hz lock-step and checks every reply exactly."""
+    """Streams ``n`` frames at ``rate`` Hz lock-step with the benchmarks' client
+    (bench/serving.py's ``Stream``) and checks every reply exactly."""
 
-    def __init__(self, s: srv.PoseServer, n: int = 120, rate: float = 90.0, **kw) -> None:
-        super().__init__(daemon=True)
-        self.s, self.n, self.rate, self.kw = s, n, rate, kw
-        self.ok = 0
-        self.errors: list[str] = []
-
-    def run(self) -> None:
-        try:
-            with connect(self.s, **self.kw) as c:
-                t0 = time.perf_counter()
-                for i in range(1, self.n + 1):
-                    delay = t0 + i / self.rate - time.perf_counter()
-                    if delay > 0:
-                        time.sleep(delay)
-                    t = i / 90.0
-                    check_reply(c.estimate(t, poses_at(i)), t, poses_at(i), i)
-                    self.ok += 1
-        except Exception as e:  # noqa: BLE001 - reported by the test
-            self.errors.append(f"{type(e).__name__}: {e}")
+    def __init__(self, s: srv.PoseServer, n: int = 120, rate: float = 90.0,
+                 secret: bytes | None = None) -> None:
+        frames = range(1, n + 1)
+        self.stream = serving.Stream(np.array([i / 90.0 for i in frames]),
+                                     np.stack([poses_at(i) for i in frames]))
+        super().__init__(target=self.stream.run, daemon=True,
+                         args=(s.address[1], rate, time.perf_counter(), secret))
 
     def finish(self) -> None:
         self.join(60)
         assert not self.is_alive()
-        assert self.errors == [] and self.ok == self.n
+        st = self.stream
+        assert st.errors == [] and len(st.replies) == len(st.t)
+        for i, rep in enumerate(st.replies):
+            check_reply(rep, st.t[i], st.poses[i], i + 1)
 
 
 def _under_attack(attack_cls, n: int = 120, server_kw=None, client_kw=None, hold: float = 0.2,
