@@ -536,6 +536,7 @@ def _newcomer(port: int, secret: bytes | None) -> str:
 
 def run_scenario(name: str, model: Path, workers: int, duration: float, ref_est,
                  tmp: Path) -> dict[str, Any]:
+    """One row of the table: the good client's stream while scenario ``name`` runs."""
     scenario = SCENARIOS[name]
     secret = SECRET if scenario.secret else None
     options = [*SERVER_OPTIONS, "--workers", str(workers)]
