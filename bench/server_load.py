@@ -69,7 +69,9 @@ def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
         "dropped": clients * n - got, "wrong": sum(s.wrong(est) for s in streams),
         "errors": [e for s in streams for e in s.errors][:20],
         "late_ticks": sum(s.late for s in streams), "wall_s": round(run.wall, 2),
-        "achieved_hz_per_client": round(got / clients / run.wall, 2) if run.wall > 0 else None,
+        # each client's replies over its own stream time (first frame to last reply): the
+        # clients' 0.2 s head start is not the server's (before 2026-12-17: over run.wall)
+        "achieved_hz_per_client": _mean_rate(streams),
         "rtt_us": run.rtt_summary((50, 90, 99, 99.9)),
         "rtt_us_per_client": [{"client": k, **percentiles(s.rtt_us, (50, 99))}
                               for k, s in enumerate(streams)],
@@ -83,6 +85,12 @@ def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
         if total is not None:
             info["server_processing_us"] = {**total, "source": "shutdown report, all workers"}
     return info
+
+
+def _mean_rate(streams) -> float | None:
+    """Mean over clients of replies / the client's own stream time (None: none streamed)."""
+    rates = [len(s.replies) / s.wall for s in streams if s.wall > 0]
+    return round(sum(rates) / len(rates), 2) if rates else None
 
 
 def markdown(r: dict) -> str:
@@ -109,7 +117,8 @@ def markdown(r: dict) -> str:
         f"**dropped {r['dropped']}, wrong {r['wrong']}** (checked against "
         f"estimate_sequence: {p['verified_against_estimate_sequence']}), errors "
         f"{len(r['errors'])}, late ticks {r['late_ticks']}",
-        f"- achieved rate per client {r['achieved_hz_per_client']} Hz over {r['wall_s']} s"
+        f"- achieved rate per client {r['achieved_hz_per_client']} Hz (replies over the client's "
+        f"own stream time), run {r['wall_s']} s"
         + (f" (**saturated**: {p['rate_hz']:g} Hz requested; the lock-step clients wait for "
            "the server, nothing is dropped)"
            if r["achieved_hz_per_client"] < 0.95 * p["rate_hz"] else ""), "",
