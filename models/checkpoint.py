@@ -14,6 +14,7 @@ are taken from the checkpoint, an explicit different value is refused (:func:`re
 from __future__ import annotations
 
 import io
+import math
 import os
 import random
 import sys
@@ -266,6 +267,8 @@ def resolve_recipe(opt: TrainOptions, saved: dict | None) -> None:
 
     if opt.pos_frame not in POS_FRAMES:
         raise ValueError(f"--pos-frame {opt.pos_frame!r}: expected one of {sorted(POS_FRAMES)}")
+    if not (math.isfinite(float(opt.pos_weight)) and float(opt.pos_weight) > 0):
+        raise ValueError(f"--pos-weight {opt.pos_weight!r}: expected a finite number > 0")
     if opt.domain_shares and opt.sampler != "balanced":
         raise ValueError("--domain-shares needs --sampler balanced")
     parse_shares(opt.domain_shares)

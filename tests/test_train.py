@@ -382,6 +382,9 @@ def test_recipe_defaults_and_checkpoints_from_before_v2():
         C.resolve_recipe(opt, {**old, "pos_frame": "root"})
     with pytest.raises(ValueError, match="pos-frame"):
         C.resolve_recipe(T.TrainOptions(config="x", pos_frame="hips"), None)
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="pos-weight"):
+            C.resolve_recipe(T.TrainOptions(config="x", pos_weight=bad), None)
     with pytest.raises(ValueError, match="domain-shares"):
         C.resolve_recipe(T.TrainOptions(config="x", domain_shares="dataset-1=0.3"), None)
     with pytest.raises(ValueError, match="augment"):
