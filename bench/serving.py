@@ -118,17 +118,21 @@ class LockstepClients:
     def __init__(self, model: Path, options: list[str], recordings: list, rate: float,
                  secret: bytes | None = None, preexec_fn=None) -> None:
         self.proc, self.port = launch_server(model, *options, preexec_fn=preexec_fn)
-        self.streams = [Stream(t, poses) for t, poses in recordings]
-        start_at = time.perf_counter() + 0.2
-        spacing = 1.0 / (rate * len(self.streams))
-        self.threads = [threading.Thread(target=s.run, daemon=True,
-                                         args=(self.port, rate, start_at + k * spacing, secret))
-                        for k, s in enumerate(self.streams)]
-        self.started = time.perf_counter()
-        for th in self.threads:
-            th.start()
         self.wall = 0.0
         self.stdout = self.stderr = ""
+        try:
+            self.streams = [Stream(t, poses) for t, poses in recordings]
+            start_at = time.perf_counter() + 0.2
+            spacing = 1.0 / (rate * len(self.streams))
+            self.threads = [threading.Thread(
+                target=s.run, daemon=True, args=(self.port, rate, start_at + k * spacing, secret))
+                for k, s in enumerate(self.streams)]
+            self.started = time.perf_counter()
+            for th in self.threads:
+                th.start()
+        except BaseException:  # no with block yet to stop the server: stop it here
+            self.stdout, self.stderr = stop_server(self.proc)
+            raise
 
     def __enter__(self) -> LockstepClients:
         return self
