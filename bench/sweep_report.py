@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from bpg.runtime.reach import MODE as REACH_MODE
 
 from . import env
 from .report import add_options, out_path, table, write_report
@@ -20,9 +21,11 @@ METRICS = (("mpjpe", "MPJPE [cm]"), ("lower_pe", "lower PE [cm]"),
 _SEED = re.compile(r"^(?P<variant>.+)-s(?P<seed>\d+)$")
 
 
-def run_metrics(run: Path, split: str, data: str, unseen_split: str) -> dict | None:
-    """The eval report of one run's best.pt on ``split`` (computed once, then reused)."""
-    out = run / f"eval-{split}"
+def run_metrics(run: Path, split: str, data: str, unseen_split: str,
+                hand_reach: str = REACH_MODE) -> dict | None:
+    """The eval report of one run's best.pt on ``split`` (computed once, then reused; the
+    network-only reports in ``eval-SPLIT``, those with the hand reach in ``eval-SPLIT-reach``)."""
+    out = run / (f"eval-{split}" if hand_reach == "none" else f"eval-{split}-reach")
     path = out / "metrics.json"
     if not path.is_file():
         if not (run / "best.pt").is_file():
@@ -30,12 +33,17 @@ def run_metrics(run: Path, split: str, data: str, unseen_split: str) -> dict | N
         from bpg.models.evaluate import evaluate
 
         evaluate(str(run / "best.pt"), split=split, data=data, out=str(out), threads=1,
-                 progress=False, unseen_split=unseen_split)
-    return json.loads(path.read_text())
+                 progress=False, unseen_split=unseen_split, hand_reach=hand_reach)
+    rep = json.loads(path.read_text())
+    if rep.get("hand_reach", "none") != hand_reach:
+        raise ValueError(f"{path} was evaluated with hand reach {rep.get('hand_reach', 'none')}"
+                         f", not {hand_reach}: remove it to evaluate again")
+    return rep
 
 
 def collect(runs_dir: Path, split: str, data: str, unseen_split: str,
-            variants: list[str] | None = None) -> dict[str, list[dict]]:
+            variants: list[str] | None = None,
+            hand_reach: str = REACH_MODE) -> dict[str, list[dict]]:
     by_variant: dict[str, list[dict]] = {}
     for run in sorted(p for p in runs_dir.iterdir() if p.is_dir()):
         m = _SEED.match(run.name)
@@ -43,7 +51,7 @@ def collect(runs_dir: Path, split: str, data: str, unseen_split: str,
             continue  # not a finished sweep run
         if variants is not None and m["variant"] not in variants:
             continue
-        rep = run_metrics(run, split, data, unseen_split)
+        rep = run_metrics(run, split, data, unseen_split, hand_reach)
         if rep is None:
             continue
         summary = json.loads((run / "summary.json").read_text())
@@ -99,7 +107,8 @@ def markdown(summary: dict[str, dict], meta: dict) -> str:
     title = meta.get("title") or f"Variant sweep on `{meta['split']}` (selection only)"
     lines = [f"# {title}", "",
              f"- command: `{meta['command']}`", f"- runs: `{meta['runs_dir']}`",
-             f"- date (UTC): {meta['date']}; machine: {meta['machine']}", "",
+             f"- date (UTC): {meta['date']}; machine: {meta['machine']}",
+             f"- hand reach: {meta.get('hand_reach', 'none')} (`none`: the network's arms)", "",
              "Per-sequence means; each cell mean ± sample std over the seeds (MPJPE and "
              "lower-body PE in cm, MPJRE in degrees). Sorted by the mean of the dataset-1 and "
              "dataset-2 MPJPE (the selection criterion of docs/decisions.md).", ""]
@@ -135,6 +144,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compare", action="append", default=[], metavar="MODEL=BASELINE",
                    help="add the ratio table MODEL / BASELINE (repeatable)")
     p.add_argument("--title", default=None, help="the report's first line")
+    p.add_argument("--hand-reach", choices=("none", REACH_MODE), default=REACH_MODE,
+                   help="evaluate with the arms reaching the sensed hands (the default, as "
+                        "exported files run) or none (the network's arms; the tables before "
+                        "2026-12-17's eighth session)")
     add_options(p, out={"help": "results stem (default: bench/results/sweep_100k)"})
 
 
@@ -145,9 +158,11 @@ def run(args: argparse.Namespace) -> int:
         return 2
     variants = args.variants.split(",") if args.variants else None
     compare = [tuple(c.split("=", 1)) for c in args.compare if "=" in c]
-    summary = summarise(collect(runs, args.split, args.data, args.unseen_split, variants))
+    summary = summarise(collect(runs, args.split, args.data, args.unseen_split, variants,
+                                args.hand_reach))
     cpu = env.cpu_info()
     meta = {"command": args.command_line, "runs_dir": str(runs), "split": args.split,
+            "hand_reach": args.hand_reach,
             "compare": compare, "title": args.title, "date": env.utc_now(),
             "machine": f"{cpu['model']} ({cpu['logical_cores']} cores)"}
     text = markdown(summary, meta)

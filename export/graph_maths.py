@@ -15,26 +15,11 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from bpg.runtime.posegraph import ROLL_A, ROLL_B, ROLL_D, cross
+from bpg.runtime.reach import FRAME_JOINTS, reach_hands
 from bpg.runtime.skeleton import NUM_JOINTS, PARENTS, SENSOR_JOINTS
 
 HEAD_JOINT = SENSOR_JOINTS[0]
-
-
-def _roll_maps() -> tuple[np.ndarray, np.ndarray]:
-    """(3, 6) and (6, 3): ``a x b = ((a @ A) * (b @ B)) @ D`` with A = [yzx | zxy],
-    B = [zxy | yzx], D = [I; -I] (a_y b_z - a_z b_y, ...)."""
-    e = np.eye(3)
-    yzx, zxy = e[:, [1, 2, 0]], e[:, [2, 0, 1]]
-    return np.concatenate([yzx, zxy], 1), np.concatenate([zxy, yzx], 1)
-
-
-ROLL_A, ROLL_B = _roll_maps()
-ROLL_D = np.concatenate([np.eye(3), -np.eye(3)], 0)
-
-
-def cross(ops: Any, a, b):
-    """Cross product on the last axis: two constant products, one Mul, one constant sum."""
-    return ((a @ ops.const(ROLL_A, a)) * (b @ ops.const(ROLL_B, b))) @ ops.const(ROLL_D, a)
 
 
 def _cross_with(e: np.ndarray) -> np.ndarray:
@@ -364,20 +349,26 @@ def _pinned_map() -> np.ndarray:
 PINNED = _pinned_map()
 
 
-def body_outputs(ops: Any, rot6d, offsets, head_pos):
+def body_outputs(ops: Any, rot6d, offsets, head_pos, hands=None):
     """Network 6D (B, 22, 6) -> local quaternions (B, 22, 4), joint positions (B, 22, 3) with
     the root pinned so the head joint lands on ``head_pos`` (B, 3) or (B, 1, 3), and the root
     translation (B, 3), as ``posegraph.body_outputs`` on numpy. The pin is folded into the
     ancestor sum: one constant (23, 22) product gives the joints relative to the head and the
-    root."""
+    root. With ``hands`` (B, 2, 3) the arms then reach the hand positions
+    (``bpg.runtime.reach``; its frames are the global rotations FK already has)."""
     batch = tuple(rot6d.shape[:1])
     frame = sixd_to_frame(ops, rot6d)                             # (B, 22, 13)
-    bone = bones_from_terms(ops, global_terms(ops, frame, FRAME_LIFT[:, :9], FRAME_IDENTITY),
-                            offsets)
+    terms = global_terms(ops, frame, FRAME_LIFT[:, :9], FRAME_IDENTITY)
+    bone = bones_from_terms(ops, terms, offsets)
     head = head_pos if len(head_pos.shape) == 3 else head_pos[:, None, :]
     rel = ops.const(PINNED, rot6d) @ bone + head
     joints, root = ops.split(rel, [NUM_JOINTS, 1], 1)
-    return _shepperd(ops, frame, FRAME_LIFT), joints, ops.reshape(root, batch + (3,))
+    quat = _shepperd(ops, frame, FRAME_LIFT)
+    if hands is not None:
+        frames_t = ops.reshape(ops.take(terms, FRAME_JOINTS, 1) @ ops.const(PROD_SUM, rot6d),
+                               batch + (len(FRAME_JOINTS), 3, 3))  # rows of R^T: R^T itself
+        quat, joints = reach_hands(ops, quat, joints, frames_t, hands)
+    return quat, joints, ops.reshape(root, batch + (3,))
 
 
 # ------------------------------------------------------------------------- window features

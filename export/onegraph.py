@@ -10,9 +10,11 @@ whose pre-processing (features, canonicalisation) is ``bpg.runtime.posegraph.win
 run on graph values (``bpg.export.onnx_ops``), the same function the numpy reference runs
 (its rotation part in the graph's form, ``graph_maths.rotation_pair_features``), and whose
 post-processing (6D decode, FK on the given rest skeleton, head-pinned root, output
-quaternions) is ``bpg.export.graph_maths.body_outputs``, tested against the numpy reference
-``posegraph.body_outputs`` (rotations.py, kinematics.py). Standardisation and the heading
-frame are part of the network (``models/input_frame.py``), so they are inside the wrapped graph too.
+quaternions, and where the metadata's ``hand_reach`` asks, the arms reaching the current hand
+positions, ``bpg.runtime.reach``) is ``bpg.export.graph_maths.body_outputs``, tested against
+the numpy reference ``posegraph.body_outputs`` (rotations.py, kinematics.py, reach.py).
+Standardisation and the heading frame are part of the network (``models/input_frame.py``),
+so they are inside the wrapped graph too.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import numpy as np
 import onnx
 from bpg.runtime import posegraph as pg
 from bpg.runtime.metadata import ModelMetadata
+from bpg.runtime.reach import MODE as REACH_MODE
 from onnx import helper
 
 from .graph_maths import body_outputs
@@ -87,13 +90,16 @@ def assemble(core: onnx.ModelProto, meta: ModelMetadata) -> onnx.ModelProto:
     # the current head position as window_features slices it (the same node and constants:
     # onnxruntime's common-subexpression elimination keeps one), shaped (1, 1, 3) for the pin
     head = b.ops.reshape(poses[:, w + 1:w + 2, 0:1, 0:3], (1, 1, 3))
+    reaching = meta.hand_reach == REACH_MODE
+    hands = b.ops.reshape(poses[:, w + 1:w + 2, 1:3, 0:3], (1, 2, 3)) if reaching else None
     pre_nodes, pre_inits = b.nodes, b.inits
     net_nodes, net_inits = _rename_core(core, feats.name, pg.OUTPUT_ROT6D)
     post = Builder("post")
     rot6d = post.input(pg.OUTPUT_ROT6D, (1, 22, 6))
     head = post.input(head.name, head.shape)
     rest_p = post.input(pg.INPUT_REST, ins[pg.INPUT_REST])
-    quat, joints, root = body_outputs(post.ops, rot6d, rest_p, head)
+    hands = post.input(hands.name, hands.shape) if reaching else None
+    quat, joints, root = body_outputs(post.ops, rot6d, rest_p, head, hands)
     for sym, name in ((quat, pg.OUTPUT_QUAT), (joints, pg.OUTPUT_JOINTS),
                       (root, pg.OUTPUT_ROOT)):
         _rename_value(post.nodes, sym.name, name)  # the producing node writes the output

@@ -32,7 +32,8 @@ import numpy as np
 import onnx
 import torch
 from bpg.runtime.io.atomic import atomic_write_bytes
-from bpg.runtime.metadata import ModelMetadata, licence_for
+from bpg.runtime.metadata import HAND_REACH_MODES, ModelMetadata, licence_for
+from bpg.runtime.reach import MODE as REACH_MODE
 from torch import nn
 
 from .checks import ExportCheckError, check_model
@@ -92,8 +93,10 @@ def metadata_from_checkpoint(
     *,
     metrics: dict | None = None,
     precision: str = "fp32",
+    hand_reach: str = REACH_MODE,
 ) -> ModelMetadata:
-    """Fill every :class:`ModelMetadata` field from a checkpoint dict and its model."""
+    """Fill every :class:`ModelMetadata` field from a checkpoint dict and its model;
+    ``hand_reach`` "none" leaves the arms as the network put them (no reach stage)."""
     for key in ("model_name", "rest_offsets", "fps", "window"):
         if key not in ckpt:
             raise ValueError(f"checkpoint lacks {key!r}; cannot write the model metadata")
@@ -119,6 +122,7 @@ def metadata_from_checkpoint(
         git_commit=git_commit(),
         export_date=utc_now(),
         precision=precision,
+        hand_reach=hand_reach,
     )
     meta.validate()
     return meta
@@ -295,13 +299,14 @@ def export_checkpoint(
     int8: bool = False,
     exporter: str = "auto",
     lean: bool = True,
+    hand_reach: str = REACH_MODE,
 ) -> list[Path]:
     """Checkpoint -> fp32 ONNX at ``out_path`` (+ ``<stem>.int8.onnx`` if ``int8``)."""
     from bpg.models.registry import load_checkpoint
 
     model, ckpt = load_checkpoint(checkpoint)
     metrics = load_metrics_file(metrics_file) if metrics_file else None
-    meta = metadata_from_checkpoint(model, ckpt, metrics=metrics)
+    meta = metadata_from_checkpoint(model, ckpt, metrics=metrics, hand_reach=hand_reach)
     written = [export_model(model, meta, out_path, opset=opset, exporter=exporter, lean=lean)]
     if int8:
         from .quantize import quantize_dynamic_int8
@@ -325,6 +330,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="auto = dynamo, falling back to TorchScript with a log line")
     parser.add_argument("--no-lean", action="store_true",
                         help="export the training network as it is (no lean rewrite)")
+    parser.add_argument("--hand-reach", choices=HAND_REACH_MODES, default=REACH_MODE,
+                        help="the graph's last stage: the arms reach the tracked hands "
+                             f"(default {REACH_MODE}) or none (the network's arms)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -334,6 +342,7 @@ def run(args: argparse.Namespace) -> int:
         paths = export_checkpoint(
             args.checkpoint, args.out, opset=args.opset, metrics_file=args.metrics,
             int8=args.int8, exporter=args.exporter, lean=not args.no_lean,
+            hand_reach=args.hand_reach,
         )
     except (ExportCheckError, FileNotFoundError, ValueError) as e:
         log.error("export failed: %s", e)

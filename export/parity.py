@@ -24,6 +24,8 @@ from bpg.runtime.posegraph import (
     window_features,
     window_slots,
 )
+from bpg.runtime.reach import MODE as REACH_MODE
+from bpg.runtime.reach import reach_pose
 from bpg.runtime.rotations import (
     axis_angle_to_quat,
     matrix_to_quat,
@@ -237,15 +239,19 @@ def onegraph_parity(model, onnx_path, poses: np.ndarray, windows: np.ndarray) ->
     """The one-graph file on device windows against the training forward on the training
     path's feature windows of the same frames: max |Δ rot6d|, and the joints in mm against
     the numpy contract (Gram-Schmidt decode + FK on the file's rest skeleton + head pin) of the
-    training forward's 6D; also the file's own 6D through the numpy contract."""
+    training forward's 6D (with the hand reach where the file has it); also the file's own 6D
+    through the numpy contract."""
     sess = ort_session(onnx_path)
-    rest = np.asarray(ModelMetadata.from_props(
-        dict(sess.get_modelmeta().custom_metadata_map)).rest_offsets, dtype=np.float64)
+    meta = ModelMetadata.from_props(dict(sess.get_modelmeta().custom_metadata_map))
+    rest = np.asarray(meta.rest_offsets, dtype=np.float64)
     got = ort_outputs(sess, poses, rest)
     training_rot6d = torch_rot6d(model, windows).astype(np.float64)
     head = poses[:, -1, HEAD_SENSOR, :3].astype(np.float64)
+    hands = poses[:, -1, 1:3, :3].astype(np.float64)
 
     def body(d6):
+        if meta.hand_reach == REACH_MODE:
+            return reach_pose(sixd_to_matrix(d6), rest, head, hands)[1]
         return head_pinned(sixd_to_matrix(d6), rest, head)[0]
 
     d_joint = np.linalg.norm(got["joints"] - body(training_rot6d), axis=-1) * 1000.0

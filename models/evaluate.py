@@ -29,6 +29,8 @@ from pathlib import Path
 import numpy as np
 from bpg.runtime.features import DEFAULT_WINDOW, sequence_windows
 from bpg.runtime.io.atomic import atomic_write_text
+from bpg.runtime.reach import MODE as REACH_MODE
+from bpg.runtime.reach import reach_pose
 from bpg.runtime.rotations import sixd_to_matrix
 from bpg.runtime.tools.metrics import (
     METRICS,
@@ -113,7 +115,7 @@ def onnx_predictor(path: str | os.PathLike, threads: int | None = None) -> tuple
         in_name, out_name = meta.input_name, meta.output_name
         info = {"model_name": meta.config, "window": meta.window, "fps": meta.fps,
                 "training_data": meta.training_data, "precision": meta.precision,
-                "metrics": meta.metrics}
+                "metrics": meta.metrics, "hand_reach": meta.hand_reach}
 
     one_graph = "rest_offsets" in {i.name for i in sess.get_inputs()}
 
@@ -134,8 +136,11 @@ def onnx_predictor(path: str | os.PathLike, threads: int | None = None) -> tuple
 
 
 def evaluate_sequences(predict: Predictor, seqs, window: int = DEFAULT_WINDOW,
-                       progress: bool = False) -> tuple[dict, list[dict]]:
-    """Aggregate and per-sequence metrics of a predictor on precomputed sequences."""
+                       progress: bool = False, hand_reach: str = REACH_MODE
+                       ) -> tuple[dict, list[dict]]:
+    """Aggregate and per-sequence metrics of a predictor on precomputed sequences: the
+    network's rotations, head-pinned, with the arms reaching the sensed hands unless
+    ``hand_reach`` is "none" (``bpg.runtime.reach``, the one-graph file's last stage)."""
     per_seq = []
     it = seqs
     if progress:
@@ -145,8 +150,12 @@ def evaluate_sequences(predict: Predictor, seqs, window: int = DEFAULT_WINDOW,
     for s in it:
         rot6d = predict(sequence_windows(s.features, window).astype(np.float32))
         pred_local = sixd_to_matrix(rot6d.astype(np.float64))
-        pred_pos, _ = head_pinned(pred_local, s.offsets.astype(np.float64),
-                                  s.sensor_pos[:, 0].astype(np.float64))
+        offsets, head = s.offsets.astype(np.float64), s.sensor_pos[:, 0].astype(np.float64)
+        if hand_reach == REACH_MODE:
+            pred_local, pred_pos = reach_pose(pred_local, offsets, head,
+                                              s.sensor_pos[:, 1:3].astype(np.float64))
+        else:
+            pred_pos, _ = head_pinned(pred_local, offsets, head)
         gt_pos = s.target_pos.astype(np.float64) + s.root_trans.astype(np.float64)[:, None]
         m = sequence_metrics(pred_local, s.local_rot, pred_pos, gt_pos, s.fps)
         m["name"] = s.name
@@ -158,11 +167,15 @@ def evaluate_sequences(predict: Predictor, seqs, window: int = DEFAULT_WINDOW,
 def evaluate(model_path: str, split: str = DEFAULT_SPLIT, data: str = "cache",
              out: str | None = None, threads: int | None = None, device: str = "cpu",
              batch: int = 1024, progress: bool = True,
-             unseen_split: str | None = DEFAULT_UNSEEN_SPLIT) -> dict:
+             unseen_split: str | None = DEFAULT_UNSEEN_SPLIT,
+             hand_reach: str | None = None) -> dict:
     """Evaluate a model file; writes metrics.json and metrics.md and returns the report.
 
     ``unseen_split`` (None or "none": skip) is evaluated too and reported as its own group;
     if none of its files is in the cache a warning says so and the group is left out.
+    ``hand_reach`` (None: what the runtime would output: an ONNX file's own ``bpg.hand_reach``,
+    for a checkpoint the export default, the arms reaching the hands; "none": the network's
+    arms, the paper's protocol).
     """
     from bpg.models.dataset import load_sequences
     from bpg.models.run_log import machine_info
@@ -185,11 +198,13 @@ def evaluate(model_path: str, split: str = DEFAULT_SPLIT, data: str = "cache",
                      "window": int(info.get("window", DEFAULT_WINDOW)), "fps": info.get("fps"),
                      "training_data": info.get("training_data", ""), "samples_seen": None,
                      "step": None, "precision": info.get("precision")}
+        reach_default = info.get("hand_reach", "none")
     else:
         model, ckpt = load_torch_model(path)
         model = model.to(device)
         predict = torch_predictor(model, device, batch)
         kind = "torch"
+        reach_default = REACH_MODE
         ckpt_info = {"model_name": ckpt.get("model_name"),
                      "window": int(ckpt.get("window", DEFAULT_WINDOW)), "fps": ckpt.get("fps"),
                      "training_data": ckpt.get("training_data", ""),
@@ -217,11 +232,15 @@ def evaluate(model_path: str, split: str = DEFAULT_SPLIT, data: str = "cache",
                 s.fps for s in unseen_seqs} != {float(ckpt_info["fps"])}:
             raise ValueError(f"model trained at {ckpt_info['fps']} fps, split "
                              f"{unseen_split!r} has other rates")
+    reach = reach_default if hand_reach is None else hand_reach
+    if reach not in ("none", REACH_MODE):
+        raise ValueError(f"hand reach must be none or {REACH_MODE}, got {reach!r}")
     t_eval = time.time()
-    agg, per_seq = evaluate_sequences(predict, seqs, ckpt_info["window"], progress)
+    agg, per_seq = evaluate_sequences(predict, seqs, ckpt_info["window"], progress, reach)
     per_unseen = []
     if unseen_seqs:
-        _, per_unseen = evaluate_sequences(predict, unseen_seqs, ckpt_info["window"], progress)
+        _, per_unseen = evaluate_sequences(predict, unseen_seqs, ckpt_info["window"], progress,
+                                           reach)
     eval_s = time.time() - t_eval
     groups = domain_groups(per_seq, per_unseen, split, unseen_split or "")
     frames = agg["frames"] + sum(int(m["frames"]) for m in per_unseen)
@@ -232,6 +251,7 @@ def evaluate(model_path: str, split: str = DEFAULT_SPLIT, data: str = "cache",
         "budget_samples": ckpt_info.get("samples_seen"),
         "split": split,
         "data": str(data),
+        "hand_reach": reach,
         "metrics": agg,
         "metrics_frame_mean": groups["all"]["frame_mean"],
         "groups": groups,
@@ -309,6 +329,7 @@ def markdown_report(report: dict) -> str:
         "",
         f"- split: {report['split']} ({m['sequences']} sequences, {m['frames']} frames, "
         "every frame, causal windows)",
+        f"- hand reach: {report.get('hand_reach', 'none')} (`none`: the network's arms)",
         f"- training budget: {budget:,} samples" if budget else "- training budget: n/a",
         f"- command: `{report['command']}`",
         f"- wall time: {report['wall_s']:.1f} s; machine: {report['machine'].get('cpu')} "
@@ -344,13 +365,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, help="CPU threads (torch / onnxruntime)")
     p.add_argument("--device", default="cpu", help="torch device for checkpoints (cpu, cuda)")
     p.add_argument("--batch", type=int, default=1024, help="torch batch of windows")
+    p.add_argument("--hand-reach", choices=("none", REACH_MODE), default=None,
+                   help="the arms reach the sensed hands (the one-graph file's last stage; "
+                        "default: an ONNX file's own setting, for a checkpoint "
+                        f"{REACH_MODE}) or none (the network's arms, the paper's protocol)")
     p.add_argument("--no-progress", action="store_true")
 
 
 def run(args: argparse.Namespace) -> int:
     try:
         report = evaluate(args.model, args.split, args.data, args.out, args.threads,
-                          args.device, args.batch, not args.no_progress, args.unseen_split)
+                          args.device, args.batch, not args.no_progress, args.unseen_split,
+                          args.hand_reach)
     except (FileNotFoundError, ValueError, KeyError) as e:
         print(f"bpg eval: {e}", file=sys.stderr)
         return 2

@@ -25,6 +25,8 @@ structured values are JSON. Keys (all prefixed ``bpg.``):
 ``bpg.metrics``        JSON object: test-split metrics of this model
 ``bpg.weights_sha256`` hash of the float weights before export
 ``bpg.git_commit`` / ``bpg.export_date`` / ``bpg.precision`` ("fp32" or "int8")
+``bpg.hand_reach``     the graph's last stage: "two_bone_arms" (the arms reach the tracked
+                       hands, ``bpg.runtime.reach``) or "none"; files from before it: "none"
 =====================  ==================================================================
 """
 
@@ -73,6 +75,10 @@ MAX_JSON_DEPTH = 32
 MAX_WINDOW = 10000
 FPS_RANGE = (1.0, 1000.0)
 MAX_REST_OFFSET = 2.0
+#: keys added after schema 2 was fixed: a file without one reads as the field's default
+OPTIONAL_KEYS = ("hand_reach",)
+#: ``bpg.hand_reach`` values: no reach, or ``bpg.runtime.reach.MODE``
+HAND_REACH_MODES = ("none", "two_bone_arms")
 
 
 def _is_int(x) -> bool:
@@ -131,6 +137,7 @@ class ModelMetadata:
     joint_names: list[str] = field(default_factory=lambda: list(JOINT_NAMES))
     parents: list[int] = field(default_factory=lambda: list(PARENTS))
     rotation_repr: str = "6d_first_two_columns_gram_schmidt"
+    hand_reach: str = "none"
 
     def to_props(self) -> dict[str, str]:
         out = {}
@@ -148,6 +155,8 @@ class ModelMetadata:
         kwargs = {}
         for name, f in cls.__dataclass_fields__.items():
             key = PREFIX + name
+            if key not in props and name in OPTIONAL_KEYS:
+                continue  # a file from before the key: the field's default
             if key not in props:
                 raise MetadataError(f"model metadata lacks {key!r}")
             raw = props[key]
@@ -197,6 +206,9 @@ class ModelMetadata:
             raise MetadataError(f"model sensor joints {self.sensor_joints} != {SENSOR_JOINTS}")
         if list(self.feature_layout) != list(FEATURE_LAYOUT):
             raise MetadataError("model feature layout differs from this runtime's features")
+        if self.hand_reach not in HAND_REACH_MODES:
+            raise MetadataError(f"unknown hand reach {self.hand_reach[:40]!r} (this runtime "
+                                f"knows {', '.join(HAND_REACH_MODES)})")
         if self.canonicalization != "head_xz_last_frame":
             raise MetadataError(f"unknown window canonicalization {self.canonicalization!r}")
         off = np.asarray(self.rest_offsets, dtype=np.float64)

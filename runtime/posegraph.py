@@ -36,6 +36,26 @@ POSE_DIM = 7  # px, py, pz, qw, qx, qy, qz
 HEAD_JOINT = SENSOR_JOINTS[0]
 
 
+# ------------------------------------------------------------------ vector maths for any ops
+
+def _roll_maps() -> tuple[np.ndarray, np.ndarray]:
+    """(3, 6) and (6, 3): ``a x b = ((a @ A) * (b @ B)) @ D`` with A = [yzx | zxy],
+    B = [zxy | yzx], D = [I; -I] (a_y b_z - a_z b_y, ...)."""
+    e = np.eye(3)
+    yzx, zxy = e[:, [1, 2, 0]], e[:, [2, 0, 1]]
+    return np.concatenate([yzx, zxy], 1), np.concatenate([zxy, yzx], 1)
+
+
+ROLL_A, ROLL_B = _roll_maps()
+ROLL_D = np.concatenate([np.eye(3), -np.eye(3)], 0)
+
+
+def cross(ops: Any, a, b):
+    """Cross product on the last axis: two constant products, one Mul, one constant sum
+    (the graph's form; on numpy the same numbers as ``np.cross``)."""
+    return ((a @ ops.const(ROLL_A, a)) * (b @ ops.const(ROLL_B, b))) @ ops.const(ROLL_D, a)
+
+
 class _NumpyOps:
     """The handful of array functions the maths below needs, for numpy arrays."""
 
@@ -187,15 +207,21 @@ def window_features(ops: Any, poses, window: int):
 
 # ------------------------------------------------------------------------------- the body
 
-def body_outputs(rot6d, offsets, head_pos):
+def body_outputs(rot6d, offsets, head_pos, hands=None):
     """Network 6D (B, 22, 6) -> local quaternions (B, 22, 4), joint positions (B, 22, 3) with
     the root pinned so the predicted head joint lands on ``head_pos`` (B, 3) (docs/runtime.md,
-    head pinning), and the root translation (B, 3): joints = FK(local, offsets) + root. The
+    head pinning), and the root translation (B, 3): joints = FK(local, offsets) + root; with
+    ``hands`` (B, 2, 3) the arms then reach the hand positions (``bpg.runtime.reach``). The
     numpy reference of the graph's outputs (the graph's own form: ``export/graph_maths.py``)."""
+    from .reach import reach_pose  # (reach is written on this module's ops)
+
     local = rotations.sixd_to_matrix(rot6d)
     _, pos = kinematics.forward_kinematics(local, offsets)
     root = np.asarray(head_pos) - pos[:, HEAD_JOINT]
-    return rotations.matrix_to_quat(local), pos + root[:, None, :], root
+    if hands is None:
+        return rotations.matrix_to_quat(local), pos + root[:, None, :], root
+    local, joints = reach_pose(local, offsets, head_pos, hands)
+    return rotations.matrix_to_quat(local), joints, root
 
 
 def window_slots(frames, starts, window: int) -> np.ndarray:

@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RUNTIME = ROOT / "runtime"
 #: the embed core: runtime/*.py, as listed in docs/runtime.md, "What an app ships"
 EMBED_CORE = {"__init__", "body", "conventions", "estimator", "features", "kinematics",
-              "metadata", "posegraph", "resample", "rotations", "skeleton",
+              "metadata", "posegraph", "reach", "resample", "rotations", "skeleton",
               # the estimator's stages (docs/runtime.md, "Stages")
               "device_input", "tracking", "ticks", "inference", "decoder", "frame_kernels",
               "pose_flags"}

@@ -6,17 +6,23 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 from bpg.bench.sweep_report import collect, markdown, summarise
 
 
-def _run(root: Path, name: str, d1: float, d2: float, finished: bool = True) -> None:
+def _run(root: Path, name: str, d1: float, d2: float, finished: bool = True,
+         reach: str = "two_bone_arms") -> None:
+    """A finished sweep run whose validation report (with the hand reach, or network-only
+    in the older report's directory and without the key) is already there."""
     run = root / name
-    (run / "eval-val_v2").mkdir(parents=True)
+    folder = run / ("eval-val_v2" if reach == "none" else "eval-val_v2-reach")
+    folder.mkdir(parents=True)
     if finished:
         (run / "summary.json").write_text(json.dumps({"samples_seen": 100}))
     groups = {g: {"sequence_mean": {"mpjpe": v, "lower_pe": 2 * v, "mpjre_geodesic": 3 * v}}
               for g, v in (("all", (d1 + d2) / 2), ("dataset-1", d1), ("dataset-2", d2))}
-    (run / "eval-val_v2" / "metrics.json").write_text(json.dumps({"groups": groups}))
+    rep = {"groups": groups} | ({} if reach == "none" else {"hand_reach": reach})
+    (folder / "metrics.json").write_text(json.dumps(rep))
 
 
 def test_seeds_pooled_per_variant(tmp_path: Path) -> None:
@@ -45,3 +51,16 @@ def test_ratio_table(tmp_path: Path) -> None:
     text = markdown(summary, {"split": "s", "command": "x", "runs_dir": "r", "date": "d",
                               "machine": "m", "compare": [("edge", "ap")]})
     assert "| dataset-1 | 0.80 | 0.80 | 0.80 |" in text
+
+
+def test_reports_with_and_without_the_hand_reach_are_never_mixed(tmp_path: Path) -> None:
+    _run(tmp_path, "a-s0", 4.0, 2.0)
+    _run(tmp_path, "a-s0", 5.0, 3.0, finished=False, reach="none")  # its network-only report
+    with_reach = summarise(collect(tmp_path, "val_v2", "cache", "none"))
+    network = summarise(collect(tmp_path, "val_v2", "cache", "none", hand_reach="none"))
+    assert with_reach["a"]["dataset-1"]["mpjpe"]["mean"] == 4.0
+    assert network["a"]["dataset-1"]["mpjpe"]["mean"] == 5.0
+    bad = tmp_path / "a-s0" / "eval-val_v2-reach" / "metrics.json"
+    bad.write_text(json.dumps({"groups": {}, "hand_reach": "none"}))
+    with pytest.raises(ValueError, match="evaluated with hand reach none"):
+        collect(tmp_path, "val_v2", "cache", "none")

@@ -1,0 +1,156 @@
+"""Hand reach: each arm bent and swung so its wrist lands on the tracked hand position.
+
+The network predicts every joint's rotation; after head pinning its wrists end where those
+rotations put them, centimetres from the controllers the user holds (docs/model.md, "Hand
+reach"). This stage moves each arm onto its controller with a two-bone reach, the closed-form
+solution of the shoulder-elbow-wrist chain:
+
+1. *bend*: the elbow's interior angle is set by the law of cosines so that the shoulder-wrist
+   distance equals the shoulder-target distance (clamped to what the bones can span), turning
+   the forearm within the arm's own bend plane (shoulder, elbow, wrist), so the elbow keeps
+   pointing where the network put it;
+2. *swing*: the whole arm turns about the shoulder by the smallest rotation that takes the
+   wrist onto the target.
+
+The shoulders' and elbows' local rotations change, and the elbows' and wrists' positions;
+every other output stays the network's (the wrists' local rotations too: the hand turns with
+the forearm). Bone lengths are kept. A straight or folded arm has no bend plane of its own: it bends
+towards the front of its shoulder's frame. A target within a millimetre of the shoulder gives
+no direction to reach in: that arm is left as it is.
+
+Written once against the array namespace of ``bpg.runtime.posegraph`` (``ops``): numpy runs it
+as the reference (:func:`reach_pose`, the evaluation's path) and the exporter on graph values
+(the one-graph file's last stage, ``bpg.export.onegraph``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from . import kinematics, rotations
+from .posegraph import NUMPY, cross
+
+#: joints of each arm, (left, right): the reach's chain and the parents its frames come from
+COLLARS, SHOULDERS, ELBOWS, WRISTS = (13, 14), (16, 17), (18, 19), (20, 21)
+#: the joints whose world rotations the reach reads: the shoulders' parents, the shoulders
+FRAME_JOINTS = COLLARS + SHOULDERS
+#: an arm bends in its own plane where the wrist is this far off the upper arm's line, as a
+#: fraction of the forearm's length; closer to straight or folded, in the fallback plane
+BENT = 1e-4
+#: a swing is applied only where the target and the wrist are this far (m) from the shoulder
+MIN_REACH = 1e-3
+#: the value of a model file's ``bpg.hand_reach`` whose graph ends with this stage
+MODE = "two_bone_arms"
+
+
+def _quat_product_maps() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(4, 16), (4, 16), (16, 4): ``p * q = ((p @ A) * (q @ B)) @ S`` (Hamilton): the 16
+    products p_i q_j and each one's signed place in the result (rotations.quat_multiply of
+    the basis quaternions, as the product is bilinear)."""
+    e = np.eye(4)
+    a = np.repeat(e, 4, axis=1)  # column 4 i + j picks p_i
+    b = np.tile(e, (1, 4))  # ... and q_j
+    s = np.stack([rotations.quat_multiply(e[i], e[j]) for i in range(4) for j in range(4)])
+    return a, b, s
+
+
+QMUL_A, QMUL_B, QMUL_S = _quat_product_maps()
+
+
+def quat_product(ops: Any, p, q):
+    """Hamilton product on the last axis, (..., 4) x (..., 4): two constant products, one
+    Mul, one constant sum (as ``rotations.quat_multiply``)."""
+    return ((p @ ops.const(QMUL_A, p)) * (q @ ops.const(QMUL_B, q))) @ ops.const(QMUL_S, p)
+
+
+def _turn_between(ops: Any, a, b, scale, ok):
+    """The unit quaternion of the smallest rotation taking direction ``a`` to direction ``b``
+    ((..., 3), both of length ``scale`` (..., 1)), ``[1 + a.b, a x b]`` normalised, and where
+    it is used: ``ok`` (..., 1) and not a half turn (whose axis is undefined); elsewhere the
+    identity. Returns (quaternion, used)."""
+    inv = 1.0 / (scale * scale)
+    dot = ops.sum_last(a * b) * inv
+    used = ok & (dot > -1.0 + 1e-6)
+    half = ops.cat([1.0 + dot, cross(ops, a, b) * inv], -1)
+    turn = half / ops.sqrt(ops.clamp_min(2.0 * (1.0 + dot), 1e-12))
+    identity = ops.const(np.array([1.0, 0.0, 0.0, 0.0]), a)
+    return ops.where(used, turn, identity), used
+
+
+def reach_hands(ops: Any, quat, joints, frames_t, targets):
+    """Local quaternions (B, 22, 4) and world joint positions (B, 22, 3) -> the same with both
+    arms reaching ``targets`` (B, 2, 3) (left and right hand positions, the joints' frame).
+
+    ``frames_t`` (B, 4, 3, 3): the transposed world rotations of :data:`FRAME_JOINTS` (collars,
+    then shoulders), which turn a world vector into the joint's frame."""
+    shoulder, elbow, wrist = joints[:, 16:18], joints[:, 18:20], joints[:, 20:22]
+    upper, fore = shoulder - elbow, wrist - elbow  # from the elbow, (B, 2, 3)
+    a = ops.sqrt(ops.clamp_min(ops.sum_sq_last(upper), 1e-12))
+    b = ops.sqrt(ops.clamp_min(ops.sum_sq_last(fore), 1e-12))
+    e1 = upper / a
+
+    def across(x):  # the part of x perpendicular to the upper arm
+        return x - ops.sum_last(x * e1) * e1
+
+    # the bend plane: the arm's own; for a (nearly) straight or folded arm, the plane of the
+    # upper arm and the shoulder's forward axis (its frame's z, the SMPL body's front)
+    off_line = across(fore)
+    off_len = ops.sqrt(ops.sum_sq_last(off_line))
+    forward = across(frames_t[:, 2:4, 2, :])
+    forward = forward / ops.sqrt(ops.clamp_min(ops.sum_sq_last(forward), 1e-12))
+    e2 = ops.where(off_len > BENT * b, off_line / ops.clamp_min(off_len, 1e-12), forward)
+    # 1. bend: the interior angle whose shoulder-wrist distance is the target's (clamped)
+    to_target = targets - shoulder
+    reach = ops.sqrt(ops.sum_sq_last(to_target))
+    lo, hi = ops.abs(a - b), a + b
+    d = ops.where(reach < lo, lo, ops.where(reach > hi, hi, reach))
+    cos_in = (a * a + b * b - d * d) / (2.0 * a * b)
+    cos_in = ops.where(cos_in < -1.0, -1.0, ops.where(cos_in > 1.0, 1.0, cos_in))
+    # sin from the distances to the limits (Heron's form): in float32, 1 - cos^2 near a
+    # straight arm would lose the digits the elbow's position depends on
+    spans = (hi - d) * (hi + d) * (d - lo) * (d + lo)
+    sin_in = ops.sqrt(ops.clamp_min(spans, 0.0)) / (2.0 * a * b)
+    fore_new = b * (cos_in * e1 + sin_in * e2)
+    bend, bent = _turn_between(ops, fore, fore_new, b, reach > MIN_REACH)
+    fore_new = ops.where(bent, fore_new, fore)  # the positions follow the rotation used
+    # 2. swing about the shoulder onto the target
+    to_wrist = fore_new - upper
+    wrist_dist = ops.sqrt(ops.clamp_min(ops.sum_sq_last(to_wrist), 1e-12))
+    aim = to_target / ops.clamp_min(reach, 1e-12) * wrist_dist  # the target direction, scaled
+    swing, _ = _turn_between(ops, to_wrist, aim, wrist_dist,
+                             (reach > MIN_REACH) & (wrist_dist > MIN_REACH))
+    turn = ops.quat_to_matrix(swing)  # (B, 2, 3, 3)
+    moved = ops.stack([-upper, to_wrist], 2) @ ops.t(turn)  # (B, 2, 2, 3): elbow, wrist
+    elbow_new, wrist_new = ops.split(moved, [1, 1], 2)
+    joints_new = ops.cat([joints[:, 0:18],
+                          shoulder + ops.reshape(elbow_new, tuple(shoulder.shape)),
+                          shoulder + ops.reshape(wrist_new, tuple(shoulder.shape))], 1)
+    # the world turns as local ones: the swing in the collar's frame before the shoulder's
+    # rotation, the bend in the (original) shoulder's frame before the elbow's
+    world = ops.cat([swing, bend], 1)                            # (B, 4, 4)
+    w, axis = ops.split(world, [1, 3], -1)
+    axis = ops.reshape(frames_t @ ops.reshape(axis, tuple(axis.shape) + (1,)),
+                       tuple(axis.shape))
+    q = quat_product(ops, ops.cat([w, axis], -1), quat[:, 16:20])
+    q = ops.where(q[:, :, 0:1] < 0.0, -q, q)  # the runtime's sign convention, w >= 0
+    return ops.cat([quat[:, 0:16], q, quat[:, 20:22]], 1), joints_new
+
+
+def reach_pose(local_rot: np.ndarray, offsets: np.ndarray, head_pos: np.ndarray,
+               hand_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The numpy reference on local rotation matrices: (T, 22, 3, 3), rest offsets (22, 3),
+    measured head (T, 3) and hand positions (T, 2, 3) -> (local rotations with the arms
+    reaching, head-pinned joint positions (T, 22, 3)). Only the four changed rotations go
+    through quaternions; the others are returned as given."""
+    local_rot = np.asarray(local_rot, dtype=np.float64)
+    glob, pos = kinematics.forward_kinematics(local_rot, offsets)
+    pos = pos + (np.asarray(head_pos, dtype=np.float64) - pos[:, 15])[:, None]
+    quat = rotations.matrix_to_quat(local_rot)
+    frames_t = np.swapaxes(glob[:, list(FRAME_JOINTS)], -1, -2)
+    quat_new, joints = reach_hands(NUMPY, quat, pos, frames_t,
+                                   np.asarray(hand_pos, dtype=np.float64))
+    out = local_rot.copy()
+    out[:, 16:20] = rotations.quat_to_matrix(quat_new[:, 16:20])
+    return out, joints
