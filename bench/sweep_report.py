@@ -107,8 +107,10 @@ def markdown(summary: dict[str, dict], meta: dict) -> str:
     title = meta.get("title") or f"Variant sweep on `{meta['split']}` (selection only)"
     lines = [f"# {title}", "",
              f"- command: `{meta['command']}`", f"- runs: `{meta['runs_dir']}`",
-             f"- date (UTC): {meta['date']}; machine: {meta['machine']}",
-             f"- hand reach: {meta.get('hand_reach', 'none')} (`none`: the network's arms)", "",
+             f"- date (UTC): {meta['date']}; machine: {meta['machine']}"]
+    if "hand_reach" in meta:  # (tables from before the option are network-only)
+        lines.append(f"- hand reach: {meta['hand_reach']} (`none`: the network's arms)")
+    lines += ["",
              "Per-sequence means; each cell mean ± sample std over the seeds (MPJPE and "
              "lower-body PE in cm, MPJRE in degrees). Sorted by the mean of the dataset-1 and "
              "dataset-2 MPJPE (the selection criterion of docs/decisions.md).", ""]

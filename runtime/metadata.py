@@ -75,8 +75,8 @@ MAX_JSON_DEPTH = 32
 MAX_WINDOW = 10000
 FPS_RANGE = (1.0, 1000.0)
 MAX_REST_OFFSET = 2.0
-#: keys added after schema 2 was fixed: a file without one reads as the field's default
-OPTIONAL_KEYS = ("hand_reach",)
+#: keys added after schema 2 was fixed, and what a file without one (exported before) did
+OPTIONAL_KEYS = {"hand_reach": "none"}
 #: ``bpg.hand_reach`` values: no reach, or ``bpg.runtime.reach.MODE``
 HAND_REACH_MODES = ("none", "two_bone_arms")
 
@@ -137,7 +137,7 @@ class ModelMetadata:
     joint_names: list[str] = field(default_factory=lambda: list(JOINT_NAMES))
     parents: list[int] = field(default_factory=lambda: list(PARENTS))
     rotation_repr: str = "6d_first_two_columns_gram_schmidt"
-    hand_reach: str = "none"
+    hand_reach: str = "two_bone_arms"  # what new files get; a file without the key: "none"
 
     def to_props(self) -> dict[str, str]:
         out = {}
@@ -156,7 +156,8 @@ class ModelMetadata:
         for name, f in cls.__dataclass_fields__.items():
             key = PREFIX + name
             if key not in props and name in OPTIONAL_KEYS:
-                continue  # a file from before the key: the field's default
+                kwargs[name] = OPTIONAL_KEYS[name]  # a file from before the key
+                continue
             if key not in props:
                 raise MetadataError(f"model metadata lacks {key!r}")
             raw = props[key]

@@ -133,7 +133,7 @@ def reach_hands(ops: Any, quat, joints, frames_t, targets):
     w, axis = ops.split(world, [1, 3], -1)
     axis = ops.reshape(frames_t @ ops.reshape(axis, tuple(axis.shape) + (1,)),
                        tuple(axis.shape))
-    q = quat_product(ops, ops.cat([w, axis], -1), quat[:, 16:20])
+    q = ops.normalize(quat_product(ops, ops.cat([w, axis], -1), quat[:, 16:20]))
     q = ops.where(q[:, :, 0:1] < 0.0, -q, q)  # the runtime's sign convention, w >= 0
     return ops.cat([quat[:, 0:16], q, quat[:, 20:22]], 1), joints_new
 

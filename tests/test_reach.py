@@ -162,7 +162,7 @@ def test_exported_file_reaches_and_the_none_file_does_not(tmp_path):
 def test_metadata_reads_files_from_before_the_key_and_refuses_unknown_modes():
     meta = ModelMetadata(config="x", window=40, fps=30.0, rest_offsets=REST.tolist())
     props = meta.to_props()
-    assert props["bpg.hand_reach"] == "none"
+    assert props["bpg.hand_reach"] == "two_bone_arms"  # what a new file gets
     del props["bpg.hand_reach"]
     assert ModelMetadata.from_props(props).hand_reach == "none"
     props["bpg.hand_reach"] = "full_body_ik"

@@ -26,11 +26,11 @@ from bpg.runtime.estimator import (
     TrackingPolicy,
 )
 from bpg.runtime.features import sequence_features, sequence_windows
+from bpg.runtime.posegraph import body_outputs
 from bpg.runtime.rotations import (
     matrix_to_quat,
     orthonormality_error,
     quat_to_matrix,
-    sixd_to_matrix,
     yaw_matrix,
 )
 from bpg.runtime.skeleton import SENSOR_JOINTS
@@ -147,8 +147,10 @@ def test_model_rate_matches_training_windows(est, model_path):
     core = tiny_network(WIN).SerializeToString()  # the network alone, on the numpy windows
     sess = ort.InferenceSession(core, providers=["CPUExecutionProvider"])
     d6 = np.stack([sess.run(None, {"features": w[None]})[0][0] for w in win])
-    q = matrix_to_quat(sixd_to_matrix(d6.astype(np.float64)))
+    # the file's body: that 6D decoded, head-pinned, the arms reaching the sensed hands
+    q, joints, _ = body_outputs(d6.astype(np.float64), est.rest_offsets, p[:, 15], p[:, 20:22])
     assert np.abs(q - seq.local_quat).max() < 1e-5
+    assert np.abs(joints - seq.joints).max() < 1e-5
 
 
 def test_sequence_equals_step_loop(est):
