@@ -52,7 +52,9 @@ class Decoder:
         """The rest skeleton of the fallback pose (before any good output), and the factor
         the device positions were scaled by before the graph (``PoseEstimator.fit_body``)."""
         self._body_scale = body_scale
-        self._fed_head = np.zeros(3)
+        #: the graph works in the world scaled by ``body_scale`` (device positions and the rest
+        #: skeleton alike): its positions times this are the world's
+        self._unscale = None if body_scale == 1.0 else np.float32(1.0 / body_scale)
         rest = rest_positions(rest_offsets)
         self._rest_head = rest[HEAD_JOINT]
         self._rest_from_head = rest - self._rest_head  # the rest pose, head at the origin
@@ -60,7 +62,7 @@ class Decoder:
     def reset(self) -> None:
         """Forget the last good output (a new stream)."""
         # the last good output's local quats, joints and root as one flat float32 copy (bpg
-        # frame, as the graph wrote it) and the shift to the measured head it was given
+        # frame, as the graph wrote it) and the factor that scaled it back to the world
         self._last_good: tuple[np.ndarray, np.ndarray | None] | None = None
 
     def decode(self, outputs: dict[str, np.ndarray], measured_head: np.ndarray):
@@ -84,9 +86,11 @@ class Decoder:
 
     def _guard(self, outputs: dict[str, np.ndarray], measured_head: np.ndarray):
         """The bpg-frame pose of one frame, the last good one where the output is not finite.
-        The graph pinned the body to the head it was fed, the measured one times the body
-        scale: the body is moved from there to the measured head. The arrays may be views
-        of ``outputs``: :meth:`to_convention` makes the caller's copies."""
+        After a body fit the graph posed the body in the world scaled by the body scale (the
+        device positions and its rest skeleton both scaled, so the head pin and the hand reach
+        hold there): its positions are scaled back, which pins the body to the measured head
+        and keeps the wrists on the hands. The arrays may be views of ``outputs``:
+        :meth:`to_convention` makes the caller's copies."""
         frame = getattr(outputs, "frame", None)  # GraphOutputs: the views, made once
         quat, joints, root = frame or (outputs[pg.OUTPUT_QUAT][0], outputs[pg.OUTPUT_JOINTS][0],
                                        outputs[pg.OUTPUT_ROOT][0])
@@ -94,24 +98,22 @@ class Decoder:
             pose = getattr(outputs, "pose", None)
             good = (pose.copy() if pose is not None
                     else np.concatenate([quat.ravel(), joints.ravel(), root.ravel()]))
-            shift = None
-            if self._body_scale != 1.0:
-                fed_head = np.multiply(measured_head, self._body_scale, out=self._fed_head)
-                shift = (measured_head - fed_head).astype(np.float32)
-                joints, root = joints + shift, root + shift
-            self._last_good = (good, shift)
+            unscale = self._unscale
+            if unscale is not None:
+                joints, root = joints * unscale, root * unscale
+            self._last_good = (good, unscale)
             return quat, joints, root, False
         if self._last_good is None:  # the rest pose, pinned to the head
             quat = np.zeros((NUM_JOINTS, 4), np.float32)
             quat[:, 0] = 1.0
             joints_from_head, root_from_head = self._rest_from_head, -self._rest_head
         else:
-            good, shift = self._last_good
+            good, unscale = self._last_good
             quat = good[:4 * NUM_JOINTS].reshape(NUM_JOINTS, 4)
             joints = good[4 * NUM_JOINTS:7 * NUM_JOINTS].reshape(NUM_JOINTS, 3)
             root = good[7 * NUM_JOINTS:]
-            if shift is not None:
-                joints, root = joints + shift, root + shift
+            if unscale is not None:
+                joints, root = joints * unscale, root * unscale
             head = joints[HEAD_JOINT]
             joints_from_head, root_from_head = joints - head, root - head
         return (quat, (joints_from_head + measured_head).astype(np.float32),

@@ -171,7 +171,9 @@ class PoseEstimator:
         off = _check_rest_offsets(value).copy()
         self._rest = off
         self._body_scale = _scale_to_model_body(off, self.metadata.rest_offsets)
-        self._graph.rest_offsets[:] = off
+        # the graph sees the world scaled to the model's body: device positions (step()) and
+        # this skeleton alike; the decoder scales its positions back
+        self._graph.rest_offsets[:] = off * self._body_scale
         self._tracking.set_offsets(off)
         self._decoder.set_rest_offsets(off, self._body_scale)
 

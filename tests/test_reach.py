@@ -168,3 +168,40 @@ def test_metadata_reads_files_from_before_the_key_and_refuses_unknown_modes():
     props["bpg.hand_reach"] = "full_body_ik"
     with pytest.raises(MetadataError, match="unknown hand reach"):
         ModelMetadata.from_props(props)
+
+
+@pytest.mark.parametrize("height", [None, 1.5, 1.9])
+def test_the_runtime_puts_the_wrists_on_the_hands_with_and_without_a_body_fit(tmp_path, height):
+    """PoseEstimator on a reaching file: the wrists on the measured hands wherever the arm
+    reaches them, also after a body fit (the graph poses the body in the world scaled to
+    the model's size; the runtime scales it back)."""
+    from bpg.bench.fixtures import device_poses, save_tiny_model
+    from bpg.runtime.estimator import PoseEstimator
+
+    est = PoseEstimator(save_tiny_model(tmp_path / "tiny.onnx", window=8, fps=30.0))
+    if height is not None:
+        est.fit_body(height)
+    ts = 3.0 + np.arange(40) / 45.0
+    head, left, right = device_poses(ts)
+    for hand in (left, right):  # hands nearer the body: most within the arms' reach
+        hand[:, :3] = head[:, :3] + (0.6 if height is None else 0.5) * (hand[:, :3]
+                                                                        - head[:, :3])
+    seq = est.estimate_sequence(ts, head, left, right)
+    hands = np.stack([left[:, :3], right[:, :3]], 1)
+    joints = seq.joints.astype(np.float64)
+    np.testing.assert_allclose(joints[:, 15], head[:, :3], atol=1e-5)
+    a, b = _arm_lengths(joints)
+    to_hand = hands - joints[:, 16:18]
+    dist = np.linalg.norm(to_hand, axis=-1)
+    ok = (dist < a + b - 1e-3) & (dist > np.abs(a - b) + 1e-3)
+    assert ok.mean() > 0.5
+    err = np.linalg.norm(joints[:, 20:22] - hands, axis=-1)
+    assert err[ok].max() < 1e-4
+    far = dist > a + b + 1e-3  # beyond reach: the straight arm points at the hand
+    arm = joints[:, 20:22] - joints[:, 16:18]
+    cos = (arm * to_hand).sum(-1) / np.linalg.norm(arm, axis=-1) / dist
+    assert np.all(cos[far] > 1 - 1e-6)
+    np.testing.assert_allclose(_arm_lengths(joints)[0],
+                               np.linalg.norm(K.rest_positions(est.rest_offsets)[18]
+                                              - K.rest_positions(est.rest_offsets)[16]),
+                               atol=1e-5)  # the fitted body's upper arm

@@ -249,15 +249,19 @@ def test_decoder_reads_graph_outputs_as_a_plain_dict(name):
             assert not np.shares_memory(y, buffered.buffer)
 
 
-def test_decoder_moves_the_fed_head_to_the_measured_one():
+def test_decoder_scales_the_graph_world_back_to_the_measured_one():
+    """After a body fit the graph posed the body in the world scaled by the body scale (the
+    fed head is the measured one times it, the skeleton too): every position comes back
+    divided by it, the head on the measured head, the bones at the fitted size."""
     dec = Decoder(get_convention("bpg"), REST_OFFSETS, body_scale=1 / 1.2)
     out = _outputs()
     fed = out[pg.OUTPUT_JOINTS][0, HEAD_JOINT].astype(np.float64)
     measured = fed * 1.2  # the graph saw the head at measured * body_scale
-    _, j, r, _ = dec.decode(out, measured)
+    q, j, r, _ = dec.decode(out, measured)
     np.testing.assert_allclose(j[HEAD_JOINT], measured, atol=1e-6)
-    np.testing.assert_allclose(j - r, out[pg.OUTPUT_JOINTS][0] - out[pg.OUTPUT_ROOT][0],
-                               atol=1e-6)
+    np.testing.assert_allclose(j, out[pg.OUTPUT_JOINTS][0] * 1.2, atol=1e-6)
+    np.testing.assert_allclose(r, out[pg.OUTPUT_ROOT][0] * 1.2, atol=1e-6)
+    np.testing.assert_array_equal(q, out[pg.OUTPUT_QUAT][0])
 
 
 @pytest.mark.parametrize("name", ["openxr", "unity"])
