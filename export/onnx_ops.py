@@ -226,6 +226,14 @@ class _Ops:
     def clamp_min(self, x: Sym, lo: float) -> Sym:
         return self.b.node("Max", [x.name, self.b.const(lo).name], x.shape)
 
+    def maximum(self, x: Sym, y) -> Sym:
+        y = self.b.lift(y)
+        return self.b.node("Max", [x.name, y.name], np.broadcast_shapes(x.shape, y.shape))
+
+    def minimum(self, x: Sym, y) -> Sym:
+        y = self.b.lift(y)
+        return self.b.node("Min", [x.name, y.name], np.broadcast_shapes(x.shape, y.shape))
+
     def sum_last(self, x: Sym) -> Sym:
         return self.b.node("ReduceSum", [x.name, self.b.ints([-1])], x.shape[:-1] + (1,),
                            keepdims=1)

@@ -75,6 +75,9 @@ class _NumpyOps:
     def clamp_min(x, lo: float):
         return np.maximum(x, lo)
 
+    maximum = staticmethod(np.maximum)  # elementwise, arrays or numbers
+    minimum = staticmethod(np.minimum)
+
     @staticmethod
     def sum_last(x):
         return np.sum(x, axis=-1, keepdims=True)

@@ -67,16 +67,14 @@ def quat_product(ops: Any, p, q):
 
 def _turn_between(ops: Any, a, b, scale, ok):
     """The unit quaternion of the smallest rotation taking direction ``a`` to direction ``b``
-    ((..., 3), both of length ``scale`` (..., 1)), ``[1 + a.b, a x b]`` normalised, and where
-    it is used: ``ok`` (..., 1) and not a half turn (whose axis is undefined); elsewhere the
-    identity. Returns (quaternion, used)."""
-    inv = 1.0 / (scale * scale)
-    dot = ops.sum_last(a * b) * inv
-    used = ok & (dot > -1.0 + 1e-6)
-    half = ops.cat([1.0 + dot, cross(ops, a, b) * inv], -1)
-    turn = half / ops.sqrt(ops.clamp_min(2.0 * (1.0 + dot), 1e-12))
-    identity = ops.const(np.array([1.0, 0.0, 0.0, 0.0]), a)
-    return ops.where(used, turn, identity), used
+    ((..., 3), both of length ``scale`` (..., 1)), ``[|a||b| + a.b, a x b]`` normalised, and
+    where it is used: ``ok`` (..., 1) and not a half turn (whose axis is undefined);
+    elsewhere the identity. Returns (quaternion, used)."""
+    s2 = scale * scale
+    real = s2 + ops.sum_last(a * b)
+    used = ok & (real > 1e-6 * s2)
+    turn = ops.normalize(ops.cat([real, cross(ops, a, b)], -1))
+    return ops.where(used, turn, ops.const(np.array([1.0, 0.0, 0.0, 0.0]), a)), used
 
 
 def reach_hands(ops: Any, quat, joints, frames_t, targets):
@@ -98,20 +96,20 @@ def reach_hands(ops: Any, quat, joints, frames_t, targets):
     # upper arm and the shoulder's forward axis (its frame's z, the SMPL body's front)
     off_line = across(fore)
     off_len = ops.sqrt(ops.sum_sq_last(off_line))
-    forward = across(frames_t[:, 2:4, 2, :])
-    forward = forward / ops.sqrt(ops.clamp_min(ops.sum_sq_last(forward), 1e-12))
+    # (perpendicular to the upper arm wherever the rest skeleton's upper arm is along its x)
+    forward = ops.normalize(across(frames_t[:, 2:4, 2, :]))
     e2 = ops.where(off_len > BENT * b, off_line / ops.clamp_min(off_len, 1e-12), forward)
     # 1. bend: the interior angle whose shoulder-wrist distance is the target's (clamped)
     to_target = targets - shoulder
     reach = ops.sqrt(ops.sum_sq_last(to_target))
     lo, hi = ops.abs(a - b), a + b
-    d = ops.where(reach < lo, lo, ops.where(reach > hi, hi, reach))
-    cos_in = (a * a + b * b - d * d) / (2.0 * a * b)
-    cos_in = ops.where(cos_in < -1.0, -1.0, ops.where(cos_in > 1.0, 1.0, cos_in))
+    d = ops.minimum(ops.maximum(reach, lo), hi)
+    two_ab = 2.0 * a * b
+    cos_in = ops.minimum(ops.maximum((a * a + b * b - d * d) / two_ab, -1.0), 1.0)
     # sin from the distances to the limits (Heron's form): in float32, 1 - cos^2 near a
     # straight arm would lose the digits the elbow's position depends on
     spans = (hi - d) * (hi + d) * (d - lo) * (d + lo)
-    sin_in = ops.sqrt(ops.clamp_min(spans, 0.0)) / (2.0 * a * b)
+    sin_in = ops.sqrt(ops.clamp_min(spans, 0.0)) / two_ab
     fore_new = b * (cos_in * e1 + sin_in * e2)
     bend, bent = _turn_between(ops, fore, fore_new, b, reach > MIN_REACH)
     fore_new = ops.where(bent, fore_new, fore)  # the positions follow the rotation used
