@@ -190,15 +190,15 @@ def tiny_metadata(window: int = 8, fps: float = 30.0, **kw) -> ModelMetadata:
 
 
 def tiny_model(window: int = 8, fps: float = 30.0, *, seed: int = 0, scale: float = 0.02,
-               nan_above: float | None = None, metadata: bool = True):
+               nan_above: float | None = None, metadata: bool = True, hand_reach: str = "none"):
     """The one-graph file of :func:`tiny_network` (``bpg.export.onegraph.assemble``: device
-    window + rest skeleton in, body out) with :func:`tiny_metadata` as its ``bpg.*``
-    properties (none if not ``metadata``)."""
+    window + rest skeleton in, body out; ``hand_reach`` its last stage) with
+    :func:`tiny_metadata` as its ``bpg.*`` properties (none if not ``metadata``)."""
     import onnx
     from bpg.export.onegraph import assemble
 
     model = assemble(tiny_network(window, seed=seed, scale=scale, nan_above=nan_above),
-                     tiny_metadata(window, fps))
+                     tiny_metadata(window, fps, hand_reach=hand_reach))
     onnx.checker.check_model(model)
     if not metadata:
         del model.metadata_props[:]

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from bpg.runtime.reach import MODE as REACH_MODE
+from bpg.runtime.reach import MODES as REACH_MODES
 
 from . import env
 from .report import add_options, out_path, table, write_report
@@ -22,10 +22,10 @@ _SEED = re.compile(r"^(?P<variant>.+)-s(?P<seed>\d+)$")
 
 
 def run_metrics(run: Path, split: str, data: str, unseen_split: str,
-                hand_reach: str = REACH_MODE) -> dict | None:
+                hand_reach: str = "none") -> dict | None:
     """The eval report of one run's best.pt on ``split`` (computed once, then reused; the
-    network-only reports in ``eval-SPLIT``, those with the hand reach in ``eval-SPLIT-reach``)."""
-    out = run / (f"eval-{split}" if hand_reach == "none" else f"eval-{split}-reach")
+    network-only reports in ``eval-SPLIT``, those with a hand reach in ``eval-SPLIT-MODE``)."""
+    out = run / (f"eval-{split}" if hand_reach == "none" else f"eval-{split}-{hand_reach}")
     path = out / "metrics.json"
     if not path.is_file():
         if not (run / "best.pt").is_file():
@@ -43,7 +43,7 @@ def run_metrics(run: Path, split: str, data: str, unseen_split: str,
 
 def collect(runs_dir: Path, split: str, data: str, unseen_split: str,
             variants: list[str] | None = None,
-            hand_reach: str = REACH_MODE) -> dict[str, list[dict]]:
+            hand_reach: str = "none") -> dict[str, list[dict]]:
     by_variant: dict[str, list[dict]] = {}
     for run in sorted(p for p in runs_dir.iterdir() if p.is_dir()):
         m = _SEED.match(run.name)
@@ -146,10 +146,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compare", action="append", default=[], metavar="MODEL=BASELINE",
                    help="add the ratio table MODEL / BASELINE (repeatable)")
     p.add_argument("--title", default=None, help="the report's first line")
-    p.add_argument("--hand-reach", choices=("none", REACH_MODE), default=REACH_MODE,
-                   help="evaluate with the arms reaching the sensed hands (the default, as "
-                        "exported files run) or none (the network's arms; the tables before "
-                        "2026-12-17's eighth session)")
+    p.add_argument("--hand-reach", choices=("none", *REACH_MODES), default="none",
+                   help="evaluate the network's arms (none, the default, as the tables before "
+                        "the option) or the arms reaching the sensed hands (a reach mode)")
     add_options(p, out={"help": "results stem (default: bench/results/sweep_100k)"})
 
 

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from bpg.runtime.posegraph import ROLL_A, ROLL_B, ROLL_D, cross
 from bpg.runtime.reach import FRAME_JOINTS, reach_hands
+from bpg.runtime.reach import MODE as REACH_MODE
 from bpg.runtime.skeleton import NUM_JOINTS, PARENTS, SENSOR_JOINTS
 
 HEAD_JOINT = SENSOR_JOINTS[0]
@@ -349,12 +350,12 @@ def _pinned_map() -> np.ndarray:
 PINNED = _pinned_map()
 
 
-def body_outputs(ops: Any, rot6d, offsets, head_pos, hands=None):
+def body_outputs(ops: Any, rot6d, offsets, head_pos, hands=None, reach_mode: str = REACH_MODE):
     """Network 6D (B, 22, 6) -> local quaternions (B, 22, 4), joint positions (B, 22, 3) with
     the root pinned so the head joint lands on ``head_pos`` (B, 3) or (B, 1, 3), and the root
     translation (B, 3), as ``posegraph.body_outputs`` on numpy. The pin is folded into the
     ancestor sum: one constant (23, 22) product gives the joints relative to the head and the
-    root. With ``hands`` (B, 2, 3) the arms then reach the hand positions
+    root. With ``hands`` (B, 2, 3) the arms then reach the hand positions in ``reach_mode``
     (``bpg.runtime.reach``; its frames are the global rotations FK already has)."""
     batch = tuple(rot6d.shape[:1])
     frame = sixd_to_frame(ops, rot6d)                             # (B, 22, 13)
@@ -367,7 +368,7 @@ def body_outputs(ops: Any, rot6d, offsets, head_pos, hands=None):
     if hands is not None:
         frames_t = ops.reshape(ops.take(terms, FRAME_JOINTS, 1) @ ops.const(PROD_SUM, rot6d),
                                batch + (len(FRAME_JOINTS), 3, 3))  # rows of R^T: R^T itself
-        quat, joints = reach_hands(ops, quat, joints, frames_t, hands)
+        quat, joints = reach_hands(ops, quat, joints, frames_t, hands, reach_mode)
     return quat, joints, ops.reshape(root, batch + (3,))
 
 

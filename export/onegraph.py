@@ -25,7 +25,6 @@ import numpy as np
 import onnx
 from bpg.runtime import posegraph as pg
 from bpg.runtime.metadata import ModelMetadata
-from bpg.runtime.reach import MODE as REACH_MODE
 from onnx import helper
 
 from .graph_maths import body_outputs
@@ -90,7 +89,7 @@ def assemble(core: onnx.ModelProto, meta: ModelMetadata) -> onnx.ModelProto:
     # the current head position as window_features slices it (the same node and constants:
     # onnxruntime's common-subexpression elimination keeps one), shaped (1, 1, 3) for the pin
     head = b.ops.reshape(poses[:, w + 1:w + 2, 0:1, 0:3], (1, 1, 3))
-    reaching = meta.hand_reach == REACH_MODE
+    reaching = meta.hand_reach != "none"
     hands = b.ops.reshape(poses[:, w + 1:w + 2, 1:3, 0:3], (1, 2, 3)) if reaching else None
     pre_nodes, pre_inits = b.nodes, b.inits
     net_nodes, net_inits = _rename_core(core, feats.name, pg.OUTPUT_ROT6D)
@@ -99,7 +98,7 @@ def assemble(core: onnx.ModelProto, meta: ModelMetadata) -> onnx.ModelProto:
     head = post.input(head.name, head.shape)
     rest_p = post.input(pg.INPUT_REST, ins[pg.INPUT_REST])
     hands = post.input(hands.name, hands.shape) if reaching else None
-    quat, joints, root = body_outputs(post.ops, rot6d, rest_p, head, hands)
+    quat, joints, root = body_outputs(post.ops, rot6d, rest_p, head, hands, meta.hand_reach)
     for sym, name in ((quat, pg.OUTPUT_QUAT), (joints, pg.OUTPUT_JOINTS),
                       (root, pg.OUTPUT_ROOT)):
         _rename_value(post.nodes, sym.name, name)  # the producing node writes the output

@@ -33,7 +33,6 @@ import onnx
 import torch
 from bpg.runtime.io.atomic import atomic_write_bytes
 from bpg.runtime.metadata import HAND_REACH_MODES, ModelMetadata, licence_for
-from bpg.runtime.reach import MODE as REACH_MODE
 from torch import nn
 
 from .checks import ExportCheckError, check_model
@@ -93,10 +92,10 @@ def metadata_from_checkpoint(
     *,
     metrics: dict | None = None,
     precision: str = "fp32",
-    hand_reach: str = REACH_MODE,
+    hand_reach: str = "none",
 ) -> ModelMetadata:
     """Fill every :class:`ModelMetadata` field from a checkpoint dict and its model;
-    ``hand_reach`` "none" leaves the arms as the network put them (no reach stage)."""
+    ``hand_reach`` (``bpg.runtime.reach.MODES``) ends the graph with that reach stage."""
     for key in ("model_name", "rest_offsets", "fps", "window"):
         if key not in ckpt:
             raise ValueError(f"checkpoint lacks {key!r}; cannot write the model metadata")
@@ -299,7 +298,7 @@ def export_checkpoint(
     int8: bool = False,
     exporter: str = "auto",
     lean: bool = True,
-    hand_reach: str = REACH_MODE,
+    hand_reach: str = "none",
 ) -> list[Path]:
     """Checkpoint -> fp32 ONNX at ``out_path`` (+ ``<stem>.int8.onnx`` if ``int8``)."""
     from bpg.models.registry import load_checkpoint
@@ -330,9 +329,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="auto = dynamo, falling back to TorchScript with a log line")
     parser.add_argument("--no-lean", action="store_true",
                         help="export the training network as it is (no lean rewrite)")
-    parser.add_argument("--hand-reach", choices=HAND_REACH_MODES, default=REACH_MODE,
-                        help="the graph's last stage: the arms reach the tracked hands "
-                             f"(default {REACH_MODE}) or none (the network's arms)")
+    parser.add_argument("--hand-reach", choices=HAND_REACH_MODES, default="none",
+                        help="end the graph with the arms reaching the tracked hands "
+                             "(two_bone_arms: bent and swung, ~140 graph nodes; swing_arms: "
+                             "swung only, ~70; docs/model.md) or not (none, the default)")
 
 
 def run(args: argparse.Namespace) -> int:

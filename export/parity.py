@@ -24,7 +24,6 @@ from bpg.runtime.posegraph import (
     window_features,
     window_slots,
 )
-from bpg.runtime.reach import MODE as REACH_MODE
 from bpg.runtime.reach import reach_pose
 from bpg.runtime.rotations import (
     axis_angle_to_quat,
@@ -250,8 +249,8 @@ def onegraph_parity(model, onnx_path, poses: np.ndarray, windows: np.ndarray) ->
     hands = poses[:, -1, 1:3, :3].astype(np.float64)
 
     def body(d6):
-        if meta.hand_reach == REACH_MODE:
-            return reach_pose(sixd_to_matrix(d6), rest, head, hands)[1]
+        if meta.hand_reach != "none":
+            return reach_pose(sixd_to_matrix(d6), rest, head, hands, meta.hand_reach)[1]
         return head_pinned(sixd_to_matrix(d6), rest, head)[0]
 
     d_joint = np.linalg.norm(got["joints"] - body(training_rot6d), axis=-1) * 1000.0

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 from bpg.runtime.features import DEFAULT_WINDOW, sequence_windows
 from bpg.runtime.io.atomic import atomic_write_text
-from bpg.runtime.reach import MODE as REACH_MODE
+from bpg.runtime.reach import MODES as REACH_MODES
 from bpg.runtime.reach import reach_pose
 from bpg.runtime.rotations import sixd_to_matrix
 from bpg.runtime.tools.metrics import (
@@ -136,11 +136,11 @@ def onnx_predictor(path: str | os.PathLike, threads: int | None = None) -> tuple
 
 
 def evaluate_sequences(predict: Predictor, seqs, window: int = DEFAULT_WINDOW,
-                       progress: bool = False, hand_reach: str = REACH_MODE
+                       progress: bool = False, hand_reach: str = "none"
                        ) -> tuple[dict, list[dict]]:
     """Aggregate and per-sequence metrics of a predictor on precomputed sequences: the
-    network's rotations, head-pinned, with the arms reaching the sensed hands unless
-    ``hand_reach`` is "none" (``bpg.runtime.reach``, the one-graph file's last stage)."""
+    network's rotations, head-pinned, and with ``hand_reach`` one of the reach modes the arms
+    reaching the sensed hands (``bpg.runtime.reach``, a one-graph file's optional last stage)."""
     per_seq = []
     it = seqs
     if progress:
@@ -151,9 +151,10 @@ def evaluate_sequences(predict: Predictor, seqs, window: int = DEFAULT_WINDOW,
         rot6d = predict(sequence_windows(s.features, window).astype(np.float32))
         pred_local = sixd_to_matrix(rot6d.astype(np.float64))
         offsets, head = s.offsets.astype(np.float64), s.sensor_pos[:, 0].astype(np.float64)
-        if hand_reach == REACH_MODE:
+        if hand_reach != "none":
             pred_local, pred_pos = reach_pose(pred_local, offsets, head,
-                                              s.sensor_pos[:, 1:3].astype(np.float64))
+                                              s.sensor_pos[:, 1:3].astype(np.float64),
+                                              hand_reach)
         else:
             pred_pos, _ = head_pinned(pred_local, offsets, head)
         gt_pos = s.target_pos.astype(np.float64) + s.root_trans.astype(np.float64)[:, None]
@@ -174,8 +175,8 @@ def evaluate(model_path: str, split: str = DEFAULT_SPLIT, data: str = "cache",
     ``unseen_split`` (None or "none": skip) is evaluated too and reported as its own group;
     if none of its files is in the cache a warning says so and the group is left out.
     ``hand_reach`` (None: what the runtime would output: an ONNX file's own ``bpg.hand_reach``,
-    for a checkpoint the export default, the arms reaching the hands; "none": the network's
-    arms, the paper's protocol).
+    for a checkpoint the export default "none", the network's arms, the paper's protocol; a
+    reach mode: the arms reaching the sensed hands).
     """
     from bpg.models.dataset import load_sequences
     from bpg.models.run_log import machine_info
@@ -204,7 +205,7 @@ def evaluate(model_path: str, split: str = DEFAULT_SPLIT, data: str = "cache",
         model = model.to(device)
         predict = torch_predictor(model, device, batch)
         kind = "torch"
-        reach_default = REACH_MODE
+        reach_default = "none"
         ckpt_info = {"model_name": ckpt.get("model_name"),
                      "window": int(ckpt.get("window", DEFAULT_WINDOW)), "fps": ckpt.get("fps"),
                      "training_data": ckpt.get("training_data", ""),
@@ -233,8 +234,8 @@ def evaluate(model_path: str, split: str = DEFAULT_SPLIT, data: str = "cache",
             raise ValueError(f"model trained at {ckpt_info['fps']} fps, split "
                              f"{unseen_split!r} has other rates")
     reach = reach_default if hand_reach is None else hand_reach
-    if reach not in ("none", REACH_MODE):
-        raise ValueError(f"hand reach must be none or {REACH_MODE}, got {reach!r}")
+    if reach not in ("none", *REACH_MODES):
+        raise ValueError(f"hand reach must be none or one of {REACH_MODES}, got {reach!r}")
     t_eval = time.time()
     agg, per_seq = evaluate_sequences(predict, seqs, ckpt_info["window"], progress, reach)
     per_unseen = []
@@ -365,10 +366,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, help="CPU threads (torch / onnxruntime)")
     p.add_argument("--device", default="cpu", help="torch device for checkpoints (cpu, cuda)")
     p.add_argument("--batch", type=int, default=1024, help="torch batch of windows")
-    p.add_argument("--hand-reach", choices=("none", REACH_MODE), default=None,
-                   help="the arms reach the sensed hands (the one-graph file's last stage; "
-                        "default: an ONNX file's own setting, for a checkpoint "
-                        f"{REACH_MODE}) or none (the network's arms, the paper's protocol)")
+    p.add_argument("--hand-reach", choices=("none", *REACH_MODES), default=None,
+                   help="score the arms reaching the sensed hands (a one-graph file's "
+                        "optional last stage, docs/model.md) or none (the network's arms, the "
+                        "paper's protocol); default: an ONNX file's own setting, for a "
+                        "checkpoint none")
     p.add_argument("--no-progress", action="store_true")
 
 

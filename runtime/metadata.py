@@ -25,8 +25,9 @@ structured values are JSON. Keys (all prefixed ``bpg.``):
 ``bpg.metrics``        JSON object: test-split metrics of this model
 ``bpg.weights_sha256`` hash of the float weights before export
 ``bpg.git_commit`` / ``bpg.export_date`` / ``bpg.precision`` ("fp32" or "int8")
-``bpg.hand_reach``     the graph's last stage: "two_bone_arms" (the arms reach the tracked
-                       hands, ``bpg.runtime.reach``) or "none"; files from before it: "none"
+``bpg.hand_reach``     the graph's last stage: "none" (the network's arms), "two_bone_arms"
+                       (the arms reach the tracked hands) or "swing_arms" (swung towards
+                       them; ``bpg.runtime.reach``); files from before the key: "none"
 =====================  ==================================================================
 """
 
@@ -77,8 +78,8 @@ FPS_RANGE = (1.0, 1000.0)
 MAX_REST_OFFSET = 2.0
 #: keys added after schema 2 was fixed, and what a file without one (exported before) did
 OPTIONAL_KEYS = {"hand_reach": "none"}
-#: ``bpg.hand_reach`` values: no reach, or ``bpg.runtime.reach.MODE``
-HAND_REACH_MODES = ("none", "two_bone_arms")
+#: ``bpg.hand_reach`` values: no reach, or one of ``bpg.runtime.reach.MODES``
+HAND_REACH_MODES = ("none", "two_bone_arms", "swing_arms")
 
 
 def _is_int(x) -> bool:
@@ -137,7 +138,7 @@ class ModelMetadata:
     joint_names: list[str] = field(default_factory=lambda: list(JOINT_NAMES))
     parents: list[int] = field(default_factory=lambda: list(PARENTS))
     rotation_repr: str = "6d_first_two_columns_gram_schmidt"
-    hand_reach: str = "two_bone_arms"  # what new files get; a file without the key: "none"
+    hand_reach: str = "none"
 
     def to_props(self) -> dict[str, str]:
         out = {}

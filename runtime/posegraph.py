@@ -210,11 +210,12 @@ def window_features(ops: Any, poses, window: int):
 
 # ------------------------------------------------------------------------------- the body
 
-def body_outputs(rot6d, offsets, head_pos, hands=None):
+def body_outputs(rot6d, offsets, head_pos, hands=None, reach_mode: str = "two_bone_arms"):
     """Network 6D (B, 22, 6) -> local quaternions (B, 22, 4), joint positions (B, 22, 3) with
     the root pinned so the predicted head joint lands on ``head_pos`` (B, 3) (docs/runtime.md,
     head pinning), and the root translation (B, 3): joints = FK(local, offsets) + root; with
-    ``hands`` (B, 2, 3) the arms then reach the hand positions (``bpg.runtime.reach``). The
+    ``hands`` (B, 2, 3) the arms then reach the hand positions in ``reach_mode``
+    (``bpg.runtime.reach``). The
     numpy reference of the graph's outputs (the graph's own form: ``export/graph_maths.py``)."""
     from .reach import reach_pose  # (reach is written on this module's ops)
 
@@ -223,7 +224,7 @@ def body_outputs(rot6d, offsets, head_pos, hands=None):
     root = np.asarray(head_pos) - pos[:, HEAD_JOINT]
     if hands is None:
         return rotations.matrix_to_quat(local), pos + root[:, None, :], root
-    local, joints = reach_pose(local, offsets, head_pos, hands)
+    local, joints = reach_pose(local, offsets, head_pos, hands, reach_mode)
     return rotations.matrix_to_quat(local), joints, root
 
 

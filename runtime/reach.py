@@ -41,8 +41,10 @@ FRAME_JOINTS = COLLARS + SHOULDERS
 BENT = 1e-4
 #: a swing is applied only where the target and the wrist are this far (m) from the shoulder
 MIN_REACH = 1e-3
-#: the value of a model file's ``bpg.hand_reach`` whose graph ends with this stage
-MODE = "two_bone_arms"
+#: the values of a model file's ``bpg.hand_reach`` whose graph ends with this stage: the
+#: whole two-bone reach, or its swing alone (fewer graph nodes; the wrist on the target line)
+MODE, SWING = "two_bone_arms", "swing_arms"
+MODES = (MODE, SWING)
 
 
 def _quat_product_maps() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -77,13 +79,52 @@ def _turn_between(ops: Any, a, b, scale, ok):
     return ops.where(used, turn, ops.const(np.array([1.0, 0.0, 0.0, 0.0]), a)), used
 
 
-def reach_hands(ops: Any, quat, joints, frames_t, targets):
+def reach_hands(ops: Any, quat, joints, frames_t, targets, mode: str = MODE):
     """Local quaternions (B, 22, 4) and world joint positions (B, 22, 3) -> the same with both
-    arms reaching ``targets`` (B, 2, 3) (left and right hand positions, the joints' frame).
+    arms reaching ``targets`` (B, 2, 3) (left and right hand positions, the joints' frame):
+    bent and swung (``two_bone_arms``) or only swung (``swing_arms``: the elbows keep their
+    angle, the wrists land on the line to the targets).
 
     ``frames_t`` (B, 4, 3, 3): the transposed world rotations of :data:`FRAME_JOINTS` (collars,
     then shoulders), which turn a world vector into the joint's frame."""
+    if mode not in MODES:
+        raise ValueError(f"reach mode must be one of {MODES}, got {mode!r}")
     shoulder, elbow, wrist = joints[:, 16:18], joints[:, 18:20], joints[:, 20:22]
+    to_target = targets - shoulder
+    reach = ops.sqrt(ops.sum_sq_last(to_target))
+    if mode == SWING:
+        upper, to_wrist = shoulder - elbow, wrist - shoulder
+        frames_t, rows = frames_t[:, 0:2], 2
+    else:
+        upper, to_wrist, bend = _bend(ops, shoulder, elbow, wrist, frames_t, reach)
+        rows = 4
+    # 2. swing about the shoulder onto the target
+    wrist_dist = ops.sqrt(ops.clamp_min(ops.sum_sq_last(to_wrist), 1e-12))
+    aim = to_target / ops.clamp_min(reach, 1e-12) * wrist_dist  # the target direction, scaled
+    swing, _ = _turn_between(ops, to_wrist, aim, wrist_dist,
+                             (reach > MIN_REACH) & (wrist_dist > MIN_REACH))
+    turn = ops.quat_to_matrix(swing)  # (B, 2, 3, 3)
+    moved = ops.stack([-upper, to_wrist], 2) @ ops.t(turn)  # (B, 2, 2, 3): elbow, wrist
+    elbow_new, wrist_new = ops.split(moved, [1, 1], 2)
+    joints_new = ops.cat([joints[:, 0:18],
+                          shoulder + ops.reshape(elbow_new, tuple(shoulder.shape)),
+                          shoulder + ops.reshape(wrist_new, tuple(shoulder.shape))], 1)
+    # the world turns as local ones: the swing in the collar's frame before the shoulder's
+    # rotation, the bend in the (original) shoulder's frame before the elbow's
+    turns = swing if mode == SWING else ops.cat([swing, bend], 1)  # (B, rows, 4)
+    w, axis = ops.split(turns, [1, 3], -1)
+    axis = ops.reshape(frames_t @ ops.reshape(axis, tuple(axis.shape) + (1,)),
+                       tuple(axis.shape))
+    q = ops.normalize(quat_product(ops, ops.cat([w, axis], -1), quat[:, 16:16 + rows]))
+    q = ops.where(q[:, :, 0:1] < 0.0, -q, q)  # the runtime's sign convention, w >= 0
+    return ops.cat([quat[:, 0:16], q, quat[:, 16 + rows:22]], 1), joints_new
+
+
+def _bend(ops: Any, shoulder, elbow, wrist, frames_t, reach):
+    """Step 1 of the two-bone reach: the forearm turned in the arm's bend plane so the
+    shoulder-wrist distance is the target's (``reach``, clamped to what the bones span).
+    Returns (elbow-to-shoulder vectors, shoulder-to-new-wrist vectors, the bend's world turns
+    (B, 2, 4))."""
     upper, fore = shoulder - elbow, wrist - elbow  # from the elbow, (B, 2, 3)
     a = ops.sqrt(ops.clamp_min(ops.sum_sq_last(upper), 1e-12))
     b = ops.sqrt(ops.clamp_min(ops.sum_sq_last(fore), 1e-12))
@@ -99,9 +140,7 @@ def reach_hands(ops: Any, quat, joints, frames_t, targets):
     # (perpendicular to the upper arm wherever the rest skeleton's upper arm is along its x)
     forward = ops.normalize(across(frames_t[:, 2:4, 2, :]))
     e2 = ops.where(off_len > BENT * b, off_line / ops.clamp_min(off_len, 1e-12), forward)
-    # 1. bend: the interior angle whose shoulder-wrist distance is the target's (clamped)
-    to_target = targets - shoulder
-    reach = ops.sqrt(ops.sum_sq_last(to_target))
+    # the interior angle whose shoulder-wrist distance is the target's (clamped)
     lo, hi = ops.abs(a - b), a + b
     d = ops.minimum(ops.maximum(reach, lo), hi)
     two_ab = 2.0 * a * b
@@ -113,31 +152,11 @@ def reach_hands(ops: Any, quat, joints, frames_t, targets):
     fore_new = b * (cos_in * e1 + sin_in * e2)
     bend, bent = _turn_between(ops, fore, fore_new, b, reach > MIN_REACH)
     fore_new = ops.where(bent, fore_new, fore)  # the positions follow the rotation used
-    # 2. swing about the shoulder onto the target
-    to_wrist = fore_new - upper
-    wrist_dist = ops.sqrt(ops.clamp_min(ops.sum_sq_last(to_wrist), 1e-12))
-    aim = to_target / ops.clamp_min(reach, 1e-12) * wrist_dist  # the target direction, scaled
-    swing, _ = _turn_between(ops, to_wrist, aim, wrist_dist,
-                             (reach > MIN_REACH) & (wrist_dist > MIN_REACH))
-    turn = ops.quat_to_matrix(swing)  # (B, 2, 3, 3)
-    moved = ops.stack([-upper, to_wrist], 2) @ ops.t(turn)  # (B, 2, 2, 3): elbow, wrist
-    elbow_new, wrist_new = ops.split(moved, [1, 1], 2)
-    joints_new = ops.cat([joints[:, 0:18],
-                          shoulder + ops.reshape(elbow_new, tuple(shoulder.shape)),
-                          shoulder + ops.reshape(wrist_new, tuple(shoulder.shape))], 1)
-    # the world turns as local ones: the swing in the collar's frame before the shoulder's
-    # rotation, the bend in the (original) shoulder's frame before the elbow's
-    world = ops.cat([swing, bend], 1)                            # (B, 4, 4)
-    w, axis = ops.split(world, [1, 3], -1)
-    axis = ops.reshape(frames_t @ ops.reshape(axis, tuple(axis.shape) + (1,)),
-                       tuple(axis.shape))
-    q = ops.normalize(quat_product(ops, ops.cat([w, axis], -1), quat[:, 16:20]))
-    q = ops.where(q[:, :, 0:1] < 0.0, -q, q)  # the runtime's sign convention, w >= 0
-    return ops.cat([quat[:, 0:16], q, quat[:, 20:22]], 1), joints_new
+    return upper, fore_new - upper, bend
 
 
 def reach_pose(local_rot: np.ndarray, offsets: np.ndarray, head_pos: np.ndarray,
-               hand_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+               hand_pos: np.ndarray, mode: str = MODE) -> tuple[np.ndarray, np.ndarray]:
     """The numpy reference on local rotation matrices: (T, 22, 3, 3), rest offsets (22, 3),
     measured head (T, 3) and hand positions (T, 2, 3) -> (local rotations with the arms
     reaching, head-pinned joint positions (T, 22, 3)). Only the four changed rotations go
@@ -148,7 +167,8 @@ def reach_pose(local_rot: np.ndarray, offsets: np.ndarray, head_pos: np.ndarray,
     quat = rotations.matrix_to_quat(local_rot)
     frames_t = np.swapaxes(glob[:, list(FRAME_JOINTS)], -1, -2)
     quat_new, joints = reach_hands(NUMPY, quat, pos, frames_t,
-                                   np.asarray(hand_pos, dtype=np.float64))
+                                   np.asarray(hand_pos, dtype=np.float64), mode)
     out = local_rot.copy()
-    out[:, 16:20] = rotations.quat_to_matrix(quat_new[:, 16:20])
+    rows = 4 if mode == MODE else 2  # (the swing changes the shoulders only)
+    out[:, 16:16 + rows] = rotations.quat_to_matrix(quat_new[:, 16:16 + rows])
     return out, joints

@@ -90,7 +90,8 @@ onnx = pytest.importorskip("onnx")
 pytest.importorskip("onnxruntime")
 
 
-def test_graph_form_equals_the_numpy_reference():
+@pytest.mark.parametrize("mode", reach.MODES)
+def test_graph_form_equals_the_numpy_reference(mode):
     """graph_maths.body_outputs with hands, as a float32 ONNX graph, against
     posegraph.body_outputs (the numpy reference), ordinary and degenerate arms alike."""
     from bpg.export import graph_maths as M
@@ -107,12 +108,13 @@ def test_graph_form_equals_the_numpy_reference():
     cases += [(local[i:i + 1], head[i:i + 1], hands[i:i + 1]) for i in range(3)]
     for local, head, hands in cases:
         d6 = R.matrix_to_6d(local)
-        ref = G.body_outputs(d6, REST, head, hands)
-        q, j, root = M.body_outputs(NUMPY, d6, REST, head, hands)  # the graph's form, numpy
+        ref = G.body_outputs(d6, REST, head, hands, mode)
+        q, j, root = M.body_outputs(NUMPY, d6, REST, head, hands, mode)  # graph form, numpy
         np.testing.assert_allclose(np.abs((q * ref[0]).sum(-1)), 1.0, atol=1e-12)  # q ~ -q
         np.testing.assert_allclose(j, ref[1], atol=1e-12)
         np.testing.assert_allclose(root, ref[2], atol=1e-12)
-        q, j, root = _run_graph(M.body_outputs, d6, REST, head, hands)
+        q, j, root = _run_graph(lambda o, *x: M.body_outputs(o, *x, reach_mode=mode), d6,
+                                REST, head, hands)
         np.testing.assert_allclose(np.abs((q * ref[0]).sum(-1)), 1.0, atol=1e-5)
         np.testing.assert_allclose(j, ref[1], atol=2e-6)
         np.testing.assert_allclose(root, ref[2], atol=2e-6)
@@ -132,7 +134,7 @@ def test_exported_file_reaches_and_the_none_file_does_not(tmp_path):
     ckpt = {"model_name": "edge", "rest_offsets": REST, "fps": 30.0, "window": 40,
             "training_data": "test"}
     outs = {}
-    for mode in ("two_bone_arms", "none"):
+    for mode in ("two_bone_arms", "swing_arms", "none"):
         path = export_model(model, metadata_from_checkpoint(model, ckpt, hand_reach=mode),
                             tmp_path / f"{mode}.onnx")
         sess = ort_session(path)
@@ -140,29 +142,31 @@ def test_exported_file_reaches_and_the_none_file_does_not(tmp_path):
             dict(sess.get_modelmeta().custom_metadata_map)).hand_reach == mode
         poses = random_pose_windows(16, 40, seed=5)
         outs[mode] = run_onegraph(sess, poses, REST)
-    on, off = outs["two_bone_arms"], outs["none"]
-    np.testing.assert_array_equal(on["rot6d"], off["rot6d"])
-    np.testing.assert_allclose(on["joints"][:, :18], off["joints"][:, :18], atol=1e-6)
-    np.testing.assert_allclose(on["root_trans"], off["root_trans"], atol=1e-6)
-    keep = [j for j in range(22) if j not in (16, 17, 18, 19)]
-    np.testing.assert_allclose(np.abs((on["local_quat"][:, keep] * off["local_quat"][:, keep])
-                                      .sum(-1)), 1.0, atol=1e-6)
+    off = outs["none"]
     hands = poses[:, -1, 1:3, :3]
-    shoulder = off["joints"][:, 16:18]
+    for mode in ("two_bone_arms", "swing_arms"):
+        on = outs[mode]
+        np.testing.assert_array_equal(on["rot6d"], off["rot6d"])
+        np.testing.assert_allclose(on["joints"][:, :18], off["joints"][:, :18], atol=1e-6)
+        np.testing.assert_allclose(on["root_trans"], off["root_trans"], atol=1e-6)
+        keep = [j for j in range(22) if j not in (16, 17, 18, 19)]
+        np.testing.assert_allclose(np.abs((on["local_quat"][:, keep]
+                                           * off["local_quat"][:, keep]).sum(-1)), 1.0,
+                                   atol=1e-6)
+        _, ref = reach.reach_pose(R.sixd_to_matrix(off["rot6d"].astype(np.float64)), REST,
+                                  poses[:, -1, 0, :3], hands, mode)
+        np.testing.assert_allclose(on["joints"], ref, atol=1e-5)
     a, b = _arm_lengths(off["joints"].astype(np.float64))
-    dist = np.linalg.norm(hands - shoulder, axis=-1)
+    dist = np.linalg.norm(hands - off["joints"][:, 16:18], axis=-1)
     ok = (dist < a + b - 1e-3) & (dist > np.abs(a - b) + 1e-3)
-    err = np.linalg.norm(on["joints"][:, 20:22] - hands, axis=-1)
+    err = np.linalg.norm(outs["two_bone_arms"]["joints"][:, 20:22] - hands, axis=-1)
     assert ok.any() and err[ok].max() < 1e-4  # 0.1 mm, float32
-    _, ref = reach.reach_pose(R.sixd_to_matrix(off["rot6d"].astype(np.float64)), REST,
-                              poses[:, -1, 0, :3], hands)
-    np.testing.assert_allclose(on["joints"], ref, atol=1e-5)
 
 
 def test_metadata_reads_files_from_before_the_key_and_refuses_unknown_modes():
     meta = ModelMetadata(config="x", window=40, fps=30.0, rest_offsets=REST.tolist())
     props = meta.to_props()
-    assert props["bpg.hand_reach"] == "two_bone_arms"  # what a new file gets
+    assert props["bpg.hand_reach"] == "none"  # unless the export asks for a reach
     del props["bpg.hand_reach"]
     assert ModelMetadata.from_props(props).hand_reach == "none"
     props["bpg.hand_reach"] = "full_body_ik"
@@ -178,7 +182,8 @@ def test_the_runtime_puts_the_wrists_on_the_hands_with_and_without_a_body_fit(tm
     from bpg.bench.fixtures import device_poses, save_tiny_model
     from bpg.runtime.estimator import PoseEstimator
 
-    est = PoseEstimator(save_tiny_model(tmp_path / "tiny.onnx", window=8, fps=30.0))
+    est = PoseEstimator(save_tiny_model(tmp_path / "tiny.onnx", window=8, fps=30.0,
+                                        hand_reach="two_bone_arms"))
     if height is not None:
         est.fit_body(height)
     ts = 3.0 + np.arange(40) / 45.0
@@ -205,3 +210,18 @@ def test_the_runtime_puts_the_wrists_on_the_hands_with_and_without_a_body_fit(tm
                                np.linalg.norm(K.rest_positions(est.rest_offsets)[18]
                                               - K.rest_positions(est.rest_offsets)[16]),
                                atol=1e-5)  # the fitted body's upper arm
+
+
+def test_swing_puts_the_wrists_on_the_target_line_and_moves_only_the_shoulders():
+    rng = np.random.default_rng(6)
+    local, head, pos = _pose(rng, 200)
+    hands = pos[:, 20:22] + rng.normal(size=(200, 2, 3)) * 0.05
+    out, joints = reach.reach_pose(local, REST, head, hands, reach.SWING)
+    arm, aim = joints[:, 20:22] - joints[:, 16:18], hands - joints[:, 16:18]
+    cos = (arm * aim).sum(-1) / np.linalg.norm(arm, axis=-1) / np.linalg.norm(aim, axis=-1)
+    np.testing.assert_allclose(cos, 1.0, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(arm, axis=-1),  # the elbow's angle is kept
+                               np.linalg.norm(pos[:, 20:22] - pos[:, 16:18], axis=-1), atol=1e-9)
+    np.testing.assert_array_equal(out[:, :16], local[:, :16])
+    np.testing.assert_array_equal(out[:, 18:], local[:, 18:])
+    np.testing.assert_array_equal(joints[:, :18], pos[:, :18])

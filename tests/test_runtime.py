@@ -147,8 +147,8 @@ def test_model_rate_matches_training_windows(est, model_path):
     core = tiny_network(WIN).SerializeToString()  # the network alone, on the numpy windows
     sess = ort.InferenceSession(core, providers=["CPUExecutionProvider"])
     d6 = np.stack([sess.run(None, {"features": w[None]})[0][0] for w in win])
-    # the file's body: that 6D decoded, head-pinned, the arms reaching the sensed hands
-    q, joints, _ = body_outputs(d6.astype(np.float64), est.rest_offsets, p[:, 15], p[:, 20:22])
+    # the file's body: that 6D decoded and head-pinned (the tiny file has no hand reach)
+    q, joints, _ = body_outputs(d6.astype(np.float64), est.rest_offsets, p[:, 15])
     assert np.abs(q - seq.local_quat).max() < 1e-5
     assert np.abs(joints - seq.joints).max() < 1e-5
 

@@ -11,11 +11,11 @@ from bpg.bench.sweep_report import collect, markdown, summarise
 
 
 def _run(root: Path, name: str, d1: float, d2: float, finished: bool = True,
-         reach: str = "two_bone_arms") -> None:
-    """A finished sweep run whose validation report (with the hand reach, or network-only
-    in the older report's directory and without the key) is already there."""
+         reach: str = "none") -> None:
+    """A finished sweep run whose validation report is already there (network-only: the
+    report's folder as before the option and no key; with a hand reach: its own folder)."""
     run = root / name
-    folder = run / ("eval-val_v2" if reach == "none" else "eval-val_v2-reach")
+    folder = run / ("eval-val_v2" if reach == "none" else f"eval-val_v2-{reach}")
     folder.mkdir(parents=True)
     if finished:
         (run / "summary.json").write_text(json.dumps({"samples_seen": 100}))
@@ -54,13 +54,14 @@ def test_ratio_table(tmp_path: Path) -> None:
 
 
 def test_reports_with_and_without_the_hand_reach_are_never_mixed(tmp_path: Path) -> None:
-    _run(tmp_path, "a-s0", 4.0, 2.0)
-    _run(tmp_path, "a-s0", 5.0, 3.0, finished=False, reach="none")  # its network-only report
-    with_reach = summarise(collect(tmp_path, "val_v2", "cache", "none"))
-    network = summarise(collect(tmp_path, "val_v2", "cache", "none", hand_reach="none"))
+    _run(tmp_path, "a-s0", 4.0, 2.0, reach="two_bone_arms")
+    _run(tmp_path, "a-s0", 5.0, 3.0, finished=False)  # the same run's network-only report
+    with_reach = summarise(collect(tmp_path, "val_v2", "cache", "none",
+                                   hand_reach="two_bone_arms"))
+    network = summarise(collect(tmp_path, "val_v2", "cache", "none"))
     assert with_reach["a"]["dataset-1"]["mpjpe"]["mean"] == 4.0
     assert network["a"]["dataset-1"]["mpjpe"]["mean"] == 5.0
-    bad = tmp_path / "a-s0" / "eval-val_v2-reach" / "metrics.json"
-    bad.write_text(json.dumps({"groups": {}, "hand_reach": "none"}))
-    with pytest.raises(ValueError, match="evaluated with hand reach none"):
-        collect(tmp_path, "val_v2", "cache", "none")
+    bad = tmp_path / "a-s0" / "eval-val_v2-two_bone_arms" / "metrics.json"
+    bad.write_text(json.dumps({"groups": {}, "hand_reach": "swing_arms"}))
+    with pytest.raises(ValueError, match="evaluated with hand reach swing_arms"):
+        collect(tmp_path, "val_v2", "cache", "none", hand_reach="two_bone_arms")
