@@ -118,6 +118,32 @@ def assemble(core: onnx.ModelProto, meta: ModelMetadata) -> onnx.ModelProto:
     return model
 
 
+def restage(model: onnx.ModelProto, hand_reach: str) -> onnx.ModelProto:
+    """The one-graph file ``model`` with another last stage: its network part (the ``net/``
+    nodes and initialisers, as :func:`assemble` names them) wrapped anew with the file's own
+    metadata, ``bpg.hand_reach`` set to ``hand_reach``. For a shipped file whose checkpoint is
+    not at hand (the hand reach on the shipped model: docs/export.md)."""
+    meta = ModelMetadata.from_props({p.key: p.value for p in model.metadata_props})
+    if meta.precision != "fp32":
+        raise ValueError(f"only fp32 files can be restaged, this one is {meta.precision}")
+    g = model.graph
+    nodes = [n for n in g.node if n.name.startswith("net/")]
+    inits = [t for t in g.initializer if t.name.startswith("net/")]
+    produced = {o for n in nodes for o in n.output}
+    known = produced | {t.name for t in inits}
+    feeds = sorted({x for n in nodes for x in n.input if x and x not in known})
+    if len(feeds) != 1 or pg.OUTPUT_ROT6D not in produced:
+        raise ValueError("not a one-graph file written by `bpg export` (no network part "
+                         "from one feature input to rot6d)")
+    core = helper.make_graph(nodes, "network", [value_info(feeds[0], meta.feature_shape)],
+                             [value_info(pg.OUTPUT_ROT6D, (1, 22, 6))], inits)
+    core_model = helper.make_model(core, opset_imports=list(model.opset_import))
+    core_model.ir_version = model.ir_version
+    meta.hand_reach = hand_reach
+    meta.validate()
+    return assemble(core_model, meta)
+
+
 def node_counts(model: onnx.ModelProto) -> dict[str, int]:
     """Nodes per op type of the file's main graph, largest first."""
     return dict(Counter(n.op_type for n in model.graph.node).most_common())

@@ -280,6 +280,42 @@ def equivalence_error(proto: onnx.ModelProto, model: nn.Module, meta: ModelMetad
     return float(np.abs(got - want).max()), float(noise)
 
 
+def restage_file(path: str | os.PathLike, out_path: str | os.PathLike,
+                 hand_reach: str) -> Path:
+    """An exported one-graph file rewritten with another last stage (``onegraph.restage``),
+    checked like an export (structure; ``rot6d`` equal to the original file's on
+    :data:`EQUIV_WINDOWS` windows of real motion, <= :data:`EQUIV_TOL`) and written
+    atomically to ``out_path``."""
+    import onnxruntime as ort
+
+    from .onegraph import restage, run_onegraph
+    from .parity import sample_clip_pose_windows
+
+    original = onnx.load(str(path))
+    proto = restage(original, hand_reach)
+    meta = ModelMetadata.from_props({p.key: p.value for p in proto.metadata_props})
+    meta.git_commit, meta.export_date = git_commit(), utc_now()
+    before = ModelMetadata.from_props({p.key: p.value for p in original.metadata_props})
+    if meta.metrics:  # the file's test metrics were measured with its former last stage
+        meta.metrics = {**meta.metrics, "measured_with_hand_reach": before.hand_reach}
+    del proto.metadata_props[:]
+    onnx.helper.set_model_props(proto, meta.to_props())
+    check_model(proto, precision=meta.precision)
+    poses = sample_clip_pose_windows(EQUIV_WINDOWS, meta.window, meta.fps, seed=7)
+    rest = np.asarray(meta.rest_offsets)
+    rot6d = [run_onegraph(ort.InferenceSession(p.SerializeToString(),
+                                               providers=["CPUExecutionProvider"]),
+                          poses, rest)["rot6d"] for p in (original, proto)]
+    err = float(np.abs(rot6d[0] - rot6d[1]).max())
+    if not err <= EQUIV_TOL:
+        raise ExportCheckError(f"restaged graph's rot6d differs from the original file's by "
+                               f"{err:.3g} > {EQUIV_TOL:g}")
+    log.info("restaged %s -> %s with hand reach %s; max |d rot6d| vs the original %.2g",
+             path, out_path, hand_reach, err)
+    atomic_write_bytes(Path(out_path), proto.SerializeToString())
+    return Path(out_path)
+
+
 def load_metrics_file(path: str | os.PathLike) -> dict:
     """Test metrics from an eval JSON: its "metrics" object if present, else the whole object."""
     with open(path, encoding="utf-8") as f:
@@ -316,7 +352,8 @@ def export_checkpoint(
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("checkpoint", help="trained checkpoint (.pt) from `bpg train`")
+    parser.add_argument("checkpoint", help="trained checkpoint (.pt) from `bpg train`, or an "
+                        "exported .onnx file to rewrite with another --hand-reach")
     parser.add_argument("--out", required=True, help="output .onnx path")
     parser.add_argument("--int8", action="store_true",
                         help="also write a dynamic-int8 (MatMul/Gemm) copy as <out>.int8.onnx")
@@ -339,11 +376,16 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     log.setLevel(logging.INFO)  # our progress lines; the exporter's own INFO chatter stays off
     try:
-        paths = export_checkpoint(
-            args.checkpoint, args.out, opset=args.opset, metrics_file=args.metrics,
-            int8=args.int8, exporter=args.exporter, lean=not args.no_lean,
-            hand_reach=args.hand_reach,
-        )
+        if str(args.checkpoint).endswith(".onnx"):
+            if args.int8 or args.metrics or args.no_lean or args.exporter != "auto":
+                raise ValueError("an .onnx input takes only --out and --hand-reach")
+            paths = [restage_file(args.checkpoint, args.out, args.hand_reach)]
+        else:
+            paths = export_checkpoint(
+                args.checkpoint, args.out, opset=args.opset, metrics_file=args.metrics,
+                int8=args.int8, exporter=args.exporter, lean=not args.no_lean,
+                hand_reach=args.hand_reach,
+            )
     except (ExportCheckError, FileNotFoundError, ValueError) as e:
         log.error("export failed: %s", e)
         return 1

@@ -225,3 +225,31 @@ def test_swing_puts_the_wrists_on_the_target_line_and_moves_only_the_shoulders()
     np.testing.assert_array_equal(out[:, :16], local[:, :16])
     np.testing.assert_array_equal(out[:, 18:], local[:, 18:])
     np.testing.assert_array_equal(joints[:, :18], pos[:, :18])
+
+
+def test_bpg_export_restages_an_exported_file(tmp_path):
+    """`bpg export FILE.onnx --hand-reach MODE`: the file's own network with another last
+    stage, the same outputs as a file assembled with that stage, and back."""
+    from bpg.bench.fixtures import save_tiny_model, tiny_model
+    from bpg.export.onegraph import run_onegraph
+    from bpg.export.parity import ort_session, random_pose_windows
+    from bpg.runtime.tools.cli import main
+
+    plain = save_tiny_model(tmp_path / "plain.onnx", window=8, fps=30.0)
+    assert main(["export", str(plain), "--hand-reach", "two_bone_arms",
+                 "--out", str(tmp_path / "reach.onnx")]) == 0
+    assert main(["export", str(tmp_path / "reach.onnx"), "--hand-reach", "none",
+                 "--out", str(tmp_path / "back.onnx")]) == 0
+    direct = tmp_path / "direct.onnx"
+    direct.write_bytes(tiny_model(window=8, fps=30.0, hand_reach="two_bone_arms")
+                       .SerializeToString())
+    poses = random_pose_windows(8, 8, seed=2)
+    out = {name: run_onegraph(ort_session(tmp_path / f"{name}.onnx"), poses, REST)
+           for name in ("plain", "reach", "back", "direct")}
+    for key in out["plain"]:
+        np.testing.assert_allclose(out["reach"][key], out["direct"][key], atol=1e-6)
+        np.testing.assert_allclose(out["back"][key], out["plain"][key], atol=1e-6)
+    meta = ModelMetadata.from_props(dict(ort_session(tmp_path / "reach.onnx")
+                                         .get_modelmeta().custom_metadata_map))
+    assert meta.hand_reach == "two_bone_arms"
+    assert main(["export", str(plain), "--int8", "--out", str(tmp_path / "x.onnx")]) == 1
