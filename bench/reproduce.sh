@@ -222,6 +222,29 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
     --title "Ablations of the new base (edge-hs-noaux-bal), test split by domain, 100k samples"
 fi
 
+if [[ $STAGE == all || $STAGE == m1 ]]; then
+  # the hand reach (eighth session, docs/model.md "Hand reach"): the 1M runs above and the 4M
+  # C = 24 runs scored without and with it (network, two-bone, swing), validation and test
+  V=avatarposer-hs-bal-cmu,edge-hs-noaux-bal-cmu-c24,edge-hs-noaux-bal-cmu
+  for reach in none two_bone_arms swing_arms; do
+    $B bench sweep-report ~/bpg-runs/m1 --data cache --split val_v2+cmu_val --variants $V \
+      --hand-reach $reach --compare edge-hs-noaux-bal-cmu-c24=avatarposer-hs-bal-cmu \
+      --out bench/results/reach_1m_val_$reach \
+      --title "The hand reach ($reach) at 1M samples, 2 seeds, validation by domain (selection only)"
+  done
+  for reach in none two_bone_arms; do
+    $B bench sweep-report ~/bpg-runs/m4 --data cache --split test_v2+cmu_test \
+      --unseen-split unseen_content --variants edge-hs-noaux-bal-cmu-c24 --hand-reach $reach \
+      --out bench/results/reach_4m_test_$reach \
+      --title "The hand reach ($reach) on the 4M C = 24 runs (seed 0 is the shipped model), test split by domain"
+    $B bench sweep-report ~/bpg-runs/m1 --data cache --split test_v2+cmu_test \
+      --unseen-split unseen_content --variants $V --hand-reach $reach \
+      --compare edge-hs-noaux-bal-cmu-c24=avatarposer-hs-bal-cmu \
+      --out bench/results/reach_1m_test_$reach \
+      --title "The hand reach ($reach) at 1M samples, 2 seeds, test split by domain"
+  done
+fi
+
 if [[ $STAGE == all || $STAGE == ship ]]; then
   # since 2026-12-17 (sixth session): the 4 M C = 24 Bandai + CMU run of stage m1, seed 0
   # (docs/decisions.md: best validation among the models meeting the latency gate and the
@@ -239,6 +262,18 @@ fi
 
 if [[ $STAGE == all || $STAGE == bench ]]; then
   $B bench latency
+  # the hand reach's cost (docs/model.md): the shipped file rewritten with each mode, and the
+  # benchmark's own AvatarPoser file likewise, beside the shipped file and AvatarPoser
+  W=~/bpg-runs/latency-reach; mkdir -p $W; files=()
+  $B bench latency --models avatarposer --frames 10 --workdir $W --no-profile --out $W
+  for m in two_bone_arms swing_arms; do
+    $B export runtime/assets/bpg_edge.onnx --hand-reach $m --out $W/shipped_$m.onnx
+    $B export $W/avatarposer.onnx --hand-reach $m --out $W/avatarposer_$m.onnx
+    files+=(--file "reach_$m=$W/shipped_$m.onnx" --file "avatarposer_$m=$W/avatarposer_$m.onnx")
+  done
+  $B bench latency --models shipped,avatarposer --file shipped_b=runtime/assets/bpg_edge.onnx \
+    "${files[@]}" --frames 3000 --threads 1 --modes ort,step --cache cache --workdir $W --reuse \
+    --no-profile
   $B bench soak --frames 1000000
   $B bench fuzz --cases 10000
   $B bench tracking-loss
