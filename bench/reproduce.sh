@@ -224,7 +224,8 @@ fi
 
 if [[ $STAGE == all || $STAGE == m1 ]]; then
   # the hand reach (eighth session, docs/model.md "Hand reach"): the 1M runs above and the 4M
-  # C = 24 runs scored without and with it (network, two-bone, swing), validation and test
+  # C = 24 runs scored without and with it (network, two-bone, swing): validation at 1M, test
+  # at 4M
   V=avatarposer-hs-bal-cmu,edge-hs-noaux-bal-cmu-c24,edge-hs-noaux-bal-cmu
   for reach in none two_bone_arms swing_arms; do
     $B bench sweep-report ~/bpg-runs/m1 --data cache --split val_v2+cmu_val --variants $V \
@@ -237,11 +238,6 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
       --unseen-split unseen_content --variants edge-hs-noaux-bal-cmu-c24 --hand-reach $reach \
       --out bench/results/reach_4m_test_$reach \
       --title "The hand reach ($reach) on the 4M C = 24 runs (seed 0 is the shipped model), test split by domain"
-    $B bench sweep-report ~/bpg-runs/m1 --data cache --split test_v2+cmu_test \
-      --unseen-split unseen_content --variants $V --hand-reach $reach \
-      --compare edge-hs-noaux-bal-cmu-c24=avatarposer-hs-bal-cmu \
-      --out bench/results/reach_1m_test_$reach \
-      --title "The hand reach ($reach) at 1M samples, 2 seeds, test split by domain"
   done
 fi
 
