@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 from bpg.runtime.posegraph import ROLL_A, ROLL_B, ROLL_D, cross
-from bpg.runtime.reach import FRAME_JOINTS, reach_hands
+from bpg.runtime.reach import FRAME_JOINTS, QMUL_A, QMUL_B, reach_hands
 from bpg.runtime.reach import MODE as REACH_MODE
 from bpg.runtime.skeleton import NUM_JOINTS, PARENTS, SENSOR_JOINTS
 
@@ -56,9 +56,9 @@ def _quat_forms() -> np.ndarray:
 
 
 QUAT_FORMS = _quat_forms()
-#: (4, 16) twice: (q @ PAIR_I) * (q @ PAIR_J) = (q q^T).ravel() (no broadcasting products)
-PAIR_I = np.repeat(np.eye(4), 4, axis=1)
-PAIR_J = np.tile(np.eye(4), (1, 4))
+#: (4, 16) twice: (q @ PAIR_I) * (q @ PAIR_J) = (q q^T).ravel() (no broadcasting products;
+#: the selections of the reach's quaternion product)
+PAIR_I, PAIR_J = QMUL_A, QMUL_B
 #: (16, 10): the nine entries of R(q) and |q|^2 from (q q^T).ravel()
 QUAT_FORMS_NORM = np.concatenate([QUAT_FORMS, np.eye(4).reshape(16, 1)], 1)
 

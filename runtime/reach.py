@@ -1,4 +1,5 @@
-"""Hand reach: each arm bent and swung so its wrist lands on the tracked hand position.
+"""Hand reach: each arm bent and swung so its wrist lands on the tracked hand position (an
+optional last stage of the one-graph file; ``bpg export --hand-reach``).
 
 The network predicts every joint's rotation; after head pinning its wrists end where those
 rotations put them, centimetres from the controllers the user holds (docs/model.md, "Hand
@@ -18,9 +19,12 @@ the forearm). Bone lengths are kept. A straight or folded arm has no bend plane 
 towards the front of its shoulder's frame. A target within a millimetre of the shoulder gives
 no direction to reach in: that arm is left as it is.
 
+``swing_arms`` is step 2 alone (the elbow keeps its angle; half the graph nodes).
+
 Written once against the array namespace of ``bpg.runtime.posegraph`` (``ops``): numpy runs it
 as the reference (:func:`reach_pose`, the evaluation's path) and the exporter on graph values
-(the one-graph file's last stage, ``bpg.export.onegraph``).
+(``bpg.export.onegraph``). The arm chain is SMPL's: shoulders 16/17, elbows 18/19, wrists
+20/21 (left, right), the shoulders' parents the collars 13/14.
 """
 
 from __future__ import annotations
@@ -32,10 +36,9 @@ import numpy as np
 from . import kinematics, rotations
 from .posegraph import NUMPY, cross
 
-#: joints of each arm, (left, right): the reach's chain and the parents its frames come from
-COLLARS, SHOULDERS, ELBOWS, WRISTS = (13, 14), (16, 17), (18, 19), (20, 21)
-#: the joints whose world rotations the reach reads: the shoulders' parents, the shoulders
-FRAME_JOINTS = COLLARS + SHOULDERS
+#: the joints whose world rotations the reach reads: the collars (the shoulders' parents),
+#: then the shoulders, left before right
+FRAME_JOINTS = (13, 14, 16, 17)
 #: an arm bends in its own plane where the wrist is this far off the upper arm's line, as a
 #: fraction of the forearm's length; closer to straight or folded, in the fallback plane
 BENT = 1e-4
