@@ -54,6 +54,10 @@ variant() {  # name -> "config flags..."
     # the position loss in the head frame (the joint the metrics pin), weighted up, both
     edge-hs-noaux-bal-cmu-c24-posh)
       echo "edge $B --set channels=24 --sampler balanced $CMU --pos-frame head" ;;
+    # ... and with the still augmentation (eighth session: the head frame alone sank the feet
+    # of held-still users at 4 M)
+    edge-hs-noaux-bal-cmu-c24-posh-still)
+      echo "edge $B --set channels=24 --sampler balanced --augment yaw,still $CMU --pos-frame head" ;;
     edge-hs-noaux-bal-cmu-c24-pw3)
       echo "edge $B --set channels=24 --sampler balanced $CMU --pos-weight 3" ;;
     edge-hs-noaux-bal-cmu-c24-posh-pw3|edge-hs-noaux-bal-cmu-c24-posh-pw10)
@@ -90,7 +94,7 @@ ALL=(edge edge-hs edge-hs-noaux edge-h-noaux edge-hs-noaux-jh2 edge-hs-noaux-jh2
      edge-hs-noaux-bal-cmu-c24 edge-hs-noaux-bal-cmu-c24-hold
      edge-hs-noaux-bal-cmu-c24-still edge-hs-noaux-bal-cmu-c24-lr5e-4
      edge-hs-noaux-bal-cmu-c24-lr2e-3 avatarposer-hs-bal-cmu-lr2e-3
-     edge-hs-noaux-bal-cmu-c24-posh edge-hs-noaux-bal-cmu-c24-pw3
+     edge-hs-noaux-bal-cmu-c24-posh edge-hs-noaux-bal-cmu-c24-posh-still edge-hs-noaux-bal-cmu-c24-pw3
      edge-hs-noaux-bal-cmu-c24-posh-pw3 edge-hs-noaux-bal-cmu-c24-posh-pw10
      avatarposer-hs-bal-cmu-posh avatarposer-hs-bal-cmu-posh-pw3)
 [ $# -gt 0 ] && ALL=("$@")
