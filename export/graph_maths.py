@@ -18,9 +18,7 @@ import numpy as np
 from bpg.runtime.posegraph import ROLL_A, ROLL_B, ROLL_D, cross
 from bpg.runtime.reach import FRAME_JOINTS, QMUL_A, QMUL_B, reach_hands
 from bpg.runtime.reach import MODE as REACH_MODE
-from bpg.runtime.skeleton import NUM_JOINTS, PARENTS, SENSOR_JOINTS
-
-HEAD_JOINT = SENSOR_JOINTS[0]
+from bpg.runtime.skeleton import HEAD_JOINT, NUM_JOINTS, PARENTS
 
 
 def _cross_with(e: np.ndarray) -> np.ndarray:

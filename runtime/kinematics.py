@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .skeleton import NUM_JOINTS, PARENTS
+from .skeleton import HEAD_JOINT, NUM_JOINTS, PARENTS
 
 
 def forward_kinematics(
@@ -24,6 +24,16 @@ def forward_kinematics(
     Joint 0's local rotation is the global root orientation.
     """
     return forward_kinematics_joints(local_rot, offsets, range(NUM_JOINTS), root_trans)
+
+
+def head_pinned_kinematics(local_rot: np.ndarray, offsets: np.ndarray, head_pos: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`forward_kinematics` with the root translation chosen so the head joint lands on
+    ``head_pos`` (..., 3) (head pinning, docs/runtime.md): (global rotations (..., 22, 3, 3),
+    positions (..., 22, 3), root translation (..., 3))."""
+    glob, pos = forward_kinematics(local_rot, offsets)
+    root = np.asarray(head_pos, dtype=pos.dtype) - pos[..., HEAD_JOINT, :]
+    return glob, pos + root[..., None, :], root
 
 
 def ancestors_closure(joints) -> tuple[int, ...]:

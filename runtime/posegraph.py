@@ -30,10 +30,9 @@ import numpy as np
 
 from . import kinematics, rotations
 from .features import FEATURE_DIM, NUM_SENSORS
-from .skeleton import NUM_JOINTS, SENSOR_JOINTS
+from .skeleton import NUM_JOINTS
 
 POSE_DIM = 7  # px, py, pz, qw, qx, qy, qz
-HEAD_JOINT = SENSOR_JOINTS[0]
 
 
 # ------------------------------------------------------------------ vector maths for any ops
@@ -217,14 +216,12 @@ def body_outputs(rot6d, offsets, head_pos, hands=None, reach_mode: str = "two_bo
     ``hands`` (B, 2, 3) the arms then reach the hand positions in ``reach_mode``
     (``bpg.runtime.reach``). The
     numpy reference of the graph's outputs (the graph's own form: ``export/graph_maths.py``)."""
-    from .reach import reach_pose  # (reach is written on this module's ops)
+    from .reach import reach_arms  # (reach is written on this module's ops)
 
     local = rotations.sixd_to_matrix(rot6d)
-    _, pos = kinematics.forward_kinematics(local, offsets)
-    root = np.asarray(head_pos) - pos[:, HEAD_JOINT]
-    if hands is None:
-        return rotations.matrix_to_quat(local), pos + root[:, None, :], root
-    local, joints = reach_pose(local, offsets, head_pos, hands, reach_mode)
+    glob, joints, root = kinematics.head_pinned_kinematics(local, offsets, head_pos)
+    if hands is not None:
+        local, joints = reach_arms(local, glob, joints, hands, reach_mode)
     return rotations.matrix_to_quat(local), joints, root
 
 

@@ -158,20 +158,28 @@ def _bend(ops: Any, shoulder, elbow, wrist, frames_t, reach):
     return upper, fore_new - upper, bend
 
 
-def reach_pose(local_rot: np.ndarray, offsets: np.ndarray, head_pos: np.ndarray,
+def reach_arms(local_rot: np.ndarray, glob: np.ndarray, joints: np.ndarray,
                hand_pos: np.ndarray, mode: str = MODE) -> tuple[np.ndarray, np.ndarray]:
-    """The numpy reference on local rotation matrices: (T, 22, 3, 3), rest offsets (22, 3),
-    measured head (T, 3) and hand positions (T, 2, 3) -> (local rotations with the arms
-    reaching, head-pinned joint positions (T, 22, 3)). Only the four changed rotations go
-    through quaternions; the others are returned as given."""
+    """:func:`reach_hands` on numpy from a head-pinned body: local and global rotations
+    (T, 22, 3, 3), joint positions (T, 22, 3), hand positions (T, 2, 3) -> (local rotations
+    with the arms reaching, joint positions). Only the changed rotations go through
+    quaternions; the others are returned as given."""
     local_rot = np.asarray(local_rot, dtype=np.float64)
-    glob, pos = kinematics.forward_kinematics(local_rot, offsets)
-    pos = pos + (np.asarray(head_pos, dtype=np.float64) - pos[:, 15])[:, None]
     quat = rotations.matrix_to_quat(local_rot)
     frames_t = np.swapaxes(glob[:, list(FRAME_JOINTS)], -1, -2)
-    quat_new, joints = reach_hands(NUMPY, quat, pos, frames_t,
+    quat_new, joints = reach_hands(NUMPY, quat, joints, frames_t,
                                    np.asarray(hand_pos, dtype=np.float64), mode)
     out = local_rot.copy()
     rows = 4 if mode == MODE else 2  # (the swing changes the shoulders only)
     out[:, 16:16 + rows] = rotations.quat_to_matrix(quat_new[:, 16:16 + rows])
     return out, joints
+
+
+def reach_pose(local_rot: np.ndarray, offsets: np.ndarray, head_pos: np.ndarray,
+               hand_pos: np.ndarray, mode: str = MODE) -> tuple[np.ndarray, np.ndarray]:
+    """The numpy reference on local rotation matrices: (T, 22, 3, 3), rest offsets (22, 3),
+    measured head (T, 3) and hand positions (T, 2, 3) -> (local rotations with the arms
+    reaching, head-pinned joint positions (T, 22, 3))."""
+    local_rot = np.asarray(local_rot, dtype=np.float64)
+    glob, joints, _ = kinematics.head_pinned_kinematics(local_rot, offsets, head_pos)
+    return reach_arms(local_rot, glob, joints, hand_pos, mode)

@@ -30,9 +30,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..kinematics import forward_kinematics
+from ..kinematics import head_pinned_kinematics
 from ..rotations import geodesic_angle, matrix_to_axis_angle
-from ..skeleton import HAND_JOINTS, HEAD_JOINT, JOINT_NAMES, LOWER_JOINTS, UPPER_JOINTS
+from ..skeleton import HAND_JOINTS, JOINT_NAMES, LOWER_JOINTS, UPPER_JOINTS
 
 M_TO_CM = 100.0
 
@@ -60,9 +60,8 @@ def head_pinned(
     The root translation is chosen so the FK head lands on the measured head ``head_pos``
     (T, 3). Returns (positions, root translation (T, 3)).
     """
-    _, pos = forward_kinematics(local_rot, offsets)
-    trans = np.asarray(head_pos, dtype=pos.dtype) - pos[..., HEAD_JOINT, :]
-    return pos + trans[..., None, :], trans
+    _, pos, trans = head_pinned_kinematics(local_rot, offsets, head_pos)
+    return pos, trans
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
