@@ -296,8 +296,8 @@ def restage_file(path: str | os.PathLike, out_path: str | os.PathLike,
     meta = ModelMetadata.from_props({p.key: p.value for p in proto.metadata_props})
     meta.git_commit, meta.export_date = git_commit(), utc_now()
     before = ModelMetadata.from_props({p.key: p.value for p in original.metadata_props})
-    if meta.metrics:  # the file's test metrics were measured with its former last stage
-        meta.metrics = {**meta.metrics, "measured_with_hand_reach": before.hand_reach}
+    if meta.metrics:  # the test metrics were measured with the first file's last stage
+        meta.metrics = {"measured_with_hand_reach": before.hand_reach, **meta.metrics}
     del proto.metadata_props[:]
     onnx.helper.set_model_props(proto, meta.to_props())
     check_model(proto, precision=meta.precision)
