@@ -133,6 +133,11 @@ class TrainOptions:
     progress: bool = True  # --no-progress
     model_set: dict = field(default_factory=dict)  # config fields replaced (--set KEY=VALUE)
 
+    def __post_init__(self) -> None:
+        # the input window is the network's (``--set window=N``): the data's windows follow it
+        if "window" in self.model_set:
+            self.window = int(self.model_set["window"])
+
     @property
     def out_dir(self) -> Path:
         return Path(self.out or os.path.join("runs", self.config))

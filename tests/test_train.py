@@ -140,6 +140,19 @@ def test_train_writes_log_checkpoints_and_summary(cache, tmp_path):
     assert not list(out.glob(".*.tmp"))
 
 
+def test_network_window_sets_the_data_windows(cache, tmp_path):
+    """``--set window=N`` changes the network's input window; the training and validation
+    windows follow it (they used to stay at 40 frames and the first batch failed)."""
+    cache_dir, lists = cache
+    assert T.TrainOptions(config="edge", model_set={"window": 24}).window == 24
+    out = tmp_path / "w24"
+    opts = _opts(cache_dir, lists, out, config="edge", samples=16 * 2, val_every=2,
+                 model_set={"window": 24, "channels": 8, "node_dim": 16})
+    assert T.train(opts)["steps"] == 2
+    ck = C.load_checkpoint_dict(out / "last.pt")
+    assert ck["window"] == 24 and ck["model_config"]["window"] == 24
+
+
 def _assert_same_run(got: dict, ref: dict, step: int, *, atol: float, val_atol: float) -> None:
     """A resumed run's checkpoint is the uninterrupted run's: step, weights, sampler state and
     best validation MPJPE."""
