@@ -28,8 +28,6 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
                     "batch-1, one-thread forward ms of registry models, torch and onnxruntime"),
     "graph-parts": ("bpg.bench.graph_parts",
                     "a one-graph file's pre-processing, network and post-processing, each timed"),
-    "conv-forms": ("bpg.bench.conv_forms",
-                   "the network's temporal convolution branches in each ONNX form, timed alone"),
     "held-still": ("bpg.bench.held_still",
                    "feet of simulated users standing still in real poses, a split's clips"),
     "accuracy": ("bpg.bench.accuracy", "gather `bpg eval` reports into accuracy.md/.json"),

@@ -68,7 +68,7 @@ def cut(model, part: str) -> bytes:
 def part_sessions(path: str | Path) -> dict[str, tuple[object, dict[str, np.ndarray], int]]:
     """name -> (session, feeds, main-graph nodes) of the file's parts and of the whole file,
     the feeds made by running the parts in order on one device window of the synthetic walk
-    (``fixtures.device_poses``, as ``bpg bench conv-forms``)."""
+    (``fixtures.device_poses``)."""
     import onnx
     from bpg.runtime import posegraph as pg
     from bpg.runtime.metadata import ModelMetadata

@@ -194,26 +194,19 @@ def test_soak_through_bpg_bench_writes_the_reliability_record(tmp_path):
     assert "### Soak, run" in md and "- model metadata: config tiny-test" in md
 
 
-@pytest.mark.parametrize("name", ["latency", "reliability", "train_throughput", "conv_forms",
-                                  "server", "sweep_100k", "sweep_1m", "sweep_4m",
-                                  "ablations_100k", "augment_100k", "augment_100k_test"])
+@pytest.mark.parametrize("name", ["latency", "reliability", "train_throughput", "server",
+                                  "sweep_100k", "sweep_1m", "sweep_4m", "ablations_100k",
+                                  "augment_100k", "augment_100k_test"])
 def test_committed_results_are_rendered_from_their_json(name):
     """Every table of these results files comes from its JSON (no hand edits): rendering the
     committed JSON with today's code gives the committed Markdown."""
     from pathlib import Path
 
-    from bpg.bench import (
-        conv_forms,
-        reliability_report,
-        server_load,
-        sweep_report,
-        train_throughput,
-    )
+    from bpg.bench import reliability_report, server_load, sweep_report, train_throughput
 
     render = {"latency": lambda d: latency.markdown(d["runs"]),
               "reliability": reliability_report.reliability_markdown,
               "train_throughput": lambda d: train_throughput.markdown(d["runs"]),
-              "conv_forms": conv_forms.render,
               "server": lambda d: server_load.markdown(d["runs"][-1])}.get(
         name, lambda d: sweep_report.markdown(d["variants"], d["meta"]))
     results = Path(__file__).resolve().parent.parent / "bench" / "results"
