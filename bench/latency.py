@@ -79,12 +79,30 @@ def _torch_call(module, pool: np.ndarray, context: str) -> Callable[[int], objec
     return call
 
 
+def revision_estimator(rev: str, tmp: Path):
+    """``PoseEstimator`` of ``runtime/`` at git revision ``rev``, imported as a package of its
+    own (``bpg_runtime_REV``) from an archive of that revision unpacked into ``tmp``."""
+    import importlib
+    import subprocess
+    import sys
+
+    tar = subprocess.run(["git", "-C", str(env.REPO_ROOT), "archive", rev, "runtime"],
+                         check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(tmp)], input=tar, check=True)
+    package = f"bpg_runtime_{rev}".replace("-", "_").replace(".", "_")
+    (tmp / "runtime").rename(tmp / package)
+    sys.path.insert(0, str(tmp))
+    return importlib.import_module(f"{package}.estimator").PoseEstimator
+
+
 def build_variants(models: dict[str, BenchModel], threads: int, pool: np.ndarray, stream,
-                   frames: int, paper_frames: int, rounds: int, modes: list[str]
-                   ) -> list[Variant]:
-    """Create sessions/estimators (timed: setup_s) and the per-frame callables."""
+                   frames: int, paper_frames: int, rounds: int, modes: list[str],
+                   revisions: dict[str, type] | None = None) -> list[Variant]:
+    """Create sessions/estimators (timed: setup_s) and the per-frame callables;
+    ``revisions``: rev -> the ``PoseEstimator`` of another revision, each a ``step@REV``."""
     from bpg.runtime.estimator import PoseEstimator
 
+    steppers = {"step": PoseEstimator, **{f"step@{r}": c for r, c in (revisions or {}).items()}}
     variants: list[Variant] = []
     for name, bm in models.items():
         n = paper_frames if name == "paper" else frames
@@ -93,10 +111,10 @@ def build_variants(models: dict[str, BenchModel], threads: int, pool: np.ndarray
             sess, setup = _timed(lambda bm=bm: session(bm.onnx_path, threads))
             variants.append(Variant(name, "ort", threads, n, block, graph_call(sess, pool),
                                     setup_s=setup))
-        if "step" in modes:
-            est, setup = _timed(lambda bm=bm: PoseEstimator(str(bm.onnx_path), threads=threads))
+        for mode, cls in steppers.items() if "step" in modes else ():
+            est, setup = _timed(lambda bm=bm, c=cls: c(str(bm.onnx_path), threads=threads))
             feed = StreamFeeder(est, stream.devices, stream.fps)
-            variants.append(Variant(name, "step", threads, n, block, feed, setup_s=setup))
+            variants.append(Variant(name, mode, threads, n, block, feed, setup_s=setup))
         for mode in [m for m in TORCH_MODES if m in modes and bm.torch_module is not None]:
             import torch
 
@@ -182,8 +200,9 @@ def _ratio(res: dict[str, dict], a: str, b: str, stat: str = "p50_us") -> float 
 
 def ratios(res: dict[str, dict], threads: int) -> list[dict[str, Any]]:
     """Every comparison the variants of this run allow (p50 / p50; >1: the first is slower):
-    each mode against the graph alone, fp32 against int8, and each model against the
-    random-weight edge (the reference network) in the same mode."""
+    each mode against the graph alone, step() against other revisions' (``step@REV``), fp32
+    against int8, and each model against the random-weight edge (the reference network) in the
+    same mode."""
     t = f"{threads}t"
     keys = [k for k in res if k.endswith(f"/{t}")]
     models = list(dict.fromkeys(k.split("/")[0] for k in keys))
@@ -191,6 +210,8 @@ def ratios(res: dict[str, dict], threads: int) -> list[dict[str, Any]]:
     pairs = []
     for m in models:
         pairs += [(f"{m}: {mode} vs ort", f"{m}/{mode}/{t}", f"{m}/ort/{t}") for mode in modes]
+        pairs += [(f"{m}: step vs {mode}", f"{m}/step/{t}", f"{m}/{mode}/{t}")
+                  for mode in modes if mode.startswith("step@")]
         if f"{m}-int8" in models:
             pairs += [(f"{m}: fp32 vs int8 ({mode})", f"{m}/{mode}/{t}", f"{m}-int8/{mode}/{t}")
                       for mode in ("ort", "step")]
@@ -300,6 +321,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workdir", default=None, help="where exported models go (temp)")
     parser.add_argument("--reuse", action="store_true",
                         help="reuse ONNX files already exported into --workdir")
+    parser.add_argument("--runtime-rev", action="append", default=[], metavar="REV",
+                        help="also time step() of runtime/ at git revision REV (mode "
+                             "step@REV, repeatable; ratios: step@REV vs ort)")
     add_options(parser, "cache", cores={"default": "0,1", "help": "cores to pin to: '0' "
                                         "(1-thread phase only) or '0,1' (both)"})
     parser.add_argument("--no-profile", action="store_true", help="skip the profiles")
@@ -317,6 +341,8 @@ def run(args: argparse.Namespace) -> int:
     desc = env.describe_run(args.command_line)
     env.pin(cores[:1])
     work = Path(args.workdir or tempfile.mkdtemp(prefix="bpg-bench-"))
+    revisions = {r: revision_estimator(r, Path(tempfile.mkdtemp(prefix="bpg-rev-")))
+                 for r in args.runtime_rev}
     log.info("exporting %s into %s", names, work)
     models = {**build_models(names, work, reuse=args.reuse), **file_models(args.file)}
     cache = Path(args.cache or DEFAULT_CACHE)
@@ -333,7 +359,7 @@ def run(args: argparse.Namespace) -> int:
         log.info("phase: cores %s, %d thread(s): measuring GEMM peak", phase_cores, threads)
         peaks[threads] = measure_peak(threads)
         variants = build_variants(models, threads, pool, stream, args.frames,
-                                  args.paper_frames, args.rounds, modes)
+                                  args.paper_frames, args.rounds, modes, revisions)
         for v in variants:
             if v.setup_s is not None:
                 setup[v.key] = v.setup_s

@@ -86,6 +86,29 @@ def test_interleaved_variants_and_report(tiny, tmp_path):
     assert len(json.loads(js.read_text())["runs"]) == 2
 
 
+def test_latency_times_step_of_another_revision(tiny, tmp_path):
+    """``--runtime-rev REV``: step() of runtime/ at a git revision beside this tree's, in the
+    same rounds, with the ratio between them (until 2026-12-17 `bpg bench step-cpu
+    --baseline-rev`)."""
+    import subprocess
+
+    if subprocess.run(["git", "-C", str(env.REPO_ROOT), "rev-parse", "HEAD"],
+                      capture_output=True).returncode:
+        pytest.skip("not a git checkout")
+    old = latency.revision_estimator("HEAD", tmp_path)
+    assert old.__module__ == "bpg_runtime_HEAD.estimator"
+    seq = synthetic_sequence(60)
+    bm = BenchModel("tiny", tiny, None, "file", "fp32", 0, 0.0)
+    variants = latency.build_variants({"tiny": bm}, 1, seq.windows()[:8, None], seq, frames=12,
+                                      paper_frames=4, rounds=2, modes=["ort", "step"],
+                                      revisions={"HEAD": old})
+    assert [v.key for v in variants] == ["tiny/ort/1t", "tiny/step/1t", "tiny/step@HEAD/1t"]
+    run_interleaved(variants, rounds=2, warmup=2)
+    res = {v.key: summarize(v.samples) for v in variants}
+    assert {r["comparison"] for r in latency.ratios(res, 1)} == {
+        "tiny: step vs ort", "tiny: step@HEAD vs ort", "tiny: step vs step@HEAD"}
+
+
 def test_frames_to_recover():
     ref = np.full(100, 5.0)
     err = ref.copy()

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -16,8 +15,6 @@ pytest.importorskip("onnx")
 
 from bpg.bench.fixtures import write_tiny_model  # noqa: E402
 from bpg.runtime.tools.cli import main as bpg  # noqa: E402
-
-ROOT = Path(__file__).resolve().parent.parent
 
 sys.path.insert(0, str(Path(__file__).parent))
 
@@ -62,28 +59,6 @@ def test_install_size(tmp_path):
     assert bpg(["bench", "install-size", "--out", str(tmp_path)]) == 0
     rec = _runs(tmp_path / "reliability.json", "install_size")[-1]
     assert rec["total_bytes"] > rec["deps_bytes"] > 0
-
-
-def test_step_cpu(tiny, capsys):
-    assert bpg(["bench", "step-cpu", str(tiny), "--rounds", "1", "--frames", "40",
-                "--warmup", "10"]) == 0
-    out = capsys.readouterr().out
-    assert "model-only" in out and "overhead p50" in out
-    assert bpg(["bench", "step-cpu", str(tiny), "--rounds", "1", "--frames", "40",
-                "--warmup", "10", "--rate", "90", "--stub"]) == 0
-    out = capsys.readouterr().out
-    assert "--stub" in out and "overhead" not in out and "step " in out
-
-
-def test_step_cpu_against_a_revision_pools_both_orders(tiny, capsys):
-    if subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"],
-                      capture_output=True).returncode:
-        pytest.skip("not a git checkout")
-    assert bpg(["bench", "step-cpu", str(tiny), "--baseline-rev", "HEAD", "--rounds", "1",
-                "--frames", "30", "--warmup", "10"]) == 0
-    lines = capsys.readouterr().out.splitlines()
-    names = [ln.split()[0] for ln in lines if " p50 " in ln]
-    assert names == ["model-only", "step", "step@HEAD"]  # two estimators a side, one line
 
 
 def test_graph_parts(tiny, capsys):
