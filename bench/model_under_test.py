@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -70,25 +68,18 @@ def model_record(path: str | Path, source: str) -> dict[str, Any]:
             "model_meta": describe_model(path)}
 
 
-def resolve_model(model: str | Path | None, fallback: str = "edge") -> tuple[Path, dict]:
-    """(model file, its :func:`model_record`): the one given, else the shipped one, else a
-    random-weight edge exported by a child process (the soak process stays torch-free), or with
-    ``fallback="tiny"`` the tiny test model."""
+def resolve_model(model: str | Path | None) -> tuple[Path, dict]:
+    """(model file, its :func:`model_record`): the one given, else the shipped one, else (an
+    installed copy without it) the tiny test model, labelled :data:`TINY_SOURCE`."""
     if model:
         path, source = Path(model), "given"
     elif SHIPPED["shipped"].is_file():
         path, source = SHIPPED["shipped"], "shipped"
-    elif fallback == "tiny":
+    else:
         from .fixtures import write_tiny_model
 
         path = write_tiny_model(Path(tempfile.mkdtemp(prefix="bpg-bench-")) / "tiny.onnx")
         source = TINY_SOURCE
-    else:
-        work = Path(tempfile.mkdtemp(prefix="bpg-bench-"))
-        code = ("from pathlib import Path; from bpg.bench.model_under_test import build_models; "
-                f"build_models(['edge'], Path({str(work)!r}))")
-        subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
-        path, source = work / "edge.onnx", "random-weight edge (no shipped model)"
     return path, model_record(path, source)
 
 

@@ -22,8 +22,8 @@ def default_results() -> Path | None:
 OPTIONS: dict[str, dict[str, Any]] = {
     "out": {"type": Path, "default": None,
             "help": "results folder (default: the source checkout's bench/results)"},
-    "model": {"default": None, "help": "ONNX model (default: the shipped one, else a "
-              "random-weight edge exported in a child process)"},
+    "model": {"default": None, "help": "ONNX model (default: the shipped one, else the tiny "
+              "test model)"},
     "cache": {"default": None, "help": "motion cache (default: ./cache)"},
     "cores": {"default": "0", "help": "cores to pin to"},
     "note": {"default": "", "help": "a paragraph for the results"},

@@ -45,7 +45,7 @@ def run_load(clients: int = 8, rate: float = 90.0, duration: float = 60.0,
                          f"0 < duration <= {MAX_DURATION}")
     if not 1 <= workers <= 64:
         raise ValueError("need 1 <= workers <= 64")
-    model, info = resolve_model(model, fallback="tiny")
+    model, info = resolve_model(model)
     n = int(round(duration * rate))
     recordings = [synthetic_recording(n, rate, phase=0.7 * k) for k in range(clients)]
     # each worker may hold every session: the kernel's split of connections is not even
@@ -143,8 +143,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--model-note", default="", help="what the model is, for the results")
     ap.add_argument("--workers", type=int, default=1,
                     help="`bpg serve --workers` of the server started (default 1)")
-    add_options(ap, "model", "note", model={"type": Path, "help": "ONNX model (default: the "
-                                           "shipped one, else the tiny test model)"})
+    add_options(ap, "model", "note", model={"type": Path})
     ap.add_argument("--name", default="server", help="results file stem (default server)")
 
 
