@@ -23,8 +23,6 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
                          "training samples/s of registry models, fp32 and bf16 autocast"),
     "loader-throughput": ("bpg.bench.loader_throughput",
                           "samples/s of the training data loader per augmentation setting"),
-    "graph-parts": ("bpg.bench.graph_parts",
-                    "a one-graph file's pre-processing, network and post-processing, each timed"),
     "held-still": ("bpg.bench.held_still",
                    "feet of simulated users standing still in real poses, a split's clips"),
     "accuracy": ("bpg.bench.accuracy", "gather `bpg eval` reports into accuracy.md/.json"),

@@ -79,6 +79,73 @@ def _torch_call(module, pool: np.ndarray, context: str) -> Callable[[int], objec
     return call
 
 
+#: the parts of a one-graph file (``export/onegraph.assemble``'s node-name prefixes), each
+#: timed alone in the ``parts`` mode
+PARTS = ("pre", "net", "post")
+
+
+def _read_names(graph) -> set[str]:
+    """Every value name a graph's nodes read, with what their subgraphs read from outside
+    themselves (an If branch reads the main graph's values by name)."""
+    import onnx
+
+    names: set[str] = set()
+    for n in graph.node:
+        names.update(i for i in n.input if i)
+        for a in n.attribute:
+            if a.type == onnx.AttributeProto.GRAPH:
+                own = ({o for m in a.g.node for o in m.output} | {t.name for t in a.g.initializer}
+                       | {i.name for i in a.g.input})
+                names |= _read_names(a.g) - own
+    return names
+
+
+def cut(model, part: str) -> bytes:
+    """The nodes of ``part`` (a name prefix) as a model: its inputs are the values it reads
+    that it does not make itself (graph inputs or other parts' values), its outputs the
+    values it makes that the rest of the file or the file's outputs read; a part that holds
+    an If is cut whole, where ``onnx.utils.Extractor`` fails."""
+    import onnx
+    from onnx import helper
+
+    inferred = onnx.shape_inference.infer_shapes(model)
+    known = {v.name: v for v in [*inferred.graph.value_info, *inferred.graph.input,
+                                 *inferred.graph.output]}
+    nodes = [n for n in model.graph.node if n.name.startswith(part + "/")]
+    made = {o for n in nodes for o in n.output}
+    reads = _read_names(helper.make_graph(nodes, part, [], []))
+    inits = [t for t in model.graph.initializer if t.name in reads]
+    rest = helper.make_graph([n for n in model.graph.node
+                              if not n.name.startswith(part + "/")], "rest", [], [])
+    wanted = (_read_names(rest) | {o.name for o in model.graph.output}) & made
+    graph = helper.make_graph(
+        nodes, part, [known[n] for n in sorted(reads - made - {t.name for t in inits})],
+        [known[n] for n in sorted(wanted)], inits)
+    out = helper.make_model(graph, opset_imports=model.opset_import)
+    out.ir_version = model.ir_version
+    return out.SerializeToString()
+
+
+def part_calls(path: Path, threads: int, pool: np.ndarray,
+               windows: int = 64) -> dict[str, tuple[Callable[[int], object], float]]:
+    """part -> (``call(i)``, session setup s) of the file's :data:`PARTS`, each cut as a graph
+    of its own and fed what the parts before it make of the first ``windows`` windows of
+    ``pool`` (cycled)."""
+    import onnx
+    from bpg.runtime.posegraph import session_feeds
+
+    model = onnx.load(str(path))
+    values = session_feeds(session(path, threads), pool[:windows])
+    out = {}
+    for part in PARTS:
+        s, setup = _timed(lambda part=part: session(cut(model, part), threads))
+        feeds = [{i.name: v[i.name] for i in s.get_inputs()} for v in values]
+        for v, f in zip(values, feeds, strict=True):
+            v.update(zip([o.name for o in s.get_outputs()], s.run(None, f), strict=True))
+        out[part] = (lambda i, s=s, feeds=feeds: s.run(None, feeds[i % len(feeds)]), setup)
+    return out
+
+
 def revision_estimator(rev: str, tmp: Path):
     """``PoseEstimator`` of ``runtime/`` at git revision ``rev``, imported as a package of its
     own (``bpg_runtime_REV``) from an archive of that revision unpacked into ``tmp``."""
@@ -111,6 +178,9 @@ def build_variants(models: dict[str, BenchModel], threads: int, pool: np.ndarray
             sess, setup = _timed(lambda bm=bm: session(bm.onnx_path, threads))
             variants.append(Variant(name, "ort", threads, n, block, graph_call(sess, pool),
                                     setup_s=setup))
+        for part, (call, setup) in (part_calls(bm.onnx_path, threads, pool).items()
+                                    if "parts" in modes else ()):
+            variants.append(Variant(name, part, threads, n, block, call, setup_s=setup))
         for mode, cls in steppers.items() if "step" in modes else ():
             est, setup = _timed(lambda bm=bm, c=cls: c(str(bm.onnx_path), threads=threads))
             feed = StreamFeeder(est, stream.devices, stream.fps)
@@ -314,7 +384,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", default="1,2",
                         help="phases to run: 1 (first core, 1 thread), 2 (all --cores, 2 "
                              "threads) or both")
-    parser.add_argument("--modes", default="ort,step,torch-eager,torch-inference")
+    parser.add_argument("--modes", default="ort,step,torch-eager,torch-inference",
+                        help="comma list of ort, parts (the file's pre-processing, network "
+                             "and post-processing, each alone), step, torch-eager, "
+                             "torch-inference")
     parser.add_argument("--file", action="append", default=[], metavar="NAME=PATH",
                         help="also time this ONNX file as NAME (repeatable); ratios: "
                              "NAME vs edge, avatarposer vs NAME")

@@ -109,6 +109,30 @@ def test_latency_times_step_of_another_revision(tiny, tmp_path):
         "tiny: step vs ort", "tiny: step@HEAD vs ort", "tiny: step vs step@HEAD"}
 
 
+def test_latency_parts_mode_times_each_part_on_what_the_parts_before_make(tiny):
+    """``--modes parts``: the pre-processing, network and post-processing of a one-graph file,
+    each cut by node name as a graph of its own (the post-processing's If branch whole), fed
+    the values the parts before it make; together they make the whole file's outputs."""
+    import onnxruntime as ort
+    from bpg.runtime.posegraph import session_feeds
+
+    seq = synthetic_sequence(60)
+    pool = seq.windows()[:4, None]
+    bm = BenchModel("tiny", tiny, None, "file", "fp32", 0, 0.0)
+    variants = latency.build_variants({"tiny": bm}, 1, pool, seq, frames=6, paper_frames=4,
+                                      rounds=2, modes=["ort", "parts"])
+    assert [v.key for v in variants] == [f"tiny/{m}/1t" for m in ("ort", "pre", "net", "post")]
+    whole = ort.InferenceSession(str(tiny), providers=["CPUExecutionProvider"])
+    want = dict(zip([o.name for o in whole.get_outputs()],
+                    whole.run(None, session_feeds(whole, pool)[1]), strict=True))
+    got = [out for v in variants[1:] for out in v.fn(1)]
+    assert all(any(np.array_equal(g, w) for g in got) for w in want.values())
+    run_interleaved(variants, rounds=2, warmup=2)
+    rat = {r["comparison"] for r in latency.ratios(
+        {v.key: summarize(v.samples) for v in variants}, 1)}
+    assert rat == {f"tiny: {m} vs ort" for m in latency.PARTS}
+
+
 def test_frames_to_recover():
     ref = np.full(100, 5.0)
     err = ref.copy()

@@ -61,16 +61,6 @@ def test_install_size(tmp_path):
     assert rec["total_bytes"] > rec["deps_bytes"] > 0
 
 
-def test_graph_parts(tiny, capsys):
-    """The three parts of a one-graph file and the file, each a graph of its own, run on the
-    values the parts before it make (the post-processing's If branch cut whole)."""
-    assert bpg(["bench", "graph-parts", str(tiny), str(tiny), "--rounds", "1",
-                "--calls", "3"]) == 0
-    rows = [ln.split() for ln in capsys.readouterr().out.splitlines()[1:]]
-    assert [r[1] for r in rows] == ["whole", "pre", "net", "post"] * 2
-    assert all(float(r[-1]) > 0 for r in rows)
-
-
 def test_int8_report(tiny, cache, tmp_path):
     pytest.importorskip("onnxruntime.quantization")
     assert bpg(["bench", "int8-report", "--fp32", str(tiny), "--cache",
