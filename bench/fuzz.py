@@ -507,8 +507,7 @@ def run(args: argparse.Namespace) -> int:
     results = [fuzz_step(model, args.cases, args.seed)]
     for target in ("onnx", "bvh", "npz"):
         results.append(fuzz_loader(target, file_cases, args.seed, str(model)))
-    rec = {**desc, **info, "loadavg_after": env.load_average(),
-           "duration_s": time.perf_counter() - t0, "results": results,
+    rec = {**desc, **info, "duration_s": time.perf_counter() - t0, "results": results,
            "totals": summarize_counts(results)}
     md, js = write_run(out_path(args.out), "reliability", rec, reliability_markdown, "fuzz")
     print(json.dumps(rec["totals"]))

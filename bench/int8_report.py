@@ -123,7 +123,6 @@ def run(args: argparse.Namespace) -> int:
         "accuracy": acc, "cost_vs_fp32_cm": cost, "timing": speed, "speedup": speedup,
         "timing_rounds": args.rounds, "timing_calls": args.calls, "note": args.note,
         "mpjpe_budget_cm": MPJPE_BUDGET_CM, "decision": decision, "accuracy_seconds": acc_s,
-        "loadavg_after": env.load_average(),
     }
     md, _ = write_run(out_path(args.out), "int8", rec, lambda d: markdown(d["runs"][-1]))
     print(md.read_text())

@@ -459,7 +459,6 @@ def run(args: argparse.Namespace) -> int:
     record = {
         **desc,
         "duration_s": time.perf_counter() - t_start,
-        "loadavg_after": env.load_average(),
         "inputs": inputs_desc,
         "estimator": "bpg.runtime.estimator.PoseEstimator",
         "models": {n: {"source": m.source, "precision": m.precision, "params": m.params,

@@ -10,6 +10,8 @@ from typing import Any
 
 from bpg.runtime.io.atomic import atomic_write_text
 
+from .env import load_average
+
 
 def default_results() -> Path | None:
     """``bench/results`` of the source checkout this module lives in, wherever the command runs
@@ -67,7 +69,9 @@ def append_run(path: Path, key: str, record: dict[str, Any]) -> dict[str, Any]:
 
 def write_run(out: Path, name: str, record: dict[str, Any],
               render: Callable[[dict[str, Any]], str], key: str = "runs") -> tuple[Path, Path]:
-    """Append ``record`` to ``out/name.json`` and re-render ``out/name.md`` from all of it."""
+    """Close ``record`` (the load average after the run, unless it has one), append it to
+    ``out/name.json`` and re-render ``out/name.md`` from all of it."""
+    record.setdefault("loadavg_after", load_average())
     js, md = out / f"{name}.json", out / f"{name}.md"
     atomic_write_text(md, render(append_run(js, key, record)))
     return md, js

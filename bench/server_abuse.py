@@ -711,7 +711,6 @@ def run(args: argparse.Namespace) -> int:
                                                         Path(tmp)))
     if not args.no_memory:
         result["memory"] = measure_memory(model)
-    result["loadavg_after"] = env.load_average()
     result["all_goals_met"] = all(s["goal_met"] for s in result["scenarios"])
     md, _ = write_run(out_path(args.out), "server_abuse", result, lambda d: markdown(d["runs"][-1]))
     print(md.read_text())

@@ -153,8 +153,7 @@ def run(args: argparse.Namespace) -> int:
         r = run_load(args.clients, args.rate, args.duration, args.model, args.workers)
     except ValueError as e:
         raise SystemExit(f"bpg bench server-load: {e}") from None
-    rec = {**desc, **r, "model_note": args.model_note, "note": args.note,
-           "loadavg_after": env.load_average()}
+    rec = {**desc, **r, "model_note": args.model_note, "note": args.note}
     md, _ = write_run(out_path(args.out), args.name, rec, lambda d: markdown(d["runs"][-1]))
     print(md.read_text())
     return 0 if r["dropped"] == 0 and r["wrong"] == 0 and not r["errors"] else 1

@@ -86,7 +86,6 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     rec = {**desc, **info, **soak(model, args.frames, args.threads)}
     rec["duration_s"] = time.perf_counter() - t0
-    rec["loadavg_after"] = env.load_average()
     md, js = write_run(out_path(args.out), "reliability", rec, reliability_markdown, "soak")
     print(f"RSS growth after warm-up {rec['growth_after_warmup_bytes'] / 1024:.0f} KiB "
           f"({'ok' if rec['growth_ok'] else 'OVER 1 MB'}); wrote {md} and {js}")

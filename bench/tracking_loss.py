@@ -112,9 +112,8 @@ def run(args: argparse.Namespace) -> int:
     est = PoseEstimator(model)
     t0 = time.perf_counter()
     rows = [r for s in seqs for r in run_sequence(est, s)]
-    rec = {**desc, **info, "loadavg_after": env.load_average(),
-           "sequences": [s.name for s in seqs], "duration_s": time.perf_counter() - t0,
-           "rows": rows, "summary": aggregate(rows)}
+    rec = {**desc, **info, "sequences": [s.name for s in seqs],
+           "duration_s": time.perf_counter() - t0, "rows": rows, "summary": aggregate(rows)}
     md, js = write_run(out_path(args.out), "reliability", rec, reliability_markdown,
                        "tracking_loss")
     print(f"wrote {md} and {js}")

@@ -101,6 +101,5 @@ def run(args: argparse.Namespace) -> int:
         row = measure(name, args.batch or DEFAULT_BATCH.get(name, 128), args.rounds, args.steps)
         print(json.dumps(row), flush=True)
         rec["rows"].append(row)
-    rec["loadavg_after"] = env.load_average()
     write_run(out_path(args.out), "train_throughput", rec, lambda d: markdown(d["runs"]))
     return 0
