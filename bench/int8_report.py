@@ -23,24 +23,17 @@ MPJPE_BUDGET_CM = 0.1
 
 
 def accuracy(models: dict[str, Path], seqs, window: int, max_frames: int) -> dict[str, dict]:
-    """Aggregated test metrics of each model variant on the same frames."""
-    from bpg.export.parity import ort_rot6d
-    from bpg.runtime.rotations import sixd_to_matrix
-    from bpg.runtime.tools.metrics import aggregate, head_pinned, sequence_metrics
+    """Aggregated test metrics of each model variant on the same frames (the first
+    ``max_frames`` of each sequence; 0: all), computed as `bpg eval` computes them."""
+    from dataclasses import fields, replace
 
-    sessions = {k: session(p) for k, p in models.items()}
-    per: dict[str, list[dict]] = {k: [] for k in models}
-    for s in seqs:
-        n = min(s.num_frames, max_frames) if max_frames > 0 else s.num_frames
-        x = sequence_windows(s.features[:n], window).astype(np.float32)
-        gt_local = s.local_rot[:n].astype(np.float64)
-        gt_pos = (s.target_pos[:n] + s.root_trans[:n, None]).astype(np.float64)
-        head = s.sensor_pos[:n, 0].astype(np.float64)
-        for k, sess in sessions.items():
-            local = sixd_to_matrix(ort_rot6d(sess, x).astype(np.float64))
-            pos, _ = head_pinned(local, s.offsets.astype(np.float64), head)
-            per[k].append(sequence_metrics(local, gt_local, pos, gt_pos, s.fps))
-    return {k: aggregate(v) for k, v in per.items()}
+    from bpg.models.evaluate import evaluate_sequences, onnx_predictor
+
+    if max_frames > 0:
+        seqs = [replace(s, **{f.name: getattr(s, f.name)[:max_frames] for f in fields(s)
+                              if f.name not in ("name", "fps", "offsets")}) for s in seqs]
+    return {k: evaluate_sequences(onnx_predictor(p, threads=1)[0], seqs, window)[0]
+            for k, p in models.items()}
 
 
 def timing(models: dict[str, Path], x: np.ndarray, rounds: int, calls: int) -> dict[str, dict]:
