@@ -1,5 +1,6 @@
-"""What benchmarks and tests run on without a trained model or data: the rest skeleton, synthetic
-motions and device streams, a tiny ONNX model (numpy + runtime; onnx only to build the model)."""
+"""What benchmarks and tests run on: the rest skeleton, synthetic motions and device streams, a
+tiny ONNX model, and the benchmarks' inputs from the test split when a motion cache is at hand,
+built before any timing (numpy + runtime; onnx only to build the model)."""
 
 from __future__ import annotations
 
@@ -18,6 +19,8 @@ from bpg.runtime.kinematics import forward_kinematics, offsets_from_rest_positio
 from bpg.runtime.metadata import ModelMetadata
 from bpg.runtime.rotations import axis_angle_to_matrix, matrix_to_quat
 from bpg.runtime.skeleton import NUM_JOINTS, SENSOR_JOINTS
+
+from .env import REPO_ROOT
 
 #: An approximate SMPL-like rest skeleton: world joint positions in metres (Y up, facing +Z,
 #: left on +X), round numbers of adult proportions. The FK skeleton of random-weight models
@@ -219,3 +222,51 @@ def write_tiny_model(path: str | os.PathLike) -> Path:
     """The tiny model at the real model's window and rate (40 frames, 60 Hz) with small
     weights: what the server and soak benchmarks run when no trained model is at hand."""
     return save_tiny_model(path, window=DEFAULT_WINDOW, fps=60.0, scale=0.002)
+
+
+# --------------------------------------------------------------------------- benchmark inputs
+
+
+DEFAULT_CACHE = REPO_ROOT / "cache"
+TEST_SPLIT = REPO_ROOT / "models" / "data_split" / "bandai_test.txt"
+
+
+def real_test_sequences(cache: Path | str | None = None, limit: int | None = None,
+                        min_frames: int = 200, split: Path = TEST_SPLIT) -> list[TrackedMotion]:
+    """Test-split sequences from the cache (default ./cache), or [] if it or the split is absent."""
+    from bpg.models.dataset import find_motion_files, load_split_stems  # numpy + runtime only
+    from bpg.runtime.io.motion import Motion
+
+    cache = Path(cache or DEFAULT_CACHE)
+    if not Path(split).is_file() or not cache.is_dir():
+        return []
+    try:
+        files = find_motion_files(cache, load_split_stems(str(split)))
+    except FileNotFoundError:
+        return []
+    out = []
+    for f in files:
+        m = Motion.load(f)
+        if m.num_frames >= min_frames:
+            g_rot, pos = m.global_pose(np.float64)
+            out.append(tracked_motion(f"{f.parent.name}/{f.stem}", float(m.fps), g_rot, pos))
+        if limit is not None and len(out) >= limit:
+            break
+    return out
+
+
+def benchmark_inputs(cache: Path = DEFAULT_CACHE, pool: int = 2048,
+                     seed: int = 0) -> tuple[str, np.ndarray, TrackedMotion]:
+    """(description, window pool (pool, 1, 40, 54) float32, a stream sequence)."""
+    seqs = real_test_sequences(cache, limit=8)
+    if seqs:
+        wins = np.concatenate([s.windows() for s in seqs])
+        desc = f"real test windows ({len(seqs)} test sequences from {cache})"
+        stream = max(seqs, key=lambda s: s.num_frames)
+    else:
+        stream = synthetic_sequence(seed=seed)
+        wins = stream.windows()
+        desc = "synthetic motion (no motion cache/test split found)"
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(wins), size=min(pool, len(wins)), replace=False)
+    return desc, np.ascontiguousarray(wins[pick][:, None]), stream

@@ -14,7 +14,7 @@ import numpy as np
 from bpg.runtime.features import sequence_windows
 
 from . import env
-from .data import DEFAULT_CACHE
+from .fixtures import DEFAULT_CACHE
 from .model_under_test import graph_call, resolve_model, session
 from .report import add_options, header, out_path, table, write_run
 from .timing import Variant, percentiles, run_interleaved, summarize

@@ -20,8 +20,7 @@ from typing import Any
 import numpy as np
 
 from . import env
-from .data import DEFAULT_CACHE, benchmark_inputs, real_test_sequences
-from .fixtures import synthetic_sequence
+from .fixtures import DEFAULT_CACHE, benchmark_inputs, real_test_sequences, synthetic_sequence
 from .model_under_test import (
     MODEL_NAMES,
     SHIPPED,

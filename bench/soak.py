@@ -13,8 +13,7 @@ from typing import Any
 import numpy as np
 
 from . import env
-from .data import real_test_sequences
-from .fixtures import synthetic_sequence
+from .fixtures import real_test_sequences, synthetic_sequence
 from .model_under_test import resolve_model
 from .reliability_report import reliability_markdown
 from .report import add_options, out_path, write_run

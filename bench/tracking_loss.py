@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from . import env
-from .data import TEST_SPLIT, real_test_sequences
+from .fixtures import TEST_SPLIT, real_test_sequences
 from .model_under_test import resolve_model
 from .reliability_report import reliability_markdown
 from .report import add_options, out_path, write_run
