@@ -119,11 +119,6 @@ def pin(cores: list[int] | None) -> list[int]:
     return sorted(os.sched_getaffinity(0))
 
 
-def parse_cores(text: str | None) -> list[int] | None:
-    """``--cores`` as a list of core numbers; None for none (no pinning)."""
-    return [int(c) for c in (text or "").split(",") if c.strip()] or None
-
-
 def describe_run(command: str) -> dict[str, Any]:
     """Everything a results row needs besides its numbers (``command``: as it was typed)."""
     return {

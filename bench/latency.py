@@ -31,7 +31,7 @@ from .model_under_test import (
     graph_call,
     session,
 )
-from .report import add_options, fmt, header, out_path, table, write_run
+from .report import add_options, comma_list, fmt, header, out_path, table, write_run
 from .roofline import count_flops, measure_bandwidth, measure_peak
 from .timing import Samples, Variant, run_interleaved, summarize, time_block
 
@@ -372,7 +372,7 @@ PROFILED = ("edge", "edge-int8", "avatarposer", "shipped", "shipped-int8")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--models", default=None,
+    parser.add_argument("--models", default=None, type=comma_list(),
                         help=f"comma list from {', '.join(MODEL_NAMES)} (default: the first "
                              "four, plus shipped / shipped-int8 if runtime/assets has them)")
     parser.add_argument("--frames", type=int, default=10000, help="timed frames per variant")
@@ -380,10 +380,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="timed frames per BPG-paper variant (it is ~1000x slower)")
     parser.add_argument("--warmup", type=int, default=300, help="warm-up calls per variant")
     parser.add_argument("--rounds", type=int, default=50, help="interleaving rounds per phase")
-    parser.add_argument("--threads", default="1,2",
+    parser.add_argument("--threads", default="1,2", type=comma_list(int),
                         help="phases to run: 1 (first core, 1 thread), 2 (all --cores, 2 "
                              "threads) or both")
     parser.add_argument("--modes", default="ort,step,torch-eager,torch-inference",
+                        type=comma_list(),
                         help="comma list of ort, parts (the file's pre-processing, network "
                              "and post-processing, each alone), step, torch-eager, "
                              "torch-inference")
@@ -403,13 +404,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    names = [m.strip() for m in (args.models or ",".join(default_model_names())).split(",")
-             if m.strip()]
+    names = args.models or default_model_names()
     bad = [m for m in names if m not in MODEL_NAMES]
     if bad:
         raise SystemExit(f"unknown models {bad}; choose from {MODEL_NAMES}")
-    cores = env.parse_cores(args.cores) or sorted(os.sched_getaffinity(0))[:1]
-    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    cores, modes = args.cores or sorted(os.sched_getaffinity(0))[:1], args.modes
     desc = env.describe_run(args.command_line)
     env.pin(cores[:1])
     work = Path(args.workdir or tempfile.mkdtemp(prefix="bpg-bench-"))
@@ -419,9 +418,8 @@ def run(args: argparse.Namespace) -> int:
     models = {**build_models(names, work, reuse=args.reuse), **file_models(args.file)}
     cache = Path(args.cache or DEFAULT_CACHE)
     inputs_desc, pool, stream = benchmark_inputs(cache)
-    want = {int(t) for t in str(args.threads).split(",") if t.strip()}
-    phases = ([(cores[:1], 1)] if 1 in want else []) + (
-        [(cores, 2)] if len(cores) >= 2 and 2 in want else [])
+    phases = ([(cores[:1], 1)] if 1 in args.threads else []) + (
+        [(cores, 2)] if len(cores) >= 2 and 2 in args.threads else [])
     results: dict[str, dict] = {}
     setup: dict[str, float] = {}
     peaks: dict[int, dict] = {}

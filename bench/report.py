@@ -20,6 +20,16 @@ def default_results() -> Path | None:
     return here / "results" if (here.parent / "pyproject.toml").is_file() else None
 
 
+def comma_list(item: Callable[[str], Any] = str) -> Callable[[str], list]:
+    """An argparse type: a comma list of ``item`` values, blanks dropped ("" is none)."""
+
+    def parse(text: str) -> list:
+        return [item(x.strip()) for x in text.split(",") if x.strip()]
+
+    parse.__name__ = f"comma list of {getattr(item, '__name__', 'values')}"
+    return parse
+
+
 #: The options several benchmarks share: one spelling and one help text each.
 OPTIONS: dict[str, dict[str, Any]] = {
     "out": {"type": Path, "default": None,
@@ -27,7 +37,8 @@ OPTIONS: dict[str, dict[str, Any]] = {
     "model": {"default": None, "help": "ONNX model (default: the shipped one, else the tiny "
               "test model)"},
     "cache": {"default": None, "help": "motion cache (default: ./cache)"},
-    "cores": {"default": "0", "help": "cores to pin to"},
+    "cores": {"default": "0", "type": comma_list(int),
+              "help": "comma list of cores to pin to ('': no pinning)"},
     "note": {"default": "", "help": "a paragraph for the results"},
 }
 

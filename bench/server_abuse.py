@@ -26,7 +26,7 @@ from bpg.runtime.serve.client import PoseClient, ServerError
 from . import env
 from .fixtures import synthetic_recording
 from .model_under_test import resolve_model
-from .report import add_options, header, out_path, table, write_run
+from .report import add_options, comma_list, header, out_path, table, write_run
 from .serving import HOST, LockstepClients, launch_server, stop_server
 
 # --------------------------------------------------------------------------- the attacks
@@ -678,7 +678,8 @@ def markdown(r: dict[str, Any]) -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=8.0,
                         help="seconds of good-client streaming per scenario (default 8)")
-    parser.add_argument("--workers", default="1,2", help="worker counts (default 1,2)")
+    parser.add_argument("--workers", default="1,2", type=comma_list(int),
+                        help="worker counts (default 1,2)")
     parser.add_argument("--attacks", default="all",
                         help=f"comma list of scenarios (default all: {', '.join(SCENARIOS)})")
     parser.add_argument("--no-memory", action="store_true", help="skip the memory measurement")
@@ -694,17 +695,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"bpg bench server-abuse: unknown scenarios {bad} or --duration outside "
               "[0.5, 300]", file=sys.stderr)
         return 2
-    try:
-        workers = [int(w) for w in args.workers.split(",")]
-    except ValueError:
-        print("bpg bench server-abuse: --workers is a comma list of integers", file=sys.stderr)
-        return 2
     model, info = resolve_model(args.model)
     result: dict[str, Any] = {**env.describe_run(args.command_line), "duration_s": args.duration,
                               "note": args.note, **info, "scenarios": []}
     ref_est = PoseEstimator(model)
     with tempfile.TemporaryDirectory() as tmp:
-        for w in workers:
+        for w in args.workers:
             for name in names:
                 print(f"bpg bench server-abuse: {w} worker(s), {name} ...", flush=True)
                 result["scenarios"].append(run_scenario(name, model, w, args.duration, ref_est,

@@ -79,7 +79,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     desc = env.describe_run(args.command_line)
-    env.pin(env.parse_cores(args.cores))
+    env.pin(args.cores)
     desc["pinned_to"] = env.pin(None)
     model, info = resolve_model(args.model)
     t0 = time.perf_counter()

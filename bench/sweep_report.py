@@ -13,7 +13,7 @@ import numpy as np
 from bpg.runtime.reach import MODES as REACH_MODES
 
 from . import env
-from .report import add_options, out_path, table, write_report
+from .report import add_options, comma_list, out_path, table, write_report
 
 GROUPS = ("all", "dataset-1", "dataset-2", "unseen_content", "cmu")
 METRICS = (("mpjpe", "MPJPE [cm]"), ("lower_pe", "lower PE [cm]"),
@@ -141,7 +141,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default="val_v2")
     p.add_argument("--unseen-split", default="none")
     p.add_argument("--data", default="cache")
-    p.add_argument("--variants", default=None,
+    p.add_argument("--variants", default=None, type=comma_list(),
                    help="comma-separated variants to report (default: every finished one)")
     p.add_argument("--compare", action="append", default=[], metavar="MODEL=BASELINE",
                    help="add the ratio table MODEL / BASELINE (repeatable)")
@@ -157,9 +157,8 @@ def run(args: argparse.Namespace) -> int:
     if not runs.is_dir():
         print(f"sweep_report: {runs} is not a directory", file=sys.stderr)
         return 2
-    variants = args.variants.split(",") if args.variants else None
     compare = [tuple(c.split("=", 1)) for c in args.compare if "=" in c]
-    summary = summarise(collect(runs, args.split, args.data, args.unseen_split, variants,
+    summary = summarise(collect(runs, args.split, args.data, args.unseen_split, args.variants,
                                 args.hand_reach))
     cpu = env.cpu_info()
     meta = {"command": args.command_line, "runs_dir": str(runs), "split": args.split,

@@ -147,7 +147,8 @@ def test_env_describes_machine():
     d = env.describe_run("cmd")
     assert d["command"] == "cmd" and d["cpu"]["logical_cores"] >= 1
     assert "numpy" in d["versions"] and d["date"].endswith("Z")
-    assert env.parse_cores("0,1") == [0, 1] and env.parse_cores("") is None
+    cores = report.comma_list(int)
+    assert cores("0,1") == [0, 1] and cores("") == [] and cores(" 2, ") == [2]
 
 
 def test_cli_has_all_subcommands():
@@ -161,8 +162,9 @@ def test_cli_has_all_subcommands():
         assert args._bench_module.startswith("bpg.bench.")
     # the shared options (report.add_options), also where a benchmark changes their defaults
     lat = p.parse_args(["latency", "--cores", "0", "--cache", "c", "--out", "o"])
-    assert (lat.cores, lat.cache, str(lat.out)) == ("0", "c", "o")
-    assert p.parse_args(["latency"]).cores == "0,1" and p.parse_args(["soak"]).cores == "0"
+    assert (lat.cores, lat.cache, str(lat.out)) == ([0], "c", "o")
+    assert p.parse_args(["latency"]).cores == [0, 1] and p.parse_args(["soak"]).cores == [0]
+    assert p.parse_args(["latency"]).threads == [1, 2]
     assert p.parse_args(["int8-report", "--cache", "c", "--note", "n"]).cache == "c"
     assert p.parse_args(["server-abuse", "--model", "m"]).model == Path("m")
 
