@@ -125,42 +125,20 @@ def tiny_network(window: int = 8, *, seed: int = 0, scale: float = 0.02,
     map of the window (valid rotations that depend on every input; a wrong window shows); with
     ``nan_above``, NaN when the last frame's head is higher (tests of non-finite outputs)."""
     import onnx
-    from onnx import helper, numpy_helper
+    from bpg.export.onnx_ops import Builder
 
     rng = np.random.default_rng(seed)
     w = (rng.standard_normal((window * FEATURE_DIM, NUM_JOINTS * 6)) * scale).astype(np.float32)
-    bias = np.tile(np.array([1, 0, 0, 0, 1, 0], np.float32), NUM_JOINTS)
-    inits = [
-        numpy_helper.from_array(np.array([1, window * FEATURE_DIM], np.int64), "shape_in"),
-        numpy_helper.from_array(np.array([1, NUM_JOINTS, 6], np.int64), "shape_out"),
-        numpy_helper.from_array(w, "W"),
-        numpy_helper.from_array(bias, "b"),
-    ]
-    nodes = [
-        helper.make_node("Reshape", ["features", "shape_in"], ["flat"]),
-        helper.make_node("MatMul", ["flat", "W"], ["mm"]),
-        helper.make_node("Add", ["mm", "b"], ["lin"]),
-    ]
-    if nan_above is None:
-        nodes.append(helper.make_node("Reshape", ["lin", "shape_out"], ["rot6d"]))
-    else:
-        inits += [
-            numpy_helper.from_array(np.array([window - 1, 13], np.int64), "st"),
-            numpy_helper.from_array(np.array([window, 14], np.int64), "en"),
-            numpy_helper.from_array(np.array([1, 2], np.int64), "ax"),
-            numpy_helper.from_array(np.array(nan_above, np.float32), "thr"),
-            numpy_helper.from_array(np.array(0.0, np.float32), "zero"),
-        ]
-        nodes += [
-            helper.make_node("Reshape", ["lin", "shape_out"], ["r0"]),
-            helper.make_node("Slice", ["features", "st", "en", "ax"], ["hy"]),
-            helper.make_node("Sub", ["thr", "hy"], ["d"]),
-            helper.make_node("Sqrt", ["d"], ["sq"]),
-            helper.make_node("Mul", ["sq", "zero"], ["z"]),
-            helper.make_node("Add", ["r0", "z"], ["rot6d"]),
-        ]
-    model = onnx_model("tiny_bpg", nodes, {"features": [1, window, FEATURE_DIM]},
-                       {"rot6d": [1, NUM_JOINTS, 6]}, inits)
+    b = Builder("tiny")
+    x = b.input("features", (1, window, FEATURE_DIM))
+    lin = b.ops.reshape(x, (1, window * FEATURE_DIM)) @ b.const(w) + b.const(
+        np.tile(np.array([1, 0, 0, 0, 1, 0], np.float32), NUM_JOINTS))
+    y = b.ops.reshape(lin, (1, NUM_JOINTS, 6))
+    if nan_above is not None:  # + 0 * sqrt(nan_above - head height of the last frame)
+        y = y + b.ops.sqrt(nan_above - x[:, window - 1:, 13:14]) * 0.0
+    b.nodes[-1].output[0] = "rot6d"
+    model = onnx_model("tiny_bpg", b.nodes, {"features": [1, window, FEATURE_DIM]},
+                       {"rot6d": [1, NUM_JOINTS, 6]}, b.inits)
     onnx.checker.check_model(model)
     return model
 
