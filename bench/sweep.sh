@@ -58,6 +58,10 @@ variant() {  # name -> "config flags..."
     # of held-still users at 4 M)
     edge-hs-noaux-bal-cmu-c24-posh-still)
       echo "edge $B --set channels=24 --sampler balanced --augment yaw,still $CMU --pos-frame head" ;;
+    # one graph layer (no residual block): 33 fewer graph nodes, ~16 % less time a frame
+    # (ninth session), the room a hand-reach stage needs under the latency gate
+    edge-hs-noaux-bal-cmu-c24-rb0)
+      echo "edge $B --set channels=24 --set res_blocks=0 --sampler balanced $CMU" ;;
     edge-hs-noaux-bal-cmu-c24-pw3)
       echo "edge $B --set channels=24 --sampler balanced $CMU --pos-weight 3" ;;
     edge-hs-noaux-bal-cmu-c24-posh-pw3|edge-hs-noaux-bal-cmu-c24-posh-pw10)
