@@ -233,17 +233,17 @@ def real_test_sequences(cache: Path | str | None = None, limit: int | None = Non
     return out
 
 
-def benchmark_inputs(cache: Path = DEFAULT_CACHE, pool: int = 2048,
-                     seed: int = 0) -> tuple[str, np.ndarray, TrackedMotion]:
-    """(description, window pool (pool, 1, 40, 54) float32, a stream sequence)."""
+def benchmark_inputs(cache: Path = DEFAULT_CACHE, pool: int = 2048, seed: int = 0,
+                     window: int = DEFAULT_WINDOW) -> tuple[str, np.ndarray, TrackedMotion]:
+    """(description, window pool (pool, 1, window, 54) float32, a stream sequence)."""
     seqs = real_test_sequences(cache, limit=8)
     if seqs:
-        wins = np.concatenate([s.windows() for s in seqs])
+        wins = np.concatenate([s.windows(window) for s in seqs])
         desc = f"real test windows ({len(seqs)} test sequences from {cache})"
         stream = max(seqs, key=lambda s: s.num_frames)
     else:
         stream = synthetic_sequence(seed=seed)
-        wins = stream.windows()
+        wins = stream.windows(window)
         desc = "synthetic motion (no motion cache/test split found)"
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(wins), size=min(pool, len(wins)), replace=False)

@@ -161,16 +161,38 @@ def revision_estimator(rev: str, tmp: Path):
     return importlib.import_module(f"{package}.estimator").PoseEstimator
 
 
-def build_variants(models: dict[str, BenchModel], threads: int, pool: np.ndarray, stream,
-                   frames: int, paper_frames: int, rounds: int, modes: list[str],
+def graph_window(path: Path) -> int:
+    """The input window of a one-graph file (its ``poses`` input holds window + 2 frames)."""
+    shape = {i.name: i.shape for i in session(path).get_inputs()}["poses"]
+    return int(shape[1]) - 2
+
+
+def window_pools(models: dict[str, BenchModel], cache: Path,
+                 pool: np.ndarray) -> dict[str, np.ndarray]:
+    """Each model's window pool: ``pool`` (the default window's) or, for a file with another
+    window, the same test windows at its length."""
+    by_window = {int(pool.shape[2]): pool}
+    out = {}
+    for name, bm in models.items():
+        w = graph_window(bm.onnx_path)
+        if w not in by_window:
+            by_window[w] = benchmark_inputs(cache, window=w)[1]
+        out[name] = by_window[w]
+    return out
+
+
+def build_variants(models: dict[str, BenchModel], threads: int, pools: dict[str, np.ndarray],
+                   stream, frames: int, paper_frames: int, rounds: int, modes: list[str],
                    revisions: dict[str, type] | None = None) -> list[Variant]:
-    """Create sessions/estimators (timed: setup_s) and the per-frame callables;
-    ``revisions``: rev -> the ``PoseEstimator`` of another revision, each a ``step@REV``."""
+    """Create sessions/estimators (timed: setup_s) and the per-frame callables on each
+    model's window pool; ``revisions``: rev -> the ``PoseEstimator`` of another revision,
+    each a ``step@REV``."""
     from bpg.runtime.estimator import PoseEstimator
 
     steppers = {"step": PoseEstimator, **{f"step@{r}": c for r, c in (revisions or {}).items()}}
     variants: list[Variant] = []
     for name, bm in models.items():
+        pool = pools[name]
         n = paper_frames if name == "paper" else frames
         block = max(1, math.ceil(n / rounds))
         if "ort" in modes:
@@ -418,6 +440,7 @@ def run(args: argparse.Namespace) -> int:
     models = {**build_models(names, work, reuse=args.reuse), **file_models(args.file)}
     cache = Path(args.cache or DEFAULT_CACHE)
     inputs_desc, pool, stream = benchmark_inputs(cache)
+    pools = window_pools(models, cache, pool)
     phases = ([(cores[:1], 1)] if 1 in args.threads else []) + (
         [(cores, 2)] if len(cores) >= 2 and 2 in args.threads else [])
     results: dict[str, dict] = {}
@@ -428,7 +451,7 @@ def run(args: argparse.Namespace) -> int:
         env.pin(phase_cores)
         log.info("phase: cores %s, %d thread(s): measuring GEMM peak", phase_cores, threads)
         peaks[threads] = measure_peak(threads)
-        variants = build_variants(models, threads, pool, stream, args.frames,
+        variants = build_variants(models, threads, pools, stream, args.frames,
                                   args.paper_frames, args.rounds, modes, revisions)
         for v in variants:
             if v.setup_s is not None:
@@ -445,7 +468,7 @@ def run(args: argparse.Namespace) -> int:
     roof = roofline(models, results, peaks, bw)
     profiled = [n for n in PROFILED if n in models]
     profiles: dict[str, Any] = {} if args.no_profile else {
-        f"{n}/ort/1t": profile_ort(models[n].onnx_path, 1, pool, 2000) for n in profiled}
+        f"{n}/ort/1t": profile_ort(models[n].onnx_path, 1, pools[n], 2000) for n in profiled}
     step_model = "shipped" if "shipped" in models else "edge"
     if not args.no_profile and step_model in models and "step" in modes:
         profiles[f"{step_model}/step/1t"] = profile_step(models[step_model].onnx_path, 1,

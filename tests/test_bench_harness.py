@@ -49,8 +49,8 @@ def test_interleaved_variants_and_report(tiny, tmp_path):
     seq = synthetic_sequence(120)
     pool = seq.windows()[:16, None]
     bm = BenchModel("edge", tiny, None, "registry", "fp32", 0, 0.0)
-    variants = latency.build_variants({"edge": bm}, 1, pool, seq, frames=40, paper_frames=4,
-                                      rounds=4, modes=["ort", "step"])
+    variants = latency.build_variants({"edge": bm}, 1, {"edge": pool}, seq, frames=40,
+                                      paper_frames=4, rounds=4, modes=["ort", "step"])
     assert [v.key for v in variants] == ["edge/ort/1t", "edge/step/1t"]
     run_interleaved(variants, rounds=4, warmup=5)
     res = {v.key: summarize(v.samples) for v in variants}
@@ -86,6 +86,25 @@ def test_interleaved_variants_and_report(tiny, tmp_path):
     assert len(json.loads(js.read_text())["runs"]) == 2
 
 
+def test_latency_feeds_each_file_windows_of_its_own_length(tiny, tmp_path):
+    """A file with another input window than the default gets the same test windows at its
+    length (it used to be fed 40-frame windows and fail inside onnxruntime)."""
+    from bpg.bench.fixtures import save_tiny_model
+
+    w24 = save_tiny_model(tmp_path / "w24.onnx", window=24)
+    models = {n: BenchModel(n, p, None, "file", "fp32", 0, 0.0)
+              for n, p in (("tiny", tiny), ("w24", w24))}
+    seq = synthetic_sequence(60)
+    pool = seq.windows()[:8, None]
+    pools = latency.window_pools(models, Path("/nonexistent"), pool)
+    assert pools["tiny"] is pool and pools["w24"].shape[1:] == (1, 24, 54)
+    assert latency.graph_window(w24) == 24
+    variants = latency.build_variants(models, 1, pools, seq, frames=4, paper_frames=4,
+                                      rounds=2, modes=["ort", "step"])
+    run_interleaved(variants, rounds=2, warmup=1)
+    assert all(summarize(v.samples)["frames"] == 4 for v in variants)
+
+
 def test_latency_times_step_of_another_revision(tiny, tmp_path):
     """``--runtime-rev REV``: step() of runtime/ at a git revision beside this tree's, in the
     same rounds, with the ratio between them (until 2026-12-17 `bpg bench step-cpu
@@ -99,9 +118,9 @@ def test_latency_times_step_of_another_revision(tiny, tmp_path):
     assert old.__module__ == "bpg_runtime_HEAD.estimator"
     seq = synthetic_sequence(60)
     bm = BenchModel("tiny", tiny, None, "file", "fp32", 0, 0.0)
-    variants = latency.build_variants({"tiny": bm}, 1, seq.windows()[:8, None], seq, frames=12,
-                                      paper_frames=4, rounds=2, modes=["ort", "step"],
-                                      revisions={"HEAD": old})
+    variants = latency.build_variants({"tiny": bm}, 1, {"tiny": seq.windows()[:8, None]}, seq,
+                                      frames=12, paper_frames=4, rounds=2,
+                                      modes=["ort", "step"], revisions={"HEAD": old})
     assert [v.key for v in variants] == ["tiny/ort/1t", "tiny/step/1t", "tiny/step@HEAD/1t"]
     run_interleaved(variants, rounds=2, warmup=2)
     res = {v.key: summarize(v.samples) for v in variants}
@@ -119,8 +138,8 @@ def test_latency_parts_mode_times_each_part_on_what_the_parts_before_make(tiny):
     seq = synthetic_sequence(60)
     pool = seq.windows()[:4, None]
     bm = BenchModel("tiny", tiny, None, "file", "fp32", 0, 0.0)
-    variants = latency.build_variants({"tiny": bm}, 1, pool, seq, frames=6, paper_frames=4,
-                                      rounds=2, modes=["ort", "parts"])
+    variants = latency.build_variants({"tiny": bm}, 1, {"tiny": pool}, seq, frames=6,
+                                      paper_frames=4, rounds=2, modes=["ort", "parts"])
     assert [v.key for v in variants] == [f"tiny/{m}/1t" for m in ("ort", "pre", "net", "post")]
     whole = ort.InferenceSession(str(tiny), providers=["CPUExecutionProvider"])
     want = dict(zip([o.name for o in whole.get_outputs()],
