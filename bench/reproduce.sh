@@ -216,6 +216,20 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
     --title "Peak learning rate of the C = 24 recipe, validation by domain, 100k samples (selection only)" \
     --compare edge-hs-noaux-bal-cmu-c24-lr2e-3=edge-hs-noaux-bal-cmu-c24 \
     --compare edge-hs-noaux-bal-cmu-c24-lr5e-4=edge-hs-noaux-bal-cmu-c24
+  # one graph layer (res_blocks=0, ninth session): 100k, 3 seeds, then 1M, 2 seeds; scored
+  # with the network's arms and with the two-bone reach
+  DATA=cache JOBS=1 bench/sweep.sh edge-hs-noaux-bal-cmu-c24-rb0
+  for s in 0 1; do
+    DATA=cache RUNS=~/bpg-runs/m1 SAMPLES=1000000 SEEDS=$s JOBS=1 \
+      bench/sweep.sh edge-hs-noaux-bal-cmu-c24-rb0
+  done
+  for reach in none two_bone_arms; do
+    $B bench sweep-report ~/bpg-runs/sweep --data cache --split val_v2+cmu_val \
+      --variants edge-hs-noaux-bal-cmu-c24,edge-hs-noaux-bal-cmu-c24-rb0 --hand-reach $reach \
+      --compare edge-hs-noaux-bal-cmu-c24-rb0=edge-hs-noaux-bal-cmu-c24 \
+      --out bench/results/rb0_100k_val_$reach \
+      --title "One graph layer (res_blocks=0) against the shipped structure, 100k samples, 3 seeds, validation by domain (selection only), hand reach $reach"
+  done
   $B bench sweep-report ~/bpg-runs/sweep --data cache --split test_v2+cmu_test \
     --unseen-split unseen_content --out bench/results/ablations_100k \
     --variants edge-hs-noaux-bal,edge-bal-no_feature_integration,edge-bal-no_spatial,edge-bal-vanilla_gcn,edge-bal-no_pyramid,edge-bal-no_temporal \
@@ -270,6 +284,28 @@ if [[ $STAGE == all || $STAGE == bench ]]; then
   $B bench latency --models shipped,avatarposer --file shipped_b=runtime/assets/bpg_edge.onnx \
     "${files[@]}" --frames 3000 --threads 1 --modes ort,step --cache cache --workdir $W --reuse \
     --no-profile
+  # latency by structure (ninth session, docs/decisions.md): random-weight files of the
+  # shipped recipe's structure with one width or depth changed (a 128-sample run each: the
+  # weights do not matter), each also with the hand reach, timed in one run
+  X=~/bpg-runs/latency-structure; mkdir -p $X
+  files=(--file "avatarposer_two_bone_arms=$W/avatarposer_two_bone_arms.onnx")
+  S="--set canonical_heading=true --set standardize=true --set aux_head=false"
+  for v in "c24:--set channels=24" "c32:--set channels=32" \
+           "c24eh64:--set channels=24 --set edge_hidden=64" \
+           "c24w60:--set channels=24 --set window=60" \
+           "c24rb0:--set channels=24 --set res_blocks=0"; do
+    n=${v%%:*}
+    [ -f $X/$n.onnx ] || { $B train --config edge $S ${v#*:} --data cache --samples 128 \
+      --batch 64 --out $X/$n-run --val-every 1000000 $T && \
+      $B export $X/$n-run/last.pt --out $X/$n.onnx; }
+    files+=(--file "$n=$X/$n.onnx")
+  done
+  for m in two_bone_arms swing_arms; do
+    $B export $X/c24rb0.onnx --hand-reach $m --out $X/c24rb0_$m.onnx
+    files+=(--file "c24rb0_$m=$X/c24rb0_$m.onnx")
+  done
+  $B bench latency --models shipped,avatarposer "${files[@]}" --frames 3000 --threads 1 \
+    --modes ort,step --cache cache --workdir ~/bpg-runs/latency-reach --reuse --no-profile
   $B bench soak --frames 1000000
   $B bench fuzz --cases 10000
   $B bench tracking-loss
