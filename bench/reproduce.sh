@@ -223,6 +223,14 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
     DATA=cache RUNS=~/bpg-runs/m1 SAMPLES=1000000 SEEDS=$s JOBS=1 \
       bench/sweep.sh edge-hs-noaux-bal-cmu-c24-rb0
   done
+  V=avatarposer-hs-bal-cmu,edge-hs-noaux-bal-cmu-c24,edge-hs-noaux-bal-cmu-c24-rb0
+  for reach in none two_bone_arms swing_arms; do
+    $B bench sweep-report ~/bpg-runs/m1 --data cache --split val_v2+cmu_val --variants $V \
+      --hand-reach $reach --compare edge-hs-noaux-bal-cmu-c24-rb0=edge-hs-noaux-bal-cmu-c24 \
+      --compare edge-hs-noaux-bal-cmu-c24-rb0=avatarposer-hs-bal-cmu \
+      --out bench/results/rb0_1m_val_$reach \
+      --title "One graph layer (res_blocks=0) at 1M samples, 2 seeds, validation by domain (selection only), hand reach $reach"
+  done
   for reach in none two_bone_arms; do
     $B bench sweep-report ~/bpg-runs/sweep --data cache --split val_v2+cmu_val \
       --variants edge-hs-noaux-bal-cmu-c24,edge-hs-noaux-bal-cmu-c24-rb0 --hand-reach $reach \
