@@ -255,6 +255,18 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
       --out bench/results/reach_1m_val_$reach \
       --title "The hand reach ($reach) at 1M samples, 2 seeds, validation by domain (selection only)"
   done
+  # the one-graph-layer structure at 4M (ninth session, one seed; docs/decisions.md), 2 threads
+  DATA=cache RUNS=~/bpg-runs/m4 SAMPLES=4000000 SEEDS=0 JOBS=1 EXTRA="--threads 2" \
+    bench/sweep.sh edge-hs-noaux-bal-cmu-c24-rb0
+  for reach in none two_bone_arms swing_arms; do
+    $B bench sweep-report ~/bpg-runs/m4 --data cache --split val_v2+cmu_val \
+      --variants edge-hs-noaux-bal-cmu-c24,edge-hs-noaux-bal-cmu-c24-rb0 --hand-reach $reach \
+      --compare edge-hs-noaux-bal-cmu-c24-rb0=edge-hs-noaux-bal-cmu-c24 \
+      --out bench/results/rb0_4m_val_$reach \
+      --title "One graph layer (res_blocks=0) at 4M samples (seed 0) against the shipped structure (seeds 0, 1; seed 0 shipped), validation by domain (selection only), hand reach $reach"
+  done
+  $B export ~/bpg-runs/m4/edge-hs-noaux-bal-cmu-c24-rb0-s0/best.pt --out /tmp/rb0-4m.onnx
+  $B bench held-still /tmp/rb0-4m.onnx --cache cache
   for reach in none two_bone_arms; do
     $B bench sweep-report ~/bpg-runs/m4 --data cache --split test_v2+cmu_test \
       --unseen-split unseen_content --variants edge-hs-noaux-bal-cmu-c24 --hand-reach $reach \
