@@ -62,6 +62,9 @@ variant() {  # name -> "config flags..."
     # (ninth session), the room a hand-reach stage needs under the latency gate
     edge-hs-noaux-bal-cmu-c24-rb0)
       echo "edge $B --set channels=24 --set res_blocks=0 --sampler balanced $CMU" ;;
+    # ... with the still augmentation (its 4 M run's held-still feet failed the shipping rule)
+    edge-hs-noaux-bal-cmu-c24-rb0-still)
+      echo "edge $B --set channels=24 --set res_blocks=0 --sampler balanced --augment yaw,still $CMU" ;;
     edge-hs-noaux-bal-cmu-c24-pw3)
       echo "edge $B --set channels=24 --sampler balanced $CMU --pos-weight 3" ;;
     edge-hs-noaux-bal-cmu-c24-posh-pw3|edge-hs-noaux-bal-cmu-c24-posh-pw10)
