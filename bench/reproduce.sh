@@ -25,6 +25,16 @@ train() {  # name out samples [extra...]: start, or resume a killed run
   else $B train --config "$cfg" --out "$out" --samples "$n" $T $V1 "$@"; fi
 }
 
+rb0_val() {  # RUNS STEM TITLE MODE...: validation of one graph layer beside the shipped structure
+  local runs=$1 stem=$2 title=$3 reach; shift 3
+  for reach in "$@"; do
+    $B bench sweep-report "$runs" --data cache --split val_v2+cmu_val \
+      --variants edge-hs-noaux-bal-cmu-c24,edge-hs-noaux-bal-cmu-c24-rb0 --hand-reach "$reach" \
+      --compare edge-hs-noaux-bal-cmu-c24-rb0=edge-hs-noaux-bal-cmu-c24 \
+      --out "bench/results/${stem}_$reach" --title "$title, hand reach $reach"
+  done
+}
+
 if [[ $STAGE == all || $STAGE == data ]]; then
   $B data prepare --source bandai --root "$ROOT" --out cache
   $B data check-retarget --root "$ROOT" --summary-only
@@ -231,13 +241,7 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
       --out bench/results/rb0_1m_val_$reach \
       --title "One graph layer (res_blocks=0) at 1M samples, 2 seeds, validation by domain (selection only), hand reach $reach"
   done
-  for reach in none two_bone_arms; do
-    $B bench sweep-report ~/bpg-runs/sweep --data cache --split val_v2+cmu_val \
-      --variants edge-hs-noaux-bal-cmu-c24,edge-hs-noaux-bal-cmu-c24-rb0 --hand-reach $reach \
-      --compare edge-hs-noaux-bal-cmu-c24-rb0=edge-hs-noaux-bal-cmu-c24 \
-      --out bench/results/rb0_100k_val_$reach \
-      --title "One graph layer (res_blocks=0) against the shipped structure, 100k samples, 3 seeds, validation by domain (selection only), hand reach $reach"
-  done
+  rb0_val ~/bpg-runs/sweep rb0_100k_val "One graph layer (res_blocks=0) against the shipped structure, 100k samples, 3 seeds, validation by domain (selection only)" none two_bone_arms
   $B bench sweep-report ~/bpg-runs/sweep --data cache --split test_v2+cmu_test \
     --unseen-split unseen_content --out bench/results/ablations_100k \
     --variants edge-hs-noaux-bal,edge-bal-no_feature_integration,edge-bal-no_spatial,edge-bal-vanilla_gcn,edge-bal-no_pyramid,edge-bal-no_temporal \
@@ -258,13 +262,7 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
   # the one-graph-layer structure at 4M (ninth session, one seed; docs/decisions.md), 2 threads
   DATA=cache RUNS=~/bpg-runs/m4 SAMPLES=4000000 SEEDS=0 JOBS=1 EXTRA="--threads 2" \
     bench/sweep.sh edge-hs-noaux-bal-cmu-c24-rb0
-  for reach in none two_bone_arms swing_arms; do
-    $B bench sweep-report ~/bpg-runs/m4 --data cache --split val_v2+cmu_val \
-      --variants edge-hs-noaux-bal-cmu-c24,edge-hs-noaux-bal-cmu-c24-rb0 --hand-reach $reach \
-      --compare edge-hs-noaux-bal-cmu-c24-rb0=edge-hs-noaux-bal-cmu-c24 \
-      --out bench/results/rb0_4m_val_$reach \
-      --title "One graph layer (res_blocks=0) at 4M samples (seed 0) against the shipped structure (seeds 0, 1; seed 0 shipped), validation by domain (selection only), hand reach $reach"
-  done
+  rb0_val ~/bpg-runs/m4 rb0_4m_val "One graph layer (res_blocks=0) at 4M samples (seed 0) against the shipped structure (seeds 0, 1; seed 0 shipped), validation by domain (selection only)" none two_bone_arms swing_arms
   $B export ~/bpg-runs/m4/edge-hs-noaux-bal-cmu-c24-rb0-s0/best.pt --out /tmp/rb0-4m.onnx
   $B bench held-still /tmp/rb0-4m.onnx --cache cache
   for reach in none two_bone_arms; do
