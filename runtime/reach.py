@@ -23,8 +23,9 @@ no direction to reach in: that arm is left as it is.
 
 Written once against the array namespace of ``bpg.runtime.posegraph`` (``ops``): numpy runs it
 as the reference (:func:`reach_pose`, the evaluation's path) and the exporter on graph values
-(``bpg.export.onegraph``). The arm chain is SMPL's: shoulders 16/17, elbows 18/19, wrists
-20/21 (left, right), the shoulders' parents the collars 13/14.
+(``bpg.export.onegraph``). The arm chain comes from the skeleton's tables: the hand joints
+(wrists), their parents (elbows), theirs (shoulders) and the shoulders' parents (collars),
+left before right.
 """
 
 from __future__ import annotations
@@ -35,10 +36,29 @@ import numpy as np
 
 from . import kinematics, rotations
 from .posegraph import NUMPY, cross
+from .skeleton import HAND_JOINTS, NUM_JOINTS, PARENTS
+
+
+def _arm_chain() -> tuple[tuple[int, int], ...]:
+    """(collars, shoulders, elbows, wrists), each (left, right), up the parents from the hand
+    joints. The stage slices the joint axis: each pair must be adjacent, and shoulders,
+    elbows, wrists the last six joints (SMPL's 16-21)."""
+    wrists = tuple(HAND_JOINTS)
+    elbows = tuple(PARENTS[j] for j in wrists)
+    shoulders = tuple(PARENTS[j] for j in elbows)
+    collars = tuple(PARENTS[j] for j in shoulders)
+    if (shoulders + elbows + wrists) != tuple(range(NUM_JOINTS - 6, NUM_JOINTS)):
+        raise AssertionError(f"arm chain {shoulders, elbows, wrists} is not the last six joints")
+    return collars, shoulders, elbows, wrists
+
+
+COLLARS, SHOULDERS, ELBOWS, WRISTS = _arm_chain()
+#: the first shoulder joint: shoulders, elbows and wrists are the pairs from here on
+ARM = SHOULDERS[0]
 
 #: the joints whose world rotations the reach reads: the collars (the shoulders' parents),
 #: then the shoulders, left before right
-FRAME_JOINTS = (13, 14, 16, 17)
+FRAME_JOINTS = COLLARS + SHOULDERS
 #: an arm bends in its own plane where the wrist is this far off the upper arm's line, as a
 #: fraction of the forearm's length; closer to straight or folded, in the fallback plane
 BENT = 1e-4
@@ -92,7 +112,7 @@ def reach_hands(ops: Any, quat, joints, frames_t, targets, mode: str = MODE):
     then shoulders), which turn a world vector into the joint's frame."""
     if mode not in MODES:
         raise ValueError(f"reach mode must be one of {MODES}, got {mode!r}")
-    shoulder, elbow, wrist = joints[:, 16:18], joints[:, 18:20], joints[:, 20:22]
+    shoulder, elbow, wrist = (joints[:, j:j + 2] for j in (ARM, ARM + 2, ARM + 4))
     to_target = targets - shoulder
     reach = ops.sqrt(ops.sum_sq_last(to_target))
     if mode == SWING:
@@ -109,7 +129,7 @@ def reach_hands(ops: Any, quat, joints, frames_t, targets, mode: str = MODE):
     turn = ops.quat_to_matrix(swing)  # (B, 2, 3, 3)
     moved = ops.stack([-upper, to_wrist], 2) @ ops.t(turn)  # (B, 2, 2, 3): elbow, wrist
     elbow_new, wrist_new = ops.split(moved, [1, 1], 2)
-    joints_new = ops.cat([joints[:, 0:18],
+    joints_new = ops.cat([joints[:, 0:ARM + 2],
                           shoulder + ops.reshape(elbow_new, tuple(shoulder.shape)),
                           shoulder + ops.reshape(wrist_new, tuple(shoulder.shape))], 1)
     # the world turns as local ones: the swing in the collar's frame before the shoulder's
@@ -118,9 +138,9 @@ def reach_hands(ops: Any, quat, joints, frames_t, targets, mode: str = MODE):
     w, axis = ops.split(turns, [1, 3], -1)
     axis = ops.reshape(frames_t @ ops.reshape(axis, tuple(axis.shape) + (1,)),
                        tuple(axis.shape))
-    q = ops.normalize(quat_product(ops, ops.cat([w, axis], -1), quat[:, 16:16 + rows]))
+    q = ops.normalize(quat_product(ops, ops.cat([w, axis], -1), quat[:, ARM:ARM + rows]))
     q = ops.where(q[:, :, 0:1] < 0.0, -q, q)  # the runtime's sign convention, w >= 0
-    return ops.cat([quat[:, 0:16], q, quat[:, 16 + rows:22]], 1), joints_new
+    return ops.cat([quat[:, 0:ARM], q, quat[:, ARM + rows:NUM_JOINTS]], 1), joints_new
 
 
 def _bend(ops: Any, shoulder, elbow, wrist, frames_t, reach):
@@ -171,7 +191,7 @@ def reach_arms(local_rot: np.ndarray, glob: np.ndarray, joints: np.ndarray,
                                    np.asarray(hand_pos, dtype=np.float64), mode)
     out = local_rot.copy()
     rows = 4 if mode == MODE else 2  # (the swing changes the shoulders only)
-    out[:, 16:16 + rows] = rotations.quat_to_matrix(quat_new[:, 16:16 + rows])
+    out[:, ARM:ARM + rows] = rotations.quat_to_matrix(quat_new[:, ARM:ARM + rows])
     return out, joints
 
 
