@@ -162,9 +162,11 @@ def revision_estimator(rev: str, tmp: Path):
 
 
 def graph_window(path: Path) -> int:
-    """The input window of a one-graph file (its ``poses`` input holds window + 2 frames)."""
-    shape = {i.name: i.shape for i in session(path).get_inputs()}["poses"]
-    return int(shape[1]) - 2
+    """The input window of a one-graph file, as its metadata says (what the runtime reads)."""
+    from bpg.runtime.metadata import ModelMetadata
+
+    props = dict(session(path).get_modelmeta().custom_metadata_map)
+    return int(ModelMetadata.from_props(props).window)
 
 
 def window_pools(models: dict[str, BenchModel], cache: Path,
