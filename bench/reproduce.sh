@@ -263,8 +263,12 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
   DATA=cache RUNS=~/bpg-runs/m4 SAMPLES=4000000 SEEDS=0 JOBS=1 EXTRA="--threads 2" \
     bench/sweep.sh edge-hs-noaux-bal-cmu-c24-rb0
   rb0_val ~/bpg-runs/m4 rb0_4m_val "One graph layer (res_blocks=0) at 4M samples (seed 0) against the shipped structure (seeds 0, 1; seed 0 shipped), validation by domain (selection only)" none two_bone_arms swing_arms
-  $B export ~/bpg-runs/m4/edge-hs-noaux-bal-cmu-c24-rb0-s0/best.pt --out /tmp/rb0-4m.onnx
-  $B bench held-still /tmp/rb0-4m.onnx --cache cache
+  # held-still feet of the one-layer runs (the reach moves the arms only): 4 M, then the 1 M seeds
+  for r in m4/edge-hs-noaux-bal-cmu-c24-rb0-s0 m1/edge-hs-noaux-bal-cmu-c24-rb0-s0 \
+           m1/edge-hs-noaux-bal-cmu-c24-rb0-s1; do
+    $B export ~/bpg-runs/$r/best.pt --out /tmp/rb0-feet.onnx
+    $B bench held-still /tmp/rb0-feet.onnx --cache cache
+  done
   for reach in none two_bone_arms; do
     $B bench sweep-report ~/bpg-runs/m4 --data cache --split test_v2+cmu_test \
       --unseen-split unseen_content --variants edge-hs-noaux-bal-cmu-c24 --hand-reach $reach \

@@ -288,7 +288,7 @@ def restage_file(path: str | os.PathLike, out_path: str | os.PathLike,
     atomically to ``out_path``."""
     import onnxruntime as ort
 
-    from .onegraph import restage, run_onegraph
+    from .onegraph import node_counts, restage, run_onegraph
     from .parity import sample_clip_pose_windows
 
     original = onnx.load(str(path))
@@ -312,6 +312,8 @@ def restage_file(path: str | os.PathLike, out_path: str | os.PathLike,
                                f"{err:.3g} > {EQUIV_TOL:g}")
     log.info("restaged %s -> %s with hand reach %s; max |d rot6d| vs the original %.2g",
              path, out_path, hand_reach, err)
+    counts = node_counts(proto)
+    log.info("nodes: %d in the file (%s)", sum(counts.values()), _top(counts))
     atomic_write_bytes(Path(out_path), proto.SerializeToString())
     return Path(out_path)
 
