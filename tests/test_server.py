@@ -56,7 +56,9 @@ def test_round_trip_and_stats():
 
 def test_pipelined_requests_get_in_order_replies_with_bounded_buffers():
     n = 3000
-    with running() as s, connect(s) as c:
+    # a generous --frame-timeout: the test is about order and bounds, and on a loaded machine
+    # the client thread can be starved past the default 2 s before it starts reading
+    with running(frame_timeout=10.0) as s, connect(s) as c:
         c.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 16384)
         data = b"".join(wire.pack_pose_request(0, i, i / 90, poses_at(i)) for i in range(1, n + 1))
         sender = threading.Thread(target=c.send_raw, args=(data,))
