@@ -25,12 +25,12 @@ train() {  # name out samples [extra...]: start, or resume a killed run
   else $B train --config "$cfg" --out "$out" --samples "$n" $T $V1 "$@"; fi
 }
 
-rb0_val() {  # RUNS STEM TITLE MODE...: validation of one graph layer beside the shipped structure
-  local runs=$1 stem=$2 title=$3 reach; shift 3
+rb0_val() {  # RUNS STEM TITLE VARIANT MODE...: validation of a one-graph-layer variant beside the shipped structure
+  local runs=$1 stem=$2 title=$3 cand=$4 reach; shift 4
   for reach in "$@"; do
     $B bench sweep-report "$runs" --data cache --split val_v2+cmu_val \
-      --variants edge-hs-noaux-bal-cmu-c24,edge-hs-noaux-bal-cmu-c24-rb0 --hand-reach "$reach" \
-      --compare edge-hs-noaux-bal-cmu-c24-rb0=edge-hs-noaux-bal-cmu-c24 \
+      --variants edge-hs-noaux-bal-cmu-c24,$cand --hand-reach "$reach" \
+      --compare $cand=edge-hs-noaux-bal-cmu-c24 \
       --out "bench/results/${stem}_$reach" --title "$title, hand reach $reach"
   done
 }
@@ -241,7 +241,7 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
       --out bench/results/rb0_1m_val_$reach \
       --title "One graph layer (res_blocks=0) at 1M samples, 2 seeds, validation by domain (selection only), hand reach $reach"
   done
-  rb0_val ~/bpg-runs/sweep rb0_100k_val "One graph layer (res_blocks=0) against the shipped structure, 100k samples, 3 seeds, validation by domain (selection only)" none two_bone_arms
+  rb0_val ~/bpg-runs/sweep rb0_100k_val "One graph layer (res_blocks=0) against the shipped structure, 100k samples, 3 seeds, validation by domain (selection only)" edge-hs-noaux-bal-cmu-c24-rb0 none two_bone_arms
   $B bench sweep-report ~/bpg-runs/sweep --data cache --split test_v2+cmu_test \
     --unseen-split unseen_content --out bench/results/ablations_100k \
     --variants edge-hs-noaux-bal,edge-bal-no_feature_integration,edge-bal-no_spatial,edge-bal-vanilla_gcn,edge-bal-no_pyramid,edge-bal-no_temporal \
@@ -262,7 +262,7 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
   # the one-graph-layer structure at 4M (ninth session, one seed; docs/decisions.md), 2 threads
   DATA=cache RUNS=~/bpg-runs/m4 SAMPLES=4000000 SEEDS=0 JOBS=1 EXTRA="--threads 2" \
     bench/sweep.sh edge-hs-noaux-bal-cmu-c24-rb0
-  rb0_val ~/bpg-runs/m4 rb0_4m_val "One graph layer (res_blocks=0) at 4M samples (seed 0) against the shipped structure (seeds 0, 1; seed 0 shipped), validation by domain (selection only)" none two_bone_arms swing_arms
+  rb0_val ~/bpg-runs/m4 rb0_4m_val "One graph layer (res_blocks=0) at 4M samples (seed 0) against the shipped structure (seeds 0, 1; seed 0 shipped), validation by domain (selection only)" edge-hs-noaux-bal-cmu-c24-rb0 none two_bone_arms swing_arms
   # held-still feet of the one-layer runs (the reach moves the arms only): 4 M, then the 1 M seeds
   for r in m4/edge-hs-noaux-bal-cmu-c24-rb0-s0 m1/edge-hs-noaux-bal-cmu-c24-rb0-s0 \
            m1/edge-hs-noaux-bal-cmu-c24-rb0-s1; do
