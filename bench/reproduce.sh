@@ -269,6 +269,19 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
     $B export ~/bpg-runs/$r/best.pt --out /tmp/rb0-feet.onnx
     $B bench held-still /tmp/rb0-feet.onnx --cache cache
   done
+  # ... with the still augmentation (tenth session; 2 threads), beside both, and its feet
+  DATA=cache RUNS=~/bpg-runs/m4 SAMPLES=4000000 SEEDS=0 JOBS=1 EXTRA="--threads 2" \
+    bench/sweep.sh edge-hs-noaux-bal-cmu-c24-rb0-still
+  C=edge-hs-noaux-bal-cmu-c24-rb0-still
+  for reach in none two_bone_arms swing_arms; do
+    $B bench sweep-report ~/bpg-runs/m4 --data cache --split val_v2+cmu_val \
+      --variants edge-hs-noaux-bal-cmu-c24,edge-hs-noaux-bal-cmu-c24-rb0,$C --hand-reach $reach \
+      --compare $C=edge-hs-noaux-bal-cmu-c24 --compare $C=edge-hs-noaux-bal-cmu-c24-rb0 \
+      --out bench/results/rb0still_4m_val_$reach \
+      --title "One graph layer with the still augmentation at 4M samples (seed 0) against the shipped structure (seeds 0, 1; seed 0 shipped) and the plain one-layer run, validation by domain (selection only), hand reach $reach"
+  done
+  $B export ~/bpg-runs/m4/$C-s0/best.pt --out /tmp/rb0still-feet.onnx
+  $B bench held-still /tmp/rb0still-feet.onnx --cache cache
   for reach in none two_bone_arms; do
     $B bench sweep-report ~/bpg-runs/m4 --data cache --split test_v2+cmu_test \
       --unseen-split unseen_content --variants edge-hs-noaux-bal-cmu-c24 --hand-reach $reach \
