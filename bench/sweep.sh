@@ -65,6 +65,10 @@ variant() {  # name -> "config flags..."
     # ... with the still augmentation (its 4 M run's held-still feet failed the shipping rule)
     edge-hs-noaux-bal-cmu-c24-rb0-still)
       echo "edge $B --set channels=24 --set res_blocks=0 --sampler balanced --augment yaw,still $CMU" ;;
+    # the edge MLPs at half width (hidden 64): -8 % a frame in the ninth session's structure
+    # latency run, the one width that moved the time (tenth session)
+    edge-hs-noaux-bal-cmu-c24-eh64)
+      echo "edge $B --set channels=24 --set edge_hidden=64 --sampler balanced $CMU" ;;
     edge-hs-noaux-bal-cmu-c24-pw3)
       echo "edge $B --set channels=24 --sampler balanced $CMU --pos-weight 3" ;;
     edge-hs-noaux-bal-cmu-c24-posh-pw3|edge-hs-noaux-bal-cmu-c24-posh-pw10)
