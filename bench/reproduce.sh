@@ -282,6 +282,18 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
   done
   $B export ~/bpg-runs/m4/$C-s0/best.pt --out /tmp/rb0still-feet.onnx
   $B bench held-still /tmp/rb0still-feet.onnx --cache cache
+  # the shipped structure with half-width edge MLPs at 4 M (tenth session), and its feet
+  DATA=cache RUNS=~/bpg-runs/m4 SAMPLES=4000000 SEEDS=0 JOBS=1 EXTRA="--threads 2" \
+    bench/sweep.sh edge-hs-noaux-bal-cmu-c24-eh64
+  C=edge-hs-noaux-bal-cmu-c24-eh64
+  for reach in none two_bone_arms; do
+    $B bench sweep-report ~/bpg-runs/m4 --data cache --split val_v2+cmu_val \
+      --variants edge-hs-noaux-bal-cmu-c24,$C --hand-reach $reach \
+      --compare $C=edge-hs-noaux-bal-cmu-c24 --out bench/results/eh64_4m_val_$reach \
+      --title "The edge MLPs at half width (edge_hidden 64) at 4M samples (seed 0) against the shipped structure (seeds 0, 1; seed 0 shipped), validation by domain (selection only), hand reach $reach"
+  done
+  $B export ~/bpg-runs/m4/$C-s0/best.pt --out /tmp/eh64-feet.onnx
+  $B bench held-still /tmp/eh64-feet.onnx --cache cache
   for reach in none two_bone_arms; do
     $B bench sweep-report ~/bpg-runs/m4 --data cache --split test_v2+cmu_test \
       --unseen-split unseen_content --variants edge-hs-noaux-bal-cmu-c24 --hand-reach $reach \
