@@ -25,13 +25,23 @@ train() {  # name out samples [extra...]: start, or resume a killed run
   else $B train --config "$cfg" --out "$out" --samples "$n" $T $V1 "$@"; fi
 }
 
-rb0_val() {  # RUNS STEM TITLE VARIANT MODE...: validation of a one-graph-layer variant beside the shipped structure
-  local runs=$1 stem=$2 title=$3 cand=$4 reach; shift 4
+val_tables() {  # RUNS STEM TITLE CAND OTHERS MODE...: validation tables of CAND beside the
+  # shipped structure and the comma-listed OTHERS ("" for none), CAND compared with each
+  local runs=$1 stem=$2 title=$3 cand=$4 others=$5 reach o; shift 5
+  local cmp=(--compare "$cand=edge-hs-noaux-bal-cmu-c24")
+  for o in ${others//,/ }; do cmp+=(--compare "$cand=$o"); done
   for reach in "$@"; do
     $B bench sweep-report "$runs" --data cache --split val_v2+cmu_val \
-      --variants edge-hs-noaux-bal-cmu-c24,$cand --hand-reach "$reach" \
-      --compare $cand=edge-hs-noaux-bal-cmu-c24 \
-      --out "bench/results/${stem}_$reach" --title "$title, hand reach $reach"
+      --variants "edge-hs-noaux-bal-cmu-c24${others:+,$others},$cand" --hand-reach "$reach" \
+      "${cmp[@]}" --out "bench/results/${stem}_$reach" --title "$title, hand reach $reach"
+  done
+}
+
+feet() {  # RUN...: held-still feet of each run's best checkpoint (validation clips)
+  local r
+  for r in "$@"; do
+    $B export "$r/best.pt" --out /tmp/feet.onnx
+    $B bench held-still /tmp/feet.onnx --cache cache
   done
 }
 
@@ -241,7 +251,7 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
       --out bench/results/rb0_1m_val_$reach \
       --title "One graph layer (res_blocks=0) at 1M samples, 2 seeds, validation by domain (selection only), hand reach $reach"
   done
-  rb0_val ~/bpg-runs/sweep rb0_100k_val "One graph layer (res_blocks=0) against the shipped structure, 100k samples, 3 seeds, validation by domain (selection only)" edge-hs-noaux-bal-cmu-c24-rb0 none two_bone_arms
+  val_tables ~/bpg-runs/sweep rb0_100k_val "One graph layer (res_blocks=0) against the shipped structure, 100k samples, 3 seeds, validation by domain (selection only)" edge-hs-noaux-bal-cmu-c24-rb0 "" none two_bone_arms
   $B bench sweep-report ~/bpg-runs/sweep --data cache --split test_v2+cmu_test \
     --unseen-split unseen_content --out bench/results/ablations_100k \
     --variants edge-hs-noaux-bal,edge-bal-no_feature_integration,edge-bal-no_spatial,edge-bal-vanilla_gcn,edge-bal-no_pyramid,edge-bal-no_temporal \
@@ -262,38 +272,19 @@ if [[ $STAGE == all || $STAGE == m1 ]]; then
   # the one-graph-layer structure at 4M (ninth session, one seed; docs/decisions.md), 2 threads
   DATA=cache RUNS=~/bpg-runs/m4 SAMPLES=4000000 SEEDS=0 JOBS=1 EXTRA="--threads 2" \
     bench/sweep.sh edge-hs-noaux-bal-cmu-c24-rb0
-  rb0_val ~/bpg-runs/m4 rb0_4m_val "One graph layer (res_blocks=0) at 4M samples (seed 0) against the shipped structure (seeds 0, 1; seed 0 shipped), validation by domain (selection only)" edge-hs-noaux-bal-cmu-c24-rb0 none two_bone_arms swing_arms
+  val_tables ~/bpg-runs/m4 rb0_4m_val "One graph layer (res_blocks=0) at 4M samples (seed 0) against the shipped structure (seeds 0, 1; seed 0 shipped), validation by domain (selection only)" edge-hs-noaux-bal-cmu-c24-rb0 "" none two_bone_arms swing_arms
   # held-still feet of the one-layer runs (the reach moves the arms only): 4 M, then the 1 M seeds
-  for r in m4/edge-hs-noaux-bal-cmu-c24-rb0-s0 m1/edge-hs-noaux-bal-cmu-c24-rb0-s0 \
-           m1/edge-hs-noaux-bal-cmu-c24-rb0-s1; do
-    $B export ~/bpg-runs/$r/best.pt --out /tmp/rb0-feet.onnx
-    $B bench held-still /tmp/rb0-feet.onnx --cache cache
-  done
+  feet ~/bpg-runs/m4/edge-hs-noaux-bal-cmu-c24-rb0-s0 ~/bpg-runs/m1/edge-hs-noaux-bal-cmu-c24-rb0-s{0,1}
   # ... with the still augmentation (tenth session; 2 threads), beside both, and its feet
   DATA=cache RUNS=~/bpg-runs/m4 SAMPLES=4000000 SEEDS=0 JOBS=1 EXTRA="--threads 2" \
     bench/sweep.sh edge-hs-noaux-bal-cmu-c24-rb0-still
-  C=edge-hs-noaux-bal-cmu-c24-rb0-still
-  for reach in none two_bone_arms swing_arms; do
-    $B bench sweep-report ~/bpg-runs/m4 --data cache --split val_v2+cmu_val \
-      --variants edge-hs-noaux-bal-cmu-c24,edge-hs-noaux-bal-cmu-c24-rb0,$C --hand-reach $reach \
-      --compare $C=edge-hs-noaux-bal-cmu-c24 --compare $C=edge-hs-noaux-bal-cmu-c24-rb0 \
-      --out bench/results/rb0still_4m_val_$reach \
-      --title "One graph layer with the still augmentation at 4M samples (seed 0) against the shipped structure (seeds 0, 1; seed 0 shipped) and the plain one-layer run, validation by domain (selection only), hand reach $reach"
-  done
-  $B export ~/bpg-runs/m4/$C-s0/best.pt --out /tmp/rb0still-feet.onnx
-  $B bench held-still /tmp/rb0still-feet.onnx --cache cache
+  val_tables ~/bpg-runs/m4 rb0still_4m_val "One graph layer with the still augmentation at 4M samples (seed 0) against the shipped structure (seeds 0, 1; seed 0 shipped) and the plain one-layer run, validation by domain (selection only)" edge-hs-noaux-bal-cmu-c24-rb0-still edge-hs-noaux-bal-cmu-c24-rb0 none two_bone_arms swing_arms
+  feet ~/bpg-runs/m4/edge-hs-noaux-bal-cmu-c24-rb0-still-s0
   # the shipped structure with half-width edge MLPs at 4 M (tenth session), and its feet
   DATA=cache RUNS=~/bpg-runs/m4 SAMPLES=4000000 SEEDS=0 JOBS=1 EXTRA="--threads 2" \
     bench/sweep.sh edge-hs-noaux-bal-cmu-c24-eh64
-  C=edge-hs-noaux-bal-cmu-c24-eh64
-  for reach in none two_bone_arms; do
-    $B bench sweep-report ~/bpg-runs/m4 --data cache --split val_v2+cmu_val \
-      --variants edge-hs-noaux-bal-cmu-c24,$C --hand-reach $reach \
-      --compare $C=edge-hs-noaux-bal-cmu-c24 --out bench/results/eh64_4m_val_$reach \
-      --title "The edge MLPs at half width (edge_hidden 64) at 4M samples (seed 0) against the shipped structure (seeds 0, 1; seed 0 shipped), validation by domain (selection only), hand reach $reach"
-  done
-  $B export ~/bpg-runs/m4/$C-s0/best.pt --out /tmp/eh64-feet.onnx
-  $B bench held-still /tmp/eh64-feet.onnx --cache cache
+  val_tables ~/bpg-runs/m4 eh64_4m_val "The edge MLPs at half width (edge_hidden 64) at 4M samples (seed 0) against the shipped structure (seeds 0, 1; seed 0 shipped), validation by domain (selection only)" edge-hs-noaux-bal-cmu-c24-eh64 "" none two_bone_arms
+  feet ~/bpg-runs/m4/edge-hs-noaux-bal-cmu-c24-eh64-s0
   for reach in none two_bone_arms; do
     $B bench sweep-report ~/bpg-runs/m4 --data cache --split test_v2+cmu_test \
       --unseen-split unseen_content --variants edge-hs-noaux-bal-cmu-c24 --hand-reach $reach \
