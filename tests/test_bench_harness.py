@@ -266,7 +266,8 @@ def test_soak_through_bpg_bench_writes_the_reliability_record(tmp_path):
                                   "sweep_100k", "sweep_1m", "sweep_4m", "ablations_100k",
                                   "augment_100k", "augment_100k_test",
                                   "rb0_100k_val_two_bone_arms", "rb0_1m_val_two_bone_arms",
-                                  "rb0_4m_val_none", "rb0_4m_val_two_bone_arms"])
+                                  "rb0_4m_val_none", "rb0_4m_val_two_bone_arms",
+                                  "rb0still_4m_val_two_bone_arms", "eh64_4m_val_none"])
 def test_committed_results_are_rendered_from_their_json(name):
     """Every table of these results files comes from its JSON (no hand edits): rendering the
     committed JSON with today's code gives the committed Markdown."""
