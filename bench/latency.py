@@ -29,6 +29,7 @@ from .model_under_test import (
     default_model_names,
     file_models,
     graph_call,
+    model_metadata,
     session,
 )
 from .report import add_options, comma_list, fmt, header, out_path, table, write_run
@@ -163,10 +164,7 @@ def revision_estimator(rev: str, tmp: Path):
 
 def graph_window(path: Path) -> int:
     """The input window of a one-graph file, as its metadata says (what the runtime reads)."""
-    from bpg.runtime.metadata import ModelMetadata
-
-    props = dict(session(path).get_modelmeta().custom_metadata_map)
-    return int(ModelMetadata.from_props(props).window)
+    return int(model_metadata(path).window)
 
 
 def window_pools(models: dict[str, BenchModel], cache: Path,

@@ -51,11 +51,16 @@ def graph_call(sess, pool) -> Callable[[int], object]:
     return lambda i: sess.run(None, feeds[i % len(feeds)])
 
 
+def model_metadata(path: str | Path) -> ModelMetadata:
+    """The model file's ``bpg.*`` metadata, read as the runtime reads it."""
+    return ModelMetadata.from_props(dict(session(path).get_modelmeta().custom_metadata_map))
+
+
 def describe_model(path: str | Path) -> dict[str, str]:
     """What the model file's ``bpg.*`` metadata says (as the runtime reads it); ``{"error":
     ...}`` for one that cannot be read."""
     try:
-        meta = ModelMetadata.from_props(dict(session(path).get_modelmeta().custom_metadata_map))
+        meta = model_metadata(path)
     except Exception as e:  # noqa: BLE001 - a description, never a failure
         return {"error": repr(e)[:200]}
     return {k: str(getattr(meta, k))[:200] for k in DESCRIBED_KEYS}
